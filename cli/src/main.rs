@@ -1,1 +1,175 @@
-fn main(){}
+//! The `evsbox` command. Wires arguments to the library; all logic is in `evsbox_cli`.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand};
+use evsbox_cli::status::{default_window, render_table, StatusReader};
+use evsbox_cli::supervisor::{self, SupervisorOptions};
+use evsbox_cli::paths;
+use evsbox_runtime::config::EvsboxConfig;
+use evsbox_schemas::services::DAEMONS;
+
+#[derive(Parser)]
+#[command(name = "evsbox", version, about = "evsbox: a stationary event+RGB sensing box that localizes phones in a changing venue")]
+struct Cli {
+    /// Configuration file (default: $EVSBOX_CONFIG, /etc/evsbox/evsbox.toml, built-in defaults).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Start every daemon as a child process and supervise it (restart with backoff, forward
+    /// SIGTERM, aggregate logs). For development and single boxes; systemd on a deployed box.
+    Run {
+        /// Daemons to run, comma-separated (default: all).
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// Directory with the evsbox-<daemon> binaries (default: next to this executable).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+        /// Run in the background; logs go to --log-file.
+        #[arg(long)]
+        detach: bool,
+        /// Log file of a detached run (default: /tmp/evsbox-<domain>/run.log).
+        #[arg(long)]
+        log_file: Option<PathBuf>,
+    },
+    /// One line per daemon from its heartbeat: alive/dead, uptime, rates, counters, last error.
+    Status {
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+        /// Keep polling until every daemon is alive or this many seconds pass (exit 1 then).
+        #[arg(long)]
+        wait_alive: Option<f64>,
+    },
+    /// Stop a supervisor started with `evsbox run` (for example with --detach).
+    Stop,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let config = EvsboxConfig::load(cli.config.as_deref())?;
+    let domain = config.runtime.domain.clone();
+    match cli.command {
+        Command::Run {
+            only,
+            bin_dir,
+            detach,
+            log_file,
+        } => {
+            let bin_dir = match bin_dir {
+                Some(dir) => dir,
+                None => std::env::current_exe()
+                    .context("locating this executable")?
+                    .parent()
+                    .map(PathBuf::from)
+                    .context("this executable has no directory")?,
+            };
+            let daemons: Vec<String> = if only.is_empty() {
+                DAEMONS.iter().map(|s| s.to_string()).collect()
+            } else {
+                for name in &only {
+                    if !DAEMONS.contains(&name.as_str()) {
+                        bail!("unknown daemon {name:?}; known: {}", DAEMONS.join(", "));
+                    }
+                }
+                only
+            };
+            if detach {
+                return detach_self(&domain, log_file, &cli.config, &daemons, &bin_dir);
+            }
+            let options = SupervisorOptions {
+                daemons,
+                bin_dir,
+                config: cli.config.clone(),
+                domain,
+                stop_timeout: Duration::from_secs(config.runtime.stop_timeout_s + 1),
+            };
+            let stop = supervisor::install_stop_flag()?;
+            supervisor::run(&options, stop)?;
+            Ok(())
+        }
+        Command::Status { json, wait_alive } => {
+            let mut reader = StatusReader::new(&config)?;
+            let mut statuses = reader.poll(default_window())?;
+            if let Some(limit) = wait_alive {
+                let deadline = Instant::now() + Duration::from_secs_f64(limit.max(0.0));
+                while !statuses.iter().all(|s| s.alive) && Instant::now() < deadline {
+                    statuses = reader.poll(Duration::from_millis(200))?;
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&statuses)?);
+            } else {
+                print!("{}", render_table(&statuses));
+            }
+            if wait_alive.is_some() && !statuses.iter().all(|s| s.alive) {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
+        Command::Stop => {
+            if supervisor::stop_running(&domain, Duration::from_secs(15))? {
+                println!("evsbox supervisor of domain {domain:?} stopped");
+            } else {
+                println!("no evsbox supervisor runs for domain {domain:?}");
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Re-runs `evsbox run` in the background with its output in a log file, and returns once
+/// its pid file exists.
+fn detach_self(
+    domain: &str,
+    log_file: Option<PathBuf>,
+    config: &Option<PathBuf>,
+    daemons: &[String],
+    bin_dir: &std::path::Path,
+) -> anyhow::Result<()> {
+    let log_file = log_file.unwrap_or_else(|| paths::default_log_file(domain));
+    if let Some(dir) = log_file.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let log = std::fs::File::create(&log_file)
+        .with_context(|| format!("creating {}", log_file.display()))?;
+    let mut command = std::process::Command::new(std::env::current_exe()?);
+    if let Some(config) = config {
+        command.arg("--config").arg(config);
+    }
+    command
+        .arg("run")
+        .arg("--only")
+        .arg(daemons.join(","))
+        .arg("--bin-dir")
+        .arg(bin_dir)
+        .stdin(std::process::Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    std::os::unix::process::CommandExt::process_group(&mut command, 0);
+    let child = command.spawn().context("starting the background supervisor")?;
+    let pid_file = paths::supervisor_pid_file(domain);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline {
+        if std::fs::read_to_string(&pid_file).is_ok_and(|p| p.trim() == child.id().to_string()) {
+            println!(
+                "evsbox supervisor running in the background (pid {}), logs in {}; stop it with `evsbox stop`",
+                child.id(),
+                log_file.display()
+            );
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bail!(
+        "background supervisor did not start; see {}",
+        log_file.display()
+    )
+}

@@ -55,3 +55,10 @@ pub struct DynamicFeaturesHeader {
     /// [`DescriptorKind`] of all of them.
     pub descriptor_kind: u32,
 }
+
+impl Default for DynamicFeature {
+    fn default() -> Self {
+        // SAFETY: every field is an integer, float or array of those; all-zero is valid.
+        unsafe { core::mem::zeroed() }
+    }
+}

@@ -110,3 +110,10 @@ pub struct MapVersionChanged {
     /// Dynamic layers version now served.
     pub dynamic_version: u64,
 }
+
+impl Default for MapPoint {
+    fn default() -> Self {
+        // SAFETY: every field is an integer, float or array of those; all-zero is valid.
+        unsafe { core::mem::zeroed() }
+    }
+}

@@ -1,1 +1,109 @@
-//! stub
+//! Preprocess stage (a *task*): pairs each RGB frame with the events of its exposure and builds
+//! the event image (paper §4.3). This release accounts for its input (chunks, events,
+//! triggers, gaps) and publishes no FramePair yet: the event image and pairing come with
+//! issue #4, and the heartbeat says so.
+//!
+//! Owns: the `[preprocess]` section and input accounting. Never: IPC (that is `main.rs`).
+#![warn(missing_docs)]
+
+use evsbox_runtime::config::{invalid, ConfigError, Validate};
+use evsbox_schemas::capture_to_preprocess::{EventChunkHeader, EventKind, PackedEvent, TriggerEdge};
+use serde::Deserialize;
+
+/// `[preprocess]` section.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreprocessConfig {
+    /// Gaussian blur kernel: 0, 3, 5, 7 or 9.
+    pub blur_kernel: u32,
+}
+
+impl Validate for PreprocessConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if ![0, 3, 5, 7, 9].contains(&self.blur_kernel) {
+            return Err(invalid(
+                "preprocess.blur_kernel",
+                self.blur_kernel,
+                "must be 0 (none), 3, 5, 7 or 9",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What arrived from capture.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct InputStats {
+    /// Chunks received.
+    pub chunks: u64,
+    /// CD events received.
+    pub cd_events: u64,
+    /// Rising trigger edges (frame starts).
+    pub rising_edges: u64,
+    /// Falling trigger edges.
+    pub falling_edges: u64,
+    /// Chunks whose header counts disagree with their payload.
+    pub inconsistent_chunks: u64,
+    /// Last event time seen, µs.
+    pub last_t_us: u64,
+}
+
+impl InputStats {
+    /// Accounts for one chunk, checking the header against the payload.
+    pub fn observe_chunk(&mut self, header: &EventChunkHeader, events: &[PackedEvent]) {
+        self.chunks += 1;
+        let mut cd = 0u64;
+        let mut triggers = 0u64;
+        for e in events {
+            match e.kind() {
+                EventKind::Cd => cd += 1,
+                EventKind::ExtTrigger => {
+                    triggers += 1;
+                    match e.edge() {
+                        TriggerEdge::Rising => self.rising_edges += 1,
+                        TriggerEdge::Falling => self.falling_edges += 1,
+                    }
+                }
+            }
+        }
+        self.cd_events += cd;
+        if cd != header.cd_count as u64 || triggers != header.trigger_count as u64 {
+            self.inconsistent_chunks += 1;
+        }
+        if let Some(last) = events.last() {
+            self.last_t_us = header.base_t_us + last.dt_us as u64;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evsbox_schemas::capture_to_preprocess::Polarity;
+
+    #[test]
+    fn counts_and_checks_chunks() {
+        let mut stats = InputStats::default();
+        let mut header = EventChunkHeader::zeroed();
+        header.base_t_us = 1000;
+        header.cd_count = 2;
+        header.trigger_count = 1;
+        let events = [
+            PackedEvent::cd(1, 5, 5, Polarity::On),
+            PackedEvent::trigger(2, 0, TriggerEdge::Rising),
+            PackedEvent::cd(3, 6, 5, Polarity::Off),
+        ];
+        stats.observe_chunk(&header, &events);
+        assert_eq!((stats.cd_events, stats.rising_edges, stats.inconsistent_chunks), (2, 1, 0));
+        assert_eq!(stats.last_t_us, 1003);
+        header.cd_count = 3;
+        stats.observe_chunk(&header, &events);
+        assert_eq!(stats.inconsistent_chunks, 1);
+    }
+
+    #[test]
+    fn blur_kernel_is_checked() {
+        assert!(PreprocessConfig { blur_kernel: 4 }.validate().is_err());
+        assert!(PreprocessConfig { blur_kernel: 5 }.validate().is_ok());
+    }
+}

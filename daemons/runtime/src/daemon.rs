@@ -90,6 +90,8 @@ pub enum StopReason {
 pub enum LoopEvent {
     /// The input with this index (in the order given to [`Daemon::run`]) has new data.
     Input(usize),
+    /// The timer with this index (in the order given to [`Daemon::run`]) fired.
+    Timer(usize),
     /// The periodic tick, just before the heartbeat is published.
     Tick,
 }
@@ -166,6 +168,16 @@ impl Daemon {
     pub fn run(
         &mut self,
         inputs: &[&Listener<ipc::Service>],
+        handler: impl FnMut(&mut Health, LoopEvent),
+    ) -> Result<StopReason, RunError> {
+        self.run_with_timers(inputs, &[], handler)
+    }
+
+    /// As [`Daemon::run`], plus periodic `timers` reported as [`LoopEvent::Timer`].
+    pub fn run_with_timers(
+        &mut self,
+        inputs: &[&Listener<ipc::Service>],
+        timers: &[Duration],
         mut handler: impl FnMut(&mut Health, LoopEvent),
     ) -> Result<StopReason, RunError> {
         let waitset = WaitSetBuilder::new()
@@ -182,6 +194,14 @@ impl Daemon {
                     .map_err(|e| RunError::Setup(format!("{e:?}")))?,
             );
         }
+        let mut timer_guards = Vec::with_capacity(timers.len());
+        for period in timers {
+            timer_guards.push(
+                waitset
+                    .attach_interval(*period)
+                    .map_err(|e| RunError::Setup(format!("{e:?}")))?,
+            );
+        }
         if self.health.state() == DaemonState::Starting {
             self.health.set_state(DaemonState::Running);
         }
@@ -192,6 +212,11 @@ impl Daemon {
             for (index, guard) in input_guards.iter().enumerate() {
                 if attachment.has_event_from(guard) {
                     handler(&mut self.health, LoopEvent::Input(index));
+                }
+            }
+            for (index, guard) in timer_guards.iter().enumerate() {
+                if attachment.has_event_from(guard) {
+                    handler(&mut self.health, LoopEvent::Timer(index));
                 }
             }
             if attachment.has_event_from(&tick_guard) {

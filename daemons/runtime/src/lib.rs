@@ -25,6 +25,7 @@ pub mod daemon;
 pub mod health;
 pub mod ipc;
 pub mod logging;
+pub mod rpc;
 pub mod shm;
 pub mod systemd;
 

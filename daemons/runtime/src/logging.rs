@@ -35,14 +35,11 @@ pub fn init(name: &str, section: &LoggingSection) -> LogSink {
     if want_journal {
         if let Ok(journal) = tracing_journald::layer() {
             let journal = journal.with_syslog_identifier(format!("evsbox-{name}"));
-            if tracing_subscriber::registry()
+            // A second init in one process is ignored: the first subscriber stays.
+            let _ = tracing_subscriber::registry()
                 .with(filter)
                 .with(journal)
-                .try_init()
-                .is_ok()
-            {
-                return LogSink::Journal;
-            }
+                .try_init();
             return LogSink::Journal;
         }
     }
@@ -50,6 +47,7 @@ pub fn init(name: &str, section: &LoggingSection) -> LogSink {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     if want_journal {
         tracing::warn!("journal not reachable; logging to stderr");

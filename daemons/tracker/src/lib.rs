@@ -1,1 +1,33 @@
-//! stub
+//! Tracker stage (a *task*): cross-modal RGB+event tracking of moving objects (paper §5.2).
+//! This release wires the stage (FramePairs in, Tracks out) and publishes no tracks: the
+//! classical and ONNX backends come with issue #8, and the heartbeat says so.
+//!
+//! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
+#![warn(missing_docs)]
+
+use evsbox_runtime::config::{ConfigError, Validate};
+use serde::Deserialize;
+
+/// Tracking backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrackerBackend {
+    /// Event-density blobs + Kalman/Hungarian multi-object tracking (always available).
+    Classical,
+    /// An ONNX model through ONNX Runtime.
+    Onnx,
+}
+
+/// `[tracker]` section.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackerConfig {
+    /// Backend.
+    pub backend: TrackerBackend,
+}
+
+impl Validate for TrackerConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        Ok(())
+    }
+}

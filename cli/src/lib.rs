@@ -1,0 +1,9 @@
+//! The `evsbox` command's logic: the development/single-box supervisor (`evsbox run`), the
+//! health view (`evsbox status`) and `evsbox stop`.
+//!
+//! Owns: process supervision and heartbeat interpretation. Never: stage logic.
+#![warn(missing_docs)]
+
+pub mod paths;
+pub mod status;
+pub mod supervisor;
