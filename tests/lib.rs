@@ -1,1 +1,175 @@
-//! e2e
+//! Helpers for the end-to-end tests: locate the built binaries, give each test its own
+//! iceoryx2 domain, start daemons as real processes, read `evsbox status --json`, and wait
+//! for conditions with a watchdog timeout (never forever).
+//!
+//! The binaries must be built first: `cargo build --workspace --bins` (`make test` does).
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+
+/// Path of a workspace binary next to the test executable's target directory.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> → target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .expect("target directory");
+    let path = dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: build the binaries first with `cargo build --workspace --bins` (make test does)",
+        path.display()
+    );
+    path
+}
+
+/// An isolated iceoryx2 domain for one test, with an optional config file.
+pub struct Domain {
+    /// Domain name (EVSBOX_DOMAIN).
+    pub name: String,
+    dir: tempfile::TempDir,
+    children: Vec<Child>,
+}
+
+impl Domain {
+    /// A fresh domain named after the test.
+    pub fn new(test: &str) -> Self {
+        let mut name = format!("t{}_{}", std::process::id(), test);
+        name.truncate(32);
+        Self {
+            name,
+            dir: tempfile::tempdir().expect("temp dir"),
+            children: Vec::new(),
+        }
+    }
+
+    /// Writes a config overlay and returns its path.
+    pub fn config_file(&self, file: &str, toml: &str) -> PathBuf {
+        let path = self.dir.path().join(file);
+        std::fs::write(&path, toml).expect("write config");
+        path
+    }
+
+    /// A command for `binary` in this domain, output captured.
+    pub fn command(&self, binary: &str) -> Command {
+        let mut command = Command::new(bin(binary));
+        command
+            .env("EVSBOX_DOMAIN", &self.name)
+            .env("XDG_RUNTIME_DIR", self.dir.path())
+            .env_remove("EVSBOX_CONFIG")
+            .env_remove("NOTIFY_SOCKET")
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null());
+        command
+    }
+
+    /// Starts daemon `name` (binary `evsbox-<name>`) with `args`; it is killed when the domain
+    /// is dropped if the test has not stopped it.
+    pub fn spawn_daemon(&mut self, name: &str, args: &[&str]) -> u32 {
+        let child = self
+            .command(&format!("evsbox-{name}"))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn daemon");
+        let pid = child.id();
+        self.children.push(child);
+        pid
+    }
+
+    /// Starts `evsbox run` with `args`.
+    pub fn spawn_supervisor(&mut self, args: &[&str]) -> u32 {
+        let child = self
+            .command("evsbox")
+            .arg("run")
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn supervisor");
+        let pid = child.id();
+        self.children.push(child);
+        pid
+    }
+
+    /// Sends `signal` to child `pid` and waits (up to `timeout`) for its exit code.
+    pub fn signal_and_wait(&mut self, pid: u32, signal: Signal, timeout: Duration) -> Option<i32> {
+        kill(Pid::from_raw(pid as i32), signal).expect("signal child");
+        let index = self.children.iter().position(|c| c.id() == pid)?;
+        let mut child = self.children.remove(index);
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                return status.code();
+            }
+            if Instant::now() >= deadline {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("process {pid} did not exit within {timeout:?} after {signal:?}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Runs `evsbox status --json` and returns the per-daemon objects.
+    pub fn status(&self) -> Vec<serde_json::Value> {
+        let output = self
+            .command("evsbox")
+            .args(["status", "--json"])
+            .output()
+            .expect("run evsbox status");
+        assert!(output.status.success(), "status failed: {}", text(&output));
+        serde_json::from_slice(&output.stdout).expect("status JSON")
+    }
+
+    /// Status entry of `daemon`.
+    pub fn status_of(&self, daemon: &str) -> serde_json::Value {
+        self.status()
+            .into_iter()
+            .find(|s| s["daemon"] == daemon)
+            .unwrap_or_else(|| panic!("{daemon} not in status"))
+    }
+}
+
+impl Drop for Domain {
+    fn drop(&mut self) {
+        for child in &mut self.children {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Metric `name` of a status entry (0 when absent).
+pub fn metric(status: &serde_json::Value, name: &str) -> f64 {
+    status["metrics"][name].as_f64().unwrap_or(0.0)
+}
+
+/// Polls `condition` every 50 ms until it holds or `timeout` passes; returns whether it held.
+pub fn wait_until(timeout: Duration, mut condition: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if condition() {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// stdout and stderr of a finished command.
+pub fn text(output: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    )
+}

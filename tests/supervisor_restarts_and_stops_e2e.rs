@@ -1,0 +1,55 @@
+//! Promise: `evsbox run` starts every daemon, `evsbox status` lists them alive, a killed
+//! daemon is shown dead and is restarted, and SIGTERM to the supervisor stops everything with
+//! exit code 0.
+
+use std::time::Duration;
+
+use evsbox_e2e::{wait_until, Domain};
+use evsbox_schemas::services::DAEMONS;
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+
+#[test]
+fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
+    let mut domain = Domain::new("supervisor");
+    let supervisor = domain.spawn_supervisor(&[]);
+    assert!(
+        wait_until(Duration::from_secs(20), || {
+            let s = domain.status();
+            DAEMONS.iter().all(|d| s.iter().any(|x| x["daemon"] == *d && x["alive"] == true))
+        }),
+        "not all daemons alive: {:?}",
+        domain.status()
+    );
+
+    let victim = domain.status_of("tracker");
+    let old_pid = victim["pid"].as_u64().expect("pid") as i32;
+    kill(Pid::from_raw(old_pid), Signal::SIGKILL).expect("kill tracker");
+    // seen dead at once (its process is gone) …
+    assert!(wait_until(Duration::from_secs(2), || {
+        let s = domain.status_of("tracker");
+        s["alive"] == false || s["pid"].as_u64() != Some(old_pid as u64)
+    }));
+    // … and alive again with a new process
+    assert!(
+        wait_until(Duration::from_secs(5), || {
+            let s = domain.status_of("tracker");
+            s["alive"] == true && s["pid"].as_u64() != Some(old_pid as u64)
+        }),
+        "tracker not restarted: {:?}",
+        domain.status_of("tracker")
+    );
+
+    let pids: Vec<i32> = domain
+        .status()
+        .iter()
+        .filter_map(|s| s["pid"].as_u64().map(|p| p as i32))
+        .collect();
+    assert_eq!(
+        domain.signal_and_wait(supervisor, Signal::SIGTERM, Duration::from_secs(15)),
+        Some(0)
+    );
+    for pid in pids {
+        assert!(kill(Pid::from_raw(pid), None).is_err(), "daemon {pid} still runs");
+    }
+}
