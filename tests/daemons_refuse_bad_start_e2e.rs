@@ -33,7 +33,11 @@ fn invalid_config_is_refused_with_the_key() {
         .output()
         .expect("run preprocess");
     assert_ne!(output.status.code(), Some(0));
-    assert!(text(&output).contains("preprocess.blur_kernel"), "{}", text(&output));
+    assert!(
+        text(&output).contains("preprocess.blur_kernel"),
+        "{}",
+        text(&output)
+    );
 
     let path = domain.config_file("typo.toml", "[capture]\nchunk = 4\n");
     let (code, out) = run_capture(&domain, &["--config", path.to_str().unwrap()]);
@@ -41,7 +45,10 @@ fn invalid_config_is_refused_with_the_key() {
     assert!(out.contains("unknown field `chunk`"), "{out}");
 
     let path = domain.config_file("good.toml", "[capture]\nchunk_us = 2000\n");
-    let (code, out) = run_capture(&domain, &["--config", path.to_str().unwrap(), "--check-config"]);
+    let (code, out) = run_capture(
+        &domain,
+        &["--config", path.to_str().unwrap(), "--check-config"],
+    );
     assert_eq!(code, Some(0), "{out}");
     assert!(out.contains("is valid"), "{out}");
 }

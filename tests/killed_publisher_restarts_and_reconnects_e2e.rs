@@ -16,9 +16,14 @@ fn sigkilled_capture_is_dead_then_reconnects() {
     }));
 
     let killed_at = Instant::now();
-    assert_eq!(domain.signal_and_wait(capture, Signal::SIGKILL, Duration::from_secs(5)), None);
+    assert_eq!(
+        domain.signal_and_wait(capture, Signal::SIGKILL, Duration::from_secs(5)),
+        None
+    );
     assert!(
-        wait_until(Duration::from_secs(2), || domain.status_of("capture")["alive"] == false),
+        wait_until(Duration::from_secs(2), || domain.status_of("capture")
+            ["alive"]
+            == false),
         "capture not shown dead"
     );
     assert!(killed_at.elapsed() < Duration::from_secs(2) + Duration::from_millis(800));

@@ -32,11 +32,20 @@ fn event_chunks_cross_and_sigterm_stops_cleanly() {
     assert_eq!(metric(&preprocess_status, "missed_chunks"), 0.0);
     // 30 Hz frame starts: about 33 per 1000 chunks
     let frames = metric(&preprocess_status, "frame_starts_in");
-    assert!((frames - chunks * 0.030).abs() <= 2.0, "{frames} frame starts in {chunks} chunks");
+    assert!(
+        (frames - chunks * 0.030).abs() <= 2.0,
+        "{frames} frame starts in {chunks} chunks"
+    );
     assert!(metric(&capture_status, "events_per_s") > 1.0e6);
 
-    assert_eq!(domain.signal_and_wait(capture, Signal::SIGTERM, Duration::from_secs(10)), Some(0));
-    assert_eq!(domain.signal_and_wait(preprocess, Signal::SIGTERM, Duration::from_secs(10)), Some(0));
+    assert_eq!(
+        domain.signal_and_wait(capture, Signal::SIGTERM, Duration::from_secs(10)),
+        Some(0)
+    );
+    assert_eq!(
+        domain.signal_and_wait(preprocess, Signal::SIGTERM, Duration::from_secs(10)),
+        Some(0)
+    );
     assert!(wait_until(Duration::from_secs(3), || {
         domain.status().iter().all(|s| s["alive"] == false)
     }));

@@ -16,7 +16,9 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
     assert!(
         wait_until(Duration::from_secs(20), || {
             let s = domain.status();
-            DAEMONS.iter().all(|d| s.iter().any(|x| x["daemon"] == *d && x["alive"] == true))
+            DAEMONS
+                .iter()
+                .all(|d| s.iter().any(|x| x["daemon"] == *d && x["alive"] == true))
         }),
         "not all daemons alive: {:?}",
         domain.status()
@@ -50,6 +52,9 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
         Some(0)
     );
     for pid in pids {
-        assert!(kill(Pid::from_raw(pid), None).is_err(), "daemon {pid} still runs");
+        assert!(
+            kill(Pid::from_raw(pid), None).is_err(),
+            "daemon {pid} still runs"
+        );
     }
 }

@@ -5,14 +5,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
+use evsbox_cli::paths;
 use evsbox_cli::status::{default_window, render_table, StatusReader};
 use evsbox_cli::supervisor::{self, SupervisorOptions};
-use evsbox_cli::paths;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::services::DAEMONS;
 
 #[derive(Parser)]
-#[command(name = "evsbox", version, about = "evsbox: a stationary event+RGB sensing box that localizes phones in a changing venue")]
+#[command(
+    name = "evsbox",
+    version,
+    about = "evsbox: a stationary event+RGB sensing box that localizes phones in a changing venue"
+)]
 struct Cli {
     /// Configuration file (default: $EVSBOX_CONFIG, /etc/evsbox/evsbox.toml, built-in defaults).
     #[arg(long, global = true)]
@@ -154,7 +158,9 @@ fn detach_self(
         .stdout(log.try_clone()?)
         .stderr(log);
     std::os::unix::process::CommandExt::process_group(&mut command, 0);
-    let child = command.spawn().context("starting the background supervisor")?;
+    let child = command
+        .spawn()
+        .context("starting the background supervisor")?;
     let pid_file = paths::supervisor_pid_file(domain);
     let deadline = Instant::now() + Duration::from_secs(5);
     while Instant::now() < deadline {

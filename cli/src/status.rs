@@ -229,22 +229,36 @@ mod tests {
     fn stale_stopping_and_missing_daemons_are_not_alive() {
         let now = 10_000_000_000_000u64;
         let mut latest = BTreeMap::new();
-        latest.insert("capture".into(), heartbeat("capture", 100, now, DaemonState::Running));
-        latest.insert("tracker".into(), heartbeat("tracker", 1500, now, DaemonState::Running));
-        latest.insert("depth".into(), heartbeat("depth", 10, now, DaemonState::Stopping));
-        latest.insert("extra".into(), heartbeat("extra", 10, now, DaemonState::Degraded));
+        latest.insert(
+            "capture".into(),
+            heartbeat("capture", 100, now, DaemonState::Running),
+        );
+        latest.insert(
+            "tracker".into(),
+            heartbeat("tracker", 1500, now, DaemonState::Running),
+        );
+        latest.insert(
+            "depth".into(),
+            heartbeat("depth", 10, now, DaemonState::Stopping),
+        );
+        latest.insert(
+            "extra".into(),
+            heartbeat("extra", 10, now, DaemonState::Degraded),
+        );
         let mut killed = heartbeat("optimizer", 10, now, DaemonState::Running);
         killed.pid = 4242;
         latest.insert("optimizer".into(), killed);
         let statuses = interpret(&latest, now, |pid| pid != 4242);
-        let alive: BTreeMap<&str, bool> =
-            statuses.iter().map(|s| (s.daemon.as_str(), s.alive)).collect();
-        assert_eq!(alive["capture"], true);
-        assert_eq!(alive["tracker"], false);
-        assert_eq!(alive["depth"], false);
-        assert_eq!(alive["gateway"], false);
-        assert_eq!(alive["extra"], true);
-        assert_eq!(alive["optimizer"], false);
+        let alive: BTreeMap<&str, bool> = statuses
+            .iter()
+            .map(|s| (s.daemon.as_str(), s.alive))
+            .collect();
+        assert!(alive["capture"]);
+        assert!(!alive["tracker"]);
+        assert!(!alive["depth"]);
+        assert!(!alive["gateway"]);
+        assert!(alive["extra"]);
+        assert!(!alive["optimizer"]);
         assert_eq!(statuses.len(), 8);
         let table = render_table(&statuses);
         assert!(table.contains("tracker     DEAD"), "{table}");

@@ -61,7 +61,11 @@ impl PackedEvent {
 
     /// An external-trigger edge on `channel`.
     pub fn trigger(dt_us: u32, channel: u16, edge: TriggerEdge) -> Self {
-        let pol = if edge == TriggerEdge::Rising { TOP_BIT } else { 0 };
+        let pol = if edge == TriggerEdge::Rising {
+            TOP_BIT
+        } else {
+            0
+        };
         Self {
             dt_us,
             x_pol: (channel & !TOP_BIT) | pol,

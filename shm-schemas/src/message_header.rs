@@ -174,7 +174,6 @@ macro_rules! impl_message {
     };
 }
 
-
 impl_message! {
     crate::capture_to_preprocess::EventChunkHeader => EventChunk,
     crate::capture_to_preprocess::RgbFrameHeader => RgbFrame,

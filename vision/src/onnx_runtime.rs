@@ -242,7 +242,8 @@ mod tests {
         let mut session = runtime
             .session_from_memory(&tiny_model::add_self_model(4), 1)
             .unwrap();
-        let input = ort::value::Tensor::from_array(([4usize], vec![1.0f32, -2.0, 3.5, 0.0])).unwrap();
+        let input =
+            ort::value::Tensor::from_array(([4usize], vec![1.0f32, -2.0, 3.5, 0.0])).unwrap();
         let outputs = session.run(ort::inputs!["x" => input]).unwrap();
         let (shape, y) = outputs["y"].try_extract_tensor::<f32>().unwrap();
         assert_eq!(shape.to_vec(), vec![4i64]);

@@ -67,9 +67,19 @@ mod tests {
         image[3 * 7 + 3] = 16.0;
         let out = gaussian_blur_f32(&image, 7, 7, 3).unwrap();
         // 3×3 Gaussian with OpenCV's σ for ksize 3 is [1 2 1]ᵀ[1 2 1] / 16
-        let expected = [(2, 2, 1.0), (2, 3, 2.0), (3, 3, 4.0), (4, 4, 1.0), (3, 4, 2.0)];
+        let expected = [
+            (2, 2, 1.0),
+            (2, 3, 2.0),
+            (3, 3, 4.0),
+            (4, 4, 1.0),
+            (3, 4, 2.0),
+        ];
         for (y, x, v) in expected {
-            assert!((out[y * 7 + x] - v).abs() < 1e-5, "({y},{x}) = {}", out[y * 7 + x]);
+            assert!(
+                (out[y * 7 + x] - v).abs() < 1e-5,
+                "({y},{x}) = {}",
+                out[y * 7 + x]
+            );
         }
         assert!(out[0].abs() < 1e-6);
         assert!(opencv_version().starts_with('4'));

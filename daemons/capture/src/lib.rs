@@ -79,13 +79,15 @@ mod tests {
 
     #[test]
     fn bad_values_name_their_key() {
-        let config =
-            EvsboxConfig::from_overlay("t", Some("[capture]\nchunk_us = 5\n")).unwrap();
+        let config = EvsboxConfig::from_overlay("t", Some("[capture]\nchunk_us = 5\n")).unwrap();
         let err = config.section::<CaptureConfig>("capture").unwrap_err();
         assert!(err.to_string().contains("capture.chunk_us"), "{err}");
         let config =
             EvsboxConfig::from_overlay("t", Some("[capture]\nevent_source = \"usb3\"\n")).unwrap();
         let err = config.section::<CaptureConfig>("capture").unwrap_err();
-        assert!(err.to_string().contains("[capture]") && err.to_string().contains("usb3"), "{err}");
+        assert!(
+            err.to_string().contains("[capture]") && err.to_string().contains("usb3"),
+            "{err}"
+        );
     }
 }

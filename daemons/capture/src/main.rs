@@ -9,8 +9,7 @@ use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
 fn main() -> anyhow::Result<()> {
-    let mut daemon = match Daemon::start("capture", DaemonArgs::from_env(), &[EVENTS, RGB_FRAMES])
-    {
+    let mut daemon = match Daemon::start("capture", DaemonArgs::from_env(), &[EVENTS, RGB_FRAMES]) {
         Err(StartError::ConfigChecked) => return Ok(()),
         other => other?,
     };
@@ -22,7 +21,9 @@ fn main() -> anyhow::Result<()> {
 
     let mut pattern = match config.event_source {
         EventSourceKind::TestPattern => {
-            daemon.health.note("event source: test pattern; RGB source: none yet");
+            daemon
+                .health
+                .note("event source: test pattern; RGB source: none yet");
             Some(TestPattern::new(
                 config.width,
                 config.height,
@@ -32,7 +33,9 @@ fn main() -> anyhow::Result<()> {
         }
         EventSourceKind::None => {
             daemon.health.set_state(DaemonState::Degraded);
-            daemon.health.note("event source: none configured; publishing nothing");
+            daemon
+                .health
+                .note("event source: none configured; publishing nothing");
             None
         }
     };

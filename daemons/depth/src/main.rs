@@ -14,7 +14,8 @@ fn main() -> anyhow::Result<()> {
     let config: DepthConfig = daemon.config.section("depth")?;
     let pairs: Inbox<u8, FramePairHeader> =
         Inbox::open(&daemon.node, &FRAME_PAIRS).context("frame pair subscriber")?;
-    let tracks = FixedInbox::<Tracks>::open(&daemon.node, &TRACKS, 0).context("tracks subscriber")?;
+    let tracks =
+        FixedInbox::<Tracks>::open(&daemon.node, &TRACKS, 0).context("tracks subscriber")?;
     let _features: Outbox<DynamicFeature, DynamicFeaturesHeader> =
         Outbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features publisher")?;
     daemon.health.set_state(DaemonState::Degraded);

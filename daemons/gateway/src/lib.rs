@@ -21,9 +21,13 @@ pub struct GatewayConfig {
 impl GatewayConfig {
     /// The parsed listen address (validated).
     pub fn listen_addr(&self) -> Result<SocketAddr, ConfigError> {
-        self.listen
-            .parse()
-            .map_err(|_| invalid("gateway.listen", &self.listen, "must be IP:PORT, e.g. 0.0.0.0:8870"))
+        self.listen.parse().map_err(|_| {
+            invalid(
+                "gateway.listen",
+                &self.listen,
+                "must be IP:PORT, e.g. 0.0.0.0:8870",
+            )
+        })
     }
 }
 
@@ -39,8 +43,16 @@ mod tests {
 
     #[test]
     fn listen_address_is_checked() {
-        assert!(GatewayConfig { listen: "0.0.0.0:8870".into() }.validate().is_ok());
-        let err = GatewayConfig { listen: "localhost".into() }.validate().unwrap_err();
+        assert!(GatewayConfig {
+            listen: "0.0.0.0:8870".into()
+        }
+        .validate()
+        .is_ok());
+        let err = GatewayConfig {
+            listen: "localhost".into(),
+        }
+        .validate()
+        .unwrap_err();
         assert!(err.to_string().contains("gateway.listen"));
     }
 }

@@ -15,7 +15,9 @@ fn main() -> anyhow::Result<()> {
         .client_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("localize client: {e:?}"))?;
-    daemon.health.set_state(evsbox_schemas::daemons_to_monitor::DaemonState::Degraded);
+    daemon
+        .health
+        .set_state(evsbox_schemas::daemons_to_monitor::DaemonState::Degraded);
     daemon.health.note(&format!(
         "HTTP API on {} not built yet (issue #9); localize client ready",
         config.listen

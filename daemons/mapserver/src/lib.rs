@@ -29,7 +29,10 @@ impl Validate for MapServerConfig {
 }
 
 /// The answer to a snapshot request while no map is loaded.
-pub fn snapshot_without_map(request: &MapSnapshotRequest, dynamic_version: u64) -> MapSnapshotDescriptor {
+pub fn snapshot_without_map(
+    request: &MapSnapshotRequest,
+    dynamic_version: u64,
+) -> MapSnapshotDescriptor {
     let mut reply = MapSnapshotDescriptor::zeroed();
     reply.query_id = request.query_id;
     reply.t_us = request.t_us;
@@ -49,7 +52,10 @@ mod tests {
         request.query_id = 42;
         request.t_us = 7;
         let reply = snapshot_without_map(&request, 3);
-        assert_eq!((reply.query_id, reply.t_us, reply.status), (42, 7, STATUS_NO_STATIC_MAP));
+        assert_eq!(
+            (reply.query_id, reply.t_us, reply.status),
+            (42, 7, STATUS_NO_STATIC_MAP)
+        );
         assert_eq!(reply.dynamic_version, 3);
     }
 }

@@ -15,8 +15,8 @@ fn main() -> anyhow::Result<()> {
     let _config: MapServerConfig = daemon.config.section("mapserver")?;
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
         Inbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features subscriber")?;
-    let mut versions =
-        FixedOutbox::<MapVersionChanged>::open(&daemon.node, &MAP_VERSION).context("map version")?;
+    let mut versions = FixedOutbox::<MapVersionChanged>::open(&daemon.node, &MAP_VERSION)
+        .context("map version")?;
     let snapshot = rpc::open_map_snapshot(&daemon.node)?;
     let server = snapshot
         .server_builder()
@@ -51,7 +51,11 @@ fn main() -> anyhow::Result<()> {
                             break;
                         }
                     };
-                    if let Err(e) = request.payload().header.check(MessageKind::MapSnapshotRequest) {
+                    if let Err(e) = request
+                        .payload()
+                        .header
+                        .check(MessageKind::MapSnapshotRequest)
+                    {
                         health.error(e);
                         continue;
                     }

@@ -113,7 +113,13 @@ mod tests {
         assert!(reply.reason.as_str().contains("7 bytes"));
         let mut nan = request(4, 2);
         nan.camera.params[0] = f64::NAN;
-        assert_eq!(answer(&nan, &[0; 8]).status, LocalizeStatus::InvalidRequest as u32);
-        assert_eq!(answer(&request(0, 2), &[]).status, LocalizeStatus::InvalidRequest as u32);
+        assert_eq!(
+            answer(&nan, &[0; 8]).status,
+            LocalizeStatus::InvalidRequest as u32
+        );
+        assert_eq!(
+            answer(&request(0, 2), &[]).status,
+            LocalizeStatus::InvalidRequest as u32
+        );
     }
 }

@@ -7,7 +7,9 @@
 #![warn(missing_docs)]
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
-use evsbox_schemas::capture_to_preprocess::{EventChunkHeader, EventKind, PackedEvent, TriggerEdge};
+use evsbox_schemas::capture_to_preprocess::{
+    EventChunkHeader, EventKind, PackedEvent, TriggerEdge,
+};
 use serde::Deserialize;
 
 /// `[preprocess]` section.
@@ -94,7 +96,14 @@ mod tests {
             PackedEvent::cd(3, 6, 5, Polarity::Off),
         ];
         stats.observe_chunk(&header, &events);
-        assert_eq!((stats.cd_events, stats.rising_edges, stats.inconsistent_chunks), (2, 1, 0));
+        assert_eq!(
+            (
+                stats.cd_events,
+                stats.rising_edges,
+                stats.inconsistent_chunks
+            ),
+            (2, 1, 0)
+        );
         assert_eq!(stats.last_t_us, 1003);
         header.cd_count = 3;
         stats.observe_chunk(&header, &events);

@@ -249,10 +249,12 @@ fn section_of<T: DeserializeOwned>(
         .get(name)
         .cloned()
         .unwrap_or(toml::Value::Table(toml::Table::new()));
-    value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
-        origin: origin.to_string(),
-        message: format!("[{name}]: {}", e.message()),
-    })
+    value
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: format!("[{name}]: {}", e.message()),
+        })
 }
 
 /// Deep merge: tables merge key by key, any other value replaces.
@@ -314,14 +316,14 @@ mod tests {
             matches!(&err, ConfigError::Invalid { key, .. } if key == "runtime.stop_timeout_s"),
             "{err}"
         );
-        let err = EvsboxConfig::from_overlay("test", Some("[runtime]\ndomain = \"a/b\"\n"))
-            .unwrap_err();
+        let err =
+            EvsboxConfig::from_overlay("test", Some("[runtime]\ndomain = \"a/b\"\n")).unwrap_err();
         assert!(
             matches!(&err, ConfigError::Invalid { key, .. } if key == "runtime.domain"),
             "{err}"
         );
-        let err = EvsboxConfig::from_overlay("test", Some("[logging]\nlevel = \"[[\"\n"))
-            .unwrap_err();
+        let err =
+            EvsboxConfig::from_overlay("test", Some("[logging]\nlevel = \"[[\"\n")).unwrap_err();
         assert!(
             matches!(&err, ConfigError::Invalid { key, .. } if key == "logging.level"),
             "{err}"

@@ -27,7 +27,10 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// Command line of every daemon.
 #[derive(Debug, Clone, Parser)]
-#[command(version, about = "An evsbox daemon (normally started by `evsbox run` or systemd).")]
+#[command(
+    version,
+    about = "An evsbox daemon (normally started by `evsbox run` or systemd)."
+)]
 pub struct DaemonArgs {
     /// Configuration file (default: $EVSBOX_CONFIG, then /etc/evsbox/evsbox.toml, then the
     /// built-in defaults).

@@ -7,9 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_schemas::daemons_to_monitor::{
-    DaemonState, Heartbeat, Metric, MetricKind, MAX_METRICS,
-};
+use evsbox_schemas::daemons_to_monitor::{DaemonState, Heartbeat, Metric, MetricKind, MAX_METRICS};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::message_header::wall_clock_ns;
 
@@ -120,7 +118,10 @@ impl Health {
 
     /// Current value of counter or gauge `name`.
     pub fn value(&self, name: &str) -> Option<f64> {
-        self.entries.iter().find(|e| e.name == name).map(|e| e.value)
+        self.entries
+            .iter()
+            .find(|e| e.name == name)
+            .map(|e| e.value)
     }
 
     /// Records an error: counted, kept as the last error, logged at most once per second.
@@ -223,8 +224,14 @@ mod tests {
             .metrics()
             .map(|(n, k, v)| (n.to_string(), k, v))
             .collect();
-        assert_eq!(metrics[0], ("errors".into(), MetricKind::Counter as u32, 1.0));
-        assert_eq!(metrics[1], ("events".into(), MetricKind::Counter as u32, 1000.0));
+        assert_eq!(
+            metrics[0],
+            ("errors".into(), MetricKind::Counter as u32, 1.0)
+        );
+        assert_eq!(
+            metrics[1],
+            ("events".into(), MetricKind::Counter as u32, 1000.0)
+        );
         assert_eq!(metrics[2].0, "events_per_s");
         assert!(metrics[2].2 > 0.0 && metrics[2].2 <= 50_000.0);
         assert_eq!(metrics[3], ("queue".into(), MetricKind::Gauge as u32, 3.0));

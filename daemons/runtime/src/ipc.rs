@@ -124,10 +124,11 @@ pub fn iceoryx2_config(config: &EvsboxConfig) -> Result<iceoryx2::config::Config
             message: e.to_string(),
         })?;
     let prefix = format!("evsbox_{}_", config.runtime.domain);
-    iox.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| NodeError::Iceoryx2Config {
-        origin,
-        message: format!("domain gives an invalid file prefix {prefix:?}: {e:?}"),
-    })?;
+    iox.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|e| NodeError::Iceoryx2Config {
+            origin,
+            message: format!("domain gives an invalid file prefix {prefix:?}: {e:?}"),
+        })?;
     Ok(iox)
 }
 
@@ -166,8 +167,7 @@ fn schema_key() -> AttributeKey {
 
 fn schema_value() -> AttributeValue {
     // Invariant: a decimal number is a valid, short attribute value.
-    AttributeValue::new(schema_version_attribute_value().as_bytes())
-        .expect("valid attribute value")
+    AttributeValue::new(schema_version_attribute_value().as_bytes()).expect("valid attribute value")
 }
 
 /// The verifier every evsbox service is opened with: it must carry our schema version.
@@ -654,8 +654,8 @@ mod tests {
 
     #[test]
     fn embedded_iceoryx2_config_parses_with_domain_prefix() {
-        let config = EvsboxConfig::from_overlay("t", Some("[runtime]\ndomain = \"unit_x\"\n"))
-            .unwrap();
+        let config =
+            EvsboxConfig::from_overlay("t", Some("[runtime]\ndomain = \"unit_x\"\n")).unwrap();
         let iox = iceoryx2_config(&config).unwrap();
         assert_eq!(iox.global.prefix.to_string(), "evsbox_unit_x_");
     }

@@ -5,9 +5,7 @@
 //! answers requests (the daemons do).
 
 use evsbox_schemas::gateway_to_optimizer::{LocalizeReply, LocalizeRequestHeader};
-use evsbox_schemas::optimizer_to_mapserver::{
-    MapPoint, MapSnapshotDescriptor, MapSnapshotRequest,
-};
+use evsbox_schemas::optimizer_to_mapserver::{MapPoint, MapSnapshotDescriptor, MapSnapshotRequest};
 use evsbox_schemas::services::{wakeup_service_name, RequestResponseSpec, LOCALIZE, MAP_SNAPSHOT};
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::request_response::{
@@ -57,7 +55,9 @@ fn map_error(spec: &RequestResponseSpec, e: RequestResponseOpenOrCreateError) ->
 }
 
 /// Opens (or creates) the map-snapshot service.
-pub fn open_map_snapshot(node: &Node<ipc::Service>) -> Result<MapSnapshotService, ServiceOpenError> {
+pub fn open_map_snapshot(
+    node: &Node<ipc::Service>,
+) -> Result<MapSnapshotService, ServiceOpenError> {
     let spec = &MAP_SNAPSHOT;
     node.service_builder(&name(spec)?)
         .request_response::<MapSnapshotRequest, [MapPoint]>()

@@ -71,7 +71,12 @@ pub fn check_capacity(
 
 /// The check a daemon runs at start.
 pub fn check(dir: &Path, services: &[PubSubSpec], headroom_mib: u64) -> Result<(), ShmCheckError> {
-    check_capacity(dir, free_bytes(dir)?, required_bytes(services), headroom_mib)
+    check_capacity(
+        dir,
+        free_bytes(dir)?,
+        required_bytes(services),
+        headroom_mib,
+    )
 }
 
 #[cfg(test)]

@@ -1,0 +1,38 @@
+# The two set-up commands of the README:
+#   make demo   install what is missing, build, start every daemon on the embedded default
+#   make test   install what is missing, then format check, lints and the whole test suite
+CARGO ?= cargo
+RELEASE_BIN := target/release
+
+.PHONY: demo test prereqs build stop status bench
+
+prereqs:
+	bash deploy/prereqs.sh
+
+build: prereqs
+	$(CARGO) build --release --workspace --bins
+
+demo: build
+	@$(RELEASE_BIN)/evsbox stop >/dev/null 2>&1 || true
+	$(RELEASE_BIN)/evsbox run --detach
+	$(RELEASE_BIN)/evsbox status --wait-alive 20
+	@echo
+	@echo "All daemons run in the background (logs: /tmp/evsbox-evsbox/run.log)."
+	@echo "  $(RELEASE_BIN)/evsbox status          one line per daemon"
+	@echo "  $(RELEASE_BIN)/evsbox status --json   the same for monitoring"
+	@echo "  make stop                              stop them"
+
+stop:
+	$(RELEASE_BIN)/evsbox stop
+
+status:
+	$(RELEASE_BIN)/evsbox status
+
+test: prereqs
+	$(CARGO) fmt --all -- --check
+	$(CARGO) build --workspace --bins
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) test --workspace
+
+bench: prereqs
+	$(CARGO) bench --workspace
