@@ -6,6 +6,7 @@
 //! (issues #3 and #4). Owns: source selection and chunking. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod codec;
 pub mod test_pattern;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};

@@ -1,0 +1,534 @@
+//! EVT 3.0: 16-bit words, type in bits 15..12 (`shared/docs/event-camera.md` §4).
+//!
+//! Owns: the decoder state across buffers (half word, y, vector base and polarity, time
+//! high/low and wrap count, OTHERS group) and the encoder. Never: allocates per event, or
+//! panics on any input. The decoder's hot loop takes the IMX636's vector triplet
+//! VECT_12 VECT_12 VECT_8 as one 32-bit mask when all three words are in the buffer; word by
+//! word gives the same events, so a triplet split across buffers decodes identically.
+
+use super::{
+    check_order, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Polarity, TriggerEdge,
+};
+
+const ADDR_Y: u16 = 0x0;
+const ADDR_Y_NON_CD: u16 = 0x1;
+const ADDR_X: u16 = 0x2;
+const VECT_BASE_X: u16 = 0x3;
+const VECT_12: u16 = 0x4;
+const VECT_8: u16 = 0x5;
+const TIME_LOW: u16 = 0x6;
+const CONTINUED_4: u16 = 0x7;
+const TIME_HIGH: u16 = 0x8;
+const PADDING: u16 = 0x9;
+const EXT_TRIGGER: u16 = 0xA;
+const OTHERS: u16 = 0xE;
+const CONTINUED_12: u16 = 0xF;
+
+/// OTHERS subtypes with ERC counts.
+const ERC_IN: u16 = 0x014;
+const ERC_OUT: u16 = 0x016;
+/// Time-high values apart for a backwards step to be a wrap (OpenEB's HAL rule).
+const WRAP_THRESHOLD: u64 = 2048;
+
+#[derive(Debug, Clone, Copy)]
+struct OthersGroup {
+    subtype: u16,
+    payload: u32,
+    continued: u8,
+}
+
+/// Streaming EVT 3.0 decoder.
+#[derive(Debug, Clone)]
+pub struct Evt3Decoder {
+    width: u16,
+    height: u16,
+    pending_byte: Option<u8>,
+    started: bool,
+    time_high: u64,
+    loops: u64,
+    t_us: u64,
+    y: u16,
+    cd_valid: bool,
+    y_out_of_range: bool,
+    base_x: u32,
+    vector_polarity: Polarity,
+    vector_base_valid: bool,
+    vect12_in_run: u8,
+    others: Option<OthersGroup>,
+    stats: DecodeStats,
+    log: ErrorLog,
+}
+
+#[inline(always)]
+fn polarity_of(word: u16) -> Polarity {
+    if word & 0x800 != 0 {
+        Polarity::On
+    } else {
+        Polarity::Off
+    }
+}
+
+impl Evt3Decoder {
+    /// A decoder for a `width`×`height` sensor.
+    pub fn new(width: u16, height: u16) -> Self {
+        Self {
+            width,
+            height,
+            pending_byte: None,
+            started: false,
+            time_high: 0,
+            loops: 0,
+            t_us: 0,
+            y: 0,
+            cd_valid: false,
+            y_out_of_range: false,
+            base_x: 0,
+            vector_polarity: Polarity::Off,
+            vector_base_valid: false,
+            vect12_in_run: 0,
+            others: None,
+            stats: DecodeStats::default(),
+            log: ErrorLog::default(),
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> &DecodeStats {
+        &self.stats
+    }
+
+    /// Current time of the stream, µs.
+    pub fn time_us(&self) -> u64 {
+        self.t_us
+    }
+
+    /// End of stream: a half word left over is a truncation.
+    pub fn finish(&mut self) {
+        if self.pending_byte.take().is_some() {
+            self.stats.truncated_bytes += 1;
+        }
+        self.close_others(true);
+    }
+
+    /// Decodes `bytes`, continuing from the previous call.
+    pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
+        let start_offset = self.stats.bytes;
+        self.stats.bytes += bytes.len() as u64;
+        if let Some(low) = self.pending_byte {
+            let Some((&high, rest)) = bytes.split_first() else {
+                return;
+            };
+            self.pending_byte = None;
+            self.word(u16::from_le_bytes([low, high]), sink, start_offset);
+            bytes = rest;
+        }
+        let words = bytes.len() / 2;
+        let word_at = |i: usize| u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]);
+        let mut i = 0;
+        while i < words {
+            let w = word_at(i);
+            // Fast path: a complete VECT_12 VECT_12 VECT_8 triplet inside the sensor.
+            if w >> 12 == VECT_12
+                && i + 2 < words
+                && self.cd_valid
+                && self.vector_base_valid
+                && self.vect12_in_run == 0
+                && self.base_x + 32 <= self.width as u32
+            {
+                let w1 = word_at(i + 1);
+                let w2 = word_at(i + 2);
+                if w1 >> 12 == VECT_12 && w2 >> 12 == VECT_8 {
+                    let mask = (w & 0xFFF) as u32
+                        | ((w1 & 0xFFF) as u32) << 12
+                        | ((w2 & 0xFF) as u32) << 24;
+                    if mask != 0 {
+                        sink.cd_vector(
+                            self.t_us,
+                            self.base_x as u16,
+                            self.y,
+                            mask,
+                            self.vector_polarity,
+                        );
+                    }
+                    self.base_x += 32;
+                    i += 3;
+                    continue;
+                }
+            }
+            self.word(w, sink, start_offset + 2 * i as u64);
+            i += 1;
+        }
+        if bytes.len() % 2 == 1 {
+            self.pending_byte = Some(bytes[bytes.len() - 1]);
+        }
+    }
+
+    #[cold]
+    fn error(&mut self, what: &str, word: u16, offset: u64) {
+        self.log.report("EVT3", what, word as u64, offset);
+    }
+
+    fn close_others(&mut self, interrupted: bool) {
+        if let Some(group) = self.others.take() {
+            if interrupted {
+                self.stats.unknown_words += 1;
+                return;
+            }
+            match group.subtype {
+                ERC_IN => {
+                    self.stats.erc_words += 1;
+                    self.stats.erc_in_count += (group.payload & 0x3F_FFFF) as u64;
+                }
+                ERC_OUT => {
+                    self.stats.erc_words += 1;
+                    self.stats.erc_out_count += (group.payload & 0x3F_FFFF) as u64;
+                }
+                _ => self.stats.other_words += 1,
+            }
+        }
+    }
+
+    #[inline]
+    fn vector<S: EventSink>(
+        &mut self,
+        mut mask: u32,
+        bits: u32,
+        word: u16,
+        offset: u64,
+        sink: &mut S,
+    ) {
+        if !self.vector_base_valid {
+            self.stats.invalid_vector_base += 1;
+            self.error("vector without VECT_BASE_X", word, offset);
+            return;
+        }
+        if self.cd_valid {
+            let width = self.width as u32;
+            if self.base_x + bits > width {
+                let inside = width.saturating_sub(self.base_x);
+                let outside = if inside >= 32 { 0 } else { mask >> inside };
+                if outside != 0 {
+                    self.stats.out_of_geometry += outside.count_ones() as u64;
+                    self.error("vector pixel beyond the sensor width", word, offset);
+                }
+                mask = if inside >= 32 {
+                    mask
+                } else {
+                    mask & ((1u32 << inside) - 1)
+                };
+            }
+            if mask != 0 {
+                sink.cd_vector(
+                    self.t_us,
+                    self.base_x as u16,
+                    self.y,
+                    mask,
+                    self.vector_polarity,
+                );
+            }
+        } else if self.y_out_of_range {
+            self.stats.out_of_geometry += mask.count_ones() as u64;
+        }
+        self.base_x += bits;
+    }
+
+    #[inline]
+    fn word<S: EventSink>(&mut self, w: u16, sink: &mut S, offset: u64) {
+        let kind = w >> 12;
+        if !self.started {
+            if kind != TIME_HIGH {
+                self.stats.words_before_first_time_high += 1;
+                return;
+            }
+            self.started = true;
+            self.time_high = (w & 0xFFF) as u64;
+            self.t_us = self.time_high << 12;
+            return;
+        }
+        if self.others.is_some() && kind != CONTINUED_12 && kind != CONTINUED_4 {
+            self.close_others(true);
+            self.error("OTHERS group interrupted", w, offset);
+        }
+        match kind {
+            ADDR_Y => {
+                self.y = w & 0x7FF;
+                self.cd_valid = self.y < self.height;
+                self.y_out_of_range = !self.cd_valid;
+                if self.y_out_of_range {
+                    self.error("row beyond the sensor height", w, offset);
+                }
+            }
+            ADDR_Y_NON_CD => {
+                self.cd_valid = false;
+                self.y_out_of_range = false;
+            }
+            ADDR_X => {
+                let x = w & 0x7FF;
+                if self.cd_valid {
+                    if x < self.width {
+                        sink.cd(self.t_us, x, self.y, polarity_of(w));
+                    } else {
+                        self.stats.out_of_geometry += 1;
+                        self.error("column beyond the sensor width", w, offset);
+                    }
+                } else if self.y_out_of_range {
+                    self.stats.out_of_geometry += 1;
+                }
+            }
+            VECT_BASE_X => {
+                self.base_x = (w & 0x7FF) as u32;
+                self.vector_polarity = polarity_of(w);
+                self.vector_base_valid = true;
+                self.vect12_in_run = 0;
+                if self.base_x >= self.width as u32 {
+                    self.stats.invalid_vector_base += 1;
+                    self.error("VECT_BASE_X beyond the sensor width", w, offset);
+                }
+            }
+            VECT_12 => {
+                self.vector((w & 0xFFF) as u32, 12, w, offset, sink);
+                self.vect12_in_run = self.vect12_in_run.saturating_add(1);
+            }
+            VECT_8 => {
+                if self.vect12_in_run != 2 {
+                    self.stats.partial_vectors += 1;
+                    self.error("VECT_8 without two VECT_12 before it", w, offset);
+                }
+                self.vector((w & 0xFF) as u32, 8, w, offset, sink);
+                self.vect12_in_run = 0;
+            }
+            TIME_LOW => {
+                self.t_us = (self.loops << 24) | (self.time_high << 12) | (w & 0xFFF) as u64;
+            }
+            TIME_HIGH => {
+                let new = (w & 0xFFF) as u64;
+                if new != self.time_high {
+                    if self.time_high >= new + WRAP_THRESHOLD {
+                        self.loops += 1;
+                        self.stats.time_wraps += 1;
+                    } else if new < self.time_high {
+                        self.stats.non_monotonic_time_high += 1;
+                        self.error("TIME_HIGH went backwards", w, offset);
+                    }
+                    self.time_high = new;
+                }
+                self.t_us = (self.loops << 24) | (self.time_high << 12);
+            }
+            EXT_TRIGGER => {
+                let edge = if w & 1 != 0 {
+                    TriggerEdge::Rising
+                } else {
+                    TriggerEdge::Falling
+                };
+                sink.trigger(self.t_us, ((w >> 8) & 0xF) as u8, edge);
+            }
+            OTHERS => {
+                self.others = Some(OthersGroup {
+                    subtype: w & 0xFFF,
+                    payload: 0,
+                    continued: 0,
+                });
+            }
+            CONTINUED_12 => match self.others.as_mut() {
+                Some(group) if group.continued < 2 => {
+                    group.payload |= ((w & 0xFFF) as u32) << (12 * group.continued as u32);
+                    group.continued += 1;
+                }
+                _ => {
+                    self.close_others(true);
+                    self.stats.unknown_words += 1;
+                    self.error("CONTINUED_12 outside an OTHERS group", w, offset);
+                }
+            },
+            CONTINUED_4 => match self.others.as_mut() {
+                Some(group) if group.continued == 2 => {
+                    group.payload |= ((w & 0xF) as u32) << 24;
+                    self.close_others(false);
+                }
+                _ => {
+                    self.close_others(true);
+                    self.stats.unknown_words += 1;
+                    self.error("CONTINUED_4 outside an OTHERS group", w, offset);
+                }
+            },
+            PADDING => self.stats.padding_words += 1,
+            _ => {
+                self.stats.unknown_words += 1;
+                self.error("unknown word type", w, offset);
+            }
+        }
+    }
+}
+
+/// EVT 3.0 encoder: TIME_HIGH steps from 0 (so absolute times survive), TIME_LOW and ADDR_Y
+/// only on change, and vector triplets for runs of events on one row at one time.
+#[derive(Debug, Clone)]
+pub struct Evt3Encoder {
+    width: u16,
+    time_high_abs: Option<u64>,
+    time_low: Option<u64>,
+    y: Option<u16>,
+    last_t: Option<u64>,
+    row: Vec<u16>,
+}
+
+impl Default for Evt3Encoder {
+    fn default() -> Self {
+        Self::new(1280)
+    }
+}
+
+/// The words of an OTHERS group carrying `payload` (28 bits) of `subtype`.
+pub fn others_words(subtype: u16, payload: u32) -> [u16; 4] {
+    [
+        (OTHERS << 12) | (subtype & 0xFFF),
+        (CONTINUED_12 << 12) | (payload & 0xFFF) as u16,
+        (CONTINUED_12 << 12) | ((payload >> 12) & 0xFFF) as u16,
+        (CONTINUED_4 << 12) | ((payload >> 24) & 0xF) as u16,
+    ]
+}
+
+/// The words of an ERC count (input when `input`, else output).
+pub fn erc_count_words(input: bool, count: u32) -> [u16; 4] {
+    others_words(if input { ERC_IN } else { ERC_OUT }, count & 0x3F_FFFF)
+}
+
+fn push(out: &mut Vec<u8>, word: u16) {
+    out.extend_from_slice(&word.to_le_bytes());
+}
+
+impl Evt3Encoder {
+    /// An encoder for a sensor `width` pixels wide (vectors never reach past it).
+    pub fn new(width: u16) -> Self {
+        Self {
+            width,
+            time_high_abs: None,
+            time_low: None,
+            y: None,
+            last_t: None,
+            row: Vec::new(),
+        }
+    }
+
+    fn set_time(&mut self, t_us: u64, out: &mut Vec<u8>) {
+        let target = t_us >> 12;
+        let mut current = match self.time_high_abs {
+            Some(c) => c,
+            None => {
+                push(out, TIME_HIGH << 12);
+                0
+            }
+        };
+        if current != target {
+            // Steps below the decoder's wrap threshold keep every wrap detectable.
+            while target - current > 1024 {
+                current += 1024;
+                push(out, (TIME_HIGH << 12) | (current & 0xFFF) as u16);
+            }
+            push(out, (TIME_HIGH << 12) | (target & 0xFFF) as u16);
+            self.time_low = None;
+        }
+        self.time_high_abs = Some(target);
+        let low = t_us & 0xFFF;
+        if self.time_low != Some(low) {
+            push(out, (TIME_LOW << 12) | low as u16);
+            self.time_low = Some(low);
+        }
+    }
+
+    fn set_row(&mut self, y: u16, out: &mut Vec<u8>) {
+        if self.y != Some(y) {
+            push(out, (ADDR_Y << 12) | y);
+            self.y = Some(y);
+        }
+    }
+
+    /// Writes the CD events of one (t, y, polarity) group whose columns are in `self.row`.
+    fn flush_row(&mut self, polarity: Polarity, out: &mut Vec<u8>) {
+        let pol_bit: u16 = if polarity == Polarity::On { 0x800 } else { 0 };
+        self.row.sort_unstable();
+        let mut i = 0;
+        while i < self.row.len() {
+            let x0 = self.row[i];
+            let base = if self.width >= 32 {
+                x0.min(self.width - 32)
+            } else {
+                x0
+            };
+            let mut mask = 0u32;
+            let mut j = i;
+            let mut duplicates = Vec::new();
+            while j < self.row.len() && self.row[j] < base + 32 && self.width >= 32 {
+                let bit = 1u32 << (self.row[j] - base);
+                if mask & bit != 0 {
+                    duplicates.push(self.row[j]);
+                } else {
+                    mask |= bit;
+                }
+                j += 1;
+            }
+            if mask.count_ones() >= 3 {
+                push(out, (VECT_BASE_X << 12) | pol_bit | base);
+                push(out, (VECT_12 << 12) | (mask & 0xFFF) as u16);
+                push(out, (VECT_12 << 12) | ((mask >> 12) & 0xFFF) as u16);
+                push(out, (VECT_8 << 12) | ((mask >> 24) & 0xFF) as u16);
+                for x in duplicates {
+                    push(out, (ADDR_X << 12) | pol_bit | x);
+                }
+                i = j;
+            } else {
+                push(out, (ADDR_X << 12) | pol_bit | x0);
+                i += 1;
+            }
+        }
+        self.row.clear();
+    }
+
+    /// Appends the encoding of `events` (time-ordered) to `out`.
+    pub fn encode(&mut self, events: &[Event], out: &mut Vec<u8>) -> Result<(), EncodeError> {
+        let mut k = 0;
+        while k < events.len() {
+            match events[k] {
+                Event::Trigger(e) => {
+                    check_order(&mut self.last_t, e.t_us)?;
+                    if e.channel > 0xF {
+                        return Err(EncodeError::OutOfRange {
+                            what: "trigger channel",
+                            value: e.channel as u64,
+                            max: 0xF,
+                            format: "EVT3",
+                        });
+                    }
+                    self.set_time(e.t_us, out);
+                    let edge = (e.edge == TriggerEdge::Rising) as u16;
+                    push(out, (EXT_TRIGGER << 12) | ((e.channel as u16) << 8) | edge);
+                    k += 1;
+                }
+                Event::Cd(first) => {
+                    check_order(&mut self.last_t, first.t_us)?;
+                    let mut end = k;
+                    while let Some(Event::Cd(e)) = events.get(end) {
+                        if e.t_us != first.t_us || e.y != first.y || e.polarity != first.polarity {
+                            break;
+                        }
+                        if e.x > 0x7FF || e.y > 0x7FF {
+                            return Err(EncodeError::OutOfRange {
+                                what: "coordinate",
+                                value: e.x.max(e.y) as u64,
+                                max: 0x7FF,
+                                format: "EVT3",
+                            });
+                        }
+                        self.row.push(e.x);
+                        end += 1;
+                    }
+                    self.set_time(first.t_us, out);
+                    self.set_row(first.y, out);
+                    self.flush_row(first.polarity, out);
+                    k = end;
+                }
+            }
+        }
+        Ok(())
+    }
+}

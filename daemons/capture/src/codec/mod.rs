@@ -1,0 +1,402 @@
+//! Event codecs of Prophesee sensors: EVT 2.0, EVT 2.1 and EVT 3.0 (spec:
+//! `shared/docs/event-camera.md` §2–4).
+//!
+//! Decoders take byte buffers of any size, keep their state across buffers (half words, split
+//! vectors, OTHERS groups), drop everything before the first TIME_HIGH, unroll time wraps and
+//! hand events to an [`EventSink`] — no allocation per event. Corrupt input is counted in
+//! [`DecodeStats`] and logged at a bounded rate; it never panics, and decoding resynchronizes
+//! on the next valid word. Encoders write the same formats so that recordings can be made and
+//! tests can round-trip.
+
+pub mod evt2;
+pub mod evt21;
+pub mod evt3;
+
+use std::time::{Duration, Instant};
+
+pub use evsbox_schemas::capture_to_preprocess::{Polarity, TriggerEdge};
+
+/// An event format of the RAW payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum EventFormat {
+    /// EVT 2.0, 32-bit words.
+    Evt2,
+    /// EVT 2.1, 64-bit vectorized words, with the given byte order.
+    Evt21(Evt21Endianness),
+    /// EVT 3.0, 16-bit words.
+    Evt3,
+}
+
+/// Byte order of EVT 2.1 words.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Evt21Endianness {
+    /// IMX636/646: the type/time/x/y half first, then the mask half, each a little-endian u32.
+    Legacy,
+    /// GenX320: a plain little-endian u64.
+    Little,
+}
+
+impl EventFormat {
+    /// The name used in RAW headers' `format` key (`EVT2`, `EVT21`, `EVT3`).
+    pub fn header_name(self) -> &'static str {
+        match self {
+            Self::Evt2 => "EVT2",
+            Self::Evt21(_) => "EVT21",
+            Self::Evt3 => "EVT3",
+        }
+    }
+
+    /// The legacy `evt` key's value.
+    pub fn legacy_evt(self) -> &'static str {
+        match self {
+            Self::Evt2 => "2.0",
+            Self::Evt21(_) => "2.1",
+            Self::Evt3 => "3.0",
+        }
+    }
+
+    /// Short name for the CLI and stats (`evt2`, `evt21`, `evt3`).
+    pub fn cli_name(self) -> &'static str {
+        match self {
+            Self::Evt2 => "evt2",
+            Self::Evt21(_) => "evt21",
+            Self::Evt3 => "evt3",
+        }
+    }
+}
+
+/// A contrast-detection event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct CdEvent {
+    /// Time, µs (wraps unrolled).
+    pub t_us: u64,
+    /// Column.
+    pub x: u16,
+    /// Row.
+    pub y: u16,
+    /// Polarity.
+    pub polarity: Polarity,
+}
+
+/// An external-trigger edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct TriggerEvent {
+    /// Time, µs.
+    pub t_us: u64,
+    /// Channel id (0 on the box's IMX646 board).
+    pub channel: u8,
+    /// Edge.
+    pub edge: TriggerEdge,
+}
+
+/// Either kind of event, in stream order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Event {
+    /// CD event.
+    Cd(CdEvent),
+    /// Trigger edge.
+    Trigger(TriggerEvent),
+}
+
+impl Event {
+    /// Its time, µs.
+    pub fn t_us(&self) -> u64 {
+        match self {
+            Self::Cd(e) => e.t_us,
+            Self::Trigger(e) => e.t_us,
+        }
+    }
+}
+
+/// Receives decoded events. Monomorphized into the decoders: no dynamic dispatch per event.
+pub trait EventSink {
+    /// One CD event.
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity);
+
+    /// Up to 32 CD events at (x_base + i, y) for each set bit i of `mask`, all at `t_us` and
+    /// already checked against the sensor width. Sinks that can take a run at once override it.
+    #[inline]
+    fn cd_vector(&mut self, t_us: u64, x_base: u16, y: u16, mask: u32, polarity: Polarity) {
+        let mut bits = mask;
+        while bits != 0 {
+            let i = bits.trailing_zeros() as u16;
+            self.cd(t_us, x_base + i, y, polarity);
+            bits &= bits - 1;
+        }
+    }
+
+    /// One trigger edge.
+    fn trigger(&mut self, t_us: u64, channel: u8, edge: TriggerEdge);
+}
+
+impl EventSink for Vec<Event> {
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
+        self.push(Event::Cd(CdEvent {
+            t_us,
+            x,
+            y,
+            polarity,
+        }));
+    }
+
+    fn trigger(&mut self, t_us: u64, channel: u8, edge: TriggerEdge) {
+        self.push(Event::Trigger(TriggerEvent {
+            t_us,
+            channel,
+            edge,
+        }));
+    }
+}
+
+/// Counts what a stream held, for `evsbox events stats` and benchmarks.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct CountingSink {
+    /// CD events with polarity on.
+    pub cd_on: u64,
+    /// CD events with polarity off.
+    pub cd_off: u64,
+    /// Rising edges.
+    pub rising: u64,
+    /// Falling edges.
+    pub falling: u64,
+    /// First event time.
+    pub first_t_us: Option<u64>,
+    /// Last event time.
+    pub last_t_us: Option<u64>,
+}
+
+impl CountingSink {
+    #[inline]
+    fn saw(&mut self, t_us: u64) {
+        if self.first_t_us.is_none() {
+            self.first_t_us = Some(t_us);
+        }
+        self.last_t_us = Some(t_us);
+    }
+}
+
+impl EventSink for CountingSink {
+    #[inline]
+    fn cd(&mut self, t_us: u64, _x: u16, _y: u16, polarity: Polarity) {
+        self.saw(t_us);
+        match polarity {
+            Polarity::On => self.cd_on += 1,
+            Polarity::Off => self.cd_off += 1,
+        }
+    }
+
+    #[inline]
+    fn cd_vector(&mut self, t_us: u64, _x: u16, _y: u16, mask: u32, polarity: Polarity) {
+        self.saw(t_us);
+        let n = mask.count_ones() as u64;
+        match polarity {
+            Polarity::On => self.cd_on += n,
+            Polarity::Off => self.cd_off += n,
+        }
+    }
+
+    fn trigger(&mut self, t_us: u64, _channel: u8, edge: TriggerEdge) {
+        self.saw(t_us);
+        match edge {
+            TriggerEdge::Rising => self.rising += 1,
+            TriggerEdge::Falling => self.falling += 1,
+        }
+    }
+}
+
+/// What a decoder saw besides events: monitoring words and protocol errors.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeStats {
+    /// Bytes handed to the decoder.
+    pub bytes: u64,
+    /// Words skipped before the first TIME_HIGH (normal at stream start).
+    pub words_before_first_time_high: u64,
+    /// Time wraps unrolled.
+    pub time_wraps: u64,
+    /// ERC monitoring words (OTHERS 0x014 / 0x016).
+    pub erc_words: u64,
+    /// Sum of ERC input counts.
+    pub erc_in_count: u64,
+    /// Sum of ERC output counts.
+    pub erc_out_count: u64,
+    /// Other OTHERS words (subtypes not interpreted).
+    pub other_words: u64,
+    /// Padding words (EVT3 0x9, e.g. 0x9999 fillers).
+    pub padding_words: u64,
+    /// Error: a vector without VECT_BASE_X, or whose base puts pixels beyond the width.
+    pub invalid_vector_base: u64,
+    /// Error: a VECT_8 not preceded by two VECT_12 (incomplete triplet).
+    pub partial_vectors: u64,
+    /// Error: TIME_HIGH went backwards without being a wrap.
+    pub non_monotonic_time_high: u64,
+    /// Error: an event with x ≥ width or y ≥ height (dropped).
+    pub out_of_geometry: u64,
+    /// Error: a word of an unknown or unused type, or a CONTINUED outside a group.
+    pub unknown_words: u64,
+    /// Bytes of a trailing partial word when the stream ended (a truncated file).
+    pub truncated_bytes: u64,
+}
+
+impl DecodeStats {
+    /// Protocol errors of every kind together.
+    pub fn errors(&self) -> u64 {
+        self.invalid_vector_base
+            + self.partial_vectors
+            + self.non_monotonic_time_high
+            + self.out_of_geometry
+            + self.unknown_words
+            + self.truncated_bytes.min(1)
+    }
+}
+
+/// Rate limit for protocol-error log lines: at most one per second per decoder.
+#[derive(Debug, Default, Clone)]
+pub(crate) struct ErrorLog {
+    last: Option<Instant>,
+    suppressed: u64,
+}
+
+impl ErrorLog {
+    #[cold]
+    pub(crate) fn report(&mut self, format: &str, what: &str, word: u64, offset: u64) {
+        let now = Instant::now();
+        if self
+            .last
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1))
+        {
+            tracing::warn!(
+                format,
+                error = what,
+                word = format_args!("{word:#x}"),
+                byte_offset = offset,
+                suppressed = self.suppressed,
+                "event stream protocol error"
+            );
+            self.last = Some(now);
+            self.suppressed = 0;
+        } else {
+            self.suppressed += 1;
+        }
+    }
+}
+
+/// Any of the decoders, chosen at run time from a RAW header.
+#[derive(Debug, Clone)]
+pub enum AnyDecoder {
+    /// EVT 2.0
+    Evt2(evt2::Evt2Decoder),
+    /// EVT 2.1
+    Evt21(evt21::Evt21Decoder),
+    /// EVT 3.0
+    Evt3(evt3::Evt3Decoder),
+}
+
+impl AnyDecoder {
+    /// A decoder for `format` on a `width`×`height` sensor.
+    pub fn new(format: EventFormat, width: u16, height: u16) -> Self {
+        match format {
+            EventFormat::Evt2 => Self::Evt2(evt2::Evt2Decoder::new(width, height)),
+            EventFormat::Evt21(e) => Self::Evt21(evt21::Evt21Decoder::new(e, width, height)),
+            EventFormat::Evt3 => Self::Evt3(evt3::Evt3Decoder::new(width, height)),
+        }
+    }
+
+    /// Decodes `bytes`, continuing from the previous call.
+    #[inline]
+    pub fn decode<S: EventSink>(&mut self, bytes: &[u8], sink: &mut S) {
+        match self {
+            Self::Evt2(d) => d.decode(bytes, sink),
+            Self::Evt21(d) => d.decode(bytes, sink),
+            Self::Evt3(d) => d.decode(bytes, sink),
+        }
+    }
+
+    /// Declares the end of the stream (a partial word left over is counted as truncated).
+    pub fn finish(&mut self) {
+        match self {
+            Self::Evt2(d) => d.finish(),
+            Self::Evt21(d) => d.finish(),
+            Self::Evt3(d) => d.finish(),
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> &DecodeStats {
+        match self {
+            Self::Evt2(d) => d.stats(),
+            Self::Evt21(d) => d.stats(),
+            Self::Evt3(d) => d.stats(),
+        }
+    }
+}
+
+/// Any of the encoders.
+#[derive(Debug, Clone)]
+pub enum AnyEncoder {
+    /// EVT 2.0
+    Evt2(evt2::Evt2Encoder),
+    /// EVT 2.1
+    Evt21(evt21::Evt21Encoder),
+    /// EVT 3.0
+    Evt3(evt3::Evt3Encoder),
+}
+
+impl AnyEncoder {
+    /// An encoder for `format`.
+    pub fn new(format: EventFormat) -> Self {
+        match format {
+            EventFormat::Evt2 => Self::Evt2(evt2::Evt2Encoder::default()),
+            EventFormat::Evt21(e) => Self::Evt21(evt21::Evt21Encoder::new(e)),
+            EventFormat::Evt3 => Self::Evt3(evt3::Evt3Encoder::default()),
+        }
+    }
+
+    /// Appends the encoding of `events` (in time order) to `out`.
+    pub fn encode(&mut self, events: &[Event], out: &mut Vec<u8>) -> Result<(), EncodeError> {
+        match self {
+            Self::Evt2(e) => e.encode(events, out),
+            Self::Evt21(e) => e.encode(events, out),
+            Self::Evt3(e) => e.encode(events, out),
+        }
+    }
+}
+
+/// Why events could not be encoded.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum EncodeError {
+    /// Events must be in non-decreasing time order.
+    #[error("event at {t_us} µs comes after one at {previous_us} µs: sort events by time first")]
+    OutOfOrder {
+        /// offending time
+        t_us: u64,
+        /// previous time
+        previous_us: u64,
+    },
+    /// A coordinate or id does not fit the format.
+    #[error("{what} = {value} does not fit the {format} format (max {max})")]
+    OutOfRange {
+        /// field
+        what: &'static str,
+        /// value
+        value: u64,
+        /// largest allowed
+        max: u64,
+        /// format
+        format: &'static str,
+    },
+}
+
+/// Checks ordering and returns the event's time.
+#[inline]
+pub(crate) fn check_order(previous: &mut Option<u64>, t_us: u64) -> Result<(), EncodeError> {
+    if let Some(p) = *previous {
+        if t_us < p {
+            return Err(EncodeError::OutOfOrder {
+                t_us,
+                previous_us: p,
+            });
+        }
+    }
+    *previous = Some(t_us);
+    Ok(())
+}
