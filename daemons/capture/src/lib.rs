@@ -7,6 +7,8 @@
 #![warn(missing_docs)]
 
 pub mod codec;
+pub mod dat_file;
+pub mod raw_file;
 pub mod test_pattern;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
