@@ -4,6 +4,8 @@
 //! Owns: process supervision and heartbeat interpretation. Never: stage logic.
 #![warn(missing_docs)]
 
+pub mod events;
 pub mod paths;
+pub mod progress;
 pub mod status;
 pub mod supervisor;

@@ -54,6 +54,58 @@ enum Command {
     },
     /// Stop a supervisor started with `evsbox run` (for example with --detach).
     Stop,
+    /// Event files (RAW EVT 2.0/2.1/3.0, DAT): stats, CSV export, conversion, rendering.
+    Events {
+        #[command(subcommand)]
+        command: EventsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum EventsCommand {
+    /// Counts events, triggers and decode errors.
+    Stats {
+        /// RAW or DAT file.
+        file: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Writes CD events (t,x,y,p) and trigger edges (t,id,edge) as CSV, in stream order.
+    Export {
+        /// RAW or DAT file.
+        file: PathBuf,
+        /// CSV of CD events.
+        #[arg(long)]
+        cd: PathBuf,
+        /// CSV of trigger edges.
+        #[arg(long)]
+        triggers: PathBuf,
+    },
+    /// Re-encodes a file in another event format.
+    Convert {
+        /// Input RAW or DAT file.
+        input: PathBuf,
+        /// Output RAW file.
+        output: PathBuf,
+        /// evt2, evt21 (legacy byte order, as IMX636), evt21-little or evt3.
+        #[arg(long)]
+        format: String,
+    },
+    /// Renders the events of a time window as a PNG (blue ON, red OFF).
+    Render {
+        /// RAW or DAT file.
+        file: PathBuf,
+        /// Window start, µs.
+        #[arg(long)]
+        at: u64,
+        /// Window length, µs.
+        #[arg(long)]
+        window_us: u64,
+        /// Output PNG.
+        #[arg(short = 'o', long)]
+        output: PathBuf,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -118,6 +170,7 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Events { command } => run_events(command),
         Command::Stop => {
             if supervisor::stop_running(&domain, Duration::from_secs(15))? {
                 println!("evsbox supervisor of domain {domain:?} stopped");
@@ -127,6 +180,46 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn run_events(command: EventsCommand) -> anyhow::Result<()> {
+    use evsbox_cli::events;
+    match command {
+        EventsCommand::Stats { file, json } => {
+            let stats = events::stats(&file)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&stats)?);
+            } else {
+                print!("{}", events::render_stats(&stats));
+            }
+        }
+        EventsCommand::Export { file, cd, triggers } => {
+            let errors = events::export(&file, &cd, &triggers)?;
+            if errors > 0 {
+                eprintln!("warning: {errors} decode errors; the events around them were skipped");
+            }
+        }
+        EventsCommand::Convert {
+            input,
+            output,
+            format,
+        } => {
+            let errors = events::convert(&input, &output, events::parse_format(&format)?)?;
+            if errors > 0 {
+                eprintln!("warning: {errors} decode errors in the input; the events around them were skipped");
+            }
+        }
+        EventsCommand::Render {
+            file,
+            at,
+            window_us,
+            output,
+        } => {
+            let n = events::render(&file, at, window_us, &output)?;
+            println!("{n} events rendered into {}", output.display());
+        }
+    }
+    Ok(())
 }
 
 /// Re-runs `evsbox run` in the background with its output in a log file, and returns once

@@ -8,6 +8,7 @@
 
 pub mod codec;
 pub mod dat_file;
+pub mod event_file;
 pub mod raw_file;
 pub mod test_pattern;
 

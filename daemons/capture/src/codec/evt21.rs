@@ -109,7 +109,7 @@ impl Evt21Decoder {
         let ts_low = ((upper >> 22) & 0x3F) as u64;
         match kind {
             CD_OFF | CD_ON => {
-                let x = ((upper >> 11) & 0x7FF) as u32;
+                let x = (upper >> 11) & 0x7FF;
                 let y = (upper & 0x7FF) as u16;
                 let mut mask = lower;
                 if y >= self.height {

@@ -1,0 +1,300 @@
+//! `evsbox events …`: stats, CSV export, format conversion and event-image rendering of RAW
+//! (EVT 2.0/2.1/3.0) and DAT files.
+//!
+//! Owns: these file tools. Never: loads a file whole (everything streams in 1 MiB pieces).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use evsbox_capture::codec::{
+    AnyEncoder, CountingSink, EncodeError, Event, EventFormat, EventSink, Evt21Endianness,
+    Polarity, TriggerEdge,
+};
+use evsbox_capture::event_file::{EventFile, EventFileError};
+use evsbox_capture::raw_file::{RawFileError, RawHeader, RawWriter};
+use serde::Serialize;
+
+use crate::progress::Progress;
+
+/// Why an events command failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EventsError {
+    /// Reading the input.
+    #[error(transparent)]
+    Input(#[from] EventFileError),
+    /// Writing a RAW output.
+    #[error(transparent)]
+    Output(#[from] RawFileError),
+    /// Writing CSV or PNG.
+    #[error("{path}: {message}")]
+    Write {
+        /// file
+        path: PathBuf,
+        /// what failed
+        message: String,
+    },
+    /// Re-encoding.
+    #[error(transparent)]
+    Encode(#[from] EncodeError),
+    /// Bad arguments.
+    #[error("{0}")]
+    Usage(String),
+}
+
+fn write_error(path: &Path, e: impl std::fmt::Display) -> EventsError {
+    EventsError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// `evsbox events stats` result; the JSON keys are part of the CLI contract.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct EventStats {
+    /// `evt2`, `evt21`, `evt3` or `dat`.
+    pub format: String,
+    /// Sensor width.
+    pub width: u16,
+    /// Sensor height.
+    pub height: u16,
+    /// CD events.
+    pub cd_events: u64,
+    /// CD events, polarity on.
+    pub cd_on: u64,
+    /// CD events, polarity off.
+    pub cd_off: u64,
+    /// Rising trigger edges.
+    pub ext_triggers_rising: u64,
+    /// Falling trigger edges.
+    pub ext_triggers_falling: u64,
+    /// First event time (any kind), µs.
+    pub first_t_us: Option<u64>,
+    /// Last event time, µs.
+    pub last_t_us: Option<u64>,
+    /// Protocol errors found.
+    pub decode_errors: u64,
+}
+
+/// Counts the events of `path`.
+pub fn stats(path: &Path) -> Result<EventStats, EventsError> {
+    let mut file = EventFile::open(path)?;
+    let mut counts = CountingSink::default();
+    let mut progress = Progress::new("stats");
+    file.read_all(&mut counts, |d, t| progress.update(d, t))?;
+    progress.finish();
+    Ok(EventStats {
+        format: file.kind.name().to_string(),
+        width: file.width,
+        height: file.height,
+        cd_events: counts.cd_on + counts.cd_off,
+        cd_on: counts.cd_on,
+        cd_off: counts.cd_off,
+        ext_triggers_rising: counts.rising,
+        ext_triggers_falling: counts.falling,
+        first_t_us: counts.first_t_us,
+        last_t_us: counts.last_t_us,
+        decode_errors: file.decode_errors(),
+    })
+}
+
+/// Human summary of [`EventStats`].
+pub fn render_stats(s: &EventStats) -> String {
+    let span = match (s.first_t_us, s.last_t_us) {
+        (Some(a), Some(b)) => format!("{a} µs … {b} µs ({:.3} s)", (b - a) as f64 / 1e6),
+        _ => "no events".into(),
+    };
+    format!(
+        "format {} {}x{}\nCD events {} (on {}, off {})\ntrigger edges: rising {}, falling {}\ntime {}\ndecode errors {}\n",
+        s.format, s.width, s.height, s.cd_events, s.cd_on, s.cd_off, s.ext_triggers_rising,
+        s.ext_triggers_falling, span, s.decode_errors
+    )
+}
+
+struct CsvSink {
+    cd: BufWriter<File>,
+    triggers: BufWriter<File>,
+    error: Option<std::io::Error>,
+}
+
+impl EventSink for CsvSink {
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
+        if self.error.is_none() {
+            if let Err(e) = writeln!(
+                self.cd,
+                "{t_us},{x},{y},{}",
+                (polarity == Polarity::On) as u8
+            ) {
+                self.error = Some(e);
+            }
+        }
+    }
+
+    fn trigger(&mut self, t_us: u64, channel: u8, edge: TriggerEdge) {
+        if self.error.is_none() {
+            if let Err(e) = writeln!(
+                self.triggers,
+                "{t_us},{channel},{}",
+                (edge == TriggerEdge::Rising) as u8
+            ) {
+                self.error = Some(e);
+            }
+        }
+    }
+}
+
+/// Writes CD events to `cd_csv` (`t,x,y,p`) and trigger edges to `trigger_csv` (`t,id,edge`),
+/// one row per event in stream order, times as decoded. Returns the stats of the pass.
+pub fn export(path: &Path, cd_csv: &Path, trigger_csv: &Path) -> Result<u64, EventsError> {
+    let mut file = EventFile::open(path)?;
+    let create = |p: &Path| -> Result<BufWriter<File>, EventsError> {
+        let mut w =
+            BufWriter::with_capacity(1 << 20, File::create(p).map_err(|e| write_error(p, e))?);
+        let header: &[u8] = if p == cd_csv {
+            b"t,x,y,p\n"
+        } else {
+            b"t,id,edge\n"
+        };
+        w.write_all(header).map_err(|e| write_error(p, e))?;
+        Ok(w)
+    };
+    let mut sink = CsvSink {
+        cd: create(cd_csv)?,
+        triggers: create(trigger_csv)?,
+        error: None,
+    };
+    let mut progress = Progress::new("export");
+    file.read_all(&mut sink, |d, t| progress.update(d, t))?;
+    progress.finish();
+    if let Some(e) = sink.error {
+        return Err(write_error(cd_csv, e));
+    }
+    sink.cd.flush().map_err(|e| write_error(cd_csv, e))?;
+    sink.triggers
+        .flush()
+        .map_err(|e| write_error(trigger_csv, e))?;
+    Ok(file.decode_errors())
+}
+
+/// Parses a `--format` value.
+pub fn parse_format(name: &str) -> Result<EventFormat, EventsError> {
+    match name {
+        "evt2" => Ok(EventFormat::Evt2),
+        "evt21" => Ok(EventFormat::Evt21(Evt21Endianness::Legacy)),
+        "evt21-little" => Ok(EventFormat::Evt21(Evt21Endianness::Little)),
+        "evt3" => Ok(EventFormat::Evt3),
+        other => Err(EventsError::Usage(format!(
+            "unknown format {other:?}: use evt2, evt21 (legacy byte order), evt21-little or evt3"
+        ))),
+    }
+}
+
+/// Re-encodes `input` into `output` in `format`, keeping the header's other keys. Returns the
+/// input's decode errors (events inside corrupt words are lost, the rest converted).
+pub fn convert(input: &Path, output: &Path, format: EventFormat) -> Result<u64, EventsError> {
+    let mut file = EventFile::open(input)?;
+    let mut header = file
+        .raw_header
+        .clone()
+        .unwrap_or_else(|| RawHeader::new(format, file.width, file.height));
+    header.format = format;
+    header.sync_format_keys();
+    header.set(
+        "evsbox_version",
+        evsbox_capture::raw_file::RECORDING_VERSION,
+    );
+    let mut writer = RawWriter::create(output, &header)?;
+    let mut encoder = match format {
+        EventFormat::Evt3 => {
+            AnyEncoder::Evt3(evsbox_capture::codec::evt3::Evt3Encoder::new(file.width))
+        }
+        f => AnyEncoder::new(f),
+    };
+    let mut events: Vec<Event> = Vec::new();
+    let mut bytes = Vec::new();
+    let mut progress = Progress::new("convert");
+    loop {
+        events.clear();
+        let more = file.step(&mut events)?;
+        bytes.clear();
+        encoder.encode(&events, &mut bytes)?;
+        writer.write_payload(&bytes)?;
+        progress.update(file.done_bytes(), file.payload_len);
+        if !more {
+            break;
+        }
+    }
+    progress.finish();
+    writer.finish()?;
+    Ok(file.decode_errors())
+}
+
+struct ImageSink {
+    from: u64,
+    to: u64,
+    width: usize,
+    counts: Vec<i32>,
+    events: u64,
+    latest_t: u64,
+}
+
+impl EventSink for ImageSink {
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
+        self.latest_t = t_us;
+        if t_us >= self.from && t_us < self.to {
+            let i = y as usize * self.width + x as usize;
+            self.counts[i] += if polarity == Polarity::On { 1 } else { -1 };
+            self.events += 1;
+        }
+    }
+
+    fn trigger(&mut self, t_us: u64, _: u8, _: TriggerEdge) {
+        self.latest_t = t_us;
+    }
+}
+
+/// Renders the events of [`at_us`, `at_us + window_us`) as a PNG: white background, blue where
+/// ON events dominate, red where OFF events do. Returns how many events went in.
+pub fn render(
+    path: &Path,
+    at_us: u64,
+    window_us: u64,
+    png_path: &Path,
+) -> Result<u64, EventsError> {
+    if window_us == 0 {
+        return Err(EventsError::Usage("--window-us must be at least 1".into()));
+    }
+    let mut file = EventFile::open(path)?;
+    let (w, h) = (file.width as usize, file.height as usize);
+    let mut sink = ImageSink {
+        from: at_us,
+        to: at_us.saturating_add(window_us),
+        width: w,
+        counts: vec![0; w * h],
+        events: 0,
+        latest_t: 0,
+    };
+    // Files are time-ordered: stop once a piece ends past the window.
+    while file.step(&mut sink)? && sink.latest_t < sink.to {}
+    let mut rgb = vec![255u8; w * h * 3];
+    for (i, &c) in sink.counts.iter().enumerate() {
+        let px = &mut rgb[i * 3..i * 3 + 3];
+        match c.signum() {
+            1 => px.copy_from_slice(&[40, 90, 220]),
+            -1 => px.copy_from_slice(&[220, 50, 40]),
+            _ => {}
+        }
+    }
+    let out = File::create(png_path).map_err(|e| write_error(png_path, e))?;
+    let mut encoder = png::Encoder::new(BufWriter::new(out), w as u32, h as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder
+        .write_header()
+        .map_err(|e| write_error(png_path, e))?;
+    writer
+        .write_image_data(&rgb)
+        .map_err(|e| write_error(png_path, e))?;
+    writer.finish().map_err(|e| write_error(png_path, e))?;
+    Ok(sink.events)
+}

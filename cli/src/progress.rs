@@ -1,0 +1,82 @@
+//! Progress on stderr for work that takes more than a second: percentage, amount and rate,
+//! redrawn at most twice a second, nothing at all for quick jobs.
+//!
+//! Owns: the progress line. Never: writes to stdout (which may carry JSON or CSV).
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+/// A progress line for one job.
+pub struct Progress {
+    label: String,
+    started: Instant,
+    last_draw: Option<Instant>,
+    drew: bool,
+}
+
+fn human_bytes(b: u64) -> String {
+    let b = b as f64;
+    if b >= 1e9 {
+        format!("{:.2} GB", b / 1e9)
+    } else if b >= 1e6 {
+        format!("{:.1} MB", b / 1e6)
+    } else {
+        format!("{:.0} kB", b / 1e3)
+    }
+}
+
+impl Progress {
+    /// Starts timing `label`.
+    pub fn new(label: &str) -> Self {
+        Self {
+            label: label.to_string(),
+            started: Instant::now(),
+            last_draw: None,
+            drew: false,
+        }
+    }
+
+    /// Reports `done` of `total` bytes.
+    pub fn update(&mut self, done: u64, total: u64) {
+        let now = Instant::now();
+        if now.duration_since(self.started) < Duration::from_secs(1) {
+            return;
+        }
+        if self
+            .last_draw
+            .is_some_and(|t| now.duration_since(t) < Duration::from_millis(500))
+        {
+            return;
+        }
+        self.last_draw = Some(now);
+        self.drew = true;
+        let secs = now.duration_since(self.started).as_secs_f64();
+        let percent = if total > 0 {
+            100.0 * done as f64 / total as f64
+        } else {
+            100.0
+        };
+        let _ = write!(
+            std::io::stderr(),
+            "\r{}: {percent:5.1}% ({} of {}, {}/s)   ",
+            self.label,
+            human_bytes(done),
+            human_bytes(total),
+            human_bytes((done as f64 / secs) as u64)
+        );
+    }
+
+    /// Ends the line if one was drawn.
+    pub fn finish(&mut self) {
+        if self.drew {
+            let _ = writeln!(
+                std::io::stderr(),
+                "\r{}: done in {:.1} s{}",
+                self.label,
+                self.started.elapsed().as_secs_f64(),
+                " ".repeat(30)
+            );
+            self.drew = false;
+        }
+    }
+}
