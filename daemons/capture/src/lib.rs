@@ -6,10 +6,12 @@
 //! (issues #3 and #4). Owns: source selection and chunking. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod chunker;
 pub mod codec;
 pub mod dat_file;
 pub mod event_file;
 pub mod raw_file;
+pub mod sources;
 pub mod test_pattern;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
@@ -23,6 +25,30 @@ pub enum EventSourceKind {
     None,
     /// [`test_pattern::TestPattern`].
     TestPattern,
+    /// [`sources::raw_replay::RawReplay`] of `replay_file`.
+    RawReplay,
+    /// The live USB camera.
+    Usb,
+}
+
+/// How chunks are cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ChunkMode {
+    /// By event time.
+    Time,
+    /// By event count.
+    Count,
+}
+
+/// Replay speed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReplayPacing {
+    /// Event clock follows the wall clock.
+    Realtime,
+    /// As fast as possible.
+    Fast,
 }
 
 /// `[capture]` section.
@@ -31,8 +57,24 @@ pub enum EventSourceKind {
 pub struct CaptureConfig {
     /// Event source.
     pub event_source: EventSourceKind,
+    /// Chunk policy.
+    pub chunk_mode: ChunkMode,
     /// Chunk length, µs.
     pub chunk_us: u32,
+    /// Events per chunk.
+    pub chunk_events: u32,
+    /// RAW file to replay.
+    pub replay_file: String,
+    /// Replay speed.
+    pub replay_pacing: ReplayPacing,
+    /// Replay in a loop.
+    pub replay_loop: bool,
+    /// ERC limit, events/s (0 = off).
+    pub usb_erc_rate_eps: u64,
+    /// Bulk transfers in flight.
+    pub usb_transfers: u32,
+    /// Bulk transfer size, KiB.
+    pub usb_transfer_kib: u32,
     /// Test-pattern rate, events/s.
     pub test_pattern_rate_eps: u64,
     /// Sensor width.
@@ -48,6 +90,37 @@ impl Validate for CaptureConfig {
                 "capture.chunk_us",
                 self.chunk_us,
                 "must be 100..=100000 µs",
+            ));
+        }
+        if self.chunk_events == 0
+            || self.chunk_events as usize > evsbox_schemas::services::MAX_EVENTS_PER_CHUNK
+        {
+            return Err(invalid(
+                "capture.chunk_events",
+                self.chunk_events,
+                "must be 1..=262144",
+            ));
+        }
+        if self.event_source == EventSourceKind::RawReplay && self.replay_file.is_empty() {
+            return Err(invalid(
+                "capture.replay_file",
+                "\"\"",
+                "must name a RAW file when event_source = \"raw-replay\"",
+            ));
+        }
+        if self.usb_erc_rate_eps > 3_200_000_000 {
+            return Err(invalid(
+                "capture.usb_erc_rate_eps",
+                self.usb_erc_rate_eps,
+                "must be at most 3200000000 (the ERC's maximum)",
+            ));
+        }
+        if !(1..=64).contains(&self.usb_transfers) || !(16..=4096).contains(&self.usb_transfer_kib)
+        {
+            return Err(invalid(
+                "capture.usb_transfers/usb_transfer_kib",
+                format!("{}/{}", self.usb_transfers, self.usb_transfer_kib),
+                "transfers 1..=64, size 16..=4096 KiB",
             ));
         }
         if self.test_pattern_rate_eps > 100_000_000 {
