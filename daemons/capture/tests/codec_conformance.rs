@@ -227,3 +227,24 @@ fn out_of_order_events_are_refused_by_encoders() {
         assert!(err.to_string().contains("sort events"), "{err}");
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+    /// The production decoders (with their fast paths) and the plain reference decoders agree
+    /// event for event, in stream order.
+    #[test]
+    fn fast_decoders_agree_with_the_reference(events in stream()) {
+        use evsbox_capture::codec::reference;
+        for (format, reference_decode) in [
+            (EventFormat::Evt3, reference::decode_evt3::<Vec<Event>> as fn(&[u8], u16, u16, &mut Vec<Event>)),
+            (EventFormat::Evt2, reference::decode_evt2::<Vec<Event>>),
+        ] {
+            let bytes = encode(format, &events);
+            let (fast, _) = decode_pieces(format, &bytes, &[]);
+            let mut plain = Vec::new();
+            reference_decode(&bytes, W, H, &mut plain);
+            prop_assert_eq!(fast, plain, "{:?}", format);
+        }
+    }
+}

@@ -129,8 +129,29 @@ impl Evt2Decoder {
         self.partial_len = rest.len();
     }
 
-    #[inline]
+    /// One word: CD events first with plain compares (see the EVT3 decoder for why), the rest
+    /// out of line.
+    #[inline(always)]
     fn word<S: EventSink>(&mut self, w: u32, sink: &mut S, offset: u64) {
+        let kind = w >> 28;
+        if kind <= CD_ON && self.time.started && self.continuation == Continuation::None {
+            let x = ((w >> 11) & 0x7FF) as u16;
+            let y = (w & 0x7FF) as u16;
+            if x < self.width && y < self.height {
+                let polarity = if kind == CD_ON {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                };
+                sink.cd(self.time.time(((w >> 22) & 0x3F) as u64), x, y, polarity);
+                return;
+            }
+        }
+        self.rare_word(w, sink, offset);
+    }
+
+    #[inline(never)]
+    fn rare_word<S: EventSink>(&mut self, w: u32, sink: &mut S, offset: u64) {
         let kind = w >> 28;
         if !self.time.started {
             if kind == TIME_HIGH {

@@ -40,9 +40,17 @@ struct OthersGroup {
 /// Streaming EVT 3.0 decoder.
 #[derive(Debug, Clone)]
 pub struct Evt3Decoder {
+    state: Evt3State,
+    pending_byte: Option<u8>,
+    log: ErrorLog,
+}
+
+/// Everything the word loop touches, copied into locals for the length of one buffer so that
+/// it lives in registers rather than behind `&mut self`.
+#[derive(Debug, Clone, Copy)]
+struct Evt3State {
     width: u16,
     height: u16,
-    pending_byte: Option<u8>,
     started: bool,
     time_high: u64,
     loops: u64,
@@ -56,7 +64,6 @@ pub struct Evt3Decoder {
     vect12_in_run: u8,
     others: Option<OthersGroup>,
     stats: DecodeStats,
-    log: ErrorLog,
 }
 
 #[inline(always)]
@@ -72,9 +79,87 @@ impl Evt3Decoder {
     /// A decoder for a `width`×`height` sensor.
     pub fn new(width: u16, height: u16) -> Self {
         Self {
+            state: Evt3State::new(width, height),
+            pending_byte: None,
+            log: ErrorLog::default(),
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> &DecodeStats {
+        &self.state.stats
+    }
+
+    /// Current time of the stream, µs.
+    pub fn time_us(&self) -> u64 {
+        self.state.t_us
+    }
+
+    /// End of stream: a half word left over is a truncation.
+    pub fn finish(&mut self) {
+        if self.pending_byte.take().is_some() {
+            self.state.stats.truncated_bytes += 1;
+        }
+        self.state.close_others(true);
+    }
+
+    /// Decodes `bytes`, continuing from the previous call.
+    pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
+        let mut st = self.state;
+        let log = &mut self.log;
+        let start_offset = st.stats.bytes;
+        st.stats.bytes += bytes.len() as u64;
+        if let Some(low) = self.pending_byte {
+            let Some((&high, rest)) = bytes.split_first() else {
+                self.state = st;
+                return;
+            };
+            self.pending_byte = None;
+            st.word(u16::from_le_bytes([low, high]), sink, log, start_offset);
+            bytes = rest;
+        }
+        let words = bytes.len() / 2;
+        let word_at = |i: usize| u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]);
+        let mut i = 0;
+        while i < words {
+            let w = word_at(i);
+            // Fast path: a complete VECT_12 VECT_12 VECT_8 triplet inside the sensor.
+            if w >> 12 == VECT_12
+                && i + 2 < words
+                && st.cd_valid
+                && st.vector_base_valid
+                && st.vect12_in_run == 0
+                && st.base_x + 32 <= st.width as u32
+            {
+                let w1 = word_at(i + 1);
+                let w2 = word_at(i + 2);
+                if w1 >> 12 == VECT_12 && w2 >> 12 == VECT_8 {
+                    let mask = (w & 0xFFF) as u32
+                        | ((w1 & 0xFFF) as u32) << 12
+                        | ((w2 & 0xFF) as u32) << 24;
+                    if mask != 0 {
+                        sink.cd_vector(st.t_us, st.base_x as u16, st.y, mask, st.vector_polarity);
+                    }
+                    st.base_x += 32;
+                    i += 3;
+                    continue;
+                }
+            }
+            st.word(w, sink, log, start_offset + 2 * i as u64);
+            i += 1;
+        }
+        if bytes.len() % 2 == 1 {
+            self.pending_byte = Some(bytes[bytes.len() - 1]);
+        }
+        self.state = st;
+    }
+}
+
+impl Evt3State {
+    fn new(width: u16, height: u16) -> Self {
+        Self {
             width,
             height,
-            pending_byte: None,
             started: false,
             time_high: 0,
             loops: 0,
@@ -88,86 +173,16 @@ impl Evt3Decoder {
             vect12_in_run: 0,
             others: None,
             stats: DecodeStats::default(),
-            log: ErrorLog::default(),
-        }
-    }
-
-    /// Counters so far.
-    pub fn stats(&self) -> &DecodeStats {
-        &self.stats
-    }
-
-    /// Current time of the stream, µs.
-    pub fn time_us(&self) -> u64 {
-        self.t_us
-    }
-
-    /// End of stream: a half word left over is a truncation.
-    pub fn finish(&mut self) {
-        if self.pending_byte.take().is_some() {
-            self.stats.truncated_bytes += 1;
-        }
-        self.close_others(true);
-    }
-
-    /// Decodes `bytes`, continuing from the previous call.
-    pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
-        let start_offset = self.stats.bytes;
-        self.stats.bytes += bytes.len() as u64;
-        if let Some(low) = self.pending_byte {
-            let Some((&high, rest)) = bytes.split_first() else {
-                return;
-            };
-            self.pending_byte = None;
-            self.word(u16::from_le_bytes([low, high]), sink, start_offset);
-            bytes = rest;
-        }
-        let words = bytes.len() / 2;
-        let word_at = |i: usize| u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]);
-        let mut i = 0;
-        while i < words {
-            let w = word_at(i);
-            // Fast path: a complete VECT_12 VECT_12 VECT_8 triplet inside the sensor.
-            if w >> 12 == VECT_12
-                && i + 2 < words
-                && self.cd_valid
-                && self.vector_base_valid
-                && self.vect12_in_run == 0
-                && self.base_x + 32 <= self.width as u32
-            {
-                let w1 = word_at(i + 1);
-                let w2 = word_at(i + 2);
-                if w1 >> 12 == VECT_12 && w2 >> 12 == VECT_8 {
-                    let mask = (w & 0xFFF) as u32
-                        | ((w1 & 0xFFF) as u32) << 12
-                        | ((w2 & 0xFF) as u32) << 24;
-                    if mask != 0 {
-                        sink.cd_vector(
-                            self.t_us,
-                            self.base_x as u16,
-                            self.y,
-                            mask,
-                            self.vector_polarity,
-                        );
-                    }
-                    self.base_x += 32;
-                    i += 3;
-                    continue;
-                }
-            }
-            self.word(w, sink, start_offset + 2 * i as u64);
-            i += 1;
-        }
-        if bytes.len() % 2 == 1 {
-            self.pending_byte = Some(bytes[bytes.len() - 1]);
         }
     }
 
     #[cold]
-    fn error(&mut self, what: &str, word: u16, offset: u64) {
-        self.log.report("EVT3", what, word as u64, offset);
+    #[inline(never)]
+    fn error(log: &mut ErrorLog, what: &str, word: u16, offset: u64) {
+        log.report("EVT3", what, word as u64, offset);
     }
 
+    #[inline(always)]
     fn close_others(&mut self, interrupted: bool) {
         if let Some(group) = self.others.take() {
             if interrupted {
@@ -188,7 +203,7 @@ impl Evt3Decoder {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn vector<S: EventSink>(
         &mut self,
         mut mask: u32,
@@ -196,10 +211,11 @@ impl Evt3Decoder {
         word: u16,
         offset: u64,
         sink: &mut S,
+        log: &mut ErrorLog,
     ) {
         if !self.vector_base_valid {
             self.stats.invalid_vector_base += 1;
-            self.error("vector without VECT_BASE_X", word, offset);
+            Self::error(log, "vector without VECT_BASE_X", word, offset);
             return;
         }
         if self.cd_valid {
@@ -209,7 +225,7 @@ impl Evt3Decoder {
                 let outside = if inside >= 32 { 0 } else { mask >> inside };
                 if outside != 0 {
                     self.stats.out_of_geometry += outside.count_ones() as u64;
-                    self.error("vector pixel beyond the sensor width", word, offset);
+                    Self::error(log, "vector pixel beyond the sensor width", word, offset);
                 }
                 mask = if inside >= 32 {
                     mask
@@ -232,8 +248,35 @@ impl Evt3Decoder {
         self.base_x += bits;
     }
 
-    #[inline]
-    fn word<S: EventSink>(&mut self, w: u16, sink: &mut S, offset: u64) {
+    /// One word. The three most frequent types (ADDR_X, TIME_LOW, ADDR_Y) are tested first
+    /// with plain compares: a jump table over all sixteen types mispredicts on every sparse
+    /// stream and costs more than the whole rest of the decode.
+    #[inline(always)]
+    fn word<S: EventSink>(&mut self, w: u16, sink: &mut S, log: &mut ErrorLog, offset: u64) {
+        let kind = w >> 12;
+        if self.started && self.others.is_none() {
+            if kind == ADDR_X {
+                let x = w & 0x7FF;
+                if self.cd_valid && x < self.width {
+                    sink.cd(self.t_us, x, self.y, polarity_of(w));
+                    return;
+                }
+            } else if kind == TIME_LOW {
+                self.t_us = (self.loops << 24) | (self.time_high << 12) | (w & 0xFFF) as u64;
+                return;
+            } else if kind == ADDR_Y && w & 0x7FF < self.height {
+                self.y = w & 0x7FF;
+                self.cd_valid = true;
+                self.y_out_of_range = false;
+                return;
+            }
+        }
+        self.rare_word(w, sink, log, offset);
+    }
+
+    /// Every other case, including the error paths of the frequent types.
+    #[inline(never)]
+    fn rare_word<S: EventSink>(&mut self, w: u16, sink: &mut S, log: &mut ErrorLog, offset: u64) {
         let kind = w >> 12;
         if !self.started {
             if kind != TIME_HIGH {
@@ -247,7 +290,7 @@ impl Evt3Decoder {
         }
         if self.others.is_some() && kind != CONTINUED_12 && kind != CONTINUED_4 {
             self.close_others(true);
-            self.error("OTHERS group interrupted", w, offset);
+            Self::error(log, "OTHERS group interrupted", w, offset);
         }
         match kind {
             ADDR_Y => {
@@ -255,7 +298,7 @@ impl Evt3Decoder {
                 self.cd_valid = self.y < self.height;
                 self.y_out_of_range = !self.cd_valid;
                 if self.y_out_of_range {
-                    self.error("row beyond the sensor height", w, offset);
+                    Self::error(log, "row beyond the sensor height", w, offset);
                 }
             }
             ADDR_Y_NON_CD => {
@@ -269,7 +312,7 @@ impl Evt3Decoder {
                         sink.cd(self.t_us, x, self.y, polarity_of(w));
                     } else {
                         self.stats.out_of_geometry += 1;
-                        self.error("column beyond the sensor width", w, offset);
+                        Self::error(log, "column beyond the sensor width", w, offset);
                     }
                 } else if self.y_out_of_range {
                     self.stats.out_of_geometry += 1;
@@ -282,19 +325,19 @@ impl Evt3Decoder {
                 self.vect12_in_run = 0;
                 if self.base_x >= self.width as u32 {
                     self.stats.invalid_vector_base += 1;
-                    self.error("VECT_BASE_X beyond the sensor width", w, offset);
+                    Self::error(log, "VECT_BASE_X beyond the sensor width", w, offset);
                 }
             }
             VECT_12 => {
-                self.vector((w & 0xFFF) as u32, 12, w, offset, sink);
+                self.vector((w & 0xFFF) as u32, 12, w, offset, sink, log);
                 self.vect12_in_run = self.vect12_in_run.saturating_add(1);
             }
             VECT_8 => {
                 if self.vect12_in_run != 2 {
                     self.stats.partial_vectors += 1;
-                    self.error("VECT_8 without two VECT_12 before it", w, offset);
+                    Self::error(log, "VECT_8 without two VECT_12 before it", w, offset);
                 }
-                self.vector((w & 0xFF) as u32, 8, w, offset, sink);
+                self.vector((w & 0xFF) as u32, 8, w, offset, sink, log);
                 self.vect12_in_run = 0;
             }
             TIME_LOW => {
@@ -308,7 +351,7 @@ impl Evt3Decoder {
                         self.stats.time_wraps += 1;
                     } else if new < self.time_high {
                         self.stats.non_monotonic_time_high += 1;
-                        self.error("TIME_HIGH went backwards", w, offset);
+                        Self::error(log, "TIME_HIGH went backwards", w, offset);
                     }
                     self.time_high = new;
                 }
@@ -337,7 +380,7 @@ impl Evt3Decoder {
                 _ => {
                     self.close_others(true);
                     self.stats.unknown_words += 1;
-                    self.error("CONTINUED_12 outside an OTHERS group", w, offset);
+                    Self::error(log, "CONTINUED_12 outside an OTHERS group", w, offset);
                 }
             },
             CONTINUED_4 => match self.others.as_mut() {
@@ -348,13 +391,13 @@ impl Evt3Decoder {
                 _ => {
                     self.close_others(true);
                     self.stats.unknown_words += 1;
-                    self.error("CONTINUED_4 outside an OTHERS group", w, offset);
+                    Self::error(log, "CONTINUED_4 outside an OTHERS group", w, offset);
                 }
             },
             PADDING => self.stats.padding_words += 1,
             _ => {
                 self.stats.unknown_words += 1;
-                self.error("unknown word type", w, offset);
+                Self::error(log, "unknown word type", w, offset);
             }
         }
     }

@@ -11,6 +11,7 @@
 pub mod evt2;
 pub mod evt21;
 pub mod evt3;
+pub mod reference;
 
 use std::time::{Duration, Instant};
 
