@@ -43,7 +43,7 @@ impl FileKind {
 }
 
 enum Source {
-    Raw(Box<RawReader>, AnyDecoder),
+    Raw(Box<(RawReader, AnyDecoder)>),
     Dat(Box<DatReader>),
 }
 
@@ -93,7 +93,7 @@ impl EventFile {
                 height: header.height,
                 payload_len: reader.payload_len,
                 raw_header: Some(header),
-                source: Source::Raw(Box::new(reader), decoder),
+                source: Source::Raw(Box::new((reader, decoder))),
                 buffer: vec![0; READ_CHUNK],
                 done_bytes: 0,
             })
@@ -103,7 +103,8 @@ impl EventFile {
     /// Decodes the next piece into `sink`; returns false at the end of the file.
     pub fn step<S: EventSink>(&mut self, sink: &mut S) -> Result<bool, EventFileError> {
         match &mut self.source {
-            Source::Raw(reader, decoder) => {
+            Source::Raw(raw) => {
+                let (reader, decoder) = &mut **raw;
                 let n = reader.read_payload(&mut self.buffer)?;
                 if n == 0 {
                     decoder.finish();
@@ -143,7 +144,7 @@ impl EventFile {
     /// Decoder counters (DAT files: only truncation).
     pub fn stats(&self) -> DecodeStats {
         match &self.source {
-            Source::Raw(_, d) => *d.stats(),
+            Source::Raw(raw) => *raw.1.stats(),
             Source::Dat(r) => DecodeStats {
                 bytes: self.done_bytes,
                 truncated_bytes: r.truncated_bytes,

@@ -49,7 +49,7 @@ pub fn decode_evt3<S: EventSink>(bytes: &[u8], width: u16, height: u16, sink: &m
                 if base_valid {
                     for i in 0..bits {
                         if (w >> i) & 1 == 1 {
-                            let x = base_x + i as u32;
+                            let x = base_x + i;
                             if cd_valid && x < width as u32 {
                                 sink.cd(t, x as u16, y, pol);
                             }
