@@ -80,7 +80,7 @@ fn dense_scene() -> Vec<Event> {
             };
             let block = (rng(&mut s) % (W as u64 / 32)) as u16 * 32;
             for i in 0..32u16 {
-                if rng(&mut s) % 4 != 0 {
+                if !rng(&mut s).is_multiple_of(4) {
                     events.push(Event::Cd(CdEvent {
                         t_us: t,
                         x: block + i,
