@@ -5,6 +5,8 @@
 //! Owns: chunk boundaries and packing into [`PackedEvent`]. Never: allocates per event (the
 //! buffer is reused), or reorders events.
 
+use std::time::{Duration, Instant};
+
 use evsbox_schemas::capture_to_preprocess::{PackedEvent, Polarity, TriggerEdge};
 use evsbox_schemas::services::MAX_EVENTS_PER_CHUNK;
 
@@ -40,17 +42,51 @@ pub struct ChunkInfo {
     pub trigger_count: u32,
 }
 
-/// The sink that cuts chunks; `emit` gets each finished one.
-pub struct Chunker<F: FnMut(&ChunkInfo, &[PackedEvent])> {
+/// Receives finished chunks.
+pub trait ChunkConsumer {
+    /// One finished chunk.
+    fn chunk(&mut self, info: &ChunkInfo, events: &[PackedEvent]);
+}
+
+impl<F: FnMut(&ChunkInfo, &[PackedEvent])> ChunkConsumer for F {
+    fn chunk(&mut self, info: &ChunkInfo, events: &[PackedEvent]) {
+        self(info, events)
+    }
+}
+
+/// The sink that cuts chunks; its consumer gets each finished one.
+pub struct Chunker<F: ChunkConsumer> {
     policy: ChunkPolicy,
     events: Vec<PackedEvent>,
     info: ChunkInfo,
     slice_end: u64,
+    opened_at: Option<Instant>,
     emit: F,
 }
 
-impl<F: FnMut(&ChunkInfo, &[PackedEvent])> Chunker<F> {
-    /// A chunker with `policy` calling `emit` per chunk.
+impl<F: ChunkConsumer> Chunker<F> {
+    /// The consumer.
+    pub fn consumer(&self) -> &F {
+        &self.emit
+    }
+
+    /// The consumer, mutably.
+    pub fn consumer_mut(&mut self) -> &mut F {
+        &mut self.emit
+    }
+
+    /// Emits the chunk in progress when its first event arrived more than `max_age` of wall
+    /// time before `now`: a quiet sensor must not hold events back until the next one.
+    pub fn flush_stale(&mut self, now: Instant, max_age: Duration) {
+        if self
+            .opened_at
+            .is_some_and(|t| now.saturating_duration_since(t) > max_age)
+        {
+            self.flush();
+        }
+    }
+
+    /// A chunker with `policy` handing chunks to `emit`.
     pub fn new(policy: ChunkPolicy, emit: F) -> Self {
         let capacity = match policy {
             ChunkPolicy::Count { events } => events.min(MAX_EVENTS_PER_CHUNK),
@@ -67,6 +103,7 @@ impl<F: FnMut(&ChunkInfo, &[PackedEvent])> Chunker<F> {
                 trigger_count: 0,
             },
             slice_end: 0,
+            opened_at: None,
             emit,
         }
     }
@@ -74,9 +111,10 @@ impl<F: FnMut(&ChunkInfo, &[PackedEvent])> Chunker<F> {
     /// Emits the chunk in progress (e.g. at the end of a file), if it holds anything.
     pub fn flush(&mut self) {
         if !self.events.is_empty() {
-            (self.emit)(&self.info, &self.events);
+            self.emit.chunk(&self.info, &self.events);
             self.events.clear();
         }
+        self.opened_at = None;
     }
 
     #[inline]
@@ -92,6 +130,7 @@ impl<F: FnMut(&ChunkInfo, &[PackedEvent])> Chunker<F> {
             self.flush();
         }
         if self.events.is_empty() {
+            self.opened_at = Some(Instant::now());
             if let ChunkPolicy::Time { slice_us } = self.policy {
                 self.slice_end = (t_us / slice_us + 1) * slice_us;
             }
@@ -110,7 +149,7 @@ impl<F: FnMut(&ChunkInfo, &[PackedEvent])> Chunker<F> {
     }
 }
 
-impl<F: FnMut(&ChunkInfo, &[PackedEvent])> EventSink for Chunker<F> {
+impl<F: ChunkConsumer> EventSink for Chunker<F> {
     #[inline]
     fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
         self.before_event(t_us);
@@ -160,9 +199,10 @@ mod tests {
     fn time_slices_are_aligned_and_complete() {
         let mut chunks: Vec<(ChunkInfo, Vec<PackedEvent>)> = Vec::new();
         {
-            let mut c = Chunker::new(ChunkPolicy::Time { slice_us: 1000 }, |i, e| {
-                chunks.push((*i, e.to_vec()))
-            });
+            let mut c = Chunker::new(
+                ChunkPolicy::Time { slice_us: 1000 },
+                |i: &ChunkInfo, e: &[PackedEvent]| chunks.push((*i, e.to_vec())),
+            );
             for t in [10u64, 999, 1000, 1500, 4200] {
                 c.cd(t, 1, 2, Polarity::On);
             }
@@ -190,23 +230,47 @@ mod tests {
     fn count_policy_and_the_chunk_capacity_bound() {
         let mut sizes = Vec::new();
         {
-            let mut c = Chunker::new(ChunkPolicy::Count { events: 3 }, |i, e| {
-                assert_eq!(i.cd_count as usize, e.len());
-                sizes.push(e.len())
-            });
+            let mut c = Chunker::new(
+                ChunkPolicy::Count { events: 3 },
+                |i: &ChunkInfo, e: &[PackedEvent]| {
+                    assert_eq!(i.cd_count as usize, e.len());
+                    sizes.push(e.len())
+                },
+            );
             for t in 0..8u64 {
                 c.cd(t, 0, 0, Polarity::On);
             }
             c.flush();
         }
         assert_eq!(sizes, vec![3, 3, 2]);
+        let mut flushed = 0;
+        {
+            let mut c = Chunker::new(
+                ChunkPolicy::Time { slice_us: 1000 },
+                |_: &ChunkInfo, _: &[PackedEvent]| flushed += 1,
+            );
+            c.cd(1, 0, 0, Polarity::On);
+            c.flush_stale(Instant::now(), Duration::from_secs(60));
+            c.flush_stale(
+                Instant::now() + Duration::from_secs(61),
+                Duration::from_secs(60),
+            );
+            c.flush_stale(
+                Instant::now() + Duration::from_secs(62),
+                Duration::from_secs(60),
+            );
+        }
+        assert_eq!(flushed, 1);
         let mut total = 0usize;
         let mut largest = 0usize;
         {
-            let mut c = Chunker::new(ChunkPolicy::Time { slice_us: 1000 }, |_, e| {
-                total += e.len();
-                largest = largest.max(e.len());
-            });
+            let mut c = Chunker::new(
+                ChunkPolicy::Time { slice_us: 1000 },
+                |_: &ChunkInfo, e: &[PackedEvent]| {
+                    total += e.len();
+                    largest = largest.max(e.len());
+                },
+            );
             for _ in 0..(MAX_EVENTS_PER_CHUNK / 32 + 10) {
                 c.cd_vector(5, 0, 0, u32::MAX, Polarity::On);
             }

@@ -13,6 +13,7 @@ pub mod event_file;
 pub mod raw_file;
 pub mod sources;
 pub mod test_pattern;
+pub mod usb;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use serde::Deserialize;

@@ -1,11 +1,14 @@
 //! capture daemon: wires config, iceoryx2 and the event source. Logic lives in the library.
 
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use evsbox_capture::chunker::{ChunkInfo, ChunkPolicy, Chunker};
+use evsbox_capture::chunker::{ChunkConsumer, ChunkInfo, ChunkPolicy, Chunker};
+use evsbox_capture::codec::{AnyDecoder, EventFormat};
 use evsbox_capture::sources::raw_replay::{Pacing, RawReplay, ReplayState};
 use evsbox_capture::test_pattern::TestPattern;
+use evsbox_capture::usb::live::{LiveConfig, LiveSource};
 use evsbox_capture::{CaptureConfig, ChunkMode, EventSourceKind, ReplayPacing};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
@@ -18,14 +21,15 @@ struct ChunkPublisher {
     outbox: Outbox<PackedEvent, EventChunkHeader>,
     width: u16,
     height: u16,
+    decode_errors: u64,
     cd: u64,
     triggers: u64,
     chunks: u64,
     errors: Vec<String>,
 }
 
-impl ChunkPublisher {
-    fn publish(&mut self, info: &ChunkInfo, packed: &[PackedEvent], decode_errors: u64) {
+impl ChunkConsumer for ChunkPublisher {
+    fn chunk(&mut self, info: &ChunkInfo, packed: &[PackedEvent]) {
         let mut header = EventChunkHeader::zeroed();
         header.base_t_us = info.base_t_us;
         header.first_t_us = info.first_t_us;
@@ -34,7 +38,7 @@ impl ChunkPublisher {
         header.trigger_count = info.trigger_count;
         header.width = self.width;
         header.height = self.height;
-        header.decode_errors_total = decode_errors;
+        header.decode_errors_total = self.decode_errors;
         header.dropped_chunks_total = self.outbox.failed_sends;
         match self.outbox.send_copy(header, packed) {
             Ok(()) => {
@@ -52,6 +56,7 @@ enum Source {
     None,
     TestPattern(TestPattern, Instant),
     Replay(Box<RawReplay>, bool),
+    Usb(Box<LiveSource>, Box<AnyDecoder>),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -94,7 +99,20 @@ fn main() -> anyhow::Result<()> {
             Source::Replay(Box::new(replay), false)
         }
         EventSourceKind::Usb => {
-            anyhow::bail!("event_source = \"usb\": the live camera source is not wired into this release's daemon yet; use raw-replay or test-pattern")
+            let live = LiveSource::spawn_usb(LiveConfig {
+                erc_events_per_s: config.usb_erc_rate_eps,
+                transfers: config.usb_transfers as usize,
+                transfer_bytes: config.usb_transfer_kib as usize * 1024,
+                ..LiveConfig::default()
+            });
+            daemon.health.set_state(DaemonState::Degraded);
+            daemon
+                .health
+                .note("event source: live USB camera (EVT3), connecting");
+            Source::Usb(
+                Box::new(live),
+                Box::new(AnyDecoder::new(EventFormat::Evt3, width, height)),
+            )
         }
         EventSourceKind::None => {
             daemon.health.set_state(DaemonState::Degraded);
@@ -112,56 +130,62 @@ fn main() -> anyhow::Result<()> {
             events: config.chunk_events as usize,
         },
     };
-    let mut out = ChunkPublisher {
-        outbox: events,
-        width,
-        height,
-        cd: 0,
-        triggers: 0,
-        chunks: 0,
-        errors: Vec::new(),
-    };
+    let mut chunker = Chunker::new(
+        policy,
+        ChunkPublisher {
+            outbox: events,
+            width,
+            height,
+            decode_errors: 0,
+            cd: 0,
+            triggers: 0,
+            chunks: 0,
+            errors: Vec::new(),
+        },
+    );
+    // A chunk waits at most this long for its slice to fill (quiet scenes, end of data).
+    let stale_after =
+        Duration::from_micros(config.chunk_us as u64 * 3).max(Duration::from_millis(3));
     let mut pattern_buffer = Vec::new();
-    let pace = Duration::from_millis(2);
-    let stop = daemon.run_with_timers(&[], &[pace], |health, event| {
+    let mut usb_was_connected = false;
+    let mut usb_failures_seen = 0u64;
+    let stop = daemon.run_with_timers(&[], &[Duration::from_millis(2)], |health, event| {
         if event != LoopEvent::Timer(0) {
             return;
         }
-        let before = (out.cd, out.triggers, out.chunks);
+        let before = {
+            let c = chunker.consumer();
+            (c.cd, c.triggers, c.chunks)
+        };
         match &mut source {
             Source::None => {}
             Source::TestPattern(pattern, started) => {
                 let now_us = started.elapsed().as_micros() as u64;
                 while pattern.next_begin_us() + config.chunk_us as u64 <= now_us {
                     let span = pattern.next_chunk(&mut pattern_buffer);
+                    let time_of = |e: Option<&PackedEvent>| {
+                        e.map_or(span.begin_us, |e| span.begin_us + e.dt_us as u64)
+                    };
                     let info = ChunkInfo {
                         base_t_us: span.begin_us,
-                        first_t_us: pattern_buffer
-                            .first()
-                            .map_or(span.begin_us, |e| span.begin_us + e.dt_us as u64),
-                        last_t_us: pattern_buffer
-                            .last()
-                            .map_or(span.begin_us, |e| span.begin_us + e.dt_us as u64),
+                        first_t_us: time_of(pattern_buffer.first()),
+                        last_t_us: time_of(pattern_buffer.last()),
                         cd_count: span.cd_count,
                         trigger_count: span.trigger_count,
                     };
-                    out.publish(&info, &pattern_buffer, 0);
+                    chunker.consumer_mut().chunk(&info, &pattern_buffer);
                 }
             }
             Source::Replay(replay, finished) => {
                 if !*finished {
-                    let errors = replay.decode_errors();
-                    let mut chunker =
-                        Chunker::new(policy, |info, packed| out.publish(info, packed, errors));
-                    let state = replay.pump(&mut chunker, PUMP_BUDGET);
-                    // Time chunks end at slice boundaries: flush only at the end of the file.
-                    match state {
+                    chunker.consumer_mut().decode_errors = replay.decode_errors();
+                    match replay.pump(&mut chunker, PUMP_BUDGET) {
+                        Ok(ReplayState::Running) => {}
                         Ok(ReplayState::Finished) => {
                             chunker.flush();
                             *finished = true;
                             health.note("replay finished; publishing nothing more");
                         }
-                        Ok(ReplayState::Running) => chunker.flush(),
                         Err(e) => {
                             chunker.flush();
                             *finished = true;
@@ -172,15 +196,58 @@ fn main() -> anyhow::Result<()> {
                     health.set_counter("replay_loops", replay.loops_done);
                 }
             }
+            Source::Usb(live, decoder) => {
+                let deadline = Instant::now() + PUMP_BUDGET;
+                while Instant::now() < deadline {
+                    let Ok(buffer) = live.receiver.try_recv() else {
+                        break;
+                    };
+                    decoder.decode(&buffer, &mut chunker);
+                }
+                chunker.consumer_mut().decode_errors = decoder.stats().errors();
+                let counters = &live.counters;
+                let connected = counters.connected.load(Ordering::Relaxed);
+                if connected != usb_was_connected {
+                    health.note(if connected {
+                        "event source: live USB camera (EVT3), streaming"
+                    } else {
+                        "event source: live USB camera, disconnected; retrying with backoff"
+                    });
+                    health.set_state(if connected {
+                        DaemonState::Running
+                    } else {
+                        DaemonState::Degraded
+                    });
+                    usb_was_connected = connected;
+                }
+                let failures = counters.failures.load(Ordering::Relaxed);
+                if failures > usb_failures_seen {
+                    usb_failures_seen = failures;
+                    if let Ok(last) = counters.last_error.lock() {
+                        health.error(&*last);
+                    }
+                }
+                health.set_counter("usb_errors", failures);
+                health.set_counter(
+                    "usb_dropped_buffers",
+                    counters.stream.dropped_buffers.load(Ordering::Relaxed),
+                );
+                health.set_counter("decode_errors", decoder.stats().errors());
+            }
         }
-        for e in out.errors.drain(..) {
+        chunker.flush_stale(Instant::now(), stale_after);
+        let publisher = chunker.consumer_mut();
+        for e in publisher.errors.drain(..) {
             health.error(e);
         }
-        health.add_with_rate("events", out.cd - before.0);
-        health.add_with_rate("triggers", out.triggers - before.1);
-        health.add("chunks", out.chunks - before.2);
-        health.set_counter("dropped_chunks", out.outbox.failed_sends);
+        health.add_with_rate("events", publisher.cd - before.0);
+        health.add_with_rate("triggers", publisher.triggers - before.1);
+        health.add("chunks", publisher.chunks - before.2);
+        health.set_counter("dropped_chunks", publisher.outbox.failed_sends);
     })?;
+    if let Source::Usb(live, _) = &mut source {
+        live.stop();
+    }
     tracing::info!(?stop, "capture stopped");
     Ok(())
 }
