@@ -29,6 +29,7 @@ status:
 	$(RELEASE_BIN)/evsbox status
 
 test: prereqs
+	bash deploy/test-prereqs.sh
 	$(CARGO) fmt --all -- --check
 	$(CARGO) build --workspace --bins
 	$(CARGO) clippy --workspace --all-targets -- -D warnings

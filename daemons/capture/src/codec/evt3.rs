@@ -463,12 +463,18 @@ impl Evt3Encoder {
             }
         };
         if current != target {
-            // Steps below the decoder's wrap threshold keep every wrap detectable.
-            while target - current > 1024 {
-                current += 1024;
+            // Forward steps of at most 1024 keep every wrap detectable; a wrap itself is
+            // written as a sensor writes it, 0xFFF then 0, which every decoder's wrap rule
+            // recognizes (some require a drop of nearly the full 12 bits).
+            while current != target {
+                let period_last = current | 0xFFF;
+                current = if current == period_last {
+                    current + 1
+                } else {
+                    (current + 1024).min(target).min(period_last)
+                };
                 push(out, (TIME_HIGH << 12) | (current & 0xFFF) as u16);
             }
-            push(out, (TIME_HIGH << 12) | (target & 0xFFF) as u16);
             self.time_low = None;
         }
         self.time_high_abs = Some(target);

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Installs what the test suite needs beyond deploy/prereqs.sh: a Python venv with the
+# independent event decoders the tests compare evsbox against (PyPI, pinned). Idempotent.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=.evsbox/pyenv
+PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2)
+say() { printf 'test-prereqs: %s\n' "$*"; }
+if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib' 2>/dev/null; then
+  say "independent decoders present in $VENV"
+  exit 0
+fi
+say "installing ${PACKAGES[*]} into $VENV"
+python3 -m venv "$VENV"
+"$VENV/bin/pip" install --quiet --disable-pip-version-check "${PACKAGES[@]}"
+say "done"
