@@ -57,7 +57,7 @@ fn scene() -> Vec<Event> {
         }
         let edge_x = (step * 3 % 1200) as u16;
         for row in 0..6u16 {
-            let y = ((step as u16 * 7 + row * 97) % 720) as u16;
+            let y = (step as u16 * 7 + row * 97) % 720;
             for dx in 0..40u16 {
                 if rng() % 5 != 0 {
                     events.push(Event::Cd(CdEvent {
