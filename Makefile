@@ -36,4 +36,5 @@ test: prereqs
 	$(CARGO) test --workspace
 
 bench: prereqs
+	$(CARGO) build --release --workspace --bins
 	$(CARGO) bench --workspace
