@@ -1,8 +1,12 @@
 //! Hardware-in-loop harness for trigger timing (design.md §7): RGB VSync → EXT_TRIGGER edge
-//! latency, jitter, missing and double edges, frame↔trigger pairing under load, on the real box
-//! or against a simulated camera pair in CI.
+//! latency, jitter, missing and double edges, and frame↔trigger pairing, measured through the
+//! capture daemon's own pairing code. The simulated camera pair injects known faults (jitter,
+//! clock drift, dropped and double edges, a late start) so that CI checks that each is
+//! detected and counted.
 //!
-//! Owns: timing measurement and its report. Never: changes camera settings beyond what a
-//! measurement needs. The harness itself arrives with issue #4; this crate holds its place in
-//! the layout so that the workspace shape of design.md §3 is complete.
+//! Owns: the simulation, the measurement and its report. Never: changes camera settings.
 #![warn(missing_docs)]
+
+pub mod plot;
+pub mod report;
+pub mod simulation;

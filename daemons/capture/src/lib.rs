@@ -10,6 +10,7 @@ pub mod chunker;
 pub mod codec;
 pub mod dat_file;
 pub mod event_file;
+pub mod pairing;
 pub mod raw_file;
 pub mod sources;
 pub mod test_pattern;
