@@ -49,6 +49,7 @@ const TOP_BIT: u16 = 0x8000;
 
 impl PackedEvent {
     /// A CD event. `x` and `y` must be below 32768 (sensor coordinates are below 2048).
+    #[inline]
     pub fn cd(dt_us: u32, x: u16, y: u16, polarity: Polarity) -> Self {
         debug_assert!(x < TOP_BIT && y < TOP_BIT);
         let pol = if polarity == Polarity::On { TOP_BIT } else { 0 };
@@ -60,6 +61,7 @@ impl PackedEvent {
     }
 
     /// An external-trigger edge on `channel`.
+    #[inline]
     pub fn trigger(dt_us: u32, channel: u16, edge: TriggerEdge) -> Self {
         let pol = if edge == TriggerEdge::Rising {
             TOP_BIT
@@ -107,6 +109,7 @@ impl PackedEvent {
     }
 
     /// Kind of event.
+    #[inline]
     pub fn kind(&self) -> EventKind {
         if self.y_kind & TOP_BIT != 0 {
             EventKind::ExtTrigger
@@ -116,16 +119,19 @@ impl PackedEvent {
     }
 
     /// Column of a CD event, channel id of a trigger.
+    #[inline]
     pub fn x(&self) -> u16 {
         self.x_pol & !TOP_BIT
     }
 
     /// Row of a CD event (0 for triggers).
+    #[inline]
     pub fn y(&self) -> u16 {
         self.y_kind & !TOP_BIT
     }
 
     /// Polarity of a CD event (for a trigger: On = rising).
+    #[inline]
     pub fn polarity(&self) -> Polarity {
         if self.x_pol & TOP_BIT != 0 {
             Polarity::On
@@ -135,6 +141,7 @@ impl PackedEvent {
     }
 
     /// Edge of a trigger event (for a CD event: Rising = On).
+    #[inline]
     pub fn edge(&self) -> TriggerEdge {
         match self.polarity() {
             Polarity::On => TriggerEdge::Rising,

@@ -84,8 +84,28 @@ pub fn find_library(configured: Option<&Path>) -> Result<PathBuf, OrtLoadError> 
         })
 }
 
+/// Checks that `path` looks like a shared library (ELF) before handing it to the loader, so
+/// that a wrong path gives a clear error instead of a loader message about bad headers.
+pub fn check_library_file(path: &Path) -> Result<(), OrtLoadError> {
+    let mut magic = [0u8; 4];
+    let ok = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok();
+    if ok && magic == *b"\x7fELF" {
+        Ok(())
+    } else {
+        Err(OrtLoadError::Load {
+            path: path.display().to_string(),
+            cause:
+                "not a shared library (no ELF header); point ORT_DYLIB_PATH at libonnxruntime.so"
+                    .into(),
+        })
+    }
+}
+
 fn load(configured: Option<&Path>) -> Result<OnnxRuntime, OrtLoadError> {
     let library = find_library(configured)?;
+    check_library_file(&library)?;
     let builder = ort::init_from(&library).map_err(|e| OrtLoadError::Load {
         path: library.display().to_string(),
         cause: e.to_string(),
@@ -220,11 +240,10 @@ mod tests {
             assert!(text.contains("/nonexistent/libonnxruntime.so"), "{text}");
             assert!(text.contains("deploy/prereqs.sh"), "{text}");
         }
-        let err = load(Some(Path::new("/etc/hostname"))).err();
         // /etc/hostname exists but is not a library: a Load error, not a panic.
-        if std::env::var_os(ORT_DYLIB_ENV).is_none() {
-            assert!(matches!(err, Some(OrtLoadError::Load { .. })), "{err:?}");
-        }
+        let err = check_library_file(Path::new("/etc/hostname")).unwrap_err();
+        assert!(err.to_string().contains("not a shared library"), "{err}");
+        assert!(check_library_file(Path::new("/nonexistent")).is_err());
     }
 
     /// Runs a real inference when the runtime is installed (`make test` installs it; the test

@@ -1,10 +1,14 @@
-//! Preprocess stage (a *task*): pairs each RGB frame with the events of its exposure and builds
-//! the event image (paper §4.3). This release accounts for its input (chunks, events,
-//! triggers, gaps) and publishes no FramePair yet: the event image and pairing come with
-//! issue #4, and the heartbeat says so.
+//! Preprocess stage (a *task*): for each paired RGB frame, the events of its exposure become
+//! the 1280×720 event image (signed and unsigned counts), blurred as paper §4.3 prescribes,
+//! and go out with the (resized) RGB frame as one FramePair.
 //!
-//! Owns: the `[preprocess]` section and input accounting. Never: IPC (that is `main.rs`).
+//! Owns: the `[preprocess]` section, input accounting, event history, event image, payload
+//! layout. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
+
+pub mod event_image;
+pub mod event_window;
+pub mod frame_pair;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use evsbox_schemas::capture_to_preprocess::{
