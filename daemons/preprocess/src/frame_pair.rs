@@ -106,7 +106,7 @@ mod tests {
         image.on_off[5] = 2;
         image.finish();
         image.events = 2;
-        let rgb = vec![7u8; 3 * 3 * 1];
+        let rgb = vec![7u8; 9];
         let mut header = FramePairHeader::zeroed();
         let mut payload = Vec::new();
         build_payload(
