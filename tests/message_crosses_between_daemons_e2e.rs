@@ -24,7 +24,7 @@ fn event_chunks_cross_and_sigterm_stops_cleanly() {
     let preprocess_status = domain.status_of("preprocess");
     assert_eq!(capture_status["alive"], true);
     assert_eq!(capture_status["state"], "running");
-    assert_eq!(preprocess_status["state"], "degraded");
+    assert_eq!(preprocess_status["state"], "running");
     // default test pattern: 2 Mev/s in 1 ms chunks → exactly 2000 CD events per chunk
     let chunks = metric(&preprocess_status, "chunks_in");
     assert_eq!(metric(&preprocess_status, "events_in"), chunks * 2000.0);

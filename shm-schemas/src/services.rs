@@ -15,8 +15,10 @@ use crate::optimizer_to_mapserver::{
 use crate::preprocess_to_tracker::FramePairHeader;
 use crate::tracker_to_depth::Tracks;
 
-/// Most events one chunk carries (1 ms of a 50 Mev/s ERC limit is 50 k; room for bursts).
-pub const MAX_EVENTS_PER_CHUNK: usize = 262_144;
+/// Most events one chunk carries: 1 ms at the default 50 Mev/s ERC limit is 50 k; a denser
+/// slice is split into several chunks. Smaller chunks buy a deeper subscriber queue (256
+/// chunks, a quarter second) for the same shared memory.
+pub const MAX_EVENTS_PER_CHUNK: usize = 65_536;
 /// Largest RGB frame: 2048 × 1536 × 3 bytes.
 pub const MAX_RGB_FRAME_BYTES: usize = 2048 * 1536 * 3;
 /// Largest frame-pair payload: the RGB frame plus a 1280×720 f32 plane and an i16 plane.
@@ -115,7 +117,7 @@ pub const EVENTS: PubSubSpec = PubSubSpec {
     max_elements: MAX_EVENTS_PER_CHUNK,
     max_publishers: 2,
     max_subscribers: 4,
-    subscriber_buffer: 64,
+    subscriber_buffer: 256,
     subscriber_borrowed: 2,
     history: 0,
     publisher_loans: 2,

@@ -12,6 +12,7 @@ pub mod dat_file;
 pub mod event_file;
 pub mod pairing;
 pub mod raw_file;
+pub mod rgb;
 pub mod sources;
 pub mod test_pattern;
 pub mod usb;
@@ -31,6 +32,16 @@ pub enum EventSourceKind {
     RawReplay,
     /// The live USB camera.
     Usb,
+}
+
+/// Which RGB source feeds the daemon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RgbSourceKind {
+    /// None.
+    None,
+    /// [`rgb::folder::FolderSource`] of `rgb_folder`.
+    Folder,
 }
 
 /// How chunks are cut.
@@ -77,6 +88,10 @@ pub struct CaptureConfig {
     pub usb_transfers: u32,
     /// Bulk transfer size, KiB.
     pub usb_transfer_kib: u32,
+    /// RGB source.
+    pub rgb_source: RgbSourceKind,
+    /// Folder of the folder source.
+    pub rgb_folder: String,
     /// Test-pattern rate, events/s.
     pub test_pattern_rate_eps: u64,
     /// Sensor width.
@@ -100,7 +115,7 @@ impl Validate for CaptureConfig {
             return Err(invalid(
                 "capture.chunk_events",
                 self.chunk_events,
-                "must be 1..=262144",
+                "must be 1..=65536",
             ));
         }
         if self.event_source == EventSourceKind::RawReplay && self.replay_file.is_empty() {
@@ -123,6 +138,13 @@ impl Validate for CaptureConfig {
                 "capture.usb_transfers/usb_transfer_kib",
                 format!("{}/{}", self.usb_transfers, self.usb_transfer_kib),
                 "transfers 1..=64, size 16..=4096 KiB",
+            ));
+        }
+        if self.rgb_source == RgbSourceKind::Folder && self.rgb_folder.is_empty() {
+            return Err(invalid(
+                "capture.rgb_folder",
+                "\"\"",
+                "must name a folder with frames.csv when rgb_source = \"folder\"",
             ));
         }
         if self.test_pattern_rate_eps > 100_000_000 {

@@ -6,10 +6,12 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use evsbox_capture::chunker::{ChunkConsumer, ChunkInfo, ChunkPolicy, Chunker};
 use evsbox_capture::codec::{AnyDecoder, EventFormat};
+use evsbox_capture::rgb::folder::FolderSource;
+use evsbox_capture::rgb::{RgbFrame, RgbSource};
 use evsbox_capture::sources::raw_replay::{Pacing, RawReplay, ReplayState};
 use evsbox_capture::test_pattern::TestPattern;
 use evsbox_capture::usb::live::{LiveConfig, LiveSource};
-use evsbox_capture::{CaptureConfig, ChunkMode, EventSourceKind, ReplayPacing};
+use evsbox_capture::{CaptureConfig, ChunkMode, EventSourceKind, ReplayPacing, RgbSourceKind};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
@@ -52,6 +54,26 @@ impl ChunkConsumer for ChunkPublisher {
     }
 }
 
+fn publish_frame(out: &mut Outbox<u8, RgbFrameHeader>, frame: &RgbFrame) -> Result<(), PortError> {
+    let mut header = RgbFrameHeader::zeroed();
+    header.frame_id = frame.frame_id;
+    header.device_timestamp_ns = frame.device_timestamp_ns;
+    header.host_arrival_ns = frame.host_arrival_ns;
+    header.pixel_format = frame.format as u32;
+    header.width = frame.width;
+    header.height = frame.height;
+    header.stride = frame.width * frame.format.bytes_per_pixel() as u32;
+    header.exposure_us = frame.exposure_us;
+    match frame.event_t_us {
+        Some(t) => {
+            header.event_clock_t_us = t;
+            header.pairing = PairingState::Paired as u32;
+        }
+        None => header.pairing = PairingState::Unpaired as u32,
+    }
+    out.send_copy(header, &frame.data)
+}
+
 enum Source {
     None,
     TestPattern(TestPattern, Instant),
@@ -67,8 +89,15 @@ fn main() -> anyhow::Result<()> {
     let config: CaptureConfig = daemon.config.section("capture")?;
     let events: Outbox<PackedEvent, EventChunkHeader> =
         Outbox::open(&daemon.node, &EVENTS).context("event chunk publisher")?;
-    let _rgb: Outbox<u8, RgbFrameHeader> =
+    let mut rgb_out: Outbox<u8, RgbFrameHeader> =
         Outbox::open(&daemon.node, &RGB_FRAMES).context("RGB frame publisher")?;
+    let mut rgb_source: Option<FolderSource> = match config.rgb_source {
+        RgbSourceKind::None => None,
+        RgbSourceKind::Folder => Some(
+            FolderSource::open(config.rgb_folder.as_ref())
+                .with_context(|| format!("capture.rgb_folder = {:?}", config.rgb_folder))?,
+        ),
+    };
 
     let (mut width, mut height) = (config.width, config.height);
     let mut source = match config.event_source {
@@ -236,6 +265,36 @@ fn main() -> anyhow::Result<()> {
             }
         }
         chunker.flush_stale(Instant::now(), stale_after);
+        // RGB frames of a recording go out once the event clock has passed the end of their
+        // exposure, after the events up to there: the order a camera delivers them in.
+        let event_clock = match &source {
+            Source::Replay(replay, finished) => Some(if *finished {
+                u64::MAX
+            } else {
+                replay.clock_us()
+            }),
+            Source::TestPattern(pattern, _) => Some(pattern.next_begin_us()),
+            _ => None,
+        };
+        if let (Some(frames), Some(clock)) = (rgb_source.as_mut(), event_clock) {
+            while let Some((_, event_t, exposure)) = frames.peek() {
+                if event_t.is_some_and(|t| t + exposure as u64 > clock) {
+                    break;
+                }
+                chunker.flush();
+                match frames.next_frame() {
+                    Ok(Some(frame)) => match publish_frame(&mut rgb_out, &frame) {
+                        Ok(()) => health.add_with_rate("rgb_frames", 1),
+                        Err(e) => health.error(e),
+                    },
+                    Ok(None) => break,
+                    Err(e) => {
+                        health.error(e);
+                        break;
+                    }
+                }
+            }
+        }
         let publisher = chunker.consumer_mut();
         for e in publisher.errors.drain(..) {
             health.error(e);

@@ -16,16 +16,56 @@ use evsbox_schemas::capture_to_preprocess::{
 };
 use serde::Deserialize;
 
+/// Which events belong to a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WindowMode {
+    /// The exposure interval.
+    Exposure,
+    /// `window_us` from the exposure start.
+    Fixed,
+}
+
 /// `[preprocess]` section.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PreprocessConfig {
     /// Gaussian blur kernel: 0, 3, 5, 7 or 9.
     pub blur_kernel: u32,
+    /// Window mode.
+    pub window: WindowMode,
+    /// Fixed window length, µs.
+    pub window_us: u64,
+    /// Wait bound for late events, ms.
+    pub wait_bound_ms: u64,
+    /// RGB plane width for the tracker (0 = keep).
+    pub resize_width: u32,
+    /// RGB plane height for the tracker (0 = keep).
+    pub resize_height: u32,
+    /// Event history, ms.
+    pub history_ms: u64,
 }
 
 impl Validate for PreprocessConfig {
     fn validate(&self) -> Result<(), ConfigError> {
+        if (self.resize_width == 0) != (self.resize_height == 0)
+            || self.resize_width > 4096
+            || self.resize_height > 4096
+        {
+            return Err(invalid(
+                "preprocess.resize_width/resize_height",
+                format!("{}x{}", self.resize_width, self.resize_height),
+                "both 0 (keep) or both 1..=4096",
+            ));
+        }
+        if !(1..=10_000).contains(&self.wait_bound_ms) || !(10..=60_000).contains(&self.history_ms)
+        {
+            return Err(invalid(
+                "preprocess.wait_bound_ms/history_ms",
+                format!("{}/{}", self.wait_bound_ms, self.history_ms),
+                "wait 1..=10000 ms, history 10..=60000 ms",
+            ));
+        }
         if ![0, 3, 5, 7, 9].contains(&self.blur_kernel) {
             return Err(invalid(
                 "preprocess.blur_kernel",
@@ -115,8 +155,30 @@ mod tests {
     }
 
     #[test]
-    fn blur_kernel_is_checked() {
-        assert!(PreprocessConfig { blur_kernel: 4 }.validate().is_err());
-        assert!(PreprocessConfig { blur_kernel: 5 }.validate().is_ok());
+    fn blur_kernel_and_sizes_are_checked() {
+        let config: PreprocessConfig = evsbox_runtime::config::EvsboxConfig::defaults()
+            .unwrap()
+            .section("preprocess")
+            .unwrap();
+        assert!(config.validate().is_ok());
+        assert!(PreprocessConfig {
+            blur_kernel: 4,
+            ..config.clone()
+        }
+        .validate()
+        .is_err());
+        assert!(PreprocessConfig {
+            resize_width: 640,
+            ..config.clone()
+        }
+        .validate()
+        .is_err());
+        assert!(PreprocessConfig {
+            resize_width: 640,
+            resize_height: 360,
+            ..config
+        }
+        .validate()
+        .is_ok());
     }
 }

@@ -111,6 +111,11 @@ impl RawReplay {
         })
     }
 
+    /// Latest event time replayed so far, µs (loop offset included).
+    pub fn clock_us(&self) -> u64 {
+        self.latest_t
+    }
+
     /// Sensor geometry of the recording.
     pub fn geometry(&self) -> (u16, u16) {
         (self.reader.header.width, self.reader.header.height)

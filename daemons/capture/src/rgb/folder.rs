@@ -1,0 +1,221 @@
+//! A folder of images with a timestamp index, for replay and tests: `frames.csv` with the
+//! header `frame_id,device_timestamp_ns,event_t_us,exposure_us,file` (event_t_us may be empty
+//! when the frame was never paired) and 8-bit PNG images (gray or RGB) beside it.
+//!
+//! Owns: index parsing and image loading. Never: loads more than one image ahead.
+
+use std::path::{Path, PathBuf};
+
+use evsbox_schemas::capture_to_preprocess::PixelFormat;
+
+use super::{RgbError, RgbFrame, RgbSource};
+
+/// Index file name.
+pub const INDEX_FILE: &str = "frames.csv";
+/// Its header line.
+pub const INDEX_HEADER: &str = "frame_id,device_timestamp_ns,event_t_us,exposure_us,file";
+
+#[derive(Debug, Clone)]
+struct Entry {
+    frame_id: u64,
+    device_timestamp_ns: u64,
+    event_t_us: Option<u64>,
+    exposure_us: u32,
+    file: PathBuf,
+}
+
+/// The folder source.
+pub struct FolderSource {
+    entries: Vec<Entry>,
+    next: usize,
+    started: std::time::Instant,
+}
+
+fn file_error(path: &Path, e: impl std::fmt::Display) -> RgbError {
+    RgbError::File {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+impl FolderSource {
+    /// Opens `dir` and reads its index.
+    pub fn open(dir: &Path) -> Result<Self, RgbError> {
+        let index = dir.join(INDEX_FILE);
+        let text = std::fs::read_to_string(&index).map_err(|e| file_error(&index, e))?;
+        let mut lines = text.lines().enumerate();
+        match lines.next() {
+            Some((_, h)) if h.trim() == INDEX_HEADER => {}
+            _ => {
+                return Err(RgbError::Index {
+                    path: index.display().to_string(),
+                    line: 1,
+                    message: format!("the header must be `{INDEX_HEADER}`"),
+                })
+            }
+        }
+        let mut entries = Vec::new();
+        for (n, line) in lines {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let bad = |message: &str| RgbError::Index {
+                path: index.display().to_string(),
+                line: n + 1,
+                message: message.to_string(),
+            };
+            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            let [id, device, event, exposure, file] = fields[..] else {
+                return Err(bad("expected 5 comma-separated fields"));
+            };
+            entries.push(Entry {
+                frame_id: id.parse().map_err(|_| bad("frame_id is not a number"))?,
+                device_timestamp_ns: device
+                    .parse()
+                    .map_err(|_| bad("device_timestamp_ns is not a number"))?,
+                event_t_us: if event.is_empty() {
+                    None
+                } else {
+                    Some(
+                        event
+                            .parse()
+                            .map_err(|_| bad("event_t_us is not a number"))?,
+                    )
+                },
+                exposure_us: exposure
+                    .parse()
+                    .map_err(|_| bad("exposure_us is not a number"))?,
+                file: dir.join(file),
+            });
+        }
+        Ok(Self {
+            entries,
+            next: 0,
+            started: std::time::Instant::now(),
+        })
+    }
+
+    /// Frames in the index.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// True when the index is empty.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+}
+
+/// Reads an 8-bit gray or RGB PNG.
+pub fn read_png(path: &Path) -> Result<(u32, u32, PixelFormat, Vec<u8>), RgbError> {
+    let file = std::fs::File::open(path).map_err(|e| file_error(path, e))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::STRIP_16 | png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().map_err(|e| file_error(path, e))?;
+    let mut data = vec![0; reader.output_buffer_size().unwrap_or(0)];
+    let info = reader
+        .next_frame(&mut data)
+        .map_err(|e| file_error(path, e))?;
+    data.truncate(info.buffer_size());
+    let format = match info.color_type {
+        png::ColorType::Grayscale => PixelFormat::Mono8,
+        png::ColorType::Rgb => PixelFormat::Rgb8,
+        png::ColorType::Rgba => {
+            let rgb: Vec<u8> = data
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect();
+            return Ok((info.width, info.height, PixelFormat::Rgb8, rgb));
+        }
+        other => {
+            return Err(file_error(
+                path,
+                format!("unsupported PNG color type {other:?}"),
+            ))
+        }
+    };
+    Ok((info.width, info.height, format, data))
+}
+
+/// Writes an 8-bit RGB PNG (for recordings and tests).
+pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), RgbError> {
+    let file = std::fs::File::create(path).map_err(|e| file_error(path, e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(|e| file_error(path, e))?;
+    writer
+        .write_image_data(rgb)
+        .map_err(|e| file_error(path, e))?;
+    writer.finish().map_err(|e| file_error(path, e))
+}
+
+impl RgbSource for FolderSource {
+    fn peek(&self) -> Option<(u64, Option<u64>, u32)> {
+        self.entries
+            .get(self.next)
+            .map(|e| (e.device_timestamp_ns, e.event_t_us, e.exposure_us))
+    }
+
+    fn next_frame(&mut self) -> Result<Option<RgbFrame>, RgbError> {
+        let Some(entry) = self.entries.get(self.next).cloned() else {
+            return Ok(None);
+        };
+        self.next += 1;
+        let (width, height, format, data) = read_png(&entry.file)?;
+        Ok(Some(RgbFrame {
+            frame_id: entry.frame_id,
+            device_timestamp_ns: entry.device_timestamp_ns,
+            host_arrival_ns: self.started.elapsed().as_nanos() as u64,
+            event_t_us: entry.event_t_us,
+            exposure_us: entry.exposure_us,
+            width,
+            height,
+            format,
+            data,
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_index_and_images() {
+        let dir = tempfile::tempdir().unwrap();
+        write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
+        std::fs::write(
+            dir.path().join(INDEX_FILE),
+            format!("{INDEX_HEADER}\n0,1000,5000,10000,f0.png\n1,34333,,10000,f0.png\n"),
+        )
+        .unwrap();
+        let mut source = FolderSource::open(dir.path()).unwrap();
+        assert_eq!(source.len(), 2);
+        assert_eq!(source.peek(), Some((1000, Some(5000), 10000)));
+        let f = source.next_frame().unwrap().unwrap();
+        assert_eq!(
+            (f.width, f.height, f.format, f.data.len()),
+            (4, 2, PixelFormat::Rgb8, 24)
+        );
+        assert_eq!(source.next_frame().unwrap().unwrap().event_t_us, None);
+        assert!(source.next_frame().unwrap().is_none());
+    }
+
+    #[test]
+    fn bad_index_lines_name_the_line() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join(INDEX_FILE),
+            format!("{INDEX_HEADER}\n0,x,1,1,a.png\n"),
+        )
+        .unwrap();
+        let err = FolderSource::open(dir.path()).err().unwrap().to_string();
+        assert!(
+            err.contains("line 2") && err.contains("device_timestamp_ns"),
+            "{err}"
+        );
+        std::fs::write(dir.path().join(INDEX_FILE), "t,file\n").unwrap();
+        assert!(FolderSource::open(dir.path()).is_err());
+    }
+}

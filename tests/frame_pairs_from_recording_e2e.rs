@@ -1,0 +1,153 @@
+//! Promise: a recording (RAW events with 30 Hz trigger pairs + a folder of RGB frames indexed
+//! with their exposure times) replayed through capture gives one FramePair per frame from
+//! preprocess, each holding exactly the events of that frame's exposure, and the tracker
+//! receives them.
+
+use std::time::Duration;
+
+use evsbox_capture::codec::{
+    AnyEncoder, CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent,
+};
+use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_FILE, INDEX_HEADER};
+use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_runtime::config::EvsboxConfig;
+use evsbox_runtime::ipc::{create_node, Inbox};
+use evsbox_schemas::prelude::*;
+
+const FRAMES: u64 = 20;
+const PERIOD: u64 = 33_333;
+const EXPOSURE: u64 = 10_000;
+
+#[test]
+fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
+    let mut domain = Domain::new("pairs");
+    let dir = tempfile::tempdir().unwrap();
+    let first_edge = 100_000u64;
+    let mut events = Vec::new();
+    let mut in_exposure = vec![0u64; FRAMES as usize];
+    // events run on past the last exposure so that every window is covered
+    for k in 0..(FRAMES * PERIOD / 100 + 1_000) {
+        let t = 50_000 + k * 100;
+        let frame = (t.saturating_sub(first_edge)) / PERIOD;
+        let phase = t.saturating_sub(first_edge) % PERIOD;
+        if t >= first_edge && phase < 100 && frame < FRAMES {
+            let edge = first_edge + frame * PERIOD;
+            events.push(Event::Trigger(TriggerEvent {
+                t_us: edge,
+                channel: 0,
+                edge: TriggerEdge::Rising,
+            }));
+        }
+        let n = 1 + k % 5;
+        for i in 0..n {
+            events.push(Event::Cd(CdEvent {
+                t_us: t.max(events.last().map_or(0, |e: &Event| e.t_us())),
+                x: ((k * 13 + i * 7) % 1280) as u16,
+                y: ((k * 3) % 720) as u16,
+                polarity: if i % 2 == 0 {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                },
+            }));
+        }
+        if t >= first_edge && frame < FRAMES && phase < EXPOSURE {
+            in_exposure[frame as usize] += n;
+        }
+    }
+    let raw = dir.path().join("events.raw");
+    let mut bytes = Vec::new();
+    AnyEncoder::new(EventFormat::Evt3)
+        .encode(&events, &mut bytes)
+        .unwrap();
+    let mut w = RawWriter::create(&raw, &RawHeader::new(EventFormat::Evt3, 1280, 720)).unwrap();
+    w.write_payload(&bytes).unwrap();
+    w.finish().unwrap();
+    let frames_dir = dir.path().join("rgb");
+    std::fs::create_dir(&frames_dir).unwrap();
+    let mut index = format!("{INDEX_HEADER}\n");
+    for f in 0..FRAMES {
+        let pixels: Vec<u8> = (0..64 * 48 * 3)
+            .map(|i| ((i as u64 + f) % 251) as u8)
+            .collect();
+        write_png_rgb(&frames_dir.join(format!("{f:06}.png")), 64, 48, &pixels).unwrap();
+        index.push_str(&format!(
+            "{f},{},{},{EXPOSURE},{f:06}.png\n",
+            f * PERIOD * 1000,
+            first_edge + f * PERIOD
+        ));
+    }
+    std::fs::write(frames_dir.join(INDEX_FILE), index).unwrap();
+    let config = domain.config_file(
+        "rec.toml",
+        &format!(
+            "[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nrgb_source = \"folder\"\nrgb_folder = \"{}\"\n[preprocess]\nresize_width = 32\nresize_height = 24\n",
+            raw.display(),
+            frames_dir.display()
+        ),
+    );
+    let config_arg = config.to_str().unwrap();
+    // this process subscribes to the frame pairs too, to check their content
+    std::env::set_var("EVSBOX_DOMAIN", &domain.name);
+    let node = create_node(&EvsboxConfig::defaults().unwrap(), "e2e-frame-pair-reader").unwrap();
+    let pairs: Inbox<u8, FramePairHeader> = Inbox::open(&node, &FRAME_PAIRS).unwrap();
+    let _tracker = domain.spawn_daemon("tracker", &["--config", config_arg]);
+    let _preprocess = domain.spawn_daemon("preprocess", &["--config", config_arg]);
+    assert!(wait_until(Duration::from_secs(10), || {
+        domain.status_of("preprocess")["alive"] == true
+            && domain.status_of("tracker")["alive"] == true
+    }));
+    let _capture = domain.spawn_daemon("capture", &["--config", config_arg]);
+
+    let mut seen = Vec::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    // drained every 2 ms: a frame-pair subscriber buffers only two pairs
+    while (seen.len() as u64) < FRAMES && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(2));
+        pairs
+            .drain(
+                |h, payload| {
+                    let rgb = h.planes[0];
+                    let ev = h.planes[1];
+                    assert_eq!((rgb.width, rgb.height, rgb.channels), (32, 24, 3));
+                    assert_eq!((ev.width, ev.height), (1280, 720));
+                    assert_eq!(payload.len() as u64, ev.offset + ev.len);
+                    seen.push((
+                        h.frame_id,
+                        h.event_count,
+                        h.complete,
+                        h.window_begin_us,
+                        h.window_end_us,
+                    ));
+                },
+                |e| panic!("{e}"),
+            )
+            .unwrap();
+    }
+    assert_eq!(
+        seen.len() as u64,
+        FRAMES,
+        "frame pairs: {:?}",
+        domain.status()
+    );
+    for (k, (id, count, complete, begin, end)) in seen.iter().enumerate() {
+        assert_eq!(*id, k as u64);
+        assert_eq!(*begin, first_edge + k as u64 * PERIOD);
+        assert_eq!(*end, begin + EXPOSURE);
+        assert_eq!(
+            *count,
+            in_exposure[k],
+            "frame {k}: {:?}",
+            domain.status_of("preprocess")
+        );
+        assert_eq!(*complete, 1, "frame {k}");
+    }
+    assert!(wait_until(Duration::from_secs(5), || metric(
+        &domain.status_of("tracker"),
+        "frame_pairs_in"
+    ) >= FRAMES as f64));
+    let p = domain.status_of("preprocess");
+    assert_eq!(metric(&p, "frame_pairs"), FRAMES as f64);
+    assert_eq!(metric(&p, "incomplete_pairs"), 0.0);
+}
