@@ -5,10 +5,8 @@
 
 use std::time::Duration;
 
-use evsbox_capture::codec::{
-    AnyEncoder, CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent,
-};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+use evsbox_capture::raw_file::write_events;
 use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_FILE, INDEX_HEADER};
 use evsbox_e2e::{metric, wait_until, Domain};
 use evsbox_runtime::config::EvsboxConfig;
@@ -57,13 +55,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
         }
     }
     let raw = dir.path().join("events.raw");
-    let mut bytes = Vec::new();
-    AnyEncoder::new(EventFormat::Evt3)
-        .encode(&events, &mut bytes)
-        .unwrap();
-    let mut w = RawWriter::create(&raw, &RawHeader::new(EventFormat::Evt3, 1280, 720)).unwrap();
-    w.write_payload(&bytes).unwrap();
-    w.finish().unwrap();
+    write_events(&raw, EventFormat::Evt3, 1280, 720, &events).unwrap();
     let frames_dir = dir.path().join("rgb");
     std::fs::create_dir(&frames_dir).unwrap();
     let mut index = format!("{INDEX_HEADER}\n");

@@ -17,9 +17,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use evsbox_capture::codec::{
-    AnyEncoder, CdEvent, Event, EventFormat, Evt21Endianness, Polarity, TriggerEdge, TriggerEvent,
+    CdEvent, Event, EventFormat, Evt21Endianness, Polarity, TriggerEdge, TriggerEvent,
 };
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::raw_file::write_events;
 use evsbox_e2e::{bin, text};
 
 fn python() -> PathBuf {
@@ -98,11 +98,7 @@ fn scene() -> Vec<Event> {
 }
 
 fn write(path: &Path, format: EventFormat, events: &[Event]) {
-    let mut bytes = Vec::new();
-    AnyEncoder::new(format).encode(events, &mut bytes).unwrap();
-    let mut w = RawWriter::create(path, &RawHeader::new(format, 1280, 720)).unwrap();
-    w.write_payload(&bytes).unwrap();
-    w.finish().unwrap();
+    write_events(path, format, 1280, 720, events).unwrap();
 }
 
 #[test]

@@ -3,10 +3,8 @@
 
 use std::time::Duration;
 
-use evsbox_capture::codec::{
-    AnyEncoder, CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent,
-};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+use evsbox_capture::raw_file::write_events;
 use evsbox_e2e::{metric, wait_until, Domain};
 
 #[test]
@@ -46,13 +44,7 @@ fn every_event_of_a_recording_arrives() {
         }
     }
     let raw = domain.config_file("rec.raw", "");
-    let mut bytes = Vec::new();
-    AnyEncoder::new(EventFormat::Evt3)
-        .encode(&events, &mut bytes)
-        .unwrap();
-    let mut w = RawWriter::create(&raw, &RawHeader::new(EventFormat::Evt3, 1280, 720)).unwrap();
-    w.write_payload(&bytes).unwrap();
-    w.finish().unwrap();
+    write_events(&raw, EventFormat::Evt3, 1280, 720, &events).unwrap();
     let config = domain.config_file(
         "replay.toml",
         &format!(

@@ -4,10 +4,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use evsbox_capture::codec::{
-    AnyEncoder, CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent,
-};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+use evsbox_capture::raw_file::write_events;
 
 fn evsbox(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_evsbox"))
@@ -57,12 +55,7 @@ fn sample_events() -> Vec<Event> {
 }
 
 fn write_raw(path: &Path, format: EventFormat, events: &[Event]) {
-    let header = RawHeader::new(format, 1280, 720);
-    let mut bytes = Vec::new();
-    AnyEncoder::new(format).encode(events, &mut bytes).unwrap();
-    let mut w = RawWriter::create(path, &header).unwrap();
-    w.write_payload(&bytes).unwrap();
-    w.finish().unwrap();
+    write_events(path, format, 1280, 720, events).unwrap();
 }
 
 #[test]

@@ -390,6 +390,43 @@ impl Drop for RawWriter {
     }
 }
 
+/// Why a recording could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteEventsError {
+    /// The file.
+    #[error(transparent)]
+    File(#[from] RawFileError),
+    /// The events.
+    #[error(transparent)]
+    Encode(#[from] crate::codec::EncodeError),
+}
+
+/// Writes `events` (time-ordered) as a RAW file of `format` for a `width`×`height` sensor,
+/// atomically.
+pub fn write_events(
+    path: &Path,
+    format: EventFormat,
+    width: u16,
+    height: u16,
+    events: &[crate::codec::Event],
+) -> Result<(), WriteEventsError> {
+    let mut encoder = match format {
+        EventFormat::Evt3 => {
+            crate::codec::AnyEncoder::Evt3(crate::codec::evt3::Evt3Encoder::new(width))
+        }
+        f => crate::codec::AnyEncoder::new(f),
+    };
+    let mut writer = RawWriter::create(path, &RawHeader::new(format, width, height))?;
+    let mut bytes = Vec::with_capacity(1 << 20);
+    for piece in events.chunks(1 << 16) {
+        bytes.clear();
+        encoder.encode(piece, &mut bytes)?;
+        writer.write_payload(&bytes)?;
+    }
+    writer.finish()?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
