@@ -9,7 +9,10 @@ use evsbox_capture::pairing::{FrameStamp, Pairer, PairingConfig};
 const FRAMES: u64 = 30 * 60 * 10; // ten minutes at 30 Hz
 
 fn run(pair: bool) -> u64 {
-    let mut pairer = Pairer::new(PairingConfig { expected_host_latency_us: 10_000, ..PairingConfig::default() });
+    let mut pairer = Pairer::new(PairingConfig {
+        expected_host_latency_us: 10_000,
+        ..PairingConfig::default()
+    });
     let mut out = Vec::new();
     let mut decided = 0u64;
     for k in 0..FRAMES {
@@ -17,7 +20,11 @@ fn run(pair: bool) -> u64 {
         let edge = 5_000_000 + (device as f64 * 1.00005) as u64;
         pairer.push_edge(edge, true, device + 2_000);
         pairer.push_edge(edge + 10_000, false, device + 12_000);
-        pairer.push_frame(FrameStamp { frame_id: k, device_t_us: device, host_us: device + 12_000 });
+        pairer.push_frame(FrameStamp {
+            frame_id: k,
+            device_t_us: device,
+            host_us: device + 12_000,
+        });
         pairer.advance_event_clock(edge.saturating_sub(70_000));
         if pair {
             pairer.poll(&mut out);
