@@ -33,3 +33,34 @@ fn missing_camera_is_reported_and_retried() {
         Some(0)
     );
 }
+
+#[test]
+fn missing_rgb_cameras_are_reported_and_retried() {
+    for (source, expected) in [("v4l2", "/dev/video-evsbox-test"), ("u3v", "USB3 Vision")] {
+        let mut domain = Domain::new(&format!("norgb{source}"));
+        let config = domain.config_file(
+            "rgb.toml",
+            &format!(
+                "[capture]\nrgb_source = \"{source}\"\nrgb_device = \"/dev/video-evsbox-test\"\n"
+            ),
+        );
+        let capture = domain.spawn_daemon("capture", &["--config", config.to_str().unwrap()]);
+        assert!(
+            wait_until(Duration::from_secs(10), || {
+                let c = domain.status_of("capture");
+                c["alive"] == true
+                    && c["last_error"]
+                        .as_str()
+                        .is_some_and(|e| e.contains(expected))
+            }),
+            "{source}: {:?}",
+            domain.status_of("capture")
+        );
+        // the event side keeps running meanwhile (test pattern)
+        assert!(metric(&domain.status_of("capture"), "events") > 0.0);
+        assert_eq!(
+            domain.signal_and_wait(capture, Signal::SIGTERM, Duration::from_secs(10)),
+            Some(0)
+        );
+    }
+}

@@ -16,6 +16,7 @@ pub mod rgb;
 pub mod sources;
 pub mod test_pattern;
 pub mod usb;
+pub mod worker;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use serde::Deserialize;
@@ -42,6 +43,10 @@ pub enum RgbSourceKind {
     None,
     /// [`rgb::folder::FolderSource`] of `rgb_folder`.
     Folder,
+    /// [`rgb::u3v::U3vSource`]: the first USB3 Vision camera.
+    U3v,
+    /// [`rgb::v4l2::V4l2Source`] of `rgb_device`.
+    V4l2,
 }
 
 /// How chunks are cut.
@@ -92,6 +97,24 @@ pub struct CaptureConfig {
     pub rgb_source: RgbSourceKind,
     /// Folder of the folder source.
     pub rgb_folder: String,
+    /// V4L2 device node.
+    pub rgb_device: String,
+    /// V4L2 FourCC.
+    pub rgb_fourcc: String,
+    /// Requested width.
+    pub rgb_width: u32,
+    /// Requested height.
+    pub rgb_height: u32,
+    /// USB3 Vision pixel format.
+    pub rgb_pixel_format: String,
+    /// Exposure, µs.
+    pub rgb_exposure_us: u32,
+    /// Frame rate, Hz.
+    pub rgb_frame_rate_hz: f64,
+    /// VSync output line ("" = none).
+    pub rgb_vsync_line: String,
+    /// Pairing bootstrap latency, µs.
+    pub rgb_expected_latency_us: i64,
     /// Test-pattern rate, events/s.
     pub test_pattern_rate_eps: u64,
     /// Sensor width.
@@ -145,6 +168,26 @@ impl Validate for CaptureConfig {
                 "capture.rgb_folder",
                 "\"\"",
                 "must name a folder with frames.csv when rgb_source = \"folder\"",
+            ));
+        }
+        if self.rgb_fourcc.len() != 4 {
+            return Err(invalid(
+                "capture.rgb_fourcc",
+                &self.rgb_fourcc,
+                "must be four characters, e.g. YUYV",
+            ));
+        }
+        if !(1.0..=1000.0).contains(&self.rgb_frame_rate_hz)
+            || self.rgb_width == 0
+            || self.rgb_height == 0
+        {
+            return Err(invalid(
+                "capture.rgb_frame_rate_hz/rgb_width/rgb_height",
+                format!(
+                    "{} Hz, {}x{}",
+                    self.rgb_frame_rate_hz, self.rgb_width, self.rgb_height
+                ),
+                "rate 1..=1000 Hz and a non-zero size",
             ));
         }
         if self.test_pattern_rate_eps > 100_000_000 {

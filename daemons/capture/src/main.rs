@@ -6,7 +6,11 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use evsbox_capture::chunker::{ChunkConsumer, ChunkInfo, ChunkPolicy, Chunker};
 use evsbox_capture::codec::{AnyDecoder, EventFormat};
+use evsbox_capture::pairing::{FrameStamp, Pairer, Pairing, PairingConfig};
 use evsbox_capture::rgb::folder::FolderSource;
+use evsbox_capture::rgb::live::LiveRgb;
+use evsbox_capture::rgb::u3v::{U3vSettings, U3vSource};
+use evsbox_capture::rgb::v4l2::V4l2Source;
 use evsbox_capture::rgb::{RgbFrame, RgbSource};
 use evsbox_capture::sources::raw_replay::{Pacing, RawReplay, ReplayState};
 use evsbox_capture::test_pattern::TestPattern;
@@ -28,10 +32,23 @@ struct ChunkPublisher {
     triggers: u64,
     chunks: u64,
     errors: Vec<String>,
+    /// Trigger edges (t, rising) for the pairer, when live RGB frames need pairing.
+    collect_edges: bool,
+    edges: Vec<(u64, bool)>,
+    clock_us: u64,
 }
 
 impl ChunkConsumer for ChunkPublisher {
     fn chunk(&mut self, info: &ChunkInfo, packed: &[PackedEvent]) {
+        self.clock_us = self.clock_us.max(info.last_t_us);
+        if self.collect_edges && info.trigger_count > 0 {
+            for e in packed.iter().filter(|e| e.kind() == EventKind::ExtTrigger) {
+                self.edges.push((
+                    info.base_t_us + e.dt_us as u64,
+                    e.edge() == TriggerEdge::Rising,
+                ));
+            }
+        }
         let mut header = EventChunkHeader::zeroed();
         header.base_t_us = info.base_t_us;
         header.first_t_us = info.first_t_us;
@@ -91,20 +108,69 @@ fn main() -> anyhow::Result<()> {
         Outbox::open(&daemon.node, &EVENTS).context("event chunk publisher")?;
     let mut rgb_out: Outbox<u8, RgbFrameHeader> =
         Outbox::open(&daemon.node, &RGB_FRAMES).context("RGB frame publisher")?;
-    let mut rgb_source: Option<FolderSource> = match config.rgb_source {
-        RgbSourceKind::None => None,
-        RgbSourceKind::Folder => Some(
-            FolderSource::open(config.rgb_folder.as_ref())
-                .with_context(|| format!("capture.rgb_folder = {:?}", config.rgb_folder))?,
-        ),
-    };
+    let epoch = Instant::now();
+    let mut live_rgb: Option<LiveRgb> = None;
+    let mut rgb_source: Option<FolderSource> = None;
+    match config.rgb_source {
+        RgbSourceKind::None => {}
+        RgbSourceKind::Folder => {
+            rgb_source = Some(
+                FolderSource::open(config.rgb_folder.as_ref())
+                    .with_context(|| format!("capture.rgb_folder = {:?}", config.rgb_folder))?,
+            )
+        }
+        RgbSourceKind::U3v => {
+            let settings = U3vSettings {
+                pixel_format: config.rgb_pixel_format.clone(),
+                exposure_us: config.rgb_exposure_us as f64,
+                gain_db: None,
+                frame_rate_hz: config.rgb_frame_rate_hz,
+                vsync_line: (!config.rgb_vsync_line.is_empty())
+                    .then(|| config.rgb_vsync_line.clone()),
+                vsync_source: "ExposureActive".into(),
+            };
+            live_rgb = Some(LiveRgb::spawn(
+                Box::new(move || {
+                    U3vSource::open_first(&settings).map(|s| Box::new(s) as Box<dyn RgbSource>)
+                }),
+                epoch,
+            ));
+        }
+        RgbSourceKind::V4l2 => {
+            let (path, w, h, exposure) = (
+                config.rgb_device.clone(),
+                config.rgb_width,
+                config.rgb_height,
+                config.rgb_exposure_us,
+            );
+            let mut fourcc = [0u8; 4];
+            fourcc.copy_from_slice(&config.rgb_fourcc.as_bytes()[..4]);
+            live_rgb = Some(LiveRgb::spawn(
+                Box::new(move || {
+                    V4l2Source::open(&path, w, h, &fourcc, exposure)
+                        .map(|s| Box::new(s) as Box<dyn RgbSource>)
+                }),
+                epoch,
+            ));
+        }
+    }
+    let mut pairer = Pairer::new(PairingConfig {
+        frame_period_us: (1e6 / config.rgb_frame_rate_hz) as u64,
+        expected_host_latency_us: config.rgb_expected_latency_us,
+        ..PairingConfig::default()
+    });
+    let mut awaiting_pairing: std::collections::VecDeque<RgbFrame> =
+        std::collections::VecDeque::new();
+    let mut decisions: Vec<Pairing> = Vec::new();
+    let mut rgb_errors_seen = 0u64;
 
     let (mut width, mut height) = (config.width, config.height);
     let mut source = match config.event_source {
         EventSourceKind::TestPattern => {
-            daemon
-                .health
-                .note("event source: test pattern; RGB source: none yet");
+            daemon.health.note(&format!(
+                "event source: test pattern; RGB source: {:?}",
+                config.rgb_source
+            ));
             Source::TestPattern(
                 TestPattern::new(width, height, config.test_pattern_rate_eps, config.chunk_us),
                 Instant::now(),
@@ -170,6 +236,9 @@ fn main() -> anyhow::Result<()> {
             triggers: 0,
             chunks: 0,
             errors: Vec::new(),
+            collect_edges: live_rgb.is_some(),
+            edges: Vec::new(),
+            clock_us: 0,
         },
     );
     // A chunk waits at most this long for its slice to fill (quiet scenes, end of data).
@@ -295,6 +364,63 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        if let Some(live) = &live_rgb {
+            // Live frames: pair each with its rising edge on the event clock.
+            let now_us = epoch.elapsed().as_micros() as u64;
+            let publisher = chunker.consumer_mut();
+            for (t, rising) in publisher.edges.drain(..) {
+                pairer.push_edge(t, rising, now_us);
+            }
+            pairer.advance_event_clock(publisher.clock_us);
+            while let Ok((frame, host_us)) = live.frames.try_recv() {
+                pairer.push_frame(FrameStamp {
+                    frame_id: frame.frame_id,
+                    device_t_us: frame.device_timestamp_ns / 1000,
+                    host_us,
+                });
+                awaiting_pairing.push_back(frame);
+            }
+            pairer.poll(&mut decisions);
+            for decision in decisions.drain(..) {
+                let (id, event_t) = match decision {
+                    Pairing::Paired {
+                        frame_id,
+                        edge_t_us,
+                    } => (frame_id, Some(edge_t_us)),
+                    Pairing::Unpaired { frame_id } => (frame_id, None),
+                };
+                while let Some(mut frame) = awaiting_pairing.pop_front() {
+                    if frame.frame_id != id {
+                        continue;
+                    }
+                    frame.event_t_us = event_t;
+                    if let Err(e) = publish_frame(&mut rgb_out, &frame) {
+                        health.error(e);
+                    }
+                    break;
+                }
+            }
+            // a camera that restarts its frame ids, or decisions that never come, must not
+            // grow the queue without bound
+            while awaiting_pairing.len() > 64 {
+                awaiting_pairing.pop_front();
+            }
+            let stats = pairer.stats();
+            health.set_counter("rgb_frames", live.counters.frames.load(Ordering::Relaxed));
+            health.set_counter("rgb_dropped", live.counters.dropped.load(Ordering::Relaxed));
+            health.set_counter("paired_frames", stats.paired);
+            health.set_counter("unmatched_frames", stats.unmatched_frames);
+            health.set_counter("double_edges", stats.double_edges);
+            health.gauge("clock_offset_us", stats.offset_us);
+            health.gauge("clock_drift_ppm", stats.drift_ppm);
+            let errors = live.counters.errors.load(Ordering::Relaxed);
+            if errors > rgb_errors_seen {
+                rgb_errors_seen = errors;
+                if let Ok(last) = live.counters.last_error.lock() {
+                    health.error(&*last);
+                }
+            }
+        }
         let publisher = chunker.consumer_mut();
         for e in publisher.errors.drain(..) {
             health.error(e);
@@ -305,6 +431,9 @@ fn main() -> anyhow::Result<()> {
         health.set_counter("dropped_chunks", publisher.outbox.failed_sends);
     })?;
     if let Source::Usb(live, _) = &mut source {
+        live.stop();
+    }
+    if let Some(live) = &mut live_rgb {
         live.stop();
     }
     tracing::info!(?stop, "capture stopped");

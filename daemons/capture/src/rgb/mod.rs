@@ -1,9 +1,12 @@
-//! RGB sources behind one trait. This release has the folder-of-images source (replay and
-//! tests); the USB3 Vision (cameleon) and V4L2 sources are still to come.
+//! RGB sources behind one trait: USB3 Vision cameras (cameleon), V4L2 cameras, and a folder of
+//! images with a timestamp index (replay and tests).
 //!
 //! Owns: the frame type every source produces. Never: pairing (that is `pairing.rs`).
 
 pub mod folder;
+pub mod live;
+pub mod u3v;
+pub mod v4l2;
 
 use evsbox_schemas::capture_to_preprocess::PixelFormat;
 

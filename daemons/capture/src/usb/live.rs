@@ -8,8 +8,9 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+use crate::worker::{sleep_unless_stopped, Worker};
 
 use super::async_bulk::{BulkStream, BulkStreamConfig, StreamCounters};
 use super::evk4::Evk4;
@@ -85,8 +86,7 @@ pub struct LiveSource {
     pub receiver: Receiver<Vec<u8>>,
     /// Shared counters.
     pub counters: Arc<LiveCounters>,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
+    worker: Worker,
 }
 
 impl LiveSource {
@@ -99,42 +99,22 @@ impl LiveSource {
     pub fn spawn(config: LiveConfig, mut attempt: Attempt) -> Self {
         let (sender, receiver) = std::sync::mpsc::sync_channel(config.queue_buffers);
         let counters = Arc::new(LiveCounters::default());
-        let stop = Arc::new(AtomicBool::new(false));
-        let thread = {
+        let worker = {
             let counters = Arc::clone(&counters);
-            let stop = Arc::clone(&stop);
-            std::thread::Builder::new()
-                .name("evsbox-usb".into())
-                .spawn(move || supervise(&config, &stop, &sender, &counters, &mut attempt))
-                .ok()
+            Worker::spawn("evsbox-usb", move |stop| {
+                supervise(&config, &stop, &sender, &counters, &mut attempt)
+            })
         };
         Self {
             receiver,
             counters,
-            stop,
-            thread,
+            worker,
         }
     }
 
     /// Stops the thread and waits for it.
     pub fn stop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-impl Drop for LiveSource {
-    fn drop(&mut self) {
-        self.stop();
-    }
-}
-
-fn sleep_unless_stopped(stop: &AtomicBool, total: Duration) {
-    let until = Instant::now() + total;
-    while !stop.load(Ordering::Relaxed) && Instant::now() < until {
-        std::thread::sleep(Duration::from_millis(10).min(total));
+        self.worker.stop();
     }
 }
 
