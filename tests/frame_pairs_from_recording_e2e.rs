@@ -93,6 +93,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
     let _capture = domain.spawn_daemon("capture", &["--config", config_arg]);
 
     let mut seen = Vec::new();
+    let mut count_planes: Vec<(u64, Vec<u8>)> = Vec::new();
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     // drained every 2 ms: a frame-pair subscriber buffers only two pairs
     while (seen.len() as u64) < FRAMES && std::time::Instant::now() < deadline {
@@ -104,7 +105,11 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
                     let ev = h.planes[1];
                     assert_eq!((rgb.width, rgb.height, rgb.channels), (32, 24, 3));
                     assert_eq!((ev.width, ev.height), (1280, 720));
-                    assert_eq!(payload.len() as u64, ev.offset + ev.len);
+                    let count = h.planes[2];
+                    assert_eq!(h.plane_count, 3);
+                    assert_eq!(payload.len() as u64, count.offset + count.len);
+                    // copied out (a memcpy) and summed later: the subscriber must keep up
+                    count_planes.push((h.event_count, payload[count.offset as usize..].to_vec()));
                     seen.push((
                         h.frame_id,
                         h.event_count,
@@ -123,6 +128,14 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
         "frame pairs: {:?}",
         domain.status()
     );
+    // the count plane holds every event of the window, once
+    for (events, plane) in &count_planes {
+        let total: u64 = plane
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]) as u64)
+            .sum();
+        assert_eq!(total, *events);
+    }
     for (k, (id, count, complete, begin, end)) in seen.iter().enumerate() {
         assert_eq!(*id, k as u64);
         assert_eq!(*begin, first_edge + k as u64 * PERIOD);

@@ -60,6 +60,15 @@ enum Command {
         /// Busy threads that load the CPU during the run (0 = none).
         #[arg(long, default_value_t = 0)]
         cpu_load: usize,
+        /// RGB camera for --device: "u3v" or a V4L2 device node such as /dev/video0.
+        #[arg(long, default_value = "u3v")]
+        rgb: String,
+        /// RGB frame rate for --device, Hz.
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Frame host arrival minus edge host arrival for --device, µs.
+        #[arg(long, default_value_t = 15_000)]
+        expected_latency_us: i64,
     },
 }
 
@@ -77,9 +86,12 @@ fn main() -> anyhow::Result<()> {
         late_start_s,
         seed,
         cpu_load,
+        rgb,
+        fps,
+        expected_latency_us,
     } = Cli::parse().command;
-    if device || !simulate {
-        bail!("--device needs the box's RGB camera source, which this release does not have yet (USB3 Vision / V4L2 sources arrive with issue #4); use --simulate");
+    if device == simulate {
+        bail!("give exactly one of --device (the real box) and --simulate");
     }
     if !(0.0..=1.0).contains(&drop_rate) || !(0.0..=1.0).contains(&double_rate) || minutes <= 0.0 {
         bail!("--drop-rate and --double-rate must be within 0..=1 and --minutes positive");
@@ -97,21 +109,39 @@ fn main() -> anyhow::Result<()> {
             })
         })
         .collect();
-    let measurement = simulation::run(&SimulationConfig {
-        minutes,
-        jitter_us,
-        drift_ppm,
-        drop_rate,
-        double_rate,
-        late_start_s,
-        seed,
-        ..SimulationConfig::default()
-    });
+    let measurement = if device {
+        let camera = if rgb == "u3v" {
+            evsbox_hwtest::device::RgbCamera::U3v
+        } else {
+            evsbox_hwtest::device::RgbCamera::V4l2(rgb.clone())
+        };
+        let result = evsbox_hwtest::device::run(minutes, camera, fps, expected_latency_us);
+        if result.is_err() {
+            stop.store(true, Ordering::Relaxed);
+        }
+        result?
+    } else {
+        simulation::run(&SimulationConfig {
+            minutes,
+            jitter_us,
+            drift_ppm,
+            drop_rate,
+            double_rate,
+            late_start_s,
+            seed,
+            ..SimulationConfig::default()
+        })
+    };
     stop.store(true, Ordering::Relaxed);
     for t in load {
         let _ = t.join();
     }
-    let report = report::build(&measurement, "simulate", minutes, cpu_load);
+    let report = report::build(
+        &measurement,
+        if device { "device" } else { "simulate" },
+        minutes,
+        cpu_load,
+    );
     std::fs::write(&json, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", json.display()))?;
     if let Some(plot_path) = plot {

@@ -125,11 +125,13 @@ fn cli_writes_the_report_keys_and_a_plot() {
     let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
     assert_eq!(decoder.read_info().unwrap().info().width, 1200);
 
+    // no cameras on this machine: --device says which one gave no data, and why
     let out = Command::new(env!("CARGO_BIN_EXE_evsbox-hwtest"))
-        .args(["trigger-timing", "--device", "--json"])
+        .args(["trigger-timing", "--device", "--minutes", "0.01", "--json"])
         .arg(&json)
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("RGB camera source"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("no data from the event camera"), "{stderr}");
 }

@@ -108,6 +108,13 @@ impl PackedEvent {
         unsafe { out.set_len(len + n) };
     }
 
+    /// The two packed halves (x with polarity in bit 15, y with kind in bit 15), for loops
+    /// that decode the bits themselves.
+    #[inline]
+    pub fn packed_xy(&self) -> (u16, u16) {
+        (self.x_pol, self.y_kind)
+    }
+
     /// Kind of event.
     #[inline]
     pub fn kind(&self) -> EventKind {

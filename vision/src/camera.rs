@@ -21,7 +21,8 @@ pub struct PinholeCamera {
     pub cx: f64,
     /// Principal point y, px.
     pub cy: f64,
-    /// k1, k2, p1, p2, k3.
+    /// k1, k2, p1, p2, k3 (`dist` in calibration files).
+    #[serde(alias = "dist")]
     pub distortion: [f64; 5],
 }
 

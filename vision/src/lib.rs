@@ -11,3 +11,4 @@ pub mod camera;
 pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pose;
+pub mod undistort;

@@ -6,7 +6,7 @@
 //! from the kernel size, so the result matches `cv::GaussianBlur`). Never: allocates per
 //! frame once its buffers exist.
 
-use evsbox_schemas::capture_to_preprocess::{EventKind, PackedEvent, Polarity};
+use evsbox_schemas::capture_to_preprocess::PackedEvent;
 
 /// Per-pixel images of one window.
 #[derive(Debug, Clone)]
@@ -68,20 +68,16 @@ impl EventImage {
         let (w, h) = (self.width, self.height);
         let mut added = 0u64;
         for e in &events[start..stop] {
-            if e.kind() != EventKind::Cd {
-                continue;
-            }
-            let (x, y) = (e.x() as usize, e.y() as usize);
+            // bit 15 of y marks a trigger, bit 15 of x the polarity (see PackedEvent)
+            let (x_pol, y_kind) = e.packed_xy();
+            let (x, y) = ((x_pol & 0x7FFF) as usize, y_kind as usize);
             if x >= w || y >= h {
-                continue;
+                continue; // triggers land here too: their y has bit 15 set
             }
-            let on = (e.polarity() == Polarity::On) as u16;
+            let shift = (x_pol >> 15) * 8;
             let cell = &mut self.on_off[y * w + x];
-            // saturating per half: a count stops at 255 instead of spilling into the other
-            let shift = 8 * on;
-            if (*cell >> shift) & 0xFF != 0xFF {
-                *cell += 1 << shift;
-            }
+            // saturating per half without a branch: a full half adds nothing
+            *cell += (((*cell >> shift) & 0xFF != 0xFF) as u16) << shift;
             added += 1;
         }
         self.events += added;
@@ -99,6 +95,15 @@ impl EventImage {
     pub fn finish_blurred(&mut self, kernel: usize) {
         self.finish();
         self.blur(kernel);
+    }
+
+    /// Moves the counts through an undistortion map (see `evsbox_vision::undistort`) before
+    /// [`EventImage::finish`]: nearest-pixel, so counts stay counts.
+    pub fn undistort(&mut self, map: &[u32]) {
+        let src = std::mem::take(&mut self.on_off);
+        let mut dst = vec![0u16; src.len()];
+        evsbox_vision::undistort::apply_map(map, &src, &mut dst, 0);
+        self.on_off = dst;
     }
 
     /// Blurs the signed image in place with a `kernel`×`kernel` Gaussian (0 = none).
@@ -219,6 +224,7 @@ fn blur_columns(src: &[f32], dst: &mut [f32], w: usize, h: usize, k: &[f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use evsbox_schemas::capture_to_preprocess::{Polarity, TriggerEdge};
 
     #[test]
     fn accumulates_signed_counts_in_the_window_only() {
@@ -228,7 +234,8 @@ mod tests {
             PackedEvent::cd(5, 1, 1, Polarity::On),
             PackedEvent::cd(6, 1, 1, Polarity::Off),
             PackedEvent::cd(7, 2, 3, Polarity::Off),
-            PackedEvent::cd(50, 3, 3, Polarity::On), // after the window
+            PackedEvent::trigger(8, 0, TriggerEdge::Rising), // not a pixel
+            PackedEvent::cd(50, 3, 3, Polarity::On),         // after the window
         ];
         image.accumulate(100, &events, 100, 140);
         image.finish();
@@ -237,6 +244,20 @@ mod tests {
         assert_eq!(image.signed[3 * 8 + 2], -1.0);
         assert_eq!(image.signed[3 * 8 + 3], 0.0);
         assert_eq!(image.events, 4);
+    }
+
+    #[test]
+    fn counts_saturate_per_polarity_without_spilling() {
+        let mut image = EventImage::new(2, 1);
+        let on: Vec<PackedEvent> = (0..300)
+            .map(|t| PackedEvent::cd(t, 1, 0, Polarity::On))
+            .collect();
+        image.accumulate(0, &on, 0, 1000);
+        image.accumulate(0, &[PackedEvent::cd(0, 1, 0, Polarity::Off)], 0, 1000);
+        image.finish();
+        assert_eq!(image.on_off[1], (255 << 8) | 1);
+        assert_eq!(image.signed[1], 254.0);
+        assert_eq!(image.signed[0], 0.0);
     }
 
     #[test]

@@ -83,7 +83,22 @@ pub fn build_payload(
         offset,
         len: (image.signed.len() * 4) as u64,
     };
-    header.plane_count = 2;
+    let offset = payload.len() as u64;
+    for i in 0..image.on_off.len() {
+        payload.extend_from_slice(&(image.count(i) as u16).to_le_bytes());
+    }
+    header.planes[2] = PlaneDesc {
+        kind: PlaneKind::EventCount as u32,
+        element: ElementType::U16 as u32,
+        channels: 1,
+        pixel_format: 0,
+        width: image.width as u32,
+        height: image.height as u32,
+        stride: (image.width * 2) as u32,
+        offset,
+        len: (image.on_off.len() * 2) as u64,
+    };
+    header.plane_count = 3;
     header.event_count = image.events;
 }
 
@@ -126,7 +141,13 @@ mod tests {
             -2.0
         );
         assert_eq!(header.planes[0].len, 9);
-        assert_eq!((header.plane_count, header.event_count), (2, 2));
-        assert_eq!(payload.len() as u64, p.offset + p.len);
+        assert_eq!((header.plane_count, header.event_count), (3, 2));
+        let c = header.planes[2];
+        let at = c.offset as usize + 5 * 2;
+        assert_eq!(
+            u16::from_le_bytes(payload[at..at + 2].try_into().unwrap()),
+            2
+        );
+        assert_eq!(payload.len() as u64, c.offset + c.len);
     }
 }

@@ -44,6 +44,41 @@ pub struct PreprocessConfig {
     pub resize_height: u32,
     /// Event history, ms.
     pub history_ms: u64,
+    /// Event camera intrinsics JSON (empty = no undistortion).
+    pub calibration_file: String,
+}
+
+/// Why the calibration could not be used.
+#[derive(Debug, thiserror::Error)]
+#[error("preprocess.calibration_file {path}: {message}")]
+pub struct CalibrationError {
+    /// file
+    pub path: String,
+    /// what is wrong
+    pub message: String,
+}
+
+/// Loads the event camera model for undistortion.
+pub fn load_event_camera(
+    path: &str,
+) -> Result<evsbox_vision::camera::PinholeCamera, CalibrationError> {
+    let err = |message: String| CalibrationError {
+        path: path.to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let k: evsbox_vision::camera::PinholeCamera =
+        serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    if k.width == 0
+        || k.height == 0
+        || !(k.fx > 0.0 && k.fy > 0.0)
+        || k.distortion.iter().any(|d| !d.is_finite())
+    {
+        return Err(err(
+            "size must be non-zero, focal lengths positive, distortion finite".into(),
+        ));
+    }
+    Ok(k)
 }
 
 impl Validate for PreprocessConfig {
@@ -180,5 +215,25 @@ mod tests {
         }
         .validate()
         .is_ok());
+    }
+
+    #[test]
+    fn calibration_file_is_read_and_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("k.json");
+        std::fs::write(&good, r#"{"width":1280,"height":720,"fx":900,"fy":900,"cx":640,"cy":360,"dist":[-0.1,0.01,0,0,0]}"#).unwrap();
+        let camera = load_event_camera(good.to_str().unwrap()).unwrap();
+        assert_eq!((camera.width, camera.distortion[0]), (1280, -0.1));
+        let bad = dir.path().join("bad.json");
+        std::fs::write(
+            &bad,
+            r#"{"width":0,"height":720,"fx":900,"fy":900,"cx":640,"cy":360,"dist":[0,0,0,0,0]}"#,
+        )
+        .unwrap();
+        assert!(load_event_camera(bad.to_str().unwrap())
+            .unwrap_err()
+            .to_string()
+            .contains("non-zero"));
+        assert!(load_event_camera("/nonexistent.json").is_err());
     }
 }

@@ -7,7 +7,7 @@ use anyhow::Context;
 use evsbox_preprocess::event_image::EventImage;
 use evsbox_preprocess::event_window::EventWindow;
 use evsbox_preprocess::frame_pair::{build_payload, resize_u8};
-use evsbox_preprocess::{InputStats, PreprocessConfig, WindowMode};
+use evsbox_preprocess::{load_event_camera, InputStats, PreprocessConfig, WindowMode};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
@@ -32,9 +32,25 @@ fn main() -> anyhow::Result<()> {
         Inbox::open(&daemon.node, &RGB_FRAMES).context("RGB frame subscriber")?;
     let mut pairs: Outbox<u8, FramePairHeader> =
         Outbox::open(&daemon.node, &FRAME_PAIRS).context("frame pair publisher")?;
+    let undistort_map = if config.calibration_file.is_empty() {
+        None
+    } else {
+        let camera = load_event_camera(&config.calibration_file)?;
+        Some((
+            (camera.width as usize, camera.height as usize),
+            evsbox_vision::undistort::undistort_map(&camera),
+        ))
+    };
     daemon.health.note(&format!(
-        "blur {}x{}, window {:?}; no undistortion configured",
-        config.blur_kernel, config.blur_kernel, config.window
+        "blur {}x{}, window {:?}, {}",
+        config.blur_kernel,
+        config.blur_kernel,
+        config.window,
+        if undistort_map.is_some() {
+            "undistorting event planes"
+        } else {
+            "no undistortion configured"
+        }
     ));
 
     let mut stats = InputStats::default();
@@ -109,6 +125,18 @@ fn main() -> anyhow::Result<()> {
                 window.for_each_in(frame.begin_us, frame.end_us, |base, evs| {
                     image.accumulate(base, evs, frame.begin_us, frame.end_us)
                 });
+                let mut undistorted = false;
+                if let Some((size, map)) = &undistort_map {
+                    if *size == geometry {
+                        image.undistort(map);
+                        undistorted = true;
+                    } else {
+                        health.error(format!(
+                            "calibration is for {}x{} but the sensor is {}x{}; not undistorting",
+                            size.0, size.1, geometry.0, geometry.1
+                        ));
+                    }
+                }
                 image.finish_blurred(config.blur_kernel as usize);
                 let format =
                     PixelFormat::from_u32(frame.header.pixel_format).unwrap_or(PixelFormat::Mono8);
@@ -135,7 +163,7 @@ fn main() -> anyhow::Result<()> {
                 header.window_end_us = frame.end_us;
                 header.blur_kernel = config.blur_kernel;
                 header.complete = complete as u32;
-                header.undistorted = 0;
+                header.undistorted = undistorted as u32;
                 build_payload(&resized, rw, rh, format, image, &mut header, &mut payload);
                 match pairs.send_copy(header, &payload) {
                     Ok(()) => {
