@@ -5,6 +5,7 @@
 
 use super::{
     check_order, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Polarity, TriggerEdge,
+    WordCarry,
 };
 
 pub(crate) const CD_OFF: u32 = 0x0;
@@ -67,8 +68,7 @@ enum Continuation {
 pub struct Evt2Decoder {
     width: u16,
     height: u16,
-    partial: [u8; 4],
-    partial_len: usize,
+    carry: WordCarry<4>,
     time: TimeHigh,
     continuation: Continuation,
     stats: DecodeStats,
@@ -81,8 +81,7 @@ impl Evt2Decoder {
         Self {
             width,
             height,
-            partial: [0; 4],
-            partial_len: 0,
+            carry: WordCarry::default(),
             time: TimeHigh::default(),
             continuation: Continuation::None,
             stats: DecodeStats::default(),
@@ -97,24 +96,20 @@ impl Evt2Decoder {
 
     /// End of stream.
     pub fn finish(&mut self) {
-        self.stats.truncated_bytes += self.partial_len as u64;
-        self.partial_len = 0;
+        self.stats.truncated_bytes += self.carry.take_truncated() as u64;
     }
 
     /// Decodes `bytes`, continuing from the previous call.
     pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
         let offset = self.stats.bytes;
         self.stats.bytes += bytes.len() as u64;
-        if self.partial_len > 0 {
-            let take = (4 - self.partial_len).min(bytes.len());
-            self.partial[self.partial_len..self.partial_len + take].copy_from_slice(&bytes[..take]);
-            self.partial_len += take;
-            bytes = &bytes[take..];
-            if self.partial_len < 4 {
-                return;
-            }
-            self.partial_len = 0;
-            self.word(u32::from_le_bytes(self.partial), sink, offset);
+        let (completed, rest) = self.carry.complete(bytes);
+        if self.carry.is_pending() {
+            return; // the whole input went into the unfinished word
+        }
+        bytes = rest;
+        if let Some(word) = completed {
+            self.word(u32::from_le_bytes(word), sink, offset);
         }
         let mut chunks = bytes.chunks_exact(4);
         for (i, c) in chunks.by_ref().enumerate() {
@@ -124,9 +119,7 @@ impl Evt2Decoder {
                 offset + 4 * i as u64,
             );
         }
-        let rest = chunks.remainder();
-        self.partial[..rest.len()].copy_from_slice(rest);
-        self.partial_len = rest.len();
+        self.carry.keep(chunks.remainder());
     }
 
     /// One word: CD events first with plain compares (see the EVT3 decoder for why), the rest

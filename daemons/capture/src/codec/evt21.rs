@@ -8,7 +8,7 @@
 use super::evt2::{advance_time_high, TimeHigh, CD_OFF, CD_ON, EXT_TRIGGER, OTHERS, TIME_HIGH};
 use super::{
     check_order, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Evt21Endianness, Polarity,
-    TriggerEdge,
+    TriggerEdge, WordCarry,
 };
 
 /// Streaming EVT 2.1 decoder.
@@ -17,8 +17,7 @@ pub struct Evt21Decoder {
     endianness: Evt21Endianness,
     width: u16,
     height: u16,
-    partial: [u8; 8],
-    partial_len: usize,
+    carry: WordCarry<8>,
     time: TimeHigh,
     stats: DecodeStats,
     log: ErrorLog,
@@ -50,8 +49,7 @@ impl Evt21Decoder {
             endianness,
             width,
             height,
-            partial: [0; 8],
-            partial_len: 0,
+            carry: WordCarry::default(),
             time: TimeHigh::default(),
             stats: DecodeStats::default(),
             log: ErrorLog::default(),
@@ -65,24 +63,20 @@ impl Evt21Decoder {
 
     /// End of stream.
     pub fn finish(&mut self) {
-        self.stats.truncated_bytes += self.partial_len as u64;
-        self.partial_len = 0;
+        self.stats.truncated_bytes += self.carry.take_truncated() as u64;
     }
 
     /// Decodes `bytes`, continuing from the previous call.
     pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
         let offset = self.stats.bytes;
         self.stats.bytes += bytes.len() as u64;
-        if self.partial_len > 0 {
-            let take = (8 - self.partial_len).min(bytes.len());
-            self.partial[self.partial_len..self.partial_len + take].copy_from_slice(&bytes[..take]);
-            self.partial_len += take;
-            bytes = &bytes[take..];
-            if self.partial_len < 8 {
-                return;
-            }
-            self.partial_len = 0;
-            let (upper, lower) = split(self.endianness, &self.partial.clone());
+        let (completed, rest) = self.carry.complete(bytes);
+        if self.carry.is_pending() {
+            return; // the whole input went into the unfinished word
+        }
+        bytes = rest;
+        if let Some(word) = completed {
+            let (upper, lower) = split(self.endianness, &word);
             self.word(upper, lower, sink, offset);
         }
         let mut chunks = bytes.chunks_exact(8);
@@ -90,9 +84,7 @@ impl Evt21Decoder {
             let (upper, lower) = split(self.endianness, c);
             self.word(upper, lower, sink, offset + 8 * i as u64);
         }
-        let rest = chunks.remainder();
-        self.partial[..rest.len()].copy_from_slice(rest);
-        self.partial_len = rest.len();
+        self.carry.keep(chunks.remainder());
     }
 
     #[inline]

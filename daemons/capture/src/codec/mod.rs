@@ -250,6 +250,59 @@ impl DecodeStats {
     }
 }
 
+/// The bytes of a word split across two buffers, kept until the next buffer completes it.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct WordCarry<const N: usize> {
+    bytes: [u8; N],
+    len: usize,
+}
+
+impl<const N: usize> Default for WordCarry<N> {
+    fn default() -> Self {
+        Self {
+            bytes: [0; N],
+            len: 0,
+        }
+    }
+}
+
+impl<const N: usize> WordCarry<N> {
+    /// Completes a carried word from the front of `input`. Returns the word when one became
+    /// whole, and what is left of `input` (empty when it only extended the carry).
+    #[inline]
+    pub(crate) fn complete<'a>(&mut self, input: &'a [u8]) -> (Option<[u8; N]>, &'a [u8]) {
+        if self.len == 0 {
+            return (None, input);
+        }
+        let take = (N - self.len).min(input.len());
+        self.bytes[self.len..self.len + take].copy_from_slice(&input[..take]);
+        self.len += take;
+        if self.len < N {
+            return (None, &input[take..]);
+        }
+        self.len = 0;
+        (Some(self.bytes), &input[take..])
+    }
+
+    /// Keeps the tail of a buffer that is shorter than a word.
+    #[inline]
+    pub(crate) fn keep(&mut self, tail: &[u8]) {
+        self.bytes[..tail.len()].copy_from_slice(tail);
+        self.len = tail.len();
+    }
+
+    /// True while a word is still incomplete (the last input was used up extending it).
+    #[inline]
+    pub(crate) fn is_pending(&self) -> bool {
+        self.len > 0
+    }
+
+    /// Bytes carried and drops them (the stream ended inside a word).
+    pub(crate) fn take_truncated(&mut self) -> usize {
+        std::mem::take(&mut self.len)
+    }
+}
+
 /// Rate limit for protocol-error log lines: at most one per second per decoder.
 #[derive(Debug, Default, Clone)]
 pub(crate) struct ErrorLog {
