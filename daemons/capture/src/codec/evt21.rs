@@ -7,8 +7,8 @@
 
 use super::evt2::{advance_time_high, TimeHigh, CD_OFF, CD_ON, EXT_TRIGGER, OTHERS, TIME_HIGH};
 use super::{
-    check_order, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Evt21Endianness, Polarity,
-    TriggerEdge, WordCarry,
+    check_order, collect_cd_run, DecodeStats, EncodeError, ErrorLog, Event, EventSink,
+    Evt21Endianness, Polarity, TriggerEdge, WordCarry,
 };
 
 /// Streaming EVT 2.1 decoder.
@@ -236,22 +236,7 @@ impl Evt21Encoder {
                 }
                 Event::Cd(first) => {
                     check_order(&mut self.last_t, first.t_us)?;
-                    let mut end = k;
-                    while let Some(Event::Cd(e)) = events.get(end) {
-                        if e.t_us != first.t_us || e.y != first.y || e.polarity != first.polarity {
-                            break;
-                        }
-                        if e.x > 0x7FF || e.y > 0x7FF {
-                            return Err(EncodeError::OutOfRange {
-                                what: "coordinate",
-                                value: e.x.max(e.y) as u64,
-                                max: 0x7FF,
-                                format: "EVT2.1",
-                            });
-                        }
-                        self.block.push(e.x);
-                        end += 1;
-                    }
+                    let end = collect_cd_run(events, k, &first, &mut self.block, "EVT2.1")?;
                     self.set_time(first.t_us, out);
                     let kind = if first.polarity == Polarity::On {
                         CD_ON

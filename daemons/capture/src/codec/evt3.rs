@@ -7,7 +7,8 @@
 //! word gives the same events, so a triplet split across buffers decodes identically.
 
 use super::{
-    check_order, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Polarity, TriggerEdge,
+    check_order, collect_cd_run, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Polarity,
+    TriggerEdge,
 };
 
 const ADDR_Y: u16 = 0x0;
@@ -555,22 +556,7 @@ impl Evt3Encoder {
                 }
                 Event::Cd(first) => {
                     check_order(&mut self.last_t, first.t_us)?;
-                    let mut end = k;
-                    while let Some(Event::Cd(e)) = events.get(end) {
-                        if e.t_us != first.t_us || e.y != first.y || e.polarity != first.polarity {
-                            break;
-                        }
-                        if e.x > 0x7FF || e.y > 0x7FF {
-                            return Err(EncodeError::OutOfRange {
-                                what: "coordinate",
-                                value: e.x.max(e.y) as u64,
-                                max: 0x7FF,
-                                format: "EVT3",
-                            });
-                        }
-                        self.row.push(e.x);
-                        end += 1;
-                    }
+                    let end = collect_cd_run(events, k, &first, &mut self.row, "EVT3")?;
                     self.set_time(first.t_us, out);
                     self.set_row(first.y, out);
                     self.flush_row(first.polarity, out);

@@ -440,6 +440,35 @@ pub enum EncodeError {
     },
 }
 
+/// Collects into `columns` the x of the CD events from `events[start]` on that share its time,
+/// row and polarity (a vector run); returns the index after the run. Coordinates must fit the
+/// 11-bit fields of every format.
+pub(crate) fn collect_cd_run(
+    events: &[Event],
+    start: usize,
+    first: &CdEvent,
+    columns: &mut Vec<u16>,
+    format: &'static str,
+) -> Result<usize, EncodeError> {
+    let mut end = start;
+    while let Some(Event::Cd(e)) = events.get(end) {
+        if e.t_us != first.t_us || e.y != first.y || e.polarity != first.polarity {
+            break;
+        }
+        if e.x > 0x7FF || e.y > 0x7FF {
+            return Err(EncodeError::OutOfRange {
+                what: "coordinate",
+                value: e.x.max(e.y) as u64,
+                max: 0x7FF,
+                format,
+            });
+        }
+        columns.push(e.x);
+        end += 1;
+    }
+    Ok(end)
+}
+
 /// Checks ordering and returns the event's time.
 #[inline]
 pub(crate) fn check_order(previous: &mut Option<u64>, t_us: u64) -> Result<(), EncodeError> {
