@@ -1,5 +1,5 @@
 //! The `evsbox` command's logic: the development/single-box supervisor (`evsbox run`), the
-//! health view (`evsbox status`) and `evsbox stop`.
+//! health view (`evsbox status`), `evsbox stop`, event-file tools and the synthetic world.
 //!
 //! Owns: process supervision and heartbeat interpretation. Never: stage logic.
 #![warn(missing_docs)]
@@ -7,5 +7,6 @@
 pub mod events;
 pub mod paths;
 pub mod progress;
+pub mod sim;
 pub mod status;
 pub mod supervisor;

@@ -66,6 +66,32 @@ impl Progress {
         );
     }
 
+    /// Reports `done` of `total` items of `stage` (a job of several stages).
+    pub fn update_stage(&mut self, stage: &str, done: u64, total: u64) {
+        let now = Instant::now();
+        if now.duration_since(self.started) < Duration::from_secs(1)
+            || self
+                .last_draw
+                .is_some_and(|t| now.duration_since(t) < Duration::from_millis(500))
+        {
+            return;
+        }
+        self.last_draw = Some(now);
+        self.drew = true;
+        let percent = if total > 0 {
+            100.0 * done as f64 / total as f64
+        } else {
+            100.0
+        };
+        let _ = write!(
+            std::io::stderr(),
+            "\r{}: {stage} {percent:5.1}%, {:.0} s elapsed{}",
+            self.label,
+            now.duration_since(self.started).as_secs_f64(),
+            " ".repeat(10)
+        );
+    }
+
     /// Ends the line if one was drawn.
     pub fn finish(&mut self) {
         if self.drew {

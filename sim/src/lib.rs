@@ -1,8 +1,23 @@
 //! Synthetic world (design.md §6): a textured venue with moving and moved objects, stationary
-//! RGB and event cameras with known calibration, ESIM-style events written as real EVT 3.0,
-//! and phone traces with ground truth, over sessions of weeks and months.
+//! RGB and event cameras with known calibration, ESIM-style events written as real EVT 3.0
+//! with trigger edges per RGB exposure, and phone traces with ground truth, over sessions of
+//! weeks and months. `evsbox sim` drives [`dataset::generate`]; the layout it writes is
+//! documented in docs/dataset.md and read back through [`layout`].
 //!
-//! Owns: everything generated for tests and the embedded default. Never: is needed by a
-//! deployed box. The world itself arrives with issue #5; until then the capture daemon's test
-//! pattern feeds the pipeline.
+//! Owns: everything generated for tests, benchmarks and the embedded default. Never: is needed
+//! by a deployed box.
 #![warn(missing_docs)]
+
+pub mod dataset;
+pub mod esim;
+pub mod exposure;
+pub mod layout;
+pub mod lighting;
+pub mod render;
+pub mod rig;
+pub mod rng;
+pub mod session;
+pub mod solid;
+pub mod texture;
+pub mod venue;
+pub mod walkers;

@@ -1,0 +1,266 @@
+//! Everything that moves within a session: people walking closed loops through the free floor
+//! (the short-term changes the box must track) and the phone user, whose handheld camera looks
+//! roughly where they walk, swaying as a hand does.
+//!
+//! Owns: paths and poses as functions of session time. Never: rendering.
+
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+use rand::Rng;
+
+use crate::rig::camera_looking;
+use crate::rng::stream;
+use crate::solid::{Solid, SolidKind};
+use crate::texture::Texture;
+use crate::venue::Venue;
+
+/// Ids of people start here (furniture and structure stay below).
+pub const FIRST_PERSON_ID: u32 = 1000;
+
+/// Someone walking a closed loop at constant speed.
+#[derive(Debug, Clone)]
+pub struct Walker {
+    /// Solid id.
+    pub id: u32,
+    waypoints: Vec<[f64; 2]>,
+    /// Arc length at each waypoint; the last entry closes the loop.
+    cumulative: Vec<f64>,
+    speed_mps: f64,
+    start_m: f64,
+    half_extents: [f64; 3],
+    texture: Texture,
+}
+
+fn segment_is_free(venue: &Venue, a: [f64; 2], b: [f64; 2], solids: &[Solid], margin: f64) -> bool {
+    let length = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+    let steps = (length / 0.25).ceil().max(1.0) as usize;
+    (0..=steps).all(|k| {
+        let f = k as f64 / steps as f64;
+        venue.is_free(a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), solids, margin)
+    })
+}
+
+fn loop_path(
+    venue: &Venue,
+    solids: &[Solid],
+    rng: &mut impl Rng,
+    points: usize,
+    margin: f64,
+) -> Vec<[f64; 2]> {
+    let [sx, sy, _] = venue.size;
+    let mut path: Vec<[f64; 2]> = Vec::new();
+    let mut tries = 0;
+    while path.len() < points && tries < 2000 {
+        tries += 1;
+        let p = [
+            rng.random_range(margin..sx - margin),
+            rng.random_range(margin..sy - margin),
+        ];
+        if !venue.is_free(p[0], p[1], solids, margin) {
+            continue;
+        }
+        if let Some(&last) = path.last() {
+            if !segment_is_free(venue, last, p, solids, margin) {
+                continue;
+            }
+        }
+        let closing = path.len() + 1 == points;
+        if closing && !segment_is_free(venue, p, path[0], solids, margin) {
+            continue;
+        }
+        path.push(p);
+    }
+    if path.len() >= 2 && !segment_is_free(venue, path[path.len() - 1], path[0], solids, margin) {
+        path.truncate(2); // an out-and-back walk along a free segment
+    }
+    if path.len() < 2 {
+        // A venue too cluttered for a loop: walk back and forth in the middle.
+        path = vec![[sx * 0.4, sy * 0.5], [sx * 0.6, sy * 0.5]];
+    }
+    path
+}
+
+impl Walker {
+    fn new(
+        id: u32,
+        waypoints: Vec<[f64; 2]>,
+        speed_mps: f64,
+        start_m: f64,
+        half_extents: [f64; 3],
+        texture: Texture,
+    ) -> Self {
+        let mut cumulative = vec![0.0];
+        for k in 0..waypoints.len() {
+            let (a, b) = (waypoints[k], waypoints[(k + 1) % waypoints.len()]);
+            let d = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+            cumulative.push(cumulative[k] + d);
+        }
+        Self {
+            id,
+            waypoints,
+            cumulative,
+            speed_mps,
+            start_m,
+            half_extents,
+            texture,
+        }
+    }
+
+    /// Floor position and heading (rad) at session time `t_s`.
+    pub fn position(&self, t_s: f64) -> ([f64; 2], f64) {
+        let total = *self.cumulative.last().unwrap_or(&0.0);
+        if total <= 0.0 {
+            return (self.waypoints[0], 0.0);
+        }
+        let s = (self.start_m + self.speed_mps * t_s).rem_euclid(total);
+        let k = self
+            .cumulative
+            .windows(2)
+            .position(|w| s >= w[0] && s < w[1])
+            .unwrap_or(0);
+        let (a, b) = (
+            self.waypoints[k],
+            self.waypoints[(k + 1) % self.waypoints.len()],
+        );
+        let length = self.cumulative[k + 1] - self.cumulative[k];
+        let f = if length > 0.0 {
+            (s - self.cumulative[k]) / length
+        } else {
+            0.0
+        };
+        (
+            [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])],
+            (b[1] - a[1]).atan2(b[0] - a[0]),
+        )
+    }
+
+    /// The person's box at `t_s` (facing the walking direction).
+    pub fn solid_at(&self, t_s: f64) -> Solid {
+        let (p, heading) = self.position(t_s);
+        Solid {
+            id: self.id,
+            kind: SolidKind::Person,
+            center: [p[0], p[1], self.half_extents[2]],
+            half_extents: self.half_extents,
+            yaw_rad: heading + std::f64::consts::FRAC_PI_2,
+            texture: self.texture.clone(),
+        }
+    }
+
+    /// Speed, m/s.
+    pub fn speed_mps(&self) -> f64 {
+        self.speed_mps
+    }
+}
+
+/// The people of session `session` (their number is the venue's).
+pub fn people(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -> Vec<Walker> {
+    let mut rng = stream(seed, &format!("people/{session}"));
+    (0..venue.people)
+        .map(|k| {
+            let path = loop_path(venue, static_scene, &mut rng, 5, 0.6);
+            let height = rng.random_range(1.55..1.9);
+            let texture = Texture::Noise {
+                base: [
+                    rng.random_range(0.1..0.9),
+                    rng.random_range(0.1..0.9),
+                    rng.random_range(0.1..0.9),
+                ],
+                contrast: 0.7,
+                scale_m: 0.15,
+                seed: 5000 + k as u32,
+            };
+            Walker::new(
+                FIRST_PERSON_ID + k as u32,
+                path,
+                rng.random_range(0.9..1.5),
+                rng.random_range(0.0..50.0),
+                [0.25, 0.16, height / 2.0],
+                texture,
+            )
+        })
+        .collect()
+}
+
+/// The phone user of a session: a walk plus hand sway.
+#[derive(Debug, Clone)]
+pub struct PhoneTrace {
+    walk: Walker,
+    height_m: f64,
+    yaw_bias: f64,
+}
+
+impl PhoneTrace {
+    /// The phone trace of session `session`.
+    pub fn new(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -> Self {
+        let mut rng = stream(seed, &format!("phone/{session}"));
+        let path = loop_path(venue, static_scene, &mut rng, 6, 1.0);
+        let walk = Walker::new(
+            0,
+            path,
+            rng.random_range(0.8..1.1),
+            0.0,
+            [0.0; 3],
+            Texture::Noise {
+                base: [0.0; 3],
+                contrast: 0.0,
+                scale_m: 1.0,
+                seed: 0,
+            },
+        );
+        Self {
+            walk,
+            height_m: rng.random_range(1.35..1.6),
+            yaw_bias: rng.random_range(-0.3..0.3),
+        }
+    }
+
+    /// Pose of the phone camera at session time `t_s` (OpenCV camera axes).
+    pub fn world_from_camera(&self, t_s: f64) -> Isometry3<f64> {
+        let (p, heading) = self.walk.position(t_s);
+        let tau = std::f64::consts::TAU;
+        let yaw = heading + self.yaw_bias + 0.35 * (tau * t_s / 7.0).sin();
+        let pitch = -0.12 + 0.06 * (tau * t_s / 5.0).sin();
+        let roll = 0.04 * (tau * t_s / 3.0).sin();
+        let eye = Point3::new(p[0], p[1], self.height_m + 0.02 * (tau * t_s / 0.9).sin());
+        let forward = Vector3::new(yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin());
+        let pose = camera_looking(&eye, &forward);
+        let twist = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+        Isometry3::from_parts(pose.translation, pose.rotation * twist)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::venue::ScenePreset;
+
+    #[test]
+    fn people_walk_at_their_speed_through_free_floor() {
+        let venue = Venue::new(ScenePreset::Office, 2);
+        let scene = venue.static_scene(0.0);
+        let walkers = people(&venue, &scene, 2, "week1");
+        assert_eq!(walkers.len(), venue.people);
+        for w in &walkers {
+            let (a, _) = w.position(1.0);
+            let (b, _) = w.position(1.1);
+            let d = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+            // Constant speed, except where a short step turns a corner.
+            assert!(d <= w.speed_mps() * 0.1 + 1e-9, "{d}");
+            assert!(venue.is_free(a[0], a[1], &scene, 0.3));
+        }
+    }
+
+    #[test]
+    fn phone_camera_looks_ahead_and_stays_upright() {
+        let venue = Venue::new(ScenePreset::Atrium, 2);
+        let scene = venue.static_scene(0.0);
+        let phone = PhoneTrace::new(&venue, &scene, 2, "week1");
+        for k in 0..20 {
+            let pose = phone.world_from_camera(k as f64 * 0.5);
+            let forward = pose.rotation * Vector3::z();
+            let down = pose.rotation * Vector3::y();
+            assert!(forward.z.abs() < 0.4, "pitch within ±0.4 rad");
+            assert!(down.z < -0.9, "camera y points down");
+        }
+    }
+}
