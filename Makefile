@@ -1,5 +1,6 @@
 # The two set-up commands of the README:
-#   make demo   install what is missing, build, start every daemon on the embedded default
+#   make demo   install what is missing, build, generate the synthetic office once, start every
+#               daemon replaying it
 #   make test   install what is missing, then format check, lints and the whole test suite
 CARGO ?= cargo
 RELEASE_BIN := target/release
@@ -12,9 +13,13 @@ prereqs:
 build: prereqs
 	$(CARGO) build --release --workspace --bins
 
+DEMO_DIR := .evsbox/demo
+
 demo: build
+	@test -f $(DEMO_DIR)/office/dataset.json || \
+		$(RELEASE_BIN)/evsbox sim --scene office --sessions week1 --duration 20 --out $(DEMO_DIR)/office
 	@$(RELEASE_BIN)/evsbox stop >/dev/null 2>&1 || true
-	$(RELEASE_BIN)/evsbox run --detach
+	$(RELEASE_BIN)/evsbox --config config/demo.toml run --detach
 	$(RELEASE_BIN)/evsbox status --wait-alive 20
 	@echo
 	@echo "All daemons run in the background (logs: /tmp/evsbox-evsbox/run.log)."

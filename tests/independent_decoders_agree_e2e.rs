@@ -13,28 +13,14 @@
 //! moving edges, isolated noise, 30 Hz trigger pairs, a 24-bit time wrap): no recording of a
 //! real camera can be had on this machine.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use evsbox_capture::codec::{
     CdEvent, Event, EventFormat, Evt21Endianness, Polarity, TriggerEdge, TriggerEvent,
 };
 use evsbox_capture::raw_file::write_events;
-use evsbox_e2e::{bin, text};
-
-fn python() -> PathBuf {
-    let path = std::env::var_os("EVSBOX_TEST_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/pyenv/bin/python")
-        });
-    assert!(
-        path.is_file(),
-        "{} is missing: run `bash deploy/test-prereqs.sh` (make test does) to install the independent decoders",
-        path.display()
-    );
-    path
-}
+use evsbox_e2e::{bin, python, text};
 
 fn scene() -> Vec<Event> {
     let mut events = Vec::new();

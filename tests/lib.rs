@@ -28,6 +28,22 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// The Python interpreter with the independent decoders (installed by
+/// `deploy/test-prereqs.sh`; `EVSBOX_TEST_PYTHON` overrides it).
+pub fn python() -> PathBuf {
+    let path = std::env::var_os("EVSBOX_TEST_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/pyenv/bin/python")
+        });
+    assert!(
+        path.is_file(),
+        "{} is missing: run `bash deploy/test-prereqs.sh` (make test does) to install the independent decoders",
+        path.display()
+    );
+    path
+}
+
 /// An isolated iceoryx2 domain for one test, with an optional config file.
 pub struct Domain {
     /// Domain name (EVSBOX_DOMAIN).

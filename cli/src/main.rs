@@ -57,34 +57,7 @@ enum Command {
     /// Generates a synthetic dataset (docs/dataset.md): a venue rendered for the box's event
     /// and RGB cameras over sessions of weeks and months, reference images, phone queries with
     /// ground truth and the box calibration.
-    Sim {
-        /// office (small, objects moved), concourse (large, crowds, featureless walls) or
-        /// atrium (large, repetitive textures, big changes over months).
-        #[arg(long, default_value = "office")]
-        scene: String,
-        /// Sessions in order: week<N>, month<N> or day<N>, optionally :day or :night (even N
-        /// defaults to night). The first provides the reference images.
-        #[arg(long, default_value = "week1,week2,week3,week4,month2,month3,month4")]
-        sessions: String,
-        /// Output directory (assembled beside it and renamed into place when complete).
-        #[arg(long)]
-        out: PathBuf,
-        /// Seed; the same seed gives the same dataset, byte for byte.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// fast (quarter resolution, 3 s sessions: for CI) or full (sensor resolution, 30 s).
-        #[arg(long, default_value = "fast")]
-        quality: String,
-        /// Session length in seconds (overrides the quality's).
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Replace an existing dataset at --out.
-        #[arg(long)]
-        force: bool,
-        /// Print the summary as JSON.
-        #[arg(long)]
-        json: bool,
-    },
+    Sim(evsbox_cli::sim::SimArgs),
     /// Event files (RAW EVT 2.0/2.1/3.0, DAT): stats, CSV export, conversion, rendering.
     Events {
         #[command(subcommand)]
@@ -202,22 +175,12 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Events { command } => run_events(command),
-        Command::Sim {
-            scene,
-            sessions,
-            out,
-            seed,
-            quality,
-            duration,
-            force,
-            json,
-        } => {
-            let options = evsbox_cli::sim::options(
-                &scene, &sessions, out, seed, &quality, duration, force,
-            )?;
+        Command::Sim(args) => {
+            let options = evsbox_cli::sim::options(&args)?;
             let report = evsbox_cli::sim::run(&options)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&evsbox_cli::sim::summary_json(&report, &options))?);
+            if args.json {
+                let summary = evsbox_cli::sim::summary_json(&report, &options);
+                println!("{}", serde_json::to_string_pretty(&summary)?);
             } else {
                 print!("{}", evsbox_cli::sim::summary_text(&report, &options));
             }

@@ -10,31 +10,60 @@ use evsbox_sim::venue::ScenePreset;
 
 use crate::progress::Progress;
 
+/// Arguments of `evsbox sim`.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// office (small, objects moved), concourse (large, crowds, featureless walls) or atrium
+    /// (large, repetitive textures, big changes over months).
+    #[arg(long, default_value = "office")]
+    pub scene: String,
+    /// Sessions in order: week<N>, month<N> or day<N>, optionally :day or :night (even N
+    /// defaults to night). The first provides the reference images.
+    #[arg(long, default_value = "week1,week2,week3,week4,month2,month3,month4")]
+    pub sessions: String,
+    /// Output directory (assembled beside it and renamed into place when complete).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed; the same seed gives the same dataset, byte for byte.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// fast (quarter resolution, 3 s sessions: for CI) or full (sensor resolution, 30 s).
+    #[arg(long, default_value = "fast")]
+    pub quality: String,
+    /// Session length in seconds (overrides the quality's).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Number of reference images (overrides the quality's).
+    #[arg(long)]
+    pub reference_images: Option<usize>,
+    /// Replace an existing dataset at --out.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
 /// Validated options from the command-line values.
-pub fn options(
-    scene: &str,
-    sessions: &str,
-    out: PathBuf,
-    seed: u64,
-    quality: &str,
-    duration_s: Option<f64>,
-    force: bool,
-) -> Result<SimOptions, SimError> {
-    let scene = ScenePreset::parse(scene).ok_or_else(|| {
+pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
+    let scene = ScenePreset::parse(&args.scene).ok_or_else(|| {
         SimError::BadOption(format!(
-            "--scene {scene}: choose office, concourse or atrium"
+            "--scene {}: choose office, concourse or atrium",
+            args.scene
         ))
     })?;
-    let quality = Quality::parse(quality)
-        .ok_or_else(|| SimError::BadOption(format!("--quality {quality}: choose fast or full")))?;
+    let quality = Quality::parse(&args.quality).ok_or_else(|| {
+        SimError::BadOption(format!("--quality {}: choose fast or full", args.quality))
+    })?;
     Ok(SimOptions {
         scene,
-        sessions: parse_sessions(sessions)?,
-        out,
-        seed,
+        sessions: parse_sessions(&args.sessions)?,
+        out: args.out.clone(),
+        seed: args.seed,
         quality,
-        duration_s,
-        force,
+        duration_s: args.duration,
+        reference_images: args.reference_images,
+        force: args.force,
     })
 }
 
@@ -58,7 +87,9 @@ pub fn summary_text(report: &SimReport, options: &SimOptions) -> String {
         options.out.display(),
         report.reference_images
     );
-    for ((name, cd, frames, queries), entry) in report.sessions.iter().zip(&report.manifest.sessions) {
+    for ((name, cd, frames, queries), entry) in
+        report.sessions.iter().zip(&report.manifest.sessions)
+    {
         s.push_str(&format!(
             "  {name:<8} day {:>5.1} {:<5}: {cd} CD events, {frames} RGB frames with trigger pairs, {queries} phone queries\n",
             entry.day, entry.lighting

@@ -150,7 +150,7 @@ impl SessionSpec {
             Some("day") => LightingKind::Day,
             Some("night") => LightingKind::Night,
             Some(_) => return Err(bad()),
-            None if n % 2 == 0 => LightingKind::Night,
+            None if n.is_multiple_of(2) => LightingKind::Night,
             None => LightingKind::Day,
         };
         Ok(Self {
@@ -219,6 +219,8 @@ pub struct SimOptions {
     pub quality: Quality,
     /// Session length override, s.
     pub duration_s: Option<f64>,
+    /// Number of reference images override.
+    pub reference_images: Option<usize>,
     /// Replace an existing output.
     pub force: bool,
 }
@@ -273,6 +275,14 @@ pub fn generate(
             )));
         }
         settings.duration_s = d;
+    }
+    if let Some(n) = options.reference_images {
+        if !(1..=100_000).contains(&n) {
+            return Err(SimError::BadOption(format!(
+                "--reference-images {n}: give 1 to 100000"
+            )));
+        }
+        settings.reference_images = n;
     }
     let out = &options.out;
     let non_empty = std::fs::read_dir(out)
@@ -440,7 +450,10 @@ mod tests {
             ]
         );
         for bad in ["week0", "year1", "week2:dusk", "weekx"] {
-            assert!(matches!(parse_sessions(bad), Err(SimError::BadSession(_))), "{bad}");
+            assert!(
+                matches!(parse_sessions(bad), Err(SimError::BadSession(_))),
+                "{bad}"
+            );
         }
         assert!(matches!(
             parse_sessions("week1,week1"),

@@ -116,14 +116,13 @@ impl EventSimulator {
             let (x, y) = ((i % self.width) as u16, (i / self.width) as u16);
             loop {
                 let gap = level - self.reference[i];
-                let (threshold, polarity, step) = if gap >= self.threshold_on[i] {
-                    (self.threshold_on[i], Polarity::On, self.threshold_on[i])
+                let (polarity, step) = if gap >= self.threshold_on[i] {
+                    (Polarity::On, self.threshold_on[i])
                 } else if -gap >= self.threshold_off[i] {
-                    (self.threshold_off[i], Polarity::Off, -self.threshold_off[i])
+                    (Polarity::Off, -self.threshold_off[i])
                 } else {
                     break;
                 };
-                let _ = threshold;
                 self.reference[i] += step;
                 let fraction = ((self.reference[i] - old) / delta).clamp(0.0, 1.0) as f64;
                 let t_event = t0 + (fraction * span).round() as u64;
@@ -248,7 +247,11 @@ mod tests {
             sim.step(k * 10_000, &[], &mut out);
         }
         // 2 Hz × 10 000 px × 1 s = 20 000 expected; Poisson spread is ±141.
-        assert!((19_400..20_600).contains(&out.len()), "{} noise events", out.len());
+        assert!(
+            (19_400..20_600).contains(&out.len()),
+            "{} noise events",
+            out.len()
+        );
         assert!(out.windows(2).all(|w| w[0].t_us <= w[1].t_us));
     }
 }

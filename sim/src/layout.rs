@@ -70,6 +70,8 @@ pub struct SessionManifest {
     pub events: String,
     /// CD events in it.
     pub cd_events: u64,
+    /// Background-activity rate of the event sensor, Hz per pixel (synthetic data).
+    pub event_noise_rate_hz: Option<f64>,
     /// Trigger edge pairs in it (one per RGB frame).
     pub trigger_pairs: u64,
     /// RGB folder, relative (frames.csv + PNG).
@@ -132,7 +134,11 @@ impl StoredPose {
     pub fn to_isometry(&self) -> Isometry3<f64> {
         let [w, x, y, z] = self.rotation_wxyz;
         Isometry3::from_parts(
-            Translation3::new(self.translation[0], self.translation[1], self.translation[2]),
+            Translation3::new(
+                self.translation[0],
+                self.translation[1],
+                self.translation[2],
+            ),
             UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
         )
     }
@@ -172,11 +178,16 @@ impl ColmapCamera {
     pub fn from_pinhole(camera: &PinholeCamera) -> Self {
         let [k1, k2, p1, p2, k3] = camera.distortion;
         let (model, mut params) = if k3 == 0.0 {
-            ("OPENCV", vec![camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2])
+            (
+                "OPENCV",
+                vec![camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2],
+            )
         } else {
             (
                 "FULL_OPENCV",
-                vec![camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2, k3],
+                vec![
+                    camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2, k3,
+                ],
             )
         };
         if model == "FULL_OPENCV" {
@@ -256,7 +267,10 @@ pub fn write_poses(path: &Path, images: &[PosedImage]) -> std::io::Result<()> {
     text.push_str(POSES_HEADER);
     text.push('\n');
     for image in images {
-        let ts = image.timestamp_us.map(|t| t.to_string()).unwrap_or_default();
+        let ts = image
+            .timestamp_us
+            .map(|t| t.to_string())
+            .unwrap_or_default();
         let prior = image
             .prior
             .as_ref()
@@ -296,7 +310,10 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
         .ok_or_else(|| parse_error(1, "no `name` column (see docs/dataset.md)".into()))?;
     let group = |prefix: &str| -> Option<[usize; 7]> {
         let mut cols = [0; 7];
-        for (k, suffix) in ["qw", "qx", "qy", "qz", "tx", "ty", "tz"].iter().enumerate() {
+        for (k, suffix) in ["qw", "qx", "qy", "qz", "tx", "ty", "tz"]
+            .iter()
+            .enumerate()
+        {
             cols[k] = column(&format!("{prefix}_{suffix}"))?;
         }
         Some(cols)
@@ -353,12 +370,13 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
             (None, None) => None,
         }
         .ok_or_else(|| parse_error(line_no, "the pose columns are empty".into()))?;
-        let timestamp_us = match ts_col.map(|c| fields[c]) {
-            None | Some("") => None,
-            Some(s) => Some(s.parse().map_err(|_| {
-                parse_error(line_no, format!("timestamp `{s}` is not an integer"))
-            })?),
-        };
+        let timestamp_us =
+            match ts_col.map(|c| fields[c]) {
+                None | Some("") => None,
+                Some(s) => Some(s.parse().map_err(|_| {
+                    parse_error(line_no, format!("timestamp `{s}` is not an integer"))
+                })?),
+            };
         out.push(PosedImage {
             name: fields[name_col].to_string(),
             timestamp_us,
@@ -455,7 +473,9 @@ mod tests {
         assert_eq!(back.len(), 2);
         for (a, b) in images.iter().zip(&back) {
             assert_eq!((&a.name, a.timestamp_us), (&b.name, b.timestamp_us));
-            assert!((a.world_from_camera.to_matrix() - b.world_from_camera.to_matrix()).norm() < 1e-8);
+            assert!(
+                (a.world_from_camera.to_matrix() - b.world_from_camera.to_matrix()).norm() < 1e-8
+            );
             assert_eq!(a.prior.is_some(), b.prior.is_some());
         }
         // A table with camera_from_world only (COLMAP's convention) gives the same poses.
@@ -478,10 +498,17 @@ mod tests {
     fn bad_tables_say_where() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("p.csv");
-        std::fs::write(&path, "name,wfc_qw,wfc_qx,wfc_qy,wfc_qz,wfc_tx,wfc_ty,wfc_tz\na,2,0,0,0,1,2,3\n").unwrap();
+        std::fs::write(
+            &path,
+            "name,wfc_qw,wfc_qx,wfc_qy,wfc_qz,wfc_tx,wfc_ty,wfc_tz\na,2,0,0,0,1,2,3\n",
+        )
+        .unwrap();
         let e = read_poses(&path).unwrap_err().to_string();
         assert!(e.contains(":2:") && e.contains("quaternion norm"), "{e}");
         std::fs::write(&path, "image,x\n").unwrap();
-        assert!(read_poses(&path).unwrap_err().to_string().contains("`name`"));
+        assert!(read_poses(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("`name`"));
     }
 }

@@ -89,7 +89,12 @@ impl Rays {
     }
 
     /// Tiles that `solid` may cover when seen from `camera_from_world` (conservative).
-    pub fn tiles_of(&self, camera_from_world: &Isometry3<f64>, solid: &Solid, out: &mut Vec<usize>) {
+    pub fn tiles_of(
+        &self,
+        camera_from_world: &Isometry3<f64>,
+        solid: &Solid,
+        out: &mut Vec<usize>,
+    ) {
         let mut bounds = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
         let mut in_front = 0;
         for corner in solid.corners() {
@@ -112,7 +117,10 @@ impl Rays {
         let straddles = in_front < 8;
         for (i, b) in self.tile_bounds.iter().enumerate() {
             if straddles
-                || (b[0] <= bounds[2] && b[2] >= bounds[0] && b[1] <= bounds[3] && b[3] >= bounds[1])
+                || (b[0] <= bounds[2]
+                    && b[2] >= bounds[0]
+                    && b[1] <= bounds[3]
+                    && b[3] >= bounds[1])
             {
                 out.push(i);
             }
@@ -160,11 +168,7 @@ struct Candidates {
     per_tile: Vec<Vec<u32>>,
 }
 
-fn candidates(
-    rays: &Rays,
-    camera_from_world: &Isometry3<f64>,
-    solids: &[Solid],
-) -> Candidates {
+fn candidates(rays: &Rays, camera_from_world: &Isometry3<f64>, solids: &[Solid]) -> Candidates {
     let mut per_tile = vec![Vec::new(); rays.tile_count()];
     let mut tiles = Vec::new();
     for (i, solid) in solids.iter().enumerate() {
@@ -202,10 +206,17 @@ fn trace(
     })
 }
 
+/// Radiance, depth and object id of one pixel.
+type PixelSample = ([f32; 3], f32, u32);
+
 /// Renders every pixel of `shot`.
 pub fn render(shot: &Shot<'_>) -> Layer {
     let rays = shot.rays;
-    let (w, h, ss2) = (rays.width(), rays.height(), rays.supersample * rays.supersample);
+    let (w, h, ss2) = (
+        rays.width(),
+        rays.height(),
+        rays.supersample * rays.supersample,
+    );
     let camera_from_world = shot.world_from_camera.inverse();
     let cand = candidates(rays, &camera_from_world, shot.solids);
     let origin = Point3::from(shot.world_from_camera.translation.vector);
@@ -217,7 +228,7 @@ pub fn render(shot: &Shot<'_>) -> Layer {
         depth: vec![f32::INFINITY; w * h],
         object: vec![NO_OBJECT; w * h],
     };
-    let rows: Vec<(usize, Vec<([f32; 3], f32, u32)>)> = (0..h)
+    let rows: Vec<(usize, Vec<PixelSample>)> = (0..h)
         .into_par_iter()
         .map(|y| {
             let row = (0..w)
@@ -374,7 +385,12 @@ mod tests {
         for y in 0..120 {
             for x in 0..160 {
                 if layer.object[y * 160 + x] == 7 {
-                    seen = [seen[0].min(x), seen[1].min(y), seen[2].max(x), seen[3].max(y)];
+                    seen = [
+                        seen[0].min(x),
+                        seen[1].min(y),
+                        seen[2].max(x),
+                        seen[3].max(y),
+                    ];
                 }
             }
         }
@@ -386,6 +402,8 @@ mod tests {
                 expected[k]
             );
         }
-        assert!((layer.depth[60 * 160 + 70] - 2.8 / rays.dirs[60 * 160 + 70].z as f32).abs() < 1e-3);
+        assert!(
+            (layer.depth[60 * 160 + 70] - 2.8 / rays.dirs[60 * 160 + 70].z as f32).abs() < 1e-3
+        );
     }
 }

@@ -147,7 +147,10 @@ mod tests {
             BoxRig::new(&mount, Resolution::Full),
             BoxRig::new(&mount, Resolution::Quarter),
         );
-        assert_eq!((quarter.event_camera.width, quarter.event_camera.height), (320, 180));
+        assert_eq!(
+            (quarter.event_camera.width, quarter.event_camera.height),
+            (320, 180)
+        );
         let fov = |c: &PinholeCamera| (c.width as f64 / (2.0 * c.fx)).atan();
         assert!((fov(&full.event_camera) - fov(&quarter.event_camera)).abs() < 1e-12);
     }

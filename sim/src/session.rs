@@ -22,7 +22,9 @@ use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_HEADER};
 use crate::dataset::{QualitySettings, SessionSpec, SimError};
 use crate::esim::{log_intensity, EsimConfig, EventSimulator};
 use crate::exposure::{auto_exposure, develop};
-use crate::layout::{write_atomic, write_json, write_poses, ColmapCamera, PosedImage, SessionManifest};
+use crate::layout::{
+    write_atomic, write_json, write_poses, ColmapCamera, PosedImage, SessionManifest,
+};
 use crate::lighting::{luminance, Lighting, LightingKind};
 use crate::render::{render, Layer, Overlay, Rays, Shot};
 use crate::rig::{phone_camera, BoxRig};
@@ -96,7 +98,10 @@ impl Footprint {
 }
 
 fn movers_at(walkers: &[Walker], t_us: u64) -> Vec<Solid> {
-    walkers.iter().map(|w| w.solid_at(t_us as f64 * 1e-6)).collect()
+    walkers
+        .iter()
+        .map(|w| w.solid_at(t_us as f64 * 1e-6))
+        .collect()
 }
 
 fn io_error(path: &Path, e: impl std::fmt::Display) -> SimError {
@@ -149,10 +154,7 @@ fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &[Solid]) -> Vec<(usiz
         .collect()
 }
 
-fn footprints(
-    overlay: &Overlay<'_>,
-    movers: &[Solid],
-) -> BTreeMap<u32, Footprint> {
+fn footprints(overlay: &Overlay<'_>, movers: &[Solid]) -> BTreeMap<u32, Footprint> {
     let all: Vec<u32> = (0..movers.len() as u32).collect();
     let mut out: BTreeMap<u32, Footprint> = BTreeMap::new();
     for tile in overlay.tiles_of(movers) {
@@ -220,10 +222,17 @@ pub fn write_session(
 
     // Event stream.
     let raw_path = dir.join("events.raw");
-    let mut header = RawHeader::new(EventFormat::Evt3, rig.event_camera.width as u16, rig.event_camera.height as u16);
+    let mut header = RawHeader::new(
+        EventFormat::Evt3,
+        rig.event_camera.width as u16,
+        rig.event_camera.height as u16,
+    );
     header.set("date", &spec.start_local().replace('T', " "));
     header.set("camera_integrator_name", "evsbox-sim");
-    header.set("serial_number", &format!("sim-{}-{seed}", venue.preset.name()));
+    header.set(
+        "serial_number",
+        &format!("sim-{}-{seed}", venue.preset.name()),
+    );
     let mut writer = RawWriter::create(&raw_path, &header).map_err(|e| io_error(&raw_path, e))?;
     let mut encoder = Evt3Encoder::new(rig.event_camera.width as u16);
     let esim_config = EsimConfig {
@@ -287,7 +296,13 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
     let mut slot_start = 0u64;
     while slot_start < duration_us {
         let slot_end = (slot_start + SLOT_US).min(duration_us);
-        let motion = max_motion_px(&views.event_rays, &camera_from_event_world, &walkers, slot_start, slot_end);
+        let motion = max_motion_px(
+            &views.event_rays,
+            &camera_from_event_world,
+            &walkers,
+            slot_start,
+            slot_end,
+        );
         let steps = ((motion / MAX_MOTION_PX).ceil() as u64).clamp(1, SLOT_US);
         for s in 1..=steps {
             let t = slot_start + (slot_end - slot_start) * s / steps;
@@ -316,7 +331,9 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
         encoder
             .encode(&batch, &mut bytes)
             .map_err(|e| io_error(&raw_path, e))?;
-        writer.write_payload(&bytes).map_err(|e| io_error(&raw_path, e))?;
+        writer
+            .write_payload(&bytes)
+            .map_err(|e| io_error(&raw_path, e))?;
         batch.clear();
         // RGB frames whose exposure has ended.
         while next_frame < frames.len() && frames[next_frame].end_us <= t_prev {
@@ -355,7 +372,8 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
     let objects_path = dir.join("gt/objects.csv");
     write_atomic(&objects_path, objects_csv.as_bytes()).map_err(|e| io_error(&objects_path, e))?;
     let changes_path = dir.join("gt/changes.json");
-    write_json(&changes_path, &venue.changes_until(spec.day)).map_err(|e| io_error(&changes_path, e))?;
+    write_json(&changes_path, &venue.changes_until(spec.day))
+        .map_err(|e| io_error(&changes_path, e))?;
 
     let query_count = write_queries(inputs, &scene, &lighting, &walkers, dir, progress)?;
     Ok(SessionManifest {
@@ -366,6 +384,7 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
         duration_us,
         events: "events.raw".into(),
         cd_events: cd_count,
+        event_noise_rate_hz: Some(esim_config.noise_rate_hz),
         trigger_pairs: trigger_count / 2,
         rgb: "rgb".into(),
         rgb_frames: frames.len() as u64,
@@ -505,7 +524,8 @@ fn write_queries(
         .collect();
     let mut rng = stream(seed, &format!("phone-noise/{}", spec.name));
     let step_noise = Normal::new(0.0, 0.03).map_err(|e| SimError::Internal(e.to_string()))?;
-    let yaw_noise = Normal::new(0.0, 0.3f64.to_radians()).map_err(|e| SimError::Internal(e.to_string()))?;
+    let yaw_noise =
+        Normal::new(0.0, 0.3f64.to_radians()).map_err(|e| SimError::Internal(e.to_string()))?;
     let (mut drift, mut yaw_drift) = (Vector3::zeros(), 0.0);
     let mut table = Vec::new();
     for (k, &t_s) in times.iter().enumerate() {
@@ -523,10 +543,15 @@ fn write_queries(
         let pixels = develop(&layer.radiance, exposure, &mut rng);
         let name = format!("images/{k:06}.png");
         let path = dir.join("phone").join(&name);
-        write_png_rgb(&path, camera.width, camera.height, &pixels).map_err(|e| io_error(&path, e))?;
+        write_png_rgb(&path, camera.width, camera.height, &pixels)
+            .map_err(|e| io_error(&path, e))?;
         // VIO-like prior: a random walk in position and heading since the first query.
         if k > 0 {
-            drift += Vector3::new(step_noise.sample(&mut rng), step_noise.sample(&mut rng), 0.0);
+            drift += Vector3::new(
+                step_noise.sample(&mut rng),
+                step_noise.sample(&mut rng),
+                0.0,
+            );
             yaw_drift += yaw_noise.sample(&mut rng);
         }
         let prior = Isometry3::from_parts(
@@ -539,12 +564,17 @@ fn write_queries(
             world_from_camera: pose,
             prior: Some(prior),
         });
-        progress(&format!("{} phone", spec.name), k as u64 + 1, times.len() as u64);
+        progress(
+            &format!("{} phone", spec.name),
+            k as u64 + 1,
+            times.len() as u64,
+        );
     }
     let path = dir.join("phone/queries.csv");
     write_poses(&path, &table).map_err(|e| io_error(&path, e))?;
     let camera_path = dir.join("phone/camera.json");
-    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera)).map_err(|e| io_error(&camera_path, e))?;
+    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera))
+        .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len() as u64)
 }
 
@@ -577,7 +607,10 @@ pub fn write_reference(
             poster_centre.y + side,
             1.4 + 0.05 * k as f64,
         );
-        poses.push(crate::rig::camera_looking(&eye, &(Point3::from(poster_centre) - eye)));
+        poses.push(crate::rig::camera_looking(
+            &eye,
+            &(Point3::from(poster_centre) - eye),
+        ));
     }
     let mut tries = 0;
     while poses.len() < settings.reference_images && tries < 100_000 {
@@ -590,7 +623,11 @@ pub fn write_reference(
         let yaw: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
         let pitch: f64 = rng.random_range(-0.25..0.05);
         let eye = Point3::new(x, y, rng.random_range(1.2..1.8));
-        let forward = Vector3::new(yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin());
+        let forward = Vector3::new(
+            yaw.cos() * pitch.cos(),
+            yaw.sin() * pitch.cos(),
+            pitch.sin(),
+        );
         poses.push(crate::rig::camera_looking(&eye, &forward));
     }
     let mut table = Vec::new();
@@ -605,7 +642,8 @@ pub fn write_reference(
         let pixels = develop(&layer.radiance, exposure, &mut rng);
         let name = format!("images/{k:06}.png");
         let path = dir.join(&name);
-        write_png_rgb(&path, camera.width, camera.height, &pixels).map_err(|e| io_error(&path, e))?;
+        write_png_rgb(&path, camera.width, camera.height, &pixels)
+            .map_err(|e| io_error(&path, e))?;
         table.push(PosedImage {
             name,
             timestamp_us: None,
@@ -617,6 +655,7 @@ pub fn write_reference(
     let path = dir.join("poses.csv");
     write_poses(&path, &table).map_err(|e| io_error(&path, e))?;
     let camera_path = dir.join("camera.json");
-    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera)).map_err(|e| io_error(&camera_path, e))?;
+    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera))
+        .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len())
 }

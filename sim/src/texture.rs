@@ -113,7 +113,7 @@ impl Texture {
                     amp *= 0.6;
                 }
                 let n = sum / weight; // in [0, 1], mean ≈ 0.5
-                // Sharpen the noise into blobs so corners and blob detectors find structure.
+                                      // Sharpen the noise into blobs so corners and blob detectors find structure.
                 let blob = ((n - 0.5) * 4.0).clamp(-1.0, 1.0);
                 scale(base, 1.0 + contrast * blob)
             }
@@ -183,7 +183,9 @@ mod tests {
             seed: 3,
         };
         assert_eq!(t.albedo(1.234, 0.5), t.albedo(1.234, 0.5));
-        let samples: Vec<f32> = (0..200).map(|i| t.albedo(i as f32 * 0.037, 0.2)[0]).collect();
+        let samples: Vec<f32> = (0..200)
+            .map(|i| t.albedo(i as f32 * 0.037, 0.2)[0])
+            .collect();
         let (lo, hi) = samples
             .iter()
             .fold((1.0f32, 0.0f32), |(lo, hi), &s| (lo.min(s), hi.max(s)));

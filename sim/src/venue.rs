@@ -183,7 +183,7 @@ fn free_spot(
     rng: &mut impl Rng,
     size: [f64; 3],
     r: f64,
-    taken: &[( [f64; 2], f64)],
+    taken: &[([f64; 2], f64)],
 ) -> Option<[f64; 2]> {
     for _ in 0..200 {
         let p = [
@@ -267,13 +267,21 @@ impl Venue {
             [sx / 2.0 + t, sy / 2.0 + t, t / 2.0],
             noise([0.85, 0.85, 0.85], 0.15, 1.5, 5),
         );
-        b.structure([-t / 2.0, sy / 2.0, sz / 2.0], [t / 2.0, sy / 2.0, sz / 2.0], wall_a.clone());
+        b.structure(
+            [-t / 2.0, sy / 2.0, sz / 2.0],
+            [t / 2.0, sy / 2.0, sz / 2.0],
+            wall_a.clone(),
+        );
         b.structure(
             [sx + t / 2.0, sy / 2.0, sz / 2.0],
             [t / 2.0, sy / 2.0, sz / 2.0],
             wall_a,
         );
-        b.structure([sx / 2.0, -t / 2.0, sz / 2.0], [sx / 2.0, t / 2.0, sz / 2.0], wall_b.clone());
+        b.structure(
+            [sx / 2.0, -t / 2.0, sz / 2.0],
+            [sx / 2.0, t / 2.0, sz / 2.0],
+            wall_b.clone(),
+        );
         b.structure(
             [sx / 2.0, sy + t / 2.0, sz / 2.0],
             [sx / 2.0, t / 2.0, sz / 2.0],
@@ -290,7 +298,9 @@ impl Venue {
             let on_far_wall = k % 2 == 0;
             let w = rng.random_range(0.8..1.6);
             let h = rng.random_range(0.6..1.2);
-            let z = rng.random_range(1.2..(sz.min(4.0) - 0.3)).max(h / 2.0 + 0.8);
+            let z = rng
+                .random_range(1.2..(sz.min(4.0) - 0.3))
+                .max(h / 2.0 + 0.8);
             let texture = noise(random_colour(&mut rng), 0.9, 0.15, 100 + k);
             if on_far_wall {
                 let x = rng.random_range(w..sx - w);
@@ -325,7 +335,7 @@ impl Venue {
             (squares[0] + 2) as f64 * square_m,
             (squares[1] + 2) as f64 * square_m,
         );
-        let poster_center = [0.005, sy * 0.6, 1.5];
+        let poster_center = [0.005, sy * 0.6, 1.5]; // y as in keep_clear
         let poster_id = b.structure(
             poster_center,
             [0.005, pw / 2.0, ph / 2.0],
@@ -347,13 +357,12 @@ impl Venue {
                 corners.push([p.x, p.y, p.z]);
             }
         }
-        taken.push(([0.5, poster_center[1]], 1.5));
+        taken.extend(keep_clear(size));
         // The box in the corner (0, 0), looking at the middle of the floor.
         let mount = BoxMount {
             eye: [0.4, 0.4, mount_height],
             target: [sx * 0.55, sy * 0.55, 0.6],
         };
-        taken.push(([0.4, 0.4], 1.0));
         // Furniture.
         let kinds: &[([f64; 3], usize)] = match preset {
             ScenePreset::Office => &[(DESK, 5), (CABINET, 3), (CRATE, 4)],
@@ -439,14 +448,14 @@ impl Venue {
         let h2 = (self.size[2] * self.size[2]) as f32;
         let lamp_power = match kind {
             LightingKind::Day => 0.25 * h2,
-            LightingKind::Night => 0.3 * h2,
+            LightingKind::Night => 0.05 * h2,
         };
         let sun = Vector3::new(0.3, 0.2, 1.0).normalize();
         Lighting {
             kind,
             ambient: match kind {
                 LightingKind::Day => 0.35,
-                LightingKind::Night => 0.03,
+                LightingKind::Night => 0.015,
             },
             sun_direction: [sun.x, sun.y, sun.z],
             sun: match kind {
@@ -494,12 +503,31 @@ impl Venue {
 
     /// Poster corners as points.
     pub fn poster_corners(&self) -> Vec<Point3<f64>> {
-        self.poster.corners.iter().map(|&c| Point3::from(c)).collect()
+        self.poster
+            .corners
+            .iter()
+            .map(|&c| Point3::from(c))
+            .collect()
     }
 }
 
+/// Floor that furniture never takes, now or after a change: below the box, and the approach
+/// to the poster (where every phone session starts).
+fn keep_clear(size: [f64; 3]) -> Vec<([f64; 2], f64)> {
+    let y = size[1] * 0.6;
+    vec![
+        ([0.4, 0.4], 1.0),
+        ([0.5, y], 1.5),
+        ([2.0, y], 1.5),
+        ([3.3, y], 1.3),
+    ]
+}
+
 fn lamp_grid(size: [f64; 3]) -> Vec<[f64; 3]> {
-    let (nx, ny) = ((size[0] / 5.0).ceil() as usize, (size[1] / 5.0).ceil() as usize);
+    let (nx, ny) = (
+        (size[0] / 5.0).ceil() as usize,
+        (size[1] / 5.0).ceil() as usize,
+    );
     let mut lamps = Vec::new();
     for i in 0..nx {
         for j in 0..ny {
@@ -518,8 +546,7 @@ fn history(venue: &Venue, seed: u64, mut next_id: u32) -> Vec<Change> {
     let mut rng = stream(seed, &format!("history/{}", venue.preset.name()));
     let mut changes = Vec::new();
     let mut taken: Vec<([f64; 2], f64)> = venue.furniture.iter().map(footprint).collect();
-    taken.push(([0.4, 0.4], 1.0));
-    taken.push(([0.5, venue.size[1] * 0.6], 1.5));
+    taken.extend(keep_clear(venue.size));
     // Mean days between moves of one object, and monthly additions/removals.
     let (move_every, additions, removals) = match venue.preset {
         ScenePreset::Office => (14.0, 1, 1),
@@ -587,7 +614,11 @@ mod tests {
 
     #[test]
     fn venues_are_deterministic_per_seed() {
-        for preset in [ScenePreset::Office, ScenePreset::Concourse, ScenePreset::Atrium] {
+        for preset in [
+            ScenePreset::Office,
+            ScenePreset::Concourse,
+            ScenePreset::Atrium,
+        ] {
             let a = Venue::new(preset, 7);
             let b = Venue::new(preset, 7);
             let c = Venue::new(preset, 8);
@@ -604,13 +635,22 @@ mod tests {
         let month = v.furniture_on(30.0);
         let moved = month
             .iter()
-            .filter(|s| v.furniture.iter().any(|r| r.id == s.id && r.center != s.center))
+            .filter(|s| {
+                v.furniture
+                    .iter()
+                    .any(|r| r.id == s.id && r.center != s.center)
+            })
             .count();
         assert!(moved >= 2, "{moved} objects moved in a month in the office");
         let atrium = Venue::new(ScenePreset::Atrium, 1);
         let later = atrium.furniture_on(150.0);
-        assert!(later.iter().any(|s| !atrium.furniture.iter().any(|r| r.id == s.id)));
-        assert!(atrium.furniture.iter().any(|r| !later.iter().any(|s| s.id == r.id)));
+        assert!(later
+            .iter()
+            .any(|s| !atrium.furniture.iter().any(|r| r.id == s.id)));
+        assert!(atrium
+            .furniture
+            .iter()
+            .any(|r| !later.iter().any(|s| s.id == r.id)));
     }
 
     #[test]

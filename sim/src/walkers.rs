@@ -35,7 +35,12 @@ fn segment_is_free(venue: &Venue, a: [f64; 2], b: [f64; 2], solids: &[Solid], ma
     let steps = (length / 0.25).ceil().max(1.0) as usize;
     (0..=steps).all(|k| {
         let f = k as f64 / steps as f64;
-        venue.is_free(a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), solids, margin)
+        venue.is_free(
+            a[0] + f * (b[0] - a[0]),
+            a[1] + f * (b[1] - a[1]),
+            solids,
+            margin,
+        )
     })
 }
 
@@ -181,19 +186,42 @@ pub fn people(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -
         .collect()
 }
 
-/// The phone user of a session: a walk plus hand sway.
+/// The phone user of a session: a walk plus hand sway. Every session starts in front of the
+/// venue's chessboard poster, looking at it for the first [`PhoneTrace::ONBOARDING_S`] seconds
+/// (an AR app's "scan the marker" start), so each session has queries whose ground truth can
+/// be checked against surveyed points.
 #[derive(Debug, Clone)]
 pub struct PhoneTrace {
     walk: Walker,
     height_m: f64,
     yaw_bias: f64,
+    poster_centre: Point3<f64>,
 }
 
 impl PhoneTrace {
+    /// Seconds at the start during which the phone looks at the poster.
+    pub const ONBOARDING_S: f64 = 1.0;
+
     /// The phone trace of session `session`.
     pub fn new(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -> Self {
         let mut rng = stream(seed, &format!("phone/{session}"));
-        let path = loop_path(venue, static_scene, &mut rng, 6, 1.0);
+        let corners = venue.poster_corners();
+        let poster_centre = Point3::from(
+            corners
+                .iter()
+                .fold(Vector3::zeros(), |acc, p| acc + p.coords)
+                / corners.len() as f64,
+        );
+        let start = [
+            poster_centre.x + rng.random_range(1.6..2.2),
+            poster_centre.y + rng.random_range(-0.4..0.4),
+        ];
+        let mut path = vec![start];
+        path.extend(loop_path(venue, static_scene, &mut rng, 5, 1.0));
+        if !segment_is_free(venue, path[0], path[1], static_scene, 0.5) {
+            path.truncate(1);
+            path.push([start[0] + 0.8, start[1]]);
+        }
         let walk = Walker::new(
             0,
             path,
@@ -211,6 +239,7 @@ impl PhoneTrace {
             walk,
             height_m: rng.random_range(1.35..1.6),
             yaw_bias: rng.random_range(-0.3..0.3),
+            poster_centre,
         }
     }
 
@@ -222,7 +251,15 @@ impl PhoneTrace {
         let pitch = -0.12 + 0.06 * (tau * t_s / 5.0).sin();
         let roll = 0.04 * (tau * t_s / 3.0).sin();
         let eye = Point3::new(p[0], p[1], self.height_m + 0.02 * (tau * t_s / 0.9).sin());
-        let forward = Vector3::new(yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin());
+        let forward = if t_s < Self::ONBOARDING_S {
+            self.poster_centre - eye
+        } else {
+            Vector3::new(
+                yaw.cos() * pitch.cos(),
+                yaw.sin() * pitch.cos(),
+                pitch.sin(),
+            )
+        };
         let pose = camera_looking(&eye, &forward);
         let twist = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
         Isometry3::from_parts(pose.translation, pose.rotation * twist)
