@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Installs what the test suite needs beyond deploy/prereqs.sh: a Python venv with the
-# independent event decoders the tests compare evsbox against (PyPI, pinned). Idempotent.
+# independent event decoders and COLMAP's own model reader/writer (pycolmap) that the tests
+# compare evsbox against (PyPI, pinned). Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
-PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2)
+PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1)
 say() { printf 'test-prereqs: %s\n' "$*"; }
-if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib' 2>/dev/null; then
+if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap' 2>/dev/null; then
   say "independent decoders present in $VENV"
   exit 0
 fi

@@ -5,6 +5,7 @@
 #![warn(missing_docs)]
 
 pub mod events;
+pub mod map;
 pub mod paths;
 pub mod progress;
 pub mod sim;

@@ -58,10 +58,71 @@ enum Command {
     /// and RGB cameras over sessions of weeks and months, reference images, phone queries with
     /// ground truth and the box calibration.
     Sim(evsbox_cli::sim::SimArgs),
+    /// Static maps: import a COLMAP model, build from posed images, show, export.
+    Map {
+        #[command(subcommand)]
+        command: MapCommand,
+    },
     /// Event files (RAW EVT 2.0/2.1/3.0, DAT): stats, CSV export, conversion, rendering.
     Events {
         #[command(subcommand)]
         command: EventsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// Imports a COLMAP sparse model (cameras, images, points3D; .txt or .bin).
+    Import {
+        /// Directory of the model.
+        #[arg(long)]
+        colmap: PathBuf,
+        /// Directory of the model's images: each 3D point then gets an ORB descriptor.
+        #[arg(long)]
+        images: Option<PathBuf>,
+        /// Map file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Builds a map from posed images (extract, match, verify, triangulate, filter).
+    Build {
+        /// Directory the image names of the pose table are relative to.
+        #[arg(long)]
+        images: PathBuf,
+        /// Pose table (docs/dataset.md: name + wfc_* or cfw_* columns).
+        #[arg(long)]
+        poses: PathBuf,
+        /// COLMAP camera JSON (default: camera.json beside the pose table).
+        #[arg(long)]
+        camera: Option<PathBuf>,
+        /// Map file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Features per image.
+        #[arg(long, default_value_t = 2000)]
+        max_features: usize,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Summarizes a map file (checksum verified).
+    Info {
+        /// Map file.
+        map: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Writes a map as a COLMAP text model.
+    Export {
+        /// Map file.
+        map: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        colmap_txt: PathBuf,
     },
 }
 
@@ -175,6 +236,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Events { command } => run_events(command),
+        Command::Map { command } => run_map(command),
         Command::Sim(args) => {
             let options = evsbox_cli::sim::options(&args)?;
             let report = evsbox_cli::sim::run(&options)?;
@@ -192,6 +254,66 @@ fn main() -> anyhow::Result<()> {
             } else {
                 println!("no evsbox supervisor runs for domain {domain:?}");
             }
+            Ok(())
+        }
+    }
+}
+
+fn print_info(info: &evsbox_mapserver::static_map::MapInfo, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(info)?);
+    } else {
+        print!("{}", evsbox_cli::map::render_info(info));
+    }
+    Ok(())
+}
+
+fn run_map(command: MapCommand) -> anyhow::Result<()> {
+    use evsbox_cli::map;
+    match command {
+        MapCommand::Import {
+            colmap,
+            images,
+            out,
+            json,
+        } => print_info(&map::import(&colmap, images.as_deref(), &out)?, json),
+        MapCommand::Build {
+            images,
+            poses,
+            camera,
+            out,
+            max_features,
+            json,
+        } => {
+            let options = evsbox_mapserver::static_map::build::BuildOptions {
+                max_features,
+                ..Default::default()
+            };
+            let (report, info) =
+                map::build_map(&images, &poses, camera.as_deref(), &out, &options)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({"build": report, "map": info})
+                    )?
+                );
+            } else {
+                eprintln!(
+                    "{} images, {} features, {} pairs, {} matches, {} verified, {} tracks → {} points (mean error {:.2} px)",
+                    report.images, report.features, report.pairs, report.matches, report.verified, report.tracks, report.points, report.mean_error_px
+                );
+                print!("{}", map::render_info(&info));
+            }
+            Ok(())
+        }
+        MapCommand::Info { map: path, json } => print_info(&map::show(&path)?, json),
+        MapCommand::Export {
+            map: path,
+            colmap_txt,
+        } => {
+            map::export(&path, &colmap_txt)?;
+            println!("COLMAP text model written to {}", colmap_txt.display());
             Ok(())
         }
     }

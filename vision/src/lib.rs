@@ -3,12 +3,15 @@
 //! Owns: the math of every stage. Never: I/O beyond loading a model or runtime library it is
 //! handed a path to, IPC, or global state other than the one ONNX Runtime environment.
 //!
-//! This release holds the camera model and pose types every stage shares, the ONNX Runtime
-//! loader, and the OpenCV binding check; features, PnP and fusion follow in their issues.
+//! This release holds the camera model and pose types every stage shares, local features and
+//! matching (ORB through OpenCV), triangulation, the ONNX Runtime loader, and the OpenCV
+//! binding check; PnP and fusion follow in their issues.
 #![warn(missing_docs)]
 
 pub mod camera;
+pub mod features;
 pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pose;
+pub mod triangulation;
 pub mod undistort;

@@ -6,6 +6,8 @@
 //! Owns: the `[mapserver]` section and snapshot replies. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod static_map;
+
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::optimizer_to_mapserver::{MapSnapshotDescriptor, MapSnapshotRequest};

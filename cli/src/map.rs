@@ -1,0 +1,140 @@
+//! `evsbox map`: import a COLMAP model, build a map from posed images, inspect and export it.
+//!
+//! Owns: argument handling and reports. Never: map logic (evsbox-mapserver's `static_map`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use evsbox_mapserver::static_map::build::{
+    attach_descriptors, build, load_rgb, BuildOptions, BuildReport, PosedInput,
+};
+use evsbox_mapserver::static_map::{colmap, format, info, MapInfo, MappedMap};
+use evsbox_sim::layout::{read_poses, ColmapCamera};
+use evsbox_vision::camera::PinholeCamera;
+
+use crate::progress::Progress;
+
+fn now_version() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(1)
+}
+
+/// `evsbox map import --colmap DIR [--images DIR] --out MAP`; returns the summary.
+pub fn import(colmap_dir: &Path, images: Option<&Path>, out: &Path) -> anyhow::Result<MapInfo> {
+    let mut map = colmap::read_model(colmap_dir)?;
+    map.version = now_version();
+    if let Some(dir) = images {
+        let dropped = attach_descriptors(&mut map, dir, 4000, &mut |w| eprintln!("warning: {w}"))?;
+        if dropped > 0 {
+            eprintln!("note: {dropped} points had no ORB detection near any observation and were left out");
+        }
+    }
+    format::write(&map, out)?;
+    Ok(info(out)?)
+}
+
+/// `evsbox map export MAP --colmap-txt DIR`.
+pub fn export(map_path: &Path, dir: &Path) -> anyhow::Result<()> {
+    let map = MappedMap::open(map_path, true)?.to_model()?;
+    colmap::write_text(&map, dir)?;
+    Ok(())
+}
+
+/// `evsbox map info MAP`.
+pub fn show(map_path: &Path) -> anyhow::Result<MapInfo> {
+    Ok(info(map_path)?)
+}
+
+fn pinhole_of(camera: &ColmapCamera, path: &Path) -> anyhow::Result<PinholeCamera> {
+    let p = &camera.params;
+    let cam = match (camera.model.as_str(), p.len()) {
+        ("PINHOLE", 4) => PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3]),
+        ("OPENCV", 8) => PinholeCamera {
+            distortion: [p[4], p[5], p[6], p[7], 0.0],
+            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
+        },
+        ("FULL_OPENCV", 12) => PinholeCamera {
+            distortion: [p[4], p[5], p[6], p[7], p[8]],
+            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
+        },
+        (model, n) => bail!(
+            "{}: camera model {model} with {n} parameters is not supported for building; use PINHOLE, OPENCV or FULL_OPENCV",
+            path.display()
+        ),
+    };
+    Ok(cam)
+}
+
+/// `evsbox map build --images DIR --poses FILE [--camera FILE] --out MAP`.
+pub fn build_map(
+    images: &Path,
+    poses: &Path,
+    camera: Option<&Path>,
+    out: &Path,
+    options: &BuildOptions,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
+    let table = read_poses(poses)?;
+    let camera_path: PathBuf = camera
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| poses.with_file_name("camera.json"));
+    let colmap_camera: ColmapCamera =
+        serde_json::from_str(&std::fs::read_to_string(&camera_path).with_context(|| {
+            format!(
+                "reading the camera {} (pass --camera)",
+                camera_path.display()
+            )
+        })?)
+        .with_context(|| format!("parsing {}", camera_path.display()))?;
+    let camera = pinhole_of(&colmap_camera, &camera_path)?;
+    let mut progress = Progress::new("evsbox map build");
+    let mut inputs = Vec::with_capacity(table.len());
+    for (k, row) in table.iter().enumerate() {
+        let (w, h, rgb) = load_rgb(&images.join(&row.name))?;
+        if (w, h) != (camera.width, camera.height) {
+            bail!(
+                "{}: {w}×{h}, the camera is {}×{}",
+                row.name,
+                camera.width,
+                camera.height
+            );
+        }
+        inputs.push(PosedInput {
+            name: row.name.clone(),
+            camera,
+            world_from_camera: row.world_from_camera,
+            rgb,
+        });
+        progress.update_stage("loading images", k as u64 + 1, table.len() as u64);
+    }
+    let (mut map, report) = build(&inputs, options, &mut |stage, done, total| {
+        progress.update_stage(stage, done, total)
+    })?;
+    progress.finish();
+    map.version = now_version();
+    format::write(&map, out)?;
+    Ok((report, info(out)?))
+}
+
+/// Human text of a map summary.
+pub fn render_info(info: &MapInfo) -> String {
+    format!(
+        "map version {} (format {})\n  {} points, {} images, {} cameras, {} observations, mean track {:.2}\n  descriptors: {}\n  bounds: [{:.2}, {:.2}, {:.2}] .. [{:.2}, {:.2}, {:.2}] m\n  file: {} bytes\n",
+        info.version,
+        info.format_version,
+        info.points,
+        info.images,
+        info.cameras,
+        info.observations,
+        info.mean_track_length,
+        info.descriptor_kind,
+        info.bbox_min[0],
+        info.bbox_min[1],
+        info.bbox_min[2],
+        info.bbox_max[0],
+        info.bbox_max[1],
+        info.bbox_max[2],
+        info.file_bytes
+    )
+}
