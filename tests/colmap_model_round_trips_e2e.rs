@@ -7,23 +7,10 @@
 use std::path::Path;
 use std::process::Command;
 
-use evsbox_e2e::{bin, python, text};
+use evsbox_e2e::{evsbox_ok as evsbox, python, text};
 
 fn script() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("independent/colmap_models.py")
-}
-
-fn evsbox(args: &[&std::ffi::OsStr]) -> String {
-    let output = Command::new(bin("evsbox"))
-        .args(args)
-        .output()
-        .expect("run evsbox");
-    assert!(
-        output.status.success(),
-        "evsbox {args:?} failed: {}",
-        text(&output)
-    );
-    String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
 fn compare(a: &Path, b: &Path) -> (bool, serde_json::Value) {
@@ -55,7 +42,7 @@ fn colmap_models_round_trip_through_the_map_file() {
     for format in ["txt", "bin"] {
         let map = dir.path().join(format!("{format}.evsmap"));
         let out = dir.path().join(format!("export-{format}"));
-        let info: serde_json::Value = serde_json::from_str(&evsbox(&[
+        let info: serde_json::Value = serde_json::from_str(&evsbox::<&std::ffi::OsStr>(&[
             "map".as_ref(),
             "import".as_ref(),
             "--colmap".as_ref(),

@@ -28,6 +28,23 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// Runs `evsbox ARGS…` and returns its stdout; panics with its output when it fails.
+pub fn evsbox_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
+    let output = Command::new(bin("evsbox"))
+        .args(args)
+        .output()
+        .expect("run evsbox");
+    assert!(
+        output.status.success(),
+        "evsbox {:?} failed: {}",
+        args.iter()
+            .map(|a| a.as_ref().to_string_lossy().into_owned())
+            .collect::<Vec<_>>(),
+        text(&output)
+    );
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
 /// The Python interpreter with the independent decoders (installed by
 /// `deploy/test-prereqs.sh`; `EVSBOX_TEST_PYTHON` overrides it).
 pub fn python() -> PathBuf {

@@ -3,9 +3,7 @@
 //! queries (ground-truth poses), map points matched by descriptor reproject onto their matched
 //! keypoints with a median error under 1.5 px.
 
-use std::process::Command;
-
-use evsbox_e2e::{bin, text};
+use evsbox_e2e::evsbox_ok;
 use evsbox_mapserver::static_map::MappedMap;
 use evsbox_sim::layout::{read_poses, ColmapCamera};
 use evsbox_vision::camera::PinholeCamera;
@@ -16,17 +14,9 @@ use evsbox_vision::features::{
 use nalgebra::Point3;
 
 fn run(args: &[&str], out: &std::path::Path) -> String {
-    let output = Command::new(bin("evsbox"))
-        .args(args)
-        .arg(out)
-        .output()
-        .expect("run evsbox");
-    assert!(
-        output.status.success(),
-        "evsbox {args:?} failed: {}",
-        text(&output)
-    );
-    String::from_utf8_lossy(&output.stdout).into_owned()
+    let mut all: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_ref()).collect();
+    all.push(out.as_os_str());
+    evsbox_ok(&all)
 }
 
 #[test]

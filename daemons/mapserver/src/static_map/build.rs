@@ -261,12 +261,8 @@ pub fn build(
     report.tracks = tracks.len();
 
     let mut map = StaticMap {
-        version: 1,
-        cameras: Vec::new(),
-        images: Vec::new(),
-        points: Vec::new(),
         descriptor_kind: Some(DescriptorKind::Orb),
-        descriptors: Vec::new(),
+        ..StaticMap::empty()
     };
     // One COLMAP camera per distinct intrinsics.
     let mut camera_ids: Vec<(PinholeCamera, u32)> = Vec::new();

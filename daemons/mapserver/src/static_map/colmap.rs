@@ -161,14 +161,7 @@ fn field<T: std::str::FromStr>(
 }
 
 fn read_text(dir: &Path) -> Result<StaticMap, ColmapError> {
-    let mut map = StaticMap {
-        version: 1,
-        cameras: Vec::new(),
-        images: Vec::new(),
-        points: Vec::new(),
-        descriptor_kind: None,
-        descriptors: Vec::new(),
-    };
+    let mut map = StaticMap::empty();
     let path = dir.join("cameras.txt");
     let text = String::from_utf8_lossy(&read(&path)?).into_owned();
     let mut lines = Lines {
@@ -292,7 +285,17 @@ struct Reader<'a> {
     at: usize,
 }
 
-impl Reader<'_> {
+fn open_binary(dir: &Path, name: &str) -> Result<(PathBuf, Vec<u8>), ColmapError> {
+    let path = dir.join(name);
+    let bytes = read(&path)?;
+    Ok((path, bytes))
+}
+
+impl<'a> Reader<'a> {
+    fn new(path: &'a Path, bytes: &'a [u8]) -> Self {
+        Self { path, bytes, at: 0 }
+    }
+
     fn take(&mut self, n: usize) -> Result<&[u8], ColmapError> {
         let end = self
             .at
@@ -357,21 +360,9 @@ impl Reader<'_> {
 }
 
 fn read_binary(dir: &Path) -> Result<StaticMap, ColmapError> {
-    let mut map = StaticMap {
-        version: 1,
-        cameras: Vec::new(),
-        images: Vec::new(),
-        points: Vec::new(),
-        descriptor_kind: None,
-        descriptors: Vec::new(),
-    };
-    let path = dir.join("cameras.bin");
-    let bytes = read(&path)?;
-    let mut r = Reader {
-        path: &path,
-        bytes: &bytes,
-        at: 0,
-    };
+    let mut map = StaticMap::empty();
+    let (path, bytes) = open_binary(dir, "cameras.bin")?;
+    let mut r = Reader::new(&path, &bytes);
     for _ in 0..r.count(24)? {
         let id = r.u32()?;
         let model_id = r.i32()?;
@@ -393,13 +384,8 @@ fn read_binary(dir: &Path) -> Result<StaticMap, ColmapError> {
             params,
         });
     }
-    let path = dir.join("images.bin");
-    let bytes = read(&path)?;
-    let mut r = Reader {
-        path: &path,
-        bytes: &bytes,
-        at: 0,
-    };
+    let (path, bytes) = open_binary(dir, "images.bin")?;
+    let mut r = Reader::new(&path, &bytes);
     for _ in 0..r.count(64)? {
         let id = r.u32()?;
         let mut qvec = [0.0; 4];
@@ -441,13 +427,8 @@ fn read_binary(dir: &Path) -> Result<StaticMap, ColmapError> {
             observations,
         });
     }
-    let path = dir.join("points3D.bin");
-    let bytes = read(&path)?;
-    let mut r = Reader {
-        path: &path,
-        bytes: &bytes,
-        at: 0,
-    };
+    let (path, bytes) = open_binary(dir, "points3D.bin")?;
+    let mut r = Reader::new(&path, &bytes);
     for _ in 0..r.count(43)? {
         let id = r.u64()?;
         let xyz = [r.f64()?, r.f64()?, r.f64()?];

@@ -210,6 +210,18 @@ pub struct StaticMap {
 }
 
 impl StaticMap {
+    /// A map with nothing in it (version 1).
+    pub fn empty() -> Self {
+        Self {
+            version: 1,
+            cameras: Vec::new(),
+            images: Vec::new(),
+            points: Vec::new(),
+            descriptor_kind: None,
+            descriptors: Vec::new(),
+        }
+    }
+
     /// Axis-aligned bounds of the points (zeros when there are none).
     pub fn bounds(&self) -> ([f64; 3], [f64; 3]) {
         bounds_of(self.points.iter().map(|p| p.xyz))
