@@ -18,6 +18,9 @@ DEMO_DIR := .evsbox/demo
 demo: build
 	@test -f $(DEMO_DIR)/office/dataset.json || \
 		$(RELEASE_BIN)/evsbox sim --scene office --sessions week1 --duration 20 --out $(DEMO_DIR)/office
+	@test -f $(DEMO_DIR)/office.evsmap || \
+		$(RELEASE_BIN)/evsbox map build --images $(DEMO_DIR)/office/reference \
+			--poses $(DEMO_DIR)/office/reference/poses.csv --out $(DEMO_DIR)/office.evsmap
 	@$(RELEASE_BIN)/evsbox stop >/dev/null 2>&1 || true
 	$(RELEASE_BIN)/evsbox --config config/demo.toml run --detach
 	$(RELEASE_BIN)/evsbox status --wait-alive 20

@@ -1,19 +1,27 @@
-//! Map server stage: owns the static map (mapped read-only, zero-copy for readers) and the
-//! time-indexed dynamic map, and answers "global map at time t" (paper §5.3, §6.4–6.5).
-//! This release serves the snapshot service with an explicit "no static map loaded" answer and
-//! counts incoming dynamic features; the maps come with issue #6.
+//! Map server stage: owns the static map (verified, copied once into shared memory, where
+//! readers map it read-only and zero-copy) and the time-indexed dynamic layers, and answers
+//! "global map at time t" (paper §5.3, §6.4–6.5).
 //!
-//! Owns: the `[mapserver]` section and snapshot replies. Never: IPC (that is `main.rs`).
+//! Owns: the `[mapserver]` section, the layers and snapshot replies. Never: IPC (`main.rs`).
 #![warn(missing_docs)]
 
+pub mod dynamic_map;
 pub mod static_map;
 
-use evsbox_runtime::config::{ConfigError, Validate};
+use std::path::{Path, PathBuf};
+
+use evsbox_runtime::config::{invalid, ConfigError, Validate};
+use evsbox_schemas::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
 use evsbox_schemas::fixed_str::FixedStr;
-use evsbox_schemas::optimizer_to_mapserver::{MapSnapshotDescriptor, MapSnapshotRequest};
+use evsbox_schemas::optimizer_to_mapserver::{MapPoint, MapSnapshotDescriptor, MapSnapshotRequest};
 use serde::Deserialize;
 
-/// Snapshot status: no static map is loaded.
+use dynamic_map::{DynamicMap, DynamicMapConfig};
+use static_map::{MapFileError, MappedMap};
+
+/// Snapshot status: served.
+pub const STATUS_OK: u32 = 0;
+/// Snapshot status: no static map is loaded (the dynamic layers are still served).
 pub const STATUS_NO_STATIC_MAP: u32 = 1;
 
 /// `[mapserver]` section.
@@ -22,42 +30,342 @@ pub const STATUS_NO_STATIC_MAP: u32 = 1;
 pub struct MapServerConfig {
     /// Static map file, empty = none.
     pub static_map: String,
+    /// Directory for the shared-memory copy of the static map.
+    pub shared_dir: String,
+    /// Directory for the persisted dynamic layers, empty = not persisted.
+    pub state_dir: String,
+    /// Seconds between saves of the dynamic layers.
+    pub persist_interval_s: f64,
+    /// See [`DynamicMapConfig`].
+    pub short_term_s: f64,
+    /// See [`DynamicMapConfig`].
+    pub long_term_s: f64,
+    /// See [`DynamicMapConfig`].
+    pub stationary_radius_m: f64,
+    /// See [`DynamicMapConfig`].
+    pub max_dynamic_features: usize,
+    /// See [`DynamicMapConfig`].
+    pub max_scene_update_points: usize,
+    /// See [`DynamicMapConfig`].
+    pub downweight_radius_m: f64,
+    /// See [`DynamicMapConfig`].
+    pub downweight_factor: f32,
+}
+
+impl MapServerConfig {
+    /// The dynamic-layer part.
+    pub fn dynamic(&self) -> DynamicMapConfig {
+        DynamicMapConfig {
+            short_term_s: self.short_term_s,
+            long_term_s: self.long_term_s,
+            stationary_radius_m: self.stationary_radius_m,
+            max_dynamic_features: self.max_dynamic_features,
+            max_scene_update_points: self.max_scene_update_points,
+            downweight_radius_m: self.downweight_radius_m,
+            downweight_factor: self.downweight_factor,
+        }
+    }
 }
 
 impl Validate for MapServerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        Ok(())
+        if !self.persist_interval_s.is_finite() || self.persist_interval_s < 1.0 {
+            return Err(invalid(
+                "mapserver.persist_interval_s",
+                self.persist_interval_s,
+                "≥ 1",
+            ));
+        }
+        if self.shared_dir.is_empty() {
+            return Err(invalid(
+                "mapserver.shared_dir",
+                "\"\"",
+                "a directory on a shared-memory file system (/dev/shm)",
+            ));
+        }
+        self.dynamic()
+            .check()
+            .map_err(|m| invalid("mapserver", m, "see config/evsbox.toml"))
     }
 }
 
-/// The answer to a snapshot request while no map is loaded.
-pub fn snapshot_without_map(
-    request: &MapSnapshotRequest,
-    dynamic_version: u64,
-) -> MapSnapshotDescriptor {
-    let mut reply = MapSnapshotDescriptor::zeroed();
-    reply.query_id = request.query_id;
-    reply.t_us = request.t_us;
-    reply.dynamic_version = dynamic_version;
-    reply.status = STATUS_NO_STATIC_MAP;
-    reply.static_map_path = FixedStr::empty();
-    reply
+/// Why the static map could not be served.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The file.
+    #[error(transparent)]
+    File(#[from] MapFileError),
+    /// The shared copy.
+    #[error("cannot copy the static map into {dir}: {source}; check mapserver.shared_dir")]
+    Share {
+        /// Directory.
+        dir: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+/// The static map as served: a verified copy in shared memory, mapped.
+pub struct SharedStaticMap {
+    /// The mapped shared copy.
+    pub map: MappedMap,
+}
+
+impl SharedStaticMap {
+    /// Verifies `source`, copies it into `shared_dir` under a name of `domain` and its version
+    /// (once; a copy of the same version is reused), removes older copies of this domain, and
+    /// maps the copy.
+    pub fn load(source: &Path, shared_dir: &Path, domain: &str) -> Result<Self, LoadError> {
+        let original = MappedMap::open(source, true)?;
+        let prefix = format!("evsbox_{domain}_static_map_v");
+        let name = format!("{prefix}{}.evsmap", original.version());
+        let shared = shared_dir.join(&name);
+        let share_err = |source| LoadError::Share {
+            dir: shared_dir.to_path_buf(),
+            source,
+        };
+        let reusable = MappedMap::open(&shared, true)
+            .map(|m| m.version() == original.version() && m.file_bytes() == original.file_bytes())
+            .unwrap_or(false);
+        if !reusable {
+            let tmp = shared_dir.join(format!(".{name}.tmp-{}", std::process::id()));
+            std::fs::copy(source, &tmp).map_err(share_err)?;
+            std::fs::rename(&tmp, &shared).map_err(share_err)?;
+        }
+        if let Ok(entries) = std::fs::read_dir(shared_dir) {
+            for e in entries.flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix) && n != name {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        Ok(Self {
+            map: MappedMap::open(&shared, false)?,
+        })
+    }
+}
+
+/// The map server's state: static map, dynamic layers and the latest box time seen.
+pub struct MapServer {
+    static_map: Option<SharedStaticMap>,
+    dynamic: DynamicMap,
+    latest_t_us: u64,
+    scratch: Vec<MapPoint>,
+    state_file: Option<PathBuf>,
+}
+
+impl MapServer {
+    /// A server over `static_map` (None when none is configured or it failed to load).
+    pub fn new(config: &MapServerConfig, static_map: Option<SharedStaticMap>) -> Self {
+        let positions = static_map
+            .as_ref()
+            .map(|s| s.map.points().iter().map(|p| p.xyz).collect())
+            .unwrap_or_default();
+        let state_file = (!config.state_dir.is_empty())
+            .then(|| Path::new(&config.state_dir).join("dynamic_layers.bin"));
+        Self {
+            static_map,
+            dynamic: DynamicMap::new(config.dynamic(), positions),
+            latest_t_us: 0,
+            scratch: Vec::new(),
+            state_file,
+        }
+    }
+
+    /// Restores persisted layers; Ok(None) when there is no state file yet.
+    pub fn restore(&mut self) -> Result<Option<String>, String> {
+        let Some(path) = &self.state_file else {
+            return Ok(None);
+        };
+        if !path.exists() {
+            return Ok(None);
+        }
+        let version = self.static_version();
+        self.dynamic.load(path, version).map(Some)
+    }
+
+    /// Saves the layers (when a state directory is configured).
+    pub fn persist(&self) -> std::io::Result<()> {
+        match &self.state_file {
+            Some(path) => {
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                self.dynamic.save(path, self.static_version())
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Version of the static map served (0 = none).
+    pub fn static_version(&self) -> u64 {
+        self.static_map
+            .as_ref()
+            .map(|s| s.map.version())
+            .unwrap_or(0)
+    }
+
+    /// Version of the dynamic layers.
+    pub fn dynamic_version(&self) -> u64 {
+        self.dynamic.version()
+    }
+
+    /// Points of the static map.
+    pub fn static_points(&self) -> usize {
+        self.static_map
+            .as_ref()
+            .map(|s| s.map.points().len())
+            .unwrap_or(0)
+    }
+
+    /// Layer sizes and memory for the heartbeat.
+    pub fn layers(&self) -> (dynamic_map::LayerCounts, usize) {
+        (self.dynamic.counts(), self.dynamic.memory_bytes())
+    }
+
+    /// A frame of dynamic features from the depth stage.
+    pub fn on_features(&mut self, header: &DynamicFeaturesHeader, features: &[DynamicFeature]) {
+        self.latest_t_us = self.latest_t_us.max(header.t_us);
+        self.dynamic.insert(header.t_us, features);
+    }
+
+    /// Expires short-term features relative to the newest box time seen.
+    pub fn expire(&mut self) {
+        self.dynamic.expire(self.latest_t_us);
+    }
+
+    /// The reply to `request` and the points of its slice.
+    pub fn answer(&mut self, request: &MapSnapshotRequest) -> (MapSnapshotDescriptor, &[MapPoint]) {
+        let max = (request.max_points as usize).min(evsbox_schemas::services::MAX_SNAPSHOT_POINTS);
+        let truncated = self
+            .dynamic
+            .snapshot(request.t_us, request.layers, max, &mut self.scratch);
+        let mut reply = MapSnapshotDescriptor::zeroed();
+        reply.query_id = request.query_id;
+        reply.t_us = request.t_us;
+        reply.static_map_version = self.static_version();
+        reply.dynamic_version = self.dynamic.version();
+        reply.static_points = self.static_points() as u64;
+        use evsbox_schemas::optimizer_to_mapserver::MapLayer;
+        reply.scene_update_points = self
+            .scratch
+            .iter()
+            .filter(|p| p.layer == MapLayer::SceneUpdate as u32)
+            .count() as u32;
+        reply.dynamic_points = self
+            .scratch
+            .iter()
+            .filter(|p| p.layer == MapLayer::Dynamic as u32)
+            .count() as u32;
+        reply.truncated = truncated as u32;
+        match &self.static_map {
+            Some(s) => {
+                reply.status = STATUS_OK;
+                reply.static_map_path = FixedStr::new(&s.map.path().to_string_lossy());
+            }
+            None => {
+                reply.status = STATUS_NO_STATIC_MAP;
+                reply.static_map_path = FixedStr::empty();
+            }
+        }
+        (reply, &self.scratch)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use evsbox_runtime::config::EvsboxConfig;
+
+    fn config(dir: &Path) -> MapServerConfig {
+        let mut c: MapServerConfig = EvsboxConfig::load(None)
+            .unwrap()
+            .section("mapserver")
+            .unwrap();
+        c.shared_dir = dir.join("shm").display().to_string();
+        c.state_dir = dir.join("state").display().to_string();
+        std::fs::create_dir_all(&c.shared_dir).unwrap();
+        c
+    }
+
+    fn request(t_us: u64) -> MapSnapshotRequest {
+        let mut r = MapSnapshotRequest::zeroed();
+        r.query_id = 42;
+        r.t_us = t_us;
+        r.layers = 7;
+        r.max_points = 100;
+        r
+    }
 
     #[test]
-    fn reply_echoes_the_query_and_says_no_map() {
-        let mut request = MapSnapshotRequest::zeroed();
-        request.query_id = 42;
-        request.t_us = 7;
-        let reply = snapshot_without_map(&request, 3);
+    fn without_a_static_map_the_dynamic_layers_are_still_served() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut server = MapServer::new(&config(dir.path()), None);
+        let mut header = DynamicFeaturesHeader::zeroed();
+        header.t_us = 1_000_000;
+        let mut f: DynamicFeature = unsafe { core::mem::zeroed() };
+        f.track_id = 3;
+        server.on_features(&header, &[f]);
+        let (reply, points) = server.answer(&request(1_100_000));
         assert_eq!(
-            (reply.query_id, reply.t_us, reply.status),
-            (42, 7, STATUS_NO_STATIC_MAP)
+            (reply.query_id, reply.status, reply.dynamic_points),
+            (42, STATUS_NO_STATIC_MAP, 1)
         );
-        assert_eq!(reply.dynamic_version, 3);
+        assert_eq!(points.len(), 1);
+        assert!(reply.static_map_path.is_empty());
+    }
+
+    #[test]
+    fn static_map_is_shared_once_and_named_in_replies() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = config(dir.path());
+        let source = dir.path().join("venue.evsmap");
+        let mut map = static_map::StaticMap::empty();
+        map.version = 5;
+        map.points.push(static_map::model::Point {
+            id: 1,
+            xyz: [1.0, 2.0, 3.0],
+            rgb: [0; 3],
+            error: 0.1,
+            track: vec![],
+        });
+        static_map::format::write(&map, &source).unwrap();
+        let shared = SharedStaticMap::load(&source, Path::new(&c.shared_dir), "t").unwrap();
+        let path = shared.map.path().to_path_buf();
+        assert_eq!(path.file_name().unwrap(), "evsbox_t_static_map_v5.evsmap");
+        let mut server = MapServer::new(&c, Some(shared));
+        let (reply, _) = server.answer(&request(0));
+        assert_eq!(
+            (reply.status, reply.static_map_version, reply.static_points),
+            (STATUS_OK, 5, 1)
+        );
+        assert_eq!(reply.static_map_path.as_str(), path.to_str().unwrap());
+        // A corrupt source is refused with its reason; the shared copy is not replaced.
+        let mut bytes = std::fs::read(&source).unwrap();
+        let n = bytes.len();
+        bytes[n - 1] ^= 1;
+        std::fs::write(&source, bytes).unwrap();
+        let e = SharedStaticMap::load(&source, Path::new(&c.shared_dir), "t")
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("checksum"), "{e}");
+        assert!(MappedMap::open(&path, true).is_ok());
+    }
+
+    #[test]
+    fn layers_survive_a_restart() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = config(dir.path());
+        let mut server = MapServer::new(&c, None);
+        let mut header = DynamicFeaturesHeader::zeroed();
+        header.t_us = 500;
+        let f: DynamicFeature = unsafe { core::mem::zeroed() };
+        server.on_features(&header, &[f, f]);
+        server.persist().unwrap();
+        let mut again = MapServer::new(&c, None);
+        let said = again.restore().unwrap().unwrap();
+        assert!(said.contains("2 dynamic features"), "{said}");
+        assert_eq!(again.answer(&request(600)).1.len(), 2);
     }
 }

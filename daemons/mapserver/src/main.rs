@@ -1,24 +1,78 @@
 //! mapserver daemon: wires config, iceoryx2 and the stage logic.
 
+use std::path::Path;
+use std::time::{Duration, Instant};
+
 use anyhow::Context;
-use evsbox_mapserver::{snapshot_without_map, MapServerConfig};
+use evsbox_mapserver::{MapServer, MapServerConfig, SharedStaticMap};
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
+
+/// Expiry of short-term features and the heartbeat figures, every 200 ms.
+const HOUSEKEEPING: Duration = Duration::from_millis(200);
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start("mapserver", DaemonArgs::from_env(), &[MAP_VERSION]) {
         Err(StartError::ConfigChecked) => return Ok(()),
         other => other?,
     };
-    let _config: MapServerConfig = daemon.config.section("mapserver")?;
+    let config: MapServerConfig = daemon.config.section("mapserver")?;
+    let domain = daemon.config.runtime.domain.clone();
+    let static_map = if config.static_map.is_empty() {
+        daemon.health.set_state(DaemonState::Degraded);
+        daemon
+            .health
+            .note("no static map configured (mapserver.static_map): serving dynamic layers only");
+        None
+    } else {
+        let started = Instant::now();
+        match SharedStaticMap::load(
+            Path::new(&config.static_map),
+            Path::new(&config.shared_dir),
+            &domain,
+        ) {
+            Ok(map) => {
+                tracing::info!(
+                    points = map.map.points().len(),
+                    version = map.map.version(),
+                    shared = %map.map.path().display(),
+                    ms = started.elapsed().as_millis() as u64,
+                    "static map loaded"
+                );
+                Some(map)
+            }
+            Err(e) => {
+                // Keep serving the dynamic layers: a bad map file must not take the box down.
+                daemon.health.set_state(DaemonState::Degraded);
+                daemon.health.error(format!("static map not loaded: {e}"));
+                daemon
+                    .health
+                    .note("static map failed to load: see last_error");
+                None
+            }
+        }
+    };
+    let mut server = MapServer::new(&config, static_map);
+    match server.restore() {
+        Ok(Some(restored)) => tracing::info!(%restored, "dynamic layers restored"),
+        Ok(None) => {}
+        Err(e) => daemon.health.error(e),
+    }
+    if server.static_points() > 0 {
+        daemon.health.note(&format!(
+            "static map v{} with {} points",
+            server.static_version(),
+            server.static_points()
+        ));
+    }
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
         Inbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features subscriber")?;
     let mut versions = FixedOutbox::<MapVersionChanged>::open(&daemon.node, &MAP_VERSION)
         .context("map version")?;
     let snapshot = rpc::open_map_snapshot(&daemon.node)?;
-    let server = snapshot
+    let rpc_server = snapshot
         .server_builder()
         .initial_max_slice_len(MAX_SNAPSHOT_POINTS)
         .create()
@@ -27,53 +81,94 @@ fn main() -> anyhow::Result<()> {
         .listener_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("map snapshot wake-up listener: {e:?}"))?;
-    versions.send(MapVersionChanged::zeroed())?;
-    daemon.health.set_state(DaemonState::Degraded);
-    daemon
-        .health
-        .note("no static map loaded; maps not built yet (issue #6)");
-    let dynamic_version = 0u64;
-    let stop = daemon.run(&[features.listener(), &wakeup], |health, event| {
-        match event {
-            LoopEvent::Input(0) => match features.drain(|_, _| {}, |e| health.error(e)) {
-                Ok(n) => health.add("feature_msgs_in", n as u64),
-                Err(e) => health.error(e),
-            },
-            LoopEvent::Input(_) | LoopEvent::Tick => {
-                let _ = wakeup.try_wait(|_| {});
-                // Serve every waiting request; the tick also polls in case a wake-up was lost.
-                loop {
-                    let request = match server.receive() {
-                        Ok(Some(r)) => r,
-                        Ok(None) => break,
-                        Err(e) => {
-                            health.error(format!("snapshot receive: {e:?}"));
-                            break;
-                        }
-                    };
-                    if let Err(e) = request
-                        .payload()
-                        .header
-                        .check(MessageKind::MapSnapshotRequest)
-                    {
-                        health.error(e);
-                        continue;
+    let announce = |versions: &mut FixedOutbox<MapVersionChanged>, server: &MapServer| {
+        let mut v = MapVersionChanged::zeroed();
+        v.static_map_version = server.static_version();
+        v.dynamic_version = server.dynamic_version();
+        versions.send(v)
+    };
+    announce(&mut versions, &server)?;
+    let mut announced = server.dynamic_version();
+    let persist_every = Duration::from_secs_f64(config.persist_interval_s);
+    let timers = [HOUSEKEEPING, persist_every];
+    let stop =
+        daemon.run_with_timers(&[features.listener(), &wakeup], &timers, |health, event| {
+            match event {
+                LoopEvent::Input(0) => {
+                    let drained = features.drain(
+                        |header, slice| {
+                            let n = (header.count as usize).min(slice.len());
+                            server.on_features(header, &slice[..n]);
+                        },
+                        |e| health.error(e),
+                    );
+                    match drained {
+                        Ok(n) => health.add_with_rate("feature_msgs_in", n as u64),
+                        Err(e) => health.error(e),
                     }
-                    let reply = snapshot_without_map(request.payload(), dynamic_version);
-                    let sent = request.loan_slice_uninit(0).map(|mut r| {
-                        *r.user_header_mut() = reply;
-                        r.write_from_fn(|_| MapPoint::default())
-                    });
-                    match sent.map(|r| r.send()) {
-                        Ok(Ok(())) => health.add_with_rate("snapshots", 1),
-                        Ok(Err(e)) => health.error(format!("snapshot send: {e:?}")),
-                        Err(e) => health.error(format!("snapshot loan: {e:?}")),
+                }
+                LoopEvent::Input(_) | LoopEvent::Tick => {
+                    let _ = wakeup.try_wait(|_| {});
+                    // Serve every waiting request; the tick also polls in case a wake-up was lost.
+                    loop {
+                        let request = match rpc_server.receive() {
+                            Ok(Some(r)) => r,
+                            Ok(None) => break,
+                            Err(e) => {
+                                health.error(format!("snapshot receive: {e:?}"));
+                                break;
+                            }
+                        };
+                        if let Err(e) = request
+                            .payload()
+                            .header
+                            .check(MessageKind::MapSnapshotRequest)
+                        {
+                            health.error(e);
+                            continue;
+                        }
+                        let started = Instant::now();
+                        let (reply, points) = server.answer(request.payload());
+                        let sent = request.loan_slice_uninit(points.len()).map(|mut r| {
+                            *r.user_header_mut() = reply;
+                            r.write_from_fn(|i| points[i])
+                        });
+                        match sent.map(|r| r.send()) {
+                            Ok(Ok(())) => {
+                                health.add_with_rate("snapshots", 1);
+                                health.gauge("snapshot_us", started.elapsed().as_secs_f64() * 1e6);
+                            }
+                            Ok(Err(e)) => health.error(format!("snapshot send: {e:?}")),
+                            Err(e) => health.error(format!("snapshot loan: {e:?}")),
+                        }
+                    }
+                }
+                LoopEvent::Timer(0) => {
+                    server.expire();
+                    let (counts, memory) = server.layers();
+                    health.set_counter("static_points", server.static_points() as u64);
+                    health.set_counter("dynamic_points", counts.dynamic as u64);
+                    health.set_counter("scene_update_points", counts.scene_update as u64);
+                    health.set_counter("downweighted_static", counts.downweighted as u64);
+                    health.set_counter("evicted", counts.evicted);
+                    health.gauge("layers_mib", memory as f64 / (1 << 20) as f64);
+                    if server.dynamic_version() != announced {
+                        announced = server.dynamic_version();
+                        if let Err(e) = announce(&mut versions, &server) {
+                            health.error(e);
+                        }
+                    }
+                }
+                LoopEvent::Timer(_) => {
+                    if let Err(e) = server.persist() {
+                        health.error(format!("saving the dynamic layers: {e}"));
                     }
                 }
             }
-            LoopEvent::Timer(_) => {}
-        }
-    })?;
+        })?;
+    if let Err(e) = server.persist() {
+        tracing::error!(error = %e, "saving the dynamic layers at stop");
+    }
     tracing::info!(?stop, "mapserver stopped");
     Ok(())
 }
