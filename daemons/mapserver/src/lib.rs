@@ -24,7 +24,9 @@ pub const STATUS_OK: u32 = 0;
 /// Snapshot status: no static map is loaded (the dynamic layers are still served).
 pub const STATUS_NO_STATIC_MAP: u32 = 1;
 
-/// `[mapserver]` section.
+/// `[mapserver]` section. The dynamic-layer keys repeat [`DynamicMapConfig`]'s fields
+/// because serde cannot combine `flatten` with `deny_unknown_fields`, and refusing unknown
+/// keys matters more to an operator than one list of fields.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MapServerConfig {
