@@ -118,4 +118,34 @@ fn built_map_reprojects_into_held_out_phone_images() {
         close.len()
     );
     assert!(median < 1.5, "median reprojection error {median:.2} px");
+
+    // The same map through COLMAP's format and back, with descriptors recomputed from the
+    // images (`map import --images`): most points find their descriptor again.
+    let colmap = dir.path().join("colmap");
+    evsbox_ok(&[
+        "map".as_ref(),
+        "export".as_ref(),
+        map_path.as_os_str(),
+        "--colmap-txt".as_ref(),
+        colmap.as_os_str(),
+    ]);
+    let reimported = dir.path().join("reimported.evsmap");
+    let info: serde_json::Value = serde_json::from_str(&evsbox_ok(&[
+        "map".as_ref(),
+        "import".as_ref(),
+        "--colmap".as_ref(),
+        colmap.as_os_str(),
+        "--images".as_ref(),
+        reference.as_os_str(),
+        "--json".as_ref(),
+        "--out".as_ref(),
+        reimported.as_os_str(),
+    ]))
+    .unwrap();
+    assert_eq!(info["descriptor_kind"], "orb");
+    let kept = info["points"].as_u64().unwrap();
+    assert!(
+        kept as f64 >= 0.9 * points as f64,
+        "{kept} of {points} points got a descriptor"
+    );
 }
