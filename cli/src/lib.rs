@@ -6,6 +6,7 @@
 
 pub mod events;
 pub mod map;
+pub mod models;
 pub mod paths;
 pub mod progress;
 pub mod sim;

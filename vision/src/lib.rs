@@ -15,3 +15,4 @@ pub mod opencv_backend;
 pub mod pose;
 pub mod triangulation;
 pub mod undistort;
+pub mod xfeat;
