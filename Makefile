@@ -40,6 +40,7 @@ test: prereqs
 	bash deploy/test-prereqs.sh
 	$(CARGO) fmt --all -- --check
 	$(CARGO) build --workspace --bins
+	target/debug/evsbox models install xfeat --models-dir .evsbox/models
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 	$(CARGO) test --workspace
 

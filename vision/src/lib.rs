@@ -8,6 +8,7 @@
 //! binding check; PnP and fusion follow in their issues.
 #![warn(missing_docs)]
 
+pub mod backend;
 pub mod camera;
 pub mod features;
 pub mod onnx_runtime;

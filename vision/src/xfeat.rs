@@ -372,29 +372,29 @@ impl DescriptorMatcher for CosineMatcher {
             return Ok(Vec::new());
         }
         let (q, t) = (descriptor_matrix(query), descriptor_matrix(train));
-        let similarity = q.transpose() * &t; // query × train, one GEMM
-        let best_train: Vec<(usize, f32, f32)> = (0..similarity.nrows())
-            .map(|i| {
-                let row = similarity.row(i);
-                let (mut best, mut bi, mut second) = (f32::MIN, 0, f32::MIN);
-                for (j, &s) in row.iter().enumerate() {
-                    if s > best {
-                        second = best;
-                        best = s;
-                        bi = j;
-                    } else if s > second {
-                        second = s;
-                    }
+        let similarity = q.transpose() * &t; // query × train, one GEMM, column-major
+        let nq = similarity.nrows();
+        // One pass over the contiguous columns (one per train descriptor) finds both each
+        // query's best and second-best train and each train's best query.
+        let mut best_train = vec![(0usize, f32::MIN, f32::MIN); nq];
+        let mut best_query = Vec::with_capacity(similarity.ncols());
+        for (j, column) in similarity.column_iter().enumerate() {
+            let mut bq = 0;
+            for (i, &s) in column.iter().enumerate() {
+                let entry = &mut best_train[i];
+                if s > entry.1 {
+                    entry.2 = entry.1;
+                    entry.1 = s;
+                    entry.0 = j;
+                } else if s > entry.2 {
+                    entry.2 = s;
                 }
-                (bi, best, second)
-            })
-            .collect();
-        let best_query: Vec<usize> = (0..similarity.ncols())
-            .map(|j| {
-                let column = similarity.column(j);
-                (0..column.len()).fold(0, |b, i| if column[i] > column[b] { i } else { b })
-            })
-            .collect();
+                if s > column[bq] {
+                    bq = i;
+                }
+            }
+            best_query.push(bq);
+        }
         let mut out = Vec::new();
         for (i, &(j, best, second)) in best_train.iter().enumerate() {
             if best < self.min_similarity || best_query[j] != i {

@@ -2,6 +2,7 @@
 
 use anyhow::Context;
 use evsbox_depth::DepthConfig;
+use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::ipc::FixedInbox;
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
@@ -18,9 +19,22 @@ fn main() -> anyhow::Result<()> {
         FixedInbox::<Tracks>::open(&daemon.node, &TRACKS, 0).context("tracks subscriber")?;
     let _features: Outbox<DynamicFeature, DynamicFeaturesHeader> =
         Outbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features publisher")?;
+    let features: FeaturesSection = daemon.config.section("features")?;
+    let chosen = evsbox_vision::backend::choose_configured(
+        &features.backend,
+        &features.models_dir,
+        features.max_features,
+        features.intra_threads,
+    )?;
+    let feature_note = chosen.note.clone();
+    if chosen.fallback {
+        tracing::warn!(%feature_note, "feature backend");
+    } else {
+        tracing::info!(%feature_note, "feature backend");
+    }
     daemon.health.set_state(DaemonState::Degraded);
     daemon.health.note(&format!(
-        "backend {:?} configured; depth not built yet (issue #8): no features published",
+        "backend {:?} configured; {feature_note}; depth not built yet (issue #8): no features published",
         config.backend
     ));
     let stop = daemon.run(&[pairs.listener(), tracks.listener()], |health, event| {

@@ -1,6 +1,7 @@
 //! optimizer daemon: wires config, iceoryx2 and the stage logic.
 
 use evsbox_optimizer::{answer, OptimizerConfig};
+use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
@@ -20,9 +21,22 @@ fn main() -> anyhow::Result<()> {
         .listener_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("localize wake-up listener: {e:?}"))?;
+    let features: FeaturesSection = daemon.config.section("features")?;
+    let chosen = evsbox_vision::backend::choose_configured(
+        &features.backend,
+        &features.models_dir,
+        features.max_features,
+        features.intra_threads,
+    )?;
+    let feature_note = chosen.note.clone();
+    if chosen.fallback {
+        tracing::warn!(%feature_note, "feature backend");
+    } else {
+        tracing::info!(%feature_note, "feature backend");
+    }
     daemon.health.set_state(DaemonState::Degraded);
     daemon.health.note(&format!(
-        "method {:?} configured; solvers not built yet (issue #9): answers NotImplemented",
+        "method {:?} configured; {feature_note}; solvers not built yet (issue #9): answers NotImplemented",
         config.method
     ));
     let stop = daemon.run(&[&wakeup], |health, _event| {

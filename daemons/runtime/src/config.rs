@@ -150,6 +150,47 @@ impl Validate for LoggingSection {
     }
 }
 
+/// `[features]`: the local-feature backend every stage that extracts features uses.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturesSection {
+    /// "auto" (XFeat when installed, else ORB), "orb" or "xfeat" (refuse to start without it).
+    pub backend: String,
+    /// Where `evsbox models install` puts models.
+    pub models_dir: String,
+    /// Features per image.
+    pub max_features: usize,
+    /// ONNX Runtime intra-op threads per inference.
+    pub intra_threads: usize,
+}
+
+impl Validate for FeaturesSection {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !["auto", "orb", "xfeat"].contains(&self.backend.as_str()) {
+            return Err(invalid(
+                "features.backend",
+                &self.backend,
+                "\"auto\", \"orb\" or \"xfeat\"",
+            ));
+        }
+        if self.max_features == 0 || self.max_features > 100_000 {
+            return Err(invalid(
+                "features.max_features",
+                self.max_features,
+                "1..=100000",
+            ));
+        }
+        if self.intra_threads == 0 || self.intra_threads > 64 {
+            return Err(invalid(
+                "features.intra_threads",
+                self.intra_threads,
+                "1..=64",
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The whole configuration: typed common sections plus the raw table for daemon sections.
 #[derive(Debug, Clone)]
 pub struct EvsboxConfig {
