@@ -42,6 +42,17 @@ pub struct Chosen {
     pub fallback: bool,
 }
 
+impl Chosen {
+    /// Says the choice once in the log: a warning for a fallback.
+    pub fn log(&self) {
+        if self.fallback {
+            tracing::warn!(feature_note = %self.note, "feature backend");
+        } else {
+            tracing::info!(feature_note = %self.note, "feature backend");
+        }
+    }
+}
+
 /// The extractor for `preference`, and a sentence saying what was chosen and why.
 pub fn choose_extractor(
     preference: Preference,

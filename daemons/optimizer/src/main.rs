@@ -28,12 +28,8 @@ fn main() -> anyhow::Result<()> {
         features.max_features,
         features.intra_threads,
     )?;
-    let feature_note = chosen.note.clone();
-    if chosen.fallback {
-        tracing::warn!(%feature_note, "feature backend");
-    } else {
-        tracing::info!(%feature_note, "feature backend");
-    }
+    chosen.log();
+    let feature_note = &chosen.note;
     daemon.health.set_state(DaemonState::Degraded);
     daemon.health.note(&format!(
         "method {:?} configured; {feature_note}; solvers not built yet (issue #9): answers NotImplemented",
