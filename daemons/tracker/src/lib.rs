@@ -1,9 +1,13 @@
 //! Tracker stage (a *task*): cross-modal RGB+event tracking of moving objects (paper §5.2).
-//! This release wires the stage (FramePairs in, Tracks out) and publishes no tracks: the
-//! classical and ONNX backends come with issue #8, and the heartbeat says so.
+//! The classical backend's pieces are here — detection on the event count image
+//! (`detect.rs`) and Kalman/Hungarian multi-object tracking (`tracking.rs`); the daemon wiring,
+//! the RGB confirmation and the ONNX backend come with the rest of issue #8.
 //!
 //! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
+
+pub mod detect;
+pub mod tracking;
 
 use evsbox_runtime::config::{ConfigError, Validate};
 use serde::Deserialize;

@@ -1,0 +1,285 @@
+//! Multi-object tracking of the detections (SORT-style): a constant-velocity Kalman filter per
+//! track on the box centre (size smoothed), optimal assignment of detections to predicted
+//! tracks by the Hungarian method on IoU, tracks born tentative and confirmed after a few hits,
+//! ended after a few misses. Ids are never reused.
+//!
+//! Owns: track state and ids. Never: detection or IPC.
+
+use nalgebra::{Matrix2x4, Matrix4, Vector2, Vector4};
+use pathfinding::kuhn_munkres::kuhn_munkres;
+use pathfinding::matrix::Matrix;
+use serde::Deserialize;
+
+use crate::detect::{BoundingBox, Detection};
+
+/// Knobs of the tracker (`[tracker]` keys).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackingConfig {
+    /// Smallest IoU of an accepted assignment.
+    pub min_iou: f32,
+    /// Hits before a track is reported.
+    pub confirm_hits: u32,
+    /// Misses after which a track ends.
+    pub max_missed: u32,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        Self {
+            min_iou: 0.2,
+            confirm_hits: 2,
+            max_missed: 5,
+        }
+    }
+}
+
+/// One track's state.
+#[derive(Debug, Clone)]
+pub struct TrackState {
+    /// Id.
+    pub id: u64,
+    /// (cx, cy, vx, vy) in px and px/s.
+    state: Vector4<f64>,
+    covariance: Matrix4<f64>,
+    size: (f32, f32),
+    /// Frames seen.
+    pub hits: u32,
+    /// Frames since born.
+    pub age: u32,
+    /// Frames since the last match.
+    pub missed: u32,
+    /// Last detection score.
+    pub score: f32,
+}
+
+impl TrackState {
+    /// Predicted or updated box.
+    pub fn bbox(&self) -> BoundingBox {
+        BoundingBox {
+            x: self.state[0] as f32 - self.size.0 / 2.0,
+            y: self.state[1] as f32 - self.size.1 / 2.0,
+            w: self.size.0,
+            h: self.size.1,
+        }
+    }
+
+    /// Velocity, px/s.
+    pub fn velocity(&self) -> (f32, f32) {
+        (self.state[2] as f32, self.state[3] as f32)
+    }
+}
+
+/// The multi-object tracker.
+pub struct MultiTracker {
+    config: TrackingConfig,
+    tracks: Vec<TrackState>,
+    next_id: u64,
+    last_t_us: Option<u64>,
+}
+
+const MEASUREMENT_NOISE: f64 = 4.0; // px², box centre
+const ACCELERATION_NOISE: f64 = 4.0e4; // (px/s²)², people turning and stopping
+
+impl MultiTracker {
+    /// No tracks.
+    pub fn new(config: TrackingConfig) -> Self {
+        Self {
+            config,
+            tracks: Vec::new(),
+            next_id: 1,
+            last_t_us: None,
+        }
+    }
+
+    /// Tracks now (confirmed and tentative).
+    pub fn tracks(&self) -> &[TrackState] {
+        &self.tracks
+    }
+
+    /// Confirmed tracks, the ones to publish.
+    pub fn confirmed(&self) -> impl Iterator<Item = &TrackState> {
+        let hits = self.config.confirm_hits;
+        self.tracks
+            .iter()
+            .filter(move |t| t.hits >= hits && t.missed == 0)
+    }
+
+    fn predict(&mut self, dt: f64) {
+        let f = Matrix4::new(
+            1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        );
+        let (dt2, dt3, dt4) = (dt * dt, dt * dt * dt, dt * dt * dt * dt);
+        let q = ACCELERATION_NOISE
+            * Matrix4::new(
+                dt4 / 4.0,
+                0.0,
+                dt3 / 2.0,
+                0.0,
+                0.0,
+                dt4 / 4.0,
+                0.0,
+                dt3 / 2.0,
+                dt3 / 2.0,
+                0.0,
+                dt2,
+                0.0,
+                0.0,
+                dt3 / 2.0,
+                0.0,
+                dt2,
+            );
+        for t in &mut self.tracks {
+            t.state = f * t.state;
+            t.covariance = f * t.covariance * f.transpose() + q;
+        }
+    }
+
+    /// Advances to the frame at `t_us` with its detections.
+    pub fn update(&mut self, t_us: u64, detections: &[Detection]) {
+        let dt = match self.last_t_us {
+            Some(prev) if t_us > prev => (t_us - prev) as f64 * 1e-6,
+            _ => 0.0,
+        };
+        self.last_t_us = Some(t_us);
+        self.predict(dt);
+        // Hungarian assignment maximizing IoU (scaled to integers); rows ≤ columns.
+        let (nt, nd) = (self.tracks.len(), detections.len());
+        let mut assigned_det: Vec<Option<usize>> = vec![None; nt];
+        if nt > 0 && nd > 0 {
+            let iou: Vec<Vec<i64>> = self
+                .tracks
+                .iter()
+                .map(|t| {
+                    let b = t.bbox();
+                    detections
+                        .iter()
+                        .map(|d| (b.iou(&d.bbox) * 10_000.0) as i64)
+                        .collect()
+                })
+                .collect();
+            let transpose = nt > nd;
+            let rows: Vec<Vec<i64>> = if transpose {
+                (0..nd)
+                    .map(|j| (0..nt).map(|i| iou[i][j]).collect())
+                    .collect()
+            } else {
+                iou.clone()
+            };
+            if let Ok(weights) = Matrix::from_rows(rows) {
+                let (_, assignment) = kuhn_munkres(&weights);
+                for (r, &c) in assignment.iter().enumerate() {
+                    let (ti, di) = if transpose { (c, r) } else { (r, c) };
+                    if iou[ti][di] as f32 / 10_000.0 >= self.config.min_iou {
+                        assigned_det[ti] = Some(di);
+                    }
+                }
+            }
+        }
+        let mut used = vec![false; nd];
+        let h = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
+        for (t, assigned) in self.tracks.iter_mut().zip(&assigned_det) {
+            t.age += 1;
+            match assigned {
+                Some(di) => {
+                    used[*di] = true;
+                    let d = &detections[*di];
+                    let (cx, cy) = d.bbox.centre();
+                    let z = Vector2::new(cx as f64, cy as f64);
+                    let s = h * t.covariance * h.transpose()
+                        + nalgebra::Matrix2::identity() * MEASUREMENT_NOISE;
+                    if let Some(s_inv) = s.try_inverse() {
+                        let k = t.covariance * h.transpose() * s_inv;
+                        t.state += k * (z - h * t.state);
+                        t.covariance = (Matrix4::identity() - k * h) * t.covariance;
+                    }
+                    t.size = (
+                        0.6 * t.size.0 + 0.4 * d.bbox.w,
+                        0.6 * t.size.1 + 0.4 * d.bbox.h,
+                    );
+                    t.hits += 1;
+                    t.missed = 0;
+                    t.score = d.score;
+                }
+                None => t.missed += 1,
+            }
+        }
+        let (confirm, max_missed) = (self.config.confirm_hits, self.config.max_missed);
+        self.tracks
+            .retain(|t| t.missed <= max_missed && !(t.hits < confirm && t.missed > 0));
+        for (d, used) in detections.iter().zip(used) {
+            if used {
+                continue;
+            }
+            let (cx, cy) = d.bbox.centre();
+            self.tracks.push(TrackState {
+                id: self.next_id,
+                state: Vector4::new(cx as f64, cy as f64, 0.0, 0.0),
+                covariance: Matrix4::from_diagonal(&Vector4::new(25.0, 25.0, 1.0e4, 1.0e4)),
+                size: (d.bbox.w, d.bbox.h),
+                hits: 1,
+                age: 0,
+                missed: 0,
+                score: d.score,
+            });
+            self.next_id += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn det(x: f32, y: f32) -> Detection {
+        Detection {
+            bbox: BoundingBox {
+                x,
+                y,
+                w: 20.0,
+                h: 40.0,
+            },
+            events: 100,
+            score: 1.0,
+        }
+    }
+
+    #[test]
+    fn two_crossing_walkers_keep_their_ids() {
+        let mut mot = MultiTracker::new(TrackingConfig::default());
+        let mut ids_at_end = Vec::new();
+        for k in 0..40u64 {
+            let t = k * 33_333;
+            // A moves right, B moves left, on rows far enough apart to stay separable.
+            let a = det(10.0 + 3.0 * k as f32, 20.0);
+            let b = det(130.0 - 3.0 * k as f32, 70.0);
+            let dets = if k == 15 { vec![a] } else { vec![a, b] }; // B missed once
+            mot.update(t, &dets);
+            if k == 39 {
+                ids_at_end = mot.confirmed().map(|t| (t.id, t.bbox().y)).collect();
+            }
+        }
+        ids_at_end.sort_by(|a, b| a.1.total_cmp(&b.1));
+        assert_eq!(
+            ids_at_end.iter().map(|t| t.0).collect::<Vec<_>>(),
+            vec![1, 2],
+            "ids kept through a miss"
+        );
+        let a = mot.tracks().iter().find(|t| t.id == 1).unwrap();
+        assert!(
+            (a.velocity().0 - 90.0).abs() < 10.0,
+            "velocity {:?}",
+            a.velocity()
+        );
+    }
+
+    #[test]
+    fn a_single_spurious_detection_is_never_confirmed() {
+        let mut mot = MultiTracker::new(TrackingConfig::default());
+        mot.update(0, &[det(50.0, 50.0)]);
+        mot.update(33_333, &[]);
+        mot.update(66_666, &[]);
+        assert_eq!(mot.confirmed().count(), 0);
+        assert!(mot.tracks().is_empty());
+    }
+}
