@@ -1,11 +1,13 @@
 //! Tracker stage (a *task*): cross-modal RGB+event tracking of moving objects (paper §5.2).
-//! The classical backend's pieces are here — detection on the event count image
-//! (`detect.rs`) and Kalman/Hungarian multi-object tracking (`tracking.rs`); the daemon wiring,
-//! the RGB confirmation and the ONNX backend come with the rest of issue #8.
+//! The classical backend runs: detection on the event count image (`detect.rs`),
+//! Kalman/Hungarian multi-object tracking (`tracking.rs`), one step per frame pair
+//! (`classical.rs`). The RGB confirmation, the splitting of blobs where people overlap, and the
+//! ONNX backend come with the rest of issue #8.
 //!
 //! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod classical;
 pub mod detect;
 pub mod tracking;
 
@@ -28,10 +30,73 @@ pub enum TrackerBackend {
 pub struct TrackerConfig {
     /// Backend.
     pub backend: TrackerBackend,
+    /// See [`detect::DetectorConfig`].
+    pub cell_fraction: f32,
+    /// See [`detect::DetectorConfig`].
+    pub min_cell_events: u32,
+    /// See [`detect::DetectorConfig`].
+    pub density_factor: f32,
+    /// See [`detect::DetectorConfig`].
+    pub min_cells: usize,
+    /// See [`tracking::TrackingConfig`].
+    pub min_iou: f32,
+    /// See [`tracking::TrackingConfig`].
+    pub confirm_hits: u32,
+    /// See [`tracking::TrackingConfig`].
+    pub max_missed: u32,
+}
+
+impl TrackerConfig {
+    /// The detector part.
+    pub fn detector(&self) -> detect::DetectorConfig {
+        detect::DetectorConfig {
+            cell_fraction: self.cell_fraction,
+            min_cell_events: self.min_cell_events,
+            density_factor: self.density_factor,
+            min_cells: self.min_cells,
+        }
+    }
+
+    /// The multi-object tracking part.
+    pub fn tracking(&self) -> tracking::TrackingConfig {
+        tracking::TrackingConfig {
+            min_iou: self.min_iou,
+            confirm_hits: self.confirm_hits,
+            max_missed: self.max_missed,
+        }
+    }
 }
 
 impl Validate for TrackerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
+        use evsbox_runtime::config::invalid;
+        if !(self.cell_fraction > 0.0 && self.cell_fraction <= 0.1) {
+            return Err(invalid(
+                "tracker.cell_fraction",
+                self.cell_fraction,
+                "within (0, 0.1]",
+            ));
+        }
+        if !(self.density_factor >= 1.0 && self.density_factor.is_finite()) {
+            return Err(invalid(
+                "tracker.density_factor",
+                self.density_factor,
+                "≥ 1",
+            ));
+        }
+        if self.min_cells == 0 {
+            return Err(invalid("tracker.min_cells", self.min_cells, "≥ 1"));
+        }
+        if !(self.min_iou > 0.0 && self.min_iou < 1.0) {
+            return Err(invalid("tracker.min_iou", self.min_iou, "within (0, 1)"));
+        }
+        if self.confirm_hits == 0 || self.max_missed > 1000 {
+            return Err(invalid(
+                "tracker.confirm_hits",
+                self.confirm_hits,
+                "≥ 1, with max_missed ≤ 1000",
+            ));
+        }
         Ok(())
     }
 }

@@ -4,7 +4,8 @@ use anyhow::Context;
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
-use evsbox_tracker::TrackerConfig;
+use evsbox_tracker::classical::ClassicalTracker;
+use evsbox_tracker::{TrackerBackend, TrackerConfig};
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start("tracker", DaemonArgs::from_env(), &[TRACKS]) {
@@ -14,17 +15,48 @@ fn main() -> anyhow::Result<()> {
     let config: TrackerConfig = daemon.config.section("tracker")?;
     let pairs: Inbox<u8, FramePairHeader> =
         Inbox::open(&daemon.node, &FRAME_PAIRS).context("frame pair subscriber")?;
-    let _tracks = FixedOutbox::<Tracks>::open(&daemon.node, &TRACKS).context("tracks publisher")?;
+    let mut tracks_out =
+        FixedOutbox::<Tracks>::open(&daemon.node, &TRACKS).context("tracks publisher")?;
+    let mut tracker = ClassicalTracker::new(config.detector(), config.tracking());
     daemon.health.set_state(DaemonState::Degraded);
-    daemon.health.note(&format!(
-        "backend {:?} configured; tracking not built yet (issue #8): no tracks published",
-        config.backend
-    ));
+    daemon.health.note(match config.backend {
+        TrackerBackend::Classical => {
+            "classical backend (event density + Kalman/Hungarian); RGB confirmation and blob splitting not built yet (issue #8)"
+        }
+        TrackerBackend::Onnx => {
+            "ONNX backend not built yet (issue #8): running the classical backend instead"
+        }
+    });
     let stop = daemon.run(&[pairs.listener()], |health, event| {
         if let LoopEvent::Input(_) = event {
-            match pairs.drain(|_, _| {}, |e| health.error(e)) {
+            let mut outgoing = Vec::new();
+            let mut refused = Vec::new();
+            let mut rejected = Vec::new();
+            let drained = pairs.drain(
+                |header, payload| {
+                    let started = std::time::Instant::now();
+                    match tracker.process(header, payload) {
+                        Ok(t) => outgoing.push((t, started.elapsed())),
+                        Err(e) => refused.push(e.to_string()),
+                    }
+                },
+                |e| rejected.push(e.to_string()),
+            );
+            for e in refused.into_iter().chain(rejected) {
+                health.error(e);
+            }
+            match drained {
                 Ok(n) => health.add_with_rate("frame_pairs_in", n as u64),
                 Err(e) => health.error(e),
+            }
+            for (tracks, took) in outgoing {
+                health.gauge("frame_ms", took.as_secs_f64() * 1e3);
+                health.set_counter("tracks", tracks.count as u64);
+                health.set_counter("detections", tracker.last_detections as u64);
+                match tracks_out.send(tracks) {
+                    Ok(()) => health.add_with_rate("tracks_msgs", 1),
+                    Err(e) => health.error(e),
+                }
             }
         }
     })?;
