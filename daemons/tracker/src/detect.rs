@@ -51,6 +51,8 @@ pub struct Detection {
     pub events: u32,
     /// Share of its cells that are active, 0..1.
     pub score: f32,
+    /// Cut out of a larger blob by the tracker (never starts a track of its own).
+    pub split: bool,
 }
 
 /// Knobs of the detector (`[tracker]` keys).
@@ -180,6 +182,7 @@ pub fn detect(
             bbox,
             events,
             score: active_cells as f32 / cells.max(1) as f32,
+            split: false,
         });
     }
     detections

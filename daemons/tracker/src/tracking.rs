@@ -135,6 +135,50 @@ impl MultiTracker {
         }
     }
 
+    /// Where people overlap in the image their events form one blob: a detection that holds the
+    /// predicted centres of two or more confirmed tracks is replaced by those tracks' predicted
+    /// boxes, clipped to it, so that each track keeps its own detection through the overlap.
+    fn split_merged(&self, detections: &[Detection]) -> Vec<Detection> {
+        let mut out = Vec::with_capacity(detections.len());
+        for d in detections {
+            let b = d.bbox;
+            let inside: Vec<BoundingBox> = self
+                .tracks
+                .iter()
+                .filter(|t| t.hits >= self.config.confirm_hits)
+                .map(|t| t.bbox())
+                .filter(|p| {
+                    let (cx, cy) = p.centre();
+                    cx >= b.x && cx <= b.x + b.w && cy >= b.y && cy <= b.y + b.h
+                })
+                .collect();
+            if inside.len() < 2 {
+                out.push(*d);
+                continue;
+            }
+            for p in inside {
+                let x0 = p.x.max(b.x);
+                let y0 = p.y.max(b.y);
+                let x1 = (p.x + p.w).min(b.x + b.w);
+                let y1 = (p.y + p.h).min(b.y + b.h);
+                if x1 > x0 && y1 > y0 {
+                    out.push(Detection {
+                        bbox: BoundingBox {
+                            x: x0,
+                            y: y0,
+                            w: x1 - x0,
+                            h: y1 - y0,
+                        },
+                        events: d.events,
+                        score: d.score,
+                        split: true,
+                    });
+                }
+            }
+        }
+        out
+    }
+
     /// Advances to the frame at `t_us` with its detections.
     pub fn update(&mut self, t_us: u64, detections: &[Detection]) {
         let dt = match self.last_t_us {
@@ -143,6 +187,8 @@ impl MultiTracker {
         };
         self.last_t_us = Some(t_us);
         self.predict(dt);
+        let split = self.split_merged(detections);
+        let detections = &split[..];
         // Hungarian assignment maximizing IoU (scaled to integers); rows ≤ columns.
         let (nt, nd) = (self.tracks.len(), detections.len());
         let mut assigned_det: Vec<Option<usize>> = vec![None; nt];
@@ -208,7 +254,7 @@ impl MultiTracker {
         self.tracks
             .retain(|t| t.missed <= max_missed && !(t.hits < confirm && t.missed > 0));
         for (d, used) in detections.iter().zip(used) {
-            if used {
+            if used || d.split {
                 continue;
             }
             let (cx, cy) = d.bbox.centre();
@@ -241,6 +287,7 @@ mod tests {
             },
             events: 100,
             score: 1.0,
+            split: false,
         }
     }
 

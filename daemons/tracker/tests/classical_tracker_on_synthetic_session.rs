@@ -3,10 +3,13 @@
 //! tracking, then precision and recall at IoU ≥ 0.5 against the ground-truth event-camera
 //! boxes of people who show at least 200 pixels, and id switches.
 //!
-//! Where it stands (issue #8 is open): people who overlap in the image merge into one blob,
-//! which costs most of the recall in the crowded office (measured: recall 0.25, precision 0.51,
-//! 2 id switches). The bounds below hold that level so that a regression shows; issue #8's
-//! target is recall ≥ 0.8, which needs blob splitting by predicted tracks and the RGB check.
+//! Where it stands (issue #8 is open): people who overlap in the image merge into one blob;
+//! splitting a blob by the predicted boxes of the confirmed tracks inside it raised recall from
+//! 0.25 to 0.56 in the crowded office, at a precision of 0.33 (split boxes often overlap their
+//! person by less than IoU 0.5, so they count as a miss and a false positive), 5 id switches.
+//! The bounds below hold that level so that a regression shows; issue #8's target is recall
+//! ≥ 0.8, which needs better splitting (per-pixel assignment, motion direction) and the RGB
+//! check.
 
 use std::collections::HashMap;
 
@@ -69,26 +72,33 @@ fn classical_tracker_finds_the_walking_people() {
             )
         })
         .collect();
+    // People showing ≥ 200 px must be found; smaller ones are "don't care": a track on them
+    // is neither a hit nor a false positive.
     let mut truth: HashMap<u64, Vec<(u32, BoundingBox)>> = HashMap::new();
-    for l in std::fs::read_to_string(session.join("gt/objects.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-    {
+    let mut dont_care: HashMap<u64, Vec<BoundingBox>> = HashMap::new();
+    let objects = std::fs::read_to_string(session.join("gt/objects.csv")).unwrap();
+    for l in objects.lines().skip(1) {
         let f: Vec<&str> = l.split(',').collect();
-        if f[20].parse::<u32>().unwrap_or(0) < 200 {
+        let pixels = f[20].parse::<u32>().unwrap_or(0);
+        if pixels == 0 {
             continue;
         }
         let n = |i: usize| f[i].parse::<f32>().unwrap();
-        truth.entry(f[0].parse().unwrap()).or_default().push((
-            f[2].parse().unwrap(),
-            BoundingBox {
-                x: n(16),
-                y: n(17),
-                w: n(18) - n(16) + 1.0,
-                h: n(19) - n(17) + 1.0,
-            },
-        ));
+        let b = BoundingBox {
+            x: n(16),
+            y: n(17),
+            w: n(18) - n(16) + 1.0,
+            h: n(19) - n(17) + 1.0,
+        };
+        let frame: u64 = f[0].parse().unwrap();
+        if pixels < 200 {
+            dont_care.entry(frame).or_default().push(b);
+        } else {
+            truth
+                .entry(frame)
+                .or_default()
+                .push((f[2].parse().unwrap(), b));
+        }
     }
     let mut mot = MultiTracker::new(TrackingConfig::default());
     let (mut tp, mut fp, mut fn_, mut switches) = (0, 0, 0, 0);
@@ -135,12 +145,17 @@ fn classical_tracker_finds_the_walking_people() {
                 _ => fn_ += 1,
             }
         }
-        fp += matched.iter().filter(|m| !**m).count();
+        let small = dont_care.get(&frame).cloned().unwrap_or_default();
+        fp += tracks
+            .iter()
+            .zip(&matched)
+            .filter(|(t, m)| !**m && !small.iter().any(|b| t.1.iou(b) >= 0.5))
+            .count();
     }
     let recall = tp as f64 / (tp + fn_).max(1) as f64;
     let precision = tp as f64 / (tp + fp).max(1) as f64;
     eprintln!("classical tracker: recall {recall:.3}, precision {precision:.3} (tp {tp}, fp {fp}, fn {fn_}), id switches {switches}");
     assert!(tp + fn_ > 100, "too few ground-truth boxes: {}", tp + fn_);
-    assert!(recall >= 0.2, "recall {recall:.3}");
-    assert!(precision >= 0.4, "precision {precision:.3}");
+    assert!(recall >= 0.45, "recall {recall:.3}");
+    assert!(precision >= 0.25, "precision {precision:.3}");
 }
