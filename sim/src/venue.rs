@@ -344,6 +344,7 @@ impl Venue {
                 square_m: square_m as f32,
             },
         );
+        // Invariant: `structure()` pushed the poster on the line above.
         let poster_solid = b.structure.last().cloned().expect("just pushed");
         let mut corners = Vec::new();
         for row in 1..squares[1] {
