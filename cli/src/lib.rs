@@ -4,6 +4,7 @@
 //! Owns: process supervision and heartbeat interpretation. Never: stage logic.
 #![warn(missing_docs)]
 
+pub mod eval;
 pub mod events;
 pub mod map;
 pub mod models;
