@@ -96,8 +96,9 @@ pub fn detect(
     for y in 0..height {
         let row = &counts[y * width..(y + 1) * width];
         let crow = &mut sums[(y / cell) * cw..(y / cell + 1) * cw];
-        for (x, &c) in row.iter().enumerate() {
-            crow[x / cell] += c as u32;
+        // One slice per cell: no division per pixel, and a sum the compiler vectorizes.
+        for (sum, chunk) in crow.iter_mut().zip(row.chunks(cell)) {
+            *sum += chunk.iter().map(|&c| c as u32).sum::<u32>();
         }
     }
     let mean = sums.iter().map(|&s| s as f64).sum::<f64>() / sums.len() as f64;
