@@ -21,7 +21,7 @@ fn frame(k: usize, w: usize, h: usize) -> Vec<u16> {
         let (x0, y0) = ((60 + b * 97 + 4 * k) % (w - 80), 100 + (b * 37) % (h - 340));
         for y in y0..y0 + 220 {
             for x in x0..x0 + 70 {
-                if (x * 7 + y * 13 + k) % 3 != 0 {
+                if !(x * 7 + y * 13 + k).is_multiple_of(3) {
                     counts[y * w + x] += 2;
                 }
             }
