@@ -25,6 +25,14 @@ fn human_bytes(b: u64) -> String {
     }
 }
 
+fn percent(done: u64, total: u64) -> f64 {
+    if total > 0 {
+        100.0 * done as f64 / total as f64
+    } else {
+        100.0
+    }
+}
+
 impl Progress {
     /// Starts timing `label`.
     pub fn new(label: &str) -> Self {
@@ -38,24 +46,8 @@ impl Progress {
 
     /// Reports `done` of `total` bytes.
     pub fn update(&mut self, done: u64, total: u64) {
-        let now = Instant::now();
-        if now.duration_since(self.started) < Duration::from_secs(1) {
-            return;
-        }
-        if self
-            .last_draw
-            .is_some_and(|t| now.duration_since(t) < Duration::from_millis(500))
-        {
-            return;
-        }
-        self.last_draw = Some(now);
-        self.drew = true;
-        let secs = now.duration_since(self.started).as_secs_f64();
-        let percent = if total > 0 {
-            100.0 * done as f64 / total as f64
-        } else {
-            100.0
-        };
+        let Some(secs) = self.due() else { return };
+        let percent = percent(done, total);
         let _ = write!(
             std::io::stderr(),
             "\r{}: {percent:5.1}% ({} of {}, {}/s)   ",
@@ -68,28 +60,31 @@ impl Progress {
 
     /// Reports `done` of `total` items of `stage` (a job of several stages).
     pub fn update_stage(&mut self, stage: &str, done: u64, total: u64) {
+        let Some(secs) = self.due() else { return };
+        let percent = percent(done, total);
+        let _ = write!(
+            std::io::stderr(),
+            "\r{}: {stage} {percent:5.1}%, {secs:.0} s elapsed{}",
+            self.label,
+            " ".repeat(10)
+        );
+    }
+
+    /// Seconds since the start when a line is due (after the first second, at most twice a
+    /// second), marking it drawn; None otherwise.
+    fn due(&mut self) -> Option<f64> {
         let now = Instant::now();
-        if now.duration_since(self.started) < Duration::from_secs(1)
+        let elapsed = now.duration_since(self.started);
+        if elapsed < Duration::from_secs(1)
             || self
                 .last_draw
                 .is_some_and(|t| now.duration_since(t) < Duration::from_millis(500))
         {
-            return;
+            return None;
         }
         self.last_draw = Some(now);
         self.drew = true;
-        let percent = if total > 0 {
-            100.0 * done as f64 / total as f64
-        } else {
-            100.0
-        };
-        let _ = write!(
-            std::io::stderr(),
-            "\r{}: {stage} {percent:5.1}%, {:.0} s elapsed{}",
-            self.label,
-            now.duration_since(self.started).as_secs_f64(),
-            " ".repeat(10)
-        );
+        Some(elapsed.as_secs_f64())
     }
 
     /// Ends the line if one was drawn.

@@ -34,7 +34,6 @@ fn bench(c: &mut Criterion) {
             lighting: &lighting,
         };
         let movers: Vec<_> = walkers.iter().map(|w| w.solid_at(1.0)).collect();
-        let all: Vec<u32> = (0..movers.len() as u32).collect();
         let mut group = c.benchmark_group(format!("event_camera_{label}"));
         group.sample_size(10);
         group.bench_function("baseline_full_render", |b| b.iter(|| render(&shot)));
@@ -43,7 +42,7 @@ fn bench(c: &mut Criterion) {
                 let mut n = 0.0f32;
                 for tile in overlay.tiles_of(&movers) {
                     for (x, y) in rays.tile_pixels(tile) {
-                        n += overlay.pixel(x, y, &movers, &all).0[0];
+                        n += overlay.pixel(x, y, &movers).0[0];
                     }
                 }
                 n
@@ -57,7 +56,7 @@ fn bench(c: &mut Criterion) {
         let mut samples = Vec::new();
         for tile in overlay.tiles_of(&movers) {
             for (x, y) in rays.tile_pixels(tile) {
-                let level = log_intensity(luminance(overlay.pixel(x, y, &movers, &all).0));
+                let level = log_intensity(luminance(overlay.pixel(x, y, &movers).0));
                 samples.push((y * base.width + x, level));
             }
         }

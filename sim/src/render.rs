@@ -181,21 +181,22 @@ fn candidates(rays: &Rays, camera_from_world: &Isometry3<f64>, solids: &[Solid])
     Candidates { per_tile }
 }
 
-/// Nearest hit among `which` of `solids` along a world ray; (radiance, t, object id).
+/// Nearest hit among the solids `which` yields (indices into `solids`) along a world ray;
+/// (radiance, t, object id).
 fn trace(
     origin: &Point3<f64>,
     dir: &Vector3<f64>,
     solids: &[Solid],
-    which: &[u32],
+    which: impl Iterator<Item = usize>,
     lighting: &Lighting,
     t_max: f64,
 ) -> Option<([f32; 3], f64, u32)> {
     let mut best: Option<(crate::solid::Hit, usize)> = None;
     let mut limit = t_max;
-    for &i in which {
-        if let Some(hit) = solids[i as usize].intersect(origin, dir, 1e-4, limit) {
+    for i in which {
+        if let Some(hit) = solids[i].intersect(origin, dir, 1e-4, limit) {
             limit = hit.t;
-            best = Some((hit, i as usize));
+            best = Some((hit, i));
         }
     }
     best.map(|(hit, i)| {
@@ -238,9 +239,14 @@ pub fn render(shot: &Shot<'_>) -> Layer {
                     let (mut depth, mut object) = (f32::INFINITY, NO_OBJECT);
                     for s in 0..ss2 {
                         let dir = rotation * rays.dirs[(y * w + x) * ss2 + s];
-                        if let Some((rgb, t, id)) =
-                            trace(&origin, &dir, shot.solids, which, shot.lighting, f64::MAX)
-                        {
+                        if let Some((rgb, t, id)) = trace(
+                            &origin,
+                            &dir,
+                            shot.solids,
+                            which.iter().map(|&i| i as usize),
+                            shot.lighting,
+                            f64::MAX,
+                        ) {
                             for c in 0..3 {
                                 sum[c] += rgb[c];
                             }
@@ -293,7 +299,7 @@ impl Overlay<'_> {
     }
 
     /// Pixel `(x, y)` with `movers` in front of the base: (radiance, object id).
-    pub fn pixel(&self, x: usize, y: usize, movers: &[Solid], all: &[u32]) -> ([f32; 3], u32) {
+    pub fn pixel(&self, x: usize, y: usize, movers: &[Solid]) -> ([f32; 3], u32) {
         let i = y * self.base.width + x;
         let ss2 = self.rays.supersample * self.rays.supersample;
         let dir = self.world_from_camera.rotation * self.rays.dirs[i * ss2];
@@ -302,7 +308,7 @@ impl Overlay<'_> {
             &origin,
             &dir,
             movers,
-            all,
+            0..movers.len(),
             self.lighting,
             self.base.depth[i] as f64,
         ) {

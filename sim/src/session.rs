@@ -140,14 +140,12 @@ fn max_motion_px(
 
 /// Log intensity of the pixels of `tiles` with `movers` in the scene.
 fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &[Solid]) -> Vec<(usize, f32)> {
-    let all: Vec<u32> = (0..movers.len() as u32).collect();
     let width = overlay.base.width;
     tiles
         .par_iter()
         .flat_map_iter(|&tile| {
-            let all = &all;
             overlay.rays.tile_pixels(tile).map(move |(x, y)| {
-                let (rgb, _) = overlay.pixel(x, y, movers, all);
+                let (rgb, _) = overlay.pixel(x, y, movers);
                 (y * width + x, log_intensity(luminance(rgb)))
             })
         })
@@ -155,11 +153,10 @@ fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &[Solid]) -> Vec<(usiz
 }
 
 fn footprints(overlay: &Overlay<'_>, movers: &[Solid]) -> BTreeMap<u32, Footprint> {
-    let all: Vec<u32> = (0..movers.len() as u32).collect();
     let mut out: BTreeMap<u32, Footprint> = BTreeMap::new();
     for tile in overlay.tiles_of(movers) {
         for (x, y) in overlay.rays.tile_pixels(tile) {
-            let (_, id) = overlay.pixel(x, y, movers, &all);
+            let (_, id) = overlay.pixel(x, y, movers);
             if movers.iter().any(|m| m.id == id) {
                 out.entry(id).or_default().add(x, y);
             }
@@ -459,11 +456,10 @@ impl<'a> FrameWriter<'a> {
             let t = frame.start_us
                 + ((frame.end_us - frame.start_us) as f64 * (k as f64 + 0.5) / n as f64) as u64;
             let movers = movers_at(walkers, t);
-            let all: Vec<u32> = (0..movers.len() as u32).collect();
             for tile in overlay.tiles_of(&movers) {
                 for (x, y) in overlay.rays.tile_pixels(tile) {
                     let i = y * base.width + x;
-                    let (rgb, _) = overlay.pixel(x, y, &movers, &all);
+                    let (rgb, _) = overlay.pixel(x, y, &movers);
                     for c in 0..3 {
                         delta[i][c] += rgb[c] - base.radiance[i][c];
                     }

@@ -289,13 +289,20 @@ pub trait DescriptorMatcher {
     ) -> Result<Vec<Match>, MatchError>;
 }
 
-/// Refuses sets of different kinds.
-pub fn check_kinds(query: &Descriptors, train: &Descriptors) -> Result<(), MatchError> {
+/// Refuses sets of different kinds, and sets of a kind other than the matcher's `handles`.
+pub fn check_kinds(
+    query: &Descriptors,
+    train: &Descriptors,
+    handles: DescriptorKind,
+) -> Result<(), MatchError> {
     if query.kind != train.kind {
         return Err(MatchError::KindMismatch {
             query: query.kind.name(),
             train: train.kind.name(),
         });
+    }
+    if query.kind != handles {
+        return Err(MatchError::Unsupported(query.kind.name()));
     }
     Ok(())
 }
@@ -361,10 +368,7 @@ impl DescriptorMatcher for HammingMatcher {
         query: &Descriptors,
         train: &Descriptors,
     ) -> Result<Vec<Match>, MatchError> {
-        check_kinds(query, train)?;
-        if query.kind != DescriptorKind::Orb {
-            return Err(MatchError::Unsupported(query.kind.name()));
-        }
+        check_kinds(query, train, DescriptorKind::Orb)?;
         let q: Vec<[u64; 4]> = (0..query.len()).map(|i| words(query.get(i))).collect();
         let t: Vec<[u64; 4]> = (0..train.len()).map(|i| words(train.get(i))).collect();
         let reverse: Vec<usize> = if self.mutual {

@@ -364,10 +364,7 @@ impl DescriptorMatcher for CosineMatcher {
         query: &Descriptors,
         train: &Descriptors,
     ) -> Result<Vec<Match>, MatchError> {
-        check_kinds(query, train)?;
-        if query.kind != DescriptorKind::XFeat {
-            return Err(MatchError::Unsupported(query.kind.name()));
-        }
+        check_kinds(query, train, DescriptorKind::XFeat)?;
         if query.is_empty() || train.is_empty() {
             return Ok(Vec::new());
         }
