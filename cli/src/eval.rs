@@ -1,9 +1,8 @@
-//! `evsbox eval perception --dataset DIR [--json]`: runs the tracker's classical backend over
-//! every session of a dataset (event count images over the 33 ms before each RGB exposure
-//! ends, as the box sees them) and scores it against the ground truth: precision and recall at
-//! IoU ≥ 0.5 on the event-camera boxes of people who show at least 200 pixels (smaller ones are
-//! "don't care"), and identity switches. The dynamic-point 3D error needs the depth stage
-//! (issue #8) and is reported as not available until then.
+//! `evsbox eval perception --dataset DIR [--json]`: runs the daemons' own stage code over every
+//! session of a dataset — preprocess' event image and frame-pair payload (window and blur from
+//! `[preprocess]`), the tracker's classical backend — and scores it against the ground truth:
+//! precision and recall at IoU ≥ 0.5 on the event-camera boxes of people who show at least
+//! 200 pixels (smaller ones are "don't care"), and identity switches.
 //!
 //! Owns: the perception evaluation. Never: tracking logic (evsbox-tracker).
 
@@ -14,9 +13,15 @@ use serde::Serialize;
 
 use evsbox_capture::codec::{AnyDecoder, EventSink, Polarity, TriggerEdge};
 use evsbox_capture::raw_file::RawReader;
+use evsbox_preprocess::event_image::EventImage;
+use evsbox_preprocess::frame_pair::build_payload;
+use evsbox_preprocess::WindowMode;
+use evsbox_schemas::capture_to_preprocess::{PackedEvent, PixelFormat};
+use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
 use evsbox_sim::layout::read_manifest;
-use evsbox_tracker::detect::{detect, BoundingBox, DetectorConfig};
-use evsbox_tracker::tracking::{MultiTracker, TrackingConfig};
+use evsbox_tracker::classical::ClassicalTracker;
+use evsbox_tracker::detect::{BoundingBox, DetectorConfig};
+use evsbox_tracker::tracking::TrackingConfig;
 
 /// Smallest visible size of a person that must be found, px.
 pub const MIN_PIXELS: u32 = 200;
@@ -75,11 +80,41 @@ pub enum EvalError {
     },
 }
 
-struct Collect(Vec<(u64, u16, u16)>);
+/// How the stages are set up (the daemons' config sections).
+#[derive(Debug, Clone, Copy)]
+pub struct EvalSettings {
+    /// `[preprocess] window`.
+    pub window: WindowMode,
+    /// `[preprocess] window_us`.
+    pub window_us: u64,
+    /// `[preprocess] blur_kernel`.
+    pub blur_kernel: u32,
+    /// The tracker's detector.
+    pub detector: DetectorConfig,
+    /// The tracker's multi-object tracking.
+    pub tracking: TrackingConfig,
+}
+
+impl Default for EvalSettings {
+    /// The shipped defaults of `config/evsbox.toml`.
+    fn default() -> Self {
+        Self {
+            window: WindowMode::Trailing,
+            window_us: 33_333,
+            blur_kernel: 5,
+            detector: DetectorConfig::default(),
+            tracking: TrackingConfig::default(),
+        }
+    }
+}
+
+/// Events as capture publishes them: one chunk from time 0 (a session lasts far less than the
+/// 71 minutes a u32 of microseconds holds).
+struct Collect(Vec<PackedEvent>);
 
 impl EventSink for Collect {
-    fn cd(&mut self, t_us: u64, x: u16, y: u16, _polarity: Polarity) {
-        self.0.push((t_us, x, y));
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
+        self.0.push(PackedEvent::cd(t_us as u32, x, y, polarity));
     }
 
     fn trigger(&mut self, _t_us: u64, _channel: u8, _edge: TriggerEdge) {}
@@ -138,15 +173,34 @@ fn read_truth(path: &Path) -> Result<Truth, EvalError> {
     Ok((find, dont_care))
 }
 
-/// Scores one session directory.
-pub fn evaluate_session(
-    name: &str,
-    dir: &Path,
-    detector: &DetectorConfig,
-    tracking: &TrackingConfig,
-) -> Result<SessionScore, EvalError> {
-    let raw = dir.join("events.raw");
-    let mut reader = RawReader::open(&raw).map_err(|e| file_error(&raw, e))?;
+/// One RGB frame of a session.
+struct FrameEntry {
+    id: u64,
+    exposure_start_us: u64,
+    exposure_us: u64,
+    file: String,
+}
+
+fn read_frames(index: &Path) -> Result<Vec<FrameEntry>, EvalError> {
+    let text = std::fs::read_to_string(index).map_err(|e| file_error(index, e))?;
+    let mut frames = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        frames.push(FrameEntry {
+            id: number(index, n + 1, f.first())?,
+            exposure_start_us: number(index, n + 1, f.get(2))?,
+            exposure_us: number(index, n + 1, f.get(3))?,
+            file: f
+                .get(4)
+                .ok_or_else(|| file_error(index, format!("line {}: no file name", n + 1)))?
+                .to_string(),
+        });
+    }
+    Ok(frames)
+}
+
+fn read_events(raw: &Path) -> Result<(usize, usize, Vec<PackedEvent>), EvalError> {
+    let mut reader = RawReader::open(raw).map_err(|e| file_error(raw, e))?;
     let (w, h) = (reader.header.width as usize, reader.header.height as usize);
     let mut decoder = AnyDecoder::new(reader.header.format, w as u16, h as u16);
     let mut events = Collect(Vec::new());
@@ -154,51 +208,75 @@ pub fn evaluate_session(
     loop {
         let n = reader
             .read_payload(&mut buf)
-            .map_err(|e| file_error(&raw, e))?;
+            .map_err(|e| file_error(raw, e))?;
         if n == 0 {
             break;
         }
         decoder.decode(&buf[..n], &mut events);
     }
-    let index = dir.join("rgb/frames.csv");
-    let text = std::fs::read_to_string(&index).map_err(|e| file_error(&index, e))?;
-    let mut frames = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let id: u64 = number(&index, n + 1, f.first())?;
-        let start: u64 = number(&index, n + 1, f.get(2))?;
-        let exposure: u64 = number(&index, n + 1, f.get(3))?;
-        frames.push((id, start + exposure));
-    }
+    Ok((w, h, events.0))
+}
+
+/// Scores one session directory.
+pub fn evaluate_session(
+    name: &str,
+    dir: &Path,
+    settings: &EvalSettings,
+) -> Result<SessionScore, EvalError> {
+    let (w, h, events) = read_events(&dir.join("events.raw"))?;
+    let frames = read_frames(&dir.join("rgb/frames.csv"))?;
     let (truth, dont_care) = read_truth(&dir.join("gt/objects.csv"))?;
-    let mut mot = MultiTracker::new(*tracking);
+    let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
     let mut score = SessionScore {
         name: name.into(),
         ..SessionScore::default()
     };
     let mut last_id: HashMap<u32, u64> = HashMap::new();
-    let mut counts = vec![0u16; w * h];
-    let mut first = 0usize; // events are time-ordered: a moving start index
-    for &(frame, end) in &frames {
-        counts.iter_mut().for_each(|c| *c = 0);
-        let begin = end.saturating_sub(33_333);
-        while first < events.0.len() && events.0[first].0 <= begin {
-            first += 1;
-        }
-        for &(_, x, y) in events.0[first..].iter().take_while(|e| e.0 <= end) {
-            let i = y as usize * w + x as usize;
-            if let Some(c) = counts.get_mut(i) {
-                *c = c.saturating_add(1);
-            }
-        }
-        mot.update(end, &detect(&counts, w, h, detector));
-        if frame < WARM_UP_FRAMES {
+    let mut image = EventImage::new(w, h);
+    let mut payload = Vec::new();
+    for frame in &frames {
+        let (begin, end) = settings.window.window(
+            frame.exposure_start_us,
+            frame.exposure_us,
+            settings.window_us,
+        );
+        image.clear();
+        image.accumulate(0, &events, begin, end);
+        image.finish_blurred(settings.blur_kernel as usize);
+        let png = dir.join("rgb").join(&frame.file);
+        let (rw, rh, rgb) =
+            evsbox_mapserver::static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
+        let mut header = FramePairHeader::zeroed();
+        header.frame_id = frame.id;
+        header.window_begin_us = begin;
+        header.window_end_us = end;
+        header.blur_kernel = settings.blur_kernel;
+        header.complete = 1;
+        build_payload(
+            &rgb,
+            rw as usize,
+            rh as usize,
+            PixelFormat::Rgb8,
+            &image,
+            &mut header,
+            &mut payload,
+        );
+        let published = tracker
+            .process(&header, &payload)
+            .map_err(|e| file_error(&png, e))?;
+        if frame.id < WARM_UP_FRAMES {
             continue;
         }
         score.frames += 1;
-        let tracks: Vec<(u64, BoundingBox)> = mot.confirmed().map(|t| (t.id, t.bbox())).collect();
+        let tracks: Vec<(u64, BoundingBox)> = published.tracks[..published.count as usize]
+            .iter()
+            .map(|t| {
+                let [x, y, w, h] = t.bbox;
+                (t.id, BoundingBox { x, y, w, h })
+            })
+            .collect();
         let mut matched = vec![false; tracks.len()];
-        for (object, b) in truth.get(&frame).map(Vec::as_slice).unwrap_or(&[]) {
+        for (object, b) in truth.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]) {
             let best = tracks
                 .iter()
                 .enumerate()
@@ -216,7 +294,7 @@ pub fn evaluate_session(
                 _ => score.false_negatives += 1,
             }
         }
-        let small = dont_care.get(&frame).map(Vec::as_slice).unwrap_or(&[]);
+        let small = dont_care.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]);
         score.false_positives += tracks
             .iter()
             .zip(&matched)
@@ -234,20 +312,11 @@ pub fn evaluate_session(
 }
 
 /// Scores every session of the dataset at `dir`.
-pub fn evaluate(
-    dir: &Path,
-    detector: &DetectorConfig,
-    tracking: &TrackingConfig,
-) -> Result<PerceptionReport, EvalError> {
+pub fn evaluate(dir: &Path, settings: &EvalSettings) -> Result<PerceptionReport, EvalError> {
     let manifest = read_manifest(dir)?;
     let mut sessions = Vec::new();
     for s in &manifest.sessions {
-        sessions.push(evaluate_session(
-            &s.name,
-            &dir.join(&s.dir),
-            detector,
-            tracking,
-        )?);
+        sessions.push(evaluate_session(&s.name, &dir.join(&s.dir), settings)?);
     }
     let tp: u64 = sessions.iter().map(|s| s.true_positives).sum();
     let fp: u64 = sessions.iter().map(|s| s.false_positives).sum();

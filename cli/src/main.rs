@@ -298,8 +298,15 @@ fn main() -> anyhow::Result<()> {
             command: EvalCommand::Perception { dataset, json },
         } => {
             let tracker: evsbox_tracker::TrackerConfig = config.section("tracker")?;
-            let report =
-                evsbox_cli::eval::evaluate(&dataset, &tracker.detector(), &tracker.tracking())?;
+            let preprocess: evsbox_preprocess::PreprocessConfig = config.section("preprocess")?;
+            let settings = evsbox_cli::eval::EvalSettings {
+                window: preprocess.window,
+                window_us: preprocess.window_us,
+                blur_kernel: preprocess.blur_kernel,
+                detector: tracker.detector(),
+                tracking: tracker.tracking(),
+            };
+            let report = evsbox_cli::eval::evaluate(&dataset, &settings)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {

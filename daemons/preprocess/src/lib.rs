@@ -24,6 +24,24 @@ pub enum WindowMode {
     Exposure,
     /// `window_us` from the exposure start.
     Fixed,
+    /// The `window_us` before the exposure ends: with window_us = the frame period every event
+    /// belongs to exactly one frame, and none arrives later than the frame's own.
+    Trailing,
+}
+
+impl WindowMode {
+    /// The event-clock window `[begin, end)` of a frame whose exposure starts at
+    /// `exposure_start_us` and lasts `exposure_us`.
+    pub fn window(self, exposure_start_us: u64, exposure_us: u64, window_us: u64) -> (u64, u64) {
+        match self {
+            WindowMode::Exposure => (exposure_start_us, exposure_start_us + exposure_us.max(1)),
+            WindowMode::Fixed => (exposure_start_us, exposure_start_us + window_us),
+            WindowMode::Trailing => {
+                let end = exposure_start_us + exposure_us.max(1);
+                (end.saturating_sub(window_us), end)
+            }
+        }
+    }
 }
 
 /// `[preprocess]` section.

@@ -7,7 +7,7 @@ use anyhow::Context;
 use evsbox_preprocess::event_image::EventImage;
 use evsbox_preprocess::event_window::EventWindow;
 use evsbox_preprocess::frame_pair::{build_payload, resize_u8};
-use evsbox_preprocess::{load_event_camera, InputStats, PreprocessConfig, WindowMode};
+use evsbox_preprocess::{load_event_camera, InputStats, PreprocessConfig};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
@@ -85,15 +85,16 @@ fn main() -> anyhow::Result<()> {
                                 unpaired_frames += 1;
                                 return;
                             }
-                            let length = match config.window {
-                                WindowMode::Exposure => h.exposure_us.max(1) as u64,
-                                WindowMode::Fixed => config.window_us,
-                            };
+                            let (begin_us, end_us) = config.window.window(
+                                h.event_clock_t_us,
+                                h.exposure_us as u64,
+                                config.window_us,
+                            );
                             pending.push_back(Pending {
                                 header: *h,
                                 pixels: pixels.to_vec(),
-                                begin_us: h.event_clock_t_us,
-                                end_us: h.event_clock_t_us + length,
+                                begin_us,
+                                end_us,
                                 arrived: Instant::now(),
                             });
                         },

@@ -119,7 +119,7 @@ impl ClassicalTracker {
             .iter_mut()
             .zip(self.tracker.confirmed().take(MAX_TRACKS))
         {
-            let b = t.bbox();
+            let b = t.observed();
             let (vx, vy) = t.velocity();
             *slot = Track {
                 id: t.id,

@@ -1,8 +1,7 @@
 //! Tracker stage (a *task*): cross-modal RGB+event tracking of moving objects (paper §5.2).
-//! The classical backend runs: detection on the event count image (`detect.rs`),
-//! Kalman/Hungarian multi-object tracking (`tracking.rs`), one step per frame pair
-//! (`classical.rs`). The RGB confirmation, the splitting of blobs where people overlap, and the
-//! ONNX backend come with the rest of issue #8.
+//! The classical backend: detection on the event count image (`detect.rs`: density cells,
+//! gap-tolerant grouping, valley splitting, pixel-tight boxes), Kalman/Hungarian multi-object
+//! tracking (`tracking.rs`), one step per frame pair (`classical.rs`).
 //!
 //! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
@@ -38,6 +37,12 @@ pub struct TrackerConfig {
     pub density_factor: f32,
     /// See [`detect::DetectorConfig`].
     pub min_cells: usize,
+    /// See [`detect::DetectorConfig`].
+    pub join_cells: usize,
+    /// See [`detect::DetectorConfig`].
+    pub valley_ratio: f32,
+    /// See [`detect::DetectorConfig`].
+    pub trim_fraction: f32,
     /// See [`tracking::TrackingConfig`].
     pub min_iou: f32,
     /// See [`tracking::TrackingConfig`].
@@ -54,6 +59,9 @@ impl TrackerConfig {
             min_cell_events: self.min_cell_events,
             density_factor: self.density_factor,
             min_cells: self.min_cells,
+            join_cells: self.join_cells,
+            valley_ratio: self.valley_ratio,
+            trim_fraction: self.trim_fraction,
         }
     }
 

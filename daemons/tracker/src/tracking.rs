@@ -51,6 +51,11 @@ pub struct TrackState {
     pub missed: u32,
     /// Last detection score.
     pub score: f32,
+    /// The detection matched this frame: what is published (the filtered box lags behind a
+    /// person who turns or stops; the filter is for association).
+    observed: BoundingBox,
+    /// Consecutive frames matched only to pieces of split blobs.
+    split_streak: u32,
 }
 
 impl TrackState {
@@ -62,6 +67,11 @@ impl TrackState {
             w: self.size.0,
             h: self.size.1,
         }
+    }
+
+    /// The box to publish: this frame's matched detection.
+    pub fn observed(&self) -> BoundingBox {
+        self.observed
     }
 
     /// Velocity, px/s.
@@ -78,6 +88,9 @@ pub struct MultiTracker {
     last_t_us: Option<u64>,
 }
 
+/// A track kept alive only by split pieces for this long (0.5 s at 30 Hz) has merged for good
+/// (or was a fragment): it stops claiming a share of the blob.
+const MAX_SPLIT_FRAMES: u32 = 15;
 const MEASUREMENT_NOISE: f64 = 4.0; // px², box centre
 const ACCELERATION_NOISE: f64 = 4.0e4; // (px/s²)², people turning and stopping
 
@@ -145,14 +158,21 @@ impl MultiTracker {
             let inside: Vec<BoundingBox> = self
                 .tracks
                 .iter()
-                .filter(|t| t.hits >= self.config.confirm_hits)
+                .filter(|t| t.hits >= self.config.confirm_hits && t.split_streak < MAX_SPLIT_FRAMES)
                 .map(|t| t.bbox())
                 .filter(|p| {
                     let (cx, cy) = p.centre();
                     cx >= b.x && cx <= b.x + b.w && cy >= b.y && cy <= b.y + b.h
                 })
                 .collect();
-            if inside.len() < 2 {
+            // Only blobs clearly larger than each person in them, holding people that were
+            // apart (fragments of one person would otherwise keep each other alive).
+            let largest = inside.iter().map(|p| p.w * p.h).fold(0.0f32, f32::max);
+            let apart = inside
+                .iter()
+                .enumerate()
+                .all(|(i, a)| inside[i + 1..].iter().all(|b| a.iou(b) < 0.2));
+            if inside.len() < 2 || !apart || b.w * b.h < 1.3 * largest {
                 out.push(*d);
                 continue;
             }
@@ -177,6 +197,26 @@ impl MultiTracker {
             }
         }
         out
+    }
+
+    /// A track that lies mostly inside an older one is a fragment of the same person (a blob
+    /// that fell apart for a frame): it ends, so that one person keeps one id.
+    fn absorb_fragments(&mut self) {
+        let boxes: Vec<(BoundingBox, u64)> =
+            self.tracks.iter().map(|t| (t.observed, t.id)).collect();
+        self.tracks.retain(|t| {
+            let own = t.observed;
+            let area = (own.w * own.h).max(1e-3);
+            !boxes.iter().any(|(other, id)| {
+                *id < t.id && {
+                    let x0 = own.x.max(other.x);
+                    let y0 = own.y.max(other.y);
+                    let x1 = (own.x + own.w).min(other.x + other.w);
+                    let y1 = (own.y + own.h).min(other.y + other.h);
+                    (x1 - x0).max(0.0) * (y1 - y0).max(0.0) / area >= 0.6
+                }
+            })
+        });
     }
 
     /// Advances to the frame at `t_us` with its detections.
@@ -246,6 +286,8 @@ impl MultiTracker {
                     t.hits += 1;
                     t.missed = 0;
                     t.score = d.score;
+                    t.observed = d.bbox;
+                    t.split_streak = if d.split { t.split_streak + 1 } else { 0 };
                 }
                 None => t.missed += 1,
             }
@@ -253,6 +295,7 @@ impl MultiTracker {
         let (confirm, max_missed) = (self.config.confirm_hits, self.config.max_missed);
         self.tracks
             .retain(|t| t.missed <= max_missed && !(t.hits < confirm && t.missed > 0));
+        self.absorb_fragments();
         for (d, used) in detections.iter().zip(used) {
             if used || d.split {
                 continue;
@@ -267,6 +310,8 @@ impl MultiTracker {
                 age: 0,
                 missed: 0,
                 score: d.score,
+                observed: d.bbox,
+                split_streak: 0,
             });
             self.next_id += 1;
         }
