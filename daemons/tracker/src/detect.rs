@@ -201,6 +201,16 @@ struct PixelRect {
     y1: usize,
 }
 
+impl PixelRect {
+    fn cut_columns(self, x: usize) -> (PixelRect, PixelRect) {
+        (PixelRect { x1: x, ..self }, PixelRect { x0: x, ..self })
+    }
+
+    fn cut_rows(self, y: usize) -> (PixelRect, PixelRect) {
+        (PixelRect { y1: y, ..self }, PixelRect { y0: y, ..self })
+    }
+}
+
 /// Row and column sums of `counts` inside `rect`.
 fn profiles(counts: &[u16], width: usize, rect: &PixelRect) -> (Vec<u32>, Vec<u32>) {
     let mut columns = vec![0u32; rect.x1 - rect.x0];
@@ -232,34 +242,15 @@ fn split_at_valleys(
     if depth > 0 {
         // A side narrower than three cells is a limb or texture, not a person.
         let min_side = (width as f32 * config.cell_fraction * 3.0).round().max(3.0) as usize;
-        if let Some(at) = deepest_valley(&columns, min_side, config.valley_ratio) {
-            let (left, right) = (
-                PixelRect {
-                    x1: rect.x0 + at,
-                    ..rect
-                },
-                PixelRect {
-                    x0: rect.x0 + at,
-                    ..rect
-                },
-            );
-            split_at_valleys(counts, width, left, config, depth - 1, out);
-            split_at_valleys(counts, width, right, config, depth - 1, out);
-            return;
-        }
-        if let Some(at) = deepest_valley(&rows, min_side * 2, config.valley_ratio) {
-            let (top, bottom) = (
-                PixelRect {
-                    y1: rect.y0 + at,
-                    ..rect
-                },
-                PixelRect {
-                    y0: rect.y0 + at,
-                    ..rect
-                },
-            );
-            split_at_valleys(counts, width, top, config, depth - 1, out);
-            split_at_valleys(counts, width, bottom, config, depth - 1, out);
+        let cut = deepest_valley(&columns, min_side, config.valley_ratio)
+            .map(|at| rect.cut_columns(rect.x0 + at))
+            .or_else(|| {
+                deepest_valley(&rows, min_side * 2, config.valley_ratio)
+                    .map(|at| rect.cut_rows(rect.y0 + at))
+            });
+        if let Some((first, second)) = cut {
+            split_at_valleys(counts, width, first, config, depth - 1, out);
+            split_at_valleys(counts, width, second, config, depth - 1, out);
             return;
         }
     }
