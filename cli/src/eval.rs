@@ -2,7 +2,10 @@
 //! session of a dataset — preprocess' event image and frame-pair payload (window and blur from
 //! `[preprocess]`), the tracker's classical backend — and scores it against the ground truth:
 //! precision and recall at IoU ≥ 0.5 on the event-camera boxes of people who show at least
-//! 200 pixels (smaller ones are "don't care"), and identity switches.
+//! 200 pixels (smaller ones are "don't care"), and identity switches — then the depth stage
+//! on the published tracks: each dynamic feature's 3D error against the ground truth, where
+//! the RGB ray through the feature meets the person's true box (median, p90), and the share
+//! of features that lie on no person at all.
 //!
 //! Owns: the perception evaluation. Never: tracking logic (evsbox-tracker).
 
@@ -13,15 +16,21 @@ use serde::Serialize;
 
 use evsbox_capture::codec::{AnyDecoder, EventSink, Polarity, TriggerEdge};
 use evsbox_capture::raw_file::RawReader;
+use evsbox_depth::geometric::{GeometricDepth, GeometricSettings};
+use evsbox_depth::stage::{DepthStage, StageSettings};
 use evsbox_preprocess::event_image::EventImage;
 use evsbox_preprocess::frame_pair::build_payload;
 use evsbox_preprocess::WindowMode;
 use evsbox_schemas::capture_to_preprocess::{PackedEvent, PixelFormat};
 use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
 use evsbox_sim::layout::read_manifest;
+use evsbox_sim::solid::{Solid, SolidKind};
+use evsbox_sim::texture::Texture;
 use evsbox_tracker::classical::ClassicalTracker;
 use evsbox_tracker::detect::{BoundingBox, DetectorConfig};
 use evsbox_tracker::tracking::TrackingConfig;
+use evsbox_vision::calibration::CalibrationSet;
+use nalgebra::{Point3, Vector3};
 
 /// Smallest visible size of a person that must be found, px.
 pub const MIN_PIXELS: u32 = 200;
@@ -47,6 +56,17 @@ pub struct SessionScore {
     pub recall: f64,
     /// tp / (tp + fp).
     pub precision: f64,
+    /// Dynamic features published.
+    pub dynamic_features: u64,
+    /// Their 3D errors against the ground truth, m (features on a person).
+    #[serde(skip)]
+    pub dynamic_errors_m: Vec<f64>,
+    /// Features whose ray meets no person (background inside a box).
+    pub off_object: u64,
+    /// Median 3D error, m.
+    pub dynamic_median_m: Option<f64>,
+    /// 90th percentile 3D error, m.
+    pub dynamic_p90_m: Option<f64>,
 }
 
 /// The whole report.
@@ -60,8 +80,14 @@ pub struct PerceptionReport {
     pub precision: f64,
     /// Over all sessions.
     pub id_switches: u64,
-    /// Why the dynamic-point error is missing.
-    pub dynamic_point_error: String,
+    /// Dynamic features over all sessions.
+    pub dynamic_features: u64,
+    /// Median 3D error of dynamic points, m.
+    pub dynamic_median_m: Option<f64>,
+    /// 90th percentile, m.
+    pub dynamic_p90_m: Option<f64>,
+    /// Share of dynamic features on no person.
+    pub off_object_share: f64,
 }
 
 /// Why a dataset could not be evaluated.
@@ -81,7 +107,7 @@ pub enum EvalError {
 }
 
 /// How the stages are set up (the daemons' config sections).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct EvalSettings {
     /// `[preprocess] window`.
     pub window: WindowMode,
@@ -93,6 +119,14 @@ pub struct EvalSettings {
     pub detector: DetectorConfig,
     /// The tracker's multi-object tracking.
     pub tracking: TrackingConfig,
+    /// The depth stage's geometric backend.
+    pub depth: GeometricSettings,
+    /// The depth stage's feature settings.
+    pub stage: StageSettings,
+    /// `[features] backend`, `models_dir`, `max_features`, `intra_threads`.
+    pub features: (String, String, usize, usize),
+    /// A static map whose points feed the depth's foot-line source.
+    pub static_map: Option<std::path::PathBuf>,
 }
 
 impl Default for EvalSettings {
@@ -104,6 +138,10 @@ impl Default for EvalSettings {
             blur_kernel: 5,
             detector: DetectorConfig::default(),
             tracking: TrackingConfig::default(),
+            depth: GeometricSettings::default(),
+            stage: StageSettings::default(),
+            features: ("orb".into(), String::new(), 2000, 1),
+            static_map: None,
         }
     }
 }
@@ -140,17 +178,34 @@ fn number<T: std::str::FromStr>(
     })
 }
 
-/// Ground truth per frame: people to find (object id, box) and don't-care boxes.
+/// Ground truth per frame: people to find (object id, box), don't-care boxes, and every
+/// person's 3D box (visible or not).
 type Truth = (
     HashMap<u64, Vec<(u32, BoundingBox)>>,
     HashMap<u64, Vec<BoundingBox>>,
+    HashMap<u64, Vec<Solid>>,
 );
 
 fn read_truth(path: &Path) -> Result<Truth, EvalError> {
     let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
-    let (mut find, mut dont_care) = (HashMap::new(), HashMap::new());
+    let (mut find, mut dont_care, mut solids) = (HashMap::new(), HashMap::new(), HashMap::new());
     for (n, line) in text.lines().enumerate().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
+        let frame: u64 = number(path, n + 1, f.first())?;
+        let g64 = |i: usize| -> Result<f64, EvalError> { number(path, n + 1, f.get(i)) };
+        solids.entry(frame).or_insert_with(Vec::new).push(Solid {
+            id: number(path, n + 1, f.get(2))?,
+            kind: SolidKind::Person,
+            center: [g64(4)?, g64(5)?, g64(6)?],
+            half_extents: [g64(7)?, g64(8)?, g64(9)?],
+            yaw_rad: g64(10)?,
+            texture: Texture::Noise {
+                base: [0.5; 3],
+                contrast: 0.0,
+                scale_m: 1.0,
+                seed: 0,
+            },
+        });
         let pixels: u32 = number(path, n + 1, f.get(20))?;
         if pixels == 0 {
             continue;
@@ -162,7 +217,6 @@ fn read_truth(path: &Path) -> Result<Truth, EvalError> {
             w: g(18)? - g(16)? + 1.0,
             h: g(19)? - g(17)? + 1.0,
         };
-        let frame: u64 = number(path, n + 1, f.first())?;
         if pixels < MIN_PIXELS {
             dont_care.entry(frame).or_insert_with(Vec::new).push(b);
         } else {
@@ -170,7 +224,7 @@ fn read_truth(path: &Path) -> Result<Truth, EvalError> {
             find.entry(frame).or_insert_with(Vec::new).push((object, b));
         }
     }
-    Ok((find, dont_care))
+    Ok((find, dont_care, solids))
 }
 
 /// One RGB frame of a session.
@@ -221,12 +275,15 @@ fn read_events(raw: &Path) -> Result<(usize, usize, Vec<PackedEvent>), EvalError
 pub fn evaluate_session(
     name: &str,
     dir: &Path,
+    calibration: &CalibrationSet,
     settings: &EvalSettings,
 ) -> Result<SessionScore, EvalError> {
     let (w, h, events) = read_events(&dir.join("events.raw"))?;
     let frames = read_frames(&dir.join("rgb/frames.csv"))?;
-    let (truth, dont_care) = read_truth(&dir.join("gt/objects.csv"))?;
+    let (truth, dont_care, solids) = read_truth(&dir.join("gt/objects.csv"))?;
     let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
+    let mut depth = depth_stage(calibration, settings)?;
+    let world_from_rgb = calibration.world_from_rgb();
     let mut score = SessionScore {
         name: name.into(),
         ..SessionScore::default()
@@ -264,10 +321,33 @@ pub fn evaluate_session(
         let published = tracker
             .process(&header, &payload)
             .map_err(|e| file_error(&png, e))?;
+        depth
+            .on_pair(&header, &payload)
+            .map_err(|e| file_error(&png, e))?;
+        let dynamic = depth
+            .on_tracks(&published)
+            .map_err(|e| file_error(&png, e))?;
         if frame.id < WARM_UP_FRAMES {
             continue;
         }
         score.frames += 1;
+        let people = solids.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]);
+        let centre = Point3::from(world_from_rgb.translation.vector);
+        for f in &dynamic.features {
+            score.dynamic_features += 1;
+            let p = Point3::new(f.position[0], f.position[1], f.position[2]);
+            let direction: Vector3<f64> = (p - centre).normalize();
+            let hit = people
+                .iter()
+                .filter_map(|s| s.intersect(&centre, &direction, 1e-3, 1e3))
+                .min_by(|a, b| a.t.total_cmp(&b.t));
+            match hit {
+                Some(h) => score
+                    .dynamic_errors_m
+                    .push((centre + direction * h.t - p).norm()),
+                None => score.off_object += 1,
+            }
+        }
         let tracks: Vec<(u64, BoundingBox)> = published.tracks[..published.count as usize]
             .iter()
             .map(|t| {
@@ -308,16 +388,66 @@ pub fn evaluate_session(
     );
     score.recall = tp / (tp + fn_).max(1.0);
     score.precision = tp / (tp + fp).max(1.0);
+    score.dynamic_median_m = percentile(&score.dynamic_errors_m, 0.5);
+    score.dynamic_p90_m = percentile(&score.dynamic_errors_m, 0.9);
     Ok(score)
+}
+
+fn percentile(values: &[f64], q: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    Some(sorted[((sorted.len() - 1) as f64 * q).round() as usize])
+}
+
+fn depth_stage(
+    calibration: &CalibrationSet,
+    settings: &EvalSettings,
+) -> Result<DepthStage, EvalError> {
+    let static_points = match &settings.static_map {
+        Some(map) => evsbox_depth::load_static_points(map).map_err(|e| file_error(map, e))?,
+        None => Vec::new(),
+    };
+    let (backend, models_dir, max_features, threads) = &settings.features;
+    let chosen =
+        evsbox_vision::backend::choose_configured(backend, models_dir, *max_features, *threads)
+            .map_err(|e| EvalError::File {
+                path: models_dir.clone(),
+                message: e.to_string(),
+            })?;
+    let geometric = GeometricDepth::new(calibration, static_points, settings.depth);
+    Ok(DepthStage::new(
+        calibration.clone(),
+        geometric,
+        None,
+        chosen.extractor,
+        settings.stage,
+    ))
 }
 
 /// Scores every session of the dataset at `dir`.
 pub fn evaluate(dir: &Path, settings: &EvalSettings) -> Result<PerceptionReport, EvalError> {
     let manifest = read_manifest(dir)?;
+    let calibration_dir = dir.join(&manifest.calibration);
+    let calibration = evsbox_depth::load_calibration(&calibration_dir)
+        .map_err(|e| file_error(&calibration_dir, e))?;
     let mut sessions = Vec::new();
     for s in &manifest.sessions {
-        sessions.push(evaluate_session(&s.name, &dir.join(&s.dir), settings)?);
+        sessions.push(evaluate_session(
+            &s.name,
+            &dir.join(&s.dir),
+            &calibration,
+            settings,
+        )?);
     }
+    let errors: Vec<f64> = sessions
+        .iter()
+        .flat_map(|s| s.dynamic_errors_m.iter().copied())
+        .collect();
+    let dynamic_features: u64 = sessions.iter().map(|s| s.dynamic_features).sum();
+    let off_object: u64 = sessions.iter().map(|s| s.off_object).sum();
     let tp: u64 = sessions.iter().map(|s| s.true_positives).sum();
     let fp: u64 = sessions.iter().map(|s| s.false_positives).sum();
     let fn_: u64 = sessions.iter().map(|s| s.false_negatives).sum();
@@ -326,22 +456,42 @@ pub fn evaluate(dir: &Path, settings: &EvalSettings) -> Result<PerceptionReport,
         precision: tp as f64 / (tp + fp).max(1) as f64,
         id_switches: sessions.iter().map(|s| s.id_switches).sum(),
         sessions,
-        dynamic_point_error: "not available: the depth stage is not built yet (issue #8)".into(),
+        dynamic_features,
+        dynamic_median_m: percentile(&errors, 0.5),
+        dynamic_p90_m: percentile(&errors, 0.9),
+        off_object_share: off_object as f64 / dynamic_features.max(1) as f64,
     })
 }
 
 /// Human text.
 pub fn render(report: &PerceptionReport) -> String {
-    let mut s = String::from("session   frames  recall  precision  id switches\n");
+    let metres = |v: Option<f64>| v.map(|m| format!("{m:.3}")).unwrap_or_else(|| "-".into());
+    let mut s = String::from(
+        "session   frames  recall  precision  id switches  dynamic points  median m  p90 m  off-object\n",
+    );
     for x in &report.sessions {
         s.push_str(&format!(
-            "{:<9} {:>6}  {:>6.3}  {:>9.3}  {:>11}\n",
-            x.name, x.frames, x.recall, x.precision, x.id_switches
+            "{:<9} {:>6}  {:>6.3}  {:>9.3}  {:>11}  {:>14}  {:>8}  {:>5}  {:>10.3}\n",
+            x.name,
+            x.frames,
+            x.recall,
+            x.precision,
+            x.id_switches,
+            x.dynamic_features,
+            metres(x.dynamic_median_m),
+            metres(x.dynamic_p90_m),
+            x.off_object as f64 / x.dynamic_features.max(1) as f64
         ));
     }
     s.push_str(&format!(
-        "all                {:>6.3}  {:>9.3}  {:>11}\ndynamic-point 3D error: {}\n",
-        report.recall, report.precision, report.id_switches, report.dynamic_point_error
+        "all                {:>6.3}  {:>9.3}  {:>11}  {:>14}  {:>8}  {:>5}  {:>10.3}\n",
+        report.recall,
+        report.precision,
+        report.id_switches,
+        report.dynamic_features,
+        metres(report.dynamic_median_m),
+        metres(report.dynamic_p90_m),
+        report.off_object_share
     ));
     s
 }

@@ -82,11 +82,15 @@ enum Command {
 
 #[derive(Subcommand)]
 enum EvalCommand {
-    /// Tracking precision/recall at IoU ≥ 0.5 and id switches of the classical tracker.
+    /// Tracking precision/recall at IoU ≥ 0.5 and id switches of the classical tracker, and
+    /// the 3D error of the dynamic points of the depth stage.
     Perception {
         /// Dataset directory (docs/dataset.md) with gt/objects.csv per session.
         #[arg(long)]
         dataset: PathBuf,
+        /// Static map (.evsmap) for the depth's foot-line source.
+        #[arg(long)]
+        map: Option<PathBuf>,
         /// Machine-readable output.
         #[arg(long)]
         json: bool,
@@ -295,16 +299,27 @@ fn main() -> anyhow::Result<()> {
         Command::Map { command } => run_map(command),
         Command::Models { command } => run_models(command),
         Command::Eval {
-            command: EvalCommand::Perception { dataset, json },
+            command: EvalCommand::Perception { dataset, map, json },
         } => {
             let tracker: evsbox_tracker::TrackerConfig = config.section("tracker")?;
             let preprocess: evsbox_preprocess::PreprocessConfig = config.section("preprocess")?;
+            let depth: evsbox_depth::DepthConfig = config.section("depth")?;
+            let features: evsbox_runtime::config::FeaturesSection = config.section("features")?;
             let settings = evsbox_cli::eval::EvalSettings {
                 window: preprocess.window,
                 window_us: preprocess.window_us,
                 blur_kernel: preprocess.blur_kernel,
                 detector: tracker.detector(),
                 tracking: tracker.tracking(),
+                depth: depth.geometric(),
+                stage: depth.stage(),
+                features: (
+                    features.backend,
+                    features.models_dir,
+                    features.max_features,
+                    features.intra_threads,
+                ),
+                static_map: map,
             };
             let report = evsbox_cli::eval::evaluate(&dataset, &settings)?;
             if json {

@@ -6,6 +6,10 @@
 //! 0.81). In a small office where four people stand close to the camera and occlude each other
 //! for seconds, blobs of touching people cannot be cut by event density alone: recall is 0.37
 //! there at precision 0.73. Both levels are held so that a regression shows.
+//!
+//! Dynamic points (concourse, people 8–25 m from the box): median 3D error 0.27 m, p90 2.6 m
+//! — the tail is features of a far person merged into a near person's box above the height
+//! gate; 21 % of the features lie on no person (background inside a box).
 
 use evsbox_cli::eval::{evaluate, EvalSettings, PerceptionReport};
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};

@@ -65,6 +65,32 @@ pub struct PlaneDesc {
     pub len: u64,
 }
 
+impl PlaneDesc {
+    /// A plane of rows without padding at `offset`.
+    pub fn tight(
+        kind: PlaneKind,
+        element: ElementType,
+        channels: u32,
+        pixel_format: u32,
+        width: u32,
+        height: u32,
+        offset: u64,
+    ) -> Self {
+        let stride = width * channels * element.bytes() as u32;
+        Self {
+            kind: kind as u32,
+            element: element as u32,
+            channels,
+            pixel_format,
+            width,
+            height,
+            stride,
+            offset,
+            len: stride as u64 * height as u64,
+        }
+    }
+}
+
 /// User header of a frame pair; payload is `[u8]` holding the planes.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
@@ -89,4 +115,153 @@ pub struct FramePairHeader {
     pub plane_count: u32,
     /// Plane descriptions; slots past `plane_count` are zeroed.
     pub planes: [PlaneDesc; MAX_PLANES],
+}
+
+/// Why a plane of a frame pair cannot be read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlaneError {
+    /// The pair has no plane of that kind and element type.
+    #[error(
+        "frame pair {frame} has no {kind:?} plane of {element:?} (preprocess must publish one)"
+    )]
+    Missing {
+        /// Frame.
+        frame: u64,
+        /// Plane kind asked for.
+        kind: PlaneKind,
+        /// Element type asked for.
+        element: ElementType,
+    },
+    /// The plane lies outside the payload or is inconsistent.
+    #[error("frame pair {frame}: plane {width}×{height}×{channels}, stride {stride}, at {offset}+{len} does not fit a {payload}-byte payload")]
+    OutOfBounds {
+        /// Frame.
+        frame: u64,
+        /// Size.
+        width: u32,
+        /// Size.
+        height: u32,
+        /// Channels.
+        channels: u32,
+        /// Bytes per row.
+        stride: u32,
+        /// Offset.
+        offset: u64,
+        /// Length.
+        len: u64,
+        /// Payload bytes.
+        payload: usize,
+    },
+}
+
+impl ElementType {
+    /// Bytes of one element.
+    pub fn bytes(self) -> usize {
+        match self {
+            ElementType::U8 => 1,
+            ElementType::I16 | ElementType::U16 => 2,
+            ElementType::F32 => 4,
+        }
+    }
+}
+
+/// A plane of a received frame pair, checked against its payload.
+#[derive(Debug, Clone, Copy)]
+pub struct PlaneView<'a> {
+    /// Its description.
+    pub desc: PlaneDesc,
+    payload: &'a [u8],
+    row_bytes: usize,
+}
+
+impl<'a> PlaneView<'a> {
+    /// Width, px.
+    pub fn width(&self) -> usize {
+        self.desc.width as usize
+    }
+
+    /// Height, px.
+    pub fn height(&self) -> usize {
+        self.desc.height as usize
+    }
+
+    /// The bytes of row `y` (without stride padding).
+    pub fn row(&self, y: usize) -> &'a [u8] {
+        let start = self.desc.offset as usize + y * self.desc.stride as usize;
+        &self.payload[start..start + self.row_bytes]
+    }
+
+    /// A u16 plane as values, row-major without padding.
+    pub fn to_u16(&self) -> Vec<u16> {
+        let mut out = Vec::with_capacity(self.width() * self.height());
+        for y in 0..self.height() {
+            out.extend(
+                self.row(y)
+                    .chunks_exact(2)
+                    .map(|b| u16::from_le_bytes([b[0], b[1]])),
+            );
+        }
+        out
+    }
+}
+
+impl FramePairHeader {
+    /// The first plane of `kind` with `element` elements, checked to lie inside `payload`
+    /// (a pair from another process is never trusted).
+    pub fn plane<'a>(
+        &self,
+        kind: PlaneKind,
+        element: ElementType,
+        payload: &'a [u8],
+    ) -> Result<PlaneView<'a>, PlaneError> {
+        let planes = &self.planes[..(self.plane_count as usize).min(MAX_PLANES)];
+        let desc = *planes
+            .iter()
+            .find(|p| p.kind == kind as u32 && p.element == element as u32)
+            .ok_or(PlaneError::Missing {
+                frame: self.frame_id,
+                kind,
+                element,
+            })?;
+        let bad = || PlaneError::OutOfBounds {
+            frame: self.frame_id,
+            width: desc.width,
+            height: desc.height,
+            channels: desc.channels,
+            stride: desc.stride,
+            offset: desc.offset,
+            len: desc.len,
+            payload: payload.len(),
+        };
+        let (w, h, c) = (
+            desc.width as usize,
+            desc.height as usize,
+            desc.channels as usize,
+        );
+        let row_bytes = w
+            .checked_mul(c)
+            .and_then(|v| v.checked_mul(element.bytes()))
+            .ok_or_else(bad)?;
+        let stride = desc.stride as usize;
+        let start = usize::try_from(desc.offset).map_err(|_| bad())?;
+        if w == 0 || h == 0 || c == 0 || stride < row_bytes {
+            return Err(bad());
+        }
+        let needed = stride
+            .checked_mul(h - 1)
+            .and_then(|b| b.checked_add(row_bytes))
+            .ok_or_else(bad)?;
+        if start
+            .checked_add(needed)
+            .is_none_or(|end| end > payload.len())
+            || needed as u64 > desc.len
+        {
+            return Err(bad());
+        }
+        Ok(PlaneView {
+            desc,
+            payload,
+            row_bytes,
+        })
+    }
 }

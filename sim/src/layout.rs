@@ -7,7 +7,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use evsbox_vision::camera::PinholeCamera;
@@ -94,70 +94,7 @@ pub struct SessionManifest {
     pub changes: Option<String>,
 }
 
-/// Intrinsics file of one camera (`calibration/event_intrinsics.json`, …): the
-/// [`PinholeCamera`] fields plus provenance.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct IntrinsicsFile {
-    /// File version.
-    pub version: u32,
-    /// Intrinsics and distortion (k1, k2, p1, p2, k3).
-    #[serde(flatten)]
-    pub camera: PinholeCamera,
-    /// Reprojection RMS of the calibration, px (0 for ground truth).
-    pub rms_px: f64,
-    /// Where it comes from.
-    pub source: String,
-}
-
-/// A rigid transform as stored: unit quaternion (w, x, y, z) and translation (m).
-/// `a_from_b` maps points of frame b into frame a: p_a = R p_b + t.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct StoredPose {
-    /// Rotation, w x y z.
-    pub rotation_wxyz: [f64; 4],
-    /// Translation, m.
-    pub translation: [f64; 3],
-}
-
-impl StoredPose {
-    /// From an isometry.
-    pub fn from_isometry(pose: &Isometry3<f64>) -> Self {
-        let q = pose.rotation.quaternion();
-        let t = pose.translation.vector;
-        Self {
-            rotation_wxyz: [q.w, q.i, q.j, q.k],
-            translation: [t.x, t.y, t.z],
-        }
-    }
-
-    /// To an isometry (the quaternion renormalized).
-    pub fn to_isometry(&self) -> Isometry3<f64> {
-        let [w, x, y, z] = self.rotation_wxyz;
-        Isometry3::from_parts(
-            Translation3::new(
-                self.translation[0],
-                self.translation[1],
-                self.translation[2],
-            ),
-            UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-        )
-    }
-}
-
-/// `calibration/extrinsics.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ExtrinsicsFile {
-    /// File version.
-    pub version: u32,
-    /// RGB camera in the event camera frame.
-    pub event_from_rgb: StoredPose,
-    /// Event camera (the box frame) in the map/world frame: the box↔map registration.
-    pub world_from_event: StoredPose,
-    /// RGB camera in the world frame (the composition of the two above).
-    pub world_from_rgb: StoredPose,
-    /// Where it comes from.
-    pub source: String,
-}
+pub use evsbox_vision::calibration::{ExtrinsicsFile, IntrinsicsFile, StoredPose};
 
 /// Camera of the phone or reference images in COLMAP's terms (`model` = OPENCV with params
 /// fx, fy, cx, cy, k1, k2, p1, p2), as the gateway's requests carry it.

@@ -3,13 +3,16 @@
 //! Owns: the math of every stage. Never: I/O beyond loading a model or runtime library it is
 //! handed a path to, IPC, or global state other than the one ONNX Runtime environment.
 //!
-//! This release holds the camera model and pose types every stage shares, local features and
-//! matching (ORB through OpenCV), triangulation, the ONNX Runtime loader, and the OpenCV
-//! binding check; PnP and fusion follow in their issues.
+//! This release holds the camera model, calibration files and pose types every stage shares,
+//! local features and matching (ORB through OpenCV, XFeat through ONNX Runtime),
+//! triangulation, the depth of moving objects (`depth`), the ONNX Runtime loader, and the
+//! OpenCV binding check; PnP and fusion follow in their issues.
 #![warn(missing_docs)]
 
 pub mod backend;
+pub mod calibration;
 pub mod camera;
+pub mod depth;
 pub mod features;
 pub mod onnx_runtime;
 pub mod opencv_backend;

@@ -1,7 +1,12 @@
 //! depth daemon: wires config, iceoryx2 and the stage logic.
 
+use std::path::Path;
+
 use anyhow::Context;
-use evsbox_depth::DepthConfig;
+use evsbox_depth::geometric::GeometricDepth;
+use evsbox_depth::recurrent::RecurrentDepth;
+use evsbox_depth::stage::DepthStage;
+use evsbox_depth::{load_calibration, load_static_points, DepthBackend, DepthConfig};
 use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::ipc::FixedInbox;
 use evsbox_runtime::prelude::*;
@@ -17,7 +22,7 @@ fn main() -> anyhow::Result<()> {
         Inbox::open(&daemon.node, &FRAME_PAIRS).context("frame pair subscriber")?;
     let tracks =
         FixedInbox::<Tracks>::open(&daemon.node, &TRACKS, 0).context("tracks subscriber")?;
-    let _features: Outbox<DynamicFeature, DynamicFeaturesHeader> =
+    let mut features_out: Outbox<DynamicFeature, DynamicFeaturesHeader> =
         Outbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features publisher")?;
     let features: FeaturesSection = daemon.config.section("features")?;
     let chosen = evsbox_vision::backend::choose_configured(
@@ -27,20 +32,124 @@ fn main() -> anyhow::Result<()> {
         features.intra_threads,
     )?;
     chosen.log();
-    let feature_note = &chosen.note;
-    daemon.health.set_state(DaemonState::Degraded);
-    daemon.health.note(&format!(
-        "backend {:?} configured; {feature_note}; depth not built yet (issue #8): no features published",
-        config.backend
-    ));
+    let mut notes = vec![chosen.note.clone()];
+    // Without a calibration the stage cannot place anything in the map: the daemon keeps
+    // consuming its inputs (so that peers see a live subscriber) and says what to do.
+    let mut stage = match load_calibration(Path::new(&config.calibration_dir)) {
+        Err(e) => {
+            tracing::error!(error = %e, "no calibration: depth is not computed");
+            notes.push(format!("no depth: {e}"));
+            None
+        }
+        Ok(calibration) => {
+            let static_points = if config.static_map.is_empty() {
+                notes.push(
+                    "no static map configured (depth.static_map): foot-line source off".into(),
+                );
+                Vec::new()
+            } else {
+                match load_static_points(Path::new(&config.static_map)) {
+                    Ok(points) => points,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "static map points unavailable");
+                        notes.push(e.to_string());
+                        Vec::new()
+                    }
+                }
+            };
+            let network = match config.backend {
+                DepthBackend::Geometric => None,
+                DepthBackend::Onnx => match RecurrentDepth::open(
+                    Path::new(&config.model),
+                    features.intra_threads,
+                    config.reset_gap_ms * 1000,
+                ) {
+                    Ok(n) => {
+                        notes.push(format!("depth network {}", config.model));
+                        Some(n)
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "depth network unavailable: geometric backend runs");
+                        notes.push(format!("geometric fallback: {e}"));
+                        None
+                    }
+                },
+            };
+            let geometric = GeometricDepth::new(&calibration, static_points, config.geometric());
+            notes.push(format!(
+                "geometric depth: ground contact at z = {} m, stereo {}, {} static points",
+                config.floor_z_m,
+                if config.stereo { "on" } else { "off" },
+                geometric.static_points()
+            ));
+            Some(DepthStage::new(
+                calibration,
+                geometric,
+                network,
+                chosen.extractor,
+                config.stage(),
+            ))
+        }
+    };
+    let degraded = stage.is_none() || chosen.fallback;
+    daemon.health.set_state(if degraded {
+        DaemonState::Degraded
+    } else {
+        DaemonState::Running
+    });
+    daemon.health.note(&notes.join("; "));
     let stop = daemon.run(&[pairs.listener(), tracks.listener()], |health, event| {
         let result = match event {
-            LoopEvent::Input(0) => pairs
-                .drain(|_, _| {}, |e| health.error(e))
-                .map(|n| health.add("frame_pairs_in", n as u64)),
-            LoopEvent::Input(_) => tracks
-                .drain(|_| {})
-                .map(|n| health.add("tracks_in", n as u64)),
+            LoopEvent::Input(0) => {
+                let mut refused = Vec::new();
+                let mut rejected = Vec::new();
+                let drained = pairs.drain(
+                    |header, payload| {
+                        if let Some(stage) = &mut stage {
+                            if let Err(e) = stage.on_pair(header, payload) {
+                                refused.push(e.to_string());
+                            }
+                        }
+                    },
+                    |e| rejected.push(e.to_string()),
+                );
+                for e in refused.into_iter().chain(rejected) {
+                    health.error(e);
+                }
+                drained.map(|n| health.add_with_rate("frame_pairs_in", n as u64))
+            }
+            LoopEvent::Input(_) => {
+                let mut frames = Vec::new();
+                let mut refused = Vec::new();
+                let drained = tracks.drain(|t| {
+                    if let Some(stage) = &mut stage {
+                        let started = std::time::Instant::now();
+                        match stage.on_tracks(t) {
+                            Ok(frame) => frames.push((frame, started.elapsed())),
+                            Err(e) => refused.push(e.to_string()),
+                        }
+                    }
+                });
+                for e in refused {
+                    health.error(e);
+                }
+                for (frame, took) in frames {
+                    health.gauge("frame_ms", took.as_secs_f64() * 1e3);
+                    if frame.features.is_empty() {
+                        continue;
+                    }
+                    match features_out.send_copy(frame.header, &frame.features) {
+                        Ok(()) => health.add_with_rate("features_out", frame.features.len() as u64),
+                        Err(e) => health.error(e),
+                    }
+                }
+                if let Some(stage) = &stage {
+                    health.set_counter("boxes_with_depth", stage.stats.boxes_with_depth);
+                    health.set_counter("boxes_without_depth", stage.stats.boxes_without_depth);
+                    health.set_counter("network_resets", stage.network_resets());
+                }
+                drained.map(|n| health.add("tracks_in", n as u64))
+            }
             _ => Ok(()),
         };
         if let Err(e) = result {

@@ -3,37 +3,13 @@
 //!
 //! Owns: the frame-pair → Tracks step. Never: IPC.
 
-use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind, MAX_PLANES};
+use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
 use evsbox_schemas::tracker_to_depth::{Track, Tracks, MAX_TRACKS};
 
 use crate::detect::{detect, DetectorConfig};
 use crate::tracking::{MultiTracker, TrackingConfig};
 
-/// Why a frame pair could not be used.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum PairError {
-    /// No u16 event count plane.
-    #[error("frame pair {0} has no event count plane (preprocess must publish one)")]
-    NoCountPlane(u64),
-    /// The plane lies outside the payload or is inconsistent.
-    #[error("frame pair {frame}: count plane {width}×{height}, stride {stride}, at {offset}+{len} does not fit a {payload}-byte payload")]
-    BadPlane {
-        /// Frame.
-        frame: u64,
-        /// Size.
-        width: u32,
-        /// Size.
-        height: u32,
-        /// Bytes per row.
-        stride: u32,
-        /// Offset.
-        offset: u64,
-        /// Length.
-        len: u64,
-        /// Payload bytes.
-        payload: usize,
-    },
-}
+pub use evsbox_schemas::preprocess_to_tracker::PlaneError as PairError;
 
 /// Detection + tracking state over frames.
 pub struct ClassicalTracker {
@@ -61,52 +37,9 @@ impl ClassicalTracker {
         header: &FramePairHeader,
         payload: &[u8],
     ) -> Result<Tracks, PairError> {
-        let planes = &header.planes[..(header.plane_count as usize).min(MAX_PLANES)];
-        let plane = planes
-            .iter()
-            .find(|p| {
-                p.kind == PlaneKind::EventCount as u32
-                    && p.element == ElementType::U16 as u32
-                    && p.channels == 1
-            })
-            .ok_or(PairError::NoCountPlane(header.frame_id))?;
-        let (w, h) = (plane.width as usize, plane.height as usize);
-        let bad = || PairError::BadPlane {
-            frame: header.frame_id,
-            width: plane.width,
-            height: plane.height,
-            stride: plane.stride,
-            offset: plane.offset,
-            len: plane.len,
-            payload: payload.len(),
-        };
-        let stride = plane.stride as usize;
-        let start = usize::try_from(plane.offset).map_err(|_| bad())?;
-        let needed = if h == 0 {
-            0
-        } else {
-            stride
-                .checked_mul(h - 1)
-                .and_then(|b| b.checked_add(w * 2))
-                .ok_or_else(bad)?
-        };
-        if w == 0
-            || h == 0
-            || stride < w * 2
-            || start
-                .checked_add(needed)
-                .is_none_or(|end| end > payload.len())
-            || needed as u64 > plane.len
-        {
-            return Err(bad());
-        }
-        self.counts.resize(w * h, 0);
-        for y in 0..h {
-            let row = &payload[start + y * stride..start + y * stride + w * 2];
-            for (x, b) in row.chunks_exact(2).enumerate() {
-                self.counts[y * w + x] = u16::from_le_bytes([b[0], b[1]]);
-            }
-        }
+        let plane = header.plane(PlaneKind::EventCount, ElementType::U16, payload)?;
+        let (w, h) = (plane.width(), plane.height());
+        self.counts = plane.to_u16();
         let detections = detect(&self.counts, w, h, &self.detector);
         self.last_detections = detections.len();
         self.tracker.update(header.window_end_us, &detections);
@@ -156,17 +89,15 @@ mod tests {
         header.frame_id = frame;
         header.window_end_us = frame * 33_333;
         header.plane_count = 1;
-        header.planes[0] = PlaneDesc {
-            kind: PlaneKind::EventCount as u32,
-            element: ElementType::U16 as u32,
-            channels: 1,
-            pixel_format: 0,
-            width: w as u32,
-            height: h as u32,
-            stride: (w * 2) as u32,
-            offset: offset as u64,
-            len: (w * h * 2) as u64,
-        };
+        header.planes[0] = PlaneDesc::tight(
+            PlaneKind::EventCount,
+            ElementType::U16,
+            1,
+            0,
+            w as u32,
+            h as u32,
+            offset as u64,
+        );
         (header, payload)
     }
 
@@ -196,20 +127,20 @@ mod tests {
         h.planes[0].offset = p.len() as u64 - 10;
         assert!(matches!(
             tracker.process(&h, &p),
-            Err(PairError::BadPlane { .. })
+            Err(PairError::OutOfBounds { .. })
         ));
         h.planes[0].offset = u64::MAX;
         assert!(matches!(
             tracker.process(&h, &p),
-            Err(PairError::BadPlane { .. })
+            Err(PairError::OutOfBounds { .. })
         ));
         let (mut h, p) = pair(1, 20);
         h.planes[0].stride = 4;
         assert!(tracker.process(&h, &p).is_err());
         h.plane_count = 0;
-        assert_eq!(
-            tracker.process(&h, &p).err(),
-            Some(PairError::NoCountPlane(1))
-        );
+        assert!(matches!(
+            tracker.process(&h, &p),
+            Err(PairError::Missing { frame: 1, .. })
+        ));
     }
 }

@@ -1,0 +1,682 @@
+//! The depth stage as two steps: a frame pair arrives (kept for a few frames, the RGB change
+//! against the previous frame computed, the network stepped), then the Tracks of that frame
+//! arrive and become DynamicFeatures: a depth per box, features of the map's kind on the RGB
+//! frame inside the box, each back-projected with equations 4–5 into the map frame with a
+//! covariance elongated along its viewing ray.
+//!
+//! Owns: pairing frames with their tracks and the DynamicFeature records. Never: IPC.
+
+use std::collections::VecDeque;
+
+use nalgebra::Point2;
+
+use evsbox_schemas::capture_to_preprocess::PixelFormat;
+use evsbox_schemas::depth_to_mapserver::{
+    DynamicFeature, DynamicFeaturesHeader, MAX_DESCRIPTOR_BYTES,
+};
+use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneError, PlaneKind};
+use evsbox_schemas::tracker_to_depth::{Tracks, MAX_TRACKS};
+use evsbox_vision::calibration::{scale_camera, CalibrationSet};
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::depth::{point_on_depth_plane, ray_covariance, upper_triangle, FloatImage};
+use evsbox_vision::features::{FeatureError, FeatureExtractor, GrayImage};
+
+use crate::geometric::{BoxDepth, FrameView, GeometricDepth};
+use crate::recurrent::{RecurrentDepth, RecurrentError};
+
+/// Why a message could not be turned into features.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// A plane of the pair is missing or malformed.
+    #[error(transparent)]
+    Plane(#[from] PlaneError),
+    /// The RGB plane's pixel format is not one the stage reads.
+    #[error("frame pair {frame}: RGB pixel format {format} is not Mono8, Rgb8 or Bgr8 (set the RGB camera's pixel format, or let preprocess convert)")]
+    PixelFormat {
+        /// Frame.
+        frame: u64,
+        /// Wire value.
+        format: u32,
+    },
+    /// Tracks of a frame whose pair is not (or no longer) held.
+    #[error("tracks of frame {0} arrived without its frame pair (dropped or too late)")]
+    NoPair(u64),
+    /// The calibration is for another camera shape.
+    #[error("calibration is for a {calibrated_w}×{calibrated_h} event camera, the pair's event plane is {width}×{height}; recalibrate or fix preprocess' resize")]
+    Geometry {
+        /// Calibrated size.
+        calibrated_w: u32,
+        /// Calibrated size.
+        calibrated_h: u32,
+        /// Plane size.
+        width: usize,
+        /// Plane size.
+        height: usize,
+    },
+    /// Feature extraction failed.
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    /// The network failed.
+    #[error(transparent)]
+    Network(#[from] RecurrentError),
+}
+
+/// Knobs of the stage (`[depth]` keys).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StageSettings {
+    /// Features kept per tracked box (strongest first).
+    pub features_per_track: usize,
+    /// Pixel uncertainty of a feature, px (lateral part of its covariance).
+    pub feature_sigma_px: f64,
+    /// A feature needs events within this many event-image pixels (it lies on what moved).
+    pub event_support_px: usize,
+}
+
+impl Default for StageSettings {
+    fn default() -> Self {
+        Self {
+            features_per_track: 64,
+            feature_sigma_px: 1.0,
+            event_support_px: 2,
+        }
+    }
+}
+
+/// Counters for the heartbeat.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StageStats {
+    /// Boxes that got a depth.
+    pub boxes_with_depth: u64,
+    /// Boxes without any depth source.
+    pub boxes_without_depth: u64,
+    /// Features published.
+    pub features: u64,
+}
+
+struct StoredPair {
+    frame_id: u64,
+    t_us: u64,
+    event_camera: PinholeCamera,
+    rgb_camera: PinholeCamera,
+    counts: Vec<u16>,
+    gray: Vec<u8>,
+    change: Option<Vec<f32>>,
+}
+
+/// Frames kept waiting for their tracks (the tracker answers within a frame or two).
+const HELD_PAIRS: usize = 8;
+
+/// The stage.
+pub struct DepthStage {
+    calibration: CalibrationSet,
+    geometric: GeometricDepth,
+    network: Option<RecurrentDepth>,
+    extractor: Box<dyn FeatureExtractor + Send>,
+    settings: StageSettings,
+    pairs: VecDeque<StoredPair>,
+    previous: Option<(u64, usize, usize, Vec<u8>)>,
+    /// Counters.
+    pub stats: StageStats,
+}
+
+/// One frame's output.
+#[derive(Debug)]
+pub struct DynamicFrame {
+    /// Header to publish.
+    pub header: DynamicFeaturesHeader,
+    /// Features to publish.
+    pub features: Vec<DynamicFeature>,
+    /// Depth per track id.
+    pub depths: Vec<(u64, BoxDepth)>,
+}
+
+fn to_gray(
+    header: &FramePairHeader,
+    payload: &[u8],
+) -> Result<(usize, usize, Vec<u8>), StageError> {
+    let plane = header.plane(PlaneKind::Rgb, ElementType::U8, payload)?;
+    let (w, h) = (plane.width(), plane.height());
+    let format = PixelFormat::from_u32(plane.desc.pixel_format);
+    let channels = plane.desc.channels as usize;
+    let weights = match (format, channels) {
+        (Some(PixelFormat::Mono8), 1) => None,
+        (Some(PixelFormat::Rgb8), 3) => Some([77u32, 150, 29]),
+        (Some(PixelFormat::Bgr8), 3) => Some([29u32, 150, 77]),
+        _ => {
+            return Err(StageError::PixelFormat {
+                frame: header.frame_id,
+                format: plane.desc.pixel_format,
+            })
+        }
+    };
+    let mut gray = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let row = plane.row(y);
+        match weights {
+            None => gray.extend_from_slice(row),
+            Some([a, b, c]) => {
+                gray.extend(row.chunks_exact(3).map(|p| {
+                    ((p[0] as u32 * a + p[1] as u32 * b + p[2] as u32 * c + 128) >> 8) as u8
+                }))
+            }
+        }
+    }
+    Ok((w, h, gray))
+}
+
+impl DepthStage {
+    /// A stage for `calibration` (of the full-size cameras).
+    pub fn new(
+        calibration: CalibrationSet,
+        geometric: GeometricDepth,
+        network: Option<RecurrentDepth>,
+        extractor: Box<dyn FeatureExtractor + Send>,
+        settings: StageSettings,
+    ) -> Self {
+        Self {
+            calibration,
+            geometric,
+            network,
+            extractor,
+            settings,
+            pairs: VecDeque::new(),
+            previous: None,
+            stats: StageStats::default(),
+        }
+    }
+
+    /// Takes a frame pair.
+    pub fn on_pair(&mut self, header: &FramePairHeader, payload: &[u8]) -> Result<(), StageError> {
+        let counts_plane = header.plane(PlaneKind::EventCount, ElementType::U16, payload)?;
+        let (ew, eh) = (counts_plane.width(), counts_plane.height());
+        let event = &self.calibration.event;
+        if (ew as u64) * (event.height as u64) != (eh as u64) * (event.width as u64) {
+            return Err(StageError::Geometry {
+                calibrated_w: event.width,
+                calibrated_h: event.height,
+                width: ew,
+                height: eh,
+            });
+        }
+        let mut event_camera = scale_camera(event, (ew as u32, eh as u32));
+        if header.undistorted == 1 {
+            event_camera.distortion = [0.0; 5];
+        }
+        let counts = counts_plane.to_u16();
+        let (rw, rh, gray) = to_gray(header, payload)?;
+        let rgb_camera = scale_camera(&self.calibration.rgb, (rw as u32, rh as u32));
+        let change = match &self.previous {
+            Some((frame, w, h, previous))
+                if *frame + 1 == header.frame_id && (*w, *h) == (rw, rh) =>
+            {
+                Some(
+                    gray.iter()
+                        .zip(previous)
+                        .map(|(&a, &b)| (a as f32 - b as f32).abs())
+                        .collect(),
+                )
+            }
+            _ => None,
+        };
+        if let Some(network) = &mut self.network {
+            let (nw, nh) = network.size();
+            let events = resample(
+                &counts.iter().map(|&c| c as f32).collect::<Vec<_>>(),
+                ew,
+                eh,
+                1,
+                nw,
+                nh,
+            );
+            let rgb_plane = header.plane(PlaneKind::Rgb, ElementType::U8, payload)?;
+            let channels = rgb_plane.desc.channels as usize;
+            let mut rgb = Vec::with_capacity(rw * rh * 3);
+            for y in 0..rh {
+                for px in rgb_plane.row(y).chunks_exact(channels) {
+                    let (r, g, b) = if channels == 1 {
+                        (px[0], px[0], px[0])
+                    } else if plane_is_bgr(rgb_plane.desc.pixel_format) {
+                        (px[2], px[1], px[0])
+                    } else {
+                        (px[0], px[1], px[2])
+                    };
+                    rgb.extend([r as f32 / 255.0, g as f32 / 255.0, b as f32 / 255.0]);
+                }
+            }
+            let rgb = resample(&rgb, rw, rh, 3, nw, nh);
+            network.step(header.window_end_us, &events, &rgb)?;
+        }
+        self.previous = Some((header.frame_id, rw, rh, gray.clone()));
+        self.pairs.push_back(StoredPair {
+            frame_id: header.frame_id,
+            t_us: header.window_end_us,
+            event_camera,
+            rgb_camera,
+            counts,
+            gray,
+            change,
+        });
+        while self.pairs.len() > HELD_PAIRS {
+            self.pairs.pop_front();
+        }
+        Ok(())
+    }
+
+    /// Turns the tracks of a held frame into dynamic features.
+    pub fn on_tracks(&mut self, tracks: &Tracks) -> Result<DynamicFrame, StageError> {
+        let index = self
+            .pairs
+            .iter()
+            .position(|p| p.frame_id == tracks.frame_id)
+            .ok_or(StageError::NoPair(tracks.frame_id))?;
+        let pair = &self.pairs[index];
+        let (ew, eh) = (
+            pair.event_camera.width as usize,
+            pair.event_camera.height as usize,
+        );
+        let (rw, rh) = (
+            pair.rgb_camera.width as usize,
+            pair.rgb_camera.height as usize,
+        );
+        let view = FrameView {
+            event_camera: &pair.event_camera,
+            rgb_camera: &pair.rgb_camera,
+            counts: &pair.counts,
+            rgb_change: pair.change.as_ref().map(|c| FloatImage {
+                width: rw,
+                height: rh,
+                values: c,
+            }),
+        };
+        let world_from_event = self.calibration.world_from_event;
+        let event_from_rgb = self.calibration.event_from_rgb;
+        let world_from_rgb = world_from_event * event_from_rgb;
+        let mut features = Vec::new();
+        let mut depths = Vec::new();
+        let mut kind = None;
+        for track in &tracks.tracks[..(tracks.count as usize).min(MAX_TRACKS)] {
+            let network = self
+                .network
+                .as_ref()
+                .and_then(|n| n.box_depth(track.bbox, (ew, eh)));
+            let depth = match network {
+                Some(e) => Some(BoxDepth {
+                    fused: e,
+                    parts: vec![e],
+                    top_row: None,
+                }),
+                None => self.geometric.estimate(track.bbox, &view),
+            };
+            let Some(depth) = depth else {
+                self.stats.boxes_without_depth += 1;
+                continue;
+            };
+            self.stats.boxes_with_depth += 1;
+            let Some(rect) = rgb_rect(
+                &pair.event_camera,
+                &pair.rgb_camera,
+                &event_from_rgb,
+                track.bbox,
+                depth.fused.depth_m,
+            ) else {
+                depths.push((track.id, depth));
+                continue;
+            };
+            let found = extract_in(&mut *self.extractor, &pair.gray, rw, rh, rect)?;
+            kind = Some(found.descriptors.kind);
+            let mut kept = 0;
+            for (i, k) in found.keypoints.iter().enumerate() {
+                if kept >= self.settings.features_per_track {
+                    break;
+                }
+                let pixel = Point2::new(k.x as f64, k.y as f64);
+                if !(pixel.x >= rect.0 && pixel.x < rect.2 && pixel.y >= rect.1 && pixel.y < rect.3)
+                {
+                    continue;
+                }
+                let Some(in_event) = point_on_depth_plane(
+                    &pair.rgb_camera,
+                    &event_from_rgb,
+                    pixel,
+                    depth.fused.depth_m,
+                ) else {
+                    continue;
+                };
+                let Some(event_pixel) = pair.event_camera.project(&in_event) else {
+                    continue;
+                };
+                if !has_events(
+                    &pair.counts,
+                    ew,
+                    eh,
+                    event_pixel,
+                    self.settings.event_support_px,
+                ) || depth.top_row.is_some_and(|top| event_pixel.y < top)
+                {
+                    continue;
+                }
+                let in_rgb = event_from_rgb.inverse() * in_event;
+                let sigma = depth.fused.sigma_m;
+                let covariance = ray_covariance(
+                    &world_from_rgb,
+                    &in_rgb,
+                    sigma,
+                    self.settings.feature_sigma_px,
+                    pair.rgb_camera.fx,
+                );
+                let world = world_from_event * in_event;
+                let bytes = found.descriptors.get(i);
+                let mut descriptor = [0u8; MAX_DESCRIPTOR_BYTES];
+                let len = bytes.len().min(MAX_DESCRIPTOR_BYTES);
+                descriptor[..len].copy_from_slice(&bytes[..len]);
+                features.push(DynamicFeature {
+                    track_id: track.id,
+                    position: [world.x, world.y, world.z],
+                    covariance: upper_triangle(&covariance),
+                    pixel: [event_pixel.x as f32, event_pixel.y as f32],
+                    descriptor_len: len as u32,
+                    descriptor_kind: found.descriptors.kind as u32,
+                    descriptor,
+                });
+                kept += 1;
+            }
+            depths.push((track.id, depth));
+        }
+        self.stats.features += features.len() as u64;
+        let mut header = DynamicFeaturesHeader::zeroed();
+        header.frame_id = tracks.frame_id;
+        header.t_us = pair.t_us;
+        header.count = features.len() as u32;
+        header.descriptor_kind = kind.map(|k| k as u32).unwrap_or(0);
+        Ok(DynamicFrame {
+            header,
+            features,
+            depths,
+        })
+    }
+
+    /// Network state resets so far (0 without a network).
+    pub fn network_resets(&self) -> u64 {
+        self.network.as_ref().map(|n| n.resets).unwrap_or(0)
+    }
+}
+
+fn plane_is_bgr(format: u32) -> bool {
+    PixelFormat::from_u32(format) == Some(PixelFormat::Bgr8)
+}
+
+/// The event box at `depth_m` as seen by the RGB camera: (x0, y0, x1, y1), clamped.
+fn rgb_rect(
+    event: &PinholeCamera,
+    rgb: &PinholeCamera,
+    event_from_rgb: &nalgebra::Isometry3<f64>,
+    bbox: [f32; 4],
+    depth_m: f64,
+) -> Option<(f64, f64, f64, f64)> {
+    let [x, y, w, h] = bbox.map(|v| v as f64);
+    let rgb_from_event = event_from_rgb.inverse();
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for (u, v) in [(x, y), (x + w, y), (x, y + h), (x + w, y + h)] {
+        let r = event.ray(&Point2::new(u, v));
+        let p = rgb.project(&(rgb_from_event * nalgebra::Point3::from(r / r.z * depth_m)))?;
+        x0 = x0.min(p.x);
+        y0 = y0.min(p.y);
+        x1 = x1.max(p.x);
+        y1 = y1.max(p.y);
+    }
+    let (x0, y0) = (x0.max(0.0), y0.max(0.0));
+    let (x1, y1) = (x1.min(rgb.width as f64), y1.min(rgb.height as f64));
+    (x1 - x0 >= 2.0 && y1 - y0 >= 2.0).then_some((x0, y0, x1, y1))
+}
+
+/// Smallest crop handed to the extractor (XFeat needs 32-px multiples, ORB a border).
+const MIN_CROP: usize = 64;
+
+/// Features of the crop around `rect` (grown to at least [`MIN_CROP`]), in full-image pixels.
+fn extract_in(
+    extractor: &mut dyn FeatureExtractor,
+    gray: &[u8],
+    width: usize,
+    height: usize,
+    rect: (f64, f64, f64, f64),
+) -> Result<evsbox_vision::features::Features, FeatureError> {
+    let grow = |lo: f64, hi: f64, size: usize| -> (usize, usize) {
+        let (lo, hi) = (lo.floor().max(0.0) as usize, (hi.ceil() as usize).min(size));
+        let want = (hi - lo + 16).max(MIN_CROP).min(size);
+        let start = (lo + (hi - lo) / 2)
+            .saturating_sub(want / 2)
+            .min(size - want);
+        (start, start + want)
+    };
+    let (cx0, cx1) = grow(rect.0, rect.2, width);
+    let (cy0, cy1) = grow(rect.1, rect.3, height);
+    let (cw, ch) = (cx1 - cx0, cy1 - cy0);
+    let mut crop = Vec::with_capacity(cw * ch);
+    for y in cy0..cy1 {
+        crop.extend_from_slice(&gray[y * width + cx0..y * width + cx1]);
+    }
+    let mut found = extractor.extract(&GrayImage::new(cw, ch, &crop)?)?;
+    for k in &mut found.keypoints {
+        k.x += cx0 as f32;
+        k.y += cy0 as f32;
+    }
+    Ok(found)
+}
+
+fn has_events(counts: &[u16], width: usize, height: usize, at: Point2<f64>, reach: usize) -> bool {
+    if !(at.x >= 0.0 && at.y >= 0.0) {
+        return false;
+    }
+    let (x, y) = (at.x.round() as usize, at.y.round() as usize);
+    if x >= width || y >= height {
+        return false;
+    }
+    (y.saturating_sub(reach)..=(y + reach).min(height - 1)).any(|yy| {
+        (x.saturating_sub(reach)..=(x + reach).min(width - 1)).any(|xx| counts[yy * width + xx] > 0)
+    })
+}
+
+/// Bilinear resample of an interleaved f32 image.
+fn resample(src: &[f32], w: usize, h: usize, channels: usize, dw: usize, dh: usize) -> Vec<f32> {
+    if (w, h) == (dw, dh) {
+        return src.to_vec();
+    }
+    let mut out = vec![0f32; dw * dh * channels];
+    let (sx, sy) = (w as f32 / dw as f32, h as f32 / dh as f32);
+    for y in 0..dh {
+        let fy = ((y as f32 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f32);
+        let (y0, ay) = (fy as usize, fy.fract());
+        let y1 = (y0 + 1).min(h - 1);
+        for x in 0..dw {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f32);
+            let (x0, ax) = (fx as usize, fx.fract());
+            let x1 = (x0 + 1).min(w - 1);
+            for c in 0..channels {
+                let p = |xx: usize, yy: usize| src[(yy * w + xx) * channels + c];
+                let top = p(x0, y0) * (1.0 - ax) + p(x1, y0) * ax;
+                let bottom = p(x0, y1) * (1.0 - ax) + p(x1, y1) * ax;
+                out[(y * dw + x) * channels + c] = top * (1.0 - ay) + bottom * ay;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometric::GeometricSettings;
+    use evsbox_schemas::preprocess_to_tracker::PlaneDesc;
+    use evsbox_schemas::tracker_to_depth::Track;
+    use evsbox_vision::features::OrbExtractor;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+    /// A box 3 m up looking straight down at the floor (event and RGB cameras alike, 5 cm
+    /// apart): every pixel of a box standing on the floor has a known depth.
+    fn calibration() -> CalibrationSet {
+        let camera = PinholeCamera::ideal(320, 240, 250.0, 250.0, 160.0, 120.0);
+        // Camera z = world −z (down), camera x = world x, camera y = world −y.
+        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        CalibrationSet {
+            event: camera,
+            rgb: camera,
+            event_from_rgb: Isometry3::translation(0.05, 0.0, 0.0),
+            world_from_event: Isometry3::from_parts(Translation3::new(0.0, 0.0, 3.0), down),
+        }
+    }
+
+    fn stage() -> DepthStage {
+        let calibration = calibration();
+        let geometric = GeometricDepth::new(
+            &calibration,
+            Vec::new(),
+            GeometricSettings {
+                stereo: false,
+                ..Default::default()
+            },
+        );
+        DepthStage::new(
+            calibration,
+            geometric,
+            None,
+            Box::new(OrbExtractor::new(500).unwrap()),
+            StageSettings::default(),
+        )
+    }
+
+    /// A pair whose RGB is a checkerboard of 8-px squares and whose events cover `events`.
+    fn pair(
+        frame: u64,
+        format: PixelFormat,
+        events: (usize, usize, usize, usize),
+    ) -> (FramePairHeader, Vec<u8>) {
+        let (w, h) = (320usize, 240usize);
+        let mut payload = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let v = if ((x / 8) + (y / 8)) % 2 == 0 {
+                    30u8
+                } else {
+                    220
+                };
+                payload.extend([v, v, v]);
+            }
+        }
+        let rgb_len = payload.len();
+        let count_offset = payload.len();
+        let (ex, ey, ew, eh) = events;
+        for y in 0..h {
+            for x in 0..w {
+                let inside = x >= ex && x < ex + ew && y >= ey && y < ey + eh;
+                payload.extend((inside as u16 * 3).to_le_bytes());
+            }
+        }
+        let mut header = FramePairHeader::zeroed();
+        header.frame_id = frame;
+        header.window_end_us = frame * 33_333;
+        header.plane_count = 2;
+        header.planes[0] = PlaneDesc::tight(
+            PlaneKind::Rgb,
+            ElementType::U8,
+            3,
+            format as u32,
+            w as u32,
+            h as u32,
+            0,
+        );
+        assert_eq!(header.planes[0].len as usize, rgb_len);
+        header.planes[1] = PlaneDesc::tight(
+            PlaneKind::EventCount,
+            ElementType::U16,
+            1,
+            0,
+            w as u32,
+            h as u32,
+            count_offset as u64,
+        );
+        (header, payload)
+    }
+
+    fn tracks(frame: u64, bbox: [f32; 4]) -> Tracks {
+        let mut t = Tracks::zeroed();
+        t.frame_id = frame;
+        t.count = 1;
+        t.tracks[0] = Track {
+            id: 7,
+            bbox,
+            score: 1.0,
+            ..Track::default()
+        };
+        t
+    }
+
+    #[test]
+    fn features_on_a_flat_object_land_on_the_floor_with_ray_shaped_covariances() {
+        // Looking straight down, the "object" is a patch of floor: the ground contact of its
+        // box's bottom edge is the floor at 3 m, and every feature must come back at z = 0.
+        let mut stage = stage();
+        let (h, p) = pair(1, PixelFormat::Rgb8, (100, 60, 120, 120));
+        stage.on_pair(&h, &p).unwrap();
+        let frame = stage
+            .on_tracks(&tracks(1, [100.0, 60.0, 120.0, 120.0]))
+            .unwrap();
+        assert_eq!(frame.depths.len(), 1);
+        let depth = &frame.depths[0].1;
+        assert!((depth.fused.depth_m - 3.0).abs() < 1e-6, "{depth:?}");
+        assert!(
+            frame.features.len() >= 10,
+            "{} features",
+            frame.features.len()
+        );
+        assert_eq!(frame.header.count as usize, frame.features.len());
+        for f in &frame.features {
+            assert_eq!(f.track_id, 7);
+            assert!(f.position[2].abs() < 1e-6, "{:?}", f.position);
+            // Inside the box's footprint on the floor (x = (u − 160) · 3 / 250 + shift).
+            assert!(f.pixel[0] >= 98.0 && f.pixel[0] <= 222.0, "{:?}", f.pixel);
+            // Looking straight down the ray is nearly world z: zz dominates.
+            let [xx, _, _, yy, _, zz] = f.covariance;
+            assert!(zz > 4.0 * xx.max(yy), "{:?}", f.covariance);
+            assert_eq!(f.descriptor_len, 32);
+        }
+        // Features only where events are: a box with no events gives no features.
+        let (h, p) = pair(2, PixelFormat::Rgb8, (0, 0, 0, 0));
+        stage.on_pair(&h, &p).unwrap();
+        let frame = stage
+            .on_tracks(&tracks(2, [100.0, 60.0, 120.0, 120.0]))
+            .unwrap();
+        assert!(frame.features.is_empty());
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_a_reason() {
+        let mut stage = stage();
+        let err = stage
+            .on_tracks(&tracks(9, [0.0, 0.0, 10.0, 10.0]))
+            .unwrap_err();
+        assert!(matches!(err, StageError::NoPair(9)), "{err}");
+        let (h, p) = pair(1, PixelFormat::Yuyv, (0, 0, 10, 10));
+        assert!(matches!(
+            stage.on_pair(&h, &p),
+            Err(StageError::PixelFormat { .. })
+        ));
+        let (mut h, p) = pair(1, PixelFormat::Rgb8, (0, 0, 10, 10));
+        h.planes[1].width = 100; // 100×240 is not the calibrated aspect
+        h.planes[1].stride = 200;
+        assert!(matches!(
+            stage.on_pair(&h, &p),
+            Err(StageError::Geometry { .. })
+        ));
+        let (mut h, p) = pair(1, PixelFormat::Rgb8, (0, 0, 10, 10));
+        h.planes[1].offset = p.len() as u64;
+        assert!(matches!(stage.on_pair(&h, &p), Err(StageError::Plane(_))));
+        // Boxes off the floor (above the horizon) get no depth, counted.
+        let (h, p) = pair(3, PixelFormat::Rgb8, (0, 0, 10, 10));
+        stage.on_pair(&h, &p).unwrap();
+        let frame = stage
+            .on_tracks(&tracks(3, [0.0, 0.0, 10.0, 239.0]))
+            .unwrap();
+        assert!(frame.depths.is_empty());
+        assert_eq!(stage.stats.boxes_without_depth, 1);
+    }
+}
