@@ -74,7 +74,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
     let config = domain.config_file(
         "rec.toml",
         &format!(
-            "[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nrgb_source = \"folder\"\nrgb_folder = \"{}\"\n[preprocess]\nresize_width = 32\nresize_height = 24\n",
+            "[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nrgb_source = \"folder\"\nrgb_folder = \"{}\"\n[preprocess]\nwindow = \"exposure\"\nresize_width = 32\nresize_height = 24\n",
             raw.display(),
             frames_dir.display()
         ),
