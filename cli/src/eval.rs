@@ -28,6 +28,7 @@ use evsbox_sim::solid::{Solid, SolidKind};
 use evsbox_sim::texture::Texture;
 use evsbox_tracker::classical::ClassicalTracker;
 use evsbox_tracker::detect::{BoundingBox, DetectorConfig};
+use evsbox_tracker::rgb_confirm::{BoxMapping, ConfirmSettings, RgbConfirm};
 use evsbox_tracker::tracking::TrackingConfig;
 use evsbox_vision::calibration::CalibrationSet;
 use nalgebra::{Point3, Vector3};
@@ -119,6 +120,8 @@ pub struct EvalSettings {
     pub detector: DetectorConfig,
     /// The tracker's multi-object tracking.
     pub tracking: TrackingConfig,
+    /// The tracker's RGB check (None = off).
+    pub rgb_confirm: Option<ConfirmSettings>,
     /// The depth stage's geometric backend.
     pub depth: GeometricSettings,
     /// The depth stage's feature settings.
@@ -138,6 +141,7 @@ impl Default for EvalSettings {
             blur_kernel: 5,
             detector: DetectorConfig::default(),
             tracking: TrackingConfig::default(),
+            rgb_confirm: Some(ConfirmSettings::default()),
             depth: GeometricSettings::default(),
             stage: StageSettings::default(),
             features: ("orb".into(), String::new(), 2000, 1),
@@ -282,6 +286,13 @@ pub fn evaluate_session(
     let frames = read_frames(&dir.join("rgb/frames.csv"))?;
     let (truth, dont_care, solids) = read_truth(&dir.join("gt/objects.csv"))?;
     let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
+    if let Some(confirm) = settings.rgb_confirm {
+        let mapping = BoxMapping::Calibrated {
+            calibration: Box::new(calibration.clone()),
+            depth_m: 5.0,
+        };
+        tracker = tracker.with_rgb_confirmation(RgbConfirm::new(confirm, mapping));
+    }
     let mut depth = depth_stage(calibration, settings)?;
     let world_from_rgb = calibration.world_from_rgb();
     let mut score = SessionScore {

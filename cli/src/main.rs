@@ -311,6 +311,7 @@ fn main() -> anyhow::Result<()> {
                 blur_kernel: preprocess.blur_kernel,
                 detector: tracker.detector(),
                 tracking: tracker.tracking(),
+                rgb_confirm: tracker.rgb_confirm.then(|| tracker.confirm()),
                 depth: depth.geometric(),
                 stage: depth.stage(),
                 features: (

@@ -191,6 +191,32 @@ impl<'a> PlaneView<'a> {
         &self.payload[start..start + self.row_bytes]
     }
 
+    /// An 8-bit image plane as gray levels (BT.601 luma in fixed point), row-major without
+    /// padding; None for pixel formats other than Mono8, Rgb8 and Bgr8.
+    pub fn to_gray(&self) -> Option<Vec<u8>> {
+        use crate::capture_to_preprocess::PixelFormat;
+        let weights = match (
+            PixelFormat::from_u32(self.desc.pixel_format),
+            self.desc.channels,
+        ) {
+            (Some(PixelFormat::Mono8), 1) => None,
+            (Some(PixelFormat::Rgb8), 3) => Some([77u32, 150, 29]),
+            (Some(PixelFormat::Bgr8), 3) => Some([29u32, 150, 77]),
+            _ => return None,
+        };
+        let mut gray = Vec::with_capacity(self.width() * self.height());
+        for y in 0..self.height() {
+            let row = self.row(y);
+            match weights {
+                None => gray.extend_from_slice(row),
+                Some([a, b, c]) => gray.extend(row.chunks_exact(3).map(|p| {
+                    ((p[0] as u32 * a + p[1] as u32 * b + p[2] as u32 * c + 128) >> 8) as u8
+                })),
+            }
+        }
+        Some(gray)
+    }
+
     /// A u16 plane as values, row-major without padding.
     pub fn to_u16(&self) -> Vec<u16> {
         let mut out = Vec::with_capacity(self.width() * self.height());

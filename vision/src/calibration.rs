@@ -3,8 +3,9 @@
 //! registration, as typed values, and [`CalibrationSet`], the parsed and checked set that the
 //! depth stage and the tracker's RGB check use.
 //!
-//! Owns: the file formats (JSON, versioned) and their checks. Never: file I/O — callers hand
-//! in the file texts (`CalibrationSet::load_with`), so this crate stays I/O-free.
+//! Owns: the file formats (JSON, versioned) and their checks. Never: I/O beyond reading the
+//! three files of a directory it is handed (`read_dir`); `load_with` takes the texts from the
+//! caller, for tests and other stores.
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
@@ -202,6 +203,14 @@ impl CalibrationSet {
             rgb: rgb.camera,
             event_from_rgb: extrinsics.event_from_rgb.to_isometry(),
             world_from_event: extrinsics.world_from_event.to_isometry(),
+        })
+    }
+
+    /// Reads the three files in `dir`.
+    pub fn read_dir(dir: &std::path::Path) -> Result<Self, CalibrationError> {
+        Self::load_with(|name| {
+            let path = dir.join(name);
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))
         })
     }
 

@@ -1,7 +1,7 @@
 //! evsbox-vision: camera models, geometry, features, matching, PnP and pose fusion.
 //!
-//! Owns: the math of every stage. Never: I/O beyond loading a model or runtime library it is
-//! handed a path to, IPC, or global state other than the one ONNX Runtime environment.
+//! Owns: the math of every stage. Never: I/O beyond loading a model, runtime library or
+//! calibration directory it is handed a path to, IPC, or global state other than the one ONNX Runtime environment.
 //!
 //! This release holds the camera model, calibration files and pose types every stage shares,
 //! local features and matching (ORB through OpenCV, XFeat through ONNX Runtime),

@@ -118,10 +118,7 @@ impl DepthConfig {
 
 /// Reads the calibration set in `dir`.
 pub fn load_calibration(dir: &Path) -> Result<CalibrationSet, CalibrationError> {
-    CalibrationSet::load_with(|name| {
-        let path = dir.join(name);
-        std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))
-    })
+    CalibrationSet::read_dir(dir)
 }
 
 /// Why the static map's points could not be read.

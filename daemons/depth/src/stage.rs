@@ -135,33 +135,11 @@ fn to_gray(
     payload: &[u8],
 ) -> Result<(usize, usize, Vec<u8>), StageError> {
     let plane = header.plane(PlaneKind::Rgb, ElementType::U8, payload)?;
-    let (w, h) = (plane.width(), plane.height());
-    let format = PixelFormat::from_u32(plane.desc.pixel_format);
-    let channels = plane.desc.channels as usize;
-    let weights = match (format, channels) {
-        (Some(PixelFormat::Mono8), 1) => None,
-        (Some(PixelFormat::Rgb8), 3) => Some([77u32, 150, 29]),
-        (Some(PixelFormat::Bgr8), 3) => Some([29u32, 150, 77]),
-        _ => {
-            return Err(StageError::PixelFormat {
-                frame: header.frame_id,
-                format: plane.desc.pixel_format,
-            })
-        }
-    };
-    let mut gray = Vec::with_capacity(w * h);
-    for y in 0..h {
-        let row = plane.row(y);
-        match weights {
-            None => gray.extend_from_slice(row),
-            Some([a, b, c]) => {
-                gray.extend(row.chunks_exact(3).map(|p| {
-                    ((p[0] as u32 * a + p[1] as u32 * b + p[2] as u32 * c + 128) >> 8) as u8
-                }))
-            }
-        }
-    }
-    Ok((w, h, gray))
+    let gray = plane.to_gray().ok_or(StageError::PixelFormat {
+        frame: header.frame_id,
+        format: plane.desc.pixel_format,
+    })?;
+    Ok((plane.width(), plane.height(), gray))
 }
 
 impl DepthStage {

@@ -7,6 +7,7 @@ use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneK
 use evsbox_schemas::tracker_to_depth::{Track, Tracks, MAX_TRACKS};
 
 use crate::detect::{detect, DetectorConfig};
+use crate::rgb_confirm::RgbConfirm;
 use crate::tracking::{MultiTracker, TrackingConfig};
 
 pub use evsbox_schemas::preprocess_to_tracker::PlaneError as PairError;
@@ -15,6 +16,7 @@ pub use evsbox_schemas::preprocess_to_tracker::PlaneError as PairError;
 pub struct ClassicalTracker {
     detector: DetectorConfig,
     tracker: MultiTracker,
+    confirm: Option<RgbConfirm>,
     counts: Vec<u16>,
     /// Detections of the last frame (for the heartbeat).
     pub last_detections: usize,
@@ -26,9 +28,21 @@ impl ClassicalTracker {
         Self {
             detector,
             tracker: MultiTracker::new(tracking),
+            confirm: None,
             counts: Vec::new(),
             last_detections: 0,
         }
+    }
+
+    /// Confirms detections on the RGB plane (see `rgb_confirm.rs`).
+    pub fn with_rgb_confirmation(mut self, confirm: RgbConfirm) -> Self {
+        self.confirm = Some(confirm);
+        self
+    }
+
+    /// Detections dropped by the RGB check so far.
+    pub fn rgb_rejected(&self) -> u64 {
+        self.confirm.as_ref().map(|c| c.rejected).unwrap_or(0)
     }
 
     /// Tracks of the frame pair `header` + `payload`.
@@ -40,7 +54,16 @@ impl ClassicalTracker {
         let plane = header.plane(PlaneKind::EventCount, ElementType::U16, payload)?;
         let (w, h) = (plane.width(), plane.height());
         self.counts = plane.to_u16();
-        let detections = detect(&self.counts, w, h, &self.detector);
+        let mut detections = detect(&self.counts, w, h, &self.detector);
+        if let Some(confirm) = &mut self.confirm {
+            // A pair without a readable RGB plane is tracked on events alone.
+            if let Ok(rgb) = header.plane(PlaneKind::Rgb, ElementType::U8, payload) {
+                if let Some(gray) = rgb.to_gray() {
+                    confirm.update(&gray, rgb.width(), rgb.height());
+                    detections.retain(|d| confirm.confirms(&d.bbox, (w, h)));
+                }
+            }
+        }
         self.last_detections = detections.len();
         self.tracker.update(header.window_end_us, &detections);
         let mut out = Tracks::zeroed();

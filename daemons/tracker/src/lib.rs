@@ -1,13 +1,15 @@
 //! Tracker stage (a *task*): cross-modal RGB+event tracking of moving objects (paper §5.2).
 //! The classical backend: detection on the event count image (`detect.rs`: density cells,
-//! gap-tolerant grouping, valley splitting, pixel-tight boxes), Kalman/Hungarian multi-object
-//! tracking (`tracking.rs`), one step per frame pair (`classical.rs`).
+//! gap-tolerant grouping, valley splitting, pixel-tight boxes), confirmation on the RGB frame
+//! against a running background (`rgb_confirm.rs`), Kalman/Hungarian multi-object tracking
+//! (`tracking.rs`), one step per frame pair (`classical.rs`).
 //!
 //! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
 pub mod classical;
 pub mod detect;
+pub mod rgb_confirm;
 pub mod tracking;
 
 use evsbox_runtime::config::{ConfigError, Validate};
@@ -43,6 +45,13 @@ pub struct TrackerConfig {
     pub valley_ratio: f32,
     /// See [`detect::DetectorConfig`].
     pub trim_fraction: f32,
+    /// Confirm event detections on the RGB frame.
+    pub rgb_confirm: bool,
+    /// See [`rgb_confirm::ConfirmSettings`].
+    pub min_foreground: f32,
+    /// Calibration directory for the event-box → RGB-box mapping ("" = assume both cameras
+    /// share their field of view).
+    pub calibration_dir: String,
     /// See [`tracking::TrackingConfig`].
     pub min_iou: f32,
     /// See [`tracking::TrackingConfig`].
@@ -62,6 +71,14 @@ impl TrackerConfig {
             join_cells: self.join_cells,
             valley_ratio: self.valley_ratio,
             trim_fraction: self.trim_fraction,
+        }
+    }
+
+    /// The RGB check's settings.
+    pub fn confirm(&self) -> rgb_confirm::ConfirmSettings {
+        rgb_confirm::ConfirmSettings {
+            min_foreground: self.min_foreground,
+            ..Default::default()
         }
     }
 
@@ -94,6 +111,13 @@ impl Validate for TrackerConfig {
         }
         if self.min_cells == 0 {
             return Err(invalid("tracker.min_cells", self.min_cells, "≥ 1"));
+        }
+        if !(0.0..=1.0).contains(&self.min_foreground) {
+            return Err(invalid(
+                "tracker.min_foreground",
+                self.min_foreground,
+                "within [0, 1]",
+            ));
         }
         if !(self.min_iou > 0.0 && self.min_iou < 1.0) {
             return Err(invalid("tracker.min_iou", self.min_iou, "within (0, 1)"));

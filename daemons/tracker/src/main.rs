@@ -5,7 +5,9 @@ use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 use evsbox_tracker::classical::ClassicalTracker;
+use evsbox_tracker::rgb_confirm::{BoxMapping, RgbConfirm};
 use evsbox_tracker::{TrackerBackend, TrackerConfig};
+use evsbox_vision::calibration::CalibrationSet;
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start("tracker", DaemonArgs::from_env(), &[TRACKS]) {
@@ -18,15 +20,32 @@ fn main() -> anyhow::Result<()> {
     let mut tracks_out =
         FixedOutbox::<Tracks>::open(&daemon.node, &TRACKS).context("tracks publisher")?;
     let mut tracker = ClassicalTracker::new(config.detector(), config.tracking());
-    daemon.health.set_state(DaemonState::Degraded);
-    daemon.health.note(match config.backend {
-        TrackerBackend::Classical => {
-            "classical backend (event density + Kalman/Hungarian); RGB confirmation and blob splitting not built yet (issue #8)"
-        }
-        TrackerBackend::Onnx => {
-            "ONNX backend not built yet (issue #8): running the classical backend instead"
-        }
-    });
+    let mut notes = vec!["classical backend (event density + Kalman/Hungarian)".to_string()];
+    if config.rgb_confirm {
+        let mapping = match CalibrationSet::read_dir(std::path::Path::new(&config.calibration_dir))
+        {
+            Ok(calibration) => {
+                notes.push("RGB check with the calibrated event↔RGB mapping".into());
+                BoxMapping::Calibrated {
+                    calibration: Box::new(calibration),
+                    depth_m: 5.0,
+                }
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "RGB check without calibration: both cameras taken to share their view");
+                notes.push(format!("RGB check assumes a shared view ({e})"));
+                BoxMapping::SameView
+            }
+        };
+        tracker = tracker.with_rgb_confirmation(RgbConfirm::new(config.confirm(), mapping));
+    } else {
+        notes.push("RGB check off".into());
+    }
+    if config.backend == TrackerBackend::Onnx {
+        notes.push("ONNX backend not built yet: running the classical backend".into());
+    }
+    daemon.health.set_state(DaemonState::Running);
+    daemon.health.note(&notes.join("; "));
     let stop = daemon.run(&[pairs.listener()], |health, event| {
         if let LoopEvent::Input(_) = event {
             let mut outgoing = Vec::new();
@@ -53,6 +72,7 @@ fn main() -> anyhow::Result<()> {
                 health.gauge("frame_ms", took.as_secs_f64() * 1e3);
                 health.set_counter("tracks", tracks.count as u64);
                 health.set_counter("detections", tracker.last_detections as u64);
+                health.set_counter("rgb_rejected", tracker.rgb_rejected());
                 match tracks_out.send(tracks) {
                     Ok(()) => health.add_with_rate("tracks_msgs", 1),
                     Err(e) => health.error(e),
