@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Installs what the test suite needs beyond deploy/prereqs.sh: a Python venv with the
 # independent event decoders and COLMAP's own model reader/writer (pycolmap) that the tests
-# compare evsbox against (PyPI, pinned). Idempotent.
+# compare evsbox against, and the ONNX builder that makes the contract test models
+# (tests/models/contract_models.py). PyPI, pinned. Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
-PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1)
+PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1 onnx==1.23.2)
 say() { printf 'test-prereqs: %s\n' "$*"; }
-if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap' 2>/dev/null; then
+if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap, onnx' 2>/dev/null; then
   say "independent decoders present in $VENV"
   exit 0
 fi

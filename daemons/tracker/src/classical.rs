@@ -6,7 +6,8 @@
 use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
 use evsbox_schemas::tracker_to_depth::{Track, Tracks, MAX_TRACKS};
 
-use crate::detect::{detect, DetectorConfig};
+use crate::detect::{detect, BoundingBox, DetectorConfig};
+use crate::onnx::{FrameImages, OnnxTracker};
 use crate::rgb_confirm::RgbConfirm;
 use crate::tracking::{MultiTracker, TrackingConfig};
 
@@ -17,6 +18,10 @@ pub struct ClassicalTracker {
     detector: DetectorConfig,
     tracker: MultiTracker,
     confirm: Option<RgbConfirm>,
+    learned: Option<OnnxTracker>,
+    /// Inference failures of the learned tracker since last taken (the frame is still
+    /// tracked classically).
+    pub learned_errors: Vec<String>,
     counts: Vec<u16>,
     /// Detections of the last frame (for the heartbeat).
     pub last_detections: usize,
@@ -29,6 +34,8 @@ impl ClassicalTracker {
             detector,
             tracker: MultiTracker::new(tracking),
             confirm: None,
+            learned: None,
+            learned_errors: Vec::new(),
             counts: Vec::new(),
             last_detections: 0,
         }
@@ -37,6 +44,13 @@ impl ClassicalTracker {
     /// Confirms detections on the RGB plane (see `rgb_confirm.rs`).
     pub fn with_rgb_confirmation(mut self, confirm: RgbConfirm) -> Self {
         self.confirm = Some(confirm);
+        self
+    }
+
+    /// Follows confirmed tracks with a learned RGB+event tracker (see `onnx.rs`); the
+    /// classical part still starts and ends tracks.
+    pub fn with_learned_tracker(mut self, learned: OnnxTracker) -> Self {
+        self.learned = Some(learned);
         self
     }
 
@@ -66,10 +80,42 @@ impl ClassicalTracker {
         }
         self.last_detections = detections.len();
         self.tracker.update(header.window_end_us, &detections);
+        let mut backend = 1;
+        if let Some(learned) = &mut self.learned {
+            let rgb = header.plane(PlaneKind::Rgb, ElementType::U8, payload)?;
+            let rgb_size = (rgb.width(), rgb.height());
+            let pixels = rgb_interleaved(&rgb).ok_or(PairError::Missing {
+                frame: header.frame_id,
+                kind: PlaneKind::Rgb,
+                element: ElementType::U8,
+            })?;
+            let confirmed: Vec<(u64, BoundingBox)> = self
+                .tracker
+                .confirmed()
+                .map(|t| (t.id, t.observed()))
+                .collect();
+            let frame = FrameImages {
+                counts: &self.counts,
+                event_size: (w, h),
+                rgb: &pixels,
+                rgb_size,
+            };
+            match learned.follow(&frame, &confirmed) {
+                Ok(followed) => {
+                    for (id, bbox, score) in followed {
+                        if score >= learned.min_score {
+                            self.tracker.correct(id, bbox, score);
+                        }
+                    }
+                    backend = 2;
+                }
+                Err(e) => self.learned_errors.push(e.to_string()),
+            }
+        }
         let mut out = Tracks::zeroed();
         out.frame_id = header.frame_id;
         out.t_us = header.window_end_us;
-        out.backend = 1;
+        out.backend = backend;
         for (slot, t) in out
             .tracks
             .iter_mut()
@@ -90,6 +136,27 @@ impl ClassicalTracker {
         }
         Ok(out)
     }
+}
+
+/// An 8-bit image plane as interleaved RGB; None for formats other than Mono8, Rgb8, Bgr8.
+fn rgb_interleaved(
+    plane: &evsbox_schemas::preprocess_to_tracker::PlaneView<'_>,
+) -> Option<Vec<u8>> {
+    use evsbox_schemas::capture_to_preprocess::PixelFormat;
+    let format = PixelFormat::from_u32(plane.desc.pixel_format)?;
+    let mut out = Vec::with_capacity(plane.width() * plane.height() * 3);
+    for y in 0..plane.height() {
+        let row = plane.row(y);
+        match (format, plane.desc.channels) {
+            (PixelFormat::Rgb8, 3) => out.extend_from_slice(row),
+            (PixelFormat::Bgr8, 3) => {
+                out.extend(row.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]))
+            }
+            (PixelFormat::Mono8, 1) => out.extend(row.iter().flat_map(|&v| [v, v, v])),
+            _ => return None,
+        }
+    }
+    Some(out)
 }
 
 #[cfg(test)]

@@ -2,13 +2,15 @@
 //! The classical backend: detection on the event count image (`detect.rs`: density cells,
 //! gap-tolerant grouping, valley splitting, pixel-tight boxes), confirmation on the RGB frame
 //! against a running background (`rgb_confirm.rs`), Kalman/Hungarian multi-object tracking
-//! (`tracking.rs`), one step per frame pair (`classical.rs`).
+//! (`tracking.rs`), one step per frame pair (`classical.rs`). The ONNX backend (`onnx.rs`)
+//! follows confirmed tracks with a learned RGB+event tracker on top of it.
 //!
 //! Owns: the `[tracker]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
 pub mod classical;
 pub mod detect;
+pub mod onnx;
 pub mod rgb_confirm;
 pub mod tracking;
 
@@ -52,6 +54,10 @@ pub struct TrackerConfig {
     /// Calibration directory for the event-box → RGB-box mapping ("" = assume both cameras
     /// share their field of view).
     pub calibration_dir: String,
+    /// ONNX tracker model (backend "onnx").
+    pub model: String,
+    /// Lowest score of the learned tracker whose box is taken.
+    pub min_score: f32,
     /// See [`tracking::TrackingConfig`].
     pub min_iou: f32,
     /// See [`tracking::TrackingConfig`].
@@ -116,6 +122,13 @@ impl Validate for TrackerConfig {
             return Err(invalid(
                 "tracker.min_foreground",
                 self.min_foreground,
+                "within [0, 1]",
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.min_score) {
+            return Err(invalid(
+                "tracker.min_score",
+                self.min_score,
                 "within [0, 1]",
             ));
         }

@@ -5,6 +5,7 @@ use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 use evsbox_tracker::classical::ClassicalTracker;
+use evsbox_tracker::onnx::OnnxTracker;
 use evsbox_tracker::rgb_confirm::{BoxMapping, RgbConfirm};
 use evsbox_tracker::{TrackerBackend, TrackerConfig};
 use evsbox_vision::calibration::CalibrationSet;
@@ -21,30 +22,52 @@ fn main() -> anyhow::Result<()> {
         FixedOutbox::<Tracks>::open(&daemon.node, &TRACKS).context("tracks publisher")?;
     let mut tracker = ClassicalTracker::new(config.detector(), config.tracking());
     let mut notes = vec!["classical backend (event density + Kalman/Hungarian)".to_string()];
+    let mut degraded = false;
+    let mapping = match CalibrationSet::read_dir(std::path::Path::new(&config.calibration_dir)) {
+        Ok(calibration) => BoxMapping::Calibrated {
+            calibration: Box::new(calibration),
+            depth_m: 5.0,
+        },
+        Err(e) => {
+            tracing::warn!(error = %e, "no calibration: event and RGB boxes mapped as if both cameras shared their view");
+            notes.push(format!("event→RGB mapping assumes a shared view ({e})"));
+            BoxMapping::SameView
+        }
+    };
     if config.rgb_confirm {
-        let mapping = match CalibrationSet::read_dir(std::path::Path::new(&config.calibration_dir))
-        {
-            Ok(calibration) => {
-                notes.push("RGB check with the calibrated event↔RGB mapping".into());
-                BoxMapping::Calibrated {
-                    calibration: Box::new(calibration),
-                    depth_m: 5.0,
-                }
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "RGB check without calibration: both cameras taken to share their view");
-                notes.push(format!("RGB check assumes a shared view ({e})"));
-                BoxMapping::SameView
-            }
-        };
-        tracker = tracker.with_rgb_confirmation(RgbConfirm::new(config.confirm(), mapping));
+        notes.push("RGB check on".into());
+        tracker = tracker.with_rgb_confirmation(RgbConfirm::new(config.confirm(), mapping.clone()));
     } else {
         notes.push("RGB check off".into());
     }
     if config.backend == TrackerBackend::Onnx {
-        notes.push("ONNX backend not built yet: running the classical backend".into());
+        let features: evsbox_runtime::config::FeaturesSection =
+            daemon.config.section("features")?;
+        match OnnxTracker::open(
+            std::path::Path::new(&config.model),
+            features.intra_threads,
+            mapping,
+        ) {
+            Ok(mut learned) => {
+                learned.min_score = config.min_score;
+                notes.push(format!(
+                    "ONNX tracker {} follows confirmed tracks",
+                    config.model
+                ));
+                tracker = tracker.with_learned_tracker(learned);
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "ONNX tracker unavailable: the classical backend runs alone");
+                notes.push(format!("classical fallback: {e}"));
+                degraded = true;
+            }
+        }
     }
-    daemon.health.set_state(DaemonState::Running);
+    daemon.health.set_state(if degraded {
+        DaemonState::Degraded
+    } else {
+        DaemonState::Running
+    });
     daemon.health.note(&notes.join("; "));
     let stop = daemon.run(&[pairs.listener()], |health, event| {
         if let LoopEvent::Input(_) = event {
@@ -61,7 +84,11 @@ fn main() -> anyhow::Result<()> {
                 },
                 |e| rejected.push(e.to_string()),
             );
-            for e in refused.into_iter().chain(rejected) {
+            for e in refused
+                .into_iter()
+                .chain(rejected)
+                .chain(std::mem::take(&mut tracker.learned_errors))
+            {
                 health.error(e);
             }
             match drained {

@@ -57,6 +57,63 @@ pub enum BoxMapping {
     SameView,
 }
 
+impl BoxMapping {
+    /// The rectangle (x0, y0, x1, y1) of the RGB image of `rgb_size` that shows what the event
+    /// box shows (not clamped; x0 > x1 when no corner projects).
+    pub fn map_box(
+        &self,
+        bbox: &BoundingBox,
+        event_size: (usize, usize),
+        rgb_size: (usize, usize),
+    ) -> (f64, f64, f64, f64) {
+        let (rw, rh) = rgb_size;
+        let corners = [
+            (bbox.x, bbox.y),
+            (bbox.x + bbox.w, bbox.y),
+            (bbox.x, bbox.y + bbox.h),
+            (bbox.x + bbox.w, bbox.y + bbox.h),
+        ];
+        let mapped: Vec<(f64, f64)> = match self {
+            BoxMapping::SameView => corners
+                .iter()
+                .map(|&(x, y)| {
+                    (
+                        x as f64 / event_size.0 as f64 * rw as f64,
+                        y as f64 / event_size.1 as f64 * rh as f64,
+                    )
+                })
+                .collect(),
+            BoxMapping::Calibrated {
+                calibration,
+                depth_m,
+            } => {
+                let event = scale_camera(
+                    &calibration.event,
+                    (event_size.0 as u32, event_size.1 as u32),
+                );
+                let rgb = scale_camera(&calibration.rgb, (rw as u32, rh as u32));
+                let rgb_from_event = calibration.event_from_rgb.inverse();
+                corners
+                    .iter()
+                    .filter_map(|&(x, y)| {
+                        let ray = event.ray(&Point2::new(x as f64, y as f64));
+                        let p = rgb_from_event * nalgebra::Point3::from(ray / ray.z * *depth_m);
+                        rgb.project(&p).map(|q| (q.x, q.y))
+                    })
+                    .collect()
+            }
+        };
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for (x, y) in mapped {
+            x0 = x0.min(x);
+            y0 = y0.min(y);
+            x1 = x1.max(x);
+            y1 = y1.max(y);
+        }
+        (x0, y0, x1, y1)
+    }
+}
+
 /// Background model and confirmation.
 pub struct RgbConfirm {
     settings: ConfirmSettings,
@@ -127,49 +184,7 @@ impl RgbConfirm {
         event_size: (usize, usize),
     ) -> (usize, usize, usize, usize) {
         let (rw, rh) = self.size;
-        let corners = [
-            (bbox.x, bbox.y),
-            (bbox.x + bbox.w, bbox.y),
-            (bbox.x, bbox.y + bbox.h),
-            (bbox.x + bbox.w, bbox.y + bbox.h),
-        ];
-        let mapped: Vec<(f64, f64)> = match &self.mapping {
-            BoxMapping::SameView => corners
-                .iter()
-                .map(|&(x, y)| {
-                    (
-                        x as f64 / event_size.0 as f64 * rw as f64,
-                        y as f64 / event_size.1 as f64 * rh as f64,
-                    )
-                })
-                .collect(),
-            BoxMapping::Calibrated {
-                calibration,
-                depth_m,
-            } => {
-                let event = scale_camera(
-                    &calibration.event,
-                    (event_size.0 as u32, event_size.1 as u32),
-                );
-                let rgb = scale_camera(&calibration.rgb, (rw as u32, rh as u32));
-                let rgb_from_event = calibration.event_from_rgb.inverse();
-                corners
-                    .iter()
-                    .filter_map(|&(x, y)| {
-                        let ray = event.ray(&Point2::new(x as f64, y as f64));
-                        let p = rgb_from_event * nalgebra::Point3::from(ray / ray.z * *depth_m);
-                        rgb.project(&p).map(|q| (q.x, q.y))
-                    })
-                    .collect()
-            }
-        };
-        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for (x, y) in mapped {
-            x0 = x0.min(x);
-            y0 = y0.min(y);
-            x1 = x1.max(x);
-            y1 = y1.max(y);
-        }
+        let (x0, y0, x1, y1) = self.mapping.map_box(bbox, event_size, self.size);
         if x0 > x1 {
             return (0, 0, 0, 0);
         }

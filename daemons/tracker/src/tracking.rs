@@ -69,6 +69,20 @@ impl TrackState {
         }
     }
 
+    /// Kalman update of the centre with a measured box.
+    fn measure(&mut self, bbox: &BoundingBox) {
+        let h = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
+        let (cx, cy) = bbox.centre();
+        let z = Vector2::new(cx as f64, cy as f64);
+        let s =
+            h * self.covariance * h.transpose() + nalgebra::Matrix2::identity() * MEASUREMENT_NOISE;
+        if let Some(s_inv) = s.try_inverse() {
+            let k = self.covariance * h.transpose() * s_inv;
+            self.state += k * (z - h * self.state);
+            self.covariance = (Matrix4::identity() - k * h) * self.covariance;
+        }
+    }
+
     /// The box to publish: this frame's matched detection.
     pub fn observed(&self) -> BoundingBox {
         self.observed
@@ -199,6 +213,19 @@ impl MultiTracker {
         out
     }
 
+    /// Replaces the box of confirmed track `id` by a better measurement of this frame (the
+    /// learned backend's), updating its filter; false when there is no such track.
+    pub fn correct(&mut self, id: u64, bbox: BoundingBox, score: f32) -> bool {
+        let Some(t) = self.tracks.iter_mut().find(|t| t.id == id) else {
+            return false;
+        };
+        t.measure(&bbox);
+        t.size = (bbox.w, bbox.h);
+        t.observed = bbox;
+        t.score = score;
+        true
+    }
+
     /// A track that lies mostly inside an older one is a fragment of the same person (a blob
     /// that fell apart for a frame): it ends, so that one person keeps one id.
     fn absorb_fragments(&mut self) {
@@ -263,22 +290,13 @@ impl MultiTracker {
             }
         }
         let mut used = vec![false; nd];
-        let h = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
         for (t, assigned) in self.tracks.iter_mut().zip(&assigned_det) {
             t.age += 1;
             match assigned {
                 Some(di) => {
                     used[*di] = true;
                     let d = &detections[*di];
-                    let (cx, cy) = d.bbox.centre();
-                    let z = Vector2::new(cx as f64, cy as f64);
-                    let s = h * t.covariance * h.transpose()
-                        + nalgebra::Matrix2::identity() * MEASUREMENT_NOISE;
-                    if let Some(s_inv) = s.try_inverse() {
-                        let k = t.covariance * h.transpose() * s_inv;
-                        t.state += k * (z - h * t.state);
-                        t.covariance = (Matrix4::identity() - k * h) * t.covariance;
-                    }
+                    t.measure(&d.bbox);
                     t.size = (
                         0.6 * t.size.0 + 0.4 * d.bbox.w,
                         0.6 * t.size.1 + 0.4 * d.bbox.h,
