@@ -10,7 +10,7 @@ use std::process::Command;
 use evsbox_depth::recurrent::{RecurrentDepth, RecurrentError};
 use evsbox_e2e::python;
 use evsbox_schemas::capture_to_preprocess::PixelFormat;
-use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneDesc, PlaneKind};
+use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
 use evsbox_tracker::classical::ClassicalTracker;
 use evsbox_tracker::detect::DetectorConfig;
 use evsbox_tracker::onnx::{OnnxTracker, OnnxTrackerError};
@@ -32,37 +32,40 @@ fn contract_model(kind: &str, dir: &Path) -> PathBuf {
 
 /// A 160×90 event image with a uniform 16×40 blob at `x`, and a gray RGB frame.
 fn pair(frame: u64, x: usize) -> (FramePairHeader, Vec<u8>) {
-    let (w, h) = (160usize, 90usize);
-    let mut payload = vec![90u8; w * h * 3];
-    let offset = payload.len();
-    for yy in 0..h {
-        for xx in 0..w {
+    let (w, h) = (160u32, 90u32);
+    let counts: Vec<u8> = (0..w * h)
+        .flat_map(|i| {
+            let (xx, yy) = ((i % w) as usize, (i / w) as usize);
             let inside = (x..x + 16).contains(&xx) && (25..65).contains(&yy);
-            payload.extend((inside as u16 * 3).to_le_bytes());
-        }
-    }
+            (inside as u16 * 3).to_le_bytes()
+        })
+        .collect();
     let mut header = FramePairHeader::zeroed();
     header.frame_id = frame;
     header.window_end_us = frame * 33_333;
-    header.plane_count = 2;
-    header.planes[0] = PlaneDesc::tight(
+    let mut payload = Vec::new();
+    let rgb = vec![90u8; (w * h * 3) as usize];
+    let rgb8 = PixelFormat::Rgb8 as u32;
+    assert!(header.push_plane(
+        &mut payload,
         PlaneKind::Rgb,
         ElementType::U8,
         3,
-        PixelFormat::Rgb8 as u32,
-        w as u32,
-        h as u32,
-        0,
-    );
-    header.planes[1] = PlaneDesc::tight(
+        rgb8,
+        w,
+        h,
+        &rgb
+    ));
+    assert!(header.push_plane(
+        &mut payload,
         PlaneKind::EventCount,
         ElementType::U16,
         1,
         0,
-        w as u32,
-        h as u32,
-        offset as u64,
-    );
+        w,
+        h,
+        &counts
+    ));
     (header, payload)
 }
 

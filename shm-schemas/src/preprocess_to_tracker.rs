@@ -232,6 +232,43 @@ impl<'a> PlaneView<'a> {
 }
 
 impl FramePairHeader {
+    /// Appends a plane of tight rows (`bytes`, little-endian elements) to `payload`, aligned
+    /// to 4 bytes, and describes it in the next free slot; false when all slots are used or
+    /// `bytes` does not hold width × height × channels elements.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push_plane(
+        &mut self,
+        payload: &mut Vec<u8>,
+        kind: PlaneKind,
+        element: ElementType,
+        channels: u32,
+        pixel_format: u32,
+        width: u32,
+        height: u32,
+        bytes: &[u8],
+    ) -> bool {
+        let slot = self.plane_count as usize;
+        let expected = width as usize * height as usize * channels as usize * element.bytes();
+        if slot >= MAX_PLANES || bytes.len() != expected {
+            return false;
+        }
+        while !payload.len().is_multiple_of(4) {
+            payload.push(0);
+        }
+        self.planes[slot] = PlaneDesc::tight(
+            kind,
+            element,
+            channels,
+            pixel_format,
+            width,
+            height,
+            payload.len() as u64,
+        );
+        payload.extend_from_slice(bytes);
+        self.plane_count += 1;
+        true
+    }
+
     /// The first plane of `kind` with `element` elements, checked to lie inside `payload`
     /// (a pair from another process is never trusted).
     pub fn plane<'a>(

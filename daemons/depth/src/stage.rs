@@ -484,7 +484,6 @@ fn resample(src: &[f32], w: usize, h: usize, channels: usize, dw: usize, dh: usi
 mod tests {
     use super::*;
     use crate::geometric::GeometricSettings;
-    use evsbox_schemas::preprocess_to_tracker::PlaneDesc;
     use evsbox_schemas::tracker_to_depth::Track;
     use evsbox_vision::features::OrbExtractor;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -529,7 +528,9 @@ mod tests {
         events: (usize, usize, usize, usize),
     ) -> (FramePairHeader, Vec<u8>) {
         let (w, h) = (320usize, 240usize);
-        let mut payload = Vec::new();
+        let (ex, ey, ew, eh) = events;
+        let mut rgb = Vec::new();
+        let mut counts = Vec::new();
         for y in 0..h {
             for x in 0..w {
                 let v = if ((x / 8) + (y / 8)) % 2 == 0 {
@@ -537,41 +538,36 @@ mod tests {
                 } else {
                     220
                 };
-                payload.extend([v, v, v]);
-            }
-        }
-        let rgb_len = payload.len();
-        let count_offset = payload.len();
-        let (ex, ey, ew, eh) = events;
-        for y in 0..h {
-            for x in 0..w {
+                rgb.extend([v, v, v]);
                 let inside = x >= ex && x < ex + ew && y >= ey && y < ey + eh;
-                payload.extend((inside as u16 * 3).to_le_bytes());
+                counts.extend((inside as u16 * 3).to_le_bytes());
             }
         }
         let mut header = FramePairHeader::zeroed();
         header.frame_id = frame;
         header.window_end_us = frame * 33_333;
-        header.plane_count = 2;
-        header.planes[0] = PlaneDesc::tight(
+        let mut payload = Vec::new();
+        let (w, h) = (w as u32, h as u32);
+        assert!(header.push_plane(
+            &mut payload,
             PlaneKind::Rgb,
             ElementType::U8,
             3,
             format as u32,
-            w as u32,
-            h as u32,
-            0,
-        );
-        assert_eq!(header.planes[0].len as usize, rgb_len);
-        header.planes[1] = PlaneDesc::tight(
+            w,
+            h,
+            &rgb
+        ));
+        assert!(header.push_plane(
+            &mut payload,
             PlaneKind::EventCount,
             ElementType::U16,
             1,
             0,
-            w as u32,
-            h as u32,
-            count_offset as u64,
-        );
+            w,
+            h,
+            &counts
+        ));
         (header, payload)
     }
 

@@ -162,7 +162,6 @@ fn rgb_interleaved(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use evsbox_schemas::preprocess_to_tracker::PlaneDesc;
 
     fn pair(frame: u64, blob_x: usize) -> (FramePairHeader, Vec<u8>) {
         let (w, h) = (160usize, 90usize);
@@ -172,22 +171,22 @@ mod tests {
                 counts[y * w + x] = 3;
             }
         }
+        let bytes: Vec<u8> = counts.iter().flat_map(|c| c.to_le_bytes()).collect();
         let mut payload = vec![0u8; 64];
-        let offset = payload.len();
-        payload.extend(counts.iter().flat_map(|c| c.to_le_bytes()));
         let mut header = FramePairHeader::zeroed();
         header.frame_id = frame;
         header.window_end_us = frame * 33_333;
-        header.plane_count = 1;
-        header.planes[0] = PlaneDesc::tight(
+        let (w, h) = (w as u32, h as u32);
+        assert!(header.push_plane(
+            &mut payload,
             PlaneKind::EventCount,
             ElementType::U16,
             1,
             0,
-            w as u32,
-            h as u32,
-            offset as u64,
-        );
+            w,
+            h,
+            &bytes
+        ));
         (header, payload)
     }
 
