@@ -91,21 +91,57 @@ pub struct FloatImage<'a> {
     pub values: &'a [f32],
 }
 
+/// An image the plane sweep can sample bilinearly.
+pub trait Sampler {
+    /// Value at pixel-centre coordinates; None outside.
+    fn sample(&self, p: Point2<f64>) -> Option<f32>;
+}
+
+/// |current − previous| of two 8-bit frames, computed only where it is sampled (the sweep
+/// reads a few thousand points of a megapixel frame).
+#[derive(Debug, Clone, Copy)]
+pub struct AbsDifference<'a> {
+    /// Width, px.
+    pub width: usize,
+    /// Height, px.
+    pub height: usize,
+    /// This frame.
+    pub current: &'a [u8],
+    /// The frame before.
+    pub previous: &'a [u8],
+}
+
+fn bilinear(width: usize, height: usize, p: Point2<f64>, at: impl Fn(usize) -> f32) -> Option<f32> {
+    let (x, y) = (p.x, p.y);
+    if !(x >= 0.0 && y >= 0.0 && x <= (width - 1) as f64 && y <= (height - 1) as f64) {
+        return None;
+    }
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (ax, ay) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    let top = at(y0 * width + x0) * (1.0 - ax) + at(y0 * width + x1) * ax;
+    let bottom = at(y1 * width + x0) * (1.0 - ax) + at(y1 * width + x1) * ax;
+    Some(top * (1.0 - ay) + bottom * ay)
+}
+
+impl Sampler for AbsDifference<'_> {
+    fn sample(&self, p: Point2<f64>) -> Option<f32> {
+        bilinear(self.width, self.height, p, |i| {
+            (self.current[i] as f32 - self.previous[i] as f32).abs()
+        })
+    }
+}
+
+impl Sampler for FloatImage<'_> {
+    fn sample(&self, p: Point2<f64>) -> Option<f32> {
+        bilinear(self.width, self.height, p, |i| self.values[i])
+    }
+}
+
 impl FloatImage<'_> {
     /// Bilinear sample at pixel-centre coordinates; None outside.
     pub fn sample(&self, p: Point2<f64>) -> Option<f32> {
-        let (x, y) = (p.x, p.y);
-        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
-        {
-            return None;
-        }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
-        let (ax, ay) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
-        let at = |xx: usize, yy: usize| self.values[yy * self.width + xx];
-        let top = at(x0, y0) * (1.0 - ax) + at(x1, y0) * ax;
-        let bottom = at(x0, y1) * (1.0 - ax) + at(x1, y1) * ax;
-        Some(top * (1.0 - ay) + bottom * ay)
+        Sampler::sample(self, p)
     }
 }
 
@@ -161,7 +197,7 @@ pub fn stereo_sweep(
     rgb_camera: &PinholeCamera,
     rgb_from_event: &Isometry3<f64>,
     samples: &[(Point2<f64>, f32)],
-    rgb_change: &FloatImage<'_>,
+    rgb_change: &dyn Sampler,
     settings: &SweepSettings,
 ) -> Option<DepthEstimate> {
     if samples.len() < 16 || settings.planes < 3 {

@@ -9,7 +9,7 @@ use nalgebra::{Isometry3, Point2, Point3};
 use evsbox_vision::calibration::CalibrationSet;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::depth::{
-    fuse, ground_contact, static_map_contact, stereo_sweep, DepthEstimate, FloatImage,
+    fuse, ground_contact, static_map_contact, stereo_sweep, AbsDifference, DepthEstimate,
     SweepSettings,
 };
 
@@ -66,7 +66,7 @@ pub struct FrameView<'a> {
     /// Event counts, row-major.
     pub counts: &'a [u16],
     /// |I_t − I_{t−1}| of the RGB plane, when the previous frame is known.
-    pub rgb_change: Option<FloatImage<'a>>,
+    pub rgb_change: Option<AbsDifference<'a>>,
 }
 
 /// Geometric depth for one box calibration.
@@ -168,7 +168,16 @@ impl GeometricDepth {
                 parts.push(e);
             }
         }
-        if self.settings.stereo && frame.counts.len() == width * height {
+        // The sweep runs only where it can add information: when the ground contact is
+        // missing, or less certain than one pixel of disparity at its depth (objects close to
+        // the box; beyond a few metres the cameras' few-cm baseline cannot compete).
+        let stereo_useful = parts.first().is_none_or(|ground| {
+            let baseline = self.rgb_from_event.translation.vector.norm().max(1e-6);
+            let floor = ground.depth_m * ground.depth_m * self.settings.sweep.disparity_sigma_px
+                / (camera.fx * baseline);
+            ground.sigma_m > floor
+        });
+        if self.settings.stereo && stereo_useful && frame.counts.len() == width * height {
             if let Some(change) = &frame.rgb_change {
                 let (x0, y0) = (x.max(0.0) as usize, y.max(0.0) as usize);
                 let (x1, y1) = (

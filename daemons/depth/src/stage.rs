@@ -18,7 +18,7 @@ use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneE
 use evsbox_schemas::tracker_to_depth::{Tracks, MAX_TRACKS};
 use evsbox_vision::calibration::{scale_camera, CalibrationSet};
 use evsbox_vision::camera::PinholeCamera;
-use evsbox_vision::depth::{point_on_depth_plane, ray_covariance, upper_triangle, FloatImage};
+use evsbox_vision::depth::{point_on_depth_plane, ray_covariance, upper_triangle, AbsDifference};
 use evsbox_vision::features::{FeatureError, FeatureExtractor, GrayImage};
 
 use crate::geometric::{BoxDepth, FrameView, GeometricDepth};
@@ -100,7 +100,6 @@ struct StoredPair {
     rgb_camera: PinholeCamera,
     counts: Vec<u16>,
     gray: Vec<u8>,
-    change: Option<Vec<f32>>,
 }
 
 /// Frames kept waiting for their tracks (the tracker answers within a frame or two).
@@ -114,7 +113,6 @@ pub struct DepthStage {
     extractor: Box<dyn FeatureExtractor + Send>,
     settings: StageSettings,
     pairs: VecDeque<StoredPair>,
-    previous: Option<(u64, usize, usize, Vec<u8>)>,
     /// Counters.
     pub stats: StageStats,
 }
@@ -158,7 +156,6 @@ impl DepthStage {
             extractor,
             settings,
             pairs: VecDeque::new(),
-            previous: None,
             stats: StageStats::default(),
         }
     }
@@ -183,19 +180,6 @@ impl DepthStage {
         let counts = counts_plane.to_u16();
         let (rw, rh, gray) = to_gray(header, payload)?;
         let rgb_camera = scale_camera(&self.calibration.rgb, (rw as u32, rh as u32));
-        let change = match &self.previous {
-            Some((frame, w, h, previous))
-                if *frame + 1 == header.frame_id && (*w, *h) == (rw, rh) =>
-            {
-                Some(
-                    gray.iter()
-                        .zip(previous)
-                        .map(|(&a, &b)| (a as f32 - b as f32).abs())
-                        .collect(),
-                )
-            }
-            _ => None,
-        };
         if let Some(network) = &mut self.network {
             let (nw, nh) = network.size();
             let events = resample(
@@ -224,7 +208,6 @@ impl DepthStage {
             let rgb = resample(&rgb, rw, rh, 3, nw, nh);
             network.step(header.window_end_us, &events, &rgb)?;
         }
-        self.previous = Some((header.frame_id, rw, rh, gray.clone()));
         self.pairs.push_back(StoredPair {
             frame_id: header.frame_id,
             t_us: header.window_end_us,
@@ -232,7 +215,6 @@ impl DepthStage {
             rgb_camera,
             counts,
             gray,
-            change,
         });
         while self.pairs.len() > HELD_PAIRS {
             self.pairs.pop_front();
@@ -248,6 +230,11 @@ impl DepthStage {
             .position(|p| p.frame_id == tracks.frame_id)
             .ok_or(StageError::NoPair(tracks.frame_id))?;
         let pair = &self.pairs[index];
+        // The RGB change against the frame before, when it is still held at the same size.
+        let previous = index
+            .checked_sub(1)
+            .map(|i| &self.pairs[i])
+            .filter(|p| p.frame_id + 1 == pair.frame_id && p.gray.len() == pair.gray.len());
         let (ew, eh) = (
             pair.event_camera.width as usize,
             pair.event_camera.height as usize,
@@ -260,10 +247,11 @@ impl DepthStage {
             event_camera: &pair.event_camera,
             rgb_camera: &pair.rgb_camera,
             counts: &pair.counts,
-            rgb_change: pair.change.as_ref().map(|c| FloatImage {
+            rgb_change: previous.map(|p| AbsDifference {
                 width: rw,
                 height: rh,
-                values: c,
+                current: &pair.gray,
+                previous: &p.gray,
             }),
         };
         let world_from_event = self.calibration.world_from_event;

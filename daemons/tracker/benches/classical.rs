@@ -1,11 +1,16 @@
 //! Per-frame cost of the classical tracker at the paper's resolution (1280×720 count image,
 //! 12 walking blobs and background noise): detection alone, and detection + multi-object
-//! tracking, against the baseline of one pass that sums the count image (the least any
-//! detector on this plane must read). The paper's GPU tracker takes 14.8 ms per frame.
+//! tracking, the whole frame-pair step with the RGB check on a 1280×960 RGB plane, against the
+//! baseline of one pass that sums the count image (the least any detector on this plane must
+//! read). The paper's GPU tracker takes 14.8 ms per frame.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 
+use evsbox_schemas::capture_to_preprocess::PixelFormat;
+use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
+use evsbox_tracker::classical::ClassicalTracker;
 use evsbox_tracker::detect::{detect, DetectorConfig};
+use evsbox_tracker::rgb_confirm::{BoxMapping, ConfirmSettings, RgbConfirm};
 use evsbox_tracker::tracking::{MultiTracker, TrackingConfig};
 
 fn frame(k: usize, w: usize, h: usize) -> Vec<u16> {
@@ -57,6 +62,58 @@ fn bench(c: &mut Criterion) {
             t += 33_333;
             mot.update(t, &detect(&frames[k], w, h, &config));
             mot.confirmed().count()
+        })
+    });
+    let (rw, rh) = (1280u32, 960u32);
+    let pairs: Vec<(FramePairHeader, Vec<u8>)> = frames
+        .iter()
+        .enumerate()
+        .map(|(k, counts)| {
+            let mut header = FramePairHeader::zeroed();
+            header.frame_id = k as u64;
+            header.window_end_us = k as u64 * 33_333;
+            let rgb: Vec<u8> = (0..(rw * rh * 3) as usize)
+                .map(|i| ((i * 31 + k * 7) % 97) as u8)
+                .collect();
+            let bytes: Vec<u8> = counts.iter().flat_map(|c| c.to_le_bytes()).collect();
+            let mut payload = Vec::new();
+            let rgb8 = PixelFormat::Rgb8 as u32;
+            header.push_plane(
+                &mut payload,
+                PlaneKind::Rgb,
+                ElementType::U8,
+                3,
+                rgb8,
+                rw,
+                rh,
+                &rgb,
+            );
+            header.push_plane(
+                &mut payload,
+                PlaneKind::EventCount,
+                ElementType::U16,
+                1,
+                0,
+                w as u32,
+                h as u32,
+                &bytes,
+            );
+            (header, payload)
+        })
+        .collect();
+    group.bench_function("frame_pair_step_with_rgb_check", |b| {
+        let mut tracker =
+            ClassicalTracker::new(config, TrackingConfig::default()).with_rgb_confirmation(
+                RgbConfirm::new(ConfirmSettings::default(), BoxMapping::SameView),
+            );
+        let mut k = 0;
+        b.iter(|| {
+            k = (k + 1) % pairs.len();
+            let (header, payload) = &pairs[k];
+            tracker
+                .process(header, payload)
+                .map(|t| t.count)
+                .unwrap_or(0)
         })
     });
     group.finish();

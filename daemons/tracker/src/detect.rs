@@ -175,10 +175,11 @@ pub fn detect(
             y1: ((y1 + 1) * cell).min(height),
         };
         let score = active_cells as f32 / cells.max(1) as f32;
+        let sums = RectSums::new(counts, width, cell_box);
         let mut pieces = Vec::new();
-        split_at_valleys(counts, width, cell_box, config, 3, &mut pieces);
+        split_at_valleys(&sums, width, cell_box, config, 3, &mut pieces);
         for rect in pieces {
-            let (bbox, events) = tighten(counts, width, &rect, config.trim_fraction);
+            let (bbox, events) = tighten(&sums, &rect, config.trim_fraction);
             if bbox.w >= 2.0 && bbox.h >= 2.0 {
                 detections.push(Detection {
                     bbox,
@@ -211,18 +212,47 @@ impl PixelRect {
     }
 }
 
-/// Row and column sums of `counts` inside `rect`.
-fn profiles(counts: &[u16], width: usize, rect: &PixelRect) -> (Vec<u32>, Vec<u32>) {
-    let mut columns = vec![0u32; rect.x1 - rect.x0];
-    let mut rows = vec![0u32; rect.y1 - rect.y0];
-    for (row_sum, y) in rows.iter_mut().zip(rect.y0..rect.y1) {
-        let line = &counts[y * width + rect.x0..y * width + rect.x1];
-        for (column, &c) in columns.iter_mut().zip(line) {
-            *column += c as u32;
-            *row_sum += c as u32;
+/// Running sums over one component's box, read once: every row or column profile of a
+/// rectangle inside it then costs its side, not its area (the valley search cuts a merged
+/// blob several times).
+struct RectSums {
+    area: PixelRect,
+    /// Per column, sums down the rows: (h + 1) × w.
+    down: Vec<u32>,
+    /// Per row, sums along the columns: h × (w + 1).
+    along: Vec<u32>,
+}
+
+impl RectSums {
+    fn new(counts: &[u16], width: usize, area: PixelRect) -> Self {
+        let (w, h) = (area.x1 - area.x0, area.y1 - area.y0);
+        let mut down = vec![0u32; (h + 1) * w];
+        let mut along = vec![0u32; h * (w + 1)];
+        for y in 0..h {
+            let line = &counts[(area.y0 + y) * width + area.x0..(area.y0 + y) * width + area.x1];
+            let mut acc = 0u32;
+            for (x, &c) in line.iter().enumerate() {
+                acc += c as u32;
+                along[y * (w + 1) + x + 1] = acc;
+                down[(y + 1) * w + x] = down[y * w + x] + c as u32;
+            }
         }
+        Self { area, down, along }
     }
-    (rows, columns)
+
+    /// Row and column sums inside `rect` (which lies inside the area).
+    fn profiles(&self, rect: &PixelRect) -> (Vec<u32>, Vec<u32>) {
+        let w = self.area.x1 - self.area.x0;
+        let (x0, x1) = (rect.x0 - self.area.x0, rect.x1 - self.area.x0);
+        let (y0, y1) = (rect.y0 - self.area.y0, rect.y1 - self.area.y0);
+        let columns = (x0..x1)
+            .map(|x| self.down[y1 * w + x] - self.down[y0 * w + x])
+            .collect();
+        let rows = (y0..y1)
+            .map(|y| self.along[y * (w + 1) + x1] - self.along[y * (w + 1) + x0])
+            .collect();
+        (rows, columns)
+    }
 }
 
 /// Where two people stand side by side (or one behind the other) in the image, their events
@@ -231,14 +261,14 @@ fn profiles(counts: &[u16], width: usize, rect: &PixelRect) -> (Vec<u32>, Vec<u3
 /// (people are taller than wide). Measured on the synthetic venues, cutting rows as well
 /// raises recall in the crowded office from 0.27 to 0.37 and costs nothing elsewhere.
 fn split_at_valleys(
-    counts: &[u16],
+    sums: &RectSums,
     width: usize,
     rect: PixelRect,
     config: &DetectorConfig,
     depth: u32,
     out: &mut Vec<PixelRect>,
 ) {
-    let (rows, columns) = profiles(counts, width, &rect);
+    let (rows, columns) = sums.profiles(&rect);
     if depth > 0 {
         // A side narrower than three cells is a limb or texture, not a person.
         let min_side = (width as f32 * config.cell_fraction * 3.0).round().max(3.0) as usize;
@@ -249,8 +279,8 @@ fn split_at_valleys(
                     .map(|at| rect.cut_rows(rect.y0 + at))
             });
         if let Some((first, second)) = cut {
-            split_at_valleys(counts, width, first, config, depth - 1, out);
-            split_at_valleys(counts, width, second, config, depth - 1, out);
+            split_at_valleys(sums, width, first, config, depth - 1, out);
+            split_at_valleys(sums, width, second, config, depth - 1, out);
             return;
         }
     }
@@ -268,10 +298,18 @@ fn deepest_valley(profile: &[u32], min_side: usize, valley_ratio: f32) -> Option
     let smooth: Vec<u32> = (0..n)
         .map(|i| profile[i.saturating_sub(1)] + profile[i] + profile[(i + 1).min(n - 1)])
         .collect();
+    // Highest hump left of and right of each entry, in one pass each.
+    let mut left_max = vec![0u32; n];
+    let mut right_max = vec![0u32; n];
+    for i in 1..n {
+        left_max[i] = left_max[i - 1].max(smooth[i - 1]);
+    }
+    for i in (0..n - 1).rev() {
+        right_max[i] = right_max[i + 1].max(smooth[i + 1]);
+    }
     let mut best: Option<(usize, f32)> = None;
     for v in min_side..n - min_side {
-        let left = smooth[..v].iter().copied().max().unwrap_or(0);
-        let right = smooth[v + 1..].iter().copied().max().unwrap_or(0);
+        let (left, right) = (left_max[v], right_max[v]);
         let hump = left.min(right) as f32;
         let depth = smooth[v] as f32 / hump.max(1.0);
         if hump > 0.0 && depth <= valley_ratio && best.is_none_or(|(_, d)| depth < d) {
@@ -283,8 +321,8 @@ fn deepest_valley(profile: &[u32], min_side: usize, valley_ratio: f32) -> Option
 
 /// The box inside `rect` that keeps all but `trim` of its events on each side, and the events
 /// inside `rect`.
-fn tighten(counts: &[u16], width: usize, rect: &PixelRect, trim: f32) -> (BoundingBox, u32) {
-    let (rows, columns) = profiles(counts, width, rect);
+fn tighten(sums: &RectSums, rect: &PixelRect, trim: f32) -> (BoundingBox, u32) {
+    let (rows, columns) = sums.profiles(rect);
     let total: u32 = rows.iter().sum();
     let cut = (total as f32 * trim).floor() as u32;
     let span = |sums: &[u32]| {
