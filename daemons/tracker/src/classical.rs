@@ -82,34 +82,39 @@ impl ClassicalTracker {
         self.tracker.update(header.window_end_us, &detections);
         let mut backend = 1;
         if let Some(learned) = &mut self.learned {
-            let rgb = header.plane(PlaneKind::Rgb, ElementType::U8, payload)?;
-            let rgb_size = (rgb.width(), rgb.height());
-            let pixels = rgb_interleaved(&rgb).ok_or(PairError::Missing {
-                frame: header.frame_id,
-                kind: PlaneKind::Rgb,
-                element: ElementType::U8,
-            })?;
-            let confirmed: Vec<(u64, BoundingBox)> = self
-                .tracker
-                .confirmed()
-                .map(|t| (t.id, t.observed()))
-                .collect();
-            let frame = FrameImages {
-                counts: &self.counts,
-                event_size: (w, h),
-                rgb: &pixels,
-                rgb_size,
-            };
-            match learned.follow(&frame, &confirmed) {
-                Ok(followed) => {
-                    for (id, bbox, score) in followed {
-                        if score >= learned.min_score {
-                            self.tracker.correct(id, bbox, score);
+            // Without a readable RGB plane the frame is tracked classically, and said.
+            let rgb = header
+                .plane(PlaneKind::Rgb, ElementType::U8, payload)
+                .ok()
+                .and_then(|plane| {
+                    Some(((plane.width(), plane.height()), rgb_interleaved(&plane)?))
+                });
+            match rgb {
+                None => self.learned_errors.push(format!(
+                    "frame pair {}: no Mono8/Rgb8/Bgr8 RGB plane for the learned tracker; tracked classically",
+                    header.frame_id
+                )),
+                Some((rgb_size, pixels)) => {
+                    let confirmed: Vec<(u64, BoundingBox)> =
+                        self.tracker.confirmed().map(|t| (t.id, t.observed())).collect();
+                    let frame = FrameImages {
+                        counts: &self.counts,
+                        event_size: (w, h),
+                        rgb: &pixels,
+                        rgb_size,
+                    };
+                    match learned.follow(&frame, &confirmed) {
+                        Ok(followed) => {
+                            for (id, bbox, score) in followed {
+                                if score >= learned.min_score {
+                                    self.tracker.correct(id, bbox, score);
+                                }
+                            }
+                            backend = 2;
                         }
+                        Err(e) => self.learned_errors.push(e.to_string()),
                     }
-                    backend = 2;
                 }
-                Err(e) => self.learned_errors.push(e.to_string()),
             }
         }
         let mut out = Tracks::zeroed();
