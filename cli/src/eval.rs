@@ -282,6 +282,18 @@ pub fn evaluate_session(
     calibration: &CalibrationSet,
     settings: &EvalSettings,
 ) -> Result<SessionScore, EvalError> {
+    evaluate_session_collecting(name, dir, calibration, settings, &mut |_, _| {})
+}
+
+/// As [`evaluate_session`], handing every frame's dynamic features (with the frame's event
+/// time) to `collect`.
+pub fn evaluate_session_collecting(
+    name: &str,
+    dir: &Path,
+    calibration: &CalibrationSet,
+    settings: &EvalSettings,
+    collect: &mut dyn FnMut(u64, &[evsbox_schemas::depth_to_mapserver::DynamicFeature]),
+) -> Result<SessionScore, EvalError> {
     let (w, h, events) = read_events(&dir.join("events.raw"))?;
     let frames = read_frames(&dir.join("rgb/frames.csv"))?;
     let (truth, dont_care, solids) = read_truth(&dir.join("gt/objects.csv"))?;
@@ -338,6 +350,7 @@ pub fn evaluate_session(
         let dynamic = depth
             .on_tracks(&published)
             .map_err(|e| file_error(&png, e))?;
+        collect(dynamic.header.t_us, &dynamic.features);
         if frame.id < WARM_UP_FRAMES {
             continue;
         }

@@ -5,6 +5,7 @@
 #![warn(missing_docs)]
 
 pub mod eval;
+pub mod eval_localization;
 pub mod events;
 pub mod map;
 pub mod models;

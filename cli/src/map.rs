@@ -47,7 +47,7 @@ pub fn show(map_path: &Path) -> anyhow::Result<MapInfo> {
     Ok(info(map_path)?)
 }
 
-fn pinhole_of(camera: &ColmapCamera, path: &Path) -> anyhow::Result<PinholeCamera> {
+pub(crate) fn pinhole_of(camera: &ColmapCamera, path: &Path) -> anyhow::Result<PinholeCamera> {
     let p = &camera.params;
     let cam = match (camera.model.as_str(), p.len()) {
         ("PINHOLE", 4) => PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3]),

@@ -6,6 +6,8 @@
 //! Owns: the `[optimizer]` section and request validation. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod localize;
+
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{
@@ -23,6 +25,8 @@ pub enum Method {
     Direct,
     /// Cross-view pose optimization.
     Cvpo,
+    /// Our improvement: one covariance-weighted refinement over both layers' inliers.
+    Joint,
 }
 
 /// `[optimizer]` section.

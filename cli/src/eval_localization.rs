@@ -1,0 +1,207 @@
+//! `evsbox eval --dataset DIR [--map MAP] [--methods static,direct,cvpo,joint] [--json]`: the
+//! paper's Tables 2–3 on a dataset. The static map is the one given, or built from the
+//! dataset's reference images; the dynamic map at each query's time comes from running the
+//! perception stages (the same code as `evsbox eval perception`) over the session; each phone
+//! query is localized with each method by the optimizer's own code and scored by equations
+//! 11–12: APE = ‖x − x̂‖ (m), AOE = 2·acos|⟨q, q̂⟩| (deg), means over the localized queries,
+//! with the share localized.
+//!
+//! Owns: the localization evaluation. Never: the solvers (evsbox-optimizer, evsbox-vision).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use serde::Serialize;
+
+use evsbox_mapserver::static_map::build::load_rgb;
+use evsbox_mapserver::static_map::MappedMap;
+use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::Method;
+use evsbox_schemas::depth_to_mapserver::DynamicFeature;
+use evsbox_sim::layout::{read_manifest, read_poses, ColmapCamera};
+use evsbox_vision::features::{rgb_to_gray, GrayImage};
+
+use crate::eval::{evaluate_session_collecting, EvalSettings};
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// Scene.
+    pub scene: String,
+    /// Session.
+    pub session: String,
+    /// Method.
+    pub method: String,
+    /// Mean APE over localized queries, m (None when none was localized).
+    pub ape_m: Option<f64>,
+    /// Mean AOE, deg.
+    pub aoe_deg: Option<f64>,
+    /// Queries localized.
+    pub localized: usize,
+    /// Queries.
+    pub queries: usize,
+}
+
+/// The dynamic features of a query's moment: those of the frames in the last `window_us`.
+const DYNAMIC_WINDOW_US: u64 = 100_000;
+
+/// Parses `static,cvpo,…`.
+pub fn parse_methods(list: &str) -> anyhow::Result<Vec<Method>> {
+    list.split(',')
+        .map(|m| match m.trim() {
+            "static" => Ok(Method::Static),
+            "direct" => Ok(Method::Direct),
+            "cvpo" => Ok(Method::Cvpo),
+            "joint" => Ok(Method::Joint),
+            other => bail!("unknown method `{other}` (static, direct, cvpo, joint)"),
+        })
+        .collect()
+}
+
+fn method_name(m: Method) -> &'static str {
+    match m {
+        Method::Static => "static",
+        Method::Direct => "direct",
+        Method::Cvpo => "cvpo",
+        Method::Joint => "joint",
+    }
+}
+
+/// APE (m) and AOE (deg) of `estimate` against `truth` (camera-to-world), eqs. 11–12.
+pub fn errors(estimate: &nalgebra::Isometry3<f64>, truth: &nalgebra::Isometry3<f64>) -> (f64, f64) {
+    let ape = (estimate.translation.vector - truth.translation.vector).norm();
+    let dot = estimate
+        .rotation
+        .coords
+        .dot(&truth.rotation.coords)
+        .abs()
+        .min(1.0);
+    (ape, 2.0 * dot.acos().to_degrees())
+}
+
+/// Runs the evaluation.
+pub fn evaluate(
+    dataset: &Path,
+    map: Option<&Path>,
+    methods: &[Method],
+    settings: &EvalSettings,
+    localize_settings: &LocalizeSettings,
+) -> anyhow::Result<Vec<Row>> {
+    let manifest = read_manifest(dataset)?;
+    let mut _built_map = None;
+    let map_path: PathBuf = match map {
+        Some(m) => m.to_path_buf(),
+        None => {
+            let Some(reference) = manifest.reference.as_ref().map(|r| dataset.join(r)) else {
+                bail!("{}: the dataset has no reference images; pass --map", dataset.display());
+            };
+            let out =
+                std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));
+            crate::map::build_map(
+                &reference,
+                &reference.join("poses.csv"),
+                None,
+                &out,
+                &Default::default(),
+            )
+            .context("building the static map from the reference images (or pass --map)")?;
+            _built_map = Some(TempFile(out.clone()));
+            out
+        }
+    };
+    let mapped = MappedMap::open(&map_path, true)?;
+    let static_layer = LayerPoints::from_static_map(&mapped)
+        .with_context(|| format!("{}: the map has no descriptors", map_path.display()))?;
+    let kind = static_layer.descriptors.kind;
+    let calibration_dir = dataset.join(&manifest.calibration);
+    let calibration = evsbox_depth::load_calibration(&calibration_dir)?;
+    let (backend, models_dir, max_features, threads) = &settings.features;
+    let mut rows = Vec::new();
+    for session in &manifest.sessions {
+        let dir = dataset.join(&session.dir);
+        let mut frames: Vec<(u64, Vec<DynamicFeature>)> = Vec::new();
+        evaluate_session_collecting(&session.name, &dir, &calibration, settings, &mut |t, f| {
+            frames.push((t, f.to_vec()))
+        })?;
+        let phone = dir.join("phone");
+        let camera_path = phone.join("camera.json");
+        let colmap: ColmapCamera = serde_json::from_str(&std::fs::read_to_string(&camera_path)?)
+            .with_context(|| format!("parsing {}", camera_path.display()))?;
+        let camera = crate::map::pinhole_of(&colmap, &camera_path)?;
+        let queries = read_poses(&phone.join("queries.csv"))?;
+        let mut chosen = evsbox_vision::backend::choose_configured(
+            backend,
+            models_dir,
+            *max_features,
+            *threads,
+        )?;
+        for &method in methods {
+            let (mut ape, mut aoe, mut localized) = (0.0, 0.0, 0usize);
+            for query in &queries {
+                let t = query.timestamp_us.unwrap_or(0);
+                let recent: Vec<DynamicFeature> = frames
+                    .iter()
+                    .filter(|(ft, _)| *ft <= t && *ft + DYNAMIC_WINDOW_US > t)
+                    .flat_map(|(_, f)| f.iter().copied())
+                    .collect();
+                let dynamic_layer = LayerPoints::from_dynamic(&recent, kind);
+                let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
+                let gray = rgb_to_gray(&rgb);
+                let image = GrayImage::new(w as usize, h as usize, &gray)?;
+                if let Ok(answer) = localize(
+                    &mut *chosen.extractor,
+                    &image,
+                    &camera,
+                    &static_layer,
+                    &dynamic_layer,
+                    method,
+                    localize_settings,
+                ) {
+                    let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
+                    ape += p;
+                    aoe += o;
+                    localized += 1;
+                }
+            }
+            rows.push(Row {
+                scene: manifest.scene.clone(),
+                session: session.name.clone(),
+                method: method_name(method).into(),
+                ape_m: (localized > 0).then(|| ape / localized as f64),
+                aoe_deg: (localized > 0).then(|| aoe / localized as f64),
+                localized,
+                queries: queries.len(),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// Removes a file when dropped.
+struct TempFile(PathBuf);
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Human text in the shape of the paper's tables.
+pub fn render(rows: &[Row]) -> String {
+    let mut s = String::from("scene      session   method   APE m    AOE deg  localized\n");
+    for r in rows {
+        let f =
+            |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
+        s.push_str(&format!(
+            "{:<10} {:<9} {:<8} {:>7}  {:>7}  {}/{}\n",
+            r.scene,
+            r.session,
+            r.method,
+            f(r.ape_m, 3),
+            f(r.aoe_deg, 2),
+            r.localized,
+            r.queries
+        ));
+    }
+    s
+}

@@ -1,0 +1,389 @@
+//! Localizing one query image against the global map at its time (paper §5.4): features of
+//! the query → descriptor matches against the static points and against the dynamic points →
+//! P_s and P_d by PnP → the method's answer:
+//! - `static`: P_s alone;
+//! - `direct` (DirectEVS-like): one PnP on the global point cloud, static and dynamic points
+//!   alike, no uncertainty model;
+//! - `cvpo`: P_s and P_d fused by the circle/ellipse models and eq. 10;
+//! - `joint` (our improvement): one robust refinement over both inlier sets, each point
+//!   weighted by its covariance.
+//!
+//! A query that cannot be localized gets the reason, never a pose.
+//!
+//! Owns: the per-query pipeline. Never: IPC, image decoding.
+
+use nalgebra::{Isometry3, Matrix3, Matrix6, Point2, Point3};
+
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{
+    DescriptorKind, DescriptorMatcher, Descriptors, FeatureError, FeatureExtractor, GrayImage,
+    HammingMatcher, MatchError,
+};
+use evsbox_vision::fusion::{
+    cvpo, joint_refine, FusionSettings, JointSettings, Kept, PoseEstimate, WeightedMatch,
+};
+use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
+use evsbox_vision::xfeat::CosineMatcher;
+
+use crate::Method;
+
+/// Points of one map layer with their descriptors.
+#[derive(Debug, Clone)]
+pub struct LayerPoints {
+    /// World positions, m.
+    pub positions: Vec<Point3<f64>>,
+    /// Covariances, m² (zero for static points).
+    pub covariances: Vec<Matrix3<f64>>,
+    /// One descriptor per point.
+    pub descriptors: Descriptors,
+}
+
+impl LayerPoints {
+    /// The static layer of a map file: every point with its descriptor, no covariance.
+    pub fn from_static_map(map: &evsbox_mapserver::static_map::MappedMap) -> Option<Self> {
+        let kind = map.descriptor_kind()?;
+        let mut layer = Self::empty(kind);
+        for (i, p) in map.points().iter().enumerate() {
+            let d = map.descriptor(i);
+            if d.len() == kind.bytes() {
+                layer
+                    .positions
+                    .push(Point3::new(p.xyz[0], p.xyz[1], p.xyz[2]));
+                layer.covariances.push(Matrix3::zeros());
+                layer.descriptors.push(d);
+            }
+        }
+        Some(layer)
+    }
+
+    /// A dynamic layer from DynamicFeatures of `kind` (others are left out).
+    pub fn from_dynamic(
+        features: &[evsbox_schemas::depth_to_mapserver::DynamicFeature],
+        kind: DescriptorKind,
+    ) -> Self {
+        let mut layer = Self::empty(kind);
+        for f in features {
+            if f.descriptor_kind != kind as u32 || f.descriptor_len as usize != kind.bytes() {
+                continue;
+            }
+            let [xx, xy, xz, yy, yz, zz] = f.covariance.map(|v| v as f64);
+            layer.positions.push(Point3::from(f.position));
+            layer
+                .covariances
+                .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
+            layer
+                .descriptors
+                .push(&f.descriptor[..f.descriptor_len as usize]);
+        }
+        layer
+    }
+
+    /// An empty layer of `kind`.
+    pub fn empty(kind: DescriptorKind) -> Self {
+        Self {
+            positions: Vec::new(),
+            covariances: Vec::new(),
+            descriptors: Descriptors::empty(kind),
+        }
+    }
+
+    /// Points.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// No points.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+}
+
+/// Why a query was not localized.
+#[derive(Debug, thiserror::Error)]
+pub enum LocalizeError {
+    /// Feature extraction failed.
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    /// The query's and the map's descriptors differ.
+    #[error(transparent)]
+    Match(#[from] MatchError),
+    /// Too few matches or no consistent pose.
+    #[error("not localized: {0}")]
+    NotLocalized(String),
+}
+
+/// A localized query.
+#[derive(Debug, Clone)]
+pub struct Localization {
+    /// Camera-to-world.
+    pub world_from_camera: Isometry3<f64>,
+    /// Covariance of (position, rotation vector).
+    pub covariance: Matrix6<f64>,
+    /// Static inliers used.
+    pub inliers_static: usize,
+    /// Dynamic inliers used.
+    pub inliers_dynamic: usize,
+    /// Which estimate(s) the answer rests on.
+    pub kept: Kept,
+    /// Why, in words.
+    pub reason: String,
+}
+
+/// Knobs (`[optimizer]` keys).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalizeSettings {
+    /// PnP.
+    pub pnp: PnpSettings,
+    /// Fusion.
+    pub fusion: FusionSettings,
+    /// Joint refinement.
+    pub joint: JointSettings,
+}
+
+impl Default for LocalizeSettings {
+    fn default() -> Self {
+        Self {
+            pnp: PnpSettings::default(),
+            fusion: FusionSettings::default(),
+            joint: JointSettings::default(),
+        }
+    }
+}
+
+fn matches(query: &Descriptors, layer: &LayerPoints) -> Result<Vec<(u32, u32)>, MatchError> {
+    if layer.is_empty() || query.is_empty() {
+        return Ok(Vec::new());
+    }
+    let found = match query.kind {
+        DescriptorKind::Orb => HammingMatcher::default().match_sets(query, &layer.descriptors)?,
+        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, &layer.descriptors)?,
+    };
+    Ok(found.iter().map(|m| (m.query, m.train)).collect())
+}
+
+struct LayerFit {
+    solution: Option<PnpSolution>,
+    points: Vec<Point3<f64>>,
+    covariances: Vec<Matrix3<f64>>,
+    pixels: Vec<Point2<f64>>,
+    failure: String,
+}
+
+fn fit(
+    camera: &PinholeCamera,
+    keypoints: &[Point2<f64>],
+    layer: &LayerPoints,
+    pairs: &[(u32, u32)],
+    settings: &PnpSettings,
+    name: &str,
+) -> LayerFit {
+    let points: Vec<Point3<f64>> = pairs
+        .iter()
+        .map(|&(_, t)| layer.positions[t as usize])
+        .collect();
+    let covariances: Vec<Matrix3<f64>> = pairs
+        .iter()
+        .map(|&(_, t)| layer.covariances[t as usize])
+        .collect();
+    let pixels: Vec<Point2<f64>> = pairs.iter().map(|&(q, _)| keypoints[q as usize]).collect();
+    let (solution, failure) = match solve_pnp(camera, &points, &pixels, settings) {
+        Ok(s) => (Some(s), String::new()),
+        Err(
+            e @ (PnpError::TooFewCorrespondences { .. }
+            | PnpError::NoConsensus { .. }
+            | PnpError::Degenerate(_)),
+        ) => (None, format!("{name}: {e}")),
+        Err(e) => (None, format!("{name}: {e}")),
+    };
+    LayerFit {
+        solution,
+        points,
+        covariances,
+        pixels,
+        failure,
+    }
+}
+
+fn estimate(s: &PnpSolution) -> PoseEstimate {
+    PoseEstimate {
+        world_from_camera: s.world_from_camera,
+        covariance: s.covariance,
+        inliers: s.inliers.len(),
+    }
+}
+
+/// Localizes the query `image` seen by `camera` against `static_layer` and `dynamic_layer`.
+pub fn localize(
+    extractor: &mut dyn FeatureExtractor,
+    image: &GrayImage<'_>,
+    camera: &PinholeCamera,
+    static_layer: &LayerPoints,
+    dynamic_layer: &LayerPoints,
+    method: Method,
+    settings: &LocalizeSettings,
+) -> Result<Localization, LocalizeError> {
+    let features = extractor.extract(image)?;
+    let keypoints: Vec<Point2<f64>> = features
+        .keypoints
+        .iter()
+        .map(|k| Point2::new(k.x as f64, k.y as f64))
+        .collect();
+    let static_pairs = matches(&features.descriptors, static_layer)?;
+    let dynamic_pairs = if method == Method::Static {
+        Vec::new()
+    } else {
+        matches(&features.descriptors, dynamic_layer)?
+    };
+    let not_localized = |why: String| LocalizeError::NotLocalized(why);
+    match method {
+        Method::Static => {
+            let s = fit(
+                camera,
+                &keypoints,
+                static_layer,
+                &static_pairs,
+                &settings.pnp,
+                "static map",
+            );
+            let solution = s.solution.ok_or_else(|| not_localized(s.failure))?;
+            Ok(Localization {
+                world_from_camera: solution.world_from_camera,
+                covariance: solution.covariance,
+                inliers_static: solution.inliers.len(),
+                inliers_dynamic: 0,
+                kept: Kept::Static,
+                reason: format!("static map: {} inliers", solution.inliers.len()),
+            })
+        }
+        Method::Direct => {
+            // One cloud: static and dynamic points as if they were the same kind.
+            let mut union = static_layer.clone();
+            let offset = union.len() as u32;
+            union.positions.extend_from_slice(&dynamic_layer.positions);
+            union
+                .covariances
+                .extend_from_slice(&dynamic_layer.covariances);
+            for i in 0..dynamic_layer.descriptors.len() {
+                union.descriptors.push(dynamic_layer.descriptors.get(i));
+            }
+            let pairs: Vec<(u32, u32)> = static_pairs
+                .iter()
+                .copied()
+                .chain(dynamic_pairs.iter().map(|&(q, t)| (q, t + offset)))
+                .collect();
+            let fitted = fit(
+                camera,
+                &keypoints,
+                &union,
+                &pairs,
+                &settings.pnp,
+                "global point cloud",
+            );
+            let solution = fitted
+                .solution
+                .ok_or_else(|| not_localized(fitted.failure))?;
+            let inliers_dynamic = solution
+                .inliers
+                .iter()
+                .filter(|&&i| i >= static_pairs.len())
+                .count();
+            Ok(Localization {
+                world_from_camera: solution.world_from_camera,
+                covariance: solution.covariance,
+                inliers_static: solution.inliers.len() - inliers_dynamic,
+                inliers_dynamic,
+                kept: Kept::Both,
+                reason: format!(
+                    "direct alignment on the global cloud: {} inliers",
+                    solution.inliers.len()
+                ),
+            })
+        }
+        Method::Cvpo | Method::Joint => {
+            let s = fit(
+                camera,
+                &keypoints,
+                static_layer,
+                &static_pairs,
+                &settings.pnp,
+                "static map",
+            );
+            let d = fit(
+                camera,
+                &keypoints,
+                dynamic_layer,
+                &dynamic_pairs,
+                &settings.pnp,
+                "dynamic map",
+            );
+            let (fused, inliers_static, inliers_dynamic) = match (&s.solution, &d.solution) {
+                (None, None) => return Err(not_localized(format!("{}; {}", s.failure, d.failure))),
+                (Some(a), None) => (
+                    evsbox_vision::fusion::FusedPose {
+                        world_from_camera: a.world_from_camera,
+                        covariance: a.covariance,
+                        kept: Kept::Static,
+                        reason: format!("static map only ({})", d.failure),
+                    },
+                    a.inliers.len(),
+                    0,
+                ),
+                (None, Some(b)) => (
+                    evsbox_vision::fusion::FusedPose {
+                        world_from_camera: b.world_from_camera,
+                        covariance: b.covariance,
+                        kept: Kept::Dynamic,
+                        reason: format!("dynamic map only ({})", s.failure),
+                    },
+                    0,
+                    b.inliers.len(),
+                ),
+                (Some(a), Some(b)) => (
+                    cvpo(&estimate(a), &estimate(b), &settings.fusion),
+                    a.inliers.len(),
+                    b.inliers.len(),
+                ),
+            };
+            if method == Method::Cvpo {
+                return Ok(Localization {
+                    world_from_camera: fused.world_from_camera,
+                    covariance: fused.covariance,
+                    inliers_static: if fused.kept == Kept::Dynamic {
+                        0
+                    } else {
+                        inliers_static
+                    },
+                    inliers_dynamic: if fused.kept == Kept::Static {
+                        0
+                    } else {
+                        inliers_dynamic
+                    },
+                    kept: fused.kept,
+                    reason: fused.reason,
+                });
+            }
+            // Joint: every inlier of either layer, each with its own covariance.
+            let mut weighted = Vec::new();
+            for fitted in [&s, &d] {
+                if let Some(solution) = &fitted.solution {
+                    weighted.extend(solution.inliers.iter().map(|&i| WeightedMatch {
+                        point: fitted.points[i],
+                        covariance: fitted.covariances[i],
+                        pixel: fitted.pixels[i],
+                    }));
+                }
+            }
+            let (pose, covariance) =
+                joint_refine(camera, &fused.world_from_camera, &weighted, &settings.joint)
+                    .ok_or_else(|| not_localized("joint refinement is singular".into()))?;
+            Ok(Localization {
+                world_from_camera: pose,
+                covariance,
+                inliers_static,
+                inliers_dynamic,
+                kept: Kept::Both,
+                reason: format!("joint refinement over {inliers_static} static and {inliers_dynamic} dynamic inliers, from {}", fused.reason),
+            })
+        }
+    }
+}
