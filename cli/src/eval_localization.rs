@@ -93,7 +93,10 @@ pub fn evaluate(
         Some(m) => m.to_path_buf(),
         None => {
             let Some(reference) = manifest.reference.as_ref().map(|r| dataset.join(r)) else {
-                bail!("{}: the dataset has no reference images; pass --map", dataset.display());
+                bail!(
+                    "{}: the dataset has no reference images; pass --map",
+                    dataset.display()
+                );
             };
             let out =
                 std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));

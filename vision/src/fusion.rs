@@ -219,8 +219,9 @@ impl Default for JointSettings {
     }
 }
 
-/// Whitened residual of one match: L⁻¹ (π(T, X) − u) with L Lᵀ = J Σ_X Jᵀ + σ² I.
-fn whitened(
+/// Whitened residual of one match: L⁻¹ (π(T, X) − u) with L Lᵀ = J Σ_X Jᵀ + σ² I; its norm
+/// is the match's residual in standard deviations.
+pub fn whitened_residual(
     camera: &PinholeCamera,
     camera_from_world: &Isometry3<f64>,
     m: &WeightedMatch,
@@ -264,7 +265,7 @@ pub fn joint_refine(
         let mut g = Vector6::zeros();
         let mut cost = 0.0;
         for m in matches {
-            let r = whitened(camera, &camera_from_world, m, settings.sigma_px)?;
+            let r = whitened_residual(camera, &camera_from_world, m, settings.sigma_px)?;
             let norm = r.norm();
             let weight = if norm <= settings.huber {
                 1.0
@@ -281,7 +282,7 @@ pub fn joint_refine(
                 let step = if k < 3 { 1e-6 } else { 1e-7 };
                 let mut delta = Vector6::zeros();
                 delta[k] = step;
-                let plus = whitened(
+                let plus = whitened_residual(
                     camera,
                     &perturb(pose, &delta).inverse(),
                     m,

@@ -130,7 +130,7 @@ pub struct Localization {
 }
 
 /// Knobs (`[optimizer]` keys).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LocalizeSettings {
     /// PnP.
     pub pnp: PnpSettings,
@@ -140,15 +140,6 @@ pub struct LocalizeSettings {
     pub joint: JointSettings,
 }
 
-impl Default for LocalizeSettings {
-    fn default() -> Self {
-        Self {
-            pnp: PnpSettings::default(),
-            fusion: FusionSettings::default(),
-            joint: JointSettings::default(),
-        }
-    }
-}
 
 fn matches(query: &Descriptors, layer: &LayerPoints) -> Result<Vec<(u32, u32)>, MatchError> {
     if layer.is_empty() || query.is_empty() {
@@ -362,17 +353,39 @@ pub fn localize(
                     reason: fused.reason,
                 });
             }
-            // Joint: every inlier of either layer, each with its own covariance.
+            // Joint: every inlier of either layer, each with its own covariance. A layer without
+            // a pose of its own (too few matches for PnP) still contributes the matches that
+            // agree with the fused pose within their image-space uncertainty (3 σ).
             let mut weighted = Vec::new();
+            let camera_from_world = fused.world_from_camera.inverse();
             for fitted in [&s, &d] {
-                if let Some(solution) = &fitted.solution {
-                    weighted.extend(solution.inliers.iter().map(|&i| WeightedMatch {
+                let candidates: Vec<WeightedMatch> = (0..fitted.points.len())
+                    .map(|i| WeightedMatch {
                         point: fitted.points[i],
                         covariance: fitted.covariances[i],
                         pixel: fitted.pixels[i],
-                    }));
+                    })
+                    .collect();
+                match &fitted.solution {
+                    Some(solution) => {
+                        weighted.extend(solution.inliers.iter().map(|&i| candidates[i]))
+                    }
+                    None => weighted.extend(candidates.into_iter().filter(|m| {
+                        evsbox_vision::fusion::whitened_residual(
+                            camera,
+                            &camera_from_world,
+                            m,
+                            settings.joint.sigma_px,
+                        )
+                        .is_some_and(|r| r.norm() <= 3.0)
+                    })),
                 }
             }
+            let inliers_static = weighted
+                .iter()
+                .filter(|m| m.covariance == Matrix3::zeros())
+                .count();
+            let inliers_dynamic = weighted.len() - inliers_static;
             let (pose, covariance) =
                 joint_refine(camera, &fused.world_from_camera, &weighted, &settings.joint)
                     .ok_or_else(|| not_localized("joint refinement is singular".into()))?;

@@ -1,0 +1,64 @@
+//! Promise: `evsbox eval --dataset` localizes the phone queries of a synthetic session with the
+//! optimizer's own code and scores them against the ground truth (equations 11–12).
+//!
+//! Where it stands (issue #9 is open): against the map built from the reference images, the
+//! static method localizes most office queries within decimetres; the joint refinement (robust,
+//! covariance-weighted) is at least as good. The phone matches few of the box's dynamic
+//! features yet, so `cvpo` falls back to the static estimate; the bounds hold today's level.
+
+use evsbox_cli::eval::EvalSettings;
+use evsbox_cli::eval_localization::{errors, evaluate, parse_methods};
+use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
+use evsbox_sim::venue::ScenePreset;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+#[test]
+fn phone_queries_are_localized_and_scored() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("office");
+    generate(
+        &SimOptions {
+            scene: ScenePreset::Office,
+            sessions: parse_sessions("week1").unwrap(),
+            out: out.clone(),
+            seed: 1,
+            quality: Quality::Fast,
+            duration_s: Some(6.0),
+            reference_images: None,
+            force: false,
+        },
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    let methods = parse_methods("static,cvpo,joint").unwrap();
+    let rows = evaluate(&out, None, &methods, &EvalSettings::default(), &Default::default()).unwrap();
+    eprintln!("{}", evsbox_cli::eval_localization::render(&rows));
+    assert_eq!(rows.len(), 3);
+    let row = |m: &str| rows.iter().find(|r| r.method == m).unwrap();
+    let s = row("static");
+    assert_eq!(s.queries, 12);
+    assert!(s.localized * 2 >= s.queries, "{s:?}");
+    assert!(s.ape_m.unwrap() < 0.3, "{s:?}");
+    assert!(s.aoe_deg.unwrap() < 5.0, "{s:?}");
+    let j = row("joint");
+    assert!(j.ape_m.unwrap() <= s.ape_m.unwrap() + 0.01, "{j:?} vs {s:?}");
+    assert!(parse_methods("static,warp").is_err());
+}
+
+#[test]
+fn errors_follow_equations_11_and_12() {
+    let truth = Isometry3::from_parts(Translation3::new(1.0, 2.0, 3.0), UnitQuaternion::identity());
+    let estimate = Isometry3::from_parts(
+        Translation3::new(1.3, 2.4, 3.0),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, 10f64.to_radians()),
+    );
+    let (ape, aoe) = errors(&estimate, &truth);
+    assert!((ape - 0.5).abs() < 1e-12);
+    assert!((aoe - 10.0).abs() < 1e-9, "{aoe}");
+    // q and −q are the same rotation.
+    let flipped = Isometry3::from_parts(
+        estimate.translation,
+        UnitQuaternion::new_unchecked(-estimate.rotation.into_inner()),
+    );
+    assert!((errors(&flipped, &truth).1 - 10.0).abs() < 1e-9);
+}
