@@ -31,7 +31,14 @@ fn phone_queries_are_localized_and_scored() {
     )
     .unwrap();
     let methods = parse_methods("static,cvpo,joint").unwrap();
-    let rows = evaluate(&out, None, &methods, &EvalSettings::default(), &Default::default()).unwrap();
+    let rows = evaluate(
+        &out,
+        None,
+        &methods,
+        &EvalSettings::default(),
+        &Default::default(),
+    )
+    .unwrap();
     eprintln!("{}", evsbox_cli::eval_localization::render(&rows));
     assert_eq!(rows.len(), 3);
     let row = |m: &str| rows.iter().find(|r| r.method == m).unwrap();
@@ -41,7 +48,10 @@ fn phone_queries_are_localized_and_scored() {
     assert!(s.ape_m.unwrap() < 0.3, "{s:?}");
     assert!(s.aoe_deg.unwrap() < 5.0, "{s:?}");
     let j = row("joint");
-    assert!(j.ape_m.unwrap() <= s.ape_m.unwrap() + 0.01, "{j:?} vs {s:?}");
+    assert!(
+        j.ape_m.unwrap() <= s.ape_m.unwrap() + 0.01,
+        "{j:?} vs {s:?}"
+    );
     assert!(parse_methods("static,warp").is_err());
 }
 

@@ -140,7 +140,6 @@ pub struct LocalizeSettings {
     pub joint: JointSettings,
 }
 
-
 fn matches(query: &Descriptors, layer: &LayerPoints) -> Result<Vec<(u32, u32)>, MatchError> {
     if layer.is_empty() || query.is_empty() {
         return Ok(Vec::new());
