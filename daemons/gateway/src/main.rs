@@ -11,10 +11,7 @@ fn main() -> anyhow::Result<()> {
     };
     let config: GatewayConfig = daemon.config.section("gateway")?;
     let localize = rpc::open_localize(&daemon.node)?;
-    let _client = localize
-        .client_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("localize client: {e:?}"))?;
+    let _client = rpc::localize_client(&localize)?;
     daemon
         .health
         .set_state(evsbox_schemas::daemons_to_monitor::DaemonState::Degraded);

@@ -1,7 +1,8 @@
 //! Optimizer stage (a *task*): localizes a phone query against the static and dynamic maps and
-//! fuses the two estimates (paper §5.4, eq. 6–10; `shared/docs/cvpo.md`). This release serves
-//! the localization service: it validates each request and answers with an explicit status —
-//! never a guessed pose. The solvers come with issue #9.
+//! fuses the two estimates (paper §5.4, eq. 6–10; `shared/docs/cvpo.md`): the request is
+//! checked, the global map at its time comes from the mapserver (the static map file mapped
+//! read-only, the dynamic points in the reply), and `localize.rs` answers — with a pose and its
+//! uncertainty, or an explicit status and reason, never a guessed pose.
 //!
 //! Owns: the `[optimizer]` section and request validation. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
@@ -11,8 +12,14 @@ pub mod localize;
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{
-    LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MAX_QUERY_PIXELS,
+    FusionWinner, LocalizeReply, LocalizeRequestHeader, LocalizeStatus, QueryCamera,
+    MAX_QUERY_PIXELS,
 };
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{FeatureExtractor, GrayImage};
+use evsbox_vision::fusion::Kept;
+
+use crate::localize::{localize, LayerPoints, LocalizeSettings};
 use serde::Deserialize;
 
 /// Localization method.
@@ -35,12 +42,98 @@ pub enum Method {
 pub struct OptimizerConfig {
     /// Default method.
     pub method: Method,
+    /// Weight α of the dynamic estimate in eq. 10.
+    pub alpha: f64,
+    /// Fewest PnP inliers of an accepted pose.
+    pub min_inliers: usize,
+    /// RANSAC threshold, px.
+    pub ransac_px: f64,
+    /// How long to wait for the mapserver's snapshot, ms.
+    pub snapshot_timeout_ms: u64,
 }
 
 impl Validate for OptimizerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
+        use evsbox_runtime::config::invalid;
+        if !(self.alpha > 0.0 && self.alpha <= 100.0) {
+            return Err(invalid("optimizer.alpha", self.alpha, "within (0, 100]"));
+        }
+        if !(6..=10_000).contains(&self.min_inliers) {
+            return Err(invalid(
+                "optimizer.min_inliers",
+                self.min_inliers,
+                "6..=10000",
+            ));
+        }
+        if !(self.ransac_px > 0.0 && self.ransac_px <= 50.0) {
+            return Err(invalid(
+                "optimizer.ransac_px",
+                self.ransac_px,
+                "within (0, 50]",
+            ));
+        }
+        if !(1..=10_000).contains(&self.snapshot_timeout_ms) {
+            return Err(invalid(
+                "optimizer.snapshot_timeout_ms",
+                self.snapshot_timeout_ms,
+                "1..=10000",
+            ));
+        }
         Ok(())
     }
+}
+
+impl OptimizerConfig {
+    /// The solvers' settings.
+    pub fn localize(&self) -> localize::LocalizeSettings {
+        let mut settings = localize::LocalizeSettings::default();
+        settings.fusion.alpha = self.alpha;
+        settings.pnp.min_inliers = self.min_inliers;
+        settings.pnp.reprojection_px = self.ransac_px;
+        settings
+    }
+}
+
+/// The query camera as a camera model; COLMAP models without a Brown–Conrady equivalent are
+/// refused with their name.
+pub fn camera_of(camera: &QueryCamera) -> Result<PinholeCamera, String> {
+    let p = &camera.params[..(camera.param_count as usize).min(camera.params.len())];
+    let (w, h) = (camera.width, camera.height);
+    let model = |fx: f64, fy: f64, cx: f64, cy: f64, d: [f64; 5]| {
+        let mut c = PinholeCamera::ideal(w, h, fx, fy, cx, cy);
+        c.distortion = d;
+        c
+    };
+    let need = |n: usize, name: &str| {
+        if p.len() == n {
+            Ok(())
+        } else {
+            Err(format!(
+                "camera model {name} takes {n} parameters, got {}",
+                p.len()
+            ))
+        }
+    };
+    let camera = match camera.model {
+        0 => need(3, "SIMPLE_PINHOLE").map(|_| model(p[0], p[0], p[1], p[2], [0.0; 5]))?,
+        1 => need(4, "PINHOLE").map(|_| model(p[0], p[1], p[2], p[3], [0.0; 5]))?,
+        2 => need(4, "SIMPLE_RADIAL")
+            .map(|_| model(p[0], p[0], p[1], p[2], [p[3], 0.0, 0.0, 0.0, 0.0]))?,
+        3 => {
+            need(5, "RADIAL").map(|_| model(p[0], p[0], p[1], p[2], [p[3], p[4], 0.0, 0.0, 0.0]))?
+        }
+        4 => need(8, "OPENCV")
+            .map(|_| model(p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], 0.0]))?,
+        5 => return Err(
+            "camera model OPENCV_FISHEYE is not supported yet: send OPENCV or PINHOLE intrinsics"
+                .into(),
+        ),
+        other => return Err(format!("unknown camera model id {other}")),
+    };
+    if !(camera.fx > 0.0 && camera.fy > 0.0) {
+        return Err("focal lengths must be positive".into());
+    }
+    Ok(camera)
 }
 
 /// Why a request is unusable, if it is.
@@ -70,24 +163,114 @@ pub fn check_request(header: &LocalizeRequestHeader, pixels: &[u8]) -> Result<()
     {
         return Err("camera parameters must be finite".into());
     }
-    Ok(())
+    camera_of(camera).map(|_| ())
 }
 
-/// The reply to a request: InvalidRequest with the reason, or NotImplemented until the solvers
-/// exist. Never a pose.
-pub fn answer(header: &LocalizeRequestHeader, pixels: &[u8]) -> LocalizeReply {
+/// The map as the optimizer sees it for one query.
+pub struct MapView<'a> {
+    /// The static layer (from the mapped file), None when no static map is loaded.
+    pub static_layer: Option<&'a LayerPoints>,
+    /// Dynamic and scene-update points at the query's time.
+    pub dynamic_layer: &'a LayerPoints,
+    /// Static map version, for the answer.
+    pub map_version: u64,
+}
+
+fn fill_pose(reply: &mut LocalizeReply, l: &localize::Localization) {
+    let t = l.world_from_camera.translation.vector;
+    let q = l.world_from_camera.rotation;
+    reply.position = [t.x, t.y, t.z];
+    reply.orientation = [q.w, q.i, q.j, q.k];
+    reply.covariance.copy_from_slice(l.covariance.as_slice());
+    let (position_m, orientation_deg) = evsbox_vision::pnp::accuracy(&l.covariance);
+    reply.accuracy_position_m = position_m;
+    reply.accuracy_orientation_deg = orientation_deg;
+    reply.inliers_static = l.inliers_static as u32;
+    reply.inliers_dynamic = l.inliers_dynamic as u32;
+    reply.winner = match l.kept {
+        Kept::Static => FusionWinner::Static,
+        Kept::Dynamic => FusionWinner::Dynamic,
+        Kept::Both => FusionWinner::Joint,
+    } as u32;
+}
+
+/// The reply to a request: a pose with its accuracy, or a status with the reason. Never a
+/// guessed pose.
+pub fn answer(
+    header: &LocalizeRequestHeader,
+    pixels: &[u8],
+    map: Option<&MapView<'_>>,
+    extractor: &mut dyn FeatureExtractor,
+    default_method: Method,
+    settings: &LocalizeSettings,
+) -> LocalizeReply {
+    let started = std::time::Instant::now();
     let mut reply = LocalizeReply::zeroed();
     reply.query_id = header.query_id;
-    match check_request(header, pixels) {
-        Err(reason) => {
-            reply.status = LocalizeStatus::InvalidRequest as u32;
-            reply.reason = FixedStr::new(&reason);
-        }
-        Ok(()) => {
-            reply.status = LocalizeStatus::NotImplemented as u32;
-            reply.reason = FixedStr::new("localization not built yet (issue #9)");
-        }
+    let fail = |reply: &mut LocalizeReply, status: LocalizeStatus, reason: &str| {
+        reply.status = status as u32;
+        reply.reason = FixedStr::new(reason);
+    };
+    if let Err(reason) = check_request(header, pixels) {
+        fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
+        return reply;
     }
+    let Some(map) = map else {
+        fail(
+            &mut reply,
+            LocalizeStatus::MapUnavailable,
+            "the mapserver did not answer in time",
+        );
+        return reply;
+    };
+    let Some(static_layer) = map.static_layer else {
+        fail(
+            &mut reply,
+            LocalizeStatus::MapUnavailable,
+            "no static map loaded (mapserver.static_map)",
+        );
+        return reply;
+    };
+    reply.map_version = map.map_version;
+    let method = match header.method {
+        1 => Method::Static,
+        2 => Method::Direct,
+        3 => Method::Cvpo,
+        4 => Method::Joint,
+        _ => default_method,
+    };
+    // Checked above: the camera converts and the pixels are width × height.
+    let camera = match camera_of(&header.camera) {
+        Ok(c) => c,
+        Err(reason) => {
+            fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
+            return reply;
+        }
+    };
+    let image = match GrayImage::new(camera.width as usize, camera.height as usize, pixels) {
+        Ok(i) => i,
+        Err(e) => {
+            fail(&mut reply, LocalizeStatus::InvalidRequest, &e.to_string());
+            return reply;
+        }
+    };
+    match localize(
+        extractor,
+        &image,
+        &camera,
+        static_layer,
+        map.dynamic_layer,
+        method,
+        settings,
+    ) {
+        Ok(l) => {
+            reply.status = LocalizeStatus::Localized as u32;
+            fill_pose(&mut reply, &l);
+            reply.reason = FixedStr::new(&l.reason);
+        }
+        Err(e) => fail(&mut reply, LocalizeStatus::NotLocalized, &e.to_string()),
+    }
+    reply.timings_ms[0] = started.elapsed().as_secs_f32() * 1e3;
     reply
 }
 
@@ -105,25 +288,96 @@ mod tests {
         header
     }
 
+    fn reply_to(
+        header: &LocalizeRequestHeader,
+        pixels: &[u8],
+        map: Option<&MapView<'_>>,
+    ) -> LocalizeReply {
+        let mut orb = evsbox_vision::features::OrbExtractor::new(500).unwrap();
+        answer(
+            header,
+            pixels,
+            map,
+            &mut orb,
+            Method::Cvpo,
+            &LocalizeSettings::default(),
+        )
+    }
+
     #[test]
     fn never_a_pose_and_reasons_for_bad_requests() {
-        let good = request(4, 2);
-        let reply = answer(&good, &[0; 8]);
-        assert_eq!(reply.status, LocalizeStatus::NotImplemented as u32);
+        let mut good = request(64, 48);
+        good.camera.model = 1;
+        let empty = LayerPoints::empty(evsbox_vision::features::DescriptorKind::Orb);
+        let map = MapView {
+            static_layer: Some(&empty),
+            dynamic_layer: &empty,
+            map_version: 3,
+        };
+        // A blank image against an empty map: not localized, with the reason, no pose.
+        let reply = reply_to(&good, &[0; 64 * 48], Some(&map));
+        assert_eq!(
+            reply.status,
+            LocalizeStatus::NotLocalized as u32,
+            "{}",
+            reply.reason.as_str()
+        );
         assert_eq!(reply.query_id, 9);
         assert_eq!(reply.position, [0.0; 3]);
-        let reply = answer(&good, &[0; 7]);
+        assert_eq!(reply.map_version, 3);
+        // No map: said so.
+        assert_eq!(
+            reply_to(&good, &[0; 64 * 48], None).status,
+            LocalizeStatus::MapUnavailable as u32
+        );
+        let no_static = MapView {
+            static_layer: None,
+            ..map
+        };
+        assert_eq!(
+            reply_to(&good, &[0; 64 * 48], Some(&no_static)).status,
+            LocalizeStatus::MapUnavailable as u32
+        );
+        let reply = reply_to(&good, &[0; 7], Some(&map));
         assert_eq!(reply.status, LocalizeStatus::InvalidRequest as u32);
         assert!(reply.reason.as_str().contains("7 bytes"));
-        let mut nan = request(4, 2);
+        let mut nan = good;
         nan.camera.params[0] = f64::NAN;
         assert_eq!(
-            answer(&nan, &[0; 8]).status,
+            reply_to(&nan, &[0; 64 * 48], Some(&map)).status,
             LocalizeStatus::InvalidRequest as u32
         );
         assert_eq!(
-            answer(&request(0, 2), &[]).status,
+            reply_to(&request(0, 2), &[], Some(&map)).status,
             LocalizeStatus::InvalidRequest as u32
         );
+        let mut fisheye = good;
+        fisheye.camera.model = 5;
+        let reply = reply_to(&fisheye, &[0; 64 * 48], Some(&map));
+        assert_eq!(reply.status, LocalizeStatus::InvalidRequest as u32);
+        assert!(
+            reply.reason.as_str().contains("OPENCV_FISHEYE"),
+            "{}",
+            reply.reason.as_str()
+        );
+    }
+
+    #[test]
+    fn colmap_models_become_camera_models() {
+        let mut c = request(640, 480).camera;
+        c.model = 4;
+        c.param_count = 8;
+        c.params[..8].copy_from_slice(&[500.0, 501.0, 320.0, 240.0, -0.1, 0.02, 0.001, -0.002]);
+        let k = camera_of(&c).unwrap();
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (500.0, 501.0, 320.0, 240.0));
+        assert_eq!(k.distortion, [-0.1, 0.02, 0.001, -0.002, 0.0]);
+        c.model = 0;
+        c.param_count = 3;
+        c.params[..3].copy_from_slice(&[400.0, 320.0, 240.0]);
+        assert_eq!(camera_of(&c).unwrap().fy, 400.0);
+        c.param_count = 4;
+        assert!(camera_of(&c)
+            .unwrap_err()
+            .contains("SIMPLE_PINHOLE takes 3"));
     }
 }

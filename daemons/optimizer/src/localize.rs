@@ -78,6 +78,28 @@ impl LayerPoints {
         layer
     }
 
+    /// The dynamic and scene-update points of a mapserver snapshot of `kind`.
+    pub fn from_map_points(
+        points: &[evsbox_schemas::optimizer_to_mapserver::MapPoint],
+        kind: DescriptorKind,
+    ) -> Self {
+        let mut layer = Self::empty(kind);
+        for p in points {
+            if p.descriptor_kind != kind as u32 || p.descriptor_len as usize != kind.bytes() {
+                continue;
+            }
+            let [xx, xy, xz, yy, yz, zz] = p.covariance.map(|v| v as f64);
+            layer.positions.push(Point3::from(p.position));
+            layer
+                .covariances
+                .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
+            layer
+                .descriptors
+                .push(&p.descriptor[..p.descriptor_len as usize]);
+        }
+        layer
+    }
+
     /// An empty layer of `kind`.
     pub fn empty(kind: DescriptorKind) -> Self {
         Self {

@@ -1,10 +1,22 @@
 //! optimizer daemon: wires config, iceoryx2 and the stage logic.
 
-use evsbox_optimizer::{answer, OptimizerConfig};
+use std::time::{Duration, Instant};
+
+use evsbox_mapserver::static_map::MappedMap;
+use evsbox_optimizer::localize::LayerPoints;
+use evsbox_optimizer::{answer, MapView, OptimizerConfig};
 use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
+use evsbox_schemas::optimizer_to_mapserver::layers;
 use evsbox_schemas::prelude::*;
+
+/// The static layer of the map file the mapserver names, kept while its path and version
+/// stay the same.
+struct StaticCache {
+    key: Option<(String, u64)>,
+    layer: Option<LayerPoints>,
+}
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start("optimizer", DaemonArgs::from_env(), &[]) {
@@ -12,6 +24,7 @@ fn main() -> anyhow::Result<()> {
         other => other?,
     };
     let config: OptimizerConfig = daemon.config.section("optimizer")?;
+    let settings = config.localize();
     let localize = rpc::open_localize(&daemon.node)?;
     let server = localize
         .server_builder()
@@ -21,20 +34,36 @@ fn main() -> anyhow::Result<()> {
         .listener_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("localize wake-up listener: {e:?}"))?;
+    let snapshots = rpc::open_map_snapshot(&daemon.node)?;
+    let map_client = snapshots
+        .client_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("map snapshot client: {e:?}"))?;
+    let map_notifier = rpc::open_wakeup(&daemon.node, &MAP_SNAPSHOT)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("map snapshot notifier: {e:?}"))?;
     let features: FeaturesSection = daemon.config.section("features")?;
-    let chosen = evsbox_vision::backend::choose_configured(
+    let mut chosen = evsbox_vision::backend::choose_configured(
         &features.backend,
         &features.models_dir,
         features.max_features,
         features.intra_threads,
     )?;
     chosen.log();
-    let feature_note = &chosen.note;
-    daemon.health.set_state(DaemonState::Degraded);
-    daemon.health.note(&format!(
-        "method {:?} configured; {feature_note}; solvers not built yet (issue #9): answers NotImplemented",
-        config.method
-    ));
+    daemon.health.set_state(if chosen.fallback {
+        DaemonState::Degraded
+    } else {
+        DaemonState::Running
+    });
+    daemon
+        .health
+        .note(&format!("method {:?}; {}", config.method, chosen.note));
+    let timeout = Duration::from_millis(config.snapshot_timeout_ms);
+    let mut cache = StaticCache {
+        key: None,
+        layer: None,
+    };
     let stop = daemon.run(&[&wakeup], |health, _event| {
         let _ = wakeup.try_wait(|_| {});
         loop {
@@ -51,7 +80,76 @@ fn main() -> anyhow::Result<()> {
                 health.error(e);
                 continue;
             }
-            let reply = answer(header, request.payload());
+            // The global map at the query's time.
+            let mut snapshot = None;
+            let mut ask = MapSnapshotRequest::zeroed();
+            ask.query_id = header.query_id;
+            ask.t_us = header.t_us;
+            ask.layers = layers::DYNAMIC | layers::SCENE_UPDATE;
+            ask.max_points = 20_000;
+            match map_client.send_copy(ask) {
+                Ok(pending) => {
+                    let _ = map_notifier.notify();
+                    let deadline = Instant::now() + timeout;
+                    while Instant::now() < deadline {
+                        if let Ok(Some(response)) = pending.receive() {
+                            snapshot = Some((*response.user_header(), response.payload().to_vec()));
+                            break;
+                        }
+                        std::thread::sleep(Duration::from_micros(200));
+                    }
+                }
+                Err(e) => health.error(format!("map snapshot request: {e:?}")),
+            }
+            let kind = cache
+                .layer
+                .as_ref()
+                .map(|l| l.descriptors.kind)
+                .unwrap_or(evsbox_vision::features::DescriptorKind::Orb);
+            let dynamic_layer;
+            let view = match &snapshot {
+                None => None,
+                Some((descriptor, points)) => {
+                    let path = descriptor.static_map_path.as_str().to_string();
+                    let key = (path.clone(), descriptor.static_map_version);
+                    if descriptor.status == 0
+                        && !path.is_empty()
+                        && cache.key.as_ref() != Some(&key)
+                    {
+                        match MappedMap::open(std::path::Path::new(&path), true) {
+                            Ok(map) => {
+                                cache.layer = LayerPoints::from_static_map(&map);
+                                cache.key = Some(key);
+                                health.set_counter("static_points", map.points().len() as u64);
+                            }
+                            Err(e) => health.error(format!("static map {path}: {e}")),
+                        }
+                    }
+                    dynamic_layer = LayerPoints::from_map_points(points, kind);
+                    health.set_counter("dynamic_points", dynamic_layer.len() as u64);
+                    Some(MapView {
+                        static_layer: cache.layer.as_ref(),
+                        dynamic_layer: &dynamic_layer,
+                        map_version: descriptor.static_map_version,
+                    })
+                }
+            };
+            let reply = answer(
+                header,
+                request.payload(),
+                view.as_ref(),
+                &mut *chosen.extractor,
+                config.method,
+                &settings,
+            );
+            health.gauge("localize_ms", reply.timings_ms[0] as f64);
+            let counter = match reply.status {
+                1 => "localized",
+                2 => "not_localized",
+                3 => "invalid_requests",
+                _ => "map_unavailable",
+            };
+            health.add(counter, 1);
             match request.send_copy(reply) {
                 Ok(()) => health.add_with_rate("queries", 1),
                 Err(e) => health.error(format!("localize reply: {e:?}")),

@@ -84,6 +84,25 @@ pub fn open_localize(node: &Node<ipc::Service>) -> Result<LocalizeService, Servi
         .map_err(|e| map_error(spec, e))
 }
 
+/// A client of the localization service: a request's image slice starts at VGA size and grows
+/// by powers of two as queries need (up to the service's largest image), so that a phone-sized
+/// query does not reserve a 12-megapixel buffer.
+pub type LocalizeClient =
+    iceoryx2::port::client::Client<ipc::Service, [u8], LocalizeRequestHeader, LocalizeReply, ()>;
+
+/// Creates a [`LocalizeClient`].
+pub fn localize_client(service: &LocalizeService) -> Result<LocalizeClient, ServiceOpenError> {
+    service
+        .client_builder()
+        .initial_max_slice_len(640 * 480)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| ServiceOpenError::Iceoryx2 {
+            service: LOCALIZE.name.to_string(),
+            cause: format!("client: {e:?}"),
+        })
+}
+
 /// The wake-up event service of a request-response service: clients notify after sending a
 /// request so that the server's loop wakes at once.
 pub fn open_wakeup(

@@ -1,0 +1,179 @@
+//! Promise: a phone query sent to the running optimizer over iceoryx2 is localized against the
+//! static map the mapserver shares (built from the synthetic venue's reference images), with
+//! the pose in the map frame and its accuracy; unusable requests get InvalidRequest with the
+//! reason and the optimizer keeps serving the next one.
+
+use std::time::{Duration, Instant};
+
+use evsbox_e2e::{evsbox_ok, metric, wait_until, Domain};
+use evsbox_mapserver::static_map::build::load_rgb;
+use evsbox_runtime::config::EvsboxConfig;
+use evsbox_runtime::ipc::create_node;
+use evsbox_runtime::rpc;
+use evsbox_schemas::prelude::*;
+use evsbox_sim::layout::{read_poses, ColmapCamera};
+use evsbox_vision::features::rgb_to_gray;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+#[test]
+fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("office");
+    evsbox_ok(&[
+        "sim",
+        "--scene",
+        "office",
+        "--sessions",
+        "week1",
+        "--duration",
+        "4",
+        "--out",
+        dataset.to_str().unwrap(),
+    ]);
+    let map = dir.path().join("office.evsmap");
+    let reference = dataset.join("reference");
+    evsbox_ok(&[
+        "map",
+        "build",
+        "--images",
+        reference.to_str().unwrap(),
+        "--poses",
+        reference.join("poses.csv").to_str().unwrap(),
+        "--out",
+        map.to_str().unwrap(),
+    ]);
+    let shm = dir.path().join("shm");
+    std::fs::create_dir_all(&shm).unwrap();
+    let mut domain = Domain::new("localize");
+    let config = domain.config_file(
+        "localize.toml",
+        &format!(
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n",
+            map.display().to_string(),
+            shm.display().to_string(),
+            dir.path().join("state").display().to_string(),
+        ),
+    );
+    let config_arg = config.to_str().unwrap();
+    domain.spawn_daemon("mapserver", &["--config", config_arg]);
+    domain.spawn_daemon("optimizer", &["--config", config_arg]);
+    assert!(wait_until(Duration::from_secs(15), || {
+        domain.status_of("mapserver")["alive"] == true
+            && domain.status_of("optimizer")["alive"] == true
+    }));
+    std::env::set_var("EVSBOX_DOMAIN", &domain.name);
+    let node = create_node(&EvsboxConfig::defaults().unwrap(), "e2e-phone").unwrap();
+    let service = rpc::open_localize(&node).unwrap();
+    let client = rpc::localize_client(&service).unwrap();
+    let notifier = rpc::open_wakeup(&node, &LOCALIZE)
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    let ask = |header: LocalizeRequestHeader, pixels: &[u8]| -> LocalizeReply {
+        let request = client.loan_slice_uninit(pixels.len()).unwrap();
+        let mut request = request.write_from_slice(pixels);
+        *request.user_header_mut() = header;
+        let pending = request.send().unwrap();
+        let _ = notifier.notify();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline {
+            if let Ok(Some(response)) = pending.receive() {
+                return *response.payload();
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        panic!("no reply: {:?}", domain.status_of("optimizer"));
+    };
+
+    let phone = dataset.join("sessions/week1/phone");
+    let colmap: ColmapCamera =
+        serde_json::from_str(&std::fs::read_to_string(phone.join("camera.json")).unwrap()).unwrap();
+    assert_eq!(colmap.model, "OPENCV");
+    let queries = read_poses(&phone.join("queries.csv")).unwrap();
+    let request_for = |id: u64, t_us: u64, w: u32, h: u32| {
+        let mut header = LocalizeRequestHeader::zeroed();
+        header.query_id = id;
+        header.t_us = t_us;
+        header.camera.model = 4;
+        header.camera.width = w;
+        header.camera.height = h;
+        header.camera.param_count = 8;
+        header.camera.params[..8].copy_from_slice(&colmap.params);
+        header.method = 1; // static: the dynamic layer is empty without the perception daemons
+        header
+    };
+    let (mut localized, mut errors) = (0, Vec::new());
+    for (k, query) in queries.iter().enumerate() {
+        let (w, h, rgb) = load_rgb(&phone.join(&query.name)).unwrap();
+        let gray = rgb_to_gray(&rgb);
+        let reply = ask(
+            request_for(k as u64 + 1, query.timestamp_us.unwrap_or(0), w, h),
+            &gray,
+        );
+        assert_eq!(reply.query_id, k as u64 + 1);
+        if reply.status == LocalizeStatus::Localized as u32 {
+            localized += 1;
+            let truth = query.world_from_camera;
+            let position = Vector3::from(reply.position);
+            let [qw, qx, qy, qz] = reply.orientation;
+            let q = UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz));
+            errors.push((position - truth.translation.vector).norm());
+            assert!(q.angle_to(&truth.rotation).to_degrees() < 5.0);
+            assert!(reply.accuracy_position_m > 0.0 && reply.inliers_static >= 12);
+            assert!(reply.map_version > 0);
+        } else {
+            assert_eq!(
+                reply.status,
+                LocalizeStatus::NotLocalized as u32,
+                "{}",
+                reply.reason.as_str()
+            );
+            assert!(!reply.reason.as_str().is_empty());
+            assert_eq!(reply.position, [0.0; 3], "never a guessed pose");
+        }
+    }
+    let mean = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+    eprintln!(
+        "{localized}/{} localized, mean position error {mean:.3} m",
+        queries.len()
+    );
+    assert!(
+        localized * 2 >= queries.len(),
+        "{localized}/{}",
+        queries.len()
+    );
+    assert!(mean < 0.3, "mean position error {mean:.3} m");
+
+    // Bad requests: a reason each, and the next good one is still served.
+    let good_query = &queries[0];
+    let (w, h, rgb) = load_rgb(&phone.join(&good_query.name)).unwrap();
+    let gray = rgb_to_gray(&rgb);
+    let short = ask(request_for(100, 0, w, h), &gray[..gray.len() - 10]);
+    assert_eq!(short.status, LocalizeStatus::InvalidRequest as u32);
+    assert!(
+        short.reason.as_str().contains("bytes"),
+        "{}",
+        short.reason.as_str()
+    );
+    let mut fisheye = request_for(101, 0, w, h);
+    fisheye.camera.model = 5;
+    assert_eq!(
+        ask(fisheye, &gray).status,
+        LocalizeStatus::InvalidRequest as u32
+    );
+    let mut nan = request_for(102, 0, w, h);
+    nan.camera.params[0] = f64::NAN;
+    assert_eq!(
+        ask(nan, &gray).status,
+        LocalizeStatus::InvalidRequest as u32
+    );
+    let again = ask(
+        request_for(103, good_query.timestamp_us.unwrap_or(0), w, h),
+        &gray,
+    );
+    assert_ne!(again.status, LocalizeStatus::InvalidRequest as u32);
+    let status = domain.status_of("optimizer");
+    assert_eq!(metric(&status, "invalid_requests"), 3.0, "{status}");
+    assert_eq!(status["alive"], true);
+}
