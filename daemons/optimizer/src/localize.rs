@@ -56,6 +56,26 @@ impl LayerPoints {
         Some(layer)
     }
 
+    /// Adds a point whose covariance is stored as an upper triangle, when its descriptor is
+    /// of the layer's kind and size.
+    fn push_stored(
+        &mut self,
+        position: [f64; 3],
+        covariance: [f32; 6],
+        descriptor_kind: u32,
+        descriptor: &[u8],
+    ) {
+        let kind = self.descriptors.kind;
+        if descriptor_kind != kind as u32 || descriptor.len() != kind.bytes() {
+            return;
+        }
+        let [xx, xy, xz, yy, yz, zz] = covariance.map(|v| v as f64);
+        self.positions.push(Point3::from(position));
+        self.covariances
+            .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
+        self.descriptors.push(descriptor);
+    }
+
     /// A dynamic layer from DynamicFeatures of `kind` (others are left out).
     pub fn from_dynamic(
         features: &[evsbox_schemas::depth_to_mapserver::DynamicFeature],
@@ -63,17 +83,13 @@ impl LayerPoints {
     ) -> Self {
         let mut layer = Self::empty(kind);
         for f in features {
-            if f.descriptor_kind != kind as u32 || f.descriptor_len as usize != kind.bytes() {
-                continue;
-            }
-            let [xx, xy, xz, yy, yz, zz] = f.covariance.map(|v| v as f64);
-            layer.positions.push(Point3::from(f.position));
-            layer
-                .covariances
-                .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
-            layer
-                .descriptors
-                .push(&f.descriptor[..f.descriptor_len as usize]);
+            let len = (f.descriptor_len as usize).min(f.descriptor.len());
+            layer.push_stored(
+                f.position,
+                f.covariance,
+                f.descriptor_kind,
+                &f.descriptor[..len],
+            );
         }
         layer
     }
@@ -85,17 +101,13 @@ impl LayerPoints {
     ) -> Self {
         let mut layer = Self::empty(kind);
         for p in points {
-            if p.descriptor_kind != kind as u32 || p.descriptor_len as usize != kind.bytes() {
-                continue;
-            }
-            let [xx, xy, xz, yy, yz, zz] = p.covariance.map(|v| v as f64);
-            layer.positions.push(Point3::from(p.position));
-            layer
-                .covariances
-                .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
-            layer
-                .descriptors
-                .push(&p.descriptor[..p.descriptor_len as usize]);
+            let len = (p.descriptor_len as usize).min(p.descriptor.len());
+            layer.push_stored(
+                p.position,
+                p.covariance,
+                p.descriptor_kind,
+                &p.descriptor[..len],
+            );
         }
         layer
     }
