@@ -11,6 +11,7 @@ pub mod map;
 pub mod models;
 pub mod paths;
 pub mod progress;
+pub mod query;
 pub mod sim;
 pub mod status;
 pub mod supervisor;

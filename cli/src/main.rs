@@ -54,6 +54,35 @@ enum Command {
     },
     /// Stop a supervisor started with `evsbox run` (for example with --detach).
     Stop,
+    /// Device tokens of the phone API: issue (printed once), revoke, list.
+    Token {
+        #[command(subcommand)]
+        command: TokenCommand,
+        /// Token file (default: the `[gateway] tokens_file` of the config).
+        #[arg(long, global = true)]
+        tokens_file: Option<PathBuf>,
+    },
+    /// Sends one phone-like query to a gateway and prints the answer.
+    Query {
+        /// Gateway URL, e.g. http://evsbox.local:8870.
+        #[arg(long)]
+        url: String,
+        /// Device token.
+        #[arg(long)]
+        token: String,
+        /// JPEG or PNG image.
+        #[arg(long)]
+        image: PathBuf,
+        /// Camera: MODEL:width,height,params… (COLMAP model names).
+        #[arg(long)]
+        camera: String,
+        /// Capture time on the box clock, µs (0 = now).
+        #[arg(long, default_value_t = 0)]
+        timestamp: u64,
+        /// Method: static, direct, cvpo, joint (default: the optimizer's).
+        #[arg(long)]
+        method: Option<String>,
+    },
     /// Generates a synthetic dataset (docs/dataset.md): a venue rendered for the box's event
     /// and RGB cameras over sessions of weeks and months, reference images, phone queries with
     /// ground truth and the box calibration.
@@ -106,6 +135,26 @@ enum EvalCommand {
         /// Static map (.evsmap) for the depth's foot-line source.
         #[arg(long)]
         map: Option<PathBuf>,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenCommand {
+    /// Issues a token for a device; it is printed once and stored only as a hash.
+    Issue {
+        /// Device name (for the list and the logs).
+        name: String,
+    },
+    /// Revokes a token by its id.
+    Revoke {
+        /// Token id (from `evsbox token list`).
+        id: String,
+    },
+    /// Lists the tokens (ids, names, dates; never the secrets).
+    List {
         /// Machine-readable output.
         #[arg(long)]
         json: bool,
@@ -313,6 +362,75 @@ fn main() -> anyhow::Result<()> {
         Command::Events { command } => run_events(command),
         Command::Map { command } => run_map(command),
         Command::Models { command } => run_models(command),
+        Command::Token {
+            command,
+            tokens_file,
+        } => {
+            let path = match tokens_file {
+                Some(p) => p,
+                None => {
+                    let gateway: evsbox_gateway::GatewayConfig = config.section("gateway")?;
+                    PathBuf::from(gateway.tokens_file)
+                }
+            };
+            let mut store = evsbox_gateway::tokens::TokenStore::open(&path)?;
+            match command {
+                TokenCommand::Issue { name } => {
+                    let (token, record) = store.issue(&name)?;
+                    eprintln!(
+                        "token {} for {} (shown once; stored hashed in {})",
+                        record.id,
+                        record.name,
+                        path.display()
+                    );
+                    println!("{token}");
+                }
+                TokenCommand::Revoke { id } => {
+                    store.revoke(&id)?;
+                    eprintln!("token {id} revoked");
+                }
+                TokenCommand::List { json } => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(store.list())?);
+                    } else {
+                        for t in store.list() {
+                            println!(
+                                "{}  {:<24} issued {}  {}",
+                                t.id,
+                                t.name,
+                                t.issued_unix_s,
+                                if t.revoked { "revoked" } else { "live" }
+                            );
+                        }
+                    }
+                }
+            }
+            Ok(())
+        }
+        Command::Query {
+            url,
+            token,
+            image,
+            camera,
+            timestamp,
+            method,
+        } => {
+            let camera = evsbox_cli::query::parse_camera(&camera)?;
+            let (status, answer) = evsbox_cli::query::query(
+                &url,
+                &token,
+                &image,
+                &camera,
+                timestamp,
+                method.as_deref(),
+            )?;
+            println!("{}", serde_json::to_string_pretty(&answer)?);
+            if status != 200 {
+                eprintln!("HTTP {status}");
+                std::process::exit(1);
+            }
+            Ok(())
+        }
         Command::Eval {
             command,
             dataset,

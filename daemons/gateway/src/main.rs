@@ -1,8 +1,52 @@
-//! gateway daemon: wires config, iceoryx2 and the bridge logic.
+//! gateway daemon: wires config, the HTTP server (tokio, on its own threads) and the bridge
+//! to the optimizer (a thread with its own iceoryx2 node: queries from the bounded queue go
+//! out one at a time, each answer or its absence comes back to the waiting HTTP request).
 
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use evsbox_gateway::api::{router, AppState, Job};
 use evsbox_gateway::GatewayConfig;
+use evsbox_runtime::config::EvsboxConfig;
+use evsbox_runtime::ipc::create_node;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
+use evsbox_schemas::prelude::*;
+
+/// Forwards jobs to the optimizer until the queue closes.
+fn bridge(
+    config: EvsboxConfig,
+    mut jobs: tokio::sync::mpsc::Receiver<Job>,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let node = create_node(&config, "gateway-bridge")?;
+    let service = rpc::open_localize(&node)?;
+    let client = rpc::localize_client(&service)?;
+    let notifier = rpc::open_wakeup(&node, &LOCALIZE)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("localize notifier: {e:?}"))?;
+    while let Some(job) = jobs.blocking_recv() {
+        let answer = (|| {
+            let request = client.loan_slice_uninit(job.pixels.len()).ok()?;
+            let mut request = request.write_from_slice(&job.pixels);
+            *request.user_header_mut() = job.header;
+            let pending = request.send().ok()?;
+            let _ = notifier.notify();
+            let deadline = Instant::now() + timeout;
+            while Instant::now() < deadline {
+                if let Ok(Some(response)) = pending.receive() {
+                    return Some(*response.payload());
+                }
+                std::thread::sleep(Duration::from_micros(300));
+            }
+            None
+        })();
+        let _ = job.reply.send(answer);
+    }
+    Ok(())
+}
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start("gateway", DaemonArgs::from_env(), &[]) {
@@ -10,16 +54,51 @@ fn main() -> anyhow::Result<()> {
         other => other?,
     };
     let config: GatewayConfig = daemon.config.section("gateway")?;
-    let localize = rpc::open_localize(&daemon.node)?;
-    let _client = rpc::localize_client(&localize)?;
-    daemon
-        .health
-        .set_state(evsbox_schemas::daemons_to_monitor::DaemonState::Degraded);
+    let address = config.listen_addr()?;
+    let limits = config.limits();
+    let (jobs_in, jobs_out) = tokio::sync::mpsc::channel(config.queue);
+    let state = AppState::new(config.tokens_file.clone().into(), limits, jobs_in);
+    let bridge_config = daemon.config.clone();
+    std::thread::Builder::new()
+        .name("optimizer-bridge".into())
+        .spawn(move || {
+            if let Err(e) = bridge(bridge_config, jobs_out, limits.optimizer_timeout) {
+                tracing::error!(error = %e, "optimizer bridge stopped");
+            }
+        })
+        .context("starting the optimizer bridge")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the HTTP runtime")?;
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind(address))
+        .with_context(|| {
+            format!(
+                "cannot listen on {address} (gateway.listen): in use, or not this host's address"
+            )
+        })?;
+    let app = router(state.clone());
+    runtime.spawn(async move {
+        if let Err(e) = axum::serve(listener, app).await {
+            tracing::error!(error = %e, "HTTP server stopped");
+        }
+    });
+    daemon.health.set_state(DaemonState::Running);
     daemon.health.note(&format!(
-        "HTTP API on {} not built yet (issue #9); localize client ready",
-        config.listen
+        "phone API on http://{address} (tokens in {})",
+        config.tokens_file
     ));
-    let stop = daemon.run(&[], |_health, _event| {})?;
+    let stop = daemon.run(&[], |health, event| {
+        if let LoopEvent::Tick = event {
+            let c = &state.counters;
+            health.set_counter("localized", c.localized.load(Ordering::Relaxed));
+            health.set_counter("client_errors", c.client_errors.load(Ordering::Relaxed));
+            health.set_counter("unavailable", c.unavailable.load(Ordering::Relaxed));
+        }
+    })?;
+    runtime.shutdown_timeout(Duration::from_secs(1));
     tracing::info!(?stop, "gateway stopped");
     Ok(())
 }

@@ -1,0 +1,127 @@
+//! `evsbox query --url URL --token T --image IMG --camera MODEL:w,h,p1,p2,…` — a phone-like
+//! client of the gateway: one multipart `POST /v1/localize`, the answer printed. Plain HTTP
+//! on the LAN (the gateway does not terminate TLS; put a reverse proxy in front for that).
+//!
+//! Owns: building the request. Never: localization.
+
+use std::path::Path;
+
+use anyhow::{bail, Context};
+
+/// A parsed `--camera` argument.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraArg {
+    /// COLMAP model name.
+    pub model: String,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Parameters.
+    pub params: Vec<f64>,
+}
+
+/// Parses `MODEL:w,h,p1,p2,…` (e.g. `PINHOLE:640,480,500,500,320,240`).
+pub fn parse_camera(text: &str) -> anyhow::Result<CameraArg> {
+    let (model, rest) = text
+        .split_once(':')
+        .context("--camera is MODEL:width,height,params… (e.g. PINHOLE:640,480,500,500,320,240)")?;
+    let values: Vec<f64> = rest
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .context("--camera values must be numbers")?;
+    if values.len() < 3
+        || values[0] < 1.0
+        || values[1] < 1.0
+        || values[0].fract() != 0.0
+        || values[1].fract() != 0.0
+    {
+        bail!("--camera needs width, height (whole pixels) and the model's parameters");
+    }
+    Ok(CameraArg {
+        model: model.to_uppercase(),
+        width: values[0] as u32,
+        height: values[1] as u32,
+        params: values[2..].to_vec(),
+    })
+}
+
+/// The multipart body and its content type for `image` bytes and the `request` JSON.
+pub fn multipart_body(
+    image: &[u8],
+    image_name: &str,
+    request: &serde_json::Value,
+) -> (String, Vec<u8>) {
+    let boundary = format!(
+        "evsbox-{:016x}",
+        std::process::id() as u64 ^ 0x9e37_79b9_7f4a_7c15
+    );
+    let content_type = if image.starts_with(b"\x89PNG") {
+        "image/png"
+    } else {
+        "image/jpeg"
+    };
+    let mut body = Vec::new();
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\nContent-Type: application/json\r\n\r\n").as_bytes());
+    body.extend_from_slice(request.to_string().as_bytes());
+    body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"{image_name}\"\r\nContent-Type: {content_type}\r\n\r\n").as_bytes());
+    body.extend_from_slice(image);
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// Sends one query; returns the HTTP status and the JSON answer.
+pub fn query(
+    url: &str,
+    token: &str,
+    image: &Path,
+    camera: &CameraArg,
+    timestamp: u64,
+    method: Option<&str>,
+) -> anyhow::Result<(u16, serde_json::Value)> {
+    let bytes = std::fs::read(image).with_context(|| format!("reading {}", image.display()))?;
+    let mut request = serde_json::json!({
+        "id": image.file_name().and_then(|n| n.to_str()).unwrap_or("query"),
+        "timestamp": timestamp,
+        "camera": {"model": camera.model, "width": camera.width, "height": camera.height, "params": camera.params},
+    });
+    if let Some(m) = method {
+        request["method"] = serde_json::json!(m);
+    }
+    let (content_type, body) = multipart_body(&bytes, "query", &request);
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(std::time::Duration::from_secs(30)))
+        .build()
+        .into();
+    let endpoint = format!("{}/v1/localize", url.trim_end_matches('/'));
+    let mut response = agent
+        .post(&endpoint)
+        .header("Authorization", &format!("Bearer {token}"))
+        .header("Content-Type", &content_type)
+        .send(&body[..])
+        .with_context(|| format!("POST {endpoint}"))?;
+    let status = response.status().as_u16();
+    let text = response
+        .body_mut()
+        .read_to_string()
+        .context("reading the answer")?;
+    let json = serde_json::from_str(&text).unwrap_or(serde_json::json!({"raw": text}));
+    Ok((status, json))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_arguments_parse_or_say_why() {
+        let c = parse_camera("pinhole:640,480,500,500,320,240").unwrap();
+        assert_eq!((c.model.as_str(), c.width, c.height), ("PINHOLE", 640, 480));
+        assert_eq!(c.params, vec![500.0, 500.0, 320.0, 240.0]);
+        assert!(parse_camera("PINHOLE").is_err());
+        assert!(parse_camera("PINHOLE:640.5,480,1").is_err());
+        assert!(parse_camera("PINHOLE:a,b").is_err());
+    }
+}

@@ -1,0 +1,570 @@
+//! The phones' HTTP API (design.md §5): `POST /v1/localize` (multipart: `image` JPEG/PNG +
+//! `request` JSON), `GET /v1/health`, `GET /v1/map`. Every failure is a JSON error with its
+//! HTTP status — 400 malformed, 401 no or bad token, 413 too large, 415 not JPEG/PNG, 422 not
+//! localized, 429 over the device's rate, 503 optimizer busy or down — and never takes the
+//! server down. Queries go to the optimizer through a bounded queue (`Job`), so a flood waits
+//! in no one's way: beyond the queue the answer is 503 at once.
+//!
+//! Owns: HTTP, authentication, limits, the JSON shapes. Never: IPC (the bridge in `main.rs`).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, Multipart, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use tokio::sync::{mpsc, oneshot};
+
+use evsbox_schemas::gateway_to_optimizer::{
+    LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MAX_QUERY_PIXELS,
+};
+
+use crate::tokens::TokenStore;
+
+/// One query for the optimizer, answered on `reply`.
+pub struct Job {
+    /// The request header.
+    pub header: LocalizeRequestHeader,
+    /// Gray pixels, width × height.
+    pub pixels: Vec<u8>,
+    /// Where the answer goes (None: the optimizer did not answer).
+    pub reply: oneshot::Sender<Option<LocalizeReply>>,
+}
+
+/// Limits (`[gateway]` keys).
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Largest request body, bytes.
+    pub max_body_bytes: usize,
+    /// Largest image, pixels.
+    pub max_image_pixels: usize,
+    /// Sustained queries per second per device.
+    pub rate_per_s: f64,
+    /// Queries a device may send at once above the rate.
+    pub burst: f64,
+    /// Longest wait for the optimizer.
+    pub optimizer_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_body_bytes: 16 << 20,
+            max_image_pixels: MAX_QUERY_PIXELS,
+            rate_per_s: 4.0,
+            burst: 8.0,
+            optimizer_timeout: Duration::from_secs(5),
+        }
+    }
+}
+
+struct Bucket {
+    tokens: f64,
+    at: Instant,
+}
+
+/// Counters for `/v1/health` and the heartbeat.
+#[derive(Default)]
+pub struct Counters {
+    /// Requests answered 200.
+    pub localized: AtomicU64,
+    /// 4xx answers.
+    pub client_errors: AtomicU64,
+    /// 503 answers.
+    pub unavailable: AtomicU64,
+    /// Static map version of the last answer.
+    pub map_version: AtomicU64,
+}
+
+/// Shared state of the server.
+pub struct AppState {
+    tokens_path: PathBuf,
+    tokens: Mutex<(Option<std::time::SystemTime>, Option<TokenStore>)>,
+    limits: Limits,
+    jobs: mpsc::Sender<Job>,
+    buckets: Mutex<HashMap<String, Bucket>>,
+    next_query: AtomicU64,
+    /// Counters.
+    pub counters: Counters,
+}
+
+impl AppState {
+    /// State for tokens in `tokens_path`, queries onto `jobs`.
+    pub fn new(tokens_path: PathBuf, limits: Limits, jobs: mpsc::Sender<Job>) -> Arc<Self> {
+        Arc::new(Self {
+            tokens_path,
+            tokens: Mutex::new((None, None)),
+            limits,
+            jobs,
+            buckets: Mutex::new(HashMap::new()),
+            next_query: AtomicU64::new(1),
+            counters: Counters::default(),
+        })
+    }
+
+    /// The device id of a valid bearer token; the file is re-read when it changes, so that
+    /// `evsbox token issue|revoke` takes effect without a restart.
+    fn authenticate(&self, headers: &HeaderMap) -> Result<String, ApiError> {
+        let bearer = headers
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .ok_or_else(|| ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "send `Authorization: Bearer <token>` (issue one with `evsbox token issue NAME`)"))?;
+        let modified = std::fs::metadata(&self.tokens_path)
+            .and_then(|m| m.modified())
+            .ok();
+        let mut cache = self.tokens.lock().map_err(|_| ApiError::internal())?;
+        if cache.1.is_none() || cache.0 != modified {
+            *cache = (modified, TokenStore::open(&self.tokens_path).ok());
+        }
+        let store = cache.1.as_ref().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "the token file cannot be read",
+            )
+        })?;
+        if store.live() == 0 {
+            return Err(ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "no device tokens issued: run `evsbox token issue NAME` on the box",
+            ));
+        }
+        store.verify(bearer).map(str::to_string).ok_or_else(|| {
+            ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "unknown or revoked token",
+            )
+        })
+    }
+
+    /// Token bucket per device.
+    fn admit(&self, device: &str) -> Result<(), ApiError> {
+        let mut buckets = self.buckets.lock().map_err(|_| ApiError::internal())?;
+        let now = Instant::now();
+        let bucket = buckets.entry(device.to_string()).or_insert(Bucket {
+            tokens: self.limits.burst,
+            at: now,
+        });
+        let refill = now.duration_since(bucket.at).as_secs_f64() * self.limits.rate_per_s;
+        bucket.tokens = (bucket.tokens + refill).min(self.limits.burst);
+        bucket.at = now;
+        if bucket.tokens < 1.0 {
+            let wait = ((1.0 - bucket.tokens) / self.limits.rate_per_s)
+                .ceil()
+                .max(1.0);
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "rate_limited",
+                &format!(
+                    "over {} queries/s for this device; retry in {wait} s",
+                    self.limits.rate_per_s
+                ),
+            )
+            .retry_after(wait as u64));
+        }
+        bucket.tokens -= 1.0;
+        Ok(())
+    }
+}
+
+/// A JSON error answer.
+#[derive(Debug)]
+pub struct ApiError {
+    status: StatusCode,
+    code: &'static str,
+    message: String,
+    retry_after: Option<u64>,
+}
+
+impl ApiError {
+    fn new(status: StatusCode, code: &'static str, message: &str) -> Self {
+        Self {
+            status,
+            code,
+            message: message.to_string(),
+            retry_after: None,
+        }
+    }
+
+    fn bad(message: impl std::fmt::Display) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, "malformed", &message.to_string())
+    }
+
+    fn internal() -> Self {
+        Self::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            "internal error",
+        )
+    }
+
+    fn retry_after(mut self, seconds: u64) -> Self {
+        self.retry_after = Some(seconds);
+        self
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = Json(json!({"error": {"code": self.code, "message": self.message}}));
+        let mut response = (self.status, body).into_response();
+        if let Some(s) = self.retry_after {
+            if let Ok(v) = s.to_string().parse() {
+                response
+                    .headers_mut()
+                    .insert(axum::http::header::RETRY_AFTER, v);
+            }
+        }
+        response
+    }
+}
+
+/// The `request` part of `POST /v1/localize`.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LocalizeRequest {
+    /// Caller's id, echoed.
+    pub id: String,
+    /// Capture time on the box clock, µs (0 = now).
+    #[serde(default)]
+    pub timestamp: u64,
+    /// Camera.
+    pub camera: CameraJson,
+    /// Optional prior pose (camera-to-world).
+    #[serde(default)]
+    pub prior: Option<PriorJson>,
+    /// Optional method: static, direct, cvpo, joint.
+    #[serde(default)]
+    pub method: Option<String>,
+}
+
+/// Camera of a request, COLMAP model names and parameter order.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraJson {
+    /// COLMAP model name.
+    pub model: String,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Parameters.
+    pub params: Vec<f64>,
+}
+
+/// A prior pose.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorJson {
+    /// Position, m.
+    pub position: [f64; 3],
+    /// Orientation qw, qx, qy, qz.
+    pub orientation: [f64; 4],
+    /// One σ of the position, m.
+    #[serde(default)]
+    pub position_sigma_m: Option<f64>,
+    /// One σ of the orientation, deg.
+    #[serde(default)]
+    pub orientation_sigma_deg: Option<f64>,
+}
+
+fn model_id(name: &str) -> Option<u32> {
+    Some(match name {
+        "SIMPLE_PINHOLE" => 0,
+        "PINHOLE" => 1,
+        "SIMPLE_RADIAL" => 2,
+        "RADIAL" => 3,
+        "OPENCV" => 4,
+        "OPENCV_FISHEYE" => 5,
+        _ => return None,
+    })
+}
+
+fn decode_gray(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), ApiError> {
+    use opencv::prelude::*;
+    let is_png = bytes.starts_with(b"\x89PNG\r\n\x1a\n");
+    let is_jpeg = bytes.starts_with(&[0xFF, 0xD8, 0xFF]);
+    if !is_png && !is_jpeg {
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            "the image must be JPEG or PNG",
+        ));
+    }
+    let undecodable = || {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "malformed",
+            "the image cannot be decoded (truncated or corrupt)",
+        )
+    };
+    let buffer = opencv::core::Vector::<u8>::from_slice(bytes);
+    let gray = opencv::imgcodecs::imdecode(&buffer, opencv::imgcodecs::IMREAD_GRAYSCALE)
+        .map_err(|_| undecodable())?;
+    if gray.rows() <= 0 || gray.cols() <= 0 {
+        return Err(undecodable());
+    }
+    let pixels = gray.data_bytes().map_err(|_| undecodable())?.to_vec();
+    Ok((gray.cols() as u32, gray.rows() as u32, pixels))
+}
+
+async fn localize(
+    State(state): State<Arc<AppState>>,
+    headers: HeaderMap,
+    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let started = Instant::now();
+    let result = match state
+        .authenticate(&headers)
+        .and_then(|device| state.admit(&device).map(|_| device))
+    {
+        Ok(device) => localize_inner(&state, &device, multipart, started).await,
+        Err(e) => {
+            // Read the body (within the limit) before answering: a client still sending its
+            // image would otherwise see a broken pipe instead of the 401 or 429.
+            if let Ok(mut m) = multipart {
+                while let Ok(Some(field)) = m.next_field().await {
+                    if field.bytes().await.is_err() {
+                        break;
+                    }
+                }
+            }
+            Err(e)
+        }
+    };
+    let counter = match &result {
+        Ok(_) => &state.counters.localized,
+        Err(e) if e.status == StatusCode::SERVICE_UNAVAILABLE => &state.counters.unavailable,
+        Err(_) => &state.counters.client_errors,
+    };
+    counter.fetch_add(1, Ordering::Relaxed);
+    result
+}
+
+async fn localize_inner(
+    state: &Arc<AppState>,
+    device: &str,
+    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+    started: Instant,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let mut multipart = multipart.map_err(|e| {
+        ApiError::bad(format!(
+            "expected multipart/form-data with `image` and `request`: {e}"
+        ))
+    })?;
+    let (mut image, mut request) = (None, None);
+    loop {
+        let field = match multipart.next_field().await {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => {
+                let text = e.body_text();
+                return Err(
+                    if e.status() == StatusCode::PAYLOAD_TOO_LARGE || text.contains("limit") {
+                        ApiError::new(
+                            StatusCode::PAYLOAD_TOO_LARGE,
+                            "too_large",
+                            &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
+                        )
+                    } else {
+                        ApiError::bad(text)
+                    },
+                );
+            }
+        };
+        let name = field.name().unwrap_or("").to_string();
+        let bytes = field.bytes().await.map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::new(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    "too_large",
+                    &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
+                )
+            } else {
+                ApiError::bad(e.body_text())
+            }
+        })?;
+        match name.as_str() {
+            "image" => image = Some(bytes),
+            "request" => request = Some(bytes),
+            other => {
+                return Err(ApiError::bad(format!(
+                    "unknown part `{other}` (expected `image` and `request`)"
+                )))
+            }
+        }
+    }
+    let request: LocalizeRequest =
+        serde_json::from_slice(&request.ok_or_else(|| ApiError::bad("missing part `request`"))?)
+            .map_err(|e| ApiError::bad(format!("request JSON: {e}")))?;
+    let image = image.ok_or_else(|| ApiError::bad("missing part `image`"))?;
+    let camera = &request.camera;
+    let model = model_id(&camera.model).ok_or_else(|| {
+        ApiError::bad(format!(
+            "unknown camera model `{}` (COLMAP names: PINHOLE, OPENCV, …)",
+            camera.model
+        ))
+    })?;
+    if camera.params.len() > 12 || camera.params.iter().any(|p| !p.is_finite()) {
+        return Err(ApiError::bad("camera params: at most 12 finite numbers"));
+    }
+    let pixels_claimed = camera.width as usize * camera.height as usize;
+    if pixels_claimed > state.limits.max_image_pixels {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            &format!(
+                "{}×{} is over the {}-pixel limit",
+                camera.width, camera.height, state.limits.max_image_pixels
+            ),
+        ));
+    }
+    let (w, h, gray) = tokio::task::spawn_blocking(move || decode_gray(&image))
+        .await
+        .map_err(|_| ApiError::internal())??;
+    if (w, h) != (camera.width, camera.height) {
+        return Err(ApiError::bad(format!(
+            "the image is {w}×{h}, the camera says {}×{}",
+            camera.width, camera.height
+        )));
+    }
+    let mut header = LocalizeRequestHeader::zeroed();
+    header.query_id = state.next_query.fetch_add(1, Ordering::Relaxed);
+    header.t_us = request.timestamp;
+    header.camera.model = model;
+    header.camera.width = w;
+    header.camera.height = h;
+    header.camera.param_count = camera.params.len() as u32;
+    header.camera.params[..camera.params.len()].copy_from_slice(&camera.params);
+    header.method = match request.method.as_deref() {
+        None => 0,
+        Some("static") => 1,
+        Some("direct") => 2,
+        Some("cvpo") => 3,
+        Some("joint") => 4,
+        Some(other) => {
+            return Err(ApiError::bad(format!(
+                "unknown method `{other}` (static, direct, cvpo, joint)"
+            )))
+        }
+    };
+    if let Some(prior) = &request.prior {
+        header.prior.valid = 1;
+        header.prior.position = prior.position;
+        header.prior.orientation = prior.orientation;
+        header.prior.sigma_position_m = prior.position_sigma_m.unwrap_or(0.0);
+        header.prior.sigma_orientation_deg = prior.orientation_sigma_deg.unwrap_or(0.0);
+    }
+    header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
+    let (tx, rx) = oneshot::channel();
+    state
+        .jobs
+        .try_send(Job {
+            header,
+            pixels: gray,
+            reply: tx,
+        })
+        .map_err(|_| {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "busy",
+                "the optimizer's queue is full; retry shortly",
+            )
+            .retry_after(1)
+        })?;
+    let reply = tokio::time::timeout(state.limits.optimizer_timeout, rx)
+        .await
+        .ok()
+        .and_then(Result::ok)
+        .flatten()
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "optimizer_unavailable",
+                "the optimizer did not answer (is evsbox-optimizer running?)",
+            )
+            .retry_after(2)
+        })?;
+    state
+        .counters
+        .map_version
+        .store(reply.map_version, Ordering::Relaxed);
+    let reason = reply.reason.as_str().to_string();
+    match reply.status {
+        s if s == LocalizeStatus::Localized as u32 => Ok(Json(json!({
+            "id": request.id,
+            "pose": {"position": reply.position, "orientation": reply.orientation, "frame": "map"},
+            "accuracy": {"position_m": reply.accuracy_position_m, "orientation_deg": reply.accuracy_orientation_deg},
+            "inliers": {"static": reply.inliers_static, "dynamic": reply.inliers_dynamic},
+            "map_version": reply.map_version,
+            "timings_ms": {"total": started.elapsed().as_secs_f64() * 1e3, "optimizer": reply.timings_ms[0]},
+            "method_note": reason,
+        }))),
+        s if s == LocalizeStatus::NotLocalized as u32 => Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not_localized",
+            &reason,
+        )),
+        s if s == LocalizeStatus::InvalidRequest as u32 => Err(ApiError::bad(reason)),
+        _ => Err(
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "map_unavailable", &reason)
+                .retry_after(5),
+        ),
+    }
+}
+
+async fn health(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    let c = &state.counters;
+    Json(json!({
+        "status": "ok",
+        "version": env!("CARGO_PKG_VERSION"),
+        "queue_free": state.jobs.capacity(),
+        "localized": c.localized.load(Ordering::Relaxed),
+        "client_errors": c.client_errors.load(Ordering::Relaxed),
+        "unavailable": c.unavailable.load(Ordering::Relaxed),
+    }))
+}
+
+async fn map(
+    State(state): State<Arc<AppState>>,
+    headers: HeaderMap,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    state.authenticate(&headers)?;
+    Ok(Json(json!({
+        "frame": "map",
+        "map_version": state.counters.map_version.load(Ordering::Relaxed),
+        "camera_models": ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
+        "methods": ["static", "direct", "cvpo", "joint"],
+        "max_image_pixels": state.limits.max_image_pixels,
+    })))
+}
+
+async fn not_found() -> ApiError {
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        "no such endpoint (see docs/openapi.yaml)",
+    )
+}
+
+/// The router.
+pub fn router(state: Arc<AppState>) -> Router {
+    let limit = state.limits.max_body_bytes;
+    Router::new()
+        .route("/v1/localize", post(localize))
+        .route("/v1/health", get(health))
+        .route("/v1/map", get(map))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(limit))
+        .with_state(state)
+}

@@ -1,0 +1,273 @@
+//! Promise: a real HTTP client localizes synthetic phone queries end to end through the running
+//! daemons (gateway → optimizer → mapserver), and malformed, oversized, unauthenticated and
+//! flooding requests each get the right JSON error while well-formed ones keep being served;
+//! with the optimizer gone the answer is 503, not a hang.
+
+use std::time::Duration;
+
+use evsbox_cli::query::multipart_body;
+use evsbox_e2e::{bin, evsbox_ok, wait_until, Domain};
+use evsbox_sim::layout::{read_poses, ColmapCamera};
+use nix::sys::signal::Signal;
+use serde_json::{json, Value};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+struct Client {
+    agent: ureq::Agent,
+    base: String,
+}
+
+impl Client {
+    fn post(&self, token: Option<&str>, content_type: &str, body: &[u8]) -> (u16, Value) {
+        let mut request = self
+            .agent
+            .post(format!("{}/v1/localize", self.base))
+            .header("Content-Type", content_type);
+        if let Some(t) = token {
+            request = request.header("Authorization", &format!("Bearer {t}"));
+        }
+        let mut response = request.send(body).unwrap();
+        let status = response.status().as_u16();
+        let text = response.body_mut().read_to_string().unwrap_or_default();
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(json!({"raw": text})),
+        )
+    }
+
+    fn get(&self, path: &str, token: Option<&str>) -> (u16, Value) {
+        let mut request = self.agent.get(format!("{}{path}", self.base));
+        if let Some(t) = token {
+            request = request.header("Authorization", &format!("Bearer {t}"));
+        }
+        let mut response = request.call().unwrap();
+        let status = response.status().as_u16();
+        let text = response.body_mut().read_to_string().unwrap_or_default();
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(json!({"raw": text})),
+        )
+    }
+}
+
+#[test]
+fn phones_localize_over_http_and_bad_requests_get_their_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("office");
+    evsbox_ok(&[
+        "sim",
+        "--scene",
+        "office",
+        "--sessions",
+        "week1",
+        "--duration",
+        "4",
+        "--out",
+        dataset.to_str().unwrap(),
+    ]);
+    let map = dir.path().join("office.evsmap");
+    let reference = dataset.join("reference");
+    evsbox_ok(&[
+        "map",
+        "build",
+        "--images",
+        reference.to_str().unwrap(),
+        "--poses",
+        reference.join("poses.csv").to_str().unwrap(),
+        "--out",
+        map.to_str().unwrap(),
+    ]);
+    let tokens = dir.path().join("tokens.json");
+    let token = evsbox_ok(&[
+        "token",
+        "issue",
+        "phone-1",
+        "--tokens-file",
+        tokens.to_str().unwrap(),
+    ])
+    .trim()
+    .to_string();
+    let revoked = evsbox_ok(&[
+        "token",
+        "issue",
+        "old-phone",
+        "--tokens-file",
+        tokens.to_str().unwrap(),
+    ])
+    .trim()
+    .to_string();
+    let revoked_id = revoked.split('_').nth(1).unwrap().to_string();
+    evsbox_ok(&[
+        "token",
+        "revoke",
+        &revoked_id,
+        "--tokens-file",
+        tokens.to_str().unwrap(),
+    ]);
+    let shm = dir.path().join("shm");
+    std::fs::create_dir_all(&shm).unwrap();
+    let port = free_port();
+    let mut domain = Domain::new("http");
+    let config = domain.config_file(
+        "http.toml",
+        &format!(
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntokens_file = {:?}\nmax_body_mib = 1\nrate_per_s = 2.0\nburst = 20\nqueue = 2\noptimizer_timeout_ms = 3000\n",
+            map.display().to_string(),
+            shm.display().to_string(),
+            dir.path().join("state").display().to_string(),
+            tokens.display().to_string(),
+        ),
+    );
+    let config_arg = config.to_str().unwrap();
+    domain.spawn_daemon("mapserver", &["--config", config_arg]);
+    let optimizer = domain.spawn_daemon("optimizer", &["--config", config_arg]);
+    domain.spawn_daemon("gateway", &["--config", config_arg]);
+    let client = Client {
+        agent: ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(Duration::from_secs(30)))
+            .build()
+            .into(),
+        base: format!("http://127.0.0.1:{port}"),
+    };
+    assert!(wait_until(Duration::from_secs(20), || {
+        ["mapserver", "optimizer", "gateway"]
+            .iter()
+            .all(|d| domain.status_of(d)["alive"] == true)
+            && std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    }));
+    let (status, health) = client.get("/v1/health", None);
+    assert_eq!(
+        (status, health["status"].as_str()),
+        (200, Some("ok")),
+        "{health}"
+    );
+
+    let phone = dataset.join("sessions/week1/phone");
+    let colmap: ColmapCamera =
+        serde_json::from_str(&std::fs::read_to_string(phone.join("camera.json")).unwrap()).unwrap();
+    let camera_json = json!({"model": colmap.model, "width": colmap.width, "height": colmap.height, "params": colmap.params});
+    let queries = read_poses(&phone.join("queries.csv")).unwrap();
+
+    // The phone-like client binary, against ground truth.
+    let camera_arg = format!(
+        "{}:{},{},{}",
+        colmap.model,
+        colmap.width,
+        colmap.height,
+        colmap
+            .params
+            .iter()
+            .map(|p| p.to_string())
+            .collect::<Vec<_>>()
+            .join(",")
+    );
+    let (mut localized, mut refused, mut errors) = (0, 0, Vec::new());
+    for q in &queries {
+        let output = std::process::Command::new(bin("evsbox"))
+            .args([
+                "query",
+                "--url",
+                &client.base,
+                "--token",
+                &token,
+                "--camera",
+                &camera_arg,
+                "--image",
+            ])
+            .arg(phone.join(&q.name))
+            .args(["--timestamp", &q.timestamp_us.unwrap_or(0).to_string()])
+            .output()
+            .unwrap();
+        let answer: Value = serde_json::from_slice(&output.stdout).unwrap();
+        if output.status.success() {
+            localized += 1;
+            let p: Vec<f64> = answer["pose"]["position"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let truth = q.world_from_camera.translation.vector;
+            errors.push(
+                ((p[0] - truth.x).powi(2) + (p[1] - truth.y).powi(2) + (p[2] - truth.z).powi(2))
+                    .sqrt(),
+            );
+            assert_eq!(answer["pose"]["frame"], "map");
+            assert!(answer["accuracy"]["position_m"].as_f64().unwrap() > 0.0);
+            assert!(answer["inliers"]["static"].as_u64().unwrap() >= 12);
+        } else {
+            refused += 1;
+            assert_eq!(answer["error"]["code"], "not_localized", "{answer}");
+        }
+    }
+    let mean = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+    eprintln!("{localized}/{} localized over HTTP, mean position error {mean:.3} m ({refused} not localized)", queries.len());
+    assert!(localized * 2 >= queries.len());
+    assert!(mean < 0.3, "{mean}");
+
+    let png = std::fs::read(phone.join(&queries[0].name)).unwrap();
+    let request = json!({"id": "q", "camera": camera_json});
+    let (ct, good_body) = multipart_body(&png, "q.png", &request);
+    // Unauthenticated, unknown and revoked tokens.
+    assert_eq!(client.post(None, &ct, &good_body).0, 401);
+    assert_eq!(
+        client.post(Some("evsbox_0000_ffff"), &ct, &good_body).0,
+        401
+    );
+    let (status, body) = client.post(Some(&revoked), &ct, &good_body);
+    assert_eq!(status, 401, "{body}");
+    assert_eq!(body["error"]["code"], "unauthorized");
+    // Not an image; not JPEG/PNG; broken JSON; a body over 1 MiB; an unknown path.
+    let (ct2, body2) = multipart_body(b"GIF89a......", "q.gif", &request);
+    let (status, answer) = client.post(Some(&token), &ct2, &body2);
+    assert_eq!(status, 415, "{answer}");
+    let (ct3, body3) = multipart_body(
+        &png,
+        "q.png",
+        &json!({"id": "q", "camera": {"model": "WARP", "width": 1, "height": 1, "params": []}}),
+    );
+    let (status, answer) = client.post(Some(&token), &ct3, &body3);
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (400, Some("malformed")),
+        "{answer}"
+    );
+    let (status, answer) = client.post(
+        Some(&token),
+        "multipart/form-data; boundary=x",
+        b"--x\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{not json\r\n--x--\r\n",
+    );
+    assert_eq!(status, 400, "{answer}");
+    let big = vec![0xFFu8; 2 << 20];
+    let (ct4, body4) = multipart_body(&big, "big.jpg", &request);
+    assert_eq!(client.post(Some(&token), &ct4, &body4).0, 413);
+    assert_eq!(client.get("/v2/nothing", None).0, 404);
+    // A flood from one device: beyond its burst, 429 with Retry-After; the others go on.
+    let mut limited = 0;
+    for _ in 0..30 {
+        if client.post(Some(&token), &ct2, &body2).0 == 429 {
+            limited += 1;
+        }
+    }
+    assert!(limited > 0, "no 429 in a flood of 30");
+    std::thread::sleep(Duration::from_millis(1500));
+    let (status, answer) = client.post(Some(&token), &ct, &good_body);
+    assert!(status == 200 || status == 422, "{status} {answer}");
+    let (status, info) = client.get("/v1/map", Some(&token));
+    assert_eq!(status, 200);
+    assert!(info["map_version"].as_u64().unwrap() > 0, "{info}");
+    // The optimizer goes away: 503, and the gateway keeps serving.
+    domain.signal_and_wait(optimizer, Signal::SIGTERM, Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1000));
+    let (status, answer) = client.post(Some(&token), &ct, &good_body);
+    assert_eq!(status, 503, "{answer}");
+    assert_eq!(client.get("/v1/health", None).0, 200);
+}
