@@ -45,6 +45,37 @@ pub fn evsbox_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
+/// A synthetic office (session week1 of `duration_s`) in `dir/office` and the static map built
+/// from its reference images in `dir/office.evsmap`, both by the `evsbox` binary.
+pub fn office_with_map(dir: &std::path::Path, duration_s: f64) -> (PathBuf, PathBuf) {
+    let dataset = dir.join("office");
+    let duration = duration_s.to_string();
+    evsbox_ok(&[
+        "sim",
+        "--scene",
+        "office",
+        "--sessions",
+        "week1",
+        "--duration",
+        &duration,
+        "--out",
+        dataset.to_str().unwrap_or_default(),
+    ]);
+    let map = dir.join("office.evsmap");
+    let reference = dataset.join("reference");
+    evsbox_ok(&[
+        "map",
+        "build",
+        "--images",
+        reference.to_str().unwrap_or_default(),
+        "--poses",
+        reference.join("poses.csv").to_str().unwrap_or_default(),
+        "--out",
+        map.to_str().unwrap_or_default(),
+    ]);
+    (dataset, map)
+}
+
 /// The Python interpreter with the independent decoders (installed by
 /// `deploy/test-prereqs.sh`; `EVSBOX_TEST_PYTHON` overrides it).
 pub fn python() -> PathBuf {

@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use evsbox_cli::query::multipart_body;
-use evsbox_e2e::{bin, evsbox_ok, wait_until, Domain};
+use evsbox_e2e::{bin, evsbox_ok, office_with_map, wait_until, Domain};
 use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
@@ -60,30 +60,7 @@ impl Client {
 #[test]
 fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let dir = tempfile::tempdir().unwrap();
-    let dataset = dir.path().join("office");
-    evsbox_ok(&[
-        "sim",
-        "--scene",
-        "office",
-        "--sessions",
-        "week1",
-        "--duration",
-        "4",
-        "--out",
-        dataset.to_str().unwrap(),
-    ]);
-    let map = dir.path().join("office.evsmap");
-    let reference = dataset.join("reference");
-    evsbox_ok(&[
-        "map",
-        "build",
-        "--images",
-        reference.to_str().unwrap(),
-        "--poses",
-        reference.join("poses.csv").to_str().unwrap(),
-        "--out",
-        map.to_str().unwrap(),
-    ]);
+    let (dataset, map) = office_with_map(dir.path(), 4.0);
     let tokens = dir.path().join("tokens.json");
     let token = evsbox_ok(&[
         "token",

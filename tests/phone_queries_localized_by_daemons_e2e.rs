@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{evsbox_ok, metric, wait_until, Domain};
+use evsbox_e2e::{metric, office_with_map, wait_until, Domain};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
@@ -18,30 +18,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 #[test]
 fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     let dir = tempfile::tempdir().unwrap();
-    let dataset = dir.path().join("office");
-    evsbox_ok(&[
-        "sim",
-        "--scene",
-        "office",
-        "--sessions",
-        "week1",
-        "--duration",
-        "4",
-        "--out",
-        dataset.to_str().unwrap(),
-    ]);
-    let map = dir.path().join("office.evsmap");
-    let reference = dataset.join("reference");
-    evsbox_ok(&[
-        "map",
-        "build",
-        "--images",
-        reference.to_str().unwrap(),
-        "--poses",
-        reference.join("poses.csv").to_str().unwrap(),
-        "--out",
-        map.to_str().unwrap(),
-    ]);
+    let (dataset, map) = office_with_map(dir.path(), 4.0);
     let shm = dir.path().join("shm");
     std::fs::create_dir_all(&shm).unwrap();
     let mut domain = Domain::new("localize");
