@@ -1,0 +1,252 @@
+//! Promise: every answer the phone API gives — each success and each error status — is
+//! declared for its path and method in `docs/openapi.json` and has the declared shape
+//! (required properties, types, enums and constants, recursively). The server runs in-process
+//! on a real socket with a stand-in optimizer behind the queue.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use evsbox_gateway::api::{router, AppState, Job, Limits};
+use evsbox_gateway::tokens::TokenStore;
+use evsbox_schemas::fixed_str::FixedStr;
+use evsbox_schemas::gateway_to_optimizer::{LocalizeReply, LocalizeStatus};
+use serde_json::{json, Value};
+
+fn resolve<'a>(doc: &'a Value, node: &'a Value) -> &'a Value {
+    match node.get("$ref").and_then(Value::as_str) {
+        Some(r) => {
+            let mut at = doc;
+            for part in r.trim_start_matches("#/").split('/') {
+                at = &at[part];
+            }
+            resolve(doc, at)
+        }
+        None => node,
+    }
+}
+
+/// Checks `value` against `schema`; returns the first mismatch as a path and reason.
+fn check(doc: &Value, schema: &Value, value: &Value, path: &str) -> Result<(), String> {
+    let schema = resolve(doc, schema);
+    if let Some(c) = schema.get("const") {
+        if c != value {
+            return Err(format!("{path}: {value} is not the constant {c}"));
+        }
+    }
+    if let Some(options) = schema.get("enum").and_then(Value::as_array) {
+        if !options.contains(value) {
+            return Err(format!("{path}: {value} is not one of {options:?}"));
+        }
+    }
+    let ok = match schema.get("type").and_then(Value::as_str) {
+        Some("object") => value.is_object(),
+        Some("array") => value.is_array(),
+        Some("string") => value.is_string(),
+        Some("integer") => value.is_u64() || value.is_i64(),
+        Some("number") => value.is_number(),
+        _ => true,
+    };
+    if !ok {
+        return Err(format!("{path}: {value} is not of type {}", schema["type"]));
+    }
+    if let Some(required) = schema.get("required").and_then(Value::as_array) {
+        for key in required.iter().filter_map(Value::as_str) {
+            if value.get(key).is_none() {
+                return Err(format!("{path}: required `{key}` missing in {value}"));
+            }
+        }
+    }
+    if let Some(properties) = schema.get("properties").and_then(Value::as_object) {
+        for (key, sub) in properties {
+            if let Some(v) = value.get(key) {
+                check(doc, sub, v, &format!("{path}.{key}"))?;
+            }
+        }
+    }
+    if let (Some(items), Some(list)) = (schema.get("items"), value.as_array()) {
+        for (i, v) in list.iter().enumerate() {
+            check(doc, items, v, &format!("{path}[{i}]"))?;
+        }
+    }
+    Ok(())
+}
+
+fn conforms(doc: &Value, path: &str, method: &str, status: u16, body: &Value) {
+    let operation = &doc["paths"][path][method];
+    assert!(
+        operation.is_object(),
+        "{method} {path} is not in the OpenAPI document"
+    );
+    let response = operation["responses"]
+        .get(status.to_string())
+        .unwrap_or_else(|| {
+            panic!("{method} {path} answered {status}, which the document does not declare")
+        });
+    let response = resolve(doc, response);
+    let schema = &response["content"]["application/json"]["schema"];
+    check(doc, schema, body, "$").unwrap_or_else(|e| panic!("{method} {path} {status}: {e}"));
+}
+
+fn png(w: u32, h: u32) -> Vec<u8> {
+    use opencv::prelude::*;
+    let image = opencv::core::Mat::new_rows_cols_with_default(
+        h as i32,
+        w as i32,
+        opencv::core::CV_8UC1,
+        opencv::core::Scalar::all(90.0),
+    )
+    .unwrap();
+    let mut out = opencv::core::Vector::<u8>::new();
+    opencv::imgcodecs::imencode(".png", &image, &mut out, &opencv::core::Vector::new()).unwrap();
+    assert!(!image.empty());
+    out.to_vec()
+}
+
+fn multipart(image: &[u8], request: &Value) -> (String, Vec<u8>) {
+    let b = "conformance-boundary";
+    let mut body = format!("--{b}\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{request}\r\n--{b}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"q.png\"\r\nContent-Type: image/png\r\n\r\n").into_bytes();
+    body.extend_from_slice(image);
+    body.extend_from_slice(format!("\r\n--{b}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={b}"), body)
+}
+
+#[test]
+fn every_answer_is_declared_and_shaped_as_documented() {
+    let doc: Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../docs/openapi.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let tokens_path = dir.path().join("tokens.json");
+    let (token, _) = TokenStore::open(&tokens_path)
+        .unwrap()
+        .issue("tester")
+        .unwrap();
+    let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(4);
+    // Stand-in optimizer: 64-px-wide queries are localized, others are not.
+    std::thread::spawn(move || {
+        while let Some(job) = jobs_out.blocking_recv() {
+            let mut reply = LocalizeReply::zeroed();
+            reply.query_id = job.header.query_id;
+            reply.map_version = 7;
+            if job.header.camera.width == 64 {
+                reply.status = LocalizeStatus::Localized as u32;
+                reply.position = [1.0, 2.0, 1.5];
+                reply.orientation = [1.0, 0.0, 0.0, 0.0];
+                reply.accuracy_position_m = 0.05;
+                reply.accuracy_orientation_deg = 0.5;
+                reply.inliers_static = 40;
+            } else {
+                reply.status = LocalizeStatus::NotLocalized as u32;
+                reply.reason = FixedStr::new("not localized: 3 inliers, 12 needed");
+            }
+            let _ = job.reply.send(Some(reply));
+        }
+    });
+    let limits = Limits {
+        max_body_bytes: 1 << 20,
+        rate_per_s: 1.0,
+        burst: 12.0,
+        optimizer_timeout: Duration::from_secs(2),
+        ..Limits::default()
+    };
+    let state = AppState::new(tokens_path, limits, jobs_in);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let app = router(Arc::clone(&state));
+    runtime.spawn(async move { axum::serve(listener, app).await });
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let post = |token: Option<&str>, content_type: &str, body: &[u8]| -> (u16, Value) {
+        let mut r = agent
+            .post(format!("{base}/v1/localize"))
+            .header("Content-Type", content_type);
+        if let Some(t) = token {
+            r = r.header("Authorization", &format!("Bearer {t}"));
+        }
+        let mut response = r.send(body).unwrap();
+        (
+            response.status().as_u16(),
+            serde_json::from_str(&response.body_mut().read_to_string().unwrap()).unwrap(),
+        )
+    };
+    let camera = |w: u32, h: u32| json!({"model": "PINHOLE", "width": w, "height": h, "params": [50.0, 50.0, w as f64 / 2.0, h as f64 / 2.0]});
+    let mut seen = std::collections::BTreeSet::new();
+    let mut expect = |status: u16, answer: (u16, Value)| {
+        assert_eq!(answer.0, status, "{}", answer.1);
+        conforms(&doc, "/v1/localize", "post", answer.0, &answer.1);
+        seen.insert(status);
+    };
+    let (ct, body) = multipart(
+        &png(64, 48),
+        &json!({"id": "a", "camera": camera(64, 48), "timestamp": 5}),
+    );
+    let ok = post(Some(&token), &ct, &body);
+    assert_eq!(ok.1["id"], "a");
+    assert_eq!(ok.1["map_version"], 7);
+    expect(200, ok);
+    let (ct, body) = multipart(&png(80, 48), &json!({"id": "b", "camera": camera(80, 48)}));
+    expect(422, post(Some(&token), &ct, &body));
+    let (ct, body) = multipart(&png(64, 48), &json!({"id": "c", "camera": camera(64, 40)}));
+    expect(400, post(Some(&token), &ct, &body)); // image size differs from the camera
+    expect(401, post(None, &ct, &body));
+    let (ct, body) = multipart(
+        b"BM not an image",
+        &json!({"id": "d", "camera": camera(64, 48)}),
+    );
+    expect(415, post(Some(&token), &ct, &body));
+    let (ct, body) = multipart(
+        &vec![0u8; 2 << 20],
+        &json!({"id": "e", "camera": camera(64, 48)}),
+    );
+    expect(413, post(Some(&token), &ct, &body));
+    let (ct, body) = multipart(&png(64, 48), &json!({"id": "f", "camera": camera(64, 48)}));
+    let mut limited = None;
+    for _ in 0..20 {
+        let answer = post(Some(&token), &ct, &body);
+        if answer.0 == 429 {
+            limited = Some(answer);
+            break;
+        }
+    }
+    expect(429, limited.expect("a flood is rate limited"));
+    let mut health = agent.get(format!("{base}/v1/health")).call().unwrap();
+    let health_body: Value =
+        serde_json::from_str(&health.body_mut().read_to_string().unwrap()).unwrap();
+    conforms(
+        &doc,
+        "/v1/health",
+        "get",
+        health.status().as_u16(),
+        &health_body,
+    );
+    let mut map = agent
+        .get(format!("{base}/v1/map"))
+        .header("Authorization", &format!("Bearer {token}"))
+        .call()
+        .unwrap();
+    let map_body: Value = serde_json::from_str(&map.body_mut().read_to_string().unwrap()).unwrap();
+    conforms(&doc, "/v1/map", "get", map.status().as_u16(), &map_body);
+    let mut denied = agent.get(format!("{base}/v1/map")).call().unwrap();
+    let denied_body: Value =
+        serde_json::from_str(&denied.body_mut().read_to_string().unwrap()).unwrap();
+    conforms(
+        &doc,
+        "/v1/map",
+        "get",
+        denied.status().as_u16(),
+        &denied_body,
+    );
+    // 503 (optimizer gone) is exercised against the real daemons in
+    // tests/phone_api_over_http_e2e.rs; its body is the same Error shape as these.
+    assert_eq!(seen.len(), 7, "{seen:?}");
+}
