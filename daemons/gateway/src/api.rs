@@ -1,5 +1,6 @@
 //! The phones' HTTP API (design.md §5): `POST /v1/localize` (multipart: `image` JPEG/PNG +
-//! `request` JSON), `GET /v1/health`, `GET /v1/map`. Every failure is a JSON error with its
+//! `request` JSON), `GET /v1/stream` (WebSocket, continuous queries), `GET /v1/health`,
+//! `GET /v1/map`. Every failure is a JSON error with its
 //! HTTP status — 400 malformed, 401 no or bad token, 413 too large, 415 not JPEG/PNG, 422 not
 //! localized, 429 over the device's rate, 503 optimizer busy or down — and never takes the
 //! server down. Queries go to the optimizer through a bounded queue (`Job`), so a flood waits
@@ -208,6 +209,11 @@ impl ApiError {
         )
     }
 
+    /// The stream's form: the error object with the HTTP status it would have had.
+    fn to_json(&self) -> serde_json::Value {
+        json!({"status": self.status.as_u16(), "error": {"code": self.code, "message": self.message}})
+    }
+
     fn retry_after(mut self, seconds: u64) -> Self {
         self.retry_after = Some(seconds);
         self
@@ -404,10 +410,21 @@ async fn localize_inner(
             }
         }
     }
-    let request: LocalizeRequest =
-        serde_json::from_slice(&request.ok_or_else(|| ApiError::bad("missing part `request`"))?)
-            .map_err(|e| ApiError::bad(format!("request JSON: {e}")))?;
+    let request = request.ok_or_else(|| ApiError::bad("missing part `request`"))?;
     let image = image.ok_or_else(|| ApiError::bad("missing part `image`"))?;
+    answer_query(state, device, &request, image.to_vec(), started).await
+}
+
+/// One query from its request JSON and image bytes, as both the POST and the stream take it.
+async fn answer_query(
+    state: &Arc<AppState>,
+    device: &str,
+    request: &[u8],
+    image: Vec<u8>,
+    started: Instant,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let request: LocalizeRequest =
+        serde_json::from_slice(request).map_err(|e| ApiError::bad(format!("request JSON: {e}")))?;
     let camera = &request.camera;
     let model = model_id(&camera.model).ok_or_else(|| {
         ApiError::bad(format!(
@@ -523,6 +540,88 @@ async fn localize_inner(
     }
 }
 
+/// `GET /v1/stream`: a WebSocket for continuous queries (1–2 Hz from a walking phone). Each
+/// query is one binary message — 4 bytes little-endian length of the request JSON, the JSON,
+/// then the JPEG/PNG bytes — and each answer one text message: the POST's JSON, or
+/// `{"status": <HTTP status>, "error": {code, message}}`. The token is checked at the upgrade;
+/// the device's rate limit applies per message.
+async fn stream(
+    State(state): State<Arc<AppState>>,
+    headers: HeaderMap,
+    upgrade: axum::extract::ws::WebSocketUpgrade,
+) -> Result<Response, ApiError> {
+    let device = state.authenticate(&headers)?;
+    let limit = state.limits.max_body_bytes;
+    Ok(upgrade
+        .max_message_size(limit)
+        .on_upgrade(move |socket| serve_stream(state, device, socket)))
+}
+
+async fn serve_stream(
+    state: Arc<AppState>,
+    device: String,
+    mut socket: axum::extract::ws::WebSocket,
+) {
+    use axum::extract::ws::Message;
+    while let Some(Ok(message)) = socket.recv().await {
+        let started = Instant::now();
+        let bytes = match message {
+            Message::Binary(b) => b,
+            Message::Close(_) => break,
+            Message::Ping(_) | Message::Pong(_) => continue,
+            Message::Text(_) => {
+                let e = ApiError::bad(
+                    "send each query as one binary message: u32 LE JSON length, JSON, image",
+                );
+                if socket
+                    .send(Message::Text(e.to_json().to_string().into()))
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+                continue;
+            }
+        };
+        let result = match state.admit(&device) {
+            Err(e) => Err(e),
+            Ok(()) => {
+                let split = (bytes.len() >= 4)
+                    .then(|| u32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]) as usize)
+                    .filter(|&n| 4 + n <= bytes.len());
+                match split {
+                    None => Err(ApiError::bad(
+                        "message too short for its declared JSON length",
+                    )),
+                    Some(n) => {
+                        answer_query(
+                            &state,
+                            &device,
+                            &bytes[4..4 + n],
+                            bytes[4 + n..].to_vec(),
+                            started,
+                        )
+                        .await
+                    }
+                }
+            }
+        };
+        let counter = match &result {
+            Ok(_) => &state.counters.localized,
+            Err(e) if e.status == StatusCode::SERVICE_UNAVAILABLE => &state.counters.unavailable,
+            Err(_) => &state.counters.client_errors,
+        };
+        counter.fetch_add(1, Ordering::Relaxed);
+        let text = match result {
+            Ok(Json(v)) => v.to_string(),
+            Err(e) => e.to_json().to_string(),
+        };
+        if socket.send(Message::Text(text.into())).await.is_err() {
+            break;
+        }
+    }
+}
+
 async fn health(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
     let c = &state.counters;
     Json(json!({
@@ -564,6 +663,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/localize", post(localize))
         .route("/v1/health", get(health))
         .route("/v1/map", get(map))
+        .route("/v1/stream", get(stream))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)

@@ -87,6 +87,23 @@ fn conforms(doc: &Value, path: &str, method: &str, status: u16, body: &Value) {
     check(doc, schema, body, "$").unwrap_or_else(|e| panic!("{method} {path} {status}: {e}"));
 }
 
+fn openapi() -> Value {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/openapi.json");
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Serves `state` on a free local port; the runtime must live as long as the test uses it.
+fn serve(state: Arc<AppState>) -> (tokio::runtime::Runtime, std::net::SocketAddr) {
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let address = listener.local_addr().unwrap();
+    let app = router(state);
+    runtime.spawn(async move { axum::serve(listener, app).await });
+    (runtime, address)
+}
+
 fn png(w: u32, h: u32) -> Vec<u8> {
     use opencv::prelude::*;
     let image = opencv::core::Mat::new_rows_cols_with_default(
@@ -112,14 +129,7 @@ fn multipart(image: &[u8], request: &Value) -> (String, Vec<u8>) {
 
 #[test]
 fn every_answer_is_declared_and_shaped_as_documented() {
-    let doc: Value = serde_json::from_str(
-        &std::fs::read_to_string(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../docs/openapi.json"
-        ))
-        .unwrap(),
-    )
-    .unwrap();
+    let doc = openapi();
     let dir = tempfile::tempdir().unwrap();
     let tokens_path = dir.path().join("tokens.json");
     let (token, _) = TokenStore::open(&tokens_path)
@@ -155,13 +165,8 @@ fn every_answer_is_declared_and_shaped_as_documented() {
         ..Limits::default()
     };
     let state = AppState::new(tokens_path, limits, jobs_in);
-    let runtime = tokio::runtime::Runtime::new().unwrap();
-    let listener = runtime
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let app = router(Arc::clone(&state));
-    runtime.spawn(async move { axum::serve(listener, app).await });
+    let (_runtime, address) = serve(Arc::clone(&state));
+    let base = format!("http://{address}");
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .build()
@@ -249,4 +254,81 @@ fn every_answer_is_declared_and_shaped_as_documented() {
     // 503 (optimizer gone) is exercised against the real daemons in
     // tests/phone_api_over_http_e2e.rs; its body is the same Error shape as these.
     assert_eq!(seen.len(), 7, "{seen:?}");
+}
+
+#[test]
+fn the_stream_answers_each_query_message_in_the_documented_shapes() {
+    let doc = openapi();
+    assert!(doc["paths"]["/v1/stream"]["get"]["responses"]["101"].is_object());
+    let dir = tempfile::tempdir().unwrap();
+    let tokens_path = dir.path().join("tokens.json");
+    let (token, _) = TokenStore::open(&tokens_path)
+        .unwrap()
+        .issue("walker")
+        .unwrap();
+    let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(4);
+    std::thread::spawn(move || {
+        while let Some(job) = jobs_out.blocking_recv() {
+            let mut reply = LocalizeReply::zeroed();
+            reply.status = LocalizeStatus::Localized as u32;
+            reply.orientation = [1.0, 0.0, 0.0, 0.0];
+            reply.map_version = 3;
+            let _ = job.reply.send(Some(reply));
+        }
+    });
+    let state = AppState::new(tokens_path, Limits::default(), jobs_in);
+    let (_runtime, address) = serve(state);
+    // Without a token the upgrade is refused.
+    let refused = tungstenite::connect(format!("ws://{address}/v1/stream"));
+    assert!(
+        matches!(refused, Err(tungstenite::Error::Http(ref r)) if r.status() == 401),
+        "{refused:?}"
+    );
+    let mut request = tungstenite::client::IntoClientRequest::into_client_request(format!(
+        "ws://{address}/v1/stream"
+    ))
+    .unwrap();
+    request
+        .headers_mut()
+        .insert("Authorization", format!("Bearer {token}").parse().unwrap());
+    let (mut socket, response) = tungstenite::connect(request).unwrap();
+    assert_eq!(response.status(), 101);
+    for k in 0..3 {
+        let json = json!({"id": format!("walk-{k}"), "camera": {"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}}).to_string();
+        let mut message = (json.len() as u32).to_le_bytes().to_vec();
+        message.extend_from_slice(json.as_bytes());
+        message.extend_from_slice(&png(64, 48));
+        socket
+            .send(tungstenite::Message::Binary(message.into()))
+            .unwrap();
+        let answer: Value =
+            serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
+        assert_eq!(answer["id"], format!("walk-{k}"));
+        check(
+            &doc,
+            &doc["components"]["schemas"]["Localization"],
+            &answer,
+            "$",
+        )
+        .unwrap();
+    }
+    socket
+        .send(tungstenite::Message::Binary(
+            vec![200, 0, 0, 0, b'{'].into(),
+        ))
+        .unwrap();
+    let error: Value = serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(error["status"], 400);
+    check(
+        &doc,
+        &doc["components"]["schemas"]["StreamError"],
+        &error,
+        "$",
+    )
+    .unwrap();
+    socket
+        .send(tungstenite::Message::Text("hello".into()))
+        .unwrap();
+    let error: Value = serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(error["error"]["code"], "malformed");
 }
