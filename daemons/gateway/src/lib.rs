@@ -1,10 +1,12 @@
 //! Gateway (a *bridge*): the phones' HTTP API on the LAN (design.md §5, `api.rs`), device
-//! tokens (`tokens.rs`), forwarding each query to the optimizer through a bounded queue.
+//! tokens (`tokens.rs`), discovery by mDNS/DNS-SD (`discovery.rs`), forwarding each query to
+//! the optimizer through a bounded queue.
 //!
 //! Owns: the `[gateway]` section. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
 pub mod api;
+pub mod discovery;
 pub mod tokens;
 
 use std::net::SocketAddr;
@@ -30,6 +32,8 @@ pub struct GatewayConfig {
     pub queue: usize,
     /// Longest wait for the optimizer, ms.
     pub optimizer_timeout_ms: u64,
+    /// DNS-SD instance name announced on the LAN ("" = no announcement).
+    pub mdns_instance: String,
 }
 
 impl GatewayConfig {
@@ -100,6 +104,7 @@ mod tests {
             burst: 8,
             queue: 8,
             optimizer_timeout_ms: 5000,
+            mdns_instance: String::new(),
         }
     }
 

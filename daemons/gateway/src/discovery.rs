@@ -1,0 +1,72 @@
+//! Discovery on the LAN by mDNS/DNS-SD (RFC 6762/6763): the gateway announces itself as
+//! `<instance>._evsbox._tcp.local.` with its port and a TXT record (`path=/v1`, `api=1`, the
+//! OpenAPI version), so that a phone app finds the box without typing an address.
+//!
+//! Owns: the service record. Never: the HTTP server. A network without multicast only loses
+//! discovery — the caller logs it and keeps serving.
+
+use std::collections::HashMap;
+
+use mdns_sd::{ServiceDaemon, ServiceInfo};
+
+/// DNS-SD service type of the phone API.
+pub const SERVICE_TYPE: &str = "_evsbox._tcp.local.";
+
+/// The service record for an instance named `instance` on host `host` listening on `port`.
+pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo, String> {
+    let properties: HashMap<String, String> = [
+        ("path", "/v1"),
+        ("api", "1"),
+        ("openapi", "3.1.0"),
+        ("auth", "bearer"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect();
+    let host_name = format!(
+        "{}.local.",
+        host.trim_end_matches('.').trim_end_matches(".local")
+    );
+    ServiceInfo::new(SERVICE_TYPE, instance, &host_name, (), port, properties)
+        .map(ServiceInfo::enable_addr_auto)
+        .map_err(|e| format!("mDNS service record: {e}"))
+}
+
+/// Announces the record; the returned daemon keeps announcing until dropped or shut down.
+pub fn announce(info: ServiceInfo) -> Result<ServiceDaemon, String> {
+    let daemon = ServiceDaemon::new().map_err(|e| format!("mDNS responder: {e}"))?;
+    daemon
+        .register(info)
+        .map_err(|e| format!("mDNS registration: {e}"))?;
+    Ok(daemon)
+}
+
+/// This host's name (`/etc/hostname`, else "evsbox").
+pub fn host_name() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "evsbox".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_record_names_the_api_and_its_port() {
+        let info = service_info("lobby box", "nuc-7", 8870).unwrap();
+        assert_eq!(info.get_type(), SERVICE_TYPE);
+        assert_eq!(info.get_fullname(), "lobby box._evsbox._tcp.local.");
+        assert_eq!(info.get_hostname(), "nuc-7.local.");
+        assert_eq!(info.get_port(), 8870);
+        assert_eq!(info.get_property_val_str("path"), Some("/v1"));
+        assert_eq!(info.get_property_val_str("auth"), Some("bearer"));
+        assert!(info.is_addr_auto());
+        assert_eq!(
+            service_info("x", "nuc-7.local.", 1).unwrap().get_hostname(),
+            "nuc-7.local."
+        );
+    }
+}
