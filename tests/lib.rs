@@ -92,6 +92,9 @@ pub fn python() -> PathBuf {
     path
 }
 
+/// The overlay every daemon of a [`Domain`] reads unless given `--config`.
+const HERMETIC_CONFIG: &str = "hermetic.toml";
+
 /// An isolated iceoryx2 domain for one test, with an optional config file.
 pub struct Domain {
     /// Domain name (EVSBOX_DOMAIN).
@@ -101,13 +104,22 @@ pub struct Domain {
 }
 
 impl Domain {
-    /// A fresh domain named after the test.
+    /// A fresh domain named after the test. Its daemons read a hermetic overlay through
+    /// `$EVSBOX_CONFIG` (a test's own `--config` replaces it): the gateway listens on a port
+    /// the OS picks, announces nothing on the LAN and keeps its tokens in the domain's
+    /// directory, so that a test never collides with a box running on the same machine.
     pub fn new(test: &str) -> Self {
         let mut name = format!("t{}_{}", std::process::id(), test);
         name.truncate(32);
+        let dir = tempfile::tempdir().expect("temp dir");
+        let overlay = format!(
+            "[gateway]\nlisten = \"127.0.0.1:0\"\nmdns_instance = \"\"\ntokens_file = {:?}\n",
+            dir.path().join("tokens.json").display().to_string()
+        );
+        std::fs::write(dir.path().join(HERMETIC_CONFIG), overlay).expect("write config");
         Self {
             name,
-            dir: tempfile::tempdir().expect("temp dir"),
+            dir,
             children: Vec::new(),
         }
     }
@@ -125,7 +137,7 @@ impl Domain {
         command
             .env("EVSBOX_DOMAIN", &self.name)
             .env("XDG_RUNTIME_DIR", self.dir.path())
-            .env_remove("EVSBOX_CONFIG")
+            .env("EVSBOX_CONFIG", self.dir.path().join(HERMETIC_CONFIG))
             .env_remove("NOTIFY_SOCKET")
             .env("RUST_LOG", "info")
             .stdin(Stdio::null());
