@@ -24,6 +24,7 @@ demo: build
 	@$(RELEASE_BIN)/evsbox stop >/dev/null 2>&1 || true
 	$(RELEASE_BIN)/evsbox --config config/demo.toml run --detach
 	$(RELEASE_BIN)/evsbox status --wait-alive 20
+	@BIN=$(RELEASE_BIN) bash deploy/demo-queries.sh
 	@echo
 	@echo "All daemons run in the background (logs: /tmp/evsbox-evsbox/run.log)."
 	@echo "  $(RELEASE_BIN)/evsbox status          one line per daemon"

@@ -25,7 +25,7 @@ fn main() -> anyhow::Result<()> {
     let mut features_out: Outbox<DynamicFeature, DynamicFeaturesHeader> =
         Outbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features publisher")?;
     let features: FeaturesSection = daemon.config.section("features")?;
-    let chosen = evsbox_vision::backend::choose_configured(
+    let mut chosen = evsbox_vision::backend::choose_configured(
         &features.backend,
         &features.models_dir,
         features.max_features,
@@ -57,6 +57,27 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             };
+            // Dynamic features must be matchable with the map's: with `auto`, an ORB map gets
+            // ORB dynamic features even where XFeat is installed.
+            let map_kind = (!config.static_map.is_empty())
+                .then(|| {
+                    evsbox_mapserver::static_map::MappedMap::open(
+                        Path::new(&config.static_map),
+                        false,
+                    )
+                    .ok()
+                })
+                .flatten()
+                .and_then(|m| m.descriptor_kind());
+            if features.backend == "auto"
+                && map_kind == Some(evsbox_vision::features::DescriptorKind::Orb)
+                && chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb
+            {
+                chosen.extractor = Box::new(evsbox_vision::features::OrbExtractor::new(
+                    features.max_features,
+                )?);
+                notes.push("ORB dynamic features, as the static map's".into());
+            }
             let network = match config.backend {
                 DepthBackend::Geometric => None,
                 DepthBackend::Onnx => match RecurrentDepth::open(

@@ -59,6 +59,10 @@ fn main() -> anyhow::Result<()> {
     daemon
         .health
         .note(&format!("method {:?}; {}", config.method, chosen.note));
+    // Queries must carry the map's descriptor kind: a map built with ORB is queried with ORB
+    // even where XFeat is installed (`auto`), rather than refusing every query.
+    let mut orb = evsbox_vision::features::OrbExtractor::new(features.max_features)?;
+    let follow_map = features.backend == "auto";
     let timeout = Duration::from_millis(config.snapshot_timeout_ms);
     let mut cache = StaticCache {
         key: None,
@@ -134,11 +138,18 @@ fn main() -> anyhow::Result<()> {
                     })
                 }
             };
+            let map_kind = cache.layer.as_ref().map(|l| l.descriptors.kind);
+            let extractor: &mut dyn evsbox_vision::features::FeatureExtractor =
+                if follow_map && map_kind == Some(evsbox_vision::features::DescriptorKind::Orb) {
+                    &mut orb
+                } else {
+                    &mut *chosen.extractor
+                };
             let reply = answer(
                 header,
                 request.payload(),
                 view.as_ref(),
-                &mut *chosen.extractor,
+                extractor,
                 config.method,
                 &settings,
             );

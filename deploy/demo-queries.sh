@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The last step of `make demo`: a phone on the LAN. Issues a device token once, waits for the
+# gateway, then sends the demo session's phone queries through the HTTP API with
+# `evsbox query` and prints each answer beside the ground truth.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-target/release}
+DEMO=.evsbox/demo
+SESSION=$DEMO/office/sessions/week1/phone
+URL=http://127.0.0.1:8870
+if [ ! -s "$DEMO/token" ]; then
+  "$BIN/evsbox" --config config/demo.toml token issue demo-phone > "$DEMO/token"
+fi
+TOKEN=$(cat "$DEMO/token")
+for _ in $(seq 1 50); do
+  if (exec 3<>/dev/tcp/127.0.0.1/8870) 2>/dev/null; then break; fi
+  sleep 0.2
+done
+CAMERA=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1])); print("%s:%d,%d,%s" % (c["model"], c["width"], c["height"], ",".join(str(p) for p in c["params"])))' "$SESSION/camera.json")
+echo "phone queries through $URL/v1/localize (ground truth from $SESSION/queries.csv):"
+tail -n +2 "$SESSION/queries.csv" | head -n "${QUERIES:-8}" | while IFS=, read -r name ts _ _ _ _ tx ty tz _; do
+  answer=$("$BIN/evsbox" query --url "$URL" --token "$TOKEN" --image "$SESSION/$name" --camera "$CAMERA" --timestamp "$ts" 2>/dev/null || true)
+  python3 - "$name" "$tx" "$ty" "$tz" "$answer" <<'PY'
+import json, math, sys
+name, tx, ty, tz, text = sys.argv[1], *map(float, sys.argv[2:5]), sys.argv[5]
+try:
+    a = json.loads(text)
+except ValueError:
+    print(f"  {name}: no answer ({text[:80]!r})"); sys.exit(0)
+if "pose" in a:
+    x, y, z = a["pose"]["position"]
+    err = math.dist((x, y, z), (tx, ty, tz))
+    print(f"  {name}: at ({x:6.2f}, {y:6.2f}, {z:5.2f}) m ± {a['accuracy']['position_m']:.3f}, {a['inliers']['static']} static inliers, error {err:.3f} m")
+else:
+    e = a.get("error", {})
+    print(f"  {name}: {e.get('code', '?')}: {e.get('message', text)[:100]}")
+PY
+done
