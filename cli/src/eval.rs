@@ -431,7 +431,11 @@ fn depth_stage(
     settings: &EvalSettings,
 ) -> Result<DepthStage, EvalError> {
     let static_points = match &settings.static_map {
-        Some(map) => evsbox_depth::load_static_points(map).map_err(|e| file_error(map, e))?,
+        Some(map) => {
+            evsbox_depth::load_static_points(map)
+                .map_err(|e| file_error(map, e))?
+                .0
+        }
         None => Vec::new(),
     };
     let (backend, models_dir, max_features, threads) = &settings.features;

@@ -219,7 +219,15 @@ impl<'a> PlaneView<'a> {
 
     /// A u16 plane as values, row-major without padding.
     pub fn to_u16(&self) -> Vec<u16> {
-        let mut out = Vec::with_capacity(self.width() * self.height());
+        let mut out = Vec::new();
+        self.read_u16_into(&mut out);
+        out
+    }
+
+    /// As [`Self::to_u16`], into a buffer kept across frames (no allocation per frame).
+    pub fn read_u16_into(&self, out: &mut Vec<u16>) {
+        out.clear();
+        out.reserve(self.width() * self.height());
         for y in 0..self.height() {
             out.extend(
                 self.row(y)
@@ -227,7 +235,6 @@ impl<'a> PlaneView<'a> {
                     .map(|b| u16::from_le_bytes([b[0], b[1]])),
             );
         }
-        out
     }
 }
 

@@ -131,17 +131,26 @@ pub struct StaticPointsError {
     pub message: String,
 }
 
-/// The points of a static map file (world frame).
-pub fn load_static_points(path: &Path) -> Result<Vec<Point3<f64>>, StaticPointsError> {
+/// The points of a static map file (world frame) and its descriptor kind.
+pub fn load_static_points(
+    path: &Path,
+) -> Result<
+    (
+        Vec<Point3<f64>>,
+        Option<evsbox_vision::features::DescriptorKind>,
+    ),
+    StaticPointsError,
+> {
     let map = evsbox_mapserver::static_map::format::MappedMap::open(path, false).map_err(|e| {
         StaticPointsError {
             path: path.display().to_string(),
             message: e.to_string(),
         }
     })?;
-    Ok(map
+    let points = map
         .points()
         .iter()
         .map(|p| Point3::new(p.xyz[0], p.xyz[1], p.xyz[2]))
-        .collect())
+        .collect();
+    Ok((points, map.descriptor_kind()))
 }

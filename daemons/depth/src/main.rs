@@ -42,33 +42,23 @@ fn main() -> anyhow::Result<()> {
             None
         }
         Ok(calibration) => {
-            let static_points = if config.static_map.is_empty() {
+            let (static_points, map_kind) = if config.static_map.is_empty() {
                 notes.push(
                     "no static map configured (depth.static_map): foot-line source off".into(),
                 );
-                Vec::new()
+                (Vec::new(), None)
             } else {
                 match load_static_points(Path::new(&config.static_map)) {
-                    Ok(points) => points,
+                    Ok(loaded) => loaded,
                     Err(e) => {
                         tracing::warn!(error = %e, "static map points unavailable");
                         notes.push(e.to_string());
-                        Vec::new()
+                        (Vec::new(), None)
                     }
                 }
             };
             // Dynamic features must be matchable with the map's: with `auto`, an ORB map gets
             // ORB dynamic features even where XFeat is installed.
-            let map_kind = (!config.static_map.is_empty())
-                .then(|| {
-                    evsbox_mapserver::static_map::MappedMap::open(
-                        Path::new(&config.static_map),
-                        false,
-                    )
-                    .ok()
-                })
-                .flatten()
-                .and_then(|m| m.descriptor_kind());
             if features.backend == "auto"
                 && map_kind == Some(evsbox_vision::features::DescriptorKind::Orb)
                 && chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb

@@ -67,7 +67,7 @@ impl ClassicalTracker {
     ) -> Result<Tracks, PairError> {
         let plane = header.plane(PlaneKind::EventCount, ElementType::U16, payload)?;
         let (w, h) = (plane.width(), plane.height());
-        self.counts = plane.to_u16();
+        plane.read_u16_into(&mut self.counts);
         let mut detections = detect(&self.counts, w, h, &self.detector);
         if let Some(confirm) = &mut self.confirm {
             // A pair without a readable RGB plane is tracked on events alone.
