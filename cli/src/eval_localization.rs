@@ -13,11 +13,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use serde::Serialize;
 
+use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::Method;
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
+use evsbox_schemas::optimizer_to_mapserver::layers;
 use evsbox_sim::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 
@@ -41,9 +43,6 @@ pub struct Row {
     /// Queries.
     pub queries: usize,
 }
-
-/// The dynamic features of a query's moment: those of the frames in the last `window_us`.
-const DYNAMIC_WINDOW_US: u64 = 100_000;
 
 /// Parses `static,cvpo,…`.
 pub fn parse_methods(list: &str) -> anyhow::Result<Vec<Method>> {
@@ -113,7 +112,7 @@ pub fn evaluate(
         }
     };
     let mapped = MappedMap::open(&map_path, true)?;
-    let static_layer = LayerPoints::from_static_map(&mapped)
+    let static_layer = LayerPoints::from_static_map(&mapped, &localize_settings.retrieval)
         .with_context(|| format!("{}: the map has no descriptors", map_path.display()))?;
     let kind = static_layer.descriptors.kind;
     let calibration_dir = dataset.join(&manifest.calibration);
@@ -126,6 +125,18 @@ pub fn evaluate(
         evaluate_session_collecting(&session.name, &dir, &calibration, settings, &mut |t, f| {
             frames.push((t, f.to_vec()))
         })?;
+        // The mapserver's own layers, so that the query sees what the daemon would serve.
+        let mut dynamic_map = DynamicMap::new(
+            DynamicMapConfig {
+                max_dynamic_features: 10_000_000,
+                ..DynamicMapConfig::default()
+            },
+            Vec::new(),
+        );
+        for (t, features) in &frames {
+            dynamic_map.insert(*t, features);
+        }
+        let mut snapshot = Vec::new();
         let phone = dir.join("phone");
         let camera_path = phone.join("camera.json");
         let colmap: ColmapCamera = serde_json::from_str(&std::fs::read_to_string(&camera_path)?)
@@ -142,12 +153,13 @@ pub fn evaluate(
             let (mut ape, mut aoe, mut localized) = (0.0, 0.0, 0usize);
             for query in &queries {
                 let t = query.timestamp_us.unwrap_or(0);
-                let recent: Vec<DynamicFeature> = frames
-                    .iter()
-                    .filter(|(ft, _)| *ft <= t && *ft + DYNAMIC_WINDOW_US > t)
-                    .flat_map(|(_, f)| f.iter().copied())
-                    .collect();
-                let dynamic_layer = LayerPoints::from_dynamic(&recent, kind);
+                dynamic_map.snapshot(
+                    t,
+                    layers::DYNAMIC | layers::SCENE_UPDATE,
+                    usize::MAX,
+                    &mut snapshot,
+                );
+                let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
                 let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
                 let gray = rgb_to_gray(&rgb);
                 let image = GrayImage::new(w as usize, h as usize, &gray)?;

@@ -307,8 +307,9 @@ impl DynamicMap {
         }
     }
 
-    /// The global map's dynamic part at `t_us`: scene-update points (added by then), dynamic
-    /// features seen within the short-term window before `t_us`, and the static points whose
+    /// The global map's dynamic part at `t_us`: scene-update points (added by then), the
+    /// dynamic features of each track's newest frame within the short-term window before
+    /// `t_us`, and the static points whose
     /// weight is below 1 (layer Static, `track_id` = index in the map file), at most `max`.
     /// Returns the points and whether the list was cut.
     pub fn snapshot(&self, t_us: u64, layers: u32, max: usize, out: &mut Vec<MapPoint>) -> bool {
@@ -331,10 +332,16 @@ impl DynamicMap {
         if layers & bits::DYNAMIC != 0 {
             // The window [t − short_term, t] by binary search; newest first, so a cut keeps the
             // freshest features.
+            // Only each track's newest frame: a walking person's older frames put the same
+            // surface points where it no longer is, and their near-identical descriptors would
+            // make every match ambiguous (the ratio test drops them all).
             let start = self.dynamic.partition_point(|f| f.t_us + window < t_us);
             let end = self.dynamic.partition_point(|f| f.t_us <= t_us);
+            let mut newest: HashMap<u64, u64> = HashMap::new();
             for f in self.dynamic.range(start..end.max(start)).rev() {
-                push(f.to_point(MapLayer::Dynamic), out);
+                if *newest.entry(f.track_id).or_insert(f.t_us) == f.t_us {
+                    push(f.to_point(MapLayer::Dynamic), out);
+                }
             }
         }
         if layers & bits::STATIC != 0 {
@@ -492,7 +499,7 @@ mod tests {
         map.insert(1_500_000, &[feature(2, 4.0)]);
         let mut out = Vec::new();
         map.snapshot(1_600_000, 7, 100, &mut out);
-        assert_eq!(out.len(), 3);
+        assert_eq!(out.len(), 3, "both tracks' newest frames");
         assert!(out.iter().all(|p| p.layer == MapLayer::Dynamic as u32));
         map.snapshot(2_200_000, 7, 100, &mut out);
         assert_eq!(out.iter().map(|p| p.track_id).collect::<Vec<_>>(), vec![2]);
@@ -503,6 +510,30 @@ mod tests {
         assert_eq!(out[0].track_id, 2, "the newest survive a cut");
         map.expire(2_200_000);
         assert_eq!(map.counts().dynamic, 1);
+    }
+
+    #[test]
+    fn a_snapshot_holds_only_each_tracks_newest_frame_before_its_time() {
+        let mut map = DynamicMap::new(config(), vec![]);
+        map.insert(
+            1_000_000,
+            &[feature(1, 1.0), feature(1, 1.1), feature(2, 5.0)],
+        );
+        map.insert(1_033_000, &[feature(1, 1.4)]);
+        map.insert(1_066_000, &[feature(1, 1.8), feature(1, 1.9)]);
+        let mut out = Vec::new();
+        map.snapshot(1_070_000, 7, 100, &mut out);
+        let mut xs: Vec<(u64, f64)> = out.iter().map(|p| (p.track_id, p.position[0])).collect();
+        xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        assert_eq!(xs, vec![(1, 1.8), (1, 1.9), (2, 5.0)]);
+        map.snapshot(1_040_000, 7, 100, &mut out);
+        let mut xs: Vec<(u64, f64)> = out.iter().map(|p| (p.track_id, p.position[0])).collect();
+        xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        assert_eq!(
+            xs,
+            vec![(1, 1.4), (2, 5.0)],
+            "a frame after the query time is not used"
+        );
     }
 
     #[test]

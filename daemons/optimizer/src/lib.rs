@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod localize;
+pub mod retrieval;
 
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
@@ -50,6 +51,10 @@ pub struct OptimizerConfig {
     pub ransac_px: f64,
     /// How long to wait for the mapserver's snapshot, ms.
     pub snapshot_timeout_ms: u64,
+    /// Static maps with more points are searched through covisibility retrieval.
+    pub retrieval_above_points: usize,
+    /// Best-voted reference images whose points a query is matched against.
+    pub retrieval_images: usize,
 }
 
 impl Validate for OptimizerConfig {
@@ -79,6 +84,10 @@ impl Validate for OptimizerConfig {
                 "1..=10000",
             ));
         }
+        self.localize()
+            .retrieval
+            .check()
+            .map_err(|why| invalid("optimizer.retrieval_images", self.retrieval_images, &why))?;
         Ok(())
     }
 }
@@ -90,6 +99,8 @@ impl OptimizerConfig {
         settings.fusion.alpha = self.alpha;
         settings.pnp.min_inliers = self.min_inliers;
         settings.pnp.reprojection_px = self.ransac_px;
+        settings.retrieval.brute_force_max_points = self.retrieval_above_points;
+        settings.retrieval.images = self.retrieval_images;
         settings
     }
 }

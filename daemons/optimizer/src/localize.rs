@@ -12,12 +12,15 @@
 //!
 //! Owns: the per-query pipeline. Never: IPC, image decoding.
 
+use std::collections::HashMap;
+use std::sync::Arc;
+
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point2, Point3};
 
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{
-    DescriptorKind, DescriptorMatcher, Descriptors, FeatureError, FeatureExtractor, GrayImage,
-    HammingMatcher, MatchError,
+    DescriptorKind, DescriptorMatcher, Descriptors, FeatureError, FeatureExtractor, Features,
+    GrayImage, HammingMatcher, MatchError,
 };
 use evsbox_vision::fusion::{
     cvpo, joint_refine, FusionSettings, JointSettings, Kept, PoseEstimate, WeightedMatch,
@@ -25,6 +28,7 @@ use evsbox_vision::fusion::{
 use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
 use evsbox_vision::xfeat::CosineMatcher;
 
+use crate::retrieval::{strongest, subset, CovisibilityIndex, RetrievalSettings};
 use crate::Method;
 
 /// Points of one map layer with their descriptors.
@@ -36,22 +40,54 @@ pub struct LayerPoints {
     pub covariances: Vec<Matrix3<f64>>,
     /// One descriptor per point.
     pub descriptors: Descriptors,
+    /// Which reference images see which points, for maps too large to match whole (static
+    /// layers above [`RetrievalSettings::brute_force_max_points`]).
+    pub covisibility: Option<Arc<CovisibilityIndex>>,
 }
 
 impl LayerPoints {
-    /// The static layer of a map file: every point with its descriptor, no covariance.
-    pub fn from_static_map(map: &evsbox_mapserver::static_map::MappedMap) -> Option<Self> {
+    /// The static layer of a map file: every point with its descriptor, no covariance, and
+    /// its covisibility index when the map is larger than retrieval's brute-force limit.
+    pub fn from_static_map(
+        map: &evsbox_mapserver::static_map::MappedMap,
+        retrieval: &RetrievalSettings,
+    ) -> Option<Self> {
         let kind = map.descriptor_kind()?;
         let mut layer = Self::empty(kind);
+        let mut layer_index_of_id = HashMap::new();
         for (i, p) in map.points().iter().enumerate() {
             let d = map.descriptor(i);
             if d.len() == kind.bytes() {
+                layer_index_of_id.insert(p.id, layer.positions.len() as u32);
                 layer
                     .positions
                     .push(Point3::new(p.xyz[0], p.xyz[1], p.xyz[2]));
                 layer.covariances.push(Matrix3::zeros());
                 layer.descriptors.push(d);
             }
+        }
+        if layer.len() > retrieval.brute_force_max_points {
+            let observations = map.observations();
+            let image_points: Vec<Vec<u32>> = map
+                .images()
+                .iter()
+                .map(|image| {
+                    let start = (image.observations_start as usize).min(observations.len());
+                    let end = start
+                        .saturating_add(image.observations_len as usize)
+                        .min(observations.len());
+                    observations[start..end]
+                        .iter()
+                        .filter(|o| o.point3d_id >= 0)
+                        .filter_map(|o| layer_index_of_id.get(&(o.point3d_id as u64)).copied())
+                        .collect()
+                })
+                .collect();
+            layer.covisibility = Some(Arc::new(CovisibilityIndex::build(
+                &layer.descriptors,
+                image_points,
+                retrieval,
+            )));
         }
         Some(layer)
     }
@@ -118,6 +154,7 @@ impl LayerPoints {
             positions: Vec::new(),
             covariances: Vec::new(),
             descriptors: Descriptors::empty(kind),
+            covisibility: None,
         }
     }
 
@@ -172,17 +209,42 @@ pub struct LocalizeSettings {
     pub fusion: FusionSettings,
     /// Joint refinement.
     pub joint: JointSettings,
+    /// Retrieval in large static maps.
+    pub retrieval: RetrievalSettings,
 }
 
-fn matches(query: &Descriptors, layer: &LayerPoints) -> Result<Vec<(u32, u32)>, MatchError> {
-    if layer.is_empty() || query.is_empty() {
+fn match_descriptors(
+    query: &Descriptors,
+    train: &Descriptors,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    if train.is_empty() || query.is_empty() {
         return Ok(Vec::new());
     }
     let found = match query.kind {
-        DescriptorKind::Orb => HammingMatcher::default().match_sets(query, &layer.descriptors)?,
-        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, &layer.descriptors)?,
+        DescriptorKind::Orb => HammingMatcher::default().match_sets(query, train)?,
+        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, train)?,
     };
     Ok(found.iter().map(|m| (m.query, m.train)).collect())
+}
+
+/// Query ↔ layer matches (query index, layer index); a layer with a covisibility index is
+/// matched only on the points of the images its vote picks.
+fn matches(
+    features: &Features,
+    layer: &LayerPoints,
+    retrieval: &RetrievalSettings,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    let Some(index) = &layer.covisibility else {
+        return match_descriptors(&features.descriptors, &layer.descriptors);
+    };
+    let responses: Vec<f32> = features.keypoints.iter().map(|k| k.response).collect();
+    let (_, voters) = strongest(&responses, &features.descriptors, retrieval.vote_features);
+    let found = index.candidates(&voters, retrieval, &match_descriptors)?;
+    let train = subset(&layer.descriptors, &found.points);
+    Ok(match_descriptors(&features.descriptors, &train)?
+        .into_iter()
+        .map(|(q, t)| (q, found.points[t as usize]))
+        .collect())
 }
 
 struct LayerFit {
@@ -252,11 +314,11 @@ pub fn localize(
         .iter()
         .map(|k| Point2::new(k.x as f64, k.y as f64))
         .collect();
-    let static_pairs = matches(&features.descriptors, static_layer)?;
+    let static_pairs = matches(&features, static_layer, &settings.retrieval)?;
     let dynamic_pairs = if method == Method::Static {
         Vec::new()
     } else {
-        matches(&features.descriptors, dynamic_layer)?
+        matches(&features, dynamic_layer, &settings.retrieval)?
     };
     let not_localized = |why: String| LocalizeError::NotLocalized(why);
     match method {
@@ -282,6 +344,7 @@ pub fn localize(
         Method::Direct => {
             // One cloud: static and dynamic points as if they were the same kind.
             let mut union = static_layer.clone();
+            union.covisibility = None; // the pairs are already matched
             let offset = union.len() as u32;
             union.positions.extend_from_slice(&dynamic_layer.positions);
             union

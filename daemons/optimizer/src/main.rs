@@ -122,7 +122,8 @@ fn main() -> anyhow::Result<()> {
                     {
                         match MappedMap::open(std::path::Path::new(&path), true) {
                             Ok(map) => {
-                                cache.layer = LayerPoints::from_static_map(&map);
+                                cache.layer =
+                                    LayerPoints::from_static_map(&map, &settings.retrieval);
                                 cache.key = Some(key);
                                 health.set_counter("static_points", map.points().len() as u64);
                             }

@@ -1,0 +1,263 @@
+//! Phone-query latency against a 1 M-point static map on this machine, p50 and p99, for
+//! 640×480 and 1920×1440 queries (the paper's optimizer takes 142.6 ms on a desktop GPU).
+//!
+//! The map is real where the query looks: 12 rendered views of the synthetic office built into
+//! a map by the mapserver's own builder; the rest of the million points are 2 000 further
+//! reference images of random-descriptor points elsewhere (what a large venue adds: points
+//! the query does not see but must not be slowed down by). The map goes through the file
+//! format and the optimizer's loading code. Before timing, each query must localize within
+//! 10 cm of its true pose.
+//!
+//! In the same run: the query's feature extraction alone (the floor under any matcher) and,
+//! at 640×480, the same query matched against the whole map without retrieval.
+
+use std::cell::RefCell;
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::{Isometry3, Point3, Vector3};
+
+use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
+use evsbox_mapserver::static_map::model::{Image, Observation, Point, TrackElement};
+use evsbox_mapserver::static_map::{format, MappedMap};
+use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::Method;
+use evsbox_sim::lighting::LightingKind;
+use evsbox_sim::render::{render, Rays, Shot};
+use evsbox_sim::venue::{ScenePreset, Venue};
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{
+    rgb_to_gray, DescriptorKind, FeatureExtractor, GrayImage, OrbExtractor,
+};
+
+const MAP_POINTS: usize = 1_000_000;
+const POINTS_PER_FAKE_IMAGE: usize = 500;
+
+fn xorshift(seed: u64) -> impl FnMut() -> u64 {
+    let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        s
+    }
+}
+
+/// A view of the office from the ring around its centre, looking outward.
+fn ring_pose(angle: f64, height: f64) -> Isometry3<f64> {
+    let eye = Point3::new(5.0 + 0.8 * angle.cos(), 3.5 + 0.8 * angle.sin(), height);
+    evsbox_sim::rig::camera_looking(&eye, &Vector3::new(angle.cos(), angle.sin(), -0.1))
+}
+
+fn shoot(camera: PinholeCamera, pose: Isometry3<f64>, seed: u64) -> Vec<u8> {
+    let venue = Venue::new(ScenePreset::Office, 1);
+    let scene = venue.static_scene(0.0);
+    let lighting = venue.lighting(LightingKind::Day);
+    let rays = Rays::new(camera, 1);
+    let layer = render(&Shot {
+        rays: &rays,
+        world_from_camera: pose,
+        solids: &scene,
+        lighting: &lighting,
+    });
+    let exposure = evsbox_sim::exposure::auto_exposure(&layer.radiance, 100, 33_000);
+    evsbox_sim::exposure::develop(
+        &layer.radiance,
+        exposure,
+        &mut evsbox_sim::rng::stream(seed, "bench"),
+    )
+}
+
+fn phone(width: u32, height: u32) -> PinholeCamera {
+    let f = 0.8 * width as f64;
+    PinholeCamera::ideal(
+        width,
+        height,
+        f,
+        f,
+        (width as f64 - 1.0) / 2.0,
+        (height as f64 - 1.0) / 2.0,
+    )
+}
+
+/// The office views built into a map, padded to `MAP_POINTS` with images of random points.
+fn million_point_map() -> MappedMap {
+    let camera = phone(640, 480);
+    let inputs: Vec<PosedInput> = (0..12)
+        .map(|k| {
+            let pose = ring_pose(k as f64 / 12.0 * std::f64::consts::TAU, 1.5);
+            PosedInput {
+                name: format!("office/{k}.png"),
+                camera,
+                world_from_camera: pose,
+                rgb: shoot(camera, pose, k),
+            }
+        })
+        .collect();
+    let (mut map, report) = build(&inputs, &BuildOptions::default(), &mut |_, _, _| {})
+        .expect("the office views build into a map");
+    eprintln!(
+        "office map: {} points from {} images",
+        map.points.len(),
+        inputs.len()
+    );
+    let _ = report;
+    let mut next = xorshift(11);
+    let mut point_id = map.points.iter().map(|p| p.id).max().unwrap_or(0) + 1;
+    let mut image_id = map.images.iter().map(|i| i.id).max().unwrap_or(0) + 1;
+    let camera_id = map.images[0].camera_id;
+    while map.points.len() < MAP_POINTS {
+        let mut image = Image {
+            id: image_id,
+            qvec: [1.0, 0.0, 0.0, 0.0],
+            tvec: [0.0; 3],
+            camera_id,
+            name: format!("elsewhere/{image_id}.png"),
+            observations: Vec::new(),
+        };
+        for k in 0..POINTS_PER_FAKE_IMAGE.min(MAP_POINTS - map.points.len()) {
+            let mut descriptor = [0u8; 32];
+            for chunk in descriptor.chunks_exact_mut(8) {
+                chunk.copy_from_slice(&next().to_le_bytes());
+            }
+            let r = |v: u64| (v % 10_000) as f64 / 100.0;
+            map.points.push(Point {
+                id: point_id,
+                xyz: [100.0 + r(next()), 100.0 + r(next()), r(next()) / 10.0],
+                rgb: [128; 3],
+                error: 0.5,
+                track: vec![TrackElement {
+                    image_id,
+                    point2d_idx: k as u32,
+                }],
+            });
+            map.descriptors.extend_from_slice(&descriptor);
+            image.observations.push(Observation {
+                x: 10.0,
+                y: 10.0,
+                point3d_id: Some(point_id),
+            });
+            point_id += 1;
+        }
+        map.images.push(image);
+        image_id += 1;
+    }
+    let bytes = format::encode(&map).expect("the padded map encodes");
+    MappedMap::from_bytes(std::path::Path::new("bench.evsmap"), bytes, true)
+        .expect("the padded map loads")
+}
+
+/// Times `run` per call into `samples`.
+fn timed<R>(
+    samples: &RefCell<Vec<Duration>>,
+    mut run: impl FnMut() -> R,
+) -> impl FnMut(u64) -> Duration {
+    move |iterations| {
+        let mut total = Duration::ZERO;
+        for _ in 0..iterations {
+            let start = Instant::now();
+            std::hint::black_box(run());
+            let spent = start.elapsed();
+            samples.borrow_mut().push(spent);
+            total += spent;
+        }
+        total
+    }
+}
+
+fn report(name: &str, samples: &RefCell<Vec<Duration>>) {
+    let mut s = samples.borrow_mut();
+    s.sort_unstable();
+    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize].as_secs_f64() * 1e3;
+    eprintln!(
+        "{name}: p50 {:.1} ms, p99 {:.1} ms over {} queries",
+        at(0.5),
+        at(0.99),
+        s.len()
+    );
+    s.clear();
+}
+
+fn latency(c: &mut Criterion) {
+    let mapped = million_point_map();
+    let settings = LocalizeSettings::default();
+    let with_retrieval =
+        LayerPoints::from_static_map(&mapped, &settings.retrieval).expect("ORB descriptors");
+    assert!(with_retrieval.covisibility.is_some());
+    let mut whole = with_retrieval.clone();
+    whole.covisibility = None;
+    let dynamic = LayerPoints::empty(DescriptorKind::Orb);
+    let truth = ring_pose(0.3, 1.45);
+    for (width, height, brute_force) in [(640u32, 480u32, true), (1920, 1440, false)] {
+        let camera = phone(width, height);
+        let gray = rgb_to_gray(&shoot(camera, truth, 99));
+        let image = GrayImage::new(width as usize, height as usize, &gray).expect("sizes agree");
+        let mut orb = OrbExtractor::new(2000).expect("ORB");
+        let answer = localize(
+            &mut orb,
+            &image,
+            &camera,
+            &with_retrieval,
+            &dynamic,
+            Method::Cvpo,
+            &settings,
+        )
+        .expect("the query localizes through retrieval");
+        let error = (answer.world_from_camera.translation.vector - truth.translation.vector).norm();
+        assert!(error < 0.1, "{width}×{height}: {error:.3} m from the truth");
+        eprintln!(
+            "{width}×{height}: {error:.3} m from the truth, {} inliers",
+            answer.inliers_static
+        );
+        let samples = RefCell::new(Vec::new());
+        let mut group = c.benchmark_group(format!("localize_{width}x{height}_1M_points"));
+        group
+            .sample_size(20)
+            .measurement_time(Duration::from_secs(20));
+        group.bench_function("baseline_extract_features_only", |b| {
+            b.iter_custom(timed(&samples, || {
+                orb.extract(&image).map(|f| f.keypoints.len())
+            }))
+        });
+        report(&format!("{width}×{height} extract"), &samples);
+        group.bench_function("retrieval", |b| {
+            b.iter_custom(timed(&samples, || {
+                localize(
+                    &mut orb,
+                    &image,
+                    &camera,
+                    &with_retrieval,
+                    &dynamic,
+                    Method::Cvpo,
+                    &settings,
+                )
+                .map(|a| a.inliers_static)
+            }))
+        });
+        report(&format!("{width}×{height} retrieval"), &samples);
+        if brute_force {
+            group
+                .sample_size(10)
+                .measurement_time(Duration::from_secs(30));
+            group.bench_function("whole_map_without_retrieval", |b| {
+                b.iter_custom(timed(&samples, || {
+                    localize(
+                        &mut orb,
+                        &image,
+                        &camera,
+                        &whole,
+                        &dynamic,
+                        Method::Cvpo,
+                        &settings,
+                    )
+                    .map(|a| a.inliers_static)
+                }))
+            });
+            report(&format!("{width}×{height} whole map"), &samples);
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, latency);
+criterion_main!(benches);
