@@ -8,6 +8,13 @@ cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
 PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1 onnx==1.23.2)
 say() { printf 'test-prereqs: %s\n' "$*"; }
+# systemd-analyze checks the units in deploy/ (tests/systemd_units_install_and_verify_e2e.rs).
+if ! command -v systemd-analyze >/dev/null; then
+  SUDO=(); [ "$(id -u)" -ne 0 ] && SUDO=(sudo)
+  say "installing systemd (for systemd-analyze)"
+  "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+  "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
+fi
 if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap, onnx' 2>/dev/null; then
   say "independent decoders present in $VENV"
   exit 0

@@ -28,6 +28,27 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free local port")
+        .port()
+}
+
+/// Issues a gateway token for device `name` into `tokens_file` and returns the secret.
+pub fn issue_token(tokens_file: &std::path::Path, name: &str) -> String {
+    evsbox_ok(&[
+        "token",
+        "issue",
+        name,
+        "--tokens-file",
+        tokens_file.to_str().unwrap_or_default(),
+    ])
+    .trim()
+    .to_string()
+}
+
 /// Runs `evsbox ARGS…` and returns its stdout; panics with its output when it fails.
 pub fn evsbox_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
     let output = Command::new(bin("evsbox"))

@@ -6,18 +6,10 @@
 use std::time::Duration;
 
 use evsbox_cli::query::multipart_body;
-use evsbox_e2e::{bin, evsbox_ok, office_with_map, wait_until, Domain};
+use evsbox_e2e::{bin, evsbox_ok, free_port, issue_token, office_with_map, wait_until, Domain};
 use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 struct Client {
     agent: ureq::Agent,
@@ -62,24 +54,8 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let dir = tempfile::tempdir().unwrap();
     let (dataset, map) = office_with_map(dir.path(), 4.0);
     let tokens = dir.path().join("tokens.json");
-    let token = evsbox_ok(&[
-        "token",
-        "issue",
-        "phone-1",
-        "--tokens-file",
-        tokens.to_str().unwrap(),
-    ])
-    .trim()
-    .to_string();
-    let revoked = evsbox_ok(&[
-        "token",
-        "issue",
-        "old-phone",
-        "--tokens-file",
-        tokens.to_str().unwrap(),
-    ])
-    .trim()
-    .to_string();
+    let token = issue_token(&tokens, "phone-1");
+    let revoked = issue_token(&tokens, "old-phone");
     let revoked_id = revoked.split('_').nth(1).unwrap().to_string();
     evsbox_ok(&[
         "token",

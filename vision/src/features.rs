@@ -338,7 +338,7 @@ fn words(d: &[u8]) -> [u64; 4] {
 }
 
 /// Hamming distance of two 256-bit descriptors as words.
-#[inline]
+#[inline(always)]
 fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {
     (a[0] ^ b[0]).count_ones()
         + (a[1] ^ b[1]).count_ones()
@@ -348,6 +348,24 @@ fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {
 
 /// Best and second-best (distance, index) of `q` among `train`.
 fn two_nearest(q: &[u64; 4], train: &[[u64; 4]]) -> (u32, usize, u32) {
+    // The baseline x86-64 target has no POPCNT instruction, and its bit-trick fallback makes
+    // matching against a large map 3–4× slower; every CPU a box runs on has it.
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU supports POPCNT, checked just above.
+        return unsafe { two_nearest_popcnt(q, train) };
+    }
+    two_nearest_body(q, train)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+unsafe fn two_nearest_popcnt(q: &[u64; 4], train: &[[u64; 4]]) -> (u32, usize, u32) {
+    two_nearest_body(q, train)
+}
+
+#[inline(always)]
+fn two_nearest_body(q: &[u64; 4], train: &[[u64; 4]]) -> (u32, usize, u32) {
     let (mut best, mut best_i, mut second) = (u32::MAX, usize::MAX, u32::MAX);
     for (i, t) in train.iter().enumerate() {
         let d = hamming(q, t);

@@ -111,6 +111,7 @@ fn main() -> anyhow::Result<()> {
     let epoch = Instant::now();
     let mut live_rgb: Option<LiveRgb> = None;
     let mut rgb_source: Option<FolderSource> = None;
+    let mut rgb_passes = 0u64;
     match config.rgb_source {
         RgbSourceKind::None => {}
         RgbSourceKind::Folder => {
@@ -345,22 +346,38 @@ fn main() -> anyhow::Result<()> {
             Source::TestPattern(pattern, _) => Some(pattern.next_begin_us()),
             _ => None,
         };
+        // A looping replay starts its next pass on a later clock: the folder's frames follow.
+        let replay_pass = match &source {
+            Source::Replay(replay, _) => Some((replay.loops_done, replay.loop_offset_us())),
+            _ => None,
+        };
         if let (Some(frames), Some(clock)) = (rgb_source.as_mut(), event_clock) {
-            while let Some((_, event_t, exposure)) = frames.peek() {
-                if event_t.is_some_and(|t| t + exposure as u64 > clock) {
-                    break;
-                }
-                chunker.flush();
-                match frames.next_frame() {
-                    Ok(Some(frame)) => match publish_frame(&mut rgb_out, &frame) {
-                        Ok(()) => health.add_with_rate("rgb_frames", 1),
-                        Err(e) => health.error(e),
-                    },
-                    Ok(None) => break,
-                    Err(e) => {
-                        health.error(e);
+            loop {
+                while let Some((_, event_t, exposure)) = frames.peek() {
+                    if event_t.is_some_and(|t| t + exposure as u64 > clock) {
                         break;
                     }
+                    chunker.flush();
+                    match frames.next_frame() {
+                        Ok(Some(frame)) => match publish_frame(&mut rgb_out, &frame) {
+                            Ok(()) => health.add_with_rate("rgb_frames", 1),
+                            Err(e) => health.error(e),
+                        },
+                        Ok(None) => break,
+                        Err(e) => {
+                            health.error(e);
+                            break;
+                        }
+                    }
+                }
+                match replay_pass {
+                    Some((passes, offset)) if passes > rgb_passes => {
+                        // The old pass's frames all went out above: the clock is past them.
+                        let unsent = frames.follow_loop(offset);
+                        health.add("rgb_frames_past_loop_end", unsent as u64);
+                        rgb_passes = passes;
+                    }
+                    _ => break,
                 }
             }
         }

@@ -1,7 +1,7 @@
 //! Phone-query latency against a 1 M-point static map on this machine, p50 and p99, for
 //! 640×480 and 1920×1440 queries (the paper's optimizer takes 142.6 ms on a desktop GPU).
 //!
-//! The map is real where the query looks: 12 rendered views of the synthetic office built into
+//! The map is real where the query looks: 36 rendered views of the synthetic office built into
 //! a map by the mapserver's own builder; the rest of the million points are 2 000 further
 //! reference images of random-descriptor points elsewhere (what a large venue adds: points
 //! the query does not see but must not be slowed down by). The map goes through the file
@@ -83,9 +83,9 @@ fn phone(width: u32, height: u32) -> PinholeCamera {
 /// The office views built into a map, padded to `MAP_POINTS` with images of random points.
 fn million_point_map() -> MappedMap {
     let camera = phone(640, 480);
-    let inputs: Vec<PosedInput> = (0..12)
+    let inputs: Vec<PosedInput> = (0..36)
         .map(|k| {
-            let pose = ring_pose(k as f64 / 12.0 * std::f64::consts::TAU, 1.5);
+            let pose = ring_pose(k as f64 / 36.0 * std::f64::consts::TAU, 1.5);
             PosedInput {
                 name: format!("office/{k}.png"),
                 camera,
@@ -96,12 +96,7 @@ fn million_point_map() -> MappedMap {
         .collect();
     let (mut map, report) = build(&inputs, &BuildOptions::default(), &mut |_, _, _| {})
         .expect("the office views build into a map");
-    eprintln!(
-        "office map: {} points from {} images",
-        map.points.len(),
-        inputs.len()
-    );
-    let _ = report;
+    eprintln!("office map from {} views: {report:?}", inputs.len());
     let mut next = xorshift(11);
     let mut point_id = map.points.iter().map(|p| p.id).max().unwrap_or(0) + 1;
     let mut image_id = map.images.iter().map(|i| i.id).max().unwrap_or(0) + 1;
@@ -148,10 +143,10 @@ fn million_point_map() -> MappedMap {
 }
 
 /// Times `run` per call into `samples`.
-fn timed<R>(
-    samples: &RefCell<Vec<Duration>>,
-    mut run: impl FnMut() -> R,
-) -> impl FnMut(u64) -> Duration {
+fn timed<'a, R>(
+    samples: &'a RefCell<Vec<Duration>>,
+    mut run: impl FnMut() -> R + 'a,
+) -> impl FnMut(u64) -> Duration + 'a {
     move |iterations| {
         let mut total = Duration::ZERO;
         for _ in 0..iterations {

@@ -239,7 +239,23 @@ fn matches(
     };
     let responses: Vec<f32> = features.keypoints.iter().map(|k| k.response).collect();
     let (_, voters) = strongest(&responses, &features.descriptors, retrieval.vote_features);
-    let found = index.candidates(&voters, retrieval, &match_descriptors)?;
+    // The vote does not need mutual nearest neighbours (a wrong vote only spreads), and the
+    // reverse search over the summary would double its cost.
+    let vote = |q: &Descriptors, t: &Descriptors| -> Result<Vec<(u32, u32)>, MatchError> {
+        if q.kind != DescriptorKind::Orb {
+            return match_descriptors(q, t);
+        }
+        let matcher = HammingMatcher {
+            mutual: false,
+            ..HammingMatcher::default()
+        };
+        Ok(matcher
+            .match_sets(q, t)?
+            .iter()
+            .map(|m| (m.query, m.train))
+            .collect())
+    };
+    let found = index.candidates(&voters, retrieval, &vote)?;
     let train = subset(&layer.descriptors, &found.points);
     Ok(match_descriptors(&features.descriptors, &train)?
         .into_iter()

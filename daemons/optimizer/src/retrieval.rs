@@ -15,6 +15,10 @@
 
 use evsbox_vision::features::{Descriptors, MatchError};
 
+/// Matches two descriptor sets: (query index, train index) pairs.
+pub type SetMatcher<'a> =
+    dyn Fn(&Descriptors, &Descriptors) -> Result<Vec<(u32, u32)>, MatchError> + 'a;
+
 /// Knobs of the retrieval (`[optimizer]` keys).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RetrievalSettings {
@@ -32,8 +36,8 @@ impl Default for RetrievalSettings {
     fn default() -> Self {
         Self {
             brute_force_max_points: 60_000,
-            summary_per_image: 24,
-            vote_features: 600,
+            summary_per_image: 16,
+            vote_features: 400,
             images: 8,
         }
     }
@@ -153,7 +157,7 @@ impl CovisibilityIndex {
         &self,
         strongest: &Descriptors,
         settings: &RetrievalSettings,
-        matcher: &dyn Fn(&Descriptors, &Descriptors) -> Result<Vec<(u32, u32)>, MatchError>,
+        matcher: &SetMatcher<'_>,
     ) -> Result<Candidates, MatchError> {
         let coarse = matcher(strongest, &self.summary_descriptors)?;
         let mut votes = vec![0u32; self.image_points.len()];

@@ -29,6 +29,10 @@ pub struct FolderSource {
     entries: Vec<Entry>,
     next: usize,
     started: std::time::Instant,
+    /// Added to every event time and device timestamp (µs) of the current pass.
+    offset_us: u64,
+    /// Added to every frame id of the current pass.
+    frame_id_offset: u64,
 }
 
 fn file_error(path: &Path, e: impl std::fmt::Display) -> RgbError {
@@ -92,7 +96,26 @@ impl FolderSource {
             entries,
             next: 0,
             started: std::time::Instant::now(),
+            offset_us: 0,
+            frame_id_offset: 0,
         })
+    }
+
+    /// Starts the folder again for the event replay's next pass, whose times are shifted by
+    /// `offset_us`: the frames keep their place against the events, frame ids and device
+    /// timestamps keep increasing. Returns the frames of the previous pass left unsent.
+    pub fn follow_loop(&mut self, offset_us: u64) -> usize {
+        let unsent = self.entries.len().saturating_sub(self.next);
+        let span = self
+            .entries
+            .iter()
+            .map(|e| e.frame_id)
+            .max()
+            .map_or(0, |m| m + 1);
+        self.frame_id_offset += span;
+        self.offset_us = offset_us;
+        self.next = 0;
+        unsent
     }
 
     /// Frames in the index.
@@ -152,9 +175,13 @@ pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
 
 impl RgbSource for FolderSource {
     fn peek(&self) -> Option<(u64, Option<u64>, u32)> {
-        self.entries
-            .get(self.next)
-            .map(|e| (e.device_timestamp_ns, e.event_t_us, e.exposure_us))
+        self.entries.get(self.next).map(|e| {
+            (
+                e.device_timestamp_ns + self.offset_us * 1000,
+                e.event_t_us.map(|t| t + self.offset_us),
+                e.exposure_us,
+            )
+        })
     }
 
     fn next_frame(&mut self) -> Result<Option<RgbFrame>, RgbError> {
@@ -164,10 +191,10 @@ impl RgbSource for FolderSource {
         self.next += 1;
         let (width, height, format, data) = read_png(&entry.file)?;
         Ok(Some(RgbFrame {
-            frame_id: entry.frame_id,
-            device_timestamp_ns: entry.device_timestamp_ns,
+            frame_id: entry.frame_id + self.frame_id_offset,
+            device_timestamp_ns: entry.device_timestamp_ns + self.offset_us * 1000,
             host_arrival_ns: self.started.elapsed().as_nanos() as u64,
-            event_t_us: entry.event_t_us,
+            event_t_us: entry.event_t_us.map(|t| t + self.offset_us),
             exposure_us: entry.exposure_us,
             width,
             height,
@@ -180,6 +207,29 @@ impl RgbSource for FolderSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_loop_shifts_times_and_continues_frame_ids() {
+        let dir = tempfile::tempdir().unwrap();
+        write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
+        std::fs::write(
+            dir.path().join(INDEX_FILE),
+            format!("{INDEX_HEADER}\n0,1000,5000,10000,f0.png\n1,34333,38333,10000,f0.png\n"),
+        )
+        .unwrap();
+        let mut source = FolderSource::open(dir.path()).unwrap();
+        source.next_frame().unwrap().unwrap();
+        assert_eq!(source.follow_loop(70_000), 1, "frame 1 was never sent");
+        assert_eq!(source.peek(), Some((70_001_000, Some(75_000), 10000)));
+        let f = source.next_frame().unwrap().unwrap();
+        assert_eq!(
+            (f.frame_id, f.event_t_us, f.device_timestamp_ns),
+            (2, Some(75_000), 70_001_000)
+        );
+        let f = source.next_frame().unwrap().unwrap();
+        assert_eq!((f.frame_id, f.event_t_us), (3, Some(108_333)));
+        assert!(source.next_frame().unwrap().is_none());
+    }
 
     #[test]
     fn reads_index_and_images() {

@@ -116,6 +116,11 @@ impl RawReplay {
         self.latest_t
     }
 
+    /// What this pass adds to the file's event times, µs (0 on the first pass).
+    pub fn loop_offset_us(&self) -> u64 {
+        self.offset
+    }
+
     /// Sensor geometry of the recording.
     pub fn geometry(&self) -> (u16, u16) {
         (self.reader.header.width, self.reader.header.height)
