@@ -66,22 +66,38 @@ pub fn evsbox_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
+/// A synthetic dataset of `scene` with one session week1 of `duration_s` in `dir/<scene>`,
+/// made by the `evsbox` binary (`reference_images`: None = the preset's number).
+pub fn synthetic_week(
+    dir: &std::path::Path,
+    scene: &str,
+    duration_s: f64,
+    reference_images: Option<usize>,
+) -> PathBuf {
+    let dataset = dir.join(scene);
+    let duration = duration_s.to_string();
+    let mut args = vec![
+        "sim".to_string(),
+        "--scene".into(),
+        scene.into(),
+        "--sessions".into(),
+        "week1".into(),
+        "--duration".into(),
+        duration,
+        "--out".into(),
+        dataset.to_string_lossy().into_owned(),
+    ];
+    if let Some(n) = reference_images {
+        args.extend(["--reference-images".into(), n.to_string()]);
+    }
+    evsbox_ok(&args);
+    dataset
+}
+
 /// A synthetic office (session week1 of `duration_s`) in `dir/office` and the static map built
 /// from its reference images in `dir/office.evsmap`, both by the `evsbox` binary.
 pub fn office_with_map(dir: &std::path::Path, duration_s: f64) -> (PathBuf, PathBuf) {
-    let dataset = dir.join("office");
-    let duration = duration_s.to_string();
-    evsbox_ok(&[
-        "sim",
-        "--scene",
-        "office",
-        "--sessions",
-        "week1",
-        "--duration",
-        &duration,
-        "--out",
-        dataset.to_str().unwrap_or_default(),
-    ]);
+    let dataset = synthetic_week(dir, "office", duration_s, None);
     let map = dir.join("office.evsmap");
     let reference = dataset.join("reference");
     evsbox_ok(&[

@@ -24,6 +24,28 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
         domain.status()
     );
 
+    // The monitoring summary agrees with the per-daemon list, and its exit code with its verdict.
+    let output = domain
+        .command("evsbox")
+        .args(["status", "--health"])
+        .output()
+        .expect("run evsbox status --health");
+    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).expect("summary JSON");
+    assert_eq!(summary["expected"], DAEMONS.len(), "{summary}");
+    assert_eq!(summary["alive"], DAEMONS.len(), "{summary}");
+    assert_eq!(
+        output.status.success(),
+        summary["healthy"] == true,
+        "exit code and verdict disagree: {summary}"
+    );
+    assert_eq!(
+        summary["healthy"] == true,
+        summary["degraded"]
+            .as_object()
+            .is_some_and(|d| d.is_empty()),
+        "{summary}"
+    );
+
     let victim = domain.status_of("tracker");
     let old_pid = victim["pid"].as_u64().expect("pid") as i32;
     kill(Pid::from_raw(old_pid), Signal::SIGKILL).expect("kill tracker");

@@ -12,6 +12,7 @@ pub mod models;
 pub mod paths;
 pub mod progress;
 pub mod query;
+pub mod record;
 pub mod sim;
 pub mod status;
 pub mod supervisor;

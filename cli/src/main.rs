@@ -51,9 +51,44 @@ enum Command {
         /// Keep polling until every daemon is alive or this many seconds pass (exit 1 then).
         #[arg(long)]
         wait_alive: Option<f64>,
+        /// One JSON health summary for monitoring (healthy, degraded and dead daemons with
+        /// what is known, systemd unit states included); exit 1 when not healthy.
+        #[arg(long)]
+        health: bool,
     },
     /// Stop a supervisor started with `evsbox run` (for example with --detach).
     Stop,
+    /// Records what capture publishes (events as EVT 3.0 RAW, RGB frames as PNG with their
+    /// index) into a session directory of the dataset layout; reports anything lost.
+    Record {
+        /// Directory to create (refused when it exists).
+        #[arg(long)]
+        out: PathBuf,
+        /// Seconds to record (default: until Ctrl-C / SIGTERM).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Print the manifest as JSON at the end.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Feeds a recording (`evsbox record`) back through capture: runs the daemons (as `evsbox
+    /// run` does) with capture replaying it.
+    Replay {
+        /// Recording directory.
+        dir: PathBuf,
+        /// As fast as possible instead of in real time.
+        #[arg(long)]
+        fast: bool,
+        /// Start again at the end.
+        #[arg(long = "loop")]
+        looping: bool,
+        /// Daemons to run, comma-separated (default: all).
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// Directory with the evsbox-<daemon> binaries (default: next to this executable).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
     /// Device tokens of the phone API: issue (printed once), revoke, list.
     Token {
         #[command(subcommand)]
@@ -302,30 +337,81 @@ fn main() -> anyhow::Result<()> {
     let config = EvsboxConfig::load(cli.config.as_deref())?;
     let domain = config.runtime.domain.clone();
     match cli.command {
+        Command::Record {
+            out,
+            duration,
+            json,
+        } => {
+            if let Some(d) = duration {
+                if !(d > 0.0 && d <= 86_400.0) {
+                    bail!("--duration must be within (0, 86400] s, not {d}");
+                }
+            }
+            let stop = supervisor::install_stop_flag()?;
+            let manifest = evsbox_cli::record::record(
+                &config,
+                &out,
+                duration.map(Duration::from_secs_f64),
+                &stop,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&manifest)?);
+            } else {
+                println!(
+                    "recorded {} events, {} trigger edges, {} RGB frames in {:.1} s into {}; lost: {} chunks and {} frames on the way, {} frames dropped, {} of unsupported format",
+                    manifest.cd_events,
+                    manifest.triggers,
+                    manifest.rgb_frames,
+                    manifest.duration_s,
+                    out.display(),
+                    manifest.missed_chunks,
+                    manifest.missed_frames,
+                    manifest.dropped_frames,
+                    manifest.unsupported_frames
+                );
+            }
+            if manifest.lost() > 0 {
+                eprintln!("evsbox record: {} items lost (see above)", manifest.lost());
+            }
+            Ok(())
+        }
+        Command::Replay {
+            dir,
+            fast,
+            looping,
+            only,
+            bin_dir,
+        } => {
+            let overlay = evsbox_cli::record::replay_overlay(&config, &dir, fast, looping)?;
+            let runtime_dir = paths::runtime_dir(&domain);
+            std::fs::create_dir_all(&runtime_dir)?;
+            let overlay_path = runtime_dir.join("replay.toml");
+            std::fs::write(&overlay_path, overlay)
+                .with_context(|| format!("writing {}", overlay_path.display()))?;
+            eprintln!(
+                "evsbox replay: {} through capture (config {})",
+                dir.display(),
+                overlay_path.display()
+            );
+            let options = SupervisorOptions {
+                daemons: daemons_of(only)?,
+                bin_dir: bin_dir_or_here(bin_dir)?,
+                config: Some(overlay_path),
+                domain,
+                stop_timeout: Duration::from_secs(config.runtime.stop_timeout_s + 1),
+            };
+            let stop = supervisor::install_stop_flag()?;
+            supervisor::run(&options, stop)?;
+            Ok(())
+        }
         Command::Run {
             only,
             bin_dir,
             detach,
             log_file,
         } => {
-            let bin_dir = match bin_dir {
-                Some(dir) => dir,
-                None => std::env::current_exe()
-                    .context("locating this executable")?
-                    .parent()
-                    .map(PathBuf::from)
-                    .context("this executable has no directory")?,
-            };
-            let daemons: Vec<String> = if only.is_empty() {
-                DAEMONS.iter().map(|s| s.to_string()).collect()
-            } else {
-                for name in &only {
-                    if !DAEMONS.contains(&name.as_str()) {
-                        bail!("unknown daemon {name:?}; known: {}", DAEMONS.join(", "));
-                    }
-                }
-                only
-            };
+            let bin_dir = bin_dir_or_here(bin_dir)?;
+            let daemons = daemons_of(only)?;
             if detach {
                 return detach_self(&domain, log_file, &cli.config, &daemons, &bin_dir);
             }
@@ -340,7 +426,11 @@ fn main() -> anyhow::Result<()> {
             supervisor::run(&options, stop)?;
             Ok(())
         }
-        Command::Status { json, wait_alive } => {
+        Command::Status {
+            json,
+            wait_alive,
+            health,
+        } => {
             let mut reader = StatusReader::new(&config)?;
             let mut statuses = reader.poll(default_window())?;
             if let Some(limit) = wait_alive {
@@ -348,6 +438,17 @@ fn main() -> anyhow::Result<()> {
                 while !statuses.iter().all(|s| s.alive) && Instant::now() < deadline {
                     statuses = reader.poll(Duration::from_millis(200))?;
                 }
+            }
+            if health {
+                let summary = evsbox_cli::status::summarize(
+                    &statuses,
+                    evsbox_cli::status::systemd_unit_state,
+                );
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+                if !summary.healthy {
+                    std::process::exit(1);
+                }
+                return Ok(());
             }
             if json {
                 println!("{}", serde_json::to_string_pretty(&statuses)?);
@@ -689,6 +790,31 @@ fn run_events(command: EventsCommand) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `--bin-dir`, or the directory of this executable.
+fn bin_dir_or_here(bin_dir: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    match bin_dir {
+        Some(dir) => Ok(dir),
+        None => std::env::current_exe()
+            .context("locating this executable")?
+            .parent()
+            .map(PathBuf::from)
+            .context("this executable has no directory"),
+    }
+}
+
+/// `--only` checked against the known daemons (empty = all).
+fn daemons_of(only: Vec<String>) -> anyhow::Result<Vec<String>> {
+    if only.is_empty() {
+        return Ok(DAEMONS.iter().map(|s| s.to_string()).collect());
+    }
+    for name in &only {
+        if !DAEMONS.contains(&name.as_str()) {
+            bail!("unknown daemon {name:?}; known: {}", DAEMONS.join(", "));
+        }
+    }
+    Ok(only)
 }
 
 /// Re-runs `evsbox run` in the background with its output in a log file, and returns once

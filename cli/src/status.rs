@@ -107,6 +107,100 @@ pub fn interpret(
         .collect()
 }
 
+/// The box's health in one object, for monitoring (`evsbox status --health`): healthy when
+/// every daemon is alive and none is degraded.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct HealthSummary {
+    /// Every daemon alive and running (not degraded).
+    pub healthy: bool,
+    /// Daemons alive.
+    pub alive: usize,
+    /// Daemons expected.
+    pub expected: usize,
+    /// Alive but degraded (a fallback runs, a source is missing), with their notes.
+    pub degraded: BTreeMap<String, String>,
+    /// Not alive, with what is known: the last error, or the systemd unit's state.
+    pub dead: BTreeMap<String, String>,
+    /// Last error of each daemon that reported one.
+    pub last_errors: BTreeMap<String, String>,
+    /// Errors counted by the daemons since they started.
+    pub errors_total: f64,
+}
+
+/// Summarizes `statuses`; `unit_state(daemon)` says what systemd knows of a dead daemon's
+/// unit (None without systemd).
+pub fn summarize(
+    statuses: &[DaemonStatus],
+    unit_state: impl Fn(&str) -> Option<String>,
+) -> HealthSummary {
+    let mut summary = HealthSummary {
+        healthy: true,
+        alive: 0,
+        expected: statuses.len(),
+        degraded: BTreeMap::new(),
+        dead: BTreeMap::new(),
+        last_errors: BTreeMap::new(),
+        errors_total: 0.0,
+    };
+    for s in statuses {
+        summary.errors_total += s.metrics.get("errors").copied().unwrap_or(0.0);
+        if !s.last_error.is_empty() {
+            summary
+                .last_errors
+                .insert(s.daemon.clone(), s.last_error.clone());
+        }
+        if s.alive {
+            summary.alive += 1;
+            if s.state == DaemonState::Degraded.as_str() {
+                summary.healthy = false;
+                summary.degraded.insert(s.daemon.clone(), s.note.clone());
+            }
+        } else {
+            summary.healthy = false;
+            let known = unit_state(&s.daemon).unwrap_or_else(|| match s.state.as_str() {
+                "none" => "never heard from".to_string(),
+                _ if s.last_error.is_empty() => "no heartbeat".to_string(),
+                _ => format!("no heartbeat; last error: {}", s.last_error),
+            });
+            summary.dead.insert(s.daemon.clone(), known);
+        }
+    }
+    summary
+}
+
+/// What systemd says of `evsbox-<daemon>.service` (active state, sub-state, restarts), when
+/// systemd runs this host and knows the unit.
+pub fn systemd_unit_state(daemon: &str) -> Option<String> {
+    if !std::path::Path::new("/run/systemd/system").is_dir() {
+        return None;
+    }
+    let output = std::process::Command::new("systemctl")
+        .args([
+            "show",
+            "--property=LoadState,ActiveState,SubState,NRestarts,Result",
+            &format!("evsbox-{daemon}.service"),
+        ])
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    let field = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name}=")))
+            .unwrap_or("")
+            .to_string()
+    };
+    if field("LoadState") != "loaded" {
+        return None;
+    }
+    Some(format!(
+        "unit {} ({}), result {}, {} restarts",
+        field("ActiveState"),
+        field("SubState"),
+        field("Result"),
+        field("NRestarts")
+    ))
+}
+
 /// A heartbeat listener that can be polled repeatedly.
 pub struct StatusReader {
     _node: iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
@@ -215,6 +309,43 @@ pub fn render_table(statuses: &[DaemonStatus]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn status(daemon: &str, alive: bool, state: &str, error: &str, errors: f64) -> DaemonStatus {
+        DaemonStatus {
+            daemon: daemon.into(),
+            alive,
+            state: state.into(),
+            pid: Some(1),
+            uptime_s: Some(1.0),
+            heartbeat_age_ms: Some(10),
+            metrics: [("errors".to_string(), errors)].into_iter().collect(),
+            note: format!("{daemon} note"),
+            last_error: error.into(),
+            version: "0.1.0".into(),
+        }
+    }
+
+    #[test]
+    fn the_summary_names_degraded_and_dead_daemons_with_what_is_known() {
+        let all = vec![
+            status("capture", true, "running", "", 0.0),
+            status("tracker", true, "degraded", "model missing", 2.0),
+            status("depth", false, "running", "boom", 5.0),
+            status("gateway", false, "none", "", 0.0),
+        ];
+        let summary = summarize(&all, |d| {
+            (d == "gateway").then(|| "unit failed".to_string())
+        });
+        assert!(!summary.healthy);
+        assert_eq!((summary.alive, summary.expected), (2, 4));
+        assert_eq!(summary.degraded["tracker"], "tracker note");
+        assert_eq!(summary.dead["depth"], "no heartbeat; last error: boom");
+        assert_eq!(summary.dead["gateway"], "unit failed");
+        assert_eq!(summary.errors_total, 7.0);
+        assert_eq!(summary.last_errors.len(), 2);
+        let fine = summarize(&all[..1], |_| None);
+        assert!(fine.healthy && fine.dead.is_empty() && fine.degraded.is_empty());
+    }
     use evsbox_schemas::fixed_str::FixedStr;
 
     fn heartbeat(name: &str, age_ms: u64, now_ns: u64, state: DaemonState) -> Heartbeat {

@@ -118,14 +118,14 @@ fn main() -> anyhow::Result<()> {
                     |header, payload| {
                         if let Some(stage) = &mut stage {
                             if let Err(e) = stage.on_pair(header, payload) {
-                                refused.push(e.to_string());
+                                refused.push((Subject::Frame(header.frame_id), e.to_string()));
                             }
                         }
                     },
-                    |e| rejected.push(e.to_string()),
+                    |e| rejected.push((Subject::Daemon, e.to_string())),
                 );
-                for e in refused.into_iter().chain(rejected) {
-                    health.error(e);
+                for (subject, e) in refused.into_iter().chain(rejected) {
+                    health.error_about(subject, e);
                 }
                 drained.map(|n| health.add_with_rate("frame_pairs_in", n as u64))
             }
@@ -137,12 +137,12 @@ fn main() -> anyhow::Result<()> {
                         let started = std::time::Instant::now();
                         match stage.on_tracks(t) {
                             Ok(frame) => frames.push((frame, started.elapsed())),
-                            Err(e) => refused.push(e.to_string()),
+                            Err(e) => refused.push((t.frame_id, e.to_string())),
                         }
                     }
                 });
-                for e in refused {
-                    health.error(e);
+                for (frame_id, e) in refused {
+                    health.error_about(Subject::Frame(frame_id), e);
                 }
                 for (frame, took) in frames {
                     health.gauge("frame_ms", took.as_secs_f64() * 1e3);

@@ -354,6 +354,29 @@ async fn localize(
         Err(_) => &state.counters.client_errors,
     };
     counter.fetch_add(1, Ordering::Relaxed);
+    match &result {
+        Ok(Json(answer)) => tracing::debug!(
+            daemon = "gateway",
+            id = answer["id"].as_str().unwrap_or_default(),
+            ms = started.elapsed().as_millis() as u64,
+            "query answered"
+        ),
+        // A flooding client must not flood the journal: refusals are debug, outages warn.
+        Err(e) if e.status.is_server_error() => tracing::warn!(
+            daemon = "gateway",
+            status = e.status.as_u16(),
+            code = e.code,
+            error = %e.message,
+            "query not served"
+        ),
+        Err(e) => tracing::debug!(
+            daemon = "gateway",
+            status = e.status.as_u16(),
+            code = e.code,
+            error = %e.message,
+            "query refused"
+        ),
+    }
     result
 }
 

@@ -162,9 +162,17 @@ fn main() -> anyhow::Result<()> {
                 _ => "map_unavailable",
             };
             health.add(counter, 1);
+            // One line per query, searchable by its id (`journalctl F_QUERY_ID=…`).
+            let query_id = header.query_id;
+            if reply.status == 1 {
+                tracing::debug!(daemon = "optimizer", query_id, outcome = counter, ms = reply.timings_ms[0], "query answered");
+            } else {
+                let reason = reply.reason.as_str();
+                tracing::info!(daemon = "optimizer", query_id, outcome = counter, %reason, "query not localized");
+            }
             match request.send_copy(reply) {
                 Ok(()) => health.add_with_rate("queries", 1),
-                Err(e) => health.error(format!("localize reply: {e:?}")),
+                Err(e) => health.error_about(Subject::Query(query_id), format!("localize reply: {e:?}")),
             }
         }
     })?;

@@ -149,12 +149,15 @@ fn main() -> anyhow::Result<()> {
                     (w, h)
                 };
                 if frame.pixels.len() < w * h * channels {
-                    health.error(format!(
-                        "frame {} has {} bytes, {w}x{h} {format:?} needs {}",
-                        frame.header.frame_id,
-                        frame.pixels.len(),
-                        w * h * channels
-                    ));
+                    health.error_about(
+                        Subject::Frame(frame.header.frame_id),
+                        format!(
+                            "frame {} has {} bytes, {w}x{h} {format:?} needs {}",
+                            frame.header.frame_id,
+                            frame.pixels.len(),
+                            w * h * channels
+                        ),
+                    );
                     continue;
                 }
                 let resized = resize_u8(&frame.pixels[..w * h * channels], w, h, channels, rw, rh);

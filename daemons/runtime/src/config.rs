@@ -266,6 +266,11 @@ impl EvsboxConfig {
         })
     }
 
+    /// The whole merged configuration (defaults and overlay), e.g. to write a derived overlay.
+    pub fn merged(&self) -> &toml::Table {
+        &self.merged
+    }
+
     /// A daemon's own section, deserialized and validated.
     pub fn section<T: DeserializeOwned + Validate>(&self, name: &str) -> Result<T, ConfigError> {
         let value: T = section_of(&self.merged, &self.origin, name)?;

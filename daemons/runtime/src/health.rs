@@ -21,6 +21,17 @@ struct Entry {
     with_rate: bool,
 }
 
+/// What an error is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Subject {
+    /// The daemon as a whole.
+    Daemon,
+    /// One frame (its `frame_id`).
+    Frame(u64),
+    /// One phone query (its `query_id`).
+    Query(u64),
+}
+
 /// The numbers and words a daemon reports.
 #[derive(Debug)]
 pub struct Health {
@@ -126,6 +137,13 @@ impl Health {
 
     /// Records an error: counted, kept as the last error, logged at most once per second.
     pub fn error(&mut self, message: impl std::fmt::Display) {
+        self.error_about(Subject::Daemon, message);
+    }
+
+    /// [`Health::error`] about one frame or query: the log line carries its id as a field
+    /// (`frame_id`, `query_id`; in the journal `F_FRAME_ID`, `F_QUERY_ID`), so that
+    /// `journalctl F_FRAME_ID=83` finds everything said about frame 83.
+    pub fn error_about(&mut self, subject: Subject, message: impl std::fmt::Display) {
         self.errors_total += 1;
         self.last_error = message.to_string();
         self.last_error_time_ns = wall_clock_ns();
@@ -141,7 +159,16 @@ impl Health {
                     "similar errors suppressed in the last second"
                 );
             }
-            tracing::error!(daemon = self.daemon, error = %self.last_error, "error");
+            let error = &self.last_error;
+            match subject {
+                Subject::Daemon => tracing::error!(daemon = self.daemon, %error, "error"),
+                Subject::Frame(frame_id) => {
+                    tracing::error!(daemon = self.daemon, frame_id, %error, "error")
+                }
+                Subject::Query(query_id) => {
+                    tracing::error!(daemon = self.daemon, query_id, %error, "error")
+                }
+            }
             self.last_error_log = Some(now);
             self.suppressed_errors = 0;
         } else {
@@ -209,6 +236,64 @@ impl Health {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Collects `name=value` of every field of every event.
+    #[derive(Clone, Default)]
+    struct Fields(std::sync::Arc<std::sync::Mutex<Vec<String>>>);
+
+    impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Fields {
+        fn on_event(
+            &self,
+            event: &tracing::Event<'_>,
+            _: tracing_subscriber::layer::Context<'_, S>,
+        ) {
+            struct Visit<'a>(&'a mut Vec<String>);
+            impl tracing::field::Visit for Visit<'_> {
+                fn record_debug(&mut self, f: &tracing::field::Field, v: &dyn std::fmt::Debug) {
+                    self.0.push(format!("{}={v:?}", f.name()));
+                }
+                fn record_u64(&mut self, f: &tracing::field::Field, v: u64) {
+                    self.0.push(format!("{}={v}", f.name()));
+                }
+                fn record_str(&mut self, f: &tracing::field::Field, v: &str) {
+                    self.0.push(format!("{}={v}", f.name()));
+                }
+            }
+            let mut fields = Vec::new();
+            event.record(&mut Visit(&mut fields));
+            if let Ok(mut all) = self.0.lock() {
+                all.push(fields.join(" "));
+            }
+        }
+    }
+
+    #[test]
+    fn errors_about_a_frame_or_query_carry_its_id_as_a_field() {
+        use tracing_subscriber::layer::SubscriberExt;
+        let fields = Fields::default();
+        let subscriber = tracing_subscriber::registry().with(fields.clone());
+        tracing::subscriber::with_default(subscriber, || {
+            // Another test thread may have hit these call sites with no subscriber, which
+            // caches "never interested"; ask again now that this one listens.
+            tracing::callsite::rebuild_interest_cache();
+            let mut health = Health::new("depth");
+            health.error_about(Subject::Frame(83), "tracks without their pair");
+            std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
+            health.error_about(Subject::Query(17), "reply lost");
+            std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
+            health.error("whole daemon");
+            assert_eq!(health.errors_total(), 3);
+        });
+        let lines = fields.0.lock().unwrap().clone();
+        assert_eq!(
+            lines,
+            vec![
+                "message=error daemon=depth frame_id=83 error=tracks without their pair",
+                "message=error daemon=depth query_id=17 error=reply lost",
+                "message=error daemon=depth error=whole daemon",
+            ]
+        );
+    }
 
     #[test]
     fn heartbeat_carries_counters_rates_and_errors() {

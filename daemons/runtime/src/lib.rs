@@ -33,6 +33,6 @@ pub mod systemd;
 pub mod prelude {
     pub use crate::config::{ConfigError, EvsboxConfig, Validate};
     pub use crate::daemon::{Daemon, DaemonArgs, LoopEvent, RunError, StartError, StopReason};
-    pub use crate::health::Health;
+    pub use crate::health::{Health, Subject};
     pub use crate::ipc::{Inbox, Outbox, PortError, ServiceOpenError};
 }

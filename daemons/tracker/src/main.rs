@@ -79,17 +79,16 @@ fn main() -> anyhow::Result<()> {
                     let started = std::time::Instant::now();
                     match tracker.process(header, payload) {
                         Ok(t) => outgoing.push((t, started.elapsed())),
-                        Err(e) => refused.push(e.to_string()),
+                        Err(e) => refused.push((Subject::Frame(header.frame_id), e.to_string())),
                     }
                 },
-                |e| rejected.push(e.to_string()),
+                |e| rejected.push((Subject::Daemon, e.to_string())),
             );
-            for e in refused
+            let learned = std::mem::take(&mut tracker.learned_errors)
                 .into_iter()
-                .chain(rejected)
-                .chain(std::mem::take(&mut tracker.learned_errors))
-            {
-                health.error(e);
+                .map(|e| (Subject::Daemon, e));
+            for (subject, e) in refused.into_iter().chain(rejected).chain(learned) {
+                health.error_about(subject, e);
             }
             match drained {
                 Ok(n) => health.add_with_rate("frame_pairs_in", n as u64),

@@ -162,13 +162,26 @@ pub fn read_png(path: &Path) -> Result<(u32, u32, PixelFormat, Vec<u8>), RgbErro
 
 /// Writes an 8-bit RGB PNG (for recordings and tests).
 pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), RgbError> {
+    write_png(path, width, height, png::ColorType::Rgb, rgb)
+}
+
+/// Writes an 8-bit PNG of `color` (RGB or gray), fast compression: recordings must keep up
+/// with the camera.
+pub fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    color: png::ColorType,
+    pixels: &[u8],
+) -> Result<(), RgbError> {
     let file = std::fs::File::create(path).map_err(|e| file_error(path, e))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_color(color);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(|e| file_error(path, e))?;
     writer
-        .write_image_data(rgb)
+        .write_image_data(pixels)
         .map_err(|e| file_error(path, e))?;
     writer.finish().map_err(|e| file_error(path, e))
 }

@@ -1,0 +1,597 @@
+//! `evsbox record --out DIR [--duration S]`: records what the capture daemon publishes — the
+//! event stream (re-encoded as EVT 3.0 RAW, trigger edges included), the RGB frames (PNG) and
+//! their index with each frame's event-clock time — into the dataset layout of a session
+//! (`events.raw`, `rgb/frames.csv`, `rgb/*.png`, docs/dataset.md), so that `evsbox replay DIR`
+//! or a dataset's session can feed it back through capture.
+//!
+//! Nothing is lost silently: chunks or frames missed on the way (the subscriber's buffer
+//! overflowed) are counted from the publishers' sequence numbers and reported, as are frames
+//! the PNG writers could not keep up with. The recording is written into `DIR.partial` and
+//! renamed to `DIR` when complete, with a versioned manifest (`recording.json`).
+//!
+//! Owns: the recording layout and its writer. Never: talks to the cameras (capture does).
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use evsbox_capture::codec::evt3::Evt3Encoder;
+use evsbox_capture::codec::{AnyEncoder, CdEvent, Event, EventFormat, TriggerEvent};
+use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_capture::rgb::folder::{write_png, INDEX_FILE, INDEX_HEADER};
+use evsbox_schemas::capture_to_preprocess::{
+    EventChunkHeader, EventKind, PackedEvent, PairingState, PixelFormat, RgbFrameHeader,
+};
+
+/// Manifest file of a recording.
+pub const MANIFEST_FILE: &str = "recording.json";
+/// Manifest format version written; readers refuse newer ones.
+pub const RECORDING_VERSION: u32 = 1;
+/// Frames waiting for the PNG writers before new ones are dropped (and counted).
+const FRAME_QUEUE: usize = 64;
+/// PNG writer threads.
+const PNG_WRITERS: usize = 2;
+
+/// What a recording holds (`recording.json`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct RecordingManifest {
+    /// Always "evsbox-recording".
+    pub format: String,
+    /// [`RECORDING_VERSION`].
+    pub version: u32,
+    /// Event file, relative to the recording.
+    pub events: String,
+    /// RGB folder, relative to the recording ("" when no frame came).
+    pub rgb: String,
+    /// Sensor geometry of the events.
+    pub width: u16,
+    /// Sensor geometry of the events.
+    pub height: u16,
+    /// CD events recorded.
+    pub cd_events: u64,
+    /// Trigger edges recorded.
+    pub triggers: u64,
+    /// Event chunks recorded.
+    pub chunks: u64,
+    /// RGB frames recorded.
+    pub rgb_frames: u64,
+    /// Event chunks lost before they reached the recorder (sequence gaps).
+    pub missed_chunks: u64,
+    /// RGB frames lost before they reached the recorder (sequence gaps).
+    pub missed_frames: u64,
+    /// RGB frames dropped because the PNG writers fell behind, or that could not be written.
+    pub dropped_frames: u64,
+    /// RGB frames not recorded because their pixel format has no PNG form here.
+    pub unsupported_frames: u64,
+    /// Decode errors capture reported while this was recorded.
+    pub decode_errors: u64,
+    /// Event time of the first and last event, µs.
+    pub first_t_us: u64,
+    /// Event time of the last event, µs.
+    pub last_t_us: u64,
+    /// Wall-clock seconds recorded.
+    pub duration_s: f64,
+}
+
+impl RecordingManifest {
+    /// Everything that did not make it into the recording.
+    pub fn lost(&self) -> u64 {
+        self.missed_chunks + self.missed_frames + self.dropped_frames + self.unsupported_frames
+    }
+}
+
+/// Why a recording could not be made or read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    /// The output exists.
+    #[error("{0} exists: choose another --out or remove it")]
+    Exists(PathBuf),
+    /// File-system error.
+    #[error("{path}: {source}")]
+    Io {
+        /// Path.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Writing the event file failed.
+    #[error("events: {0}")]
+    Raw(#[from] evsbox_capture::raw_file::RawFileError),
+    /// Encoding events failed.
+    #[error("events: {0}")]
+    Encode(#[from] evsbox_capture::codec::EncodeError),
+    /// Not a recording, or a newer one.
+    #[error("{path}: {message}")]
+    Manifest {
+        /// Manifest path.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
+    move |source| RecordError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+struct FrameJob {
+    file: PathBuf,
+    width: u32,
+    height: u32,
+    color: png::ColorType,
+    pixels: Vec<u8>,
+}
+
+/// A recording being written.
+pub struct Recorder {
+    out: PathBuf,
+    partial: PathBuf,
+    raw: Option<(RawWriter, AnyEncoder)>,
+    events: Vec<Event>,
+    bytes: Vec<u8>,
+    index: String,
+    frames: Option<mpsc::SyncSender<FrameJob>>,
+    writers: Vec<std::thread::JoinHandle<u64>>,
+    started: Instant,
+    /// Counters so far.
+    pub manifest: RecordingManifest,
+}
+
+impl Recorder {
+    /// Starts a recording that will become `out`; refuses an existing `out`.
+    pub fn create(out: &Path) -> Result<Self, RecordError> {
+        if out.exists() {
+            return Err(RecordError::Exists(out.to_path_buf()));
+        }
+        let mut partial = out.as_os_str().to_owned();
+        partial.push(".partial");
+        let partial = PathBuf::from(partial);
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+        }
+        std::fs::create_dir_all(partial.join("rgb")).map_err(io(&partial))?;
+        let (sender, receiver) = mpsc::sync_channel::<FrameJob>(FRAME_QUEUE);
+        let receiver = std::sync::Arc::new(std::sync::Mutex::new(receiver));
+        let writers = (0..PNG_WRITERS)
+            .map(|_| {
+                let receiver = receiver.clone();
+                std::thread::spawn(move || {
+                    let mut failed = 0u64;
+                    loop {
+                        let job = match receiver.lock() {
+                            Ok(r) => r.recv(),
+                            Err(_) => break,
+                        };
+                        let Ok(job) = job else { break };
+                        if let Err(e) =
+                            write_png(&job.file, job.width, job.height, job.color, &job.pixels)
+                        {
+                            tracing::error!(error = %e, "RGB frame not written");
+                            failed += 1;
+                        }
+                    }
+                    failed
+                })
+            })
+            .collect();
+        Ok(Self {
+            out: out.to_path_buf(),
+            partial,
+            raw: None,
+            events: Vec::new(),
+            bytes: Vec::new(),
+            index: format!("{INDEX_HEADER}\n"),
+            frames: Some(sender),
+            writers,
+            started: Instant::now(),
+            manifest: RecordingManifest {
+                format: "evsbox-recording".into(),
+                version: RECORDING_VERSION,
+                events: "events.raw".into(),
+                ..RecordingManifest::default()
+            },
+        })
+    }
+
+    /// Appends one event chunk.
+    pub fn on_chunk(
+        &mut self,
+        header: &EventChunkHeader,
+        events: &[PackedEvent],
+    ) -> Result<(), RecordError> {
+        if self.raw.is_none() {
+            let path = self.partial.join("events.raw");
+            let mut raw_header = RawHeader::new(EventFormat::Evt3, header.width, header.height);
+            raw_header.set("evsbox_recorded_by", "evsbox record");
+            let writer = RawWriter::create(&path, &raw_header)?;
+            self.raw = Some((writer, AnyEncoder::Evt3(Evt3Encoder::new(header.width))));
+            self.manifest.width = header.width;
+            self.manifest.height = header.height;
+            self.manifest.first_t_us = header.first_t_us;
+        }
+        self.events.clear();
+        for e in events {
+            let t_us = header.base_t_us + e.dt_us as u64;
+            self.events.push(match e.kind() {
+                EventKind::Cd => Event::Cd(CdEvent {
+                    t_us,
+                    x: e.x(),
+                    y: e.y(),
+                    polarity: e.polarity(),
+                }),
+                EventKind::ExtTrigger => Event::Trigger(TriggerEvent {
+                    t_us,
+                    channel: e.x() as u8,
+                    edge: e.edge(),
+                }),
+            });
+        }
+        if let Some((writer, encoder)) = &mut self.raw {
+            self.bytes.clear();
+            encoder.encode(&self.events, &mut self.bytes)?;
+            writer.write_payload(&self.bytes)?;
+        }
+        self.manifest.chunks += 1;
+        self.manifest.cd_events += header.cd_count as u64;
+        self.manifest.triggers += header.trigger_count as u64;
+        self.manifest.decode_errors = header.decode_errors_total;
+        if !events.is_empty() {
+            self.manifest.last_t_us = self.manifest.last_t_us.max(header.last_t_us);
+        }
+        Ok(())
+    }
+
+    /// Appends one RGB frame (queued for a PNG writer; counted as dropped when they lag).
+    pub fn on_frame(&mut self, header: &RgbFrameHeader, pixels: &[u8]) {
+        let format = PixelFormat::from_u32(header.pixel_format);
+        let (color, channels) = match format {
+            Some(PixelFormat::Rgb8) | Some(PixelFormat::Bgr8) => (png::ColorType::Rgb, 3),
+            Some(PixelFormat::Mono8) => (png::ColorType::Grayscale, 1),
+            _ => {
+                self.manifest.unsupported_frames += 1;
+                return;
+            }
+        };
+        let (w, h) = (header.width as usize, header.height as usize);
+        let stride = header.stride as usize;
+        let row = w * channels;
+        if stride < row || pixels.len() < stride * h.saturating_sub(1) + row {
+            self.manifest.dropped_frames += 1;
+            return;
+        }
+        let mut tight = Vec::with_capacity(row * h);
+        for y in 0..h {
+            tight.extend_from_slice(&pixels[y * stride..y * stride + row]);
+        }
+        if format == Some(PixelFormat::Bgr8) {
+            for px in tight.chunks_exact_mut(3) {
+                px.swap(0, 2);
+            }
+        }
+        let name = format!("{:06}.png", header.frame_id);
+        let job = FrameJob {
+            file: self.partial.join("rgb").join(&name),
+            width: header.width,
+            height: header.height,
+            color,
+            pixels: tight,
+        };
+        let Some(frames) = &self.frames else { return };
+        match frames.try_send(job) {
+            Ok(()) => {
+                let event_t = if header.pairing == PairingState::Paired as u32 {
+                    header.event_clock_t_us.to_string()
+                } else {
+                    String::new()
+                };
+                self.index.push_str(&format!(
+                    "{},{},{},{},{}\n",
+                    header.frame_id, header.device_timestamp_ns, event_t, header.exposure_us, name
+                ));
+                self.manifest.rgb_frames += 1;
+            }
+            Err(_) => self.manifest.dropped_frames += 1,
+        }
+    }
+
+    /// Completes the recording: flushes the writers, writes the index and manifest, renames
+    /// `DIR.partial` to `DIR`. `missed_*` come from the subscribers' sequence numbers.
+    pub fn finish(
+        mut self,
+        missed_chunks: u64,
+        missed_frames: u64,
+    ) -> Result<RecordingManifest, RecordError> {
+        self.frames = None; // the writers end when the queue is drained
+        for writer in std::mem::take(&mut self.writers) {
+            self.manifest.dropped_frames += writer.join().unwrap_or(0);
+        }
+        match self.raw.take() {
+            Some((writer, _)) => writer.finish()?,
+            None => {
+                // No event came: still a valid (empty) RAW file, so that replay says so.
+                let path = self.partial.join("events.raw");
+                RawWriter::create(&path, &RawHeader::new(EventFormat::Evt3, 0, 0))?.finish()?;
+            }
+        }
+        if self.manifest.rgb_frames > 0 {
+            let index = self.partial.join("rgb").join(INDEX_FILE);
+            std::fs::write(&index, &self.index).map_err(io(&index))?;
+            self.manifest.rgb = "rgb".into();
+        } else {
+            let _ = std::fs::remove_dir(self.partial.join("rgb"));
+        }
+        self.manifest.missed_chunks = missed_chunks;
+        self.manifest.missed_frames = missed_frames;
+        self.manifest.duration_s = self.started.elapsed().as_secs_f64();
+        let manifest_path = self.partial.join(MANIFEST_FILE);
+        let json = serde_json::to_string_pretty(&self.manifest).unwrap_or_default();
+        std::fs::write(&manifest_path, json).map_err(io(&manifest_path))?;
+        std::fs::File::open(&manifest_path)
+            .and_then(|f| f.sync_all())
+            .map_err(io(&manifest_path))?;
+        std::fs::rename(&self.partial, &self.out).map_err(io(&self.out))?;
+        if let Some(parent) = self.out.parent() {
+            let _ = std::fs::File::open(parent).and_then(|d| d.sync_all());
+        }
+        Ok(self.manifest.clone())
+    }
+}
+
+/// Reads a recording's manifest; refuses newer versions and other files.
+pub fn read_manifest(dir: &Path) -> Result<RecordingManifest, RecordError> {
+    let path = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let manifest: RecordingManifest =
+        serde_json::from_str(&text).map_err(|e| RecordError::Manifest {
+            path: path.clone(),
+            message: format!("not a recording manifest: {e}"),
+        })?;
+    if manifest.format != "evsbox-recording" {
+        return Err(RecordError::Manifest {
+            path,
+            message: format!("format is {:?}, not evsbox-recording", manifest.format),
+        });
+    }
+    if manifest.version > RECORDING_VERSION {
+        return Err(RecordError::Manifest {
+            path,
+            message: format!(
+                "version {} is newer than this evsbox reads ({RECORDING_VERSION}): update evsbox",
+                manifest.version
+            ),
+        });
+    }
+    Ok(manifest)
+}
+
+/// Records the capture daemon's output of `config`'s domain into `out` for `duration` (or
+/// until `stop` is set), printing progress every second to stderr.
+pub fn record(
+    config: &evsbox_runtime::config::EvsboxConfig,
+    out: &Path,
+    duration: Option<Duration>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<RecordingManifest> {
+    use evsbox_runtime::ipc::{create_node, Inbox};
+    use evsbox_schemas::services::{EVENTS, RGB_FRAMES};
+    use std::sync::atomic::Ordering;
+
+    if out.exists() {
+        return Err(RecordError::Exists(out.to_path_buf()).into());
+    }
+    let node = create_node(config, &format!("evsbox-record-{}", std::process::id()))?;
+    let events: Inbox<PackedEvent, EventChunkHeader> = Inbox::open(&node, &EVENTS)?;
+    let rgb: Inbox<u8, RgbFrameHeader> = Inbox::open(&node, &RGB_FRAMES)?;
+    // Created once subscribed: `DIR.partial` existing means nothing published from now on is
+    // missed.
+    let mut recorder = Recorder::create(out)?;
+    let started = Instant::now();
+    let mut last_report = Instant::now();
+    let mut failure: Option<RecordError> = None;
+    eprintln!("evsbox record: recording into {} …", out.display());
+    while !stop.load(Ordering::Relaxed) && duration.is_none_or(|d| started.elapsed() < d) {
+        let mut got = 0;
+        got += events.drain(
+            |h, e| {
+                if failure.is_none() {
+                    if let Err(err) = recorder.on_chunk(h, e) {
+                        failure = Some(err);
+                    }
+                }
+            },
+            |e| tracing::warn!(error = %e, "event chunk refused"),
+        )?;
+        got += rgb.drain(
+            |h, p| recorder.on_frame(h, p),
+            |e| tracing::warn!(error = %e, "RGB frame refused"),
+        )?;
+        if let Some(err) = failure.take() {
+            return Err(err.into());
+        }
+        if last_report.elapsed() >= Duration::from_secs(1) {
+            let m = &recorder.manifest;
+            eprintln!(
+                "evsbox record: {:.0} s, {} events, {} triggers, {} frames, {} lost",
+                started.elapsed().as_secs_f64(),
+                m.cd_events,
+                m.triggers,
+                m.rgb_frames,
+                m.dropped_frames
+                    + m.unsupported_frames
+                    + events.sequence().missed
+                    + rgb.sequence().missed
+            );
+            last_report = Instant::now();
+        }
+        if got == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    let manifest = recorder.finish(events.sequence().missed, rgb.sequence().missed)?;
+    Ok(manifest)
+}
+
+/// The configuration that replays recording `dir` through capture: `config`'s merged
+/// settings with the capture section pointed at the recording (events, RGB folder when there
+/// is one, sensor geometry), as TOML for `--config`.
+pub fn replay_overlay(
+    config: &evsbox_runtime::config::EvsboxConfig,
+    dir: &Path,
+    fast: bool,
+    looping: bool,
+) -> Result<String, RecordError> {
+    let manifest = read_manifest(dir)?;
+    let dir = std::fs::canonicalize(dir).map_err(io(dir))?;
+    let mut merged = config.merged().clone();
+    let capture = merged
+        .entry("capture")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let toml::Value::Table(capture) = capture {
+        let mut set = |key: &str, value: toml::Value| {
+            capture.insert(key.to_string(), value);
+        };
+        set("event_source", "raw-replay".into());
+        set(
+            "replay_file",
+            dir.join(&manifest.events).display().to_string().into(),
+        );
+        set(
+            "replay_pacing",
+            if fast { "fast" } else { "realtime" }.into(),
+        );
+        set("replay_loop", looping.into());
+        set("width", i64::from(manifest.width).into());
+        set("height", i64::from(manifest.height).into());
+        if manifest.rgb.is_empty() {
+            set("rgb_source", "none".into());
+        } else {
+            set("rgb_source", "folder".into());
+            set(
+                "rgb_folder",
+                dir.join(&manifest.rgb).display().to_string().into(),
+            );
+        }
+    }
+    Ok(toml::to_string(&merged).unwrap_or_default())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evsbox_capture::codec::{AnyDecoder, Polarity};
+    use evsbox_capture::raw_file::RawReader;
+    use evsbox_schemas::capture_to_preprocess::{Polarity as P, TriggerEdge as E};
+
+    fn chunk(base: u64, events: &[PackedEvent]) -> EventChunkHeader {
+        let mut h = EventChunkHeader::zeroed();
+        h.base_t_us = base;
+        h.first_t_us = base + events.first().map_or(0, |e| e.dt_us as u64);
+        h.last_t_us = base + events.last().map_or(0, |e| e.dt_us as u64);
+        h.cd_count = events.iter().filter(|e| e.kind() == EventKind::Cd).count() as u32;
+        h.trigger_count = events.len() as u32 - h.cd_count;
+        h.width = 64;
+        h.height = 48;
+        h
+    }
+
+    #[test]
+    fn chunks_and_frames_round_trip_through_the_recording_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("rec");
+        let mut recorder = Recorder::create(&out).unwrap();
+        let a = [
+            PackedEvent::cd(0, 3, 4, P::On),
+            PackedEvent::trigger(5, 0, E::Rising),
+            PackedEvent::cd(9, 63, 47, P::Off),
+        ];
+        let b = [
+            PackedEvent::cd(100, 10, 11, P::On),
+            PackedEvent::trigger(150, 0, E::Falling),
+        ];
+        recorder.on_chunk(&chunk(1_000, &a), &a).unwrap();
+        recorder.on_chunk(&chunk(2_000, &b), &b).unwrap();
+        let mut frame = RgbFrameHeader::zeroed();
+        frame.frame_id = 7;
+        frame.device_timestamp_ns = 123;
+        frame.event_clock_t_us = 1_005;
+        frame.pairing = PairingState::Paired as u32;
+        frame.pixel_format = PixelFormat::Bgr8 as u32;
+        frame.width = 2;
+        frame.height = 2;
+        frame.stride = 8; // padded rows
+        frame.exposure_us = 900;
+        let pixels = [1, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12, 0, 0];
+        recorder.on_frame(&frame, &pixels);
+        frame.pixel_format = PixelFormat::Yuyv as u32;
+        recorder.on_frame(&frame, &pixels);
+        let manifest = recorder.finish(2, 0).unwrap();
+        assert!(!dir.path().join("rec.partial").exists());
+        assert_eq!(read_manifest(&out).unwrap(), manifest);
+        assert_eq!(
+            (manifest.cd_events, manifest.triggers, manifest.rgb_frames),
+            (3, 2, 1)
+        );
+        assert_eq!(
+            (manifest.missed_chunks, manifest.unsupported_frames),
+            (2, 1)
+        );
+        assert_eq!(manifest.lost(), 3);
+
+        let mut reader = RawReader::open(&out.join("events.raw")).unwrap();
+        let mut bytes = vec![0u8; 1 << 16];
+        let n = reader.read_payload(&mut bytes).unwrap();
+        let mut decoder = AnyDecoder::new(EventFormat::Evt3, 64, 48);
+        let mut sink: Vec<Event> = Vec::new();
+        decoder.decode(&bytes[..n], &mut sink);
+        decoder.finish();
+        let times: Vec<u64> = sink.iter().map(|e| e.t_us()).collect();
+        assert_eq!(times, vec![1_000, 1_005, 1_009, 2_100, 2_150]);
+        assert_eq!(
+            sink[2],
+            Event::Cd(CdEvent {
+                t_us: 1_009,
+                x: 63,
+                y: 47,
+                polarity: Polarity::Off
+            })
+        );
+
+        let index = std::fs::read_to_string(out.join("rgb").join(INDEX_FILE)).unwrap();
+        assert_eq!(
+            index,
+            format!("{INDEX_HEADER}\n7,123,1005,900,000007.png\n")
+        );
+        let (w, h, format, data) =
+            evsbox_capture::rgb::folder::read_png(&out.join("rgb/000007.png")).unwrap();
+        assert_eq!((w, h, format), (2, 2, PixelFormat::Rgb8));
+        assert_eq!(
+            data,
+            vec![3, 2, 1, 6, 5, 4, 9, 8, 7, 12, 11, 10],
+            "BGR → RGB, padding gone"
+        );
+    }
+
+    #[test]
+    fn an_existing_output_and_a_newer_manifest_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(matches!(
+            Recorder::create(dir.path()),
+            Err(RecordError::Exists(_))
+        ));
+        std::fs::write(
+            dir.path().join(MANIFEST_FILE),
+            r#"{"format":"evsbox-recording","version":9,"events":"events.raw","rgb":"","width":1,"height":1,"cd_events":0,"triggers":0,"chunks":0,"rgb_frames":0,"missed_chunks":0,"missed_frames":0,"dropped_frames":0,"unsupported_frames":0,"decode_errors":0,"first_t_us":0,"last_t_us":0,"duration_s":0}"#,
+        )
+        .unwrap();
+        let err = read_manifest(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("newer") && err.contains("update evsbox"),
+            "{err}"
+        );
+    }
+}
