@@ -2,8 +2,9 @@
 //! it restarted while the others keep running (same processes), and within 2 s of the kill the
 //! pipeline produces output again: the mapserver receives dynamic-feature messages from the
 //! replayed session, and (after the optimizer or gateway died) a phone query over HTTP is
-//! answered by the optimizer. The killed mapserver serves the whole static map again; after the
-//! final stop no shared memory of the domain is left behind.
+//! answered by the optimizer. The killed mapserver serves the whole static map again and takes
+//! its dynamic layers back from disk; after the final stop nothing of the domain is left in
+//! shared memory or iceoryx2's directories.
 
 use std::time::{Duration, Instant};
 
@@ -145,6 +146,10 @@ fn each_killed_daemon_restarts_and_the_pipeline_recovers_within_two_seconds() {
                             metric(mapserver, "static_points"),
                             static_points,
                             "the restarted mapserver serves the whole static map"
+                        );
+                        assert!(
+                            metric(mapserver, "restored_points") > 0.0,
+                            "the restarted mapserver took its dynamic layers back from disk"
                         );
                     }
                     break;

@@ -47,29 +47,7 @@ pub fn parse_camera(text: &str) -> anyhow::Result<CameraArg> {
     })
 }
 
-/// The multipart body and its content type for `image` bytes and the `request` JSON.
-pub fn multipart_body(
-    image: &[u8],
-    image_name: &str,
-    request: &serde_json::Value,
-) -> (String, Vec<u8>) {
-    let boundary = format!(
-        "evsbox-{:016x}",
-        std::process::id() as u64 ^ 0x9e37_79b9_7f4a_7c15
-    );
-    let content_type = if image.starts_with(b"\x89PNG") {
-        "image/png"
-    } else {
-        "image/jpeg"
-    };
-    let mut body = Vec::new();
-    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\nContent-Type: application/json\r\n\r\n").as_bytes());
-    body.extend_from_slice(request.to_string().as_bytes());
-    body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"{image_name}\"\r\nContent-Type: {content_type}\r\n\r\n").as_bytes());
-    body.extend_from_slice(image);
-    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
+pub use evsbox_gateway::api::multipart_body;
 
 /// Sends one query; returns the HTTP status and the JSON answer.
 pub fn query(

@@ -20,4 +20,5 @@ pub mod session;
 pub mod solid;
 pub mod texture;
 pub mod venue;
+pub mod views;
 pub mod walkers;

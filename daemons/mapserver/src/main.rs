@@ -60,6 +60,12 @@ fn main() -> anyhow::Result<()> {
         Ok(None) => {}
         Err(e) => daemon.health.error(e),
     }
+    // What survived the previous run (a restart after a crash must not lose the layers).
+    let (restored, _) = server.layers();
+    daemon.health.set_counter(
+        "restored_points",
+        (restored.dynamic + restored.scene_update) as u64,
+    );
     if server.static_points() > 0 {
         daemon.health.note(&format!(
             "static map v{} with {} points",

@@ -15,17 +15,14 @@ use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use nalgebra::{Isometry3, Point3, Vector3};
 
 use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
 use evsbox_mapserver::static_map::model::{Image, Observation, Point, TrackElement};
 use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::Method;
-use evsbox_sim::lighting::LightingKind;
-use evsbox_sim::render::{render, Rays, Shot};
-use evsbox_sim::venue::{ScenePreset, Venue};
-use evsbox_vision::camera::PinholeCamera;
+use evsbox_sim::venue::ScenePreset;
+use evsbox_sim::views::{office_ring_pose, phone_like, shoot};
 use evsbox_vision::features::{
     rgb_to_gray, DescriptorKind, FeatureExtractor, GrayImage, OrbExtractor,
 };
@@ -43,54 +40,17 @@ fn xorshift(seed: u64) -> impl FnMut() -> u64 {
     }
 }
 
-/// A view of the office from the ring around its centre, looking outward.
-fn ring_pose(angle: f64, height: f64) -> Isometry3<f64> {
-    let eye = Point3::new(5.0 + 0.8 * angle.cos(), 3.5 + 0.8 * angle.sin(), height);
-    evsbox_sim::rig::camera_looking(&eye, &Vector3::new(angle.cos(), angle.sin(), -0.1))
-}
-
-fn shoot(camera: PinholeCamera, pose: Isometry3<f64>, seed: u64) -> Vec<u8> {
-    let venue = Venue::new(ScenePreset::Office, 1);
-    let scene = venue.static_scene(0.0);
-    let lighting = venue.lighting(LightingKind::Day);
-    let rays = Rays::new(camera, 1);
-    let layer = render(&Shot {
-        rays: &rays,
-        world_from_camera: pose,
-        solids: &scene,
-        lighting: &lighting,
-    });
-    let exposure = evsbox_sim::exposure::auto_exposure(&layer.radiance, 100, 33_000);
-    evsbox_sim::exposure::develop(
-        &layer.radiance,
-        exposure,
-        &mut evsbox_sim::rng::stream(seed, "bench"),
-    )
-}
-
-fn phone(width: u32, height: u32) -> PinholeCamera {
-    let f = 0.8 * width as f64;
-    PinholeCamera::ideal(
-        width,
-        height,
-        f,
-        f,
-        (width as f64 - 1.0) / 2.0,
-        (height as f64 - 1.0) / 2.0,
-    )
-}
-
 /// The office views built into a map, padded to `MAP_POINTS` with images of random points.
 fn million_point_map() -> MappedMap {
-    let camera = phone(640, 480);
+    let camera = phone_like(640, 480);
     let inputs: Vec<PosedInput> = (0..36)
         .map(|k| {
-            let pose = ring_pose(k as f64 / 36.0 * std::f64::consts::TAU, 1.5);
+            let pose = office_ring_pose(k as f64 / 36.0 * std::f64::consts::TAU, 1.5);
             PosedInput {
                 name: format!("office/{k}.png"),
                 camera,
                 world_from_camera: pose,
-                rgb: shoot(camera, pose, k),
+                rgb: shoot(ScenePreset::Office, camera, pose, k),
             }
         })
         .collect();
@@ -182,10 +142,10 @@ fn latency(c: &mut Criterion) {
     let mut whole = with_retrieval.clone();
     whole.covisibility = None;
     let dynamic = LayerPoints::empty(DescriptorKind::Orb);
-    let truth = ring_pose(0.3, 1.45);
+    let truth = office_ring_pose(0.3, 1.45);
     for (width, height, brute_force) in [(640u32, 480u32, true), (1920, 1440, false)] {
-        let camera = phone(width, height);
-        let gray = rgb_to_gray(&shoot(camera, truth, 99));
+        let camera = phone_like(width, height);
+        let gray = rgb_to_gray(&shoot(ScenePreset::Office, camera, truth, 99));
         let image = GrayImage::new(width as usize, height as usize, &gray).expect("sizes agree");
         let mut orb = OrbExtractor::new(2000).expect("ORB");
         let answer = localize(

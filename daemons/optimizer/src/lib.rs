@@ -7,6 +7,7 @@
 //! Owns: the `[optimizer]` section and request validation. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod guided;
 pub mod localize;
 pub mod retrieval;
 

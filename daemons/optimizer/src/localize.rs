@@ -28,6 +28,7 @@ use evsbox_vision::fusion::{
 use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
 use evsbox_vision::xfeat::CosineMatcher;
 
+use crate::guided::{guided_matches, GuidedSettings};
 use crate::retrieval::{strongest, subset, CovisibilityIndex, RetrievalSettings};
 use crate::Method;
 
@@ -211,6 +212,8 @@ pub struct LocalizeSettings {
     pub joint: JointSettings,
     /// Retrieval in large static maps.
     pub retrieval: RetrievalSettings,
+    /// Guided matching of the dynamic layer.
+    pub guided: GuidedSettings,
 }
 
 fn match_descriptors(
@@ -331,10 +334,12 @@ pub fn localize(
         .map(|k| Point2::new(k.x as f64, k.y as f64))
         .collect();
     let static_pairs = matches(&features, static_layer, &settings.retrieval)?;
-    let dynamic_pairs = if method == Method::Static {
-        Vec::new()
-    } else {
-        matches(&features, dynamic_layer, &settings.retrieval)?
+    // CVPO and joint match the dynamic layer guided by P_s when there is one (see guided.rs);
+    // direct, the DirectEVS-like baseline, matches everything against everything.
+    let dynamic_pairs = match method {
+        Method::Static => Vec::new(),
+        Method::Direct => matches(&features, dynamic_layer, &settings.retrieval)?,
+        Method::Cvpo | Method::Joint => Vec::new(), // after P_s, below
     };
     let not_localized = |why: String| LocalizeError::NotLocalized(why);
     match method {
@@ -411,6 +416,17 @@ pub fn localize(
                 &settings.pnp,
                 "static map",
             );
+            let dynamic_pairs = match &s.solution {
+                Some(p_s) => guided_matches(
+                    camera,
+                    &p_s.world_from_camera,
+                    &keypoints,
+                    &features.descriptors,
+                    dynamic_layer,
+                    &settings.guided,
+                ),
+                None => matches(&features, dynamic_layer, &settings.retrieval)?,
+            };
             let d = fit(
                 camera,
                 &keypoints,

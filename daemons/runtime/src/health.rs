@@ -271,26 +271,34 @@ mod tests {
     fn errors_about_a_frame_or_query_carry_its_id_as_a_field() {
         use tracing_subscriber::layer::SubscriberExt;
         let fields = Fields::default();
-        let subscriber = tracing_subscriber::registry().with(fields.clone());
-        tracing::subscriber::with_default(subscriber, || {
-            // Another test thread may have hit these call sites with no subscriber, which
-            // caches "never interested"; ask again now that this one listens.
-            tracing::callsite::rebuild_interest_cache();
-            let mut health = Health::new("depth");
-            health.error_about(Subject::Frame(83), "tracks without their pair");
-            std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
-            health.error_about(Subject::Query(17), "reply lost");
-            std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
-            health.error("whole daemon");
-            assert_eq!(health.errors_total(), 3);
-        });
-        let lines = fields.0.lock().unwrap().clone();
+        // Global, not scoped: a scoped subscriber misses call sites that another test thread
+        // hit first with none (tracing caches "never interested" per call site). Other tests'
+        // lines are told apart by their daemon name.
+        tracing::subscriber::set_global_default(
+            tracing_subscriber::registry().with(fields.clone()),
+        )
+        .expect("only this test installs a subscriber");
+        let mut health = Health::new("fields-test");
+        health.error_about(Subject::Frame(83), "tracks without their pair");
+        std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
+        health.error_about(Subject::Query(17), "reply lost");
+        std::thread::sleep(ERROR_LOG_PERIOD + Duration::from_millis(10));
+        health.error("whole daemon");
+        assert_eq!(health.errors_total(), 3);
+        let lines: Vec<String> = fields
+            .0
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|l| l.contains("daemon=fields-test"))
+            .cloned()
+            .collect();
         assert_eq!(
             lines,
             vec![
-                "message=error daemon=depth frame_id=83 error=tracks without their pair",
-                "message=error daemon=depth query_id=17 error=reply lost",
-                "message=error daemon=depth error=whole daemon",
+                "message=error daemon=fields-test frame_id=83 error=tracks without their pair",
+                "message=error daemon=fields-test query_id=17 error=reply lost",
+                "message=error daemon=fields-test error=whole daemon",
             ]
         );
     }

@@ -1,0 +1,191 @@
+//! Guided matching of the dynamic layer: with a pose for the query (P_s, or the phone's own
+//! VIO prior), a dynamic point can only match a query feature near where it projects. Matching
+//! every dynamic point against the whole image instead finds "matches" to people the phone
+//! does not even face (measured on the synthetic concourse: none of the dynamic matches was
+//! within 8 px of its true projection, most lay behind the camera), which then poison P_d.
+//!
+//! The search radius of a point is 3 σ of its 3D covariance seen from the guess, plus a margin
+//! for the guess's own error, capped; the best descriptor inside the radius must pass the
+//! matcher's threshold and be clearly better than the second best (ratio test within the
+//! window).
+//!
+//! Owns: the guided search. Never: solves poses.
+
+use nalgebra::{Isometry3, Point2};
+
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{DescriptorKind, Descriptors};
+
+use crate::localize::LayerPoints;
+
+/// Knobs of the guided search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GuidedSettings {
+    /// Added to every radius for the guess's own error, px.
+    pub margin_px: f64,
+    /// Largest radius, px.
+    pub max_radius_px: f64,
+    /// Best / second-best distance inside the window must be below this.
+    pub ratio: f32,
+}
+
+impl Default for GuidedSettings {
+    fn default() -> Self {
+        Self {
+            margin_px: 12.0,
+            max_radius_px: 80.0,
+            ratio: 0.9,
+        }
+    }
+}
+
+/// Descriptor distance in 0..1 (ORB: Hamming bits / 256; XFeat: 1 − cosine similarity).
+fn distance(kind: DescriptorKind, a: &[u8], b: &[u8]) -> f32 {
+    match kind {
+        DescriptorKind::Orb => {
+            let bits: u32 = a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum();
+            bits as f32 / 256.0
+        }
+        DescriptorKind::XFeat => {
+            let dot: f32 = a
+                .chunks_exact(4)
+                .zip(b.chunks_exact(4))
+                .map(|(x, y)| {
+                    f32::from_le_bytes([x[0], x[1], x[2], x[3]])
+                        * f32::from_le_bytes([y[0], y[1], y[2], y[3]])
+                })
+                .sum();
+            1.0 - dot
+        }
+    }
+}
+
+/// Largest accepted distance (the brute-force matchers' thresholds: 64 bits, similarity 0.82).
+fn max_distance(kind: DescriptorKind) -> f32 {
+    match kind {
+        DescriptorKind::Orb => 64.0 / 256.0,
+        DescriptorKind::XFeat => 1.0 - 0.82,
+    }
+}
+
+/// (query index, layer index) pairs of `layer`'s points seen from `world_from_camera` by
+/// `camera`, each matched only with query keypoints inside its search window.
+pub fn guided_matches(
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    keypoints: &[Point2<f64>],
+    query: &Descriptors,
+    layer: &LayerPoints,
+    settings: &GuidedSettings,
+) -> Vec<(u32, u32)> {
+    let kind = query.kind;
+    if layer.descriptors.kind != kind || query.len() != keypoints.len() {
+        return Vec::new();
+    }
+    let camera_from_world = world_from_camera.inverse();
+    let (w, h) = (camera.width as f64, camera.height as f64);
+    let mut best_for_query: Vec<Option<(f32, u32)>> = vec![None; keypoints.len()];
+    for (t, position) in layer.positions.iter().enumerate() {
+        let in_camera = camera_from_world * position;
+        if in_camera.z <= 0.1 {
+            continue;
+        }
+        let Some(u) = camera.project(&in_camera) else {
+            continue;
+        };
+        if u.x < 0.0 || u.y < 0.0 || u.x >= w || u.y >= h {
+            continue;
+        }
+        let spread_m = layer.covariances[t]
+            .symmetric_eigenvalues()
+            .max()
+            .max(0.0)
+            .sqrt();
+        let radius = (3.0 * camera.fx * spread_m / in_camera.z + settings.margin_px)
+            .min(settings.max_radius_px);
+        let train = layer.descriptors.get(t);
+        let (mut best, mut second) = ((f32::MAX, usize::MAX), f32::MAX);
+        for (q, k) in keypoints.iter().enumerate() {
+            if (k - u).norm_squared() > radius * radius {
+                continue;
+            }
+            let d = distance(kind, query.get(q), train);
+            if d < best.0 {
+                second = best.0;
+                best = (d, q);
+            } else if d < second {
+                second = d;
+            }
+        }
+        if best.1 == usize::MAX || best.0 > max_distance(kind) {
+            continue;
+        }
+        if second < f32::MAX && best.0 >= settings.ratio * second {
+            continue;
+        }
+        // One point per query feature: the closest descriptor wins.
+        let slot = &mut best_for_query[best.1];
+        if slot.is_none_or(|(d, _)| best.0 < d) {
+            *slot = Some((best.0, t as u32));
+        }
+    }
+    best_for_query
+        .iter()
+        .enumerate()
+        .filter_map(|(q, m)| m.map(|(_, t)| (q as u32, t)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Point3};
+
+    fn descriptor(seed: u8) -> [u8; 32] {
+        let mut d = [0u8; 32];
+        for (i, b) in d.iter_mut().enumerate() {
+            *b = seed.wrapping_mul(37).wrapping_add((i as u8).wrapping_mul(11)) ^ (seed >> 1);
+        }
+        d
+    }
+
+    #[test]
+    fn only_points_in_view_match_and_only_near_their_projection() {
+        let camera = PinholeCamera::ideal(640, 480, 500.0, 500.0, 320.0, 240.0);
+        let pose = Isometry3::identity();
+        let mut layer = LayerPoints::empty(DescriptorKind::Orb);
+        let mut query = Descriptors::empty(DescriptorKind::Orb);
+        let mut keypoints = Vec::new();
+        // Point 0 in view at (320, 240); point 1 behind the camera with the same look as a
+        // query feature; point 2 in view but its twin feature is 200 px away.
+        for (i, (p, sigma)) in [
+            (Point3::new(0.0, 0.0, 5.0), 0.1),
+            (Point3::new(0.0, 0.0, -5.0), 0.1),
+            (Point3::new(1.0, 0.0, 5.0), 0.05),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            layer.positions.push(p);
+            layer.covariances.push(Matrix3::identity() * sigma * sigma);
+            layer.descriptors.push(&descriptor(i as u8 * 50));
+        }
+        for (d, k) in [
+            (0u8, (325.0, 238.0)),
+            (50, (100.0, 100.0)),
+            (100, (420.0, 440.0)),
+        ] {
+            query.push(&descriptor(d));
+            keypoints.push(Point2::new(k.0, k.1));
+        }
+        let pairs = guided_matches(
+            &camera,
+            &pose,
+            &keypoints,
+            &query,
+            &layer,
+            &GuidedSettings::default(),
+        );
+        assert_eq!(pairs, vec![(0, 0)]);
+    }
+}
