@@ -19,6 +19,18 @@ pub fn office_ring_pose(angle: f64, height: f64) -> Isometry3<f64> {
     crate::rig::camera_looking(&eye, &Vector3::new(angle.cos(), angle.sin(), -0.1))
 }
 
+/// `count` views of the office evenly around the ring at 1.5 m, seen by `camera`: (name,
+/// world-from-camera pose, RGB), the reference images of a small real map.
+pub fn office_ring(camera: PinholeCamera, count: usize) -> Vec<(String, Isometry3<f64>, Vec<u8>)> {
+    (0..count)
+        .map(|k| {
+            let pose = office_ring_pose(k as f64 / count as f64 * std::f64::consts::TAU, 1.5);
+            let rgb = shoot(ScenePreset::Office, camera, pose, k as u64);
+            (format!("office/{k}.png"), pose, rgb)
+        })
+        .collect()
+}
+
 /// An ideal phone-like camera of `width`×`height` (focal length 0.8 × width).
 pub fn phone_like(width: u32, height: u32) -> PinholeCamera {
     let f = 0.8 * width as f64;

@@ -21,7 +21,7 @@ use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{LayerPoints, LocalizeSettings};
 use evsbox_optimizer::{answer, MapView, Method};
 use evsbox_sim::venue::ScenePreset;
-use evsbox_sim::views::{office_ring_pose, phone_like, shoot};
+use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
 use evsbox_vision::features::{DescriptorKind, OrbExtractor};
 
 const CLIENTS: usize = 20;
@@ -29,15 +29,13 @@ const QUERIES_PER_ROUND: usize = 40;
 
 fn office_layer() -> LayerPoints {
     let camera = phone_like(640, 480);
-    let inputs: Vec<PosedInput> = (0..36)
-        .map(|k| {
-            let pose = office_ring_pose(k as f64 / 36.0 * std::f64::consts::TAU, 1.5);
-            PosedInput {
-                name: format!("office/{k}.png"),
-                camera,
-                world_from_camera: pose,
-                rgb: shoot(ScenePreset::Office, camera, pose, k),
-            }
+    let inputs: Vec<PosedInput> = office_ring(camera, 36)
+        .into_iter()
+        .map(|(name, world_from_camera, rgb)| PosedInput {
+            name,
+            camera,
+            world_from_camera,
+            rgb,
         })
         .collect();
     let (map, _) = build(&inputs, &BuildOptions::default(), &mut |_, _, _| {})

@@ -22,7 +22,7 @@ use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::Method;
 use evsbox_sim::venue::ScenePreset;
-use evsbox_sim::views::{office_ring_pose, phone_like, shoot};
+use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
 use evsbox_vision::features::{
     rgb_to_gray, DescriptorKind, FeatureExtractor, GrayImage, OrbExtractor,
 };
@@ -43,15 +43,13 @@ fn xorshift(seed: u64) -> impl FnMut() -> u64 {
 /// The office views built into a map, padded to `MAP_POINTS` with images of random points.
 fn million_point_map() -> MappedMap {
     let camera = phone_like(640, 480);
-    let inputs: Vec<PosedInput> = (0..36)
-        .map(|k| {
-            let pose = office_ring_pose(k as f64 / 36.0 * std::f64::consts::TAU, 1.5);
-            PosedInput {
-                name: format!("office/{k}.png"),
-                camera,
-                world_from_camera: pose,
-                rgb: shoot(ScenePreset::Office, camera, pose, k),
-            }
+    let inputs: Vec<PosedInput> = office_ring(camera, 36)
+        .into_iter()
+        .map(|(name, world_from_camera, rgb)| PosedInput {
+            name,
+            camera,
+            world_from_camera,
+            rgb,
         })
         .collect();
     let (mut map, report) = build(&inputs, &BuildOptions::default(), &mut |_, _, _| {})

@@ -144,7 +144,10 @@ mod tests {
     fn descriptor(seed: u8) -> [u8; 32] {
         let mut d = [0u8; 32];
         for (i, b) in d.iter_mut().enumerate() {
-            *b = seed.wrapping_mul(37).wrapping_add((i as u8).wrapping_mul(11)) ^ (seed >> 1);
+            *b = seed
+                .wrapping_mul(37)
+                .wrapping_add((i as u8).wrapping_mul(11))
+                ^ (seed >> 1);
         }
         d
     }
