@@ -484,9 +484,12 @@ pub fn localize(
             // Joint: every inlier of either layer, each with its own covariance. A layer without
             // a pose of its own (too few matches for PnP) still contributes the matches that
             // agree with the fused pose within their image-space uncertainty (3 σ).
+            // Matches guided by P_s agree with it by construction, so that test would let any
+            // of them in: guided dynamic matches count only with a consensus (P_d) of their own.
+            let guided = s.solution.is_some();
             let mut weighted = Vec::new();
             let camera_from_world = fused.world_from_camera.inverse();
-            for fitted in [&s, &d] {
+            for (fitted, unverifiable) in [(&s, false), (&d, guided)] {
                 let candidates: Vec<WeightedMatch> = (0..fitted.points.len())
                     .map(|i| WeightedMatch {
                         point: fitted.points[i],
@@ -498,6 +501,7 @@ pub fn localize(
                     Some(solution) => {
                         weighted.extend(solution.inliers.iter().map(|&i| candidates[i]))
                     }
+                    None if unverifiable => {}
                     None => weighted.extend(candidates.into_iter().filter(|m| {
                         evsbox_vision::fusion::whitened_residual(
                             camera,
