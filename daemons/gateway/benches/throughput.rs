@@ -1,6 +1,6 @@
 //! Phone queries per second through the gateway's HTTP API with 20 concurrent clients (one
-//! device token each, default limits: queue 8, 4 queries/s per device with a burst of 8),
-//! against one client in the same run (the baseline). Behind the gateway the real optimizer
+//! device token each; default queue of 8; the per-device rate limit lifted, or the single
+//! client would measure the limiter), against one client in the same run (the baseline). Behind the gateway the real optimizer
 //! code answers every query on one thread, as the daemon does, against a map built from 36
 //! rendered views of the synthetic office; queries are 640×480 PNG images of the office.
 //!
@@ -151,7 +151,14 @@ fn throughput(c: &mut Criterion) {
         .map(|k| store.issue(&format!("phone-{k}")).expect("token").0)
         .collect();
     let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(8);
-    let state = AppState::new(tokens_path, Limits::default(), jobs_in);
+    // The per-device rate (default 4/s) would make the single client measure the limiter;
+    // here the optimizer's capacity is what is shared.
+    let limits = Limits {
+        rate_per_s: 1000.0,
+        burst: 1000.0,
+        ..Limits::default()
+    };
+    let state = AppState::new(tokens_path, limits, jobs_in);
     // The optimizer: one thread, the daemon's own answer().
     let worker_layer = layer.clone();
     std::thread::spawn(move || {
