@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
-PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1 onnx==1.23.2)
+PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1 onnx==1.23.2 opencv-python-headless==4.10.0.84)
 say() { printf 'test-prereqs: %s\n' "$*"; }
 # systemd-analyze checks the units in deploy/ (tests/systemd_units_install_and_verify_e2e.rs).
 if ! command -v systemd-analyze >/dev/null; then
@@ -15,7 +15,23 @@ if ! command -v systemd-analyze >/dev/null; then
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
 fi
-if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap, onnx' 2>/dev/null; then
+# Real chessboard photos for the calibration test (OpenCV's left01..14.jpg, 9×6 inner
+# corners), from the Debian package opencv-doc, unpacked here without installing it.
+SAMPLES=.evsbox/opencv-samples
+if [ ! -f "$SAMPLES/left14.jpg" ]; then
+  say "fetching OpenCV's chessboard photos (Debian opencv-doc) into $SAMPLES"
+  work="$(mktemp -d)"
+  SUDO=(); [ "$(id -u)" -ne 0 ] && SUDO=(sudo)
+  if ! (cd "$work" && apt-get download opencv-doc >/dev/null 2>&1); then
+    "${SUDO[@]}" apt-get update -qq
+    (cd "$work" && apt-get download opencv-doc >/dev/null 2>&1) || { say "apt-get download opencv-doc failed"; exit 1; }
+  fi
+  dpkg-deb -x "$work"/opencv-doc_*.deb "$work/root"
+  mkdir -p "$SAMPLES"
+  cp "$work"/root/usr/share/doc/opencv-doc/examples/data/left[0-9][0-9].jpg "$SAMPLES/"
+  rm -rf "$work"
+fi
+if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap, onnx, cv2' 2>/dev/null; then
   say "independent decoders present in $VENV"
   exit 0
 fi

@@ -4,6 +4,7 @@
 //! Owns: process supervision and heartbeat interpretation. Never: stage logic.
 #![warn(missing_docs)]
 
+pub mod calibrate;
 pub mod eval;
 pub mod eval_localization;
 pub mod events;

@@ -58,6 +58,12 @@ enum Command {
     },
     /// Stop a supervisor started with `evsbox run` (for example with --detach).
     Stop,
+    /// Field calibration for technicians (writes versioned files into the calibration
+    /// directory).
+    Calibrate {
+        #[command(subcommand)]
+        command: CalibrateCommand,
+    },
     /// Records what capture publishes (events as EVT 3.0 RAW, RGB frames as PNG with their
     /// index) into a session directory of the dataset layout; reports anything lost.
     Record {
@@ -332,11 +338,125 @@ enum EventsCommand {
     },
 }
 
+/// Where and how a calibration command writes its result.
+#[derive(clap::Args)]
+struct CalibrationOutput {
+    /// Calibration directory.
+    #[arg(long, default_value = "/var/lib/evsbox/calibration")]
+    out: PathBuf,
+    /// Replace a calibration with a lower RMS.
+    #[arg(long)]
+    force: bool,
+    /// Machine-readable result.
+    #[arg(long)]
+    json: bool,
+}
+
+impl CalibrationOutput {
+    fn print(&self, result: &evsbox_cli::calibrate::IntrinsicsResult) -> anyhow::Result<()> {
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(result)?);
+        } else {
+            print!("{}", evsbox_cli::calibrate::render(result));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Subcommand)]
+enum CalibrateCommand {
+    /// Event-camera intrinsics from a RAW recording of the blinking pattern (`calibrate
+    /// pattern`): blinking-pixel frames per window, chessboard corners, the same solve.
+    EventIntrinsics {
+        /// RAW recording (EVT 2.0/2.1/3.0) of the pattern shown at several poses.
+        #[arg(long)]
+        raw: PathBuf,
+        /// The board as shown: chessboard:COLSxROWS:SQUARE_M.
+        #[arg(long)]
+        board: String,
+        /// One view per window of this length; hold each pose at least this long, ms.
+        #[arg(long, default_value_t = 500)]
+        window_ms: u64,
+        #[command(flatten)]
+        output: CalibrationOutput,
+    },
+    /// Writes the blinking chessboard page for event-intrinsics (show it full screen).
+    Pattern {
+        /// HTML file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// The board: chessboard:COLSxROWS:SQUARE_M (SQUARE_M is measured on the screen).
+        #[arg(long, default_value = "chessboard:9x6:0.02")]
+        board: String,
+        /// Blink frequency, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+    },
+    /// RGB intrinsics from photos of a chessboard: corners with sub-pixel refinement,
+    /// OpenCV's calibrateCamera, per-view residuals, outlier views rejected, a coverage report.
+    RgbIntrinsics {
+        /// Directory of PNG/JPEG photos of the board.
+        #[arg(long)]
+        images: PathBuf,
+        /// The target: chessboard:COLSxROWS:SQUARE_M (inner corners, metres).
+        #[arg(long)]
+        board: String,
+        /// Camera model: pinhole (Brown–Conrady k1 k2 p1 p2 k3).
+        #[arg(long, default_value = "pinhole")]
+        model: String,
+        #[command(flatten)]
+        output: CalibrationOutput,
+    },
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let config = EvsboxConfig::load(cli.config.as_deref())?;
     let domain = config.runtime.domain.clone();
     match cli.command {
+        Command::Calibrate { command } => match command {
+            CalibrateCommand::EventIntrinsics {
+                raw,
+                board,
+                window_ms,
+                output,
+            } => output.print(&evsbox_cli::calibrate::event_intrinsics(
+                &raw,
+                &board,
+                window_ms,
+                &output.out,
+                output.force,
+            )?),
+            CalibrateCommand::Pattern { out, board, hz } => {
+                if !(hz > 0.5 && hz <= 30.0) {
+                    bail!("--hz must be within (0.5, 30]: a screen cannot blink faster than half its refresh rate");
+                }
+                let board = evsbox_vision::chessboard::Board::parse(&board)?;
+                std::fs::write(&out, evsbox_cli::calibrate::pattern_page(&board, hz))
+                    .with_context(|| format!("writing {}", out.display()))?;
+                println!(
+                    "wrote {}: open it in a browser, click for full screen, then record it with the event camera",
+                    out.display()
+                );
+                Ok(())
+            }
+            CalibrateCommand::RgbIntrinsics {
+                images,
+                board,
+                model,
+                output,
+            } => {
+                if model != "pinhole" {
+                    bail!("--model {model}: only pinhole (Brown–Conrady) is built so far; the fisheye model is not");
+                }
+                output.print(&evsbox_cli::calibrate::rgb_intrinsics(
+                    &images,
+                    &board,
+                    &output.out,
+                    output.force,
+                )?)
+            }
+        },
         Command::Record {
             out,
             duration,

@@ -70,9 +70,82 @@ pub fn shoot(
     )
 }
 
+/// A printed chessboard of `cols` × `rows` inner corners and squares of `square_m` (corner
+/// (0, 0) at the origin of its frame, x along a row, y down the columns, z into the sheet), on
+/// a white sheet one square wider all round, in front of a mid-gray wall, seen by `camera`
+/// (its distortion included) from `camera_from_board`: 8-bit gray, `supersample`² samples
+/// per pixel. What a technician's calibration photos look like, with known truth.
+pub fn chessboard_image(
+    camera: &PinholeCamera,
+    cols: u32,
+    rows: u32,
+    square_m: f64,
+    camera_from_board: &Isometry3<f64>,
+    supersample: usize,
+) -> Vec<u8> {
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let ss = supersample.max(1);
+    let board_from_camera = camera_from_board.inverse();
+    let origin = board_from_camera.translation.vector;
+    let mut out = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let mut sum = 0.0;
+            for sy in 0..ss {
+                for sx in 0..ss {
+                    let u = x as f64 - 0.5 + (sx as f64 + 0.5) / ss as f64;
+                    let v = y as f64 - 0.5 + (sy as f64 + 0.5) / ss as f64;
+                    let dir = board_from_camera.rotation * camera.ray(&nalgebra::Point2::new(u, v));
+                    sum += if dir.z.abs() < 1e-12 || -origin.z / dir.z <= 0.0 {
+                        0.45
+                    } else {
+                        let t = -origin.z / dir.z;
+                        let (bx, by) = (origin.x + t * dir.x, origin.y + t * dir.y);
+                        // Squares: indices −1..=cols along x (the outermost are the border).
+                        let i = (bx / square_m).floor() as i64 + 1;
+                        let j = (by / square_m).floor() as i64 + 1;
+                        let (c, r) = (cols as i64, rows as i64);
+                        if (0..=c).contains(&i) && (0..=r).contains(&j) {
+                            if (i + j) % 2 == 0 {
+                                0.05
+                            } else {
+                                0.95
+                            }
+                        } else if (-1..=c + 1).contains(&i) && (-1..=r + 1).contains(&j) {
+                            0.95
+                        } else {
+                            0.45
+                        }
+                    };
+                }
+            }
+            out[y * w + x] = (255.0 * sum / (ss * ss) as f64).round() as u8;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_chessboard_straight_ahead_has_its_squares_where_the_camera_projects_them() {
+        let camera = phone_like(200, 150);
+        let pose = Isometry3::translation(-0.1, -0.075, 1.0);
+        let gray = chessboard_image(&camera, 9, 6, 0.025, &pose, 2);
+        // Board point (0.0125, 0.0125) is inside square (1, 1) (black); (0.0375, 0.0125)
+        // inside (2, 1) (white).
+        let pixel = |bx: f64, by: f64| {
+            let p = camera
+                .project(&(pose * nalgebra::Point3::new(bx, by, 0.0)))
+                .unwrap();
+            gray[p.y.round() as usize * 200 + p.x.round() as usize]
+        };
+        assert!(pixel(0.0125, 0.0125) < 40);
+        assert!(pixel(0.0375, 0.0125) > 215);
+        assert_eq!(gray[0], 115, "the wall around the sheet");
+    }
 
     #[test]
     fn a_ring_view_sees_the_office_walls_textured_and_exposed() {

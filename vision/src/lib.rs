@@ -12,6 +12,7 @@
 pub mod backend;
 pub mod calibration;
 pub mod camera;
+pub mod chessboard;
 pub mod depth;
 pub mod features;
 pub mod fusion;

@@ -1,0 +1,542 @@
+//! `evsbox calibrate rgb-intrinsics --images DIR --board chessboard:COLSxROWS:SQUARE_M [--out
+//! DIR] [--force] [--json]`: the RGB camera's intrinsics from photos of a chessboard, written
+//! as versioned files into the calibration directory — `rgb_intrinsics.json` (what the
+//! daemons read), `rgb_intrinsics.yaml` (OpenCV FileStorage: `camera_matrix`,
+//! `distortion_coefficients`) and `rgb_intrinsics.report.json` (every input view with its
+//! residual, used or rejected, and the coverage) — each written atomically. A calibration
+//! with a lower RMS already there is not replaced without `--force`.
+//!
+//! Owns: reading the photos and writing the files. Never: the solve (`evsbox_vision::chessboard`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use serde::Serialize;
+
+use evsbox_vision::calibration::{IntrinsicsFile, CALIBRATION_VERSION};
+use evsbox_vision::chessboard::{calibrate, find_corners, Board, CalibrateSettings, Calibration};
+use evsbox_vision::features::GrayImage;
+
+/// What `--json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct IntrinsicsResult {
+    /// Focal length x, px.
+    pub fx: f64,
+    /// Focal length y, px.
+    pub fy: f64,
+    /// Principal point x, px.
+    pub cx: f64,
+    /// Principal point y, px.
+    pub cy: f64,
+    /// k1 k2 p1 p2 k3.
+    pub dist: [f64; 5],
+    /// RMS reprojection error over the views used, px.
+    pub rms_px: f64,
+    /// Views used.
+    pub views_used: usize,
+    /// Views with the board, rejected as outliers (file names).
+    pub views_rejected: Vec<String>,
+    /// Views in which the whole board was not found (file names).
+    pub views_without_board: Vec<String>,
+    /// Coverage cells (row, column of a 4×4 grid) without a corner: the calibration
+    /// extrapolates there.
+    pub empty_cells: Vec<(usize, usize)>,
+    /// Files written (empty when an existing better calibration was kept).
+    pub written: Vec<String>,
+}
+
+#[derive(Serialize)]
+struct ViewReport {
+    file: String,
+    board_found: bool,
+    rms_px: Option<f64>,
+    used: bool,
+}
+
+#[derive(Serialize)]
+struct Report<'a> {
+    version: u32,
+    command: &'a str,
+    board: String,
+    width: u32,
+    height: u32,
+    rms_px: f64,
+    views: Vec<ViewReport>,
+    empty_cells: &'a [(usize, usize)],
+    coverage_cells: usize,
+}
+
+fn read_gray(path: &Path) -> anyhow::Result<(u32, u32, Vec<u8>)> {
+    let name = path.to_str().context("image path is not UTF-8")?;
+    let mat = opencv::imgcodecs::imread(name, opencv::imgcodecs::IMREAD_GRAYSCALE)
+        .with_context(|| format!("reading {}", path.display()))?;
+    use opencv::prelude::*;
+    if mat.empty() {
+        bail!("{}: not an image OpenCV can read", path.display());
+    }
+    let (w, h) = (mat.cols() as u32, mat.rows() as u32);
+    let data = mat
+        .data_bytes()
+        .with_context(|| format!("{}: pixels", path.display()))?
+        .to_vec();
+    Ok((w, h, data))
+}
+
+/// The image files of `dir` (PNG, JPEG), sorted by name.
+fn images_in(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        bail!("{}: no PNG or JPEG images", dir.display());
+    }
+    Ok(files)
+}
+
+/// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
+fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        use std::io::Write;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+/// The OpenCV FileStorage YAML of a camera.
+pub fn opencv_yaml(calibration: &Calibration) -> String {
+    let c = &calibration.camera;
+    let d = c.distortion;
+    format!(
+        "%YAML:1.0\n---\nimage_width: {}\nimage_height: {}\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:e}, 0., {:e}, 0., {:e}, {:e}, 0., 0., 1. ]\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ {:e}, {:e}, {:e}, {:e}, {:e} ]\nrms_px: {:e}\n",
+        c.width, c.height, c.fx, c.cx, c.fy, c.cy, d[0], d[1], d[2], d[3], d[4], calibration.rms_px
+    )
+}
+
+/// Runs `evsbox calibrate rgb-intrinsics`.
+pub fn rgb_intrinsics(
+    images: &Path,
+    board_text: &str,
+    out: &Path,
+    force: bool,
+) -> anyhow::Result<IntrinsicsResult> {
+    let board = Board::parse(board_text)?;
+    let files = images_in(images)?;
+    let mut views = Vec::with_capacity(files.len());
+    let mut size: Option<(u32, u32)> = None;
+    for (k, file) in files.iter().enumerate() {
+        let (w, h, gray) = read_gray(file)?;
+        match size {
+            None => size = Some((w, h)),
+            Some(s) if s != (w, h) => bail!(
+                "{}: {w}×{h}, but the first image is {}×{}: calibrate one camera at one resolution",
+                file.display(),
+                s.0,
+                s.1
+            ),
+            _ => {}
+        }
+        let image = GrayImage::new(w as usize, h as usize, &gray)?;
+        let corners = find_corners(&image, &board)?;
+        eprintln!(
+            "evsbox calibrate: {}/{} {}: {}",
+            k + 1,
+            files.len(),
+            file.file_name().and_then(|n| n.to_str()).unwrap_or("?"),
+            if corners.is_some() {
+                "board found"
+            } else {
+                "no board"
+            }
+        );
+        views.push(corners);
+    }
+    let (width, height) = size.unwrap_or((0, 0));
+    let names: Vec<String> = files
+        .iter()
+        .map(|f| {
+            f.file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("?")
+                .to_string()
+        })
+        .collect();
+    let inputs = format!("photos in {}", images.display());
+    solve_and_write(
+        &views,
+        &names,
+        &board,
+        board_text,
+        width,
+        height,
+        out,
+        force,
+        Target::Rgb,
+        &inputs,
+    )
+}
+
+/// Which camera a calibration is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Target {
+    /// The RGB camera (`rgb_intrinsics.*`).
+    Rgb,
+    /// The event camera (`event_intrinsics.*`).
+    Event,
+}
+
+impl Target {
+    fn stem(self) -> &'static str {
+        match self {
+            Self::Rgb => "rgb_intrinsics",
+            Self::Event => "event_intrinsics",
+        }
+    }
+}
+
+/// Solves from the corners of each view and writes the three files, unless a better
+/// calibration of the same camera is there and `force` is off.
+#[allow(clippy::too_many_arguments)]
+pub fn solve_and_write(
+    views: &[Option<Vec<nalgebra::Point2<f64>>>],
+    names: &[String],
+    board: &Board,
+    board_text: &str,
+    width: u32,
+    height: u32,
+    out: &Path,
+    force: bool,
+    target: Target,
+    inputs: &str,
+) -> anyhow::Result<IntrinsicsResult> {
+    let settings = CalibrateSettings {
+        // The event camera's blinking-pixel corners are noisier than photos' (binary
+        // frames): k3 and the tangential terms would fit that noise.
+        radial_only: target == Target::Event,
+        ..CalibrateSettings::default()
+    };
+    let calibration = calibrate(views, board, width, height, &settings)?;
+    let name = |i: usize| names[i].clone();
+    let c = calibration.camera;
+    let mut result = IntrinsicsResult {
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        dist: c.distortion,
+        rms_px: calibration.rms_px,
+        views_used: calibration.used.len(),
+        views_rejected: calibration.rejected.iter().map(|&i| name(i)).collect(),
+        views_without_board: (0..views.len())
+            .filter(|&i| views[i].is_none())
+            .map(name)
+            .collect(),
+        empty_cells: calibration.empty_cells.clone(),
+        written: Vec::new(),
+    };
+    let stem = target.stem();
+    let json_path = out.join(format!("{stem}.json"));
+    if let Ok(text) = std::fs::read_to_string(&json_path) {
+        if let Ok(existing) = serde_json::from_str::<IntrinsicsFile>(&text) {
+            let same_camera = (existing.camera.width, existing.camera.height) == (width, height);
+            if same_camera
+                && existing.rms_px > 0.0
+                && existing.rms_px < calibration.rms_px
+                && !force
+            {
+                eprintln!(
+                    "evsbox calibrate: kept {} (RMS {:.3} px beats this one's {:.3} px); pass --force to replace it",
+                    json_path.display(),
+                    existing.rms_px,
+                    calibration.rms_px
+                );
+                return Ok(result);
+            }
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let command = format!("evsbox calibrate {}", stem.replace('_', "-"));
+    let file = IntrinsicsFile {
+        version: CALIBRATION_VERSION,
+        camera: c,
+        rms_px: calibration.rms_px,
+        source: format!(
+            "{command}: {} of {} views of {board_text}, {inputs}",
+            calibration.used.len(),
+            views.len(),
+        ),
+    };
+    write_atomic(&json_path, serde_json::to_string_pretty(&file)?.as_bytes())?;
+    let yaml_path = out.join(format!("{stem}.yaml"));
+    write_atomic(&yaml_path, opencv_yaml(&calibration).as_bytes())?;
+    let report = Report {
+        version: CALIBRATION_VERSION,
+        command: &command,
+        board: board_text.to_string(),
+        width,
+        height,
+        rms_px: calibration.rms_px,
+        views: (0..views.len())
+            .map(|i| ViewReport {
+                file: names[i].clone(),
+                board_found: views[i].is_some(),
+                rms_px: calibration.view_rms_px[i],
+                used: calibration.used.contains(&i),
+            })
+            .collect(),
+        empty_cells: &calibration.empty_cells,
+        coverage_cells: calibration.cells,
+    };
+    let report_path = out.join(format!("{stem}.report.json"));
+    write_atomic(
+        &report_path,
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    result.written = [json_path, yaml_path, report_path]
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect();
+    Ok(result)
+}
+
+/// The technician's summary.
+pub fn render(result: &IntrinsicsResult) -> String {
+    let mut s = format!(
+        "fx {:.2}  fy {:.2}  cx {:.2}  cy {:.2} px; distortion k1 {:.4} k2 {:.4} p1 {:.5} p2 {:.5} k3 {:.4}\nRMS {:.3} px over {} views",
+        result.fx, result.fy, result.cx, result.cy, result.dist[0], result.dist[1], result.dist[2], result.dist[3], result.dist[4], result.rms_px, result.views_used
+    );
+    if !result.views_rejected.is_empty() {
+        s.push_str(&format!(
+            "; rejected (disagree with the others): {}",
+            result.views_rejected.join(", ")
+        ));
+    }
+    if !result.views_without_board.is_empty() {
+        s.push_str(&format!(
+            "; no whole board in: {}",
+            result.views_without_board.join(", ")
+        ));
+    }
+    s.push('\n');
+    if result.rms_px > 1.0 {
+        s.push_str(
+            "RMS above 1 px: check the board is flat and the photos sharp, then take them again.\n",
+        );
+    }
+    if !result.empty_cells.is_empty() {
+        s.push_str(&format!(
+            "No corner in {} of 16 image regions (row, column): {:?} — add photos with the board there.\n",
+            result.empty_cells.len(),
+            result.empty_cells
+        ));
+    }
+    if result.written.is_empty() {
+        s.push_str("Nothing written: the existing calibration is better (--force replaces it).\n");
+    } else {
+        s.push_str(&format!("Written: {}\n", result.written.join(", ")));
+    }
+    s
+}
+
+/// The blinking pattern for `event-intrinsics`, as a self-contained HTML page to show full
+/// screen on a laptop or tablet: the board of `board` (its squares as large as the screen
+/// allows, on a white margin) whose black squares turn white and back at `hz`, so that an event
+/// camera sees both polarities at exactly the black squares and nowhere else.
+pub fn pattern_page(board: &Board, hz: f64) -> String {
+    let (squares_x, squares_y) = (board.cols + 1, board.rows + 1);
+    let half_period_ms = (500.0 / hz).round() as u64;
+    format!(
+        r#"<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>evsbox calibration pattern {cols}x{rows}</title>
+<style>html,body{{margin:0;height:100%;background:#fff;overflow:hidden}}canvas{{display:block}}
+#hint{{position:fixed;bottom:4px;left:4px;font:12px sans-serif;color:#888}}</style></head>
+<body><canvas id="board"></canvas>
+<div id="hint">evsbox calibrate event-intrinsics: {cols}x{rows} inner corners, black squares blink at {hz} Hz. Click for full screen; keep the screen at full brightness, measure one square's side and pass it as the board's SQUARE_M.</div>
+<script>
+const SX = {squares_x}, SY = {squares_y}, HALF_PERIOD_MS = {half_period_ms};
+const canvas = document.getElementById('board');
+const ctx = canvas.getContext('2d');
+let dark = true;
+function draw() {{
+  canvas.width = window.innerWidth; canvas.height = window.innerHeight;
+  const side = Math.floor(Math.min(canvas.width / (SX + 2), canvas.height / (SY + 2)));
+  const x0 = Math.floor((canvas.width - side * SX) / 2), y0 = Math.floor((canvas.height - side * SY) / 2);
+  ctx.fillStyle = '#fff'; ctx.fillRect(0, 0, canvas.width, canvas.height);
+  ctx.fillStyle = dark ? '#000' : '#fff';
+  for (let j = 0; j < SY; j++) for (let i = 0; i < SX; i++)
+    if ((i + j) % 2 === 0) ctx.fillRect(x0 + i * side, y0 + j * side, side, side);
+}}
+window.addEventListener('resize', draw);
+canvas.addEventListener('click', () => document.documentElement.requestFullscreen && document.documentElement.requestFullscreen());
+setInterval(() => {{ dark = !dark; draw(); }}, HALF_PERIOD_MS);
+draw();
+</script></body></html>
+"#,
+        cols = board.cols,
+        rows = board.rows,
+    )
+}
+
+/// Per-pixel event counts of one time window, turned into a "blinking-pixel frame": black
+/// where a pixel saw both polarities (the pattern's blinking squares), white elsewhere.
+struct BlinkWindows {
+    width: usize,
+    height: usize,
+    window_us: u64,
+    start_us: Option<u64>,
+    on: Vec<u16>,
+    off: Vec<u16>,
+    frames: Vec<(u64, Vec<u8>)>,
+}
+
+impl BlinkWindows {
+    fn close(&mut self) {
+        let Some(start) = self.start_us else { return };
+        let frame: Vec<u8> = self
+            .on
+            .iter()
+            .zip(&self.off)
+            .map(|(&on, &off)| if on > 0 && off > 0 { 0 } else { 255 })
+            .collect();
+        self.frames.push((start, frame));
+        self.on.fill(0);
+        self.off.fill(0);
+    }
+}
+
+impl evsbox_capture::codec::EventSink for BlinkWindows {
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: evsbox_capture::codec::Polarity) {
+        let start = *self.start_us.get_or_insert(t_us);
+        if t_us >= start + self.window_us {
+            self.close();
+            self.start_us = Some(start + (t_us - start) / self.window_us * self.window_us);
+        }
+        let (x, y) = (x as usize, y as usize);
+        if x < self.width && y < self.height {
+            let i = y * self.width + x;
+            match polarity {
+                evsbox_capture::codec::Polarity::On => self.on[i] = self.on[i].saturating_add(1),
+                evsbox_capture::codec::Polarity::Off => self.off[i] = self.off[i].saturating_add(1),
+            }
+        }
+    }
+
+    fn trigger(&mut self, _: u64, _: u8, _: evsbox_capture::codec::TriggerEdge) {}
+}
+
+fn soften(frame: &[u8], width: usize, height: usize) -> anyhow::Result<Vec<u8>> {
+    use opencv::prelude::*;
+    let src = opencv::core::Mat::new_rows_cols_with_data(height as i32, width as i32, frame)?;
+    let mut dst = opencv::core::Mat::default();
+    opencv::imgproc::gaussian_blur(
+        &src,
+        &mut dst,
+        opencv::core::Size::new(5, 5),
+        1.0,
+        1.0,
+        opencv::core::BORDER_REPLICATE,
+    )?;
+    Ok(dst.data_bytes()?.to_vec())
+}
+
+/// Runs `evsbox calibrate event-intrinsics --raw FILE`: the RAW recording is cut into windows
+/// of `window_ms` (hold the screen still for at least that long per pose); each window's
+/// blinking-pixel frame is searched for the board, then solved as the RGB camera is.
+pub fn event_intrinsics(
+    raw: &Path,
+    board_text: &str,
+    window_ms: u64,
+    out: &Path,
+    force: bool,
+) -> anyhow::Result<IntrinsicsResult> {
+    let board = Board::parse(board_text)?;
+    if !(50..=10_000).contains(&window_ms) {
+        bail!("--window-ms must be within 50..10000, not {window_ms}");
+    }
+    let mut reader = evsbox_capture::raw_file::RawReader::open(raw)?;
+    let (format, w, h) = (
+        reader.header.format,
+        reader.header.width,
+        reader.header.height,
+    );
+    if w == 0 || h == 0 {
+        bail!("{}: the RAW header gives no sensor geometry", raw.display());
+    }
+    let mut decoder = evsbox_capture::codec::AnyDecoder::new(format, w, h);
+    let pixels = w as usize * h as usize;
+    let mut windows = BlinkWindows {
+        width: w as usize,
+        height: h as usize,
+        window_us: window_ms * 1000,
+        start_us: None,
+        on: vec![0; pixels],
+        off: vec![0; pixels],
+        frames: Vec::new(),
+    };
+    let mut buffer = vec![0u8; 1 << 20];
+    loop {
+        let n = reader.read_payload(&mut buffer)?;
+        if n == 0 {
+            break;
+        }
+        decoder.decode(&buffer[..n], &mut windows);
+    }
+    decoder.finish();
+    windows.close();
+    if decoder.stats().errors() > 0 {
+        eprintln!(
+            "evsbox calibrate: {} decode errors in {} (the affected events are skipped)",
+            decoder.stats().errors(),
+            raw.display()
+        );
+    }
+    let mut views = Vec::with_capacity(windows.frames.len());
+    let mut names = Vec::with_capacity(windows.frames.len());
+    for (start, frame) in &windows.frames {
+        // A blinking-pixel frame is binary, its edges quantized to whole pixels; a slight blur
+        // turns the share of each edge pixel's neighbours into gray levels the sub-pixel
+        // refinement can use.
+        let frame = soften(frame, w as usize, h as usize)?;
+        let image = GrayImage::new(w as usize, h as usize, &frame)?;
+        let corners = find_corners(&image, &board)?;
+        let name = format!(
+            "{:.2}–{:.2} s",
+            *start as f64 / 1e6,
+            (*start + window_ms * 1000) as f64 / 1e6
+        );
+        eprintln!(
+            "evsbox calibrate: window {name}: {}",
+            if corners.is_some() {
+                "board found"
+            } else {
+                "no board"
+            }
+        );
+        views.push(corners);
+        names.push(name);
+    }
+    let inputs = format!("{window_ms} ms windows of {}", raw.display());
+    solve_and_write(
+        &views,
+        &names,
+        &board,
+        board_text,
+        w as u32,
+        h as u32,
+        out,
+        force,
+        Target::Event,
+        &inputs,
+    )
+}

@@ -1,0 +1,288 @@
+//! Promise: `evsbox calibrate rgb-intrinsics` recovers a camera's intrinsics from rendered
+//! photos of a chessboard within 0.5 % (fx, fy, cx, cy), names the photo without a board,
+//! writes the versioned JSON the daemons read, OpenCV's YAML and a report, and does not replace
+//! a better calibration without --force.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use evsbox_cli::calibrate::rgb_intrinsics;
+use evsbox_sim::views::chessboard_image;
+use evsbox_vision::calibration::IntrinsicsFile;
+use evsbox_vision::camera::PinholeCamera;
+
+fn truth() -> PinholeCamera {
+    PinholeCamera {
+        distortion: [-0.12, 0.03, 0.0005, -0.0003, 0.0],
+        ..PinholeCamera::ideal(1280, 960, 1000.0, 1004.0, 643.5, 478.2)
+    }
+}
+
+fn write_png(path: &std::path::Path, w: u32, h: u32, gray: &[u8]) {
+    let file = std::fs::File::create(path).unwrap();
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Grayscale);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().unwrap();
+    writer.write_image_data(gray).unwrap();
+}
+
+/// 14 photos of a 9×6 board of 4 cm squares, tilted and spread over the image, and one of
+/// the wall alone.
+fn photos(dir: &std::path::Path) {
+    let camera = truth();
+    let (cols, rows, square) = (9u32, 6u32, 0.04);
+    let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
+    for k in 0..14 {
+        let a = k as f64 * 0.9;
+        let z = 0.9 + 0.04 * k as f64;
+        let offset = Vector3::new(0.22 * z * a.cos(), 0.16 * z * a.sin(), z);
+        let tilt =
+            UnitQuaternion::from_euler_angles(0.45 * (a * 1.3).sin(), 0.5 * a.cos(), 0.2 * a.sin());
+        let camera_from_board = Isometry3::from_parts(Translation3::from(offset), tilt)
+            * Isometry3::translation(-centre.x, -centre.y, 0.0);
+        let gray = chessboard_image(&camera, cols, rows, square, &camera_from_board, 2);
+        write_png(&dir.join(format!("view{k:02}.png")), 1280, 960, &gray);
+    }
+    let away = Isometry3::translation(5.0, 5.0, 1.0);
+    let wall = chessboard_image(&camera, cols, rows, square, &away, 1);
+    write_png(&dir.join("wall.png"), 1280, 960, &wall);
+}
+
+#[test]
+fn rendered_chessboard_photos_give_the_true_intrinsics() {
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("photos");
+    std::fs::create_dir_all(&images).unwrap();
+    photos(&images);
+    let out = dir.path().join("calibration");
+    let result = rgb_intrinsics(&images, "chessboard:9x6:0.04", &out, false).unwrap();
+    eprintln!("rendered photos: {result:?}");
+    let t = truth();
+    for (name, got, want) in [
+        ("fx", result.fx, t.fx),
+        ("fy", result.fy, t.fy),
+        ("cx", result.cx, t.cx),
+        ("cy", result.cy, t.cy),
+    ] {
+        let err = (got - want).abs() / want;
+        assert!(
+            err < 0.005,
+            "{name}: {got:.2} vs {want:.2} ({:.3} %)",
+            err * 100.0
+        );
+    }
+    assert!(
+        (result.dist[0] - t.distortion[0]).abs() < 0.02,
+        "k1 {:?}",
+        result.dist
+    );
+    assert!(result.rms_px < 0.5, "RMS {}", result.rms_px);
+    assert_eq!(result.views_without_board, vec!["wall.png".to_string()]);
+    assert!(result.views_used >= 12, "{result:?}");
+
+    // The daemons' loader reads what was written; OpenCV's YAML and the report are there.
+    let stored: IntrinsicsFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("rgb_intrinsics.json")).unwrap())
+            .unwrap();
+    assert_eq!(stored.version, 1);
+    assert_eq!(stored.camera.fx, result.fx);
+    let yaml = std::fs::read_to_string(out.join("rgb_intrinsics.yaml")).unwrap();
+    assert!(yaml.starts_with("%YAML:1.0") && yaml.contains("camera_matrix: !!opencv-matrix"));
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("rgb_intrinsics.report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["views"].as_array().unwrap().len(), 15);
+
+    // A worse calibration (fewer, one-sided views) does not replace it without --force.
+    let few = dir.path().join("few");
+    std::fs::create_dir_all(&few).unwrap();
+    for k in [0, 7, 1, 8, 2, 9] {
+        let name = format!("view{k:02}.png");
+        std::fs::copy(images.join(&name), few.join(&name)).unwrap();
+    }
+    let mut worse = IntrinsicsFile {
+        rms_px: result.rms_px * 0.5,
+        ..stored.clone()
+    };
+    worse.source = "a better one".into();
+    std::fs::write(
+        out.join("rgb_intrinsics.json"),
+        serde_json::to_string(&worse).unwrap(),
+    )
+    .unwrap();
+    let kept = rgb_intrinsics(&few, "chessboard:9x6:0.04", &out, false).unwrap();
+    assert!(kept.written.is_empty());
+    let still: IntrinsicsFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("rgb_intrinsics.json")).unwrap())
+            .unwrap();
+    assert_eq!(still.source, "a better one");
+    let forced = rgb_intrinsics(&few, "chessboard:9x6:0.04", &out, true).unwrap();
+    assert_eq!(forced.written.len(), 3);
+
+    // Bad input says what to do.
+    let e = rgb_intrinsics(&images, "chessboard:9x6", &out, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("chessboard:COLSxROWS:SQUARE_M"), "{e}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = rgb_intrinsics(&empty, "chessboard:9x6:0.04", &out, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no PNG or JPEG"), "{e}");
+}
+
+/// OpenCV's sample chessboard photos (left01..14.jpg, 9×6), unpacked by
+/// deploy/test-prereqs.sh from the Debian package opencv-doc.
+fn workspace() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+#[test]
+fn real_photos_agree_with_opencvs_own_calibration() {
+    let root = workspace();
+    let samples = root.join(".evsbox/opencv-samples");
+    let python = root.join(".evsbox/pyenv/bin/python");
+    assert!(
+        samples.join("left14.jpg").is_file() && python.is_file(),
+        "run `bash deploy/test-prereqs.sh` (make test does): it unpacks OpenCV's chessboard photos and installs opencv-python"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let ours = rgb_intrinsics(&samples, "chessboard:9x6:0.025", dir.path(), false).unwrap();
+    // OpenCV's recipe on the photos we kept (ours rejects views that disagree with the rest).
+    let output = std::process::Command::new(&python)
+        .arg(root.join("tests/calibration/opencv_reference.py"))
+        .arg(&samples)
+        .args(["9", "6"])
+        .args(&ours.views_rejected)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let reference: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(reference["views"].as_u64(), Some(ours.views_used as u64));
+    eprintln!("real photos: ours {ours:?}, OpenCV's {reference}");
+    for (name, got) in [
+        ("fx", ours.fx),
+        ("fy", ours.fy),
+        ("cx", ours.cx),
+        ("cy", ours.cy),
+    ] {
+        let want = reference[name].as_f64().unwrap();
+        let err = (got - want).abs() / want;
+        assert!(
+            err < 0.005,
+            "{name}: ours {got:.2}, OpenCV's {want:.2} ({:.2} %); ours used {} views, rejected {:?}",
+            err * 100.0,
+            ours.views_used,
+            ours.views_rejected
+        );
+    }
+    assert!(ours.rms_px < 0.6, "RMS {}", ours.rms_px);
+}
+
+/// A RAW recording of the blinking pattern held at 16 poses for 0.5 s each in front of an
+/// event camera with known intrinsics: at every blink the black squares' pixels fire (ON when
+/// they turn white, OFF back), plus background noise.
+fn blinking_recording(path: &std::path::Path, camera: &PinholeCamera) {
+    use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity};
+    let (cols, rows, square) = (9u32, 6u32, 0.03);
+    let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let mut noise = 0x9e37_79b9_7f4a_7c15u64;
+    let mut events = Vec::new();
+    for k in 0..16u64 {
+        let a = k as f64 * 1.1;
+        let z = 0.7 + 0.025 * k as f64;
+        let offset = Vector3::new(0.27 * z * a.cos(), 0.2 * z * a.sin(), z);
+        let tilt =
+            UnitQuaternion::from_euler_angles(0.4 * (a * 1.3).sin(), 0.45 * a.cos(), 0.1 * a.sin());
+        let pose = Isometry3::from_parts(Translation3::from(offset), tilt)
+            * Isometry3::translation(-centre.x, -centre.y, 0.0);
+        let gray = chessboard_image(camera, cols, rows, square, &pose, 2);
+        let blinking: Vec<usize> = (0..w * h).filter(|&i| gray[i] < 128).collect();
+        for toggle in 0..8u64 {
+            let t0 = k * 500_000 + 40_000 + toggle * 50_000;
+            let polarity = if toggle % 2 == 0 {
+                Polarity::On
+            } else {
+                Polarity::Off
+            };
+            for (n, &i) in blinking.iter().enumerate() {
+                events.push(Event::Cd(CdEvent {
+                    t_us: t0 + (n % 1000) as u64,
+                    x: (i % w) as u16,
+                    y: (i / w) as u16,
+                    polarity,
+                }));
+            }
+            for _ in 0..200 {
+                noise ^= noise << 13;
+                noise ^= noise >> 7;
+                noise ^= noise << 17;
+                events.push(Event::Cd(CdEvent {
+                    t_us: t0 + (noise % 40_000),
+                    x: ((noise >> 20) % w as u64) as u16,
+                    y: ((noise >> 40) % h as u64) as u16,
+                    polarity: if noise & 1 == 0 {
+                        Polarity::On
+                    } else {
+                        Polarity::Off
+                    },
+                }));
+            }
+        }
+    }
+    events.sort_by_key(|e| e.t_us());
+    evsbox_capture::raw_file::write_events(path, EventFormat::Evt3, w as u16, h as u16, &events)
+        .unwrap();
+}
+
+#[test]
+fn a_blinking_pattern_recording_gives_the_event_cameras_intrinsics() {
+    let camera = PinholeCamera {
+        distortion: [-0.05, 0.01, 0.0, 0.0, 0.0],
+        ..PinholeCamera::ideal(640, 480, 600.0, 602.0, 321.3, 238.7)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("pattern.raw");
+    blinking_recording(&raw, &camera);
+    let out = dir.path().join("calibration");
+    let result =
+        evsbox_cli::calibrate::event_intrinsics(&raw, "chessboard:9x6:0.03", 500, &out, false)
+            .unwrap();
+    eprintln!("blinking pattern: {result:?}");
+    for (name, got, want) in [
+        ("fx", result.fx, camera.fx),
+        ("fy", result.fy, camera.fy),
+        ("cx", result.cx, camera.cx),
+        ("cy", result.cy, camera.cy),
+    ] {
+        let err = (got - want).abs() / want;
+        assert!(
+            err < 0.005,
+            "{name}: {got:.2} vs {want:.2} ({:.3} %): {result:?}",
+            err * 100.0
+        );
+    }
+    assert!(result.views_used >= 12, "{result:?}");
+    let stored: IntrinsicsFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("event_intrinsics.json")).unwrap())
+            .unwrap();
+    assert_eq!((stored.camera.width, stored.camera.height), (640, 480));
+
+    // The pattern page for the screen blinks the black squares of the same board.
+    let board = evsbox_vision::chessboard::Board::parse("chessboard:9x6:0.03").unwrap();
+    let page = evsbox_cli::calibrate::pattern_page(&board, 10.0);
+    assert!(
+        page.contains("const SX = 10, SY = 7, HALF_PERIOD_MS = 50;"),
+        "{page}"
+    );
+}
