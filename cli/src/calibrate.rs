@@ -310,6 +310,93 @@ pub fn solve_and_write(
     Ok(result)
 }
 
+/// What `evsbox calibrate verify` found.
+#[derive(Debug, Clone, Serialize)]
+pub struct VerifyResult {
+    /// "ok" or "recalibrate".
+    pub verdict: String,
+    /// Why, in words.
+    pub reason: String,
+    /// RMS the stored calibration was made with, px.
+    pub stored_rms_px: f64,
+    /// Median RMS of the fresh views under the stored calibration, px.
+    pub median_rms_px: f64,
+    /// Each fresh view: file and RMS (None without a board).
+    pub views: Vec<(String, Option<f64>)>,
+}
+
+/// Runs `evsbox calibrate verify --images DIR`: the fresh photos' corners are explained by the
+/// stored RGB intrinsics in `calibration` (board pose by PnP per photo); the calibration still
+/// holds when their median RMS stays within twice the RMS it was made with (at least 0.5 px).
+pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Result<VerifyResult> {
+    let board = Board::parse(board_text)?;
+    let path = calibration.join(Target::Rgb.stem()).with_extension("json");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "reading {} (calibrate first: evsbox calibrate rgb-intrinsics)",
+            path.display()
+        )
+    })?;
+    let stored: IntrinsicsFile =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let mut views = Vec::new();
+    let mut errors = Vec::new();
+    for file in images_in(images)? {
+        let (w, h, gray) = read_gray(&file)?;
+        let name = file
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
+        if (w, h) != (stored.camera.width, stored.camera.height) {
+            bail!(
+                "{name}: {w}×{h}, the calibration is for {}×{}",
+                stored.camera.width,
+                stored.camera.height
+            );
+        }
+        let corners = find_corners(&GrayImage::new(w as usize, h as usize, &gray)?, &board)?;
+        let rms = match corners {
+            Some(c) => Some(evsbox_vision::chessboard::residual_under(
+                &c,
+                &board,
+                &stored.camera,
+            )?),
+            None => None,
+        };
+        if let Some(r) = rms {
+            errors.push(r);
+        }
+        views.push((name, rms));
+    }
+    if errors.is_empty() {
+        bail!(
+            "the board was found in none of the photos in {}",
+            images.display()
+        );
+    }
+    errors.sort_by(f64::total_cmp);
+    let median = errors[errors.len() / 2];
+    let limit = (2.0 * stored.rms_px).max(0.5);
+    let (verdict, reason) = if median <= limit {
+        (
+            "ok",
+            format!(
+                "the fresh views fit the calibration: median {median:.3} px within {limit:.3} px"
+            ),
+        )
+    } else {
+        ("recalibrate", format!("the fresh views fit the calibration badly: median {median:.3} px over {limit:.3} px (twice its own {:.3} px); the lens or its focus moved — run evsbox calibrate rgb-intrinsics again", stored.rms_px))
+    };
+    Ok(VerifyResult {
+        verdict: verdict.into(),
+        reason,
+        stored_rms_px: stored.rms_px,
+        median_rms_px: median,
+        views,
+    })
+}
+
 /// The technician's summary.
 pub fn render(result: &IntrinsicsResult) -> String {
     let mut s = format!(

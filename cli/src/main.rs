@@ -380,6 +380,22 @@ enum CalibrateCommand {
         #[command(flatten)]
         output: CalibrationOutput,
     },
+    /// Checks the stored RGB calibration on fresh photos of the board and says whether to
+    /// recalibrate (exit 1 then).
+    Verify {
+        /// Directory of fresh PNG/JPEG photos of the board.
+        #[arg(long)]
+        images: PathBuf,
+        /// The board: chessboard:COLSxROWS:SQUARE_M.
+        #[arg(long)]
+        board: String,
+        /// Calibration directory.
+        #[arg(long, default_value = "/var/lib/evsbox/calibration")]
+        calibration: PathBuf,
+        /// Machine-readable result.
+        #[arg(long)]
+        json: bool,
+    },
     /// Writes the blinking chessboard page for event-intrinsics (show it full screen).
     Pattern {
         /// HTML file to write.
@@ -427,6 +443,23 @@ fn main() -> anyhow::Result<()> {
                 &output.out,
                 output.force,
             )?),
+            CalibrateCommand::Verify {
+                images,
+                board,
+                calibration,
+                json,
+            } => {
+                let result = evsbox_cli::calibrate::verify(&images, &board, &calibration)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&result)?);
+                } else {
+                    println!("{}: {}", result.verdict, result.reason);
+                }
+                if result.verdict != "ok" {
+                    std::process::exit(1);
+                }
+                Ok(())
+            }
             CalibrateCommand::Pattern { out, board, hz } => {
                 if !(hz > 0.5 && hz <= 30.0) {
                     bail!("--hz must be within (0.5, 30]: a screen cannot blink faster than half its refresh rate");

@@ -120,6 +120,32 @@ fn rendered_chessboard_photos_give_the_true_intrinsics() {
     let forced = rgb_intrinsics(&few, "chessboard:9x6:0.04", &out, true).unwrap();
     assert_eq!(forced.written.len(), 3);
 
+    // Verify: the same camera's fresh photos fit; another camera's (a refocused lens) do not.
+    let fresh = evsbox_cli::calibrate::verify(&images, "chessboard:9x6:0.04", &out).unwrap();
+    assert_eq!(fresh.verdict, "ok", "{fresh:?}");
+    let refocused = dir.path().join("refocused");
+    std::fs::create_dir_all(&refocused).unwrap();
+    let other = PinholeCamera {
+        cx: 668.0,
+        distortion: [-0.25, 0.05, 0.0, 0.0, 0.0],
+        ..truth()
+    };
+    for k in 0..3 {
+        let pose = Isometry3::from_parts(
+            Translation3::new(0.12 * k as f64 - 0.12, 0.08, 0.9),
+            UnitQuaternion::from_euler_angles(0.3, 0.2 * k as f64 - 0.2, 0.0),
+        ) * Isometry3::translation(-0.16, -0.1, 0.0);
+        let gray = chessboard_image(&other, 9, 6, 0.04, &pose, 2);
+        write_png(&refocused.join(format!("r{k}.png")), 1280, 960, &gray);
+    }
+    let moved = evsbox_cli::calibrate::verify(&refocused, "chessboard:9x6:0.04", &out).unwrap();
+    assert_eq!(moved.verdict, "recalibrate", "{moved:?}");
+    assert!(
+        moved.reason.contains("evsbox calibrate rgb-intrinsics"),
+        "{}",
+        moved.reason
+    );
+
     // Bad input says what to do.
     let e = rgb_intrinsics(&images, "chessboard:9x6", &out, false)
         .unwrap_err()

@@ -400,6 +400,16 @@ fn view_error(
     reprojection_rms(board, camera, points, &rvec, &tvec)
 }
 
+/// The RMS reprojection error (px) of one view's corners under `camera`, the board's pose
+/// solved by PnP: how well a stored calibration explains a fresh photo.
+pub fn residual_under(
+    corners: &[Point2<f64>],
+    board: &Board,
+    camera: &PinholeCamera,
+) -> Result<f64, CalibrateError> {
+    view_error(&[Some(corners.to_vec())], 0, board, camera)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
