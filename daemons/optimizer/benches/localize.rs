@@ -173,19 +173,20 @@ fn latency(c: &mut Criterion) {
             }))
         });
         report(&format!("{width}×{height} extract"), &samples);
+        let mut localize_on = |layer: &LayerPoints| {
+            localize(
+                &mut orb,
+                &image,
+                &camera,
+                layer,
+                &dynamic,
+                Method::Cvpo,
+                &settings,
+            )
+            .map(|a| a.inliers_static)
+        };
         group.bench_function("retrieval", |b| {
-            b.iter_custom(timed(&samples, || {
-                localize(
-                    &mut orb,
-                    &image,
-                    &camera,
-                    &with_retrieval,
-                    &dynamic,
-                    Method::Cvpo,
-                    &settings,
-                )
-                .map(|a| a.inliers_static)
-            }))
+            b.iter_custom(timed(&samples, || localize_on(&with_retrieval)))
         });
         report(&format!("{width}×{height} retrieval"), &samples);
         if brute_force {
@@ -193,18 +194,7 @@ fn latency(c: &mut Criterion) {
                 .sample_size(10)
                 .measurement_time(Duration::from_secs(30));
             group.bench_function("whole_map_without_retrieval", |b| {
-                b.iter_custom(timed(&samples, || {
-                    localize(
-                        &mut orb,
-                        &image,
-                        &camera,
-                        &whole,
-                        &dynamic,
-                        Method::Cvpo,
-                        &settings,
-                    )
-                    .map(|a| a.inliers_static)
-                }))
+                b.iter_custom(timed(&samples, || localize_on(&whole)))
             });
             report(&format!("{width}×{height} whole map"), &samples);
         }

@@ -84,6 +84,17 @@ pub fn guided_matches(
     }
     let camera_from_world = world_from_camera.inverse();
     let (w, h) = (camera.width as f64, camera.height as f64);
+    // Keypoints by grid cell, so that a window visits only the cells it overlaps rather
+    // than every keypoint of the query (this runs per dynamic point, per query).
+    let cell = settings.max_radius_px.max(1.0);
+    let columns = (w / cell).ceil().max(1.0) as usize;
+    let rows = (h / cell).ceil().max(1.0) as usize;
+    let cell_of = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
+    let mut grid: Vec<Vec<usize>> = vec![Vec::new(); columns * rows];
+    for (q, k) in keypoints.iter().enumerate() {
+        grid[cell_of(k.y, rows) * columns + cell_of(k.x, columns)].push(q);
+    }
+    let mut nearby: Vec<usize> = Vec::new();
     let mut best_for_query: Vec<Option<(f32, u32)>> = vec![None; keypoints.len()];
     for (t, position) in layer.positions.iter().enumerate() {
         let in_camera = camera_from_world * position;
@@ -104,9 +115,17 @@ pub fn guided_matches(
         let radius = (3.0 * camera.fx * spread_m / in_camera.z + settings.margin_px)
             .min(settings.max_radius_px);
         let train = layer.descriptors.get(t);
+        nearby.clear();
+        for r in cell_of(u.y - radius, rows)..=cell_of(u.y + radius, rows) {
+            for c in cell_of(u.x - radius, columns)..=cell_of(u.x + radius, columns) {
+                nearby.extend_from_slice(&grid[r * columns + c]);
+            }
+        }
+        // Query order, as a scan of all keypoints would visit them (ties keep the first).
+        nearby.sort_unstable();
         let (mut best, mut second) = ((f32::MAX, usize::MAX), f32::MAX);
-        for (q, k) in keypoints.iter().enumerate() {
-            if (k - u).norm_squared() > radius * radius {
+        for &q in &nearby {
+            if (keypoints[q] - u).norm_squared() > radius * radius {
                 continue;
             }
             let d = distance(kind, query.get(q), train);
