@@ -380,6 +380,25 @@ enum CalibrateCommand {
         #[command(flatten)]
         output: CalibrationOutput,
     },
+    /// Event↔RGB extrinsics (and with --world-tags the box's pose in the world) from a
+    /// recording of the blinking AprilTag page held at several places in front of the box.
+    Extrinsics {
+        /// A recording (evsbox record) of the blinking tag.
+        #[arg(long)]
+        recording: PathBuf,
+        /// Side of the tag's black square, m.
+        #[arg(long)]
+        tag_size: f64,
+        /// JSON list of tags fixed in the venue at known world poses (box↔world).
+        #[arg(long)]
+        world_tags: Option<PathBuf>,
+        /// One view per window of this length; hold each pose at least this long, ms.
+        #[arg(long, default_value_t = 500)]
+        window_ms: u64,
+        /// Calibration directory: the intrinsics are read from it, the extrinsics written to it.
+        #[command(flatten)]
+        output: CalibrationOutput,
+    },
     /// Checks the stored RGB calibration on fresh photos of the board and says whether to
     /// recalibrate (exit 1 then).
     Verify {
@@ -396,11 +415,15 @@ enum CalibrateCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Writes the blinking chessboard page for event-intrinsics (show it full screen).
+    /// Writes the blinking chessboard page for event-intrinsics, or with --tag the blinking
+    /// AprilTag page for extrinsics (show it full screen).
     Pattern {
         /// HTML file to write.
         #[arg(long)]
         out: PathBuf,
+        /// Show AprilTag 36h11 of this id instead of the chessboard.
+        #[arg(long)]
+        tag: Option<u32>,
         /// The board: chessboard:COLSxROWS:SQUARE_M (SQUARE_M is measured on the screen).
         #[arg(long, default_value = "chessboard:9x6:0.02")]
         board: String,
@@ -443,6 +466,28 @@ fn main() -> anyhow::Result<()> {
                 &output.out,
                 output.force,
             )?),
+            CalibrateCommand::Extrinsics {
+                recording,
+                tag_size,
+                world_tags,
+                window_ms,
+                output,
+            } => {
+                let result = evsbox_cli::calibrate::extrinsics::extrinsics(
+                    &recording,
+                    tag_size,
+                    world_tags.as_deref(),
+                    window_ms,
+                    &output.out,
+                    output.force,
+                )?;
+                if output.json {
+                    println!("{}", serde_json::to_string_pretty(&result)?);
+                } else {
+                    print!("{}", evsbox_cli::calibrate::extrinsics::render(&result));
+                }
+                Ok(())
+            }
             CalibrateCommand::Verify {
                 images,
                 board,
@@ -460,13 +505,23 @@ fn main() -> anyhow::Result<()> {
                 }
                 Ok(())
             }
-            CalibrateCommand::Pattern { out, board, hz } => {
+            CalibrateCommand::Pattern {
+                out,
+                tag,
+                board,
+                hz,
+            } => {
                 if !(hz > 0.5 && hz <= 30.0) {
                     bail!("--hz must be within (0.5, 30]: a screen cannot blink faster than half its refresh rate");
                 }
-                let board = evsbox_vision::chessboard::Board::parse(&board)?;
-                std::fs::write(&out, evsbox_cli::calibrate::pattern_page(&board, hz))
-                    .with_context(|| format!("writing {}", out.display()))?;
+                let page = match tag {
+                    Some(id) => evsbox_cli::calibrate::tag_page(id, hz)?,
+                    None => {
+                        let board = evsbox_vision::chessboard::Board::parse(&board)?;
+                        evsbox_cli::calibrate::pattern_page(&board, hz)
+                    }
+                };
+                std::fs::write(&out, page).with_context(|| format!("writing {}", out.display()))?;
                 println!(
                     "wrote {}: open it in a browser, click for full screen, then record it with the event camera",
                     out.display()

@@ -218,7 +218,7 @@ fn real_photos_agree_with_opencvs_own_calibration() {
 /// event camera with known intrinsics: at every blink the black squares' pixels fire (ON when
 /// they turn white, OFF back), plus background noise.
 fn blinking_recording(path: &std::path::Path, camera: &PinholeCamera) {
-    use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity};
+    use evsbox_capture::codec::EventFormat;
     let (cols, rows, square) = (9u32, 6u32, 0.03);
     let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
     let (w, h) = (camera.width as usize, camera.height as usize);
@@ -234,37 +234,15 @@ fn blinking_recording(path: &std::path::Path, camera: &PinholeCamera) {
             * Isometry3::translation(-centre.x, -centre.y, 0.0);
         let gray = chessboard_image(camera, cols, rows, square, &pose, 2);
         let blinking: Vec<usize> = (0..w * h).filter(|&i| gray[i] < 128).collect();
-        for toggle in 0..8u64 {
-            let t0 = k * 500_000 + 40_000 + toggle * 50_000;
-            let polarity = if toggle % 2 == 0 {
-                Polarity::On
-            } else {
-                Polarity::Off
-            };
-            for (n, &i) in blinking.iter().enumerate() {
-                events.push(Event::Cd(CdEvent {
-                    t_us: t0 + (n % 1000) as u64,
-                    x: (i % w) as u16,
-                    y: (i / w) as u16,
-                    polarity,
-                }));
-            }
-            for _ in 0..200 {
-                noise ^= noise << 13;
-                noise ^= noise >> 7;
-                noise ^= noise << 17;
-                events.push(Event::Cd(CdEvent {
-                    t_us: t0 + (noise % 40_000),
-                    x: ((noise >> 20) % w as u64) as u16,
-                    y: ((noise >> 40) % h as u64) as u16,
-                    polarity: if noise & 1 == 0 {
-                        Polarity::On
-                    } else {
-                        Polarity::Off
-                    },
-                }));
-            }
-        }
+        events.extend(evsbox_sim::views::blinking_events(
+            &blinking,
+            w,
+            h,
+            k * 500_000 + 40_000,
+            8,
+            50_000,
+            &mut noise,
+        ));
     }
     events.sort_by_key(|e| e.t_us());
     evsbox_capture::raw_file::write_events(path, EventFormat::Evt3, w as u16, h as u16, &events)

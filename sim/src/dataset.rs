@@ -355,6 +355,8 @@ fn generate_into(
             event_from_rgb: StoredPose::from_isometry(&rig.event_from_rgb),
             world_from_event: StoredPose::from_isometry(&rig.world_from_event),
             world_from_rgb: StoredPose::from_isometry(&rig.world_from_rgb()),
+            rms_px: 0.0,
+            registration_rms_px: 0.0,
             source: source.clone(),
         },
     )

@@ -26,7 +26,7 @@ pub struct Rays {
     /// Samples per pixel along each axis.
     pub supersample: usize,
     /// Unit rays in the camera frame, `supersample²` per pixel, pixel-major.
-    dirs: Vec<Vector3<f64>>,
+    pub(crate) dirs: Vec<Vector3<f64>>,
     tiles_x: usize,
     tiles_y: usize,
     /// Bounds of the tile's rays on the z = 1 plane: min x, min y, max x, max y.

@@ -125,6 +125,122 @@ pub fn chessboard_image(
     out
 }
 
+/// One AprilTag shown in a scene: its pose in the camera, its cells
+/// (`evsbox_vision::apriltag::tag_cells`), the side of its black square (m), and whether its
+/// black cells are dark (a blinking tag on a screen shows them white half of the time).
+#[derive(Debug, Clone, Copy)]
+pub struct ShownTag {
+    /// camera_from_tag, in the tag frame of `evsbox_vision::apriltag` (x right, y up, z out of
+    /// the face).
+    pub camera_from_tag: Isometry3<f64>,
+    /// Cells, row-major from the top-left, black = true.
+    pub cells: [[bool; 8]; 8],
+    /// Side of the black square, m.
+    pub size_m: f64,
+    /// Black cells dark (false: the blink's white phase).
+    pub dark: bool,
+}
+
+/// AprilTags, each on a white card two cells wider all round, in front of a mid-gray wall,
+/// seen through `rays` (a camera's, distortion included, `Rays::new(camera, supersample)`):
+/// 8-bit gray. The nearest card along a ray wins.
+pub fn tags_image(rays: &Rays, tags: &[ShownTag]) -> Vec<u8> {
+    let (w, h) = (rays.camera.width as usize, rays.camera.height as usize);
+    let samples = rays.supersample.max(1).pow(2);
+    // Rotation matrices: a quaternion per ray and tag costs three times as much.
+    let inverse: Vec<(nalgebra::Matrix3<f64>, Vector3<f64>)> = tags
+        .iter()
+        .map(|t| {
+            let i = t.camera_from_tag.inverse();
+            (
+                *i.rotation.to_rotation_matrix().matrix(),
+                i.translation.vector,
+            )
+        })
+        .collect();
+    let mut out = vec![0u8; w * h];
+    for (pixel, value) in out.iter_mut().enumerate() {
+        let mut sum = 0.0;
+        for ray in &rays.dirs[pixel * samples..(pixel + 1) * samples] {
+            let mut nearest = (f64::INFINITY, 0.45);
+            for (tag, (rotation, origin)) in tags.iter().zip(&inverse) {
+                let dir = rotation * ray;
+                if dir.z.abs() < 1e-12 {
+                    continue;
+                }
+                let t = -origin.z / dir.z;
+                if t <= 0.0 || t >= nearest.0 {
+                    continue;
+                }
+                let cell = tag.size_m / 8.0;
+                let (tx, ty) = (origin.x + t * dir.x, origin.y + t * dir.y);
+                let col = ((tx + tag.size_m / 2.0) / cell).floor() as i64;
+                let row = ((tag.size_m / 2.0 - ty) / cell).floor() as i64;
+                if (0..8).contains(&col) && (0..8).contains(&row) {
+                    let black = tag.cells[row as usize][col as usize] && tag.dark;
+                    nearest = (t, if black { 0.05 } else { 0.95 });
+                } else if (-2..10).contains(&col) && (-2..10).contains(&row) {
+                    nearest = (t, 0.95);
+                }
+            }
+            sum += nearest.1;
+        }
+        *value = (255.0 * sum / samples as f64).round() as u8;
+    }
+    out
+}
+
+/// What an event camera records of a pattern blinking in front of it: `toggles` phase
+/// changes `half_period_us` apart from `start_us` (ON at the first, OFF at the next, …), each
+/// firing every pixel of `blinking` (indices into a `width`-wide sensor) within 1 ms, plus 200
+/// noise events per phase anywhere on the `width`×`height` sensor, drawn from `noise_state`
+/// (xorshift; keep it across calls). Unsorted.
+pub fn blinking_events(
+    blinking: &[usize],
+    width: usize,
+    height: usize,
+    start_us: u64,
+    toggles: u64,
+    half_period_us: u64,
+    noise_state: &mut u64,
+) -> Vec<evsbox_capture::codec::Event> {
+    use evsbox_capture::codec::{CdEvent, Event, Polarity};
+    let mut events = Vec::with_capacity(blinking.len() * toggles as usize);
+    for toggle in 0..toggles {
+        let t0 = start_us + toggle * half_period_us;
+        let polarity = if toggle % 2 == 0 {
+            Polarity::On
+        } else {
+            Polarity::Off
+        };
+        for (n, &i) in blinking.iter().enumerate() {
+            events.push(Event::Cd(CdEvent {
+                t_us: t0 + (n % 1000) as u64,
+                x: (i % width) as u16,
+                y: (i / width) as u16,
+                polarity,
+            }));
+        }
+        for _ in 0..200 {
+            let noise = &mut *noise_state;
+            *noise ^= *noise << 13;
+            *noise ^= *noise >> 7;
+            *noise ^= *noise << 17;
+            events.push(Event::Cd(CdEvent {
+                t_us: t0 + (*noise % (half_period_us * 4 / 5).max(1)),
+                x: ((*noise >> 20) % width as u64) as u16,
+                y: ((*noise >> 40) % height as u64) as u16,
+                polarity: if *noise & 1 == 0 {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                },
+            }));
+        }
+    }
+    events
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -82,6 +82,14 @@ pub struct ExtrinsicsFile {
     pub world_from_event: StoredPose,
     /// RGB camera in the world frame (the composition of the two above).
     pub world_from_rgb: StoredPose,
+    /// RMS reprojection error of the event↔RGB solve, px (0: ground truth or not recorded;
+    /// files before it was added read as 0).
+    #[serde(default)]
+    pub rms_px: f64,
+    /// RMS reprojection error of the box↔world registration, px (0: ground truth, not
+    /// recorded, or not registered yet).
+    #[serde(default)]
+    pub registration_rms_px: f64,
     /// Where it comes from.
     pub source: String,
 }
@@ -274,6 +282,8 @@ mod tests {
                 translation: [1.0, 2.0, 3.0],
             },
             world_from_rgb: pose,
+            rms_px: 0.0,
+            registration_rms_px: 0.0,
             source: "test".into(),
         };
         [

@@ -260,17 +260,7 @@ fn image_vector(points: &[Point2<f64>]) -> Vector<Point2f> {
 }
 
 fn matrix_of(camera: &PinholeCamera) -> Result<(Mat, Mat), CalibrateError> {
-    let k = Mat::from_slice_2d(&[
-        [camera.fx, 0.0, camera.cx],
-        [0.0, camera.fy, camera.cy],
-        [0.0, 0.0, 1.0],
-    ])
-    .map_err(cv)?;
-    let d = Mat::from_slice(&camera.distortion)
-        .map_err(cv)?
-        .try_clone()
-        .map_err(cv)?;
-    Ok((k, d))
+    crate::apriltag::camera_matrices(camera).map_err(|e| CalibrateError::OpenCv(e.to_string()))
 }
 
 /// One solve on the views `used`: the camera, overall RMS and the RMS of each used view.

@@ -9,11 +9,13 @@
 //! OpenCV binding check; PnP and fusion follow in their issues.
 #![warn(missing_docs)]
 
+pub mod apriltag;
 pub mod backend;
 pub mod calibration;
 pub mod camera;
 pub mod chessboard;
 pub mod depth;
+pub mod extrinsics;
 pub mod features;
 pub mod fusion;
 pub mod onnx_runtime;

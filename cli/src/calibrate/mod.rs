@@ -8,6 +8,8 @@
 //!
 //! Owns: reading the photos and writing the files. Never: the solve (`evsbox_vision::chessboard`).
 
+pub mod extrinsics;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
@@ -475,6 +477,50 @@ draw();
     )
 }
 
+/// The blinking AprilTag 36h11 `id` for `extrinsics`, as a self-contained HTML page: the tag
+/// as large as the screen allows on a white margin, its black cells turning white and back at
+/// `hz` (the event camera sees it blink, the RGB camera sees it in the dark phase).
+pub fn tag_page(id: u32, hz: f64) -> anyhow::Result<String> {
+    let cells = evsbox_vision::apriltag::tag_cells(id)?;
+    let rows: Vec<String> = cells
+        .iter()
+        .map(|row| {
+            let bits: String = row.iter().map(|&b| if b { '1' } else { '0' }).collect();
+            format!("'{bits}'")
+        })
+        .collect();
+    let half_period_ms = (500.0 / hz).round() as u64;
+    Ok(format!(
+        r#"<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>evsbox tag36h11 {id}</title>
+<style>html,body{{margin:0;height:100%;background:#fff;overflow:hidden}}canvas{{display:block}}
+#hint{{position:fixed;bottom:4px;left:4px;font:12px sans-serif;color:#888}}</style></head>
+<body><canvas id="tag"></canvas>
+<div id="hint">evsbox calibrate extrinsics: AprilTag 36h11 id {id}, black cells blink at {hz} Hz. Click for full screen; measure the side of the black square and pass it as --tag-size.</div>
+<script>
+const CELLS = [{rows}], HALF_PERIOD_MS = {half_period_ms};
+const canvas = document.getElementById('tag');
+const ctx = canvas.getContext('2d');
+let dark = true;
+function draw() {{
+  canvas.width = window.innerWidth; canvas.height = window.innerHeight;
+  const side = Math.floor(Math.min(canvas.width, canvas.height) / 12);
+  const x0 = Math.floor((canvas.width - side * 8) / 2), y0 = Math.floor((canvas.height - side * 8) / 2);
+  ctx.fillStyle = '#fff'; ctx.fillRect(0, 0, canvas.width, canvas.height);
+  ctx.fillStyle = dark ? '#000' : '#fff';
+  for (let r = 0; r < 8; r++) for (let c = 0; c < 8; c++)
+    if (CELLS[r][c] === '1') ctx.fillRect(x0 + c * side, y0 + r * side, side, side);
+}}
+window.addEventListener('resize', draw);
+canvas.addEventListener('click', () => document.documentElement.requestFullscreen && document.documentElement.requestFullscreen());
+setInterval(() => {{ dark = !dark; draw(); }}, HALF_PERIOD_MS);
+draw();
+</script></body></html>
+"#,
+        rows = rows.join(",")
+    ))
+}
+
 /// Per-pixel event counts of one time window, turned into a "blinking-pixel frame": black
 /// where a pixel saw both polarities (the pattern's blinking squares), white elsewhere.
 struct BlinkWindows {
@@ -551,6 +597,51 @@ pub fn event_intrinsics(
     if !(50..=10_000).contains(&window_ms) {
         bail!("--window-ms must be within 50..10000, not {window_ms}");
     }
+    let (w, h, frames) = blink_frames(raw, window_ms)?;
+    let mut views = Vec::with_capacity(frames.len());
+    let mut names = Vec::with_capacity(frames.len());
+    for (start, frame) in &frames {
+        // A blinking-pixel frame is binary, its edges quantized to whole pixels; a slight blur
+        // turns the share of each edge pixel's neighbours into gray levels the sub-pixel
+        // refinement can use.
+        let frame = soften(frame, w as usize, h as usize)?;
+        let image = GrayImage::new(w as usize, h as usize, &frame)?;
+        let corners = find_corners(&image, &board)?;
+        let name = format!(
+            "{:.2}–{:.2} s",
+            *start as f64 / 1e6,
+            (*start + window_ms * 1000) as f64 / 1e6
+        );
+        eprintln!(
+            "evsbox calibrate: window {name}: {}",
+            if corners.is_some() {
+                "board found"
+            } else {
+                "no board"
+            }
+        );
+        views.push(corners);
+        names.push(name);
+    }
+    let inputs = format!("{window_ms} ms windows of {}", raw.display());
+    solve_and_write(
+        &views,
+        &names,
+        &board,
+        board_text,
+        w,
+        h,
+        out,
+        force,
+        Target::Event,
+        &inputs,
+    )
+}
+
+/// The blinking-pixel frames of a RAW recording, one per window of `window_ms`: the sensor's
+/// width and height and (window start µs, frame) in time order.
+#[allow(clippy::type_complexity)]
+fn blink_frames(raw: &Path, window_ms: u64) -> anyhow::Result<(u32, u32, Vec<(u64, Vec<u8>)>)> {
     let mut reader = evsbox_capture::raw_file::RawReader::open(raw)?;
     let (format, w, h) = (
         reader.header.format,
@@ -588,42 +679,5 @@ pub fn event_intrinsics(
             raw.display()
         );
     }
-    let mut views = Vec::with_capacity(windows.frames.len());
-    let mut names = Vec::with_capacity(windows.frames.len());
-    for (start, frame) in &windows.frames {
-        // A blinking-pixel frame is binary, its edges quantized to whole pixels; a slight blur
-        // turns the share of each edge pixel's neighbours into gray levels the sub-pixel
-        // refinement can use.
-        let frame = soften(frame, w as usize, h as usize)?;
-        let image = GrayImage::new(w as usize, h as usize, &frame)?;
-        let corners = find_corners(&image, &board)?;
-        let name = format!(
-            "{:.2}–{:.2} s",
-            *start as f64 / 1e6,
-            (*start + window_ms * 1000) as f64 / 1e6
-        );
-        eprintln!(
-            "evsbox calibrate: window {name}: {}",
-            if corners.is_some() {
-                "board found"
-            } else {
-                "no board"
-            }
-        );
-        views.push(corners);
-        names.push(name);
-    }
-    let inputs = format!("{window_ms} ms windows of {}", raw.display());
-    solve_and_write(
-        &views,
-        &names,
-        &board,
-        board_text,
-        w as u32,
-        h as u32,
-        out,
-        force,
-        Target::Event,
-        &inputs,
-    )
+    Ok((w as u32, h as u32, windows.frames))
 }
