@@ -399,6 +399,19 @@ enum CalibrateCommand {
         #[command(flatten)]
         output: CalibrationOutput,
     },
+    /// The box's pose in the static map (box↔map registration) from its RGB images localized
+    /// against the map; needs the event↔RGB extrinsics (calibrate extrinsics) first.
+    Register {
+        /// The static map (evsbox map build/import).
+        #[arg(long)]
+        map: PathBuf,
+        /// The box's RGB images: a directory of PNG/JPEG, or a recording (evsbox record).
+        #[arg(long)]
+        images: PathBuf,
+        /// Calibration directory: intrinsics and extrinsics are read from it and updated.
+        #[command(flatten)]
+        output: CalibrationOutput,
+    },
     /// Checks the stored RGB calibration on fresh photos of the board and says whether to
     /// recalibrate (exit 1 then).
     Verify {
@@ -485,6 +498,31 @@ fn main() -> anyhow::Result<()> {
                     println!("{}", serde_json::to_string_pretty(&result)?);
                 } else {
                     print!("{}", evsbox_cli::calibrate::extrinsics::render(&result));
+                }
+                Ok(())
+            }
+            CalibrateCommand::Register {
+                map,
+                images,
+                output,
+            } => {
+                let features: evsbox_runtime::config::FeaturesSection =
+                    config.section("features")?;
+                let result = evsbox_cli::calibrate::register::register(
+                    &map,
+                    &images,
+                    &output.out,
+                    output.force,
+                    &evsbox_cli::calibrate::register::FeatureSettings {
+                        models_dir: features.models_dir,
+                        max_features: features.max_features,
+                        intra_threads: features.intra_threads,
+                    },
+                )?;
+                if output.json {
+                    println!("{}", serde_json::to_string_pretty(&result)?);
+                } else {
+                    print!("{}", evsbox_cli::calibrate::register::render(&result));
                 }
                 Ok(())
             }

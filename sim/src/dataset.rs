@@ -357,6 +357,7 @@ fn generate_into(
             world_from_rgb: StoredPose::from_isometry(&rig.world_from_rgb()),
             rms_px: 0.0,
             registration_rms_px: 0.0,
+            registration_sigma_m: 0.0,
             source: source.clone(),
         },
     )

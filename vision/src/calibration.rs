@@ -90,6 +90,10 @@ pub struct ExtrinsicsFile {
     /// recorded, or not registered yet).
     #[serde(default)]
     pub registration_rms_px: f64,
+    /// Position standard deviation of the box↔world registration, m (0: ground truth, not
+    /// recorded, or not registered yet).
+    #[serde(default)]
+    pub registration_sigma_m: f64,
     /// Where it comes from.
     pub source: String,
 }
@@ -284,6 +288,7 @@ mod tests {
             world_from_rgb: pose,
             rms_px: 0.0,
             registration_rms_px: 0.0,
+            registration_sigma_m: 0.0,
             source: "test".into(),
         };
         [

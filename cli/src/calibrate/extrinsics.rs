@@ -111,7 +111,11 @@ fn frame_index(recording: &Path) -> anyhow::Result<Vec<(u64, String)>> {
     Ok(rows)
 }
 
-fn read_intrinsics(dir: &Path, file: &str, command: &str) -> anyhow::Result<IntrinsicsFile> {
+pub(super) fn read_intrinsics(
+    dir: &Path,
+    file: &str,
+    command: &str,
+) -> anyhow::Result<IntrinsicsFile> {
     let path = dir.join(file);
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
@@ -337,6 +341,11 @@ pub fn extrinsics(
         registration_rms_px: match (&registration, &existing) {
             (Some(r), _) => r.rms_px,
             (None, Some(e)) => e.registration_rms_px,
+            (None, None) => 0.0,
+        },
+        registration_sigma_m: match (&registration, &existing) {
+            (Some(r), _) => r.accuracy.0,
+            (None, Some(e)) => e.registration_sigma_m,
             (None, None) => 0.0,
         },
         source: format!(

@@ -9,6 +9,7 @@
 //! Owns: reading the photos and writing the files. Never: the solve (`evsbox_vision::chessboard`).
 
 pub mod extrinsics;
+pub mod register;
 
 use std::path::{Path, PathBuf};
 
