@@ -412,6 +412,43 @@ enum CalibrateCommand {
         #[command(flatten)]
         output: CalibrationOutput,
     },
+    /// A short trigger/pairing check (the hwtest harness's measurement) with a pass/fail
+    /// verdict in words; exit 1 on fail. Stop capture first on the box: it holds the cameras.
+    SyncCheck {
+        /// Measure the box's cameras.
+        #[arg(long, conflicts_with = "simulate")]
+        device: bool,
+        /// Rehearse on the simulated camera pair (with --drop-rate … to see a failure).
+        #[arg(long)]
+        simulate: bool,
+        /// Length of the check, s.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// RGB camera for --device: "u3v" or a V4L2 node such as /dev/video0.
+        #[arg(long, default_value = "u3v")]
+        rgb: String,
+        /// RGB frame rate, Hz.
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Frame host arrival minus edge host arrival for --device, µs.
+        #[arg(long, default_value_t = 15_000)]
+        expected_latency_us: i64,
+        /// Simulated share of lost edges.
+        #[arg(long, default_value_t = 0.0)]
+        drop_rate: f64,
+        /// Simulated share of doubled rising edges.
+        #[arg(long, default_value_t = 0.0)]
+        double_rate: f64,
+        /// Simulated RGB clock drift, ppm.
+        #[arg(long, default_value_t = 0.0)]
+        drift_ppm: f64,
+        /// Calibration directory (sync_check.json is written there).
+        #[arg(long, default_value = "/var/lib/evsbox/calibration")]
+        out: PathBuf,
+        /// Machine-readable result.
+        #[arg(long)]
+        json: bool,
+    },
     /// Checks the stored RGB calibration on fresh photos of the board and says whether to
     /// recalibrate (exit 1 then).
     Verify {
@@ -523,6 +560,52 @@ fn main() -> anyhow::Result<()> {
                     println!("{}", serde_json::to_string_pretty(&result)?);
                 } else {
                     print!("{}", evsbox_cli::calibrate::register::render(&result));
+                }
+                Ok(())
+            }
+            CalibrateCommand::SyncCheck {
+                device,
+                simulate,
+                seconds,
+                rgb,
+                fps,
+                expected_latency_us,
+                drop_rate,
+                double_rate,
+                drift_ppm,
+                out,
+                json,
+            } => {
+                use evsbox_cli::calibrate::sync_check::{render, sync_check, SyncSource};
+                if device == simulate {
+                    bail!("give exactly one of --device (the box's cameras) and --simulate");
+                }
+                if !(0.0..=1.0).contains(&drop_rate) || !(0.0..=1.0).contains(&double_rate) {
+                    bail!("--drop-rate and --double-rate must be within 0..=1");
+                }
+                let source = if device {
+                    SyncSource::Device {
+                        rgb,
+                        fps,
+                        expected_latency_us,
+                    }
+                } else {
+                    SyncSource::Simulated(evsbox_hwtest::simulation::SimulationConfig {
+                        fps,
+                        drop_rate,
+                        double_rate,
+                        drift_ppm,
+                        ..Default::default()
+                    })
+                };
+                let result = sync_check(&source, seconds, &out)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&result)?);
+                } else {
+                    print!("{}", render(&result));
+                }
+                if !result.verdict.pass {
+                    std::process::exit(1);
                 }
                 Ok(())
             }

@@ -10,6 +10,7 @@
 
 pub mod extrinsics;
 pub mod register;
+pub mod sync_check;
 
 use std::path::{Path, PathBuf};
 
