@@ -133,6 +133,7 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
         "{}",
         short.reason.as_str()
     );
+    // OPENCV_FISHEYE with a pinhole's four parameters (it takes eight).
     let mut fisheye = request_for(101, 0, w, h);
     fisheye.camera.model = 5;
     assert_eq!(

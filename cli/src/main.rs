@@ -490,7 +490,8 @@ enum CalibrateCommand {
         /// The target: chessboard:COLSxROWS:SQUARE_M (inner corners, metres).
         #[arg(long)]
         board: String,
-        /// Camera model: pinhole (Brown–Conrady k1 k2 p1 p2 k3).
+        /// Camera model: pinhole (Brown–Conrady k1 k2 p1 p2 k3) or fisheye (Kannala–Brandt
+        /// k1..k4, OpenCV's cv::fisheye) for lenses wider than ~100°.
         #[arg(long, default_value = "pinhole")]
         model: String,
         #[command(flatten)]
@@ -655,12 +656,17 @@ fn main() -> anyhow::Result<()> {
                 model,
                 output,
             } => {
-                if model != "pinhole" {
-                    bail!("--model {model}: only pinhole (Brown–Conrady) is built so far; the fisheye model is not");
-                }
+                let model = match model.as_str() {
+                    "pinhole" => evsbox_vision::camera::LensModel::BrownConrady,
+                    "fisheye" => evsbox_vision::camera::LensModel::KannalaBrandt,
+                    other => bail!(
+                        "--model {other}: pinhole (Brown–Conrady) or fisheye (Kannala–Brandt)"
+                    ),
+                };
                 output.print(&evsbox_cli::calibrate::rgb_intrinsics(
                     &images,
                     &board,
+                    model,
                     &output.out,
                     output.force,
                 )?)

@@ -55,12 +55,17 @@ pub(crate) fn pinhole_of(camera: &ColmapCamera, path: &Path) -> anyhow::Result<P
             distortion: [p[4], p[5], p[6], p[7], 0.0],
             ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
         },
+        ("OPENCV_FISHEYE", 8) => PinholeCamera {
+            distortion: [p[4], p[5], p[6], p[7], 0.0],
+            model: evsbox_vision::camera::LensModel::KannalaBrandt,
+            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
+        },
         ("FULL_OPENCV", 12) => PinholeCamera {
             distortion: [p[4], p[5], p[6], p[7], p[8]],
             ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
         },
         (model, n) => bail!(
-            "{}: camera model {model} with {n} parameters is not supported for building; use PINHOLE, OPENCV or FULL_OPENCV",
+            "{}: camera model {model} with {n} parameters is not supported for building; use PINHOLE, OPENCV, OPENCV_FISHEYE or FULL_OPENCV",
             path.display()
         ),
     };

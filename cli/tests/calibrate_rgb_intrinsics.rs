@@ -8,7 +8,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use evsbox_cli::calibrate::rgb_intrinsics;
 use evsbox_sim::views::chessboard_image;
 use evsbox_vision::calibration::IntrinsicsFile;
-use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::camera::{LensModel, PinholeCamera};
 
 fn truth() -> PinholeCamera {
     PinholeCamera {
@@ -29,13 +29,19 @@ fn write_png(path: &std::path::Path, w: u32, h: u32, gray: &[u8]) {
 /// 14 photos of a 9×6 board of 4 cm squares, tilted and spread over the image, and one of
 /// the wall alone.
 fn photos(dir: &std::path::Path) {
-    let camera = truth();
+    photos_by(dir, &truth(), 0.9, (0.22, 0.16));
+}
+
+/// The photos of [`photos`] by `camera`, the board from `near` m away and off-axis by
+/// `spread` (x, y) of its distance.
+fn photos_by(dir: &std::path::Path, camera: &PinholeCamera, near: f64, spread: (f64, f64)) {
+    let camera = *camera;
     let (cols, rows, square) = (9u32, 6u32, 0.04);
     let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
     for k in 0..14 {
         let a = k as f64 * 0.9;
-        let z = 0.9 + 0.04 * k as f64;
-        let offset = Vector3::new(0.22 * z * a.cos(), 0.16 * z * a.sin(), z);
+        let z = near + 0.04 * k as f64;
+        let offset = Vector3::new(spread.0 * z * a.cos(), spread.1 * z * a.sin(), z);
         let tilt =
             UnitQuaternion::from_euler_angles(0.45 * (a * 1.3).sin(), 0.5 * a.cos(), 0.2 * a.sin());
         let camera_from_board = Isometry3::from_parts(Translation3::from(offset), tilt)
@@ -48,6 +54,74 @@ fn photos(dir: &std::path::Path) {
     write_png(&dir.join("wall.png"), 1280, 960, &wall);
 }
 
+/// A wide-angle lens (about 130° across the diagonal) calibrated with `--model fisheye`.
+#[test]
+fn rendered_fisheye_photos_give_the_true_fisheye_intrinsics() {
+    let camera = PinholeCamera {
+        distortion: [0.03, -0.008, 0.001, 0.0, 0.0],
+        model: LensModel::KannalaBrandt,
+        ..PinholeCamera::ideal(1280, 960, 520.0, 521.0, 641.3, 478.6)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("photos");
+    std::fs::create_dir_all(&images).unwrap();
+    photos_by(&images, &camera, 0.45, (0.75, 0.55));
+    let out = dir.path().join("calibration");
+    let result = rgb_intrinsics(
+        &images,
+        "chessboard:9x6:0.04",
+        LensModel::KannalaBrandt,
+        &out,
+        false,
+    )
+    .unwrap();
+    eprintln!("fisheye photos: {result:?}");
+    for (name, got, want) in [
+        ("fx", result.fx, camera.fx),
+        ("fy", result.fy, camera.fy),
+        ("cx", result.cx, camera.cx),
+        ("cy", result.cy, camera.cy),
+    ] {
+        let err = (got - want).abs() / want;
+        assert!(
+            err < 0.005,
+            "{name}: {got:.2} vs {want:.2} ({:.3} %)",
+            err * 100.0
+        );
+    }
+    assert_eq!(result.model, "fisheye");
+    assert!(result.rms_px < 0.5, "RMS {}", result.rms_px);
+    let stored: IntrinsicsFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("rgb_intrinsics.json")).unwrap())
+            .unwrap();
+    assert_eq!(stored.camera.model, LensModel::KannalaBrandt);
+    // The four terms trade off against each other; what matters is the lens they describe:
+    // directions out to 55° off-axis, in the regions the photos covered, land within 1 px of
+    // where the true lens puts them.
+    for (x, y) in [
+        (0.0, 0.0),
+        (0.5, 0.3),
+        (-1.0, 0.6),
+        (1.2, -0.8),
+        (-0.9, -0.9),
+    ] {
+        let p = nalgebra::Point3::new(x, y, 1.0);
+        let (got, want) = (
+            stored.camera.project(&p).unwrap(),
+            camera.project(&p).unwrap(),
+        );
+        assert!((got - want).norm() < 1.0, "{x} {y}: {got} vs {want}");
+    }
+    let yaml = std::fs::read_to_string(out.join("rgb_intrinsics.yaml")).unwrap();
+    assert!(
+        yaml.contains("model: fisheye") && yaml.contains("   cols: 4\n"),
+        "{yaml}"
+    );
+    // The fisheye calibration explains its own photos; verify uses the same model.
+    let fresh = evsbox_cli::calibrate::verify(&images, "chessboard:9x6:0.04", &out).unwrap();
+    assert_eq!(fresh.verdict, "ok", "{fresh:?}");
+}
+
 #[test]
 fn rendered_chessboard_photos_give_the_true_intrinsics() {
     let dir = tempfile::tempdir().unwrap();
@@ -55,7 +129,14 @@ fn rendered_chessboard_photos_give_the_true_intrinsics() {
     std::fs::create_dir_all(&images).unwrap();
     photos(&images);
     let out = dir.path().join("calibration");
-    let result = rgb_intrinsics(&images, "chessboard:9x6:0.04", &out, false).unwrap();
+    let result = rgb_intrinsics(
+        &images,
+        "chessboard:9x6:0.04",
+        LensModel::BrownConrady,
+        &out,
+        false,
+    )
+    .unwrap();
     eprintln!("rendered photos: {result:?}");
     let t = truth();
     for (name, got, want) in [
@@ -111,13 +192,27 @@ fn rendered_chessboard_photos_give_the_true_intrinsics() {
         serde_json::to_string(&worse).unwrap(),
     )
     .unwrap();
-    let kept = rgb_intrinsics(&few, "chessboard:9x6:0.04", &out, false).unwrap();
+    let kept = rgb_intrinsics(
+        &few,
+        "chessboard:9x6:0.04",
+        LensModel::BrownConrady,
+        &out,
+        false,
+    )
+    .unwrap();
     assert!(kept.written.is_empty());
     let still: IntrinsicsFile =
         serde_json::from_str(&std::fs::read_to_string(out.join("rgb_intrinsics.json")).unwrap())
             .unwrap();
     assert_eq!(still.source, "a better one");
-    let forced = rgb_intrinsics(&few, "chessboard:9x6:0.04", &out, true).unwrap();
+    let forced = rgb_intrinsics(
+        &few,
+        "chessboard:9x6:0.04",
+        LensModel::BrownConrady,
+        &out,
+        true,
+    )
+    .unwrap();
     assert_eq!(forced.written.len(), 3);
 
     // Verify: the same camera's fresh photos fit; another camera's (a refocused lens) do not.
@@ -147,15 +242,27 @@ fn rendered_chessboard_photos_give_the_true_intrinsics() {
     );
 
     // Bad input says what to do.
-    let e = rgb_intrinsics(&images, "chessboard:9x6", &out, false)
-        .unwrap_err()
-        .to_string();
+    let e = rgb_intrinsics(
+        &images,
+        "chessboard:9x6",
+        LensModel::BrownConrady,
+        &out,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("chessboard:COLSxROWS:SQUARE_M"), "{e}");
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e = rgb_intrinsics(&empty, "chessboard:9x6:0.04", &out, false)
-        .unwrap_err()
-        .to_string();
+    let e = rgb_intrinsics(
+        &empty,
+        "chessboard:9x6:0.04",
+        LensModel::BrownConrady,
+        &out,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("no PNG or JPEG"), "{e}");
 }
 
@@ -178,7 +285,14 @@ fn real_photos_agree_with_opencvs_own_calibration() {
         "run `bash deploy/test-prereqs.sh` (make test does): it unpacks OpenCV's chessboard photos and installs opencv-python"
     );
     let dir = tempfile::tempdir().unwrap();
-    let ours = rgb_intrinsics(&samples, "chessboard:9x6:0.025", dir.path(), false).unwrap();
+    let ours = rgb_intrinsics(
+        &samples,
+        "chessboard:9x6:0.025",
+        LensModel::BrownConrady,
+        dir.path(),
+        false,
+    )
+    .unwrap();
     // OpenCV's recipe on the photos we kept (ours rejects views that disagree with the rest).
     let output = std::process::Command::new(&python)
         .arg(root.join("tests/calibration/opencv_reference.py"))

@@ -59,6 +59,7 @@ fn scaled(camera: PinholeCamera, k: f64) -> PinholeCamera {
         cx: (camera.cx + 0.5) * k - 0.5,
         cy: (camera.cy + 0.5) * k - 0.5,
         distortion: camera.distortion,
+        model: camera.model,
     }
 }
 

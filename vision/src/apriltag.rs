@@ -139,7 +139,7 @@ pub fn camera_from_tag(
         .iter()
         .map(|p| Point2d::new(p.x, p.y))
         .collect();
-    let (k, d) = camera_matrices(camera)?;
+    let (image, k, d) = pnp_inputs(camera, image)?;
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
     opencv::calib3d::solve_pnp(
@@ -158,7 +158,31 @@ pub fn camera_from_tag(
     Ok((pose, rms))
 }
 
-/// OpenCV's camera matrix and distortion vector of `camera`.
+/// What OpenCV's PnP takes for `camera`'s pixels: the pixels, camera matrix and distortion
+/// as they are for Brown–Conrady, or for a fisheye camera (a model OpenCV's PnP does not
+/// know) the undistorted normalized coordinates with an identity matrix and no distortion.
+pub fn pnp_inputs(
+    camera: &PinholeCamera,
+    pixels: Vector<Point2d>,
+) -> Result<(Vector<Point2d>, Mat, Mat), TagError> {
+    if camera.model != crate::camera::LensModel::KannalaBrandt {
+        let (k, d) = camera_matrices(camera)?;
+        return Ok((pixels, k, d));
+    }
+    let normalized = pixels
+        .iter()
+        .map(|p| {
+            let r = camera.ray(&Point2::new(p.x, p.y));
+            Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
+        })
+        .collect();
+    let identity = PinholeCamera::ideal(camera.width, camera.height, 1.0, 1.0, 0.0, 0.0);
+    let (k, d) = camera_matrices(&identity)?;
+    Ok((normalized, k, d))
+}
+
+/// OpenCV's camera matrix and distortion vector of `camera` (Brown–Conrady terms; see
+/// [`pnp_inputs`] for a fisheye camera).
 pub fn camera_matrices(camera: &PinholeCamera) -> Result<(Mat, Mat), TagError> {
     let k = Mat::from_slice_2d(&[
         [camera.fx, 0.0, camera.cx],

@@ -257,6 +257,7 @@ pub fn scale_camera(camera: &PinholeCamera, size: (u32, u32)) -> PinholeCamera {
         cx: (camera.cx + 0.5) * sx - 0.5,
         cy: (camera.cy + 0.5) * sy - 0.5,
         distortion: camera.distortion,
+        model: camera.model,
     }
 }
 

@@ -9,7 +9,7 @@ use nalgebra::Point2;
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 
-use crate::camera::PinholeCamera;
+use crate::camera::{LensModel, PinholeCamera};
 use crate::features::GrayImage;
 
 /// A chessboard target: `cols` × `rows` inner corners, squares of `square_m`.
@@ -142,6 +142,9 @@ pub struct CalibrateSettings {
     /// Keep k3 and the tangential terms at 0: for ordinary (not wide-angle), well-centred
     /// lenses they mostly fit corner noise and drag the principal point with them.
     pub radial_only: bool,
+    /// Solve the Kannala–Brandt fisheye model (OpenCV's `cv::fisheye::calibrate`) instead of
+    /// Brown–Conrady: for lenses of more than ~100° field of view.
+    pub fisheye: bool,
 }
 
 impl Default for CalibrateSettings {
@@ -151,6 +154,7 @@ impl Default for CalibrateSettings {
             reject_factor: 3.0,
             coverage_cells: 4,
             radial_only: false,
+            fisheye: false,
         }
     }
 }
@@ -259,10 +263,6 @@ fn image_vector(points: &[Point2<f64>]) -> Vector<Point2f> {
         .collect()
 }
 
-fn matrix_of(camera: &PinholeCamera) -> Result<(Mat, Mat), CalibrateError> {
-    crate::apriltag::camera_matrices(camera).map_err(|e| CalibrateError::OpenCv(e.to_string()))
-}
-
 /// One solve on the views `used`: the camera, overall RMS and the RMS of each used view.
 fn solve(
     views: &[Option<Vec<Point2<f64>>>],
@@ -284,36 +284,68 @@ fn solve(
     let mut d = Mat::default();
     let mut rvecs: Vector<Mat> = Vector::new();
     let mut tvecs: Vector<Mat> = Vector::new();
-    // OpenCV's own default: 30 iterations.
-    let criteria = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        f64::EPSILON,
-    )
-    .map_err(cv)?;
-    let rms = opencv::calib3d::calibrate_camera(
-        &object,
-        &image,
-        Size::new(width as i32, height as i32),
-        &mut k,
-        &mut d,
-        &mut rvecs,
-        &mut tvecs,
-        if settings.radial_only {
-            opencv::calib3d::CALIB_FIX_K3 | opencv::calib3d::CALIB_ZERO_TANGENT_DIST
-        } else {
-            0
-        },
-        criteria,
-    )
-    .map_err(cv)?;
+    let size = Size::new(width as i32, height as i32);
+    let (rms, model) = if settings.fisheye {
+        // cv::fisheye's default criteria: 100 iterations.
+        let criteria = TermCriteria::new(
+            opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+            100,
+            f64::EPSILON,
+        )
+        .map_err(cv)?;
+        let rms = opencv::calib3d::calibrate(
+            &object,
+            &image,
+            size,
+            &mut k,
+            &mut d,
+            &mut rvecs,
+            &mut tvecs,
+            opencv::calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC
+                | opencv::calib3d::Fisheye_CALIB_FIX_SKEW,
+            criteria,
+        )
+        .map_err(cv)?;
+        (rms, LensModel::KannalaBrandt)
+    } else {
+        // OpenCV's own default: 30 iterations.
+        let criteria = TermCriteria::new(
+            opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+            30,
+            f64::EPSILON,
+        )
+        .map_err(cv)?;
+        let rms = opencv::calib3d::calibrate_camera(
+            &object,
+            &image,
+            size,
+            &mut k,
+            &mut d,
+            &mut rvecs,
+            &mut tvecs,
+            if settings.radial_only {
+                opencv::calib3d::CALIB_FIX_K3 | opencv::calib3d::CALIB_ZERO_TANGENT_DIST
+            } else {
+                0
+            },
+            criteria,
+        )
+        .map_err(cv)?;
+        (rms, LensModel::BrownConrady)
+    };
     let at = |m: &Mat, r: i32, c: i32| m.at_2d::<f64>(r, c).copied().map_err(cv);
     let mut distortion = [0.0; 5];
-    for (i, v) in distortion.iter_mut().enumerate() {
+    let terms = if model == LensModel::KannalaBrandt {
+        4
+    } else {
+        5
+    };
+    for (i, v) in distortion.iter_mut().enumerate().take(terms) {
         *v = *d.at::<f64>(i as i32).map_err(cv)?;
     }
     let camera = PinholeCamera {
         distortion,
+        model,
         ..PinholeCamera::ideal(
             width,
             height,
@@ -344,25 +376,21 @@ fn reprojection_rms(
     rvec: &Mat,
     tvec: &Mat,
 ) -> Result<f64, CalibrateError> {
-    let (k, d) = matrix_of(camera)?;
-    let mut projected: Vector<Point2f> = Vector::new();
-    opencv::calib3d::project_points(
-        &object_vector(board),
-        rvec,
-        tvec,
-        &k,
-        &d,
-        &mut projected,
-        &mut Mat::default(),
-        0.0,
-    )
-    .map_err(cv)?;
-    let sum: f64 = projected
+    // The camera's own projection (both lens models), the same as OpenCV's projectPoints
+    // for Brown–Conrady.
+    let camera_from_board = crate::apriltag::isometry_of(rvec, tvec)
+        .map_err(|e| CalibrateError::OpenCv(e.to_string()))?;
+    let object: Vec<nalgebra::Point3<f64>> = board
+        .object_points()
         .iter()
-        .zip(points)
-        .map(|(a, b)| (a.x as f64 - b.x).powi(2) + (a.y as f64 - b.y).powi(2))
-        .sum();
-    Ok((sum / points.len().max(1) as f64).sqrt())
+        .map(|p| nalgebra::Point3::new(p[0], p[1], p[2]))
+        .collect();
+    Ok(crate::apriltag::reprojection_rms(
+        camera,
+        &camera_from_board,
+        &object,
+        points,
+    ))
 }
 
 /// The RMS of view `i` under `camera`, its pose solved by PnP (for rejected views).
@@ -373,12 +401,17 @@ fn view_error(
     camera: &PinholeCamera,
 ) -> Result<f64, CalibrateError> {
     let points = views[i].as_ref().map_or(&[][..], |v| &v[..]);
-    let (k, d) = matrix_of(camera)?;
+    let pixels: Vector<opencv::core::Point2d> = points
+        .iter()
+        .map(|p| opencv::core::Point2d::new(p.x, p.y))
+        .collect();
+    let (pixels, k, d) = crate::apriltag::pnp_inputs(camera, pixels)
+        .map_err(|e| CalibrateError::OpenCv(e.to_string()))?;
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
     opencv::calib3d::solve_pnp(
         &object_vector(board),
-        &image_vector(points),
+        &pixels,
         &k,
         &d,
         &mut rvec,

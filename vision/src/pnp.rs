@@ -210,14 +210,43 @@ pub fn solve_pnp(
         });
     }
     let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
-    let image: Vector<Point2d> = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
-    let k = Mat::from_slice_2d(&[
-        [camera.fx, 0.0, camera.cx],
-        [0.0, camera.fy, camera.cy],
-        [0.0, 0.0, 1.0],
-    ])
-    .map_err(cv)?;
-    let dist = Mat::from_slice(&camera.distortion).map_err(cv)?;
+    // OpenCV's PnP knows only Brown–Conrady distortion: a fisheye camera's pixels go in as
+    // undistorted normalized coordinates (identity camera matrix, threshold scaled by f).
+    let fisheye = camera.model == crate::camera::LensModel::KannalaBrandt;
+    let (image, k, dist, threshold_px): (Vector<Point2d>, Mat, Mat, f64) = if fisheye {
+        let image = pixels
+            .iter()
+            .map(|p| {
+                let r = camera.ray(p);
+                Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
+            })
+            .collect();
+        let k =
+            Mat::from_slice_2d(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).map_err(cv)?;
+        let dist = Mat::from_slice(&[0.0f64; 5])
+            .map_err(cv)?
+            .try_clone()
+            .map_err(cv)?;
+        (
+            image,
+            k,
+            dist,
+            settings.reprojection_px / camera.fx.max(camera.fy),
+        )
+    } else {
+        let image = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
+        let k = Mat::from_slice_2d(&[
+            [camera.fx, 0.0, camera.cx],
+            [0.0, camera.fy, camera.cy],
+            [0.0, 0.0, 1.0],
+        ])
+        .map_err(cv)?;
+        let dist = Mat::from_slice(&camera.distortion)
+            .map_err(cv)?
+            .try_clone()
+            .map_err(cv)?;
+        (image, k, dist, settings.reprojection_px)
+    };
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
     let mut inlier_mat = Mat::default();
@@ -230,7 +259,7 @@ pub fn solve_pnp(
         &mut tvec,
         false,
         settings.iterations,
-        settings.reprojection_px as f32,
+        threshold_px as f32,
         settings.confidence,
         &mut inlier_mat,
         opencv::calib3d::SOLVEPNP_SQPNP,

@@ -18,6 +18,7 @@ use anyhow::{bail, Context};
 use serde::Serialize;
 
 use evsbox_vision::calibration::{IntrinsicsFile, CALIBRATION_VERSION};
+use evsbox_vision::camera::LensModel;
 use evsbox_vision::chessboard::{calibrate, find_corners, Board, CalibrateSettings, Calibration};
 use evsbox_vision::features::GrayImage;
 
@@ -32,7 +33,9 @@ pub struct IntrinsicsResult {
     pub cx: f64,
     /// Principal point y, px.
     pub cy: f64,
-    /// k1 k2 p1 p2 k3.
+    /// Lens model: "pinhole" (Brown–Conrady) or "fisheye" (Kannala–Brandt).
+    pub model: String,
+    /// k1 k2 p1 p2 k3 (pinhole) or k1 k2 k3 k4 0 (fisheye).
     pub dist: [f64; 5],
     /// RMS reprojection error over the views used, px.
     pub rms_px: f64,
@@ -122,9 +125,15 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 pub fn opencv_yaml(calibration: &Calibration) -> String {
     let c = &calibration.camera;
     let d = c.distortion;
+    // cv::fisheye reads four coefficients (k1..k4), the default model five.
+    let (model, terms) = match c.model {
+        LensModel::KannalaBrandt => ("fisheye", 4),
+        LensModel::BrownConrady => ("pinhole", 5),
+    };
+    let coefficients: Vec<String> = d[..terms].iter().map(|v| format!("{v:e}")).collect();
     format!(
-        "%YAML:1.0\n---\nimage_width: {}\nimage_height: {}\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:e}, 0., {:e}, 0., {:e}, {:e}, 0., 0., 1. ]\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ {:e}, {:e}, {:e}, {:e}, {:e} ]\nrms_px: {:e}\n",
-        c.width, c.height, c.fx, c.cx, c.fy, c.cy, d[0], d[1], d[2], d[3], d[4], calibration.rms_px
+        "%YAML:1.0\n---\nmodel: {model}\nimage_width: {}\nimage_height: {}\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:e}, 0., {:e}, 0., {:e}, {:e}, 0., 0., 1. ]\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: {terms}\n   dt: d\n   data: [ {} ]\nrms_px: {:e}\n",
+        c.width, c.height, c.fx, c.cx, c.fy, c.cy, coefficients.join(", "), calibration.rms_px
     )
 }
 
@@ -132,6 +141,7 @@ pub fn opencv_yaml(calibration: &Calibration) -> String {
 pub fn rgb_intrinsics(
     images: &Path,
     board_text: &str,
+    model: LensModel,
     out: &Path,
     force: bool,
 ) -> anyhow::Result<IntrinsicsResult> {
@@ -187,6 +197,7 @@ pub fn rgb_intrinsics(
         out,
         force,
         Target::Rgb,
+        model,
         &inputs,
     )
 }
@@ -222,12 +233,14 @@ pub fn solve_and_write(
     out: &Path,
     force: bool,
     target: Target,
+    model: LensModel,
     inputs: &str,
 ) -> anyhow::Result<IntrinsicsResult> {
     let settings = CalibrateSettings {
         // The event camera's blinking-pixel corners are noisier than photos' (binary
         // frames): k3 and the tangential terms would fit that noise.
         radial_only: target == Target::Event,
+        fisheye: model == LensModel::KannalaBrandt,
         ..CalibrateSettings::default()
     };
     let calibration = calibrate(views, board, width, height, &settings)?;
@@ -238,6 +251,10 @@ pub fn solve_and_write(
         fy: c.fy,
         cx: c.cx,
         cy: c.cy,
+        model: match c.model {
+            LensModel::BrownConrady => "pinhole".into(),
+            LensModel::KannalaBrandt => "fisheye".into(),
+        },
         dist: c.distortion,
         rms_px: calibration.rms_px,
         views_used: calibration.used.len(),
@@ -403,9 +420,21 @@ pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Re
 
 /// The technician's summary.
 pub fn render(result: &IntrinsicsResult) -> String {
+    let d = result.dist;
+    let distortion = if result.model == "fisheye" {
+        format!(
+            "fisheye k1 {:.4} k2 {:.4} k3 {:.4} k4 {:.4}",
+            d[0], d[1], d[2], d[3]
+        )
+    } else {
+        format!(
+            "distortion k1 {:.4} k2 {:.4} p1 {:.5} p2 {:.5} k3 {:.4}",
+            d[0], d[1], d[2], d[3], d[4]
+        )
+    };
     let mut s = format!(
-        "fx {:.2}  fy {:.2}  cx {:.2}  cy {:.2} px; distortion k1 {:.4} k2 {:.4} p1 {:.5} p2 {:.5} k3 {:.4}\nRMS {:.3} px over {} views",
-        result.fx, result.fy, result.cx, result.cy, result.dist[0], result.dist[1], result.dist[2], result.dist[3], result.dist[4], result.rms_px, result.views_used
+        "fx {:.2}  fy {:.2}  cx {:.2}  cy {:.2} px; {distortion}\nRMS {:.3} px over {} views",
+        result.fx, result.fy, result.cx, result.cy, result.rms_px, result.views_used
     );
     if !result.views_rejected.is_empty() {
         s.push_str(&format!(
@@ -636,6 +665,7 @@ pub fn event_intrinsics(
         out,
         force,
         Target::Event,
+        LensModel::BrownConrady,
         &inputs,
     )
 }

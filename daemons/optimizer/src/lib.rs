@@ -136,10 +136,10 @@ pub fn camera_of(camera: &QueryCamera) -> Result<PinholeCamera, String> {
         }
         4 => need(8, "OPENCV")
             .map(|_| model(p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], 0.0]))?,
-        5 => return Err(
-            "camera model OPENCV_FISHEYE is not supported yet: send OPENCV or PINHOLE intrinsics"
-                .into(),
-        ),
+        5 => need(8, "OPENCV_FISHEYE").map(|_| PinholeCamera {
+            model: evsbox_vision::camera::LensModel::KannalaBrandt,
+            ..model(p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], 0.0])
+        })?,
         other => return Err(format!("unknown camera model id {other}")),
     };
     if !(camera.fx > 0.0 && camera.fy > 0.0) {
@@ -365,10 +365,11 @@ mod tests {
         );
         let mut fisheye = good;
         fisheye.camera.model = 5;
+        fisheye.camera.param_count = 4;
         let reply = reply_to(&fisheye, &[0; 64 * 48], Some(&map));
         assert_eq!(reply.status, LocalizeStatus::InvalidRequest as u32);
         assert!(
-            reply.reason.as_str().contains("OPENCV_FISHEYE"),
+            reply.reason.as_str().contains("OPENCV_FISHEYE takes 8"),
             "{}",
             reply.reason.as_str()
         );
@@ -382,6 +383,10 @@ mod tests {
         c.params[..8].copy_from_slice(&[500.0, 501.0, 320.0, 240.0, -0.1, 0.02, 0.001, -0.002]);
         let k = camera_of(&c).unwrap();
         assert_eq!((k.fx, k.fy, k.cx, k.cy), (500.0, 501.0, 320.0, 240.0));
+        assert_eq!(k.distortion, [-0.1, 0.02, 0.001, -0.002, 0.0]);
+        c.model = 5;
+        let k = camera_of(&c).unwrap();
+        assert_eq!(k.model, evsbox_vision::camera::LensModel::KannalaBrandt);
         assert_eq!(k.distortion, [-0.1, 0.02, 0.001, -0.002, 0.0]);
         c.model = 0;
         c.param_count = 3;

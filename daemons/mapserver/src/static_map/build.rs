@@ -274,26 +274,37 @@ pub fn build(
                 let id = camera_ids.len() as u32 + 1;
                 camera_ids.push((input.camera, id));
                 let c = input.camera;
+                let d = c.distortion;
+                let (name, params) = match c.model {
+                    evsbox_vision::camera::LensModel::KannalaBrandt => (
+                        "OPENCV_FISHEYE",
+                        vec![c.fx, c.fy, c.cx + 0.5, c.cy + 0.5, d[0], d[1], d[2], d[3]],
+                    ),
+                    evsbox_vision::camera::LensModel::BrownConrady => (
+                        "FULL_OPENCV",
+                        vec![
+                            c.fx,
+                            c.fy,
+                            c.cx + 0.5,
+                            c.cy + 0.5,
+                            d[0],
+                            d[1],
+                            d[2],
+                            d[3],
+                            d[4],
+                            0.0,
+                            0.0,
+                            0.0,
+                        ],
+                    ),
+                };
                 map.cameras.push(Camera {
                     id,
-                    model: model_by_name("FULL_OPENCV")
+                    model: model_by_name(name)
                         .ok_or_else(|| BuildError::Input("camera table".into()))?,
                     width: c.width as u64,
                     height: c.height as u64,
-                    params: vec![
-                        c.fx,
-                        c.fy,
-                        c.cx + 0.5,
-                        c.cy + 0.5,
-                        c.distortion[0],
-                        c.distortion[1],
-                        c.distortion[2],
-                        c.distortion[3],
-                        c.distortion[4],
-                        0.0,
-                        0.0,
-                        0.0,
-                    ],
+                    params,
                 });
                 id
             }

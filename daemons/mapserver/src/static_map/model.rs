@@ -130,6 +130,11 @@ impl Camera {
                 distortion: [p[4], p[5], p[6], p[7], 0.0],
                 ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
             },
+            "OPENCV_FISHEYE" => PinholeCamera {
+                distortion: [p[4], p[5], p[6], p[7], 0.0],
+                model: evsbox_vision::camera::LensModel::KannalaBrandt,
+                ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
+            },
             "FULL_OPENCV" if p[9..12].iter().all(|&k| k == 0.0) => PinholeCamera {
                 distortion: [p[4], p[5], p[6], p[7], p[8]],
                 ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
