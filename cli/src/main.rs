@@ -369,8 +369,15 @@ enum CalibrateCommand {
     /// pattern`): blinking-pixel frames per window, chessboard corners, the same solve.
     EventIntrinsics {
         /// RAW recording (EVT 2.0/2.1/3.0) of the pattern shown at several poses.
+        #[arg(long, required_unless_present = "live", conflicts_with = "live")]
+        raw: Option<PathBuf>,
+        /// Record the running capture daemon's events for --duration instead (kept under
+        /// OUT/views/), then solve on them.
         #[arg(long)]
-        raw: PathBuf,
+        live: bool,
+        /// Seconds to record with --live (hold each pose for a window, then move).
+        #[arg(long, default_value_t = 30.0)]
+        duration: f64,
         /// The board as shown: chessboard:COLSxROWS:SQUARE_M.
         #[arg(long)]
         board: String,
@@ -485,8 +492,18 @@ enum CalibrateCommand {
     /// OpenCV's calibrateCamera, per-view residuals, outlier views rejected, a coverage report.
     RgbIntrinsics {
         /// Directory of PNG/JPEG photos of the board.
+        #[arg(long, required_unless_present = "live", conflicts_with = "live")]
+        images: Option<PathBuf>,
+        /// Take the views from the running capture daemon's RGB frames instead, with guidance
+        /// (they are kept under OUT/views/).
         #[arg(long)]
-        images: PathBuf,
+        live: bool,
+        /// Views to take with --live.
+        #[arg(long, default_value_t = 15)]
+        views: usize,
+        /// Give up --live after this long, s.
+        #[arg(long, default_value_t = 180.0)]
+        timeout: f64,
         /// The target: chessboard:COLSxROWS:SQUARE_M (inner corners, metres).
         #[arg(long)]
         board: String,
@@ -507,16 +524,44 @@ fn main() -> anyhow::Result<()> {
         Command::Calibrate { command } => match command {
             CalibrateCommand::EventIntrinsics {
                 raw,
+                live,
+                duration,
                 board,
                 window_ms,
                 output,
-            } => output.print(&evsbox_cli::calibrate::event_intrinsics(
-                &raw,
-                &board,
-                window_ms,
-                &output.out,
-                output.force,
-            )?),
+            } => {
+                let raw = match raw {
+                    Some(raw) => raw,
+                    None => {
+                        debug_assert!(live);
+                        if !(2.0..=600.0).contains(&duration) {
+                            bail!("--duration must be within 2..=600 s, not {duration}");
+                        }
+                        evsbox_vision::chessboard::Board::parse(&board)?;
+                        let dir = evsbox_cli::calibrate::live::views_dir(&output.out, "event")?;
+                        let recording = dir.join("recording");
+                        eprintln!("evsbox calibrate: live — recording {duration:.0} s of events; show the blinking pattern (evsbox calibrate pattern) at a new pose every {window_ms} ms or more");
+                        let stop = supervisor::install_stop_flag()?;
+                        let manifest = evsbox_cli::record::record(
+                            &config,
+                            &recording,
+                            Some(std::time::Duration::from_secs_f64(duration)),
+                            &stop,
+                        )?;
+                        if manifest.cd_events == 0 {
+                            bail!("no events arrived in {duration:.0} s: is capture running (evsbox status)?");
+                        }
+                        recording.join("events.raw")
+                    }
+                };
+                output.print(&evsbox_cli::calibrate::event_intrinsics(
+                    &raw,
+                    &board,
+                    window_ms,
+                    &output.out,
+                    output.force,
+                )?)
+            }
             CalibrateCommand::Extrinsics {
                 recording,
                 tag_size,
@@ -652,10 +697,39 @@ fn main() -> anyhow::Result<()> {
             }
             CalibrateCommand::RgbIntrinsics {
                 images,
+                live,
+                views,
+                timeout,
                 board,
                 model,
                 output,
             } => {
+                let images = match images {
+                    Some(images) => images,
+                    None => {
+                        if !((5..=100).contains(&views) && timeout > 0.0 && timeout <= 3600.0) {
+                            bail!(
+                                "--views must be within 5..=100 and --timeout within (0, 3600] s"
+                            );
+                        }
+                        debug_assert!(live);
+                        let parsed = evsbox_vision::chessboard::Board::parse(&board)?;
+                        let dir = evsbox_cli::calibrate::live::views_dir(&output.out, "rgb")?;
+                        let stop = supervisor::install_stop_flag()?;
+                        evsbox_cli::calibrate::live::take_rgb_views(
+                            &config,
+                            &parsed,
+                            &dir,
+                            &evsbox_cli::calibrate::live::LiveSettings {
+                                views,
+                                timeout: std::time::Duration::from_secs_f64(timeout),
+                                frames_per_second: 5.0,
+                            },
+                            &stop,
+                        )?;
+                        dir
+                    }
+                };
                 let model = match model.as_str() {
                     "pinhole" => evsbox_vision::camera::LensModel::BrownConrady,
                     "fisheye" => evsbox_vision::camera::LensModel::KannalaBrandt,

@@ -9,6 +9,7 @@
 //! Owns: reading the photos and writing the files. Never: the solve (`evsbox_vision::chessboard`).
 
 pub mod extrinsics;
+pub mod live;
 pub mod register;
 pub mod sync_check;
 
