@@ -378,7 +378,8 @@ enum CalibrateCommand {
         /// Seconds to record with --live (hold each pose for a window, then move).
         #[arg(long, default_value_t = 30.0)]
         duration: f64,
-        /// The board as shown: chessboard:COLSxROWS:SQUARE_M.
+        /// The board as shown: chessboard:COLSxROWS:SQUARE_M or
+        /// charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY].
         #[arg(long)]
         board: String,
         /// One view per window of this length; hold each pose at least this long, ms.
@@ -462,7 +463,8 @@ enum CalibrateCommand {
         /// Directory of fresh PNG/JPEG photos of the board.
         #[arg(long)]
         images: PathBuf,
-        /// The board: chessboard:COLSxROWS:SQUARE_M.
+        /// The board: chessboard:COLSxROWS:SQUARE_M or
+        /// charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY].
         #[arg(long)]
         board: String,
         /// Calibration directory.
@@ -481,7 +483,8 @@ enum CalibrateCommand {
         /// Show AprilTag 36h11 of this id instead of the chessboard.
         #[arg(long)]
         tag: Option<u32>,
-        /// The board: chessboard:COLSxROWS:SQUARE_M (SQUARE_M is measured on the screen).
+        /// The board: chessboard:COLSxROWS:SQUARE_M or charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M
+        /// (lengths are measured on the screen).
         #[arg(long, default_value = "chessboard:9x6:0.02")]
         board: String,
         /// Blink frequency, Hz.
@@ -504,7 +507,9 @@ enum CalibrateCommand {
         /// Give up --live after this long, s.
         #[arg(long, default_value_t = 180.0)]
         timeout: f64,
-        /// The target: chessboard:COLSxROWS:SQUARE_M (inner corners, metres).
+        /// The target: chessboard:COLSxROWS:SQUARE_M (inner corners, metres) or
+        /// charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY] (squares, metres; partial
+        /// views count; dictionary 5x5_1000 unless named).
         #[arg(long)]
         board: String,
         /// Camera model: pinhole (Brown–Conrady k1 k2 p1 p2 k3) or fisheye (Kannala–Brandt
@@ -685,7 +690,7 @@ fn main() -> anyhow::Result<()> {
                     Some(id) => evsbox_cli::calibrate::tag_page(id, hz)?,
                     None => {
                         let board = evsbox_vision::chessboard::Board::parse(&board)?;
-                        evsbox_cli::calibrate::pattern_page(&board, hz)
+                        evsbox_cli::calibrate::pattern_page(&board, hz)?
                     }
                 };
                 std::fs::write(&out, page).with_context(|| format!("writing {}", out.display()))?;

@@ -10,6 +10,26 @@ use evsbox_sim::views::chessboard_image;
 use evsbox_vision::calibration::IntrinsicsFile;
 use evsbox_vision::camera::{LensModel, PinholeCamera};
 
+/// fx, fy, cx, cy of a calibration each within 0.5 % of the camera's.
+fn assert_within_half_a_percent(
+    result: &evsbox_cli::calibrate::IntrinsicsResult,
+    camera: &PinholeCamera,
+) {
+    for (name, got, want) in [
+        ("fx", result.fx, camera.fx),
+        ("fy", result.fy, camera.fy),
+        ("cx", result.cx, camera.cx),
+        ("cy", result.cy, camera.cy),
+    ] {
+        let err = (got - want).abs() / want;
+        assert!(
+            err < 0.005,
+            "{name}: {got:.2} vs {want:.2} ({:.3} %): {result:?}",
+            err * 100.0
+        );
+    }
+}
+
 fn truth() -> PinholeCamera {
     PinholeCamera {
         distortion: [-0.12, 0.03, 0.0005, -0.0003, 0.0],
@@ -76,19 +96,7 @@ fn rendered_fisheye_photos_give_the_true_fisheye_intrinsics() {
     )
     .unwrap();
     eprintln!("fisheye photos: {result:?}");
-    for (name, got, want) in [
-        ("fx", result.fx, camera.fx),
-        ("fy", result.fy, camera.fy),
-        ("cx", result.cx, camera.cx),
-        ("cy", result.cy, camera.cy),
-    ] {
-        let err = (got - want).abs() / want;
-        assert!(
-            err < 0.005,
-            "{name}: {got:.2} vs {want:.2} ({:.3} %)",
-            err * 100.0
-        );
-    }
+    assert_within_half_a_percent(&result, &camera);
     assert_eq!(result.model, "fisheye");
     assert!(result.rms_px < 0.5, "RMS {}", result.rms_px);
     let stored: IntrinsicsFile =
@@ -139,19 +147,7 @@ fn rendered_chessboard_photos_give_the_true_intrinsics() {
     .unwrap();
     eprintln!("rendered photos: {result:?}");
     let t = truth();
-    for (name, got, want) in [
-        ("fx", result.fx, t.fx),
-        ("fy", result.fy, t.fy),
-        ("cx", result.cx, t.cx),
-        ("cy", result.cy, t.cy),
-    ] {
-        let err = (got - want).abs() / want;
-        assert!(
-            err < 0.005,
-            "{name}: {got:.2} vs {want:.2} ({:.3} %)",
-            err * 100.0
-        );
-    }
+    assert_within_half_a_percent(&result, &t);
     assert!(
         (result.dist[0] - t.distortion[0]).abs() < 0.02,
         "k1 {:?}",
@@ -377,19 +373,7 @@ fn a_blinking_pattern_recording_gives_the_event_cameras_intrinsics() {
         evsbox_cli::calibrate::event_intrinsics(&raw, "chessboard:9x6:0.03", 500, &out, false)
             .unwrap();
     eprintln!("blinking pattern: {result:?}");
-    for (name, got, want) in [
-        ("fx", result.fx, camera.fx),
-        ("fy", result.fy, camera.fy),
-        ("cx", result.cx, camera.cx),
-        ("cy", result.cy, camera.cy),
-    ] {
-        let err = (got - want).abs() / want;
-        assert!(
-            err < 0.005,
-            "{name}: {got:.2} vs {want:.2} ({:.3} %): {result:?}",
-            err * 100.0
-        );
-    }
+    assert_within_half_a_percent(&result, &camera);
     assert!(result.views_used >= 12, "{result:?}");
     let stored: IntrinsicsFile =
         serde_json::from_str(&std::fs::read_to_string(out.join("event_intrinsics.json")).unwrap())
@@ -398,9 +382,94 @@ fn a_blinking_pattern_recording_gives_the_event_cameras_intrinsics() {
 
     // The pattern page for the screen blinks the black squares of the same board.
     let board = evsbox_vision::chessboard::Board::parse("chessboard:9x6:0.03").unwrap();
-    let page = evsbox_cli::calibrate::pattern_page(&board, 10.0);
+    let page = evsbox_cli::calibrate::pattern_page(&board, 10.0).unwrap();
     assert!(
         page.contains("const SX = 10, SY = 7, HALF_PERIOD_MS = 50;"),
         "{page}"
     );
+}
+
+/// A ChArUco board (10×7 squares, 5×5 markers) in 14 photos, several of them with the board
+/// running off the image: those are used in part (a chessboard there would be lost), and the
+/// camera still comes out within 0.5 %.
+#[test]
+fn charuco_photos_with_the_board_cut_off_give_the_true_intrinsics() {
+    use evsbox_vision::chessboard::{find_corners, Board};
+    use evsbox_vision::features::GrayImage;
+    let board_text = "charuco:10x7:0.04:0.03:5x5_1000";
+    let board = Board::parse(board_text).unwrap();
+    let camera = truth();
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("photos");
+    std::fs::create_dir_all(&images).unwrap();
+    let centre = Vector3::new(4.0 * 0.04, 2.5 * 0.04, 0.0);
+    let mut partial = 0;
+    let mut offsets = Vec::new();
+    for k in 0..14 {
+        let a = k as f64 * 0.9;
+        let z = 0.8 + 0.04 * k as f64;
+        // Every third view far off-axis: the board hangs over the image's edge.
+        let spread = if k % 3 == 0 { 0.5 } else { 0.22 };
+        let offset = Vector3::new(spread * z * a.cos(), 0.7 * spread * z * a.sin(), z);
+        let tilt =
+            UnitQuaternion::from_euler_angles(0.45 * (a * 1.3).sin(), 0.5 * a.cos(), 0.2 * a.sin());
+        let camera_from_board = Isometry3::from_parts(Translation3::from(offset), tilt)
+            * Isometry3::translation(-centre.x, -centre.y, 0.0);
+        let gray =
+            evsbox_sim::views::charuco_image(&camera, &board, &camera_from_board, 3).unwrap();
+        let corners = find_corners(&GrayImage::new(1280, 960, &gray).unwrap(), &board).unwrap();
+        if let Some(c) = &corners {
+            // The corners found sit on their ids' board points, unbiased: OpenCV 4.6 alone
+            // puts them +0.5 px off in x and y.
+            let object = board.object_points();
+            for (&id, p) in c.ids.iter().zip(&c.points) {
+                let o = object[id];
+                let truth = camera
+                    .project(&(camera_from_board * nalgebra::Point3::new(o[0], o[1], o[2])))
+                    .unwrap();
+                offsets.push(p - truth);
+            }
+            partial += usize::from(c.ids.len() < 54);
+        }
+        write_png(&images.join(format!("view{k:02}.png")), 1280, 960, &gray);
+    }
+    assert!(partial >= 3, "only {partial} views with part of the board");
+    let within = |limit: f64| offsets.iter().filter(|d| d.norm() < limit).count();
+    let bias = offsets.iter().sum::<nalgebra::Vector2<f64>>() / offsets.len() as f64;
+    eprintln!(
+        "{} corners, {} within 0.5 px, {} within 1 px, mean offset {bias:?}",
+        offsets.len(),
+        within(0.5),
+        within(1.0)
+    );
+    assert!(bias.norm() < 0.1, "corners biased by {bias:?}");
+    assert!(within(1.0) * 100 >= 98 * offsets.len());
+    let out = dir.path().join("calibration");
+    let result = rgb_intrinsics(&images, board_text, LensModel::BrownConrady, &out, false).unwrap();
+    eprintln!("charuco photos ({partial} partial): {result:?}");
+    assert_within_half_a_percent(&result, &camera);
+    assert!(result.views_used >= 12, "{result:?}");
+    let fresh = evsbox_cli::calibrate::verify(&images, board_text, &out).unwrap();
+    assert_eq!(fresh.verdict, "ok", "{fresh:?}");
+
+    // The blinking page shows this very board: its embedded PNG is OpenCV's face of it.
+    use base64::Engine as _;
+    let page = evsbox_cli::calibrate::pattern_page(&board, 5.0).unwrap();
+    let data = page
+        .split("data:image/png;base64,")
+        .nth(1)
+        .and_then(|rest| rest.split('"').next())
+        .unwrap();
+    let png_bytes = base64::engine::general_purpose::STANDARD
+        .decode(data)
+        .unwrap();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
+        .read_info()
+        .unwrap();
+    let mut shown = vec![0; reader.output_buffer_size().unwrap()];
+    reader.next_frame(&mut shown).unwrap();
+    let (w, h, face) = board.charuco_face(60).unwrap().unwrap();
+    assert_eq!((w, h), (600, 420));
+    assert_eq!(shown, face);
+    assert!(page.contains("}, 100);"), "half period of 5 Hz");
 }

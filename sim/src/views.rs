@@ -83,6 +83,71 @@ pub fn chessboard_image(
     camera_from_board: &Isometry3<f64>,
     supersample: usize,
 ) -> Vec<u8> {
+    let (c, r) = (cols as i64, rows as i64);
+    printed_sheet_image(camera, camera_from_board, supersample, |bx, by| {
+        // Squares: indices −1..=cols along x (the outermost are the border).
+        let i = (bx / square_m).floor() as i64 + 1;
+        let j = (by / square_m).floor() as i64 + 1;
+        if (0..=c).contains(&i) && (0..=r).contains(&j) {
+            Some(if (i + j) % 2 == 0 { 0.05 } else { 0.95 })
+        } else if (-1..=c + 1).contains(&i) && (-1..=r + 1).contains(&j) {
+            Some(0.95)
+        } else {
+            None
+        }
+    })
+}
+
+/// A printed ChArUco board (`board`, its face as OpenCV draws it) in the frame of
+/// [`chessboard_image`]: inner corner (0, 0) at the origin, so corner id `i` lies at
+/// `board.object_points()[i]`; on a white sheet one square wider all round, in front of a
+/// mid-gray wall.
+pub fn charuco_image(
+    camera: &PinholeCamera,
+    board: &evsbox_vision::chessboard::Board,
+    camera_from_board: &Isometry3<f64>,
+    supersample: usize,
+) -> Result<Vec<u8>, evsbox_vision::chessboard::CalibrateError> {
+    const PX_PER_SQUARE: u32 = 120;
+    let (fw, fh, face) = board
+        .charuco_face(PX_PER_SQUARE)?
+        .ok_or_else(|| evsbox_vision::chessboard::CalibrateError::BadBoard("not ChArUco".into()))?;
+    let square = board.square_m;
+    Ok(printed_sheet_image(
+        camera,
+        camera_from_board,
+        supersample,
+        |bx, by| {
+            // Face pixel of the board point: the face starts one square before corner (0, 0).
+            let u = (bx / square + 1.0) * PX_PER_SQUARE as f64;
+            let v = (by / square + 1.0) * PX_PER_SQUARE as f64;
+            let margin = PX_PER_SQUARE as f64;
+            if u >= 0.0 && v >= 0.0 && u < fw as f64 && v < fh as f64 {
+                let shade = face[v as usize * fw as usize + u as usize] as f64 / 255.0;
+                Some(0.05 + 0.9 * shade)
+            } else if u >= -margin
+                && v >= -margin
+                && u < fw as f64 + margin
+                && v < fh as f64 + margin
+            {
+                Some(0.95)
+            } else {
+                None
+            }
+        },
+    ))
+}
+
+/// A flat sheet in the plane z = 0 of its frame, its reflectance at board point (x, y) given
+/// by `shade` (None: off the sheet, the wall behind), seen by `camera` from
+/// `camera_from_board`.
+fn printed_sheet_image(
+    camera: &PinholeCamera,
+    camera_from_board: &Isometry3<f64>,
+    supersample: usize,
+    shade: impl Fn(f64, f64) -> Option<f64>,
+) -> Vec<u8> {
+    const WALL: f64 = 0.45;
     let (w, h) = (camera.width as usize, camera.height as usize);
     let ss = supersample.max(1);
     let board_from_camera = camera_from_board.inverse();
@@ -97,25 +162,10 @@ pub fn chessboard_image(
                     let v = y as f64 - 0.5 + (sy as f64 + 0.5) / ss as f64;
                     let dir = board_from_camera.rotation * camera.ray(&nalgebra::Point2::new(u, v));
                     sum += if dir.z.abs() < 1e-12 || -origin.z / dir.z <= 0.0 {
-                        0.45
+                        WALL
                     } else {
                         let t = -origin.z / dir.z;
-                        let (bx, by) = (origin.x + t * dir.x, origin.y + t * dir.y);
-                        // Squares: indices −1..=cols along x (the outermost are the border).
-                        let i = (bx / square_m).floor() as i64 + 1;
-                        let j = (by / square_m).floor() as i64 + 1;
-                        let (c, r) = (cols as i64, rows as i64);
-                        if (0..=c).contains(&i) && (0..=r).contains(&j) {
-                            if (i + j) % 2 == 0 {
-                                0.05
-                            } else {
-                                0.95
-                            }
-                        } else if (-1..=c + 1).contains(&i) && (-1..=r + 1).contains(&j) {
-                            0.95
-                        } else {
-                            0.45
-                        }
+                        shade(origin.x + t * dir.x, origin.y + t * dir.y).unwrap_or(WALL)
                     };
                 }
             }

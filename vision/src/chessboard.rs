@@ -1,5 +1,6 @@
-//! Camera intrinsics from views of a chessboard (paper §4.1.3): OpenCV's corner detection with
-//! sub-pixel refinement, `calibrateCamera` (pinhole, Brown–Conrady k1 k2 p1 p2 k3), per-view
+//! Camera intrinsics from views of a chessboard or a ChArUco board (paper §4.1.3): OpenCV's
+//! corner detection with sub-pixel refinement (ChArUco: ArUco markers, then the chessboard
+//! corners between them, each named by its id, so a board seen only in part still counts), `calibrateCamera` (pinhole, Brown–Conrady k1 k2 p1 p2 k3), per-view
 //! reprojection errors, rejection of views that disagree with the others, and a coverage
 //! report of the image regions no corner fell in (a calibration extrapolates there).
 //!
@@ -12,7 +13,7 @@ use opencv::prelude::*;
 use crate::camera::{LensModel, PinholeCamera};
 use crate::features::GrayImage;
 
-/// A chessboard target: `cols` × `rows` inner corners, squares of `square_m`.
+/// A calibration target: `cols` × `rows` inner (chessboard) corners, squares of `square_m`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Board {
     /// Inner corners along a row.
@@ -21,13 +22,69 @@ pub struct Board {
     pub rows: u32,
     /// Side of a square, m.
     pub square_m: f64,
+    /// Plain chessboard or ChArUco.
+    pub pattern: Pattern,
+}
+
+/// What is printed in the squares.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pattern {
+    /// Black and white squares only: found whole or not at all.
+    Chessboard,
+    /// OpenCV's ChArUco layout: an ArUco marker of side `marker_m` in every white square, the
+    /// top-left square black. Each corner is known by its id, so partial views are used.
+    Charuco {
+        /// Side of a marker, m.
+        marker_m: f64,
+        /// The ArUco dictionary, an entry of [`DICTIONARIES`].
+        dictionary: usize,
+    },
+}
+
+/// The ArUco dictionaries a ChArUco board may use: (name in the board text, OpenCV's id).
+pub const DICTIONARIES: [(&str, i32); 7] = [
+    ("4x4_50", opencv::aruco::DICT_4X4_50),
+    ("4x4_250", opencv::aruco::DICT_4X4_250),
+    ("5x5_100", opencv::aruco::DICT_5X5_100),
+    ("5x5_1000", opencv::aruco::DICT_5X5_1000),
+    ("6x6_250", opencv::aruco::DICT_6X6_250),
+    ("7x7_1000", opencv::aruco::DICT_7X7_1000),
+    ("apriltag_36h11", opencv::aruco::DICT_APRILTAG_36h11),
+];
+
+type CharucoPtr = opencv::core::Ptr<opencv::aruco::CharucoBoard>;
+type DictionaryPtr = opencv::core::Ptr<opencv::aruco::Dictionary>;
+
+/// The dictionary of a board text that names none: large enough for any board, and 5×5 bits
+/// stay readable on a small printout.
+const DEFAULT_DICTIONARY: usize = 3;
+
+/// The corners of one view: their ids (row-major index into [`Board::object_points`]) and
+/// pixels, in the same order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoardCorners {
+    /// Corner ids.
+    pub ids: Vec<usize>,
+    /// Corner pixels.
+    pub points: Vec<Point2<f64>>,
+}
+
+impl BoardCorners {
+    /// All corners of a board, in order.
+    pub fn whole(points: Vec<Point2<f64>>) -> Self {
+        Self {
+            ids: (0..points.len()).collect(),
+            points,
+        }
+    }
 }
 
 /// Why a calibration could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrateError {
-    /// The board description is not `chessboard:COLSxROWS:SQUARE_M`.
-    #[error("board {0:?}: expected chessboard:COLSxROWS:SQUARE_M, e.g. chessboard:9x6:0.025 (inner corners, metres)")]
+    /// The board description is neither `chessboard:COLSxROWS:SQUARE_M` nor
+    /// `charuco:SQUARESxSQUARES:SQUARE_M:MARKER_M[:DICTIONARY]`.
+    #[error("board {0:?}: expected chessboard:COLSxROWS:SQUARE_M, e.g. chessboard:9x6:0.025 (inner corners, metres), or charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY], e.g. charuco:10x7:0.03:0.022:5x5_1000 (squares, metres; dictionaries 4x4_50, 4x4_250, 5x5_100, 5x5_1000, 6x6_250, 7x7_1000, apriltag_36h11)")]
     BadBoard(String),
     /// Too few views with the whole board found.
     #[error("the board was found in {found} view(s), at least {need} are needed: show it whole, at several angles and distances")]
@@ -47,33 +104,113 @@ fn cv(e: opencv::Error) -> CalibrateError {
 }
 
 impl Board {
-    /// Parses `chessboard:COLSxROWS:SQUARE_M`.
+    /// Parses `chessboard:COLSxROWS:SQUARE_M` (inner corners) or
+    /// `charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY]` (squares, as OpenCV's
+    /// CharucoBoard counts them).
     pub fn parse(text: &str) -> Result<Self, CalibrateError> {
         let bad = || CalibrateError::BadBoard(text.to_string());
-        let mut parts = text.split(':');
-        if parts.next() != Some("chessboard") {
+        let parts: Vec<&str> = text.split(':').collect();
+        let grid = |s: &str| -> Option<(u32, u32)> {
+            let (a, b) = s.split_once('x')?;
+            Some((a.parse().ok()?, b.parse().ok()?))
+        };
+        let length = |s: &str| -> Option<f64> {
+            let v: f64 = s.parse().ok()?;
+            (v > 0.0 && v < 10.0).then_some(v)
+        };
+        let board = match parts.as_slice() {
+            ["chessboard", size, square] => {
+                let (cols, rows) = grid(size).ok_or_else(bad)?;
+                Self {
+                    cols,
+                    rows,
+                    square_m: length(square).ok_or_else(bad)?,
+                    pattern: Pattern::Chessboard,
+                }
+            }
+            ["charuco", size, square, marker, rest @ ..] if rest.len() <= 1 => {
+                let (squares_x, squares_y) = grid(size).ok_or_else(bad)?;
+                let square_m = length(square).ok_or_else(bad)?;
+                let marker_m = length(marker).ok_or_else(bad)?;
+                let dictionary = match rest.first() {
+                    None => DEFAULT_DICTIONARY,
+                    Some(name) => DICTIONARIES
+                        .iter()
+                        .position(|(n, _)| n.eq_ignore_ascii_case(name))
+                        .ok_or_else(bad)?,
+                };
+                if marker_m >= square_m || squares_x < 3 || squares_y < 3 {
+                    return Err(bad());
+                }
+                Self {
+                    cols: squares_x - 1,
+                    rows: squares_y - 1,
+                    square_m,
+                    pattern: Pattern::Charuco {
+                        marker_m,
+                        dictionary,
+                    },
+                }
+            }
+            _ => return Err(bad()),
+        };
+        if !((2..=100).contains(&board.cols) && (2..=100).contains(&board.rows)) {
             return Err(bad());
         }
-        let (cols, rows) = parts
-            .next()
-            .and_then(|s| s.split_once('x'))
-            .ok_or_else(bad)?;
-        let cols: u32 = cols.parse().map_err(|_| bad())?;
-        let rows: u32 = rows.parse().map_err(|_| bad())?;
-        let square_m: f64 = parts.next().ok_or_else(bad)?.parse().map_err(|_| bad())?;
-        let sane = parts.next().is_none()
-            && (2..=100).contains(&cols)
-            && (2..=100).contains(&rows)
-            && square_m > 0.0
-            && square_m < 10.0;
-        if !sane {
-            return Err(bad());
+        Ok(board)
+    }
+
+    /// Fewest corners of a view worth using: the whole board for a chessboard; for ChArUco a
+    /// quarter of the corners and at least 8 (fewer say little about the lens and their pose
+    /// is poorly determined).
+    pub fn min_corners(&self) -> usize {
+        let all = (self.cols * self.rows) as usize;
+        match self.pattern {
+            Pattern::Chessboard => all,
+            Pattern::Charuco { .. } => (all / 4).max(8).min(all),
         }
-        Ok(Self {
-            cols,
-            rows,
-            square_m,
-        })
+    }
+
+    /// OpenCV's CharucoBoard of a ChArUco board and its dictionary (None for a chessboard).
+    fn charuco(&self) -> Result<Option<(CharucoPtr, DictionaryPtr)>, CalibrateError> {
+        let Pattern::Charuco {
+            marker_m,
+            dictionary,
+        } = self.pattern
+        else {
+            return Ok(None);
+        };
+        let dictionary =
+            opencv::aruco::get_predefined_dictionary_i32(DICTIONARIES[dictionary].1).map_err(cv)?;
+        opencv::aruco::CharucoBoard::create(
+            self.cols as i32 + 1,
+            self.rows as i32 + 1,
+            self.square_m as f32,
+            marker_m as f32,
+            &dictionary,
+        )
+        .map(|board| Some((board, dictionary)))
+        .map_err(cv)
+    }
+
+    /// The printed face of a ChArUco board, `px_per_square` pixels per square, no margin
+    /// (8-bit gray, rows of `(cols + 1) · px_per_square`); None for a chessboard.
+    pub fn charuco_face(
+        &self,
+        px_per_square: u32,
+    ) -> Result<Option<(u32, u32, Vec<u8>)>, CalibrateError> {
+        let Some((mut board, _)) = self.charuco()? else {
+            return Ok(None);
+        };
+        let (w, h) = (
+            (self.cols + 1) * px_per_square,
+            (self.rows + 1) * px_per_square,
+        );
+        let mut face = Mat::default();
+        board
+            .draw(Size::new(w as i32, h as i32), &mut face, 0, 1)
+            .map_err(cv)?;
+        Ok(Some((w, h, face.data_bytes().map_err(cv)?.to_vec())))
     }
 
     /// The inner corners in the board's frame (row-major, z = 0), m.
@@ -87,14 +224,18 @@ impl Board {
     }
 }
 
-/// The board's inner corners in `image`, sub-pixel refined, row-major as
-/// [`Board::object_points`]; None when the whole board is not found.
+/// The board's corners in `image`, sub-pixel refined: a chessboard's all of them (row-major as
+/// [`Board::object_points`]) or none; a ChArUco board's those found, by id, when at least
+/// [`Board::min_corners`]. None when the board is not (usably) seen.
 pub fn find_corners(
     image: &GrayImage<'_>,
     board: &Board,
-) -> Result<Option<Vec<Point2<f64>>>, CalibrateError> {
+) -> Result<Option<BoardCorners>, CalibrateError> {
     let mat = Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, image.pixels)
         .map_err(cv)?;
+    if let Some((charuco, dictionary)) = board.charuco()? {
+        return find_charuco_corners(&mat, board, &charuco, &dictionary);
+    }
     let size = Size::new(board.cols as i32, board.rows as i32);
     let mut corners: Vector<Point2f> = Vector::new();
     let found = opencv::calib3d::find_chessboard_corners(
@@ -121,12 +262,175 @@ pub fn find_corners(
         criteria,
     )
     .map_err(cv)?;
-    Ok(Some(
+    Ok(Some(BoardCorners::whole(
         corners
             .iter()
             .map(|p| Point2::new(p.x as f64, p.y as f64))
             .collect(),
-    ))
+    )))
+}
+
+fn find_charuco_corners(
+    mat: &impl opencv::core::ToInputArray,
+    board: &Board,
+    charuco: &CharucoPtr,
+    dictionary: &DictionaryPtr,
+) -> Result<Option<BoardCorners>, CalibrateError> {
+    let mut parameters = opencv::aruco::DetectorParameters::create().map_err(cv)?;
+    parameters.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_SUBPIX);
+    let mut marker_corners: Vector<Vector<Point2f>> = Vector::new();
+    let mut marker_ids: Vector<i32> = Vector::new();
+    let mut rejected: Vector<Vector<Point2f>> = Vector::new();
+    opencv::aruco::detect_markers(
+        mat,
+        dictionary,
+        &mut marker_corners,
+        &mut marker_ids,
+        &parameters,
+        &mut rejected,
+    )
+    .map_err(cv)?;
+    if marker_ids.is_empty() {
+        return Ok(None);
+    }
+    let mut corners: Vector<Point2f> = Vector::new();
+    let mut ids: Vector<i32> = Vector::new();
+    // Without a camera matrix OpenCV interpolates each corner from its neighbouring markers'
+    // local homography, then refines it with cornerSubPix; 2 markers must agree on a corner.
+    opencv::aruco::interpolate_corners_charuco(
+        &marker_corners,
+        &marker_ids,
+        mat,
+        charuco,
+        &mut corners,
+        &mut ids,
+        &Mat::default(),
+        &Mat::default(),
+        2,
+    )
+    .map_err(cv)?;
+    let ids: Vec<usize> = ids.iter().map(|i| i.max(0) as usize).collect();
+    let points = refine_charuco_corners(mat, board, &corners)?;
+    let (ids, points): (Vec<usize>, Vec<Point2<f64>>) =
+        consistent_corners(&ids, &points, board.cols as usize)
+            .into_iter()
+            .collect();
+    let rows_seen = ids.iter().map(|i| i / board.cols as usize);
+    let cols_seen = ids.iter().map(|i| i % board.cols as usize);
+    let spans = |v: &mut dyn Iterator<Item = usize>| {
+        let (lo, hi) = v.fold((usize::MAX, 0), |(lo, hi), x| (lo.min(x), hi.max(x)));
+        hi > lo
+    };
+    if ids.len() < board.min_corners()
+        || !spans(&mut rows_seen.clone())
+        || !spans(&mut cols_seen.clone())
+    {
+        return Ok(None);
+    }
+    Ok(Some(BoardCorners { ids, points }))
+}
+
+/// The corners that sit where their grid neighbours say they should: each is predicted from
+/// every pair of neighbours along a row, column or diagonal (the pair's midpoint, or the
+/// extrapolation of two on one side) and kept when the median prediction is within 1 px or 6 %
+/// of a square. OpenCV 4.6's ChArUco interpolation puts the odd corner pixels off; one such
+/// corner in a view drags its whole solve. A corner no neighbours can check is dropped too.
+fn consistent_corners(
+    ids: &[usize],
+    points: &[Point2<f64>],
+    cols: usize,
+) -> Vec<(usize, Point2<f64>)> {
+    let at: std::collections::HashMap<(i64, i64), Point2<f64>> = ids
+        .iter()
+        .zip(points)
+        .map(|(&id, &p)| (((id / cols) as i64, (id % cols) as i64), p))
+        .collect();
+    let get = |r: i64, c: i64| {
+        if c < 0 || c >= cols as i64 {
+            None
+        } else {
+            at.get(&(r, c)).copied()
+        }
+    };
+    let mut kept = Vec::with_capacity(ids.len());
+    for (&id, &p) in ids.iter().zip(points) {
+        let (r, c) = ((id / cols) as i64, (id % cols) as i64);
+        let mut errors = Vec::new();
+        let mut square_px = f64::MAX;
+        for (dr, dc) in [(0, 1), (1, 0), (1, 1), (1, -1)] {
+            let (ahead, behind) = (get(r + dr, c + dc), get(r - dr, c - dc));
+            for q in [ahead, behind].into_iter().flatten() {
+                if dr == 0 || dc == 0 {
+                    square_px = square_px.min((q - p).norm());
+                }
+            }
+            if let (Some(a), Some(b)) = (ahead, behind) {
+                errors.push((p - nalgebra::center(&a, &b)).norm());
+            }
+            for (n1, n2) in [
+                (ahead, get(r + 2 * dr, c + 2 * dc)),
+                (behind, get(r - 2 * dr, c - 2 * dc)),
+            ] {
+                if let (Some(n1), Some(n2)) = (n1, n2) {
+                    errors.push((p - (n1 + (n1 - n2))).norm());
+                }
+            }
+        }
+        if errors.is_empty() {
+            continue;
+        }
+        errors.sort_by(f64::total_cmp);
+        let limit = (0.06 * square_px).max(1.0);
+        if errors[errors.len() / 2] <= limit {
+            kept.push((id, p));
+        }
+    }
+    kept
+}
+
+/// Refines interpolated ChArUco corners with our own cornerSubPix, each in a window that stays
+/// inside its two squares (clear of the markers): OpenCV before 4.13 returns them shifted by
+/// +0.5 px (opencv/opencv#25539) and sometimes a few pixels off (opencv_contrib#3301);
+/// refining from there converges to the saddle point itself, whatever the version.
+fn refine_charuco_corners(
+    mat: &impl opencv::core::ToInputArray,
+    board: &Board,
+    corners: &Vector<Point2f>,
+) -> Result<Vec<Point2<f64>>, CalibrateError> {
+    let Pattern::Charuco { marker_m, .. } = board.pattern else {
+        return Ok(Vec::new());
+    };
+    let clear = (1.0 - marker_m / board.square_m) / 2.0;
+    let all: Vec<Point2f> = corners.iter().collect();
+    let criteria = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        30,
+        1e-3,
+    )
+    .map_err(cv)?;
+    let mut refined = Vec::with_capacity(all.len());
+    for (k, p) in all.iter().enumerate() {
+        // The nearest other corner is about a square away in the image.
+        let square_px = all
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != k)
+            .map(|(_, q)| ((q.x - p.x).powi(2) + (q.y - p.y).powi(2)).sqrt())
+            .fold(f32::MAX, f32::min);
+        let half = ((square_px as f64 * clear * 0.8).floor() as i32).clamp(2, 5);
+        let mut one: Vector<Point2f> = Vector::from_iter([*p]);
+        opencv::imgproc::corner_sub_pix(
+            mat,
+            &mut one,
+            Size::new(half, half),
+            Size::new(-1, -1),
+            criteria,
+        )
+        .map_err(cv)?;
+        let q = one.get(0).map_err(cv)?;
+        refined.push(Point2::new(q.x as f64, q.y as f64));
+    }
+    Ok(refined)
 }
 
 /// Knobs of the solve.
@@ -176,12 +480,14 @@ pub struct Calibration {
     pub empty_cells: Vec<(usize, usize)>,
     /// Cells per side of the coverage grid.
     pub cells: usize,
+    /// ChArUco corners dropped for disagreeing with the solve (a chessboard's: always 0).
+    pub corners_rejected: usize,
 }
 
 /// Solves the camera of `width`×`height` from the corners found per view (None where the
 /// board was not found).
 pub fn calibrate(
-    views: &[Option<Vec<Point2<f64>>>],
+    views: &[Option<BoardCorners>],
     board: &Board,
     width: u32,
     height: u32,
@@ -194,10 +500,21 @@ pub fn calibrate(
             need: settings.min_views,
         });
     }
+    let (views, corners_rejected) =
+        drop_outlier_corners(views, &found, board, width, height, settings)?;
+    let views = &views[..];
+    let found: Vec<usize> = (0..views.len()).filter(|&i| views[i].is_some()).collect();
+    if found.len() < settings.min_views {
+        return Err(CalibrateError::TooFewViews {
+            found: found.len(),
+            need: settings.min_views,
+        });
+    }
     let mut used = found.clone();
     let mut rejected = Vec::new();
     loop {
-        let (camera, rms, per_view) = solve(views, &used, board, width, height, settings)?;
+        let (camera, rms, errors) = solve(views, &used, board, width, height, settings)?;
+        let per_view: Vec<f64> = errors.iter().map(|e| self::rms(e)).collect();
         let mut sorted = per_view.clone();
         sorted.sort_by(f64::total_cmp);
         let median = sorted[sorted.len() / 2];
@@ -222,7 +539,7 @@ pub fn calibrate(
                 let cells = settings.coverage_cells.max(1);
                 let mut hit = vec![false; cells * cells];
                 for &i in &used {
-                    for p in views[i].iter().flatten() {
+                    for p in views[i].iter().flat_map(|v| &v.points) {
                         let cx = ((p.x / width as f64) * cells as f64) as usize;
                         let cy = ((p.y / height as f64) * cells as f64) as usize;
                         if cx < cells && cy < cells {
@@ -242,16 +559,77 @@ pub fn calibrate(
                     rejected,
                     empty_cells,
                     cells,
+                    corners_rejected,
                 });
             }
         }
     }
 }
 
-fn object_vector(board: &Board) -> Vector<Point3f> {
-    board
-        .object_points()
-        .iter()
+fn rms(errors: &[f64]) -> f64 {
+    (errors.iter().map(|e| e * e).sum::<f64>() / errors.len().max(1) as f64).sqrt()
+}
+
+/// ChArUco views without their outlier corners: solved on all views, corners whose error
+/// exceeds 4× the overall RMS (and 1 px) are dropped, a view left with fewer than
+/// [`Board::min_corners`] is dropped, and again until none is (at most 3 rounds). A chessboard
+/// is found whole or not at all, its views are returned as they are.
+fn drop_outlier_corners(
+    views: &[Option<BoardCorners>],
+    found: &[usize],
+    board: &Board,
+    width: u32,
+    height: u32,
+    settings: &CalibrateSettings,
+) -> Result<(Vec<Option<BoardCorners>>, usize), CalibrateError> {
+    let mut views = views.to_vec();
+    let mut dropped = 0;
+    if board.pattern == Pattern::Chessboard {
+        return Ok((views, dropped));
+    }
+    let mut used = found.to_vec();
+    for _ in 0..3 {
+        let (_, overall, errors) = solve(&views, &used, board, width, height, settings)?;
+        let limit = (4.0 * overall).max(1.0);
+        let mut changed = false;
+        for (k, &i) in used.iter().enumerate() {
+            let Some(corners) = views[i].take() else {
+                continue;
+            };
+            let keep: Vec<bool> = errors[k].iter().map(|&e| e <= limit).collect();
+            let kept = keep.iter().filter(|&&k| k).count();
+            changed |= kept < keep.len();
+            dropped += keep.len() - kept;
+            views[i] = (kept >= board.min_corners()).then(|| BoardCorners {
+                ids: corners
+                    .ids
+                    .iter()
+                    .zip(&keep)
+                    .filter(|p| *p.1)
+                    .map(|p| *p.0)
+                    .collect(),
+                points: corners
+                    .points
+                    .iter()
+                    .zip(&keep)
+                    .filter(|p| *p.1)
+                    .map(|p| *p.0)
+                    .collect(),
+            });
+        }
+        used.retain(|&i| views[i].is_some());
+        if !changed || used.len() < settings.min_views {
+            break;
+        }
+    }
+    Ok((views, dropped))
+}
+
+/// The board points of `ids`.
+fn object_vector(board: &Board, ids: &[usize]) -> Vector<Point3f> {
+    let all = board.object_points();
+    ids.iter()
+        .filter_map(|&i| all.get(i))
         .map(|p| Point3f::new(p[0] as f32, p[1] as f32, p[2] as f32))
         .collect()
 }
@@ -265,19 +643,19 @@ fn image_vector(points: &[Point2<f64>]) -> Vector<Point2f> {
 
 /// One solve on the views `used`: the camera, overall RMS and the RMS of each used view.
 fn solve(
-    views: &[Option<Vec<Point2<f64>>>],
+    views: &[Option<BoardCorners>],
     used: &[usize],
     board: &Board,
     width: u32,
     height: u32,
     settings: &CalibrateSettings,
-) -> Result<(PinholeCamera, f64, Vec<f64>), CalibrateError> {
+) -> Result<(PinholeCamera, f64, Vec<Vec<f64>>), CalibrateError> {
     let mut object: Vector<Vector<Point3f>> = Vector::new();
     let mut image: Vector<Vector<Point2f>> = Vector::new();
     for &i in used {
-        if let Some(points) = &views[i] {
-            object.push(object_vector(board));
-            image.push(image_vector(points));
+        if let Some(corners) = &views[i] {
+            object.push(object_vector(board, &corners.ids));
+            image.push(image_vector(&corners.points));
         }
     }
     let mut k = Mat::default();
@@ -357,11 +735,13 @@ fn solve(
     };
     let mut per_view = Vec::with_capacity(used.len());
     for (k_view, &i) in used.iter().enumerate() {
-        let points = views[i].as_ref().map_or(&[][..], |v| &v[..]);
-        per_view.push(reprojection_rms(
+        let Some(corners) = &views[i] else {
+            continue;
+        };
+        per_view.push(corner_errors(
             board,
             &camera,
-            points,
+            corners,
             &rvecs.get(k_view).map_err(cv)?,
             &tvecs.get(k_view).map_err(cv)?,
         )?);
@@ -369,39 +749,48 @@ fn solve(
     Ok((camera, rms, per_view))
 }
 
-fn reprojection_rms(
+/// Each corner's reprojection error, px.
+fn corner_errors(
     board: &Board,
     camera: &PinholeCamera,
-    points: &[Point2<f64>],
+    corners: &BoardCorners,
     rvec: &Mat,
     tvec: &Mat,
-) -> Result<f64, CalibrateError> {
+) -> Result<Vec<f64>, CalibrateError> {
     // The camera's own projection (both lens models), the same as OpenCV's projectPoints
     // for Brown–Conrady.
     let camera_from_board = crate::apriltag::isometry_of(rvec, tvec)
         .map_err(|e| CalibrateError::OpenCv(e.to_string()))?;
-    let object: Vec<nalgebra::Point3<f64>> = board
-        .object_points()
+    let all = board.object_points();
+    let object: Vec<nalgebra::Point3<f64>> = corners
+        .ids
         .iter()
+        .filter_map(|&i| all.get(i))
         .map(|p| nalgebra::Point3::new(p[0], p[1], p[2]))
         .collect();
-    Ok(crate::apriltag::reprojection_rms(
-        camera,
-        &camera_from_board,
-        &object,
-        points,
-    ))
+    Ok(object
+        .iter()
+        .zip(&corners.points)
+        .map(|(o, uv)| {
+            camera
+                .project(&(camera_from_board * o))
+                .map_or(1.0e3, |q| (q - uv).norm())
+        })
+        .collect())
 }
 
 /// The RMS of view `i` under `camera`, its pose solved by PnP (for rejected views).
 fn view_error(
-    views: &[Option<Vec<Point2<f64>>>],
+    views: &[Option<BoardCorners>],
     i: usize,
     board: &Board,
     camera: &PinholeCamera,
 ) -> Result<f64, CalibrateError> {
-    let points = views[i].as_ref().map_or(&[][..], |v| &v[..]);
-    let pixels: Vector<opencv::core::Point2d> = points
+    let Some(corners) = &views[i] else {
+        return Ok(f64::NAN);
+    };
+    let pixels: Vector<opencv::core::Point2d> = corners
+        .points
         .iter()
         .map(|p| opencv::core::Point2d::new(p.x, p.y))
         .collect();
@@ -410,7 +799,7 @@ fn view_error(
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
     opencv::calib3d::solve_pnp(
-        &object_vector(board),
+        &object_vector(board, &corners.ids),
         &pixels,
         &k,
         &d,
@@ -420,17 +809,17 @@ fn view_error(
         opencv::calib3d::SOLVEPNP_ITERATIVE,
     )
     .map_err(cv)?;
-    reprojection_rms(board, camera, points, &rvec, &tvec)
+    Ok(rms(&corner_errors(board, camera, corners, &rvec, &tvec)?))
 }
 
 /// The RMS reprojection error (px) of one view's corners under `camera`, the board's pose
 /// solved by PnP: how well a stored calibration explains a fresh photo.
 pub fn residual_under(
-    corners: &[Point2<f64>],
+    corners: &BoardCorners,
     board: &Board,
     camera: &PinholeCamera,
 ) -> Result<f64, CalibrateError> {
-    view_error(&[Some(corners.to_vec())], 0, board, camera)
+    view_error(&[Some(corners.clone())], 0, board, camera)
 }
 
 #[cfg(test)]
@@ -442,8 +831,23 @@ mod tests {
         let b = Board::parse("chessboard:9x6:0.025").unwrap();
         assert_eq!((b.cols, b.rows, b.square_m), (9, 6, 0.025));
         assert_eq!(b.object_points()[10], [0.025, 0.025, 0.0]);
+        let c = Board::parse("charuco:10x7:0.03:0.022").unwrap();
+        assert_eq!((c.cols, c.rows, c.min_corners()), (9, 6, 13));
+        assert_eq!(
+            c.pattern,
+            Pattern::Charuco {
+                marker_m: 0.022,
+                dictionary: DEFAULT_DICTIONARY
+            }
+        );
+        let d = Board::parse("charuco:5x5:0.04:0.03:4X4_50").unwrap();
+        assert_eq!((d.cols, d.min_corners()), (4, 8));
         for bad in [
             "charuco:9x6:0.02",
+            "charuco:9x6:0.02:0.03",
+            "charuco:9x6:0.03:0.02:9x9_1",
+            "charuco:2x6:0.03:0.02",
+            "chessboard:9x6:0.02:1",
             "chessboard:9:0.02",
             "chessboard:9x6",
             "chessboard:1x6:0.02",

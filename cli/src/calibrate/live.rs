@@ -196,7 +196,7 @@ pub fn take_rgb_views(
                         return;
                     }
                 };
-                let place = placement(&corners, w, h);
+                let place = placement(&corners.points, w, h);
                 if !is_new(place, &taken) {
                     return;
                 }
@@ -206,7 +206,7 @@ pub fn take_rgb_views(
                     return;
                 }
                 taken.push(place);
-                for p in &corners {
+                for p in &corners.points {
                     let (c, r) = (
                         (p.x / w as f64 * 4.0) as usize,
                         (p.y / h as f64 * 4.0) as usize,

@@ -169,10 +169,11 @@ pub fn rgb_intrinsics(
             k + 1,
             files.len(),
             file.file_name().and_then(|n| n.to_str()).unwrap_or("?"),
-            if corners.is_some() {
-                "board found"
-            } else {
-                "no board"
+            match &corners {
+                Some(c) if c.ids.len() < (board.cols * board.rows) as usize =>
+                    format!("board found in part ({} corners)", c.ids.len()),
+                Some(_) => "board found".to_string(),
+                None => "no board".to_string(),
             }
         );
         views.push(corners);
@@ -225,7 +226,7 @@ impl Target {
 /// calibration of the same camera is there and `force` is off.
 #[allow(clippy::too_many_arguments)]
 pub fn solve_and_write(
-    views: &[Option<Vec<nalgebra::Point2<f64>>>],
+    views: &[Option<evsbox_vision::chessboard::BoardCorners>],
     names: &[String],
     board: &Board,
     board_text: &str,
@@ -474,7 +475,46 @@ pub fn render(result: &IntrinsicsResult) -> String {
 /// screen on a laptop or tablet: the board of `board` (its squares as large as the screen
 /// allows, on a white margin) whose black squares turn white and back at `hz`, so that an event
 /// camera sees both polarities at exactly the black squares and nowhere else.
-pub fn pattern_page(board: &Board, hz: f64) -> String {
+///
+/// A ChArUco board's face (markers included) is embedded as a PNG and blinks as a whole.
+pub fn pattern_page(board: &Board, hz: f64) -> anyhow::Result<String> {
+    if let Some((w, h, face)) = board.charuco_face(60)? {
+        return charuco_page(board, w, h, &face, hz);
+    }
+    Ok(chessboard_page(board, hz))
+}
+
+fn charuco_page(board: &Board, w: u32, h: u32, face: &[u8], hz: f64) -> anyhow::Result<String> {
+    use base64::Engine as _;
+    let mut png_bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut png_bytes, w, h);
+        encoder.set_color(png::ColorType::Grayscale);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.write_header()?.write_image_data(face)?;
+    }
+    let data = base64::engine::general_purpose::STANDARD.encode(&png_bytes);
+    let half_period_ms = (500.0 / hz).round() as u64;
+    Ok(format!(
+        r#"<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>evsbox ChArUco pattern {sx}x{sy}</title>
+<style>html,body{{margin:0;height:100%;background:#fff;overflow:hidden;display:flex;align-items:center;justify-content:center}}
+img{{max-width:calc(100vw * {sx} / ({sx} + 2));max-height:calc(100vh * {sy} / ({sy} + 2));image-rendering:pixelated}}
+#hint{{position:fixed;bottom:4px;left:4px;font:12px sans-serif;color:#888}}</style></head>
+<body><img id="face" alt="ChArUco board" src="data:image/png;base64,{data}">
+<div id="hint">evsbox calibrate: ChArUco {sx}x{sy} squares, blinking at {hz} Hz. Click for full screen; measure one square's and one marker's side and pass them in the board (charuco:{sx}x{sy}:SQUARE_M:MARKER_M).</div>
+<script>
+const face = document.getElementById('face');
+document.body.addEventListener('click', () => document.documentElement.requestFullscreen && document.documentElement.requestFullscreen());
+setInterval(() => {{ face.style.visibility = face.style.visibility === 'hidden' ? 'visible' : 'hidden'; }}, {half_period_ms});
+</script></body></html>
+"#,
+        sx = board.cols + 1,
+        sy = board.rows + 1,
+    ))
+}
+
+fn chessboard_page(board: &Board, hz: f64) -> String {
     let (squares_x, squares_y) = (board.cols + 1, board.rows + 1);
     let half_period_ms = (500.0 / hz).round() as u64;
     format!(
@@ -646,10 +686,11 @@ pub fn event_intrinsics(
         );
         eprintln!(
             "evsbox calibrate: window {name}: {}",
-            if corners.is_some() {
-                "board found"
-            } else {
-                "no board"
+            match &corners {
+                Some(c) if c.ids.len() < (board.cols * board.rows) as usize =>
+                    format!("board found in part ({} corners)", c.ids.len()),
+                Some(_) => "board found".to_string(),
+                None => "no board".to_string(),
             }
         );
         views.push(corners);
