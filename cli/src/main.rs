@@ -460,9 +460,15 @@ enum CalibrateCommand {
     /// Checks the stored RGB calibration on fresh photos of the board and says whether to
     /// recalibrate (exit 1 then).
     Verify {
-        /// Directory of fresh PNG/JPEG photos of the board.
+        /// Directory of fresh PNG/JPEG photos of the board (checks the RGB intrinsics).
+        #[arg(long, required_unless_present = "raw", conflicts_with = "raw")]
+        images: Option<PathBuf>,
+        /// A fresh RAW recording of the blinking pattern (checks the event-camera intrinsics).
         #[arg(long)]
-        images: PathBuf,
+        raw: Option<PathBuf>,
+        /// With --raw: window per blinking-pixel frame, ms.
+        #[arg(long, default_value_t = 500)]
+        window_ms: u64,
         /// The board: chessboard:COLSxROWS:SQUARE_M or
         /// charuco:SQUARES_XxSQUARES_Y:SQUARE_M:MARKER_M[:DICTIONARY].
         #[arg(long)]
@@ -662,11 +668,21 @@ fn main() -> anyhow::Result<()> {
             }
             CalibrateCommand::Verify {
                 images,
+                raw,
+                window_ms,
                 board,
                 calibration,
                 json,
             } => {
-                let result = evsbox_cli::calibrate::verify(&images, &board, &calibration)?;
+                let result = match (images, raw) {
+                    (Some(images), _) => {
+                        evsbox_cli::calibrate::verify(&images, &board, &calibration)?
+                    }
+                    (None, Some(raw)) => {
+                        evsbox_cli::calibrate::verify_event(&raw, &board, window_ms, &calibration)?
+                    }
+                    (None, None) => bail!("give --images DIR or --raw FILE"),
+                };
                 if json {
                     println!("{}", serde_json::to_string_pretty(&result)?);
                 } else {

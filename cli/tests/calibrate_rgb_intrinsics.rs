@@ -380,6 +380,29 @@ fn a_blinking_pattern_recording_gives_the_event_cameras_intrinsics() {
             .unwrap();
     assert_eq!((stored.camera.width, stored.camera.height), (640, 480));
 
+    // verify --raw: the recording fits the calibration made from it; one through a lens
+    // whose focal length moved 4 % does not.
+    let fresh =
+        evsbox_cli::calibrate::verify_event(&raw, "chessboard:9x6:0.03", 500, &out).unwrap();
+    assert_eq!(fresh.verdict, "ok", "{fresh:?}");
+    let moved = dir.path().join("moved.raw");
+    blinking_recording(
+        &moved,
+        &PinholeCamera {
+            fx: camera.fx * 1.04,
+            fy: camera.fy * 1.04,
+            ..camera
+        },
+    );
+    let stale =
+        evsbox_cli::calibrate::verify_event(&moved, "chessboard:9x6:0.03", 500, &out).unwrap();
+    assert_eq!(stale.verdict, "recalibrate", "{stale:?}");
+    assert!(
+        stale.reason.contains("evsbox calibrate event-intrinsics"),
+        "{}",
+        stale.reason
+    );
+
     // The pattern page for the screen blinks the black squares of the same board.
     let board = evsbox_vision::chessboard::Board::parse("chessboard:9x6:0.03").unwrap();
     let page = evsbox_cli::calibrate::pattern_page(&board, 10.0).unwrap();

@@ -353,17 +353,8 @@ pub struct VerifyResult {
 /// holds when their median RMS stays within twice the RMS it was made with (at least 0.5 px).
 pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Result<VerifyResult> {
     let board = Board::parse(board_text)?;
-    let path = calibration.join(Target::Rgb.stem()).with_extension("json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "reading {} (calibrate first: evsbox calibrate rgb-intrinsics)",
-            path.display()
-        )
-    })?;
-    let stored: IntrinsicsFile =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let stored = stored_intrinsics(calibration, Target::Rgb)?;
     let mut views = Vec::new();
-    let mut errors = Vec::new();
     for file in images_in(images)? {
         let (w, h, gray) = read_gray(&file)?;
         let name = file
@@ -379,29 +370,139 @@ pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Re
             );
         }
         let corners = find_corners(&GrayImage::new(w as usize, h as usize, &gray)?, &board)?;
+        views.push((name, corners));
+    }
+    judge(
+        views,
+        &board,
+        &stored,
+        Target::Rgb,
+        &images.display().to_string(),
+    )
+}
+
+/// Runs `evsbox calibrate verify --raw FILE`: the same check of the stored event-camera
+/// intrinsics on a fresh recording of the blinking pattern (blinking-pixel frames per
+/// `window_ms`, as `event-intrinsics` makes them).
+pub fn verify_event(
+    raw: &Path,
+    board_text: &str,
+    window_ms: u64,
+    calibration: &Path,
+) -> anyhow::Result<VerifyResult> {
+    let board = Board::parse(board_text)?;
+    if !(50..=10_000).contains(&window_ms) {
+        bail!("--window-ms must be within 50..10000, not {window_ms}");
+    }
+    let stored = stored_intrinsics(calibration, Target::Event)?;
+    let (w, h, frames) = blink_frames(raw, window_ms)?;
+    if (w, h) != (stored.camera.width, stored.camera.height) {
+        bail!(
+            "{}: {w}×{h} events, the calibration is for {}×{}",
+            raw.display(),
+            stored.camera.width,
+            stored.camera.height
+        );
+    }
+    let mut views = Vec::with_capacity(frames.len());
+    for (start, frame) in &frames {
+        let frame = soften(frame, w as usize, h as usize)?;
+        let corners = find_corners(&GrayImage::new(w as usize, h as usize, &frame)?, &board)?;
+        views.push((format!("{:.2} s", *start as f64 / 1e6), corners));
+    }
+    judge(
+        views,
+        &board,
+        &stored,
+        Target::Event,
+        &raw.display().to_string(),
+    )
+}
+
+fn stored_intrinsics(calibration: &Path, target: Target) -> anyhow::Result<IntrinsicsFile> {
+    let path = calibration.join(target.stem()).with_extension("json");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "reading {} (calibrate first: evsbox calibrate {})",
+            path.display(),
+            target.stem().replace('_', "-")
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// How far a fresh calibration's fx, fy (of themselves) or cx, cy (of the image side) may sit
+/// from the stored one: three times what the tests measure a calibration's own error to be.
+const MAX_DRIFT: f64 = 0.015;
+
+/// The verdict on fresh views (name, corners) under a stored calibration: their reprojection
+/// error under it and, with 5 views or more, the calibration they give on their own.
+fn judge(
+    views: Vec<(String, Option<evsbox_vision::chessboard::BoardCorners>)>,
+    board: &Board,
+    stored: &IntrinsicsFile,
+    target: Target,
+    source: &str,
+) -> anyhow::Result<VerifyResult> {
+    // Per-view PnP absorbs a change of focal length in the board's distance (nearly frontal
+    // views), so with enough views the fresh ones are also calibrated on their own and
+    // compared term by term.
+    let corners: Vec<Option<evsbox_vision::chessboard::BoardCorners>> =
+        views.iter().map(|(_, c)| c.clone()).collect();
+    let settings = CalibrateSettings {
+        radial_only: target == Target::Event,
+        fisheye: stored.camera.model == LensModel::KannalaBrandt,
+        ..CalibrateSettings::default()
+    };
+    let (w, h) = (stored.camera.width, stored.camera.height);
+    let drift = match calibrate(&corners, board, w, h, &settings) {
+        Ok(fresh) => {
+            let (a, b) = (&fresh.camera, &stored.camera);
+            let terms = [
+                ("fx", (a.fx - b.fx) / b.fx),
+                ("fy", (a.fy - b.fy) / b.fy),
+                ("cx", (a.cx - b.cx) / w as f64),
+                ("cy", (a.cy - b.cy) / h as f64),
+            ];
+            terms
+                .iter()
+                .filter(|(_, d)| d.abs() > MAX_DRIFT)
+                .map(|(name, d)| format!("{name} moved {:+.1} %", d * 100.0))
+                .collect::<Vec<_>>()
+        }
+        Err(_) => Vec::new(),
+    };
+    let mut judged = Vec::with_capacity(views.len());
+    let mut errors = Vec::new();
+    for (name, corners) in views {
         let rms = match corners {
             Some(c) => Some(evsbox_vision::chessboard::residual_under(
                 &c,
-                &board,
+                board,
                 &stored.camera,
             )?),
             None => None,
         };
-        if let Some(r) = rms {
-            errors.push(r);
-        }
-        views.push((name, rms));
+        errors.extend(rms);
+        judged.push((name, rms));
     }
     if errors.is_empty() {
-        bail!(
-            "the board was found in none of the photos in {}",
-            images.display()
-        );
+        bail!("the board was found in none of the views of {source}");
     }
     errors.sort_by(f64::total_cmp);
     let median = errors[errors.len() / 2];
     let limit = (2.0 * stored.rms_px).max(0.5);
-    let (verdict, reason) = if median <= limit {
+    let again = format!("run evsbox calibrate {} again", target.stem().replace('_', "-"));
+    let (verdict, reason) = if !drift.is_empty() {
+        (
+            "recalibrate",
+            format!(
+                "the fresh views calibrate to a different camera: {} (more than {:.1} %) — the lens or its focus moved; {again}",
+                drift.join(", "),
+                MAX_DRIFT * 100.0
+            ),
+        )
+    } else if median <= limit {
         (
             "ok",
             format!(
@@ -409,14 +510,14 @@ pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Re
             ),
         )
     } else {
-        ("recalibrate", format!("the fresh views fit the calibration badly: median {median:.3} px over {limit:.3} px (twice its own {:.3} px); the lens or its focus moved — run evsbox calibrate rgb-intrinsics again", stored.rms_px))
+        ("recalibrate", format!("the fresh views fit the calibration badly: median {median:.3} px over {limit:.3} px (twice its own {:.3} px); the lens or its focus moved — {again}", stored.rms_px))
     };
     Ok(VerifyResult {
         verdict: verdict.into(),
         reason,
         stored_rms_px: stored.rms_px,
         median_rms_px: median,
-        views,
+        views: judged,
     })
 }
 
