@@ -457,8 +457,8 @@ enum CalibrateCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Checks the stored RGB calibration on fresh photos of the board and says whether to
-    /// recalibrate (exit 1 then).
+    /// Checks the stored RGB (--images) or event-camera (--raw) intrinsics on fresh views of
+    /// the board and says whether to recalibrate (exit 1 then).
     Verify {
         /// Directory of fresh PNG/JPEG photos of the board (checks the RGB intrinsics).
         #[arg(long, required_unless_present = "raw", conflicts_with = "raw")]

@@ -492,7 +492,10 @@ fn judge(
     errors.sort_by(f64::total_cmp);
     let median = errors[errors.len() / 2];
     let limit = (2.0 * stored.rms_px).max(0.5);
-    let again = format!("run evsbox calibrate {} again", target.stem().replace('_', "-"));
+    let again = format!(
+        "run evsbox calibrate {} again",
+        target.stem().replace('_', "-")
+    );
     let (verdict, reason) = if !drift.is_empty() {
         (
             "recalibrate",
