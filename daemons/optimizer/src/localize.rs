@@ -310,6 +310,28 @@ fn fit(
     }
 }
 
+/// The `direct` method's one cloud: static and dynamic points as if they were the same kind,
+/// and the pairs (query feature, point) into it. Only the matched points enter the fit, so the
+/// cloud holds just those: copying the whole static layer per query cost more than the fit on
+/// a large map. Static pairs come first.
+fn global_cloud(
+    static_layer: &LayerPoints,
+    static_pairs: &[(u32, u32)],
+    dynamic_layer: &LayerPoints,
+    dynamic_pairs: &[(u32, u32)],
+) -> (LayerPoints, Vec<(u32, u32)>) {
+    let mut union = LayerPoints::empty(static_layer.descriptors.kind);
+    let mut pairs = Vec::with_capacity(static_pairs.len() + dynamic_pairs.len());
+    for (layer, layer_pairs) in [(static_layer, static_pairs), (dynamic_layer, dynamic_pairs)] {
+        for &(q, t) in layer_pairs {
+            pairs.push((q, union.positions.len() as u32));
+            union.positions.push(layer.positions[t as usize]);
+            union.covariances.push(layer.covariances[t as usize]);
+        }
+    }
+    (union, pairs)
+}
+
 fn estimate(s: &PnpSolution) -> PoseEstimate {
     PoseEstimate {
         world_from_camera: s.world_from_camera,
@@ -364,22 +386,8 @@ pub fn localize(
             })
         }
         Method::Direct => {
-            // One cloud: static and dynamic points as if they were the same kind.
-            let mut union = static_layer.clone();
-            union.covisibility = None; // the pairs are already matched
-            let offset = union.len() as u32;
-            union.positions.extend_from_slice(&dynamic_layer.positions);
-            union
-                .covariances
-                .extend_from_slice(&dynamic_layer.covariances);
-            for i in 0..dynamic_layer.descriptors.len() {
-                union.descriptors.push(dynamic_layer.descriptors.get(i));
-            }
-            let pairs: Vec<(u32, u32)> = static_pairs
-                .iter()
-                .copied()
-                .chain(dynamic_pairs.iter().map(|&(q, t)| (q, t + offset)))
-                .collect();
+            let (union, pairs) =
+                global_cloud(static_layer, &static_pairs, dynamic_layer, &dynamic_pairs);
             let fitted = fit(
                 camera,
                 &keypoints,
@@ -531,5 +539,33 @@ pub fn localize(
                 reason: format!("joint refinement over {inliers_static} static and {inliers_dynamic} dynamic inliers, from {}", fused.reason),
             })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layer(positions: &[[f64; 3]], sigma: f64) -> LayerPoints {
+        let mut layer = LayerPoints::empty(DescriptorKind::Orb);
+        for p in positions {
+            layer.positions.push(Point3::new(p[0], p[1], p[2]));
+            layer.covariances.push(Matrix3::identity() * sigma * sigma);
+        }
+        layer
+    }
+
+    #[test]
+    fn the_global_cloud_holds_the_matched_points_of_both_layers_in_pair_order() {
+        let fixed = layer(&[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0]], 0.0);
+        let moving = layer(&[[5.0, 5.0, 5.0], [6.0, 6.0, 6.0]], 0.1);
+        let (cloud, pairs) = global_cloud(&fixed, &[(7, 2), (3, 0)], &moving, &[(9, 1)]);
+        assert_eq!(pairs, vec![(7, 0), (3, 1), (9, 2)]);
+        assert_eq!(cloud.len(), 3);
+        assert_eq!(cloud.positions[0], Point3::new(2.0, 0.0, 1.0));
+        assert_eq!(cloud.positions[1], Point3::new(0.0, 0.0, 1.0));
+        assert_eq!(cloud.positions[2], Point3::new(6.0, 6.0, 6.0));
+        assert_eq!(cloud.covariances[0], Matrix3::zeros());
+        assert!((cloud.covariances[2][(0, 0)] - 0.01).abs() < 1e-12);
     }
 }
