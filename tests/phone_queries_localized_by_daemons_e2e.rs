@@ -136,6 +136,7 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     // OPENCV_FISHEYE with a pinhole's four parameters (it takes eight).
     let mut fisheye = request_for(101, 0, w, h);
     fisheye.camera.model = 5;
+    fisheye.camera.param_count = 4;
     assert_eq!(
         ask(fisheye, &gray).status,
         LocalizeStatus::InvalidRequest as u32

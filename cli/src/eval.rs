@@ -130,6 +130,9 @@ pub struct EvalSettings {
     pub features: (String, String, usize, usize),
     /// A static map whose points feed the depth's foot-line source.
     pub static_map: Option<std::path::PathBuf>,
+    /// Localization eval: one line per query and method on stderr (inliers per layer, the
+    /// dynamic points the phone could see from its true pose, which estimate was kept).
+    pub per_query: bool,
 }
 
 impl Default for EvalSettings {
@@ -146,6 +149,7 @@ impl Default for EvalSettings {
             stage: StageSettings::default(),
             features: ("orb".into(), String::new(), 2000, 1),
             static_map: None,
+            per_query: false,
         }
     }
 }

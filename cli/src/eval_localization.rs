@@ -163,7 +163,7 @@ pub fn evaluate(
                 let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
                 let gray = rgb_to_gray(&rgb);
                 let image = GrayImage::new(w as usize, h as usize, &gray)?;
-                if let Ok(answer) = localize(
+                let answer = localize(
                     &mut *chosen.extractor,
                     &image,
                     &camera,
@@ -171,7 +171,36 @@ pub fn evaluate(
                     &dynamic_layer,
                     method,
                     localize_settings,
-                ) {
+                );
+                if settings.per_query {
+                    let in_view = in_view(&dynamic_layer, &camera, &query.world_from_camera);
+                    let features = chosen.extractor.extract(&image)?;
+                    let affinity = dynamic_affinity(
+                        &dynamic_layer,
+                        &camera,
+                        &query.world_from_camera,
+                        &features,
+                    );
+                    let outcome = match &answer {
+                        Ok(a) => {
+                            let (p, o) = errors(&a.world_from_camera, &query.world_from_camera);
+                            format!(
+                                "{p:.3} m {o:.2}°, inliers {}+{}, kept {:?}: {}",
+                                a.inliers_static, a.inliers_dynamic, a.kept, a.reason
+                            )
+                        }
+                        Err(e) => format!("not localized: {e}"),
+                    };
+                    eprintln!(
+                        "{} {} {} {}: {} dynamic points, {in_view} in view{affinity}; {outcome}",
+                        session.name,
+                        method_name(method),
+                        query.name,
+                        t,
+                        dynamic_layer.len()
+                    );
+                }
+                if let Ok(answer) = answer {
                     let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
                     ape += p;
                     aoe += o;
@@ -190,6 +219,90 @@ pub fn evaluate(
         }
     }
     Ok(rows)
+}
+
+/// The points of `layer` in front of a camera at `world_from_camera` and inside its image.
+fn in_view(
+    layer: &LayerPoints,
+    camera: &evsbox_vision::camera::PinholeCamera,
+    world_from_camera: &nalgebra::Isometry3<f64>,
+) -> usize {
+    let camera_from_world = world_from_camera.inverse();
+    layer
+        .positions
+        .iter()
+        .filter(|p| {
+            let c = camera_from_world * *p;
+            c.z > 0.1
+                && camera.project(&c).is_some_and(|uv| {
+                    uv.x >= 0.0
+                        && uv.y >= 0.0
+                        && uv.x < camera.width as f64
+                        && uv.y < camera.height as f64
+                })
+        })
+        .count()
+}
+
+/// For the dynamic points in view of the true pose, whether the phone could match them (ORB
+/// maps only): how many have a phone keypoint within 4 px of their projection and the median
+/// Hamming distance between the box's descriptor and that keypoint's (about 128 means
+/// unrelated); and how many have a phone descriptor within 64 anywhere in the image, with the
+/// median distance of that keypoint from the projection against the point's own σ in pixels.
+fn dynamic_affinity(
+    layer: &LayerPoints,
+    camera: &evsbox_vision::camera::PinholeCamera,
+    world_from_camera: &nalgebra::Isometry3<f64>,
+    features: &evsbox_vision::features::Features,
+) -> String {
+    if layer.descriptors.kind != evsbox_vision::features::DescriptorKind::Orb {
+        return String::new();
+    }
+    let hamming =
+        |a: &[u8], b: &[u8]| -> u32 { a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum() };
+    let pixel_distance = |k: usize, uv: &nalgebra::Point2<f64>| {
+        let kp = &features.keypoints[k];
+        ((kp.x as f64 - uv.x).powi(2) + (kp.y as f64 - uv.y).powi(2)).sqrt()
+    };
+    let camera_from_world = world_from_camera.inverse();
+    let mut at_projection = Vec::new();
+    let mut strong: Vec<(f64, f64)> = Vec::new();
+    for (i, p) in layer.positions.iter().enumerate() {
+        let c = camera_from_world * p;
+        let Some(uv) = (c.z > 0.1).then(|| camera.project(&c)).flatten() else {
+            continue;
+        };
+        let descriptor = layer.descriptors.get(i);
+        let best = (0..features.descriptors.len())
+            .map(|j| (j, hamming(descriptor, features.descriptors.get(j))))
+            .min_by_key(|&(_, d)| d);
+        if let Some((j, _)) = best.filter(|&(_, d)| d < 64) {
+            let sigma_px = layer.covariances[i].trace().sqrt() / c.z * camera.fx;
+            strong.push((pixel_distance(j, &uv), sigma_px));
+        }
+        let nearest = (0..features.keypoints.len())
+            .map(|k| (k, pixel_distance(k, &uv)))
+            .filter(|&(_, d)| d < 4.0)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((k, _)) = nearest {
+            at_projection.push(hamming(descriptor, features.descriptors.get(k)));
+        }
+    }
+    at_projection.sort_unstable();
+    strong.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let at = at_projection
+        .get(at_projection.len() / 2)
+        .map(|h| format!(", Hamming median {h} there"))
+        .unwrap_or_default();
+    let far = strong
+        .get(strong.len() / 2)
+        .map(|(d, s)| format!(", median {d:.0} px from the projection (σ {s:.0} px)"))
+        .unwrap_or_default();
+    format!(
+        " ({} with a phone keypoint within 4 px{at}; {} with a phone descriptor within 64{far})",
+        at_projection.len(),
+        strong.len(),
+    )
 }
 
 /// Removes a file when dropped.
