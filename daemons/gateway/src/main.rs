@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use evsbox_gateway::api::{router, AppState, Job};
+use evsbox_gateway::discovery;
 use evsbox_gateway::GatewayConfig;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
@@ -79,16 +80,53 @@ fn main() -> anyhow::Result<()> {
                 "cannot listen on {address} (gateway.listen): in use, or not this host's address"
             )
         })?;
+    // The port the OS gave (listen = "…:0" in tests), for the note and the announcement.
+    let address = listener.local_addr().unwrap_or(address);
     let app = router(state.clone());
     runtime.spawn(async move {
         if let Err(e) = axum::serve(listener, app).await {
             tracing::error!(error = %e, "HTTP server stopped");
         }
     });
+    // Discovery is a convenience: without multicast the API still serves on its address.
+    let announcement = if config.mdns_instance.is_empty() {
+        None
+    } else {
+        match discovery::service_info(
+            &config.mdns_instance,
+            &discovery::host_name(),
+            address.port(),
+        )
+        .and_then(discovery::announce)
+        {
+            Ok(responder) => {
+                tracing::info!(
+                    instance = %config.mdns_instance,
+                    service = discovery::SERVICE_TYPE,
+                    port = address.port(),
+                    "announced on the LAN by mDNS"
+                );
+                Some(responder)
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "no mDNS announcement (is multicast allowed on this network?); phones need the address");
+                None
+            }
+        }
+    };
     daemon.health.set_state(DaemonState::Running);
     daemon.health.note(&format!(
-        "phone API on http://{address} (tokens in {})",
-        config.tokens_file
+        "phone API on http://{address} (tokens in {}){}",
+        config.tokens_file,
+        if announcement.is_some() {
+            format!(
+                "; announced as {}.{}",
+                config.mdns_instance,
+                discovery::SERVICE_TYPE
+            )
+        } else {
+            String::new()
+        }
     ));
     let stop = daemon.run(&[], |health, event| {
         if let LoopEvent::Tick = event {
@@ -98,6 +136,10 @@ fn main() -> anyhow::Result<()> {
             health.set_counter("unavailable", c.unavailable.load(Ordering::Relaxed));
         }
     })?;
+    if let Some(responder) = announcement {
+        // Says goodbye on the LAN, so phones drop the box at once rather than at the TTL.
+        let _ = responder.shutdown();
+    }
     runtime.shutdown_timeout(Duration::from_secs(1));
     tracing::info!(?stop, "gateway stopped");
     Ok(())
