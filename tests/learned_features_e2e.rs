@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use evsbox_e2e::evsbox_ok;
+use evsbox_e2e::{build_map, evsbox_ok};
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
 use evsbox_sim::layout::{read_poses, ColmapCamera, PosedImage};
 use evsbox_sim::venue::ScenePreset;
@@ -323,4 +323,87 @@ fn xfeat_repeats_under_a_homography_and_beats_orb_on_night_and_repetitive_scenes
         ratio(xfeat_atrium) > ratio(orb_atrium),
         "atrium: XFeat does not beat ORB"
     );
+}
+
+/// Localizes every phone query of `session` against `map` by the optimizer's own code
+/// (static layer only) with `extractor`: (localized, queries, position error of each localized
+/// one, m).
+fn localize_session(
+    dataset: &Path,
+    session: &str,
+    map: &Path,
+    extractor: &mut dyn FeatureExtractor,
+) -> (usize, usize, Vec<f64>) {
+    use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+    use evsbox_optimizer::Method;
+    let settings = LocalizeSettings::default();
+    let mapped = evsbox_mapserver::static_map::MappedMap::open(map, true).unwrap();
+    let static_layer = LayerPoints::from_static_map(&mapped, &settings.retrieval).unwrap();
+    let dynamic_layer = LayerPoints::empty(static_layer.descriptors.kind);
+    let phone = dataset.join("sessions").join(session).join("phone");
+    let camera = camera_of(&phone.join("camera.json"));
+    let queries = read_poses(&phone.join("queries.csv")).unwrap();
+    let (mut localized, mut errors) = (0, Vec::new());
+    for query in &queries {
+        let (w, h, gray) = load_gray(&phone.join(&query.name));
+        let image = GrayImage::new(w, h, &gray).unwrap();
+        if let Ok(answer) = localize(
+            extractor,
+            &image,
+            &camera,
+            &static_layer,
+            &dynamic_layer,
+            Method::Static,
+            &settings,
+        ) {
+            localized += 1;
+            let e = (answer.world_from_camera.translation.vector
+                - query.world_from_camera.translation.vector)
+                .norm();
+            eprintln!("{}: {e:.3} m, {}", query.name, answer.reason);
+            errors.push(e);
+        }
+    }
+    (localized, queries.len(), errors)
+}
+
+/// `evsbox map build --features xfeat` writes a map of XFeat descriptors that phone queries
+/// are localized against with XFeat by the optimizer's code. At night (day-time reference
+/// images) it answers more queries than the ORB map of the same images, most of them within
+/// 0.1 m, but not all of them right: the figures are printed for the README, where the
+/// wrong answers are described.
+#[test]
+fn a_map_built_with_xfeat_answers_more_night_queries_than_orb() {
+    let tmp = tempfile::tempdir().unwrap();
+    let office = generate_dataset(tmp.path(), ScenePreset::Office, "week2:night");
+    let reference = office.join("reference");
+    let build = |features: &str| {
+        let map = tmp.path().join(format!("{features}.evsmap"));
+        let models = models_dir().display().to_string();
+        build_map(
+            &reference,
+            &map,
+            &["--features", features, "--models-dir", &models],
+        );
+        let info = evsbox_ok(&["map", "info", map.to_str().unwrap(), "--json"]);
+        (map, info)
+    };
+    let (orb_map, orb_info) = build("orb");
+    let (xfeat_map, xfeat_info) = build("xfeat");
+    assert!(xfeat_info.contains("\"xfeat\""), "{xfeat_info}");
+    assert!(orb_info.contains("\"orb\""), "{orb_info}");
+    let mut orb = OrbExtractor::new(2000).unwrap();
+    let (orb_localized, queries, orb_errors) =
+        localize_session(&office, "week2", &orb_map, &mut orb);
+    let (xfeat_localized, _, xfeat_errors) =
+        localize_session(&office, "week2", &xfeat_map, &mut xfeat());
+    eprintln!(
+        "night queries: ORB map {orb_localized}/{queries} {orb_errors:.3?} m; XFeat map {xfeat_localized}/{queries} {xfeat_errors:.3?} m"
+    );
+    assert!(
+        xfeat_localized > orb_localized,
+        "XFeat {xfeat_localized}, ORB {orb_localized}"
+    );
+    let close = xfeat_errors.iter().filter(|&&e| e < 0.1).count();
+    assert!(close >= 2, "XFeat map: {xfeat_errors:?} m");
 }

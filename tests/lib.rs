@@ -99,18 +99,24 @@ pub fn synthetic_week(
 pub fn office_with_map(dir: &std::path::Path, duration_s: f64) -> (PathBuf, PathBuf) {
     let dataset = synthetic_week(dir, "office", duration_s, None);
     let map = dir.join("office.evsmap");
-    let reference = dataset.join("reference");
-    evsbox_ok(&[
-        "map",
-        "build",
-        "--images",
-        reference.to_str().unwrap_or_default(),
-        "--poses",
-        reference.join("poses.csv").to_str().unwrap_or_default(),
-        "--out",
-        map.to_str().unwrap_or_default(),
-    ]);
+    build_map(&dataset.join("reference"), &map, &[]);
     (dataset, map)
+}
+
+/// `evsbox map build` of a dataset's `reference` directory into `map`, with `extra` arguments.
+pub fn build_map(reference: &std::path::Path, map: &std::path::Path, extra: &[&str]) {
+    let mut args = vec![
+        "map".to_string(),
+        "build".into(),
+        "--images".into(),
+        reference.display().to_string(),
+        "--poses".into(),
+        reference.join("poses.csv").display().to_string(),
+        "--out".into(),
+        map.display().to_string(),
+    ];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    evsbox_ok(&args);
 }
 
 /// The Python interpreter with the independent decoders (installed by

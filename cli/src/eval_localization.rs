@@ -99,12 +99,23 @@ pub fn evaluate(
             };
             let out =
                 std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));
-            crate::map::build_map(
+            // The map's features are the configured backend's, so that the queries (and the
+            // dynamic features) can be matched against it.
+            let (backend, models_dir, max_features, threads) = &settings.features;
+            let mut chosen = evsbox_vision::backend::choose_configured(
+                backend,
+                models_dir,
+                *max_features,
+                *threads,
+            )?;
+            let learned = chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb;
+            crate::map::build_map_with(
                 &reference,
                 &reference.join("poses.csv"),
                 None,
                 &out,
                 &Default::default(),
+                learned.then_some(&mut *chosen.extractor),
             )
             .context("building the static map from the reference images (or pass --map)")?;
             _built_map = Some(TempFile(out.clone()));
@@ -255,7 +266,9 @@ fn dynamic_affinity(
     world_from_camera: &nalgebra::Isometry3<f64>,
     features: &evsbox_vision::features::Features,
 ) -> String {
-    if layer.descriptors.kind != evsbox_vision::features::DescriptorKind::Orb {
+    if layer.descriptors.kind != evsbox_vision::features::DescriptorKind::Orb
+        || features.descriptors.kind != layer.descriptors.kind
+    {
         return String::new();
     }
     let hamming =

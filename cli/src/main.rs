@@ -273,6 +273,14 @@ enum MapCommand {
         /// Features per image.
         #[arg(long, default_value_t = 2000)]
         max_features: usize,
+        /// Local features of the map: orb, xfeat (needs `evsbox models install xfeat`) or auto
+        /// (XFeat when installed). Phone queries are matched with the map's kind.
+        #[arg(long, default_value = "orb")]
+        features: String,
+        /// Models directory for --features xfeat|auto (default: $EVSBOX_MODELS_DIR or
+        /// /var/lib/evsbox/models).
+        #[arg(long)]
+        models_dir: Option<PathBuf>,
         /// Print the summary as JSON.
         #[arg(long)]
         json: bool,
@@ -1152,14 +1160,33 @@ fn run_map(command: MapCommand) -> anyhow::Result<()> {
             camera,
             out,
             max_features,
+            features,
+            models_dir,
             json,
         } => {
             let options = evsbox_mapserver::static_map::build::BuildOptions {
                 max_features,
                 ..Default::default()
             };
-            let (report, info) =
-                map::build_map(&images, &poses, camera.as_deref(), &out, &options)?;
+            let models_dir = models_dir.unwrap_or_else(evsbox_cli::models::default_dir);
+            let mut chosen = evsbox_vision::backend::choose_configured(
+                &features,
+                &models_dir.to_string_lossy(),
+                max_features,
+                1,
+            )?;
+            if features == "auto" {
+                chosen.log();
+            }
+            let learned = chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb;
+            let (report, info) = map::build_map_with(
+                &images,
+                &poses,
+                camera.as_deref(),
+                &out,
+                &options,
+                learned.then_some(&mut *chosen.extractor),
+            )?;
             if json {
                 println!(
                     "{}",

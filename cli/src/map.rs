@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use evsbox_mapserver::static_map::build::{
-    attach_descriptors, build, load_rgb, BuildOptions, BuildReport, PosedInput,
+    attach_descriptors, build_with, load_rgb, BuildOptions, BuildReport, PosedInput,
 };
 use evsbox_mapserver::static_map::{colmap, format, info, MapInfo, MappedMap};
 use evsbox_sim::layout::{read_poses, ColmapCamera};
@@ -80,6 +80,18 @@ pub fn build_map(
     out: &Path,
     options: &BuildOptions,
 ) -> anyhow::Result<(BuildReport, MapInfo)> {
+    build_map_with(images, poses, camera, out, options, None)
+}
+
+/// [`build_map`] with the features of `extractor` (None: ORB).
+pub fn build_map_with(
+    images: &Path,
+    poses: &Path,
+    camera: Option<&Path>,
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
     let table = read_poses(poses)?;
     let camera_path: PathBuf = camera
         .map(Path::to_path_buf)
@@ -113,7 +125,7 @@ pub fn build_map(
         });
         progress.update_stage("loading images", k as u64 + 1, table.len() as u64);
     }
-    let (mut map, report) = build(&inputs, options, &mut |stage, done, total| {
+    let (mut map, report) = build_with(&inputs, options, extractor, &mut |stage, done, total| {
         progress.update_stage(stage, done, total)
     })?;
     progress.finish();

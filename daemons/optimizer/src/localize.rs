@@ -382,7 +382,11 @@ pub fn localize(
                 inliers_static: solution.inliers.len(),
                 inliers_dynamic: 0,
                 kept: Kept::Static,
-                reason: format!("static map: {} inliers", solution.inliers.len()),
+                reason: format!(
+                    "static map: {} inliers of {} matches",
+                    solution.inliers.len(),
+                    static_pairs.len()
+                ),
             })
         }
         Method::Direct => {

@@ -21,6 +21,7 @@ use evsbox_vision::features::{
 use evsbox_vision::triangulation::{
     reprojection_error, triangulate, triangulation_angle_deg, View,
 };
+use evsbox_vision::xfeat::CosineMatcher;
 
 use super::model::{model_by_name, Camera, Image, Observation, Point, StaticMap, TrackElement};
 
@@ -116,25 +117,43 @@ impl Union {
     }
 }
 
+/// The features of one input by `extractor`.
+fn extract_one(
+    input: &PosedInput,
+    extractor: &mut dyn FeatureExtractor,
+) -> Result<Features, BuildError> {
+    let gray = evsbox_vision::features::rgb_to_gray(&input.rgb);
+    let image = GrayImage::new(
+        input.camera.width as usize,
+        input.camera.height as usize,
+        &gray,
+    )?;
+    Ok(extractor.extract(&image)?)
+}
+
 fn extract_all(inputs: &[PosedInput], max_features: usize) -> Result<Vec<Features>, BuildError> {
     inputs
         .par_iter()
-        .map(|input| {
-            let gray = evsbox_vision::features::rgb_to_gray(&input.rgb);
-            let image = GrayImage::new(
-                input.camera.width as usize,
-                input.camera.height as usize,
-                &gray,
-            )?;
-            Ok(OrbExtractor::new(max_features)?.extract(&image)?)
-        })
+        .map(|input| extract_one(input, &mut OrbExtractor::new(max_features)?))
         .collect()
 }
 
-/// Builds a map from `inputs`; `progress(done, total)` per image pair.
+/// Builds a map of ORB features from `inputs`; `progress(done, total)` per image pair.
 pub fn build(
     inputs: &[PosedInput],
     options: &BuildOptions,
+    progress: &mut dyn FnMut(&str, u64, u64),
+) -> Result<(StaticMap, BuildReport), BuildError> {
+    build_with(inputs, options, None, progress)
+}
+
+/// Builds a map from `inputs` with the features of `extractor` (XFeat, or ORB when None: ORB
+/// extracts on every core, a learned extractor holds one inference session and runs in turn).
+/// The map's descriptor kind is the extractor's: phone queries must use the same.
+pub fn build_with(
+    inputs: &[PosedInput],
+    options: &BuildOptions,
+    extractor: Option<&mut dyn FeatureExtractor>,
     progress: &mut dyn FnMut(&str, u64, u64),
 ) -> Result<(StaticMap, BuildReport), BuildError> {
     if inputs.len() < 2 {
@@ -154,7 +173,20 @@ pub fn build(
         }
     }
     progress("extracting features", 0, inputs.len() as u64);
-    let features = extract_all(inputs, options.max_features)?;
+    let features = match extractor {
+        None => extract_all(inputs, options.max_features)?,
+        Some(extractor) => {
+            let mut all = Vec::with_capacity(inputs.len());
+            for (k, input) in inputs.iter().enumerate() {
+                all.push(extract_one(input, &mut *extractor)?);
+                progress("extracting features", k as u64 + 1, inputs.len() as u64);
+            }
+            all
+        }
+    };
+    let kind = features
+        .first()
+        .map_or(DescriptorKind::Orb, |f| f.descriptors.kind);
     let mut report = BuildReport {
         images: inputs.len(),
         features: features.iter().map(|f| f.keypoints.len()).sum(),
@@ -189,14 +221,16 @@ pub fn build(
     pairs.sort_unstable();
     pairs.dedup();
     report.pairs = pairs.len();
-    let matcher = HammingMatcher::default();
     let total = pairs.len() as u64;
     let matched: Vec<(usize, Vec<(usize, usize)>)> = pairs
         .par_iter()
         .map(|&(i, j)| {
-            let matches = matcher
-                .match_sets(&features[i].descriptors, &features[j].descriptors)
-                .unwrap_or_default();
+            let (a, b) = (&features[i].descriptors, &features[j].descriptors);
+            let matches = match kind {
+                DescriptorKind::Orb => HammingMatcher::default().match_sets(a, b),
+                DescriptorKind::XFeat => CosineMatcher::default().match_sets(a, b),
+            }
+            .unwrap_or_default();
             let mut kept = Vec::new();
             for m in &matches {
                 let (a, b) = (
@@ -261,7 +295,7 @@ pub fn build(
     report.tracks = tracks.len();
 
     let mut map = StaticMap {
-        descriptor_kind: Some(DescriptorKind::Orb),
+        descriptor_kind: Some(kind),
         ..StaticMap::empty()
     };
     // One COLMAP camera per distinct intrinsics.
@@ -409,7 +443,8 @@ pub fn build(
                 })
                 .collect(),
         });
-        map.descriptors.extend_from_slice(&medoid(
+        map.descriptors.extend_from_slice(&representative(
+            kind,
             &members
                 .iter()
                 .map(|&(image, k)| features[image].descriptors.get(k))
@@ -436,6 +471,32 @@ pub fn build(
         0.0
     };
     Ok((map, report))
+}
+
+/// A track's one descriptor: the medoid (ORB, by Hamming distance) or, for XFeat, the member
+/// most similar to all the others (largest summed cosine similarity).
+fn representative(kind: DescriptorKind, descriptors: &[&[u8]]) -> Vec<u8> {
+    match kind {
+        DescriptorKind::Orb => medoid(descriptors),
+        DescriptorKind::XFeat => {
+            let floats = |d: &[u8]| -> Vec<f32> {
+                d.chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect()
+            };
+            let all: Vec<Vec<f32>> = descriptors.iter().map(|d| floats(d)).collect();
+            let similarity =
+                |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(x, y)| x * y).sum() };
+            (0..all.len())
+                .max_by(|&a, &b| {
+                    let sa: f32 = all.iter().map(|o| similarity(&all[a], o)).sum();
+                    let sb: f32 = all.iter().map(|o| similarity(&all[b], o)).sum();
+                    sa.total_cmp(&sb)
+                })
+                .map(|k| descriptors[k].to_vec())
+                .unwrap_or_default()
+        }
+    }
 }
 
 /// The descriptor with the smallest summed Hamming distance to the others.
