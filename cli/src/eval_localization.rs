@@ -87,6 +87,11 @@ pub fn evaluate(
     localize_settings: &LocalizeSettings,
 ) -> anyhow::Result<Vec<Row>> {
     let manifest = read_manifest(dataset)?;
+    // One extractor for the map (when built here) and every query: the map's features are the
+    // configured backend's, so that the queries (and the dynamic features) match against it.
+    let (backend, models_dir, max_features, threads) = &settings.features;
+    let mut chosen =
+        evsbox_vision::backend::choose_configured(backend, models_dir, *max_features, *threads)?;
     let mut _built_map = None;
     let map_path: PathBuf = match map {
         Some(m) => m.to_path_buf(),
@@ -99,23 +104,13 @@ pub fn evaluate(
             };
             let out =
                 std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));
-            // The map's features are the configured backend's, so that the queries (and the
-            // dynamic features) can be matched against it.
-            let (backend, models_dir, max_features, threads) = &settings.features;
-            let mut chosen = evsbox_vision::backend::choose_configured(
-                backend,
-                models_dir,
-                *max_features,
-                *threads,
-            )?;
-            let learned = chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb;
             crate::map::build_map_with(
                 &reference,
                 &reference.join("poses.csv"),
                 None,
                 &out,
                 &Default::default(),
-                learned.then_some(&mut *chosen.extractor),
+                Some(&mut *chosen.extractor),
             )
             .context("building the static map from the reference images (or pass --map)")?;
             _built_map = Some(TempFile(out.clone()));
@@ -128,7 +123,6 @@ pub fn evaluate(
     let kind = static_layer.descriptors.kind;
     let calibration_dir = dataset.join(&manifest.calibration);
     let calibration = evsbox_depth::load_calibration(&calibration_dir)?;
-    let (backend, models_dir, max_features, threads) = &settings.features;
     let mut rows = Vec::new();
     for session in &manifest.sessions {
         let dir = dataset.join(&session.dir);
@@ -154,12 +148,6 @@ pub fn evaluate(
             .with_context(|| format!("parsing {}", camera_path.display()))?;
         let camera = crate::map::pinhole_of(&colmap, &camera_path)?;
         let queries = read_poses(&phone.join("queries.csv"))?;
-        let mut chosen = evsbox_vision::backend::choose_configured(
-            backend,
-            models_dir,
-            *max_features,
-            *threads,
-        )?;
         for &method in methods {
             let (mut ape, mut aoe, mut localized) = (0.0, 0.0, 0usize);
             for query in &queries {

@@ -1178,14 +1178,13 @@ fn run_map(command: MapCommand) -> anyhow::Result<()> {
             if features == "auto" {
                 chosen.log();
             }
-            let learned = chosen.extractor.kind() != evsbox_vision::features::DescriptorKind::Orb;
             let (report, info) = map::build_map_with(
                 &images,
                 &poses,
                 camera.as_deref(),
                 &out,
                 &options,
-                learned.then_some(&mut *chosen.extractor),
+                Some(&mut *chosen.extractor),
             )?;
             if json {
                 println!(

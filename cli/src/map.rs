@@ -83,7 +83,7 @@ pub fn build_map(
     build_map_with(images, poses, camera, out, options, None)
 }
 
-/// [`build_map`] with the features of `extractor` (None: ORB).
+/// [`build_map`] with the features of `extractor` (None or ORB: ORB on every core).
 pub fn build_map_with(
     images: &Path,
     poses: &Path,

@@ -77,6 +77,19 @@ impl BoardCorners {
             points,
         }
     }
+
+    /// The corners whose entry in `keep` is true.
+    pub fn keeping(&self, keep: &[bool]) -> Self {
+        let (ids, points) = self
+            .ids
+            .iter()
+            .zip(&self.points)
+            .zip(keep)
+            .filter(|(_, &k)| k)
+            .map(|((&id, &p), _)| (id, p))
+            .unzip();
+        Self { ids, points }
+    }
 }
 
 /// Why a calibration could not be made.
@@ -309,12 +322,12 @@ fn find_charuco_corners(
         2,
     )
     .map_err(cv)?;
-    let ids: Vec<usize> = ids.iter().map(|i| i.max(0) as usize).collect();
-    let points = refine_charuco_corners(mat, board, &corners)?;
-    let (ids, points): (Vec<usize>, Vec<Point2<f64>>) =
-        consistent_corners(&ids, &points, board.cols as usize)
-            .into_iter()
-            .collect();
+    let found = BoardCorners {
+        ids: ids.iter().map(|i| i.max(0) as usize).collect(),
+        points: refine_charuco_corners(mat, board, &corners)?,
+    };
+    let BoardCorners { ids, points } =
+        found.keeping(&consistent_corners(&found, board.cols as usize));
     let rows_seen = ids.iter().map(|i| i / board.cols as usize);
     let cols_seen = ids.iter().map(|i| i % board.cols as usize);
     let spans = |v: &mut dyn Iterator<Item = usize>| {
@@ -330,19 +343,16 @@ fn find_charuco_corners(
     Ok(Some(BoardCorners { ids, points }))
 }
 
-/// The corners that sit where their grid neighbours say they should: each is predicted from
-/// every pair of neighbours along a row, column or diagonal (the pair's midpoint, or the
-/// extrapolation of two on one side) and kept when the median prediction is within 1 px or 6 %
-/// of a square. OpenCV 4.6's ChArUco interpolation puts the odd corner pixels off; one such
+/// Which corners (a mask in their order) sit where their grid neighbours say they should: each
+/// is predicted from every pair of neighbours along a row, column or diagonal (the pair's
+/// midpoint, or the extrapolation of two on one side) and kept when the median prediction is
+/// within 1 px or 6 % of a square. OpenCV 4.6's ChArUco interpolation puts the odd corner pixels off; one such
 /// corner in a view drags its whole solve. A corner no neighbours can check is dropped too.
-fn consistent_corners(
-    ids: &[usize],
-    points: &[Point2<f64>],
-    cols: usize,
-) -> Vec<(usize, Point2<f64>)> {
-    let at: std::collections::HashMap<(i64, i64), Point2<f64>> = ids
+fn consistent_corners(corners: &BoardCorners, cols: usize) -> Vec<bool> {
+    let at: std::collections::HashMap<(i64, i64), Point2<f64>> = corners
+        .ids
         .iter()
-        .zip(points)
+        .zip(&corners.points)
         .map(|(&id, &p)| (((id / cols) as i64, (id % cols) as i64), p))
         .collect();
     let get = |r: i64, c: i64| {
@@ -352,8 +362,8 @@ fn consistent_corners(
             at.get(&(r, c)).copied()
         }
     };
-    let mut kept = Vec::with_capacity(ids.len());
-    for (&id, &p) in ids.iter().zip(points) {
+    let mut keep = Vec::with_capacity(corners.ids.len());
+    for (&id, &p) in corners.ids.iter().zip(&corners.points) {
         let (r, c) = ((id / cols) as i64, (id % cols) as i64);
         let mut errors = Vec::new();
         let mut square_px = f64::MAX;
@@ -376,16 +386,11 @@ fn consistent_corners(
                 }
             }
         }
-        if errors.is_empty() {
-            continue;
-        }
         errors.sort_by(f64::total_cmp);
         let limit = (0.06 * square_px).max(1.0);
-        if errors[errors.len() / 2] <= limit {
-            kept.push((id, p));
-        }
+        keep.push(errors.get(errors.len() / 2).is_some_and(|&e| e <= limit));
     }
-    kept
+    keep
 }
 
 /// Refines interpolated ChArUco corners with our own cornerSubPix, each in a window that stays
@@ -600,22 +605,7 @@ fn drop_outlier_corners(
             let kept = keep.iter().filter(|&&k| k).count();
             changed |= kept < keep.len();
             dropped += keep.len() - kept;
-            views[i] = (kept >= board.min_corners()).then(|| BoardCorners {
-                ids: corners
-                    .ids
-                    .iter()
-                    .zip(&keep)
-                    .filter(|p| *p.1)
-                    .map(|p| *p.0)
-                    .collect(),
-                points: corners
-                    .points
-                    .iter()
-                    .zip(&keep)
-                    .filter(|p| *p.1)
-                    .map(|p| *p.0)
-                    .collect(),
-            });
+            views[i] = (kept >= board.min_corners()).then(|| corners.keeping(&keep));
         }
         used.retain(|&i| views[i].is_some());
         if !changed || used.len() < settings.min_views {

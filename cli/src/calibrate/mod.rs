@@ -20,7 +20,9 @@ use serde::Serialize;
 
 use evsbox_vision::calibration::{IntrinsicsFile, CALIBRATION_VERSION};
 use evsbox_vision::camera::LensModel;
-use evsbox_vision::chessboard::{calibrate, find_corners, Board, CalibrateSettings, Calibration};
+use evsbox_vision::chessboard::{
+    calibrate, find_corners, Board, BoardCorners, CalibrateSettings, Calibration,
+};
 use evsbox_vision::features::GrayImage;
 
 /// What `--json` prints.
@@ -169,12 +171,7 @@ pub fn rgb_intrinsics(
             k + 1,
             files.len(),
             file.file_name().and_then(|n| n.to_str()).unwrap_or("?"),
-            match &corners {
-                Some(c) if c.ids.len() < (board.cols * board.rows) as usize =>
-                    format!("board found in part ({} corners)", c.ids.len()),
-                Some(_) => "board found".to_string(),
-                None => "no board".to_string(),
-            }
+            found_in_words(&corners, &board)
         );
         views.push(corners);
     }
@@ -226,7 +223,7 @@ impl Target {
 /// calibration of the same camera is there and `force` is off.
 #[allow(clippy::too_many_arguments)]
 pub fn solve_and_write(
-    views: &[Option<evsbox_vision::chessboard::BoardCorners>],
+    views: &[Option<BoardCorners>],
     names: &[String],
     board: &Board,
     board_text: &str,
@@ -353,7 +350,7 @@ pub struct VerifyResult {
 /// holds when their median RMS stays within twice the RMS it was made with (at least 0.5 px).
 pub fn verify(images: &Path, board_text: &str, calibration: &Path) -> anyhow::Result<VerifyResult> {
     let board = Board::parse(board_text)?;
-    let stored = stored_intrinsics(calibration, Target::Rgb)?;
+    let stored = read_intrinsics(calibration, Target::Rgb)?;
     let mut views = Vec::new();
     for file in images_in(images)? {
         let (w, h, gray) = read_gray(&file)?;
@@ -391,11 +388,8 @@ pub fn verify_event(
     calibration: &Path,
 ) -> anyhow::Result<VerifyResult> {
     let board = Board::parse(board_text)?;
-    if !(50..=10_000).contains(&window_ms) {
-        bail!("--window-ms must be within 50..10000, not {window_ms}");
-    }
-    let stored = stored_intrinsics(calibration, Target::Event)?;
-    let (w, h, frames) = blink_frames(raw, window_ms)?;
+    let stored = read_intrinsics(calibration, Target::Event)?;
+    let (w, h, found) = event_board_views(raw, &board, window_ms)?;
     if (w, h) != (stored.camera.width, stored.camera.height) {
         bail!(
             "{}: {w}×{h} events, the calibration is for {}×{}",
@@ -404,12 +398,10 @@ pub fn verify_event(
             stored.camera.height
         );
     }
-    let mut views = Vec::with_capacity(frames.len());
-    for (start, frame) in &frames {
-        let frame = soften(frame, w as usize, h as usize)?;
-        let corners = find_corners(&GrayImage::new(w as usize, h as usize, &frame)?, &board)?;
-        views.push((format!("{:.2} s", *start as f64 / 1e6), corners));
-    }
+    let views = found
+        .into_iter()
+        .map(|(start, corners)| (format!("{:.2} s", start as f64 / 1e6), corners))
+        .collect();
     judge(
         views,
         &board,
@@ -419,16 +411,16 @@ pub fn verify_event(
     )
 }
 
-fn stored_intrinsics(calibration: &Path, target: Target) -> anyhow::Result<IntrinsicsFile> {
-    let path = calibration.join(target.stem()).with_extension("json");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "reading {} (calibrate first: evsbox calibrate {})",
-            path.display(),
-            target.stem().replace('_', "-")
-        )
-    })?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+/// The stored intrinsics of `target` (refused when newer than this build reads).
+fn read_intrinsics(calibration: &Path, target: Target) -> anyhow::Result<IntrinsicsFile> {
+    let (file, command) = match target {
+        Target::Rgb => (evsbox_vision::calibration::RGB_INTRINSICS, "rgb-intrinsics"),
+        Target::Event => (
+            evsbox_vision::calibration::EVENT_INTRINSICS,
+            "event-intrinsics",
+        ),
+    };
+    extrinsics::read_intrinsics(calibration, file, command)
 }
 
 /// How far a fresh calibration's fx, fy (of themselves) or cx, cy (of the image side) may sit
@@ -438,7 +430,7 @@ const MAX_DRIFT: f64 = 0.015;
 /// The verdict on fresh views (name, corners) under a stored calibration: their reprojection
 /// error under it and, with 5 views or more, the calibration they give on their own.
 fn judge(
-    views: Vec<(String, Option<evsbox_vision::chessboard::BoardCorners>)>,
+    views: Vec<(String, Option<BoardCorners>)>,
     board: &Board,
     stored: &IntrinsicsFile,
     target: Target,
@@ -447,8 +439,7 @@ fn judge(
     // Per-view PnP absorbs a change of focal length in the board's distance (nearly frontal
     // views), so with enough views the fresh ones are also calibrated on their own and
     // compared term by term.
-    let corners: Vec<Option<evsbox_vision::chessboard::BoardCorners>> =
-        views.iter().map(|(_, c)| c.clone()).collect();
+    let corners: Vec<Option<BoardCorners>> = views.iter().map(|(_, c)| c.clone()).collect();
     let settings = CalibrateSettings {
         radial_only: target == Target::Event,
         fisheye: stored.camera.model == LensModel::KannalaBrandt,
@@ -770,32 +761,18 @@ pub fn event_intrinsics(
     force: bool,
 ) -> anyhow::Result<IntrinsicsResult> {
     let board = Board::parse(board_text)?;
-    if !(50..=10_000).contains(&window_ms) {
-        bail!("--window-ms must be within 50..10000, not {window_ms}");
-    }
-    let (w, h, frames) = blink_frames(raw, window_ms)?;
-    let mut views = Vec::with_capacity(frames.len());
-    let mut names = Vec::with_capacity(frames.len());
-    for (start, frame) in &frames {
-        // A blinking-pixel frame is binary, its edges quantized to whole pixels; a slight blur
-        // turns the share of each edge pixel's neighbours into gray levels the sub-pixel
-        // refinement can use.
-        let frame = soften(frame, w as usize, h as usize)?;
-        let image = GrayImage::new(w as usize, h as usize, &frame)?;
-        let corners = find_corners(&image, &board)?;
+    let (w, h, found) = event_board_views(raw, &board, window_ms)?;
+    let mut views = Vec::with_capacity(found.len());
+    let mut names = Vec::with_capacity(found.len());
+    for (start, corners) in found {
         let name = format!(
             "{:.2}–{:.2} s",
-            *start as f64 / 1e6,
-            (*start + window_ms * 1000) as f64 / 1e6
+            start as f64 / 1e6,
+            (start + window_ms * 1000) as f64 / 1e6
         );
         eprintln!(
             "evsbox calibrate: window {name}: {}",
-            match &corners {
-                Some(c) if c.ids.len() < (board.cols * board.rows) as usize =>
-                    format!("board found in part ({} corners)", c.ids.len()),
-                Some(_) => "board found".to_string(),
-                None => "no board".to_string(),
-            }
+            found_in_words(&corners, &board)
         );
         views.push(corners);
         names.push(name);
@@ -814,6 +791,43 @@ pub fn event_intrinsics(
         LensModel::BrownConrady,
         &inputs,
     )
+}
+
+/// One window of a recording: its start, µs, and the board's corners in its frame.
+type WindowView = (u64, Option<BoardCorners>);
+
+/// The board's corners in each blinking-pixel frame of `raw` (one per window of `window_ms`):
+/// the sensor's width and height and (window start µs, corners) in time order.
+fn event_board_views(
+    raw: &Path,
+    board: &Board,
+    window_ms: u64,
+) -> anyhow::Result<(u32, u32, Vec<WindowView>)> {
+    if !(50..=10_000).contains(&window_ms) {
+        bail!("--window-ms must be within 50..10000, not {window_ms}");
+    }
+    let (w, h, frames) = blink_frames(raw, window_ms)?;
+    let mut views = Vec::with_capacity(frames.len());
+    for (start, frame) in &frames {
+        // A blinking-pixel frame is binary, its edges quantized to whole pixels; a slight blur
+        // turns the share of each edge pixel's neighbours into gray levels the sub-pixel
+        // refinement can use.
+        let frame = soften(frame, w as usize, h as usize)?;
+        let image = GrayImage::new(w as usize, h as usize, &frame)?;
+        views.push((*start, find_corners(&image, board)?));
+    }
+    Ok((w, h, views))
+}
+
+/// What a view's detection found, for the progress lines.
+fn found_in_words(corners: &Option<BoardCorners>, board: &Board) -> String {
+    match corners {
+        Some(c) if c.ids.len() < (board.cols * board.rows) as usize => {
+            format!("board found in part ({} corners)", c.ids.len())
+        }
+        Some(_) => "board found".to_string(),
+        None => "no board".to_string(),
+    }
 }
 
 /// The blinking-pixel frames of a RAW recording, one per window of `window_ms`: the sensor's

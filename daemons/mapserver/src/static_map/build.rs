@@ -147,9 +147,10 @@ pub fn build(
     build_with(inputs, options, None, progress)
 }
 
-/// Builds a map from `inputs` with the features of `extractor` (XFeat, or ORB when None: ORB
-/// extracts on every core, a learned extractor holds one inference session and runs in turn).
-/// The map's descriptor kind is the extractor's: phone queries must use the same.
+/// Builds a map from `inputs` with the features of `extractor`. ORB (or None) extracts on
+/// every core with `options.max_features` per image; a learned extractor holds one inference
+/// session and runs image after image. The map's descriptor kind is the extractor's: phone
+/// queries must use the same.
 pub fn build_with(
     inputs: &[PosedInput],
     options: &BuildOptions,
@@ -174,8 +175,7 @@ pub fn build_with(
     }
     progress("extracting features", 0, inputs.len() as u64);
     let features = match extractor {
-        None => extract_all(inputs, options.max_features)?,
-        Some(extractor) => {
+        Some(extractor) if extractor.kind() != DescriptorKind::Orb => {
             let mut all = Vec::with_capacity(inputs.len());
             for (k, input) in inputs.iter().enumerate() {
                 all.push(extract_one(input, &mut *extractor)?);
@@ -183,6 +183,7 @@ pub fn build_with(
             }
             all
         }
+        _ => extract_all(inputs, options.max_features)?,
     };
     let kind = features
         .first()
