@@ -354,6 +354,7 @@ fn localize_session(
             &static_layer,
             &dynamic_layer,
             Method::Static,
+            None,
             &settings,
         ) {
             localized += 1;

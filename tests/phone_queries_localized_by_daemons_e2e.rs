@@ -152,6 +152,43 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
         &gray,
     );
     assert_ne!(again.status, LocalizeStatus::InvalidRequest as u32);
+
+    // A prior: the truth is admitted; one 3 m off refuses the same image's answer, saying why.
+    let with_prior = |id: u64, pose: &nalgebra::Isometry3<f64>| {
+        let mut header = request_for(id, good_query.timestamp_us.unwrap_or(0), w, h);
+        let (t, q) = (pose.translation.vector, pose.rotation);
+        header.prior.valid = 1;
+        header.prior.position = [t.x, t.y, t.z];
+        header.prior.orientation = [q.w, q.i, q.j, q.k];
+        header.prior.sigma_position_m = 0.3;
+        header.prior.sigma_orientation_deg = 3.0;
+        header
+    };
+    assert_eq!(
+        again.status,
+        LocalizeStatus::Localized as u32,
+        "the poster query localizes: {}",
+        again.reason.as_str()
+    );
+    {
+        let truth = good_query.world_from_camera;
+        let admitted = ask(with_prior(104, &truth), &gray);
+        assert_eq!(
+            admitted.status,
+            LocalizeStatus::Localized as u32,
+            "{}",
+            admitted.reason.as_str()
+        );
+        let off = nalgebra::Isometry3::translation(3.0, 0.0, 0.0) * truth;
+        let refused = ask(with_prior(105, &off), &gray);
+        assert_eq!(refused.status, LocalizeStatus::NotLocalized as u32);
+        assert!(
+            refused.reason.as_str().contains("from the prior"),
+            "{}",
+            refused.reason.as_str()
+        );
+        assert_eq!(refused.position, [0.0; 3], "never a guessed pose");
+    }
     let status = domain.status_of("optimizer");
     assert_eq!(metric(&status, "invalid_requests"), 3.0, "{status}");
     assert_eq!(status["alive"], true);

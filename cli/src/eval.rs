@@ -133,6 +133,8 @@ pub struct EvalSettings {
     /// Localization eval: one line per query and method on stderr (inliers per layer, the
     /// dynamic points the phone could see from its true pose, which estimate was kept).
     pub per_query: bool,
+    /// Localization eval: send each query's prior with these 1-σ uncertainties (m, degrees).
+    pub prior: Option<(f64, f64)>,
 }
 
 impl Default for EvalSettings {
@@ -150,6 +152,7 @@ impl Default for EvalSettings {
             features: ("orb".into(), String::new(), 2000, 1),
             static_map: None,
             per_query: false,
+            prior: None,
         }
     }
 }

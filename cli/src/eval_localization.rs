@@ -17,6 +17,7 @@ use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::prior::Prior;
 use evsbox_optimizer::Method;
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
 use evsbox_schemas::optimizer_to_mapserver::layers;
@@ -42,6 +43,17 @@ pub struct Row {
     pub localized: usize,
     /// Queries.
     pub queries: usize,
+}
+
+/// Parses `--prior METRES,DEGREES` (both > 0).
+pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
+    let parsed: Option<(f64, f64)> = text
+        .split_once(',')
+        .and_then(|(m, d)| Some((m.trim().parse().ok()?, d.trim().parse().ok()?)));
+    match parsed {
+        Some((m, d)) if m > 0.0 && d > 0.0 && m.is_finite() && d.is_finite() => Ok((m, d)),
+        _ => bail!("--prior `{text}`: expected METRES,DEGREES, both above 0 (e.g. 0.3,3)"),
+    }
 }
 
 /// Parses `static,cvpo,…`.
@@ -162,6 +174,14 @@ pub fn evaluate(
                 let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
                 let gray = rgb_to_gray(&rgb);
                 let image = GrayImage::new(w as usize, h as usize, &gray)?;
+                let prior = settings
+                    .prior
+                    .zip(query.prior)
+                    .map(|((m, deg), pose)| Prior {
+                        world_from_camera: pose,
+                        sigma_position_m: m,
+                        sigma_orientation_deg: deg,
+                    });
                 let answer = localize(
                     &mut *chosen.extractor,
                     &image,
@@ -169,6 +189,7 @@ pub fn evaluate(
                     &static_layer,
                     &dynamic_layer,
                     method,
+                    prior.as_ref(),
                     localize_settings,
                 );
                 if settings.per_query {
@@ -183,12 +204,14 @@ pub fn evaluate(
                     let outcome = match &answer {
                         Ok(a) => {
                             let (p, o) = errors(&a.world_from_camera, &query.world_from_camera);
+                            let (claimed_m, claimed_deg) =
+                                evsbox_vision::pnp::accuracy(&a.covariance);
                             format!(
-                                "{p:.3} m {o:.2}°, inliers {}+{}, kept {:?}: {}",
+                                "{p:.3} m {o:.2}° (claimed ±{claimed_m:.3} m ±{claimed_deg:.2}°), inliers {}+{}, kept {:?}: {}",
                                 a.inliers_static, a.inliers_dynamic, a.kept, a.reason
                             )
                         }
-                        Err(e) => format!("not localized: {e}"),
+                        Err(e) => e.to_string(),
                     };
                     eprintln!(
                         "{} {} {} {}: {} dynamic points, {in_view} in view{affinity}; {outcome}",

@@ -7,7 +7,7 @@
 //! features yet, so `cvpo` falls back to the static estimate; the bounds hold today's level.
 
 use evsbox_cli::eval::EvalSettings;
-use evsbox_cli::eval_localization::{errors, evaluate, parse_methods};
+use evsbox_cli::eval_localization::{errors, evaluate, parse_methods, parse_prior_sigmas};
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -53,6 +53,25 @@ fn phone_queries_are_localized_and_scored() {
         "{j:?} vs {s:?}"
     );
     assert!(parse_methods("static,warp").is_err());
+
+    // With the queries' drifting priors (σ 0.3 m, 3°), every right answer of this daytime
+    // session is admitted: a prior read in the wrong convention, or a gate too tight, would
+    // refuse them.
+    let with_prior = EvalSettings {
+        prior: Some(parse_prior_sigmas("0.3,3").unwrap()),
+        ..EvalSettings::default()
+    };
+    let static_only = parse_methods("static").unwrap();
+    let gated = evaluate(&out, None, &static_only, &with_prior, &Default::default()).unwrap();
+    assert!(gated[0].localized >= s.localized, "{:?} vs {s:?}", gated[0]);
+    assert!(
+        gated[0].ape_m.unwrap() <= s.ape_m.unwrap() + 1e-9,
+        "{:?}",
+        gated[0]
+    );
+    for bad in ["0.3", "0,3", "a,b", "0.3,-1", "inf,3"] {
+        assert!(parse_prior_sigmas(bad).is_err(), "{bad}");
+    }
 }
 
 #[test]

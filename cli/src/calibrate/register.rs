@@ -209,6 +209,7 @@ pub fn register(
             &static_layer,
             &empty,
             Method::Static,
+            None,
             &settings,
         ) {
             Ok(answer) => {

@@ -153,6 +153,7 @@ fn latency(c: &mut Criterion) {
             &with_retrieval,
             &dynamic,
             Method::Cvpo,
+            None,
             &settings,
         )
         .expect("the query localizes through retrieval");
@@ -181,6 +182,7 @@ fn latency(c: &mut Criterion) {
                 layer,
                 &dynamic,
                 Method::Cvpo,
+                None,
                 &settings,
             )
             .map(|a| a.inliers_static)

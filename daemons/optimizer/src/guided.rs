@@ -27,6 +27,11 @@ pub struct GuidedSettings {
     pub max_radius_px: f64,
     /// Best / second-best distance inside the window must be below this.
     pub ratio: f32,
+    /// 1-σ position error of the guess itself, m (a phone's prior; 0 for P_s, whose error
+    /// the margin covers): widens each window by 3 σ seen at the point's depth.
+    pub pose_sigma_m: f64,
+    /// 1-σ orientation error of the guess, rad: widens each window by 3 σ · f.
+    pub pose_sigma_rad: f64,
 }
 
 impl Default for GuidedSettings {
@@ -35,6 +40,8 @@ impl Default for GuidedSettings {
             margin_px: 12.0,
             max_radius_px: 80.0,
             ratio: 0.9,
+            pose_sigma_m: 0.0,
+            pose_sigma_rad: 0.0,
         }
     }
 }
@@ -112,7 +119,8 @@ pub fn guided_matches(
             .max()
             .max(0.0)
             .sqrt();
-        let radius = (3.0 * camera.fx * spread_m / in_camera.z + settings.margin_px)
+        let guess_px = camera.fx * (settings.pose_sigma_m / in_camera.z + settings.pose_sigma_rad);
+        let radius = (3.0 * (camera.fx * spread_m / in_camera.z + guess_px) + settings.margin_px)
             .min(settings.max_radius_px);
         let train = layer.descriptors.get(t);
         nearby.clear();
@@ -209,5 +217,36 @@ mod tests {
             &GuidedSettings::default(),
         );
         assert_eq!(pairs, vec![(0, 0)]);
+    }
+
+    #[test]
+    fn a_guess_with_its_own_uncertainty_searches_wider() {
+        let camera = PinholeCamera::ideal(640, 480, 500.0, 500.0, 320.0, 240.0);
+        let mut layer = LayerPoints::empty(DescriptorKind::Orb);
+        layer.positions.push(Point3::new(0.0, 0.0, 5.0));
+        layer.covariances.push(Matrix3::zeros());
+        layer.descriptors.push(&descriptor(7));
+        let mut query = Descriptors::empty(DescriptorKind::Orb);
+        query.push(&descriptor(7));
+        // Its twin 60 px from where the guess projects it (the guess is 0.12 rad off).
+        let keypoints = vec![Point2::new(380.0, 240.0)];
+        let exact = GuidedSettings::default();
+        let pairs = |settings: &GuidedSettings| {
+            guided_matches(
+                &camera,
+                &Isometry3::identity(),
+                &keypoints,
+                &query,
+                &layer,
+                settings,
+            )
+        };
+        assert!(pairs(&exact).is_empty(), "12 px margin only");
+        let uncertain = GuidedSettings {
+            pose_sigma_rad: 0.04,
+            max_radius_px: 160.0,
+            ..exact
+        };
+        assert_eq!(pairs(&uncertain), vec![(0, 0)], "3 σ · f = 60 px more");
     }
 }

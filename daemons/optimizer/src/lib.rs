@@ -9,6 +9,7 @@
 
 pub mod guided;
 pub mod localize;
+pub mod prior;
 pub mod retrieval;
 
 use evsbox_runtime::config::{ConfigError, Validate};
@@ -56,6 +57,13 @@ pub struct OptimizerConfig {
     pub retrieval_above_points: usize,
     /// Best-voted reference images whose points a query is matched against.
     pub retrieval_images: usize,
+    /// Answers farther from the phone's prior than this many combined σ are refused (0: the
+    /// prior is not used).
+    pub prior_gate_sigma: f64,
+    /// σ of a prior sent without one, m.
+    pub prior_sigma_position_m: f64,
+    /// σ of a prior sent without one, degrees.
+    pub prior_sigma_orientation_deg: f64,
 }
 
 impl Validate for OptimizerConfig {
@@ -85,6 +93,27 @@ impl Validate for OptimizerConfig {
                 "1..=10000",
             ));
         }
+        if !(0.0..=100.0).contains(&self.prior_gate_sigma) {
+            return Err(invalid(
+                "optimizer.prior_gate_sigma",
+                self.prior_gate_sigma,
+                "within 0..=100 (0 = off)",
+            ));
+        }
+        if !(self.prior_sigma_position_m > 0.0 && self.prior_sigma_position_m <= 1000.0) {
+            return Err(invalid(
+                "optimizer.prior_sigma_position_m",
+                self.prior_sigma_position_m,
+                "within (0, 1000]",
+            ));
+        }
+        if !(self.prior_sigma_orientation_deg > 0.0 && self.prior_sigma_orientation_deg <= 180.0) {
+            return Err(invalid(
+                "optimizer.prior_sigma_orientation_deg",
+                self.prior_sigma_orientation_deg,
+                "within (0, 180]",
+            ));
+        }
         self.localize()
             .retrieval
             .check()
@@ -102,6 +131,11 @@ impl OptimizerConfig {
         settings.pnp.reprojection_px = self.ransac_px;
         settings.retrieval.brute_force_max_points = self.retrieval_above_points;
         settings.retrieval.images = self.retrieval_images;
+        settings.prior = prior::PriorSettings {
+            gate_sigma: self.prior_gate_sigma,
+            default_sigma_position_m: self.prior_sigma_position_m,
+            default_sigma_orientation_deg: self.prior_sigma_orientation_deg,
+        };
         settings
     }
 }
@@ -266,6 +300,10 @@ pub fn answer(
             return reply;
         }
     };
+    // A gate of 0 means the prior is not used at all, not even to retry near it.
+    let prior = (settings.prior.gate_sigma > 0.0)
+        .then(|| prior::Prior::from_wire(&header.prior, &settings.prior))
+        .flatten();
     match localize(
         extractor,
         &image,
@@ -273,6 +311,7 @@ pub fn answer(
         static_layer,
         map.dynamic_layer,
         method,
+        prior.as_ref(),
         settings,
     ) {
         Ok(l) => {

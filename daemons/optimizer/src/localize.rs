@@ -9,6 +9,10 @@
 //! - `joint` (our improvement): one robust refinement over both inlier sets, each point
 //!   weighted by its covariance.
 //!
+//! With a pose prior from the phone (`prior.rs`), an answer the prior rules out is refused,
+//! and a query the map alone could not place is tried again with the static layer matched
+//! near the prior's projections.
+//!
 //! A query that cannot be localized gets the reason, never a pose.
 //!
 //! Owns: the per-query pipeline. Never: IPC, image decoding.
@@ -30,6 +34,7 @@ use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
 use evsbox_vision::xfeat::CosineMatcher;
 
 use crate::guided::{guided_matches, GuidedSettings};
+use crate::prior::{Prior, PriorSettings};
 use crate::retrieval::{strongest, subset, CovisibilityIndex, RetrievalSettings};
 use crate::Method;
 
@@ -215,6 +220,8 @@ pub struct LocalizeSettings {
     pub retrieval: RetrievalSettings,
     /// Guided matching of the dynamic layer.
     pub guided: GuidedSettings,
+    /// Use of the phone's pose prior.
+    pub prior: PriorSettings,
 }
 
 fn match_descriptors(
@@ -340,7 +347,9 @@ fn estimate(s: &PnpSolution) -> PoseEstimate {
     }
 }
 
-/// Localizes the query `image` seen by `camera` against `static_layer` and `dynamic_layer`.
+/// Localizes the query `image` seen by `camera` against `static_layer` and `dynamic_layer`,
+/// checked against the phone's `prior` when it sent one.
+#[allow(clippy::too_many_arguments)] // one query's inputs; a struct would only rename them
 pub fn localize(
     extractor: &mut dyn FeatureExtractor,
     image: &GrayImage<'_>,
@@ -348,20 +357,97 @@ pub fn localize(
     static_layer: &LayerPoints,
     dynamic_layer: &LayerPoints,
     method: Method,
+    prior: Option<&Prior>,
     settings: &LocalizeSettings,
 ) -> Result<Localization, LocalizeError> {
     let features = extractor.extract(image)?;
-    let keypoints: Vec<Point2<f64>> = features
-        .keypoints
-        .iter()
-        .map(|k| Point2::new(k.x as f64, k.y as f64))
-        .collect();
-    let static_pairs = matches(&features, static_layer, &settings.retrieval)?;
+    let query = Query {
+        camera,
+        keypoints: features
+            .keypoints
+            .iter()
+            .map(|k| Point2::new(k.x as f64, k.y as f64))
+            .collect(),
+        features: &features,
+    };
+    let first = solve(&query, static_layer, dynamic_layer, method, None, settings);
+    let Some(prior) = prior else {
+        return first;
+    };
+    let gate = settings.prior.gate_sigma;
+    let map_alone = match first {
+        Ok(answer) => match prior.admits(&answer.world_from_camera, &answer.covariance, gate) {
+            Ok(()) => return Ok(answer),
+            Err(why) => why,
+        },
+        Err(LocalizeError::NotLocalized(why)) => why,
+        Err(e) => return Err(e),
+    };
+    let near_prior = |why: String| {
+        LocalizeError::NotLocalized(format!("{map_alone}; matched near the prior: {why}"))
+    };
+    match solve(
+        &query,
+        static_layer,
+        dynamic_layer,
+        method,
+        Some(prior),
+        settings,
+    ) {
+        Ok(mut answer) => {
+            prior
+                .admits(&answer.world_from_camera, &answer.covariance, gate)
+                .map_err(near_prior)?;
+            answer.reason = format!(
+                "{}, matched near the prior (the map alone: {map_alone})",
+                answer.reason
+            );
+            Ok(answer)
+        }
+        Err(LocalizeError::NotLocalized(why)) => Err(near_prior(why)),
+        Err(e) => Err(e),
+    }
+}
+
+/// A query's features, ready to match.
+struct Query<'a> {
+    camera: &'a PinholeCamera,
+    keypoints: Vec<Point2<f64>>,
+    features: &'a Features,
+}
+
+/// The method's answer for `query`; with `near` the static layer is matched only near where
+/// that prior projects each point (guided, as the dynamic layer is by P_s).
+fn solve(
+    query: &Query<'_>,
+    static_layer: &LayerPoints,
+    dynamic_layer: &LayerPoints,
+    method: Method,
+    near: Option<&Prior>,
+    settings: &LocalizeSettings,
+) -> Result<Localization, LocalizeError> {
+    let (camera, keypoints, features) = (query.camera, &query.keypoints, query.features);
+    let static_pairs = match near {
+        None => matches(features, static_layer, &settings.retrieval)?,
+        Some(prior) => guided_matches(
+            camera,
+            &prior.world_from_camera,
+            keypoints,
+            &features.descriptors,
+            static_layer,
+            &GuidedSettings {
+                pose_sigma_m: prior.sigma_position_m,
+                pose_sigma_rad: prior.sigma_orientation_deg.to_radians(),
+                max_radius_px: settings.guided.max_radius_px * 2.0,
+                ..settings.guided
+            },
+        ),
+    };
     // CVPO and joint match the dynamic layer guided by P_s when there is one (see guided.rs);
     // direct, the DirectEVS-like baseline, matches everything against everything.
     let dynamic_pairs = match method {
         Method::Static => Vec::new(),
-        Method::Direct => matches(&features, dynamic_layer, &settings.retrieval)?,
+        Method::Direct => matches(features, dynamic_layer, &settings.retrieval)?,
         Method::Cvpo | Method::Joint => Vec::new(), // after P_s, below
     };
     let not_localized = |why: String| LocalizeError::NotLocalized(why);
@@ -369,7 +455,7 @@ pub fn localize(
         Method::Static => {
             let s = fit(
                 camera,
-                &keypoints,
+                keypoints,
                 static_layer,
                 &static_pairs,
                 &settings.pnp,
@@ -394,7 +480,7 @@ pub fn localize(
                 global_cloud(static_layer, &static_pairs, dynamic_layer, &dynamic_pairs);
             let fitted = fit(
                 camera,
-                &keypoints,
+                keypoints,
                 &union,
                 &pairs,
                 &settings.pnp,
@@ -423,7 +509,7 @@ pub fn localize(
         Method::Cvpo | Method::Joint => {
             let s = fit(
                 camera,
-                &keypoints,
+                keypoints,
                 static_layer,
                 &static_pairs,
                 &settings.pnp,
@@ -433,16 +519,16 @@ pub fn localize(
                 Some(p_s) => guided_matches(
                     camera,
                     &p_s.world_from_camera,
-                    &keypoints,
+                    keypoints,
                     &features.descriptors,
                     dynamic_layer,
                     &settings.guided,
                 ),
-                None => matches(&features, dynamic_layer, &settings.retrieval)?,
+                None => matches(features, dynamic_layer, &settings.retrieval)?,
             };
             let d = fit(
                 camera,
-                &keypoints,
+                keypoints,
                 dynamic_layer,
                 &dynamic_pairs,
                 &settings.pnp,
