@@ -166,6 +166,41 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     assert!(localized * 2 >= queries.len());
     assert!(mean < 0.3, "{mean}");
 
+    // A prior 3 m from where the phone is: the gateway passes it on and the answer is refused
+    // with the disagreement, over HTTP and through the client's --prior.
+    let first = &queries[0];
+    let (t, r) = (
+        first.world_from_camera.translation.vector,
+        first.world_from_camera.rotation,
+    );
+    let far_prior = format!(
+        "{},{},{},{},{},{},{},0.3,3",
+        t.x + 3.0,
+        t.y,
+        t.z,
+        r.w,
+        r.i,
+        r.j,
+        r.k
+    );
+    let output = std::process::Command::new(bin("evsbox"))
+        .args(["query", "--url", &client.base, "--token", &token])
+        .args(["--camera", &camera_arg, "--prior", &far_prior, "--image"])
+        .arg(phone.join(&first.name))
+        .args(["--timestamp", &first.timestamp_us.unwrap_or(0).to_string()])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let answer: Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(answer["error"]["code"], "not_localized", "{answer}");
+    assert!(
+        answer["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("from the prior"),
+        "{answer}"
+    );
+
     let png = std::fs::read(phone.join(&queries[0].name)).unwrap();
     let request = json!({"id": "q", "camera": camera_json});
     let (ct, good_body) = multipart_body(&png, "q.png", &request);

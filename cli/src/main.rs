@@ -123,6 +123,10 @@ enum Command {
         /// Method: static, direct, cvpo, joint (default: the optimizer's).
         #[arg(long)]
         method: Option<String>,
+        /// The phone's own pose estimate, camera-to-world in the map frame:
+        /// X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]. An answer it rules out is refused (422).
+        #[arg(long, value_name = "X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]")]
+        prior: Option<String>,
     },
     /// Generates a synthetic dataset (docs/dataset.md): a venue rendered for the box's event
     /// and RGB cameras over sessions of weeks and months, reference images, phone queries with
@@ -962,8 +966,13 @@ fn main() -> anyhow::Result<()> {
             camera,
             timestamp,
             method,
+            prior,
         } => {
             let camera = evsbox_cli::query::parse_camera(&camera)?;
+            let prior = prior
+                .as_deref()
+                .map(evsbox_cli::query::parse_prior)
+                .transpose()?;
             let (status, answer) = evsbox_cli::query::query(
                 &url,
                 &token,
@@ -971,6 +980,7 @@ fn main() -> anyhow::Result<()> {
                 &camera,
                 timestamp,
                 method.as_deref(),
+                prior.as_ref(),
             )?;
             println!("{}", serde_json::to_string_pretty(&answer)?);
             if status != 200 {

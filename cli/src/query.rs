@@ -47,6 +47,34 @@ pub fn parse_camera(text: &str) -> anyhow::Result<CameraArg> {
     })
 }
 
+/// Parses `--prior X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]` (camera-to-world in the map frame,
+/// the phone's own estimate) into the request's `prior` object.
+pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .context("--prior values must be numbers")?;
+    if !(values.len() == 7 || values.len() == 9) || values.iter().any(|v| !v.is_finite()) {
+        bail!("--prior is X,Y,Z,QW,QX,QY,QZ with an optional SIGMA_M,SIGMA_DEG (9 or 7 numbers)");
+    }
+    if values[3..7].iter().map(|v| v * v).sum::<f64>() < 1e-12 {
+        bail!("--prior: the orientation quaternion QW,QX,QY,QZ is zero");
+    }
+    let mut prior = serde_json::json!({
+        "position": &values[0..3],
+        "orientation": &values[3..7],
+    });
+    if values.len() == 9 {
+        if values[7] <= 0.0 || values[8] <= 0.0 {
+            bail!("--prior: SIGMA_M and SIGMA_DEG must be above 0");
+        }
+        prior["position_sigma_m"] = serde_json::json!(values[7]);
+        prior["orientation_sigma_deg"] = serde_json::json!(values[8]);
+    }
+    Ok(prior)
+}
+
 pub use evsbox_gateway::api::multipart_body;
 
 /// Sends one query; returns the HTTP status and the JSON answer.
@@ -57,6 +85,7 @@ pub fn query(
     camera: &CameraArg,
     timestamp: u64,
     method: Option<&str>,
+    prior: Option<&serde_json::Value>,
 ) -> anyhow::Result<(u16, serde_json::Value)> {
     let bytes = std::fs::read(image).with_context(|| format!("reading {}", image.display()))?;
     let mut request = serde_json::json!({
@@ -66,6 +95,9 @@ pub fn query(
     });
     if let Some(m) = method {
         request["method"] = serde_json::json!(m);
+    }
+    if let Some(p) = prior {
+        request["prior"] = p.clone();
     }
     let (content_type, body) = multipart_body(&bytes, "query", &request);
     let agent: ureq::Agent = ureq::Agent::config_builder()
@@ -101,5 +133,25 @@ mod tests {
         assert!(parse_camera("PINHOLE").is_err());
         assert!(parse_camera("PINHOLE:640.5,480,1").is_err());
         assert!(parse_camera("PINHOLE:a,b").is_err());
+    }
+
+    #[test]
+    fn prior_arguments_become_the_request_object_or_say_why() {
+        let p = parse_prior("1,2,1.5,1,0,0,0,0.3,3").unwrap();
+        assert_eq!(p["position"], serde_json::json!([1.0, 2.0, 1.5]));
+        assert_eq!(p["orientation"], serde_json::json!([1.0, 0.0, 0.0, 0.0]));
+        assert_eq!(p["position_sigma_m"], serde_json::json!(0.3));
+        assert_eq!(p["orientation_sigma_deg"], serde_json::json!(3.0));
+        let bare = parse_prior("1,2,1.5,0,0,0,1").unwrap();
+        assert!(bare.get("position_sigma_m").is_none());
+        for bad in [
+            "1,2,3",
+            "1,2,3,0,0,0,0",
+            "1,2,3,1,0,0,0,0.3",
+            "1,2,3,1,0,0,0,0,3",
+            "a,2,3,1,0,0,0",
+        ] {
+            assert!(parse_prior(bad).is_err(), "{bad}");
+        }
     }
 }
