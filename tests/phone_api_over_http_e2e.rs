@@ -228,6 +228,25 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
         (400, Some("malformed")),
         "{answer}"
     );
+    // A prior whose orientation is no rotation at all.
+    let (ct5, body5) = multipart_body(
+        &png,
+        "q.png",
+        &json!({"id": "q", "camera": camera_json, "prior": {"position": [1.0, 2.0, 1.5], "orientation": [0.0, 0.0, 0.0, 0.0]}}),
+    );
+    let (status, answer) = client.post(Some(&token), &ct5, &body5);
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (400, Some("malformed")),
+        "{answer}"
+    );
+    assert!(
+        answer["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("quaternion"),
+        "{answer}"
+    );
     let (status, answer) = client.post(
         Some(&token),
         "multipart/form-data; boundary=x",

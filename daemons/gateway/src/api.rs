@@ -309,6 +309,33 @@ pub struct PriorJson {
     pub orientation_sigma_deg: Option<f64>,
 }
 
+impl PriorJson {
+    /// Why the prior cannot be used, if it cannot: every number finite, a non-zero
+    /// orientation quaternion, and σ above 0 where given.
+    pub fn check(&self) -> Result<(), String> {
+        if self
+            .position
+            .iter()
+            .chain(&self.orientation)
+            .any(|v| !v.is_finite())
+        {
+            return Err("prior: position and orientation must be finite numbers".into());
+        }
+        if self.orientation.iter().map(|v| v * v).sum::<f64>() < 1e-12 {
+            return Err("prior: the orientation quaternion [qw, qx, qy, qz] is zero".into());
+        }
+        for (name, sigma) in [
+            ("position_sigma_m", self.position_sigma_m),
+            ("orientation_sigma_deg", self.orientation_sigma_deg),
+        ] {
+            if sigma.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+                return Err(format!("prior: {name} must be a number above 0"));
+            }
+        }
+        Ok(())
+    }
+}
+
 fn model_id(name: &str) -> Option<u32> {
     Some(match name {
         "SIMPLE_PINHOLE" => 0,
@@ -524,6 +551,7 @@ async fn answer_query(
         }
     };
     if let Some(prior) = &request.prior {
+        prior.check().map_err(ApiError::bad)?;
         header.prior.valid = 1;
         header.prior.position = prior.position;
         header.prior.orientation = prior.orientation;
@@ -715,4 +743,32 @@ pub fn router(state: Arc<AppState>) -> Router {
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_prior_is_checked_before_it_reaches_the_optimizer() {
+        let good = PriorJson {
+            position: [1.0, 2.0, 1.5],
+            orientation: [1.0, 0.0, 0.0, 0.0],
+            position_sigma_m: Some(0.3),
+            orientation_sigma_deg: None,
+        };
+        assert!(good.check().is_ok());
+        let mut bad = good.clone();
+        bad.position[1] = f64::NAN;
+        assert!(bad.check().unwrap_err().contains("finite"));
+        let mut bad = good.clone();
+        bad.orientation = [0.0; 4];
+        assert!(bad.check().unwrap_err().contains("zero"));
+        let mut bad = good.clone();
+        bad.position_sigma_m = Some(0.0);
+        assert!(bad.check().unwrap_err().contains("position_sigma_m"));
+        let mut bad = good;
+        bad.orientation_sigma_deg = Some(f64::INFINITY);
+        assert!(bad.check().unwrap_err().contains("orientation_sigma_deg"));
+    }
 }
