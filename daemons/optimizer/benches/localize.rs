@@ -20,12 +20,14 @@ use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
 use evsbox_mapserver::static_map::model::{Image, Observation, Point, TrackElement};
 use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::prior::Prior;
 use evsbox_optimizer::Method;
 use evsbox_sim::venue::ScenePreset;
 use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
 use evsbox_vision::features::{
     rgb_to_gray, DescriptorKind, FeatureExtractor, GrayImage, OrbExtractor,
 };
+use nalgebra::Isometry3;
 
 const MAP_POINTS: usize = 1_000_000;
 const POINTS_PER_FAKE_IMAGE: usize = 500;
@@ -174,6 +176,43 @@ fn latency(c: &mut Criterion) {
             }))
         });
         report(&format!("{width}×{height} extract"), &samples);
+        // With the phone's prior: the true pose (admitted: the gate's cost alone), and one 3 m
+        // off (the answer refused, the static layer matched again near the prior: the worst
+        // case a prior adds).
+        for (name, offset) in [("with_true_prior", 0.0), ("with_prior_3m_off_refused", 3.0)] {
+            let prior = Prior {
+                world_from_camera: Isometry3::translation(offset, 0.0, 0.0) * truth,
+                sigma_position_m: 0.3,
+                sigma_orientation_deg: 3.0,
+            };
+            let answer = localize(
+                &mut orb,
+                &image,
+                &camera,
+                &with_retrieval,
+                &dynamic,
+                Method::Cvpo,
+                Some(&prior),
+                &settings,
+            );
+            assert_eq!(answer.is_ok(), offset == 0.0, "{name}: {:?}", answer.err());
+            group.bench_function(name, |b| {
+                b.iter_custom(timed(&samples, || {
+                    localize(
+                        &mut orb,
+                        &image,
+                        &camera,
+                        &with_retrieval,
+                        &dynamic,
+                        Method::Cvpo,
+                        Some(&prior),
+                        &settings,
+                    )
+                    .is_ok()
+                }))
+            });
+            report(&format!("{width}×{height} retrieval, {name}"), &samples);
+        }
         let mut localize_on = |layer: &LayerPoints| {
             localize(
                 &mut orb,

@@ -238,15 +238,15 @@ fn match_descriptors(
     Ok(found.iter().map(|m| (m.query, m.train)).collect())
 }
 
-/// Query ↔ layer matches (query index, layer index); a layer with a covisibility index is
-/// matched only on the points of the images its vote picks.
-fn matches(
+/// The points of `layer` a query is matched against: all of them (None), or for a layer with a
+/// covisibility index those of the reference images its strongest features vote for.
+fn candidate_points(
     features: &Features,
     layer: &LayerPoints,
     retrieval: &RetrievalSettings,
-) -> Result<Vec<(u32, u32)>, MatchError> {
+) -> Result<Option<Vec<u32>>, MatchError> {
     let Some(index) = &layer.covisibility else {
-        return match_descriptors(&features.descriptors, &layer.descriptors);
+        return Ok(None);
     };
     let responses: Vec<f32> = features.keypoints.iter().map(|k| k.response).collect();
     let (_, voters) = strongest(&responses, &features.descriptors, retrieval.vote_features);
@@ -266,11 +266,63 @@ fn matches(
             .map(|m| (m.query, m.train))
             .collect())
     };
-    let found = index.candidates(&voters, retrieval, &vote)?;
-    let train = subset(&layer.descriptors, &found.points);
+    Ok(Some(index.candidates(&voters, retrieval, &vote)?.points))
+}
+
+/// Query ↔ layer matches (query index, layer index); a layer with a covisibility index is
+/// matched only on the points of the images its vote picks.
+fn matches(
+    features: &Features,
+    layer: &LayerPoints,
+    retrieval: &RetrievalSettings,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    let Some(points) = candidate_points(features, layer, retrieval)? else {
+        return match_descriptors(&features.descriptors, &layer.descriptors);
+    };
+    let train = subset(&layer.descriptors, &points);
     Ok(match_descriptors(&features.descriptors, &train)?
         .into_iter()
-        .map(|(q, t)| (q, found.points[t as usize]))
+        .map(|(q, t)| (q, points[t as usize]))
+        .collect())
+}
+
+/// Matches of `layer` near where `prior` projects each point (its windows widened by the
+/// prior's own σ). A large layer is searched only on the points retrieval picks: guided over a
+/// million points, one query took 16 s.
+fn matches_near_prior(
+    query: &Query<'_>,
+    layer: &LayerPoints,
+    prior: &Prior,
+    settings: &LocalizeSettings,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    let guided = GuidedSettings {
+        pose_sigma_m: prior.sigma_position_m,
+        pose_sigma_rad: prior.sigma_orientation_deg.to_radians(),
+        max_radius_px: settings.guided.max_radius_px * 2.0,
+        ..settings.guided
+    };
+    let search = |points: &LayerPoints| {
+        guided_matches(
+            query.camera,
+            &prior.world_from_camera,
+            &query.keypoints,
+            &query.features.descriptors,
+            points,
+            &guided,
+        )
+    };
+    let Some(picked) = candidate_points(query.features, layer, &settings.retrieval)? else {
+        return Ok(search(layer));
+    };
+    let mut part = LayerPoints::empty(layer.descriptors.kind);
+    part.descriptors = subset(&layer.descriptors, &picked);
+    for &i in &picked {
+        part.positions.push(layer.positions[i as usize]);
+        part.covariances.push(layer.covariances[i as usize]);
+    }
+    Ok(search(&part)
+        .into_iter()
+        .map(|(q, t)| (q, picked[t as usize]))
         .collect())
 }
 
@@ -429,19 +481,7 @@ fn solve(
     let (camera, keypoints, features) = (query.camera, &query.keypoints, query.features);
     let static_pairs = match near {
         None => matches(features, static_layer, &settings.retrieval)?,
-        Some(prior) => guided_matches(
-            camera,
-            &prior.world_from_camera,
-            keypoints,
-            &features.descriptors,
-            static_layer,
-            &GuidedSettings {
-                pose_sigma_m: prior.sigma_position_m,
-                pose_sigma_rad: prior.sigma_orientation_deg.to_radians(),
-                max_radius_px: settings.guided.max_radius_px * 2.0,
-                ..settings.guided
-            },
-        ),
+        Some(prior) => matches_near_prior(query, static_layer, prior, settings)?,
     };
     // CVPO and joint match the dynamic layer guided by P_s when there is one (see guided.rs);
     // direct, the DirectEVS-like baseline, matches everything against everything.
