@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The last step of `make demo`: a phone on the LAN. Issues a device token once, waits for the
 # gateway, then sends the demo session's phone queries through the HTTP API with
-# `evsbox query` and prints each answer beside the ground truth.
+# `evsbox query` (with the phone's prior) and prints each answer beside the ground truth.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release}
@@ -18,8 +18,15 @@ for _ in $(seq 1 50); do
 done
 CAMERA=$(python3 -c 'import json,sys; c=json.load(open(sys.argv[1])); print("%s:%d,%d,%s" % (c["model"], c["width"], c["height"], ",".join(str(p) for p in c["params"])))' "$SESSION/camera.json")
 echo "phone queries through $URL/v1/localize (ground truth from $SESSION/queries.csv):"
-tail -n +2 "$SESSION/queries.csv" | head -n "${QUERIES:-8}" | while IFS=, read -r name ts _ _ _ _ tx ty tz _; do
-  answer=$("$BIN/evsbox" query --url "$URL" --token "$TOKEN" --image "$SESSION/$name" --camera "$CAMERA" --timestamp "$ts" 2>/dev/null || true)
+# Each query carries the phone's own drifting pose estimate (the session's VIO-like prior, as
+# an AR app would send it) with σ 0.3 m and 3°: the optimizer refuses answers it rules out.
+tail -n +2 "$SESSION/queries.csv" | head -n "${QUERIES:-8}" | while IFS=, read -r -a f; do
+  name=${f[0]} ts=${f[1]} tx=${f[6]} ty=${f[7]} tz=${f[8]}
+  prior=()
+  if [ -n "${f[16]:-}" ]; then
+    prior=(--prior "${f[20]},${f[21]},${f[22]},${f[16]},${f[17]},${f[18]},${f[19]},0.3,3")
+  fi
+  answer=$("$BIN/evsbox" query --url "$URL" --token "$TOKEN" --image "$SESSION/$name" --camera "$CAMERA" --timestamp "$ts" ${prior[@]+"${prior[@]}"} 2>/dev/null || true)
   python3 - "$name" "$tx" "$ty" "$tz" "$answer" <<'PY'
 import json, math, sys
 name, tx, ty, tz, text = sys.argv[1], *map(float, sys.argv[2:5]), sys.argv[5]
