@@ -191,5 +191,14 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     }
     let status = domain.status_of("optimizer");
     assert_eq!(metric(&status, "invalid_requests"), 3.0, "{status}");
+    // The prior's counters, as the next heartbeat reports them.
+    assert!(
+        wait_until(Duration::from_secs(5), || {
+            let status = domain.status_of("optimizer");
+            metric(&status, "prior_admitted") == 1.0 && metric(&status, "refused_by_prior") == 1.0
+        }),
+        "{}",
+        domain.status_of("optimizer")
+    );
     assert_eq!(status["alive"], true);
 }

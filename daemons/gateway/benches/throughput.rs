@@ -171,7 +171,7 @@ fn throughput(c: &mut Criterion) {
         let mut orb = OrbExtractor::new(2000).expect("ORB");
         let settings = LocalizeSettings::default();
         while let Some(job) = jobs_out.blocking_recv() {
-            let reply = answer(
+            let (reply, _) = answer(
                 &job.header,
                 &job.pixels,
                 Some(&view),

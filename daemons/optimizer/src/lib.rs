@@ -240,8 +240,23 @@ fn fill_pose(reply: &mut LocalizeReply, l: &localize::Localization) {
     } as u32;
 }
 
-/// The reply to a request: a pose with its accuracy, or a status with the reason. Never a
-/// guessed pose.
+/// What a request's prior did, for the optimizer's counters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PriorOutcome {
+    /// No usable prior was sent (or `prior_gate_sigma` is 0).
+    NotUsed,
+    /// The answer agreed with the prior.
+    Admitted,
+    /// The map alone gave no acceptable pose; matched near the prior, it did.
+    PlacedNearIt,
+    /// A pose was found, but the prior ruled it out.
+    Refused,
+    /// Nothing placed the query, near the prior or not.
+    Unplaced,
+}
+
+/// The reply to a request — a pose with its accuracy, or a status with the reason, never a
+/// guessed pose — and what the request's prior did.
 pub fn answer(
     header: &LocalizeRequestHeader,
     pixels: &[u8],
@@ -249,7 +264,7 @@ pub fn answer(
     extractor: &mut dyn FeatureExtractor,
     default_method: Method,
     settings: &LocalizeSettings,
-) -> LocalizeReply {
+) -> (LocalizeReply, PriorOutcome) {
     let started = std::time::Instant::now();
     let mut reply = LocalizeReply::zeroed();
     reply.query_id = header.query_id;
@@ -259,7 +274,7 @@ pub fn answer(
     };
     if let Err(reason) = check_request(header, pixels) {
         fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
-        return reply;
+        return (reply, PriorOutcome::NotUsed);
     }
     let Some(map) = map else {
         fail(
@@ -267,7 +282,7 @@ pub fn answer(
             LocalizeStatus::MapUnavailable,
             "the mapserver did not answer in time",
         );
-        return reply;
+        return (reply, PriorOutcome::NotUsed);
     };
     let Some(static_layer) = map.static_layer else {
         fail(
@@ -275,7 +290,7 @@ pub fn answer(
             LocalizeStatus::MapUnavailable,
             "no static map loaded (mapserver.static_map)",
         );
-        return reply;
+        return (reply, PriorOutcome::NotUsed);
     };
     reply.map_version = map.map_version;
     let method = match header.method {
@@ -290,21 +305,21 @@ pub fn answer(
         Ok(c) => c,
         Err(reason) => {
             fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
-            return reply;
+            return (reply, PriorOutcome::NotUsed);
         }
     };
     let image = match GrayImage::new(camera.width as usize, camera.height as usize, pixels) {
         Ok(i) => i,
         Err(e) => {
             fail(&mut reply, LocalizeStatus::InvalidRequest, &e.to_string());
-            return reply;
+            return (reply, PriorOutcome::NotUsed);
         }
     };
     // A gate of 0 means the prior is not used at all, not even to retry near it.
     let prior = (settings.prior.gate_sigma > 0.0)
         .then(|| prior::Prior::from_wire(&header.prior, &settings.prior))
         .flatten();
-    match localize(
+    let outcome = match localize(
         extractor,
         &image,
         &camera,
@@ -318,11 +333,28 @@ pub fn answer(
             reply.status = LocalizeStatus::Localized as u32;
             fill_pose(&mut reply, &l);
             reply.reason = FixedStr::new(&l.reason);
+            if l.near_prior {
+                PriorOutcome::PlacedNearIt
+            } else {
+                PriorOutcome::Admitted
+            }
         }
-        Err(e) => fail(&mut reply, LocalizeStatus::NotLocalized, &e.to_string()),
-    }
+        Err(e) => {
+            fail(&mut reply, LocalizeStatus::NotLocalized, &e.to_string());
+            if matches!(e, localize::LocalizeError::RefusedByPrior(_)) {
+                PriorOutcome::Refused
+            } else {
+                PriorOutcome::Unplaced
+            }
+        }
+    };
     reply.timings_ms[0] = started.elapsed().as_secs_f32() * 1e3;
-    reply
+    let outcome = if prior.is_some() {
+        outcome
+    } else {
+        PriorOutcome::NotUsed
+    };
+    (reply, outcome)
 }
 
 #[cfg(test)]
@@ -353,6 +385,7 @@ mod tests {
             Method::Cvpo,
             &LocalizeSettings::default(),
         )
+        .0
     }
 
     #[test]

@@ -188,6 +188,9 @@ pub enum LocalizeError {
     /// Too few matches or no consistent pose.
     #[error("not localized: {0}")]
     NotLocalized(String),
+    /// A pose was found, but the phone's prior rules it out (and no pose near the prior).
+    #[error("not localized: {0}")]
+    RefusedByPrior(String),
 }
 
 /// A localized query.
@@ -205,6 +208,8 @@ pub struct Localization {
     pub kept: Kept,
     /// Why, in words.
     pub reason: String,
+    /// Placed by the retry near the phone's prior (the map alone gave no acceptable pose).
+    pub near_prior: bool,
 }
 
 /// Knobs (`[optimizer]` keys).
@@ -427,16 +432,23 @@ pub fn localize(
         return first;
     };
     let gate = settings.prior.gate_sigma;
-    let map_alone = match first {
+    // Whether the map alone found a pose that the prior then ruled out: a refusal, rather than
+    // a query nothing could place.
+    let (map_alone, refused) = match first {
         Ok(answer) => match prior.admits(&answer.world_from_camera, &answer.covariance, gate) {
             Ok(()) => return Ok(answer),
-            Err(why) => why,
+            Err(why) => (why, true),
         },
-        Err(LocalizeError::NotLocalized(why)) => why,
+        Err(LocalizeError::NotLocalized(why)) => (why, false),
         Err(e) => return Err(e),
     };
-    let near_prior = |why: String| {
-        LocalizeError::NotLocalized(format!("{map_alone}; matched near the prior: {why}"))
+    let near_prior = |why: String, refused: bool| {
+        let why = format!("{map_alone}; matched near the prior: {why}");
+        if refused {
+            LocalizeError::RefusedByPrior(why)
+        } else {
+            LocalizeError::NotLocalized(why)
+        }
     };
     match solve(
         &query,
@@ -449,14 +461,15 @@ pub fn localize(
         Ok(mut answer) => {
             prior
                 .admits(&answer.world_from_camera, &answer.covariance, gate)
-                .map_err(near_prior)?;
+                .map_err(|why| near_prior(why, true))?;
             answer.reason = format!(
                 "{}, matched near the prior (the map alone: {map_alone})",
                 answer.reason
             );
+            answer.near_prior = true;
             Ok(answer)
         }
-        Err(LocalizeError::NotLocalized(why)) => Err(near_prior(why)),
+        Err(LocalizeError::NotLocalized(why)) => Err(near_prior(why, refused)),
         Err(e) => Err(e),
     }
 }
@@ -513,6 +526,7 @@ fn solve(
                     solution.inliers.len(),
                     static_pairs.len()
                 ),
+                near_prior: false,
             })
         }
         Method::Direct => {
@@ -544,6 +558,7 @@ fn solve(
                     "direct alignment on the global cloud: {} inliers",
                     solution.inliers.len()
                 ),
+                near_prior: false,
             })
         }
         Method::Cvpo | Method::Joint => {
@@ -618,6 +633,7 @@ fn solve(
                     },
                     kept: fused.kept,
                     reason: fused.reason,
+                    near_prior: false,
                 });
             }
             // Joint: every inlier of either layer, each with its own covariance. A layer without
@@ -667,6 +683,7 @@ fn solve(
                 inliers_dynamic,
                 kept: Kept::Both,
                 reason: format!("joint refinement over {inliers_static} static and {inliers_dynamic} dynamic inliers, from {}", fused.reason),
+                near_prior: false,
             })
         }
     }

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::LayerPoints;
-use evsbox_optimizer::{answer, MapView, OptimizerConfig};
+use evsbox_optimizer::{answer, MapView, OptimizerConfig, PriorOutcome};
 use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
@@ -146,7 +146,7 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     &mut *chosen.extractor
                 };
-            let reply = answer(
+            let (reply, prior) = answer(
                 header,
                 request.payload(),
                 view.as_ref(),
@@ -155,6 +155,15 @@ fn main() -> anyhow::Result<()> {
                 &settings,
             );
             health.gauge("localize_ms", reply.timings_ms[0] as f64);
+            // How often phones' priors disagree with the map: a venue whose phones are refused
+            // often has a map that no longer fits (or phones with a broken VIO).
+            match prior {
+                PriorOutcome::NotUsed => {}
+                PriorOutcome::Admitted => health.add("prior_admitted", 1),
+                PriorOutcome::PlacedNearIt => health.add("placed_near_prior", 1),
+                PriorOutcome::Refused => health.add("refused_by_prior", 1),
+                PriorOutcome::Unplaced => health.add("unplaced_with_prior", 1),
+            }
             let counter = match reply.status {
                 1 => "localized",
                 2 => "not_localized",
