@@ -48,31 +48,25 @@ pub fn parse_camera(text: &str) -> anyhow::Result<CameraArg> {
 }
 
 /// Parses `--prior X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]` (camera-to-world in the map frame,
-/// the phone's own estimate) into the request's `prior` object.
+/// the phone's own estimate) into the request's `prior` object, checked as the gateway checks
+/// it.
 pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
     let values: Vec<f64> = text
         .split(',')
         .map(|v| v.trim().parse::<f64>())
         .collect::<Result<_, _>>()
         .context("--prior values must be numbers")?;
-    if !(values.len() == 7 || values.len() == 9) || values.iter().any(|v| !v.is_finite()) {
+    if !(values.len() == 7 || values.len() == 9) {
         bail!("--prior is X,Y,Z,QW,QX,QY,QZ with an optional SIGMA_M,SIGMA_DEG (9 or 7 numbers)");
     }
-    if values[3..7].iter().map(|v| v * v).sum::<f64>() < 1e-12 {
-        bail!("--prior: the orientation quaternion QW,QX,QY,QZ is zero");
-    }
-    let mut prior = serde_json::json!({
-        "position": &values[0..3],
-        "orientation": &values[3..7],
-    });
-    if values.len() == 9 {
-        if values[7] <= 0.0 || values[8] <= 0.0 {
-            bail!("--prior: SIGMA_M and SIGMA_DEG must be above 0");
-        }
-        prior["position_sigma_m"] = serde_json::json!(values[7]);
-        prior["orientation_sigma_deg"] = serde_json::json!(values[8]);
-    }
-    Ok(prior)
+    let prior = evsbox_gateway::api::PriorJson {
+        position: [values[0], values[1], values[2]],
+        orientation: [values[3], values[4], values[5], values[6]],
+        position_sigma_m: values.get(7).copied(),
+        orientation_sigma_deg: values.get(8).copied(),
+    };
+    prior.check().map_err(|why| anyhow::anyhow!("--{why}"))?;
+    Ok(serde_json::to_value(prior)?)
 }
 
 pub use evsbox_gateway::api::multipart_body;

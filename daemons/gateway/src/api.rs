@@ -302,10 +302,10 @@ pub struct PriorJson {
     /// Orientation qw, qx, qy, qz.
     pub orientation: [f64; 4],
     /// One σ of the position, m.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub position_sigma_m: Option<f64>,
     /// One σ of the orientation, deg.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub orientation_sigma_deg: Option<f64>,
 }
 

@@ -185,32 +185,21 @@ fn latency(c: &mut Criterion) {
                 sigma_position_m: 0.3,
                 sigma_orientation_deg: 3.0,
             };
-            let answer = localize(
-                &mut orb,
-                &image,
-                &camera,
-                &with_retrieval,
-                &dynamic,
-                Method::Cvpo,
-                Some(&prior),
-                &settings,
-            );
+            let mut run = || {
+                localize(
+                    &mut orb,
+                    &image,
+                    &camera,
+                    &with_retrieval,
+                    &dynamic,
+                    Method::Cvpo,
+                    Some(&prior),
+                    &settings,
+                )
+            };
+            let answer = run();
             assert_eq!(answer.is_ok(), offset == 0.0, "{name}: {:?}", answer.err());
-            group.bench_function(name, |b| {
-                b.iter_custom(timed(&samples, || {
-                    localize(
-                        &mut orb,
-                        &image,
-                        &camera,
-                        &with_retrieval,
-                        &dynamic,
-                        Method::Cvpo,
-                        Some(&prior),
-                        &settings,
-                    )
-                    .is_ok()
-                }))
-            });
+            group.bench_function(name, |b| b.iter_custom(timed(&samples, || run().is_ok())));
             report(&format!("{width}×{height} retrieval, {name}"), &samples);
         }
         let mut localize_on = |layer: &LayerPoints| {

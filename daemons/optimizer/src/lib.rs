@@ -315,10 +315,7 @@ pub fn answer(
             return (reply, PriorOutcome::NotUsed);
         }
     };
-    // A gate of 0 means the prior is not used at all, not even to retry near it.
-    let prior = (settings.prior.gate_sigma > 0.0)
-        .then(|| prior::Prior::from_wire(&header.prior, &settings.prior))
-        .flatten();
+    let prior = prior::Prior::from_wire(&header.prior, &settings.prior);
     let outcome = match localize(
         extractor,
         &image,
@@ -349,7 +346,7 @@ pub fn answer(
         }
     };
     reply.timings_ms[0] = started.elapsed().as_secs_f32() * 1e3;
-    let outcome = if prior.is_some() {
+    let outcome = if settings.prior.in_use(prior.as_ref()).is_some() {
         outcome
     } else {
         PriorOutcome::NotUsed

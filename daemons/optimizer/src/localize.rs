@@ -281,10 +281,20 @@ fn matches(
     layer: &LayerPoints,
     retrieval: &RetrievalSettings,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
-    let Some(points) = candidate_points(features, layer, retrieval)? else {
+    let picked = candidate_points(features, layer, retrieval)?;
+    matches_among(features, layer, picked.as_deref())
+}
+
+/// Query ↔ layer matches over the `picked` points of `layer` (all of them when None).
+fn matches_among(
+    features: &Features,
+    layer: &LayerPoints,
+    picked: Option<&[u32]>,
+) -> Result<Vec<(u32, u32)>, MatchError> {
+    let Some(points) = picked else {
         return match_descriptors(&features.descriptors, &layer.descriptors);
     };
-    let train = subset(&layer.descriptors, &points);
+    let train = subset(&layer.descriptors, points);
     Ok(match_descriptors(&features.descriptors, &train)?
         .into_iter()
         .map(|(q, t)| (q, points[t as usize]))
@@ -297,9 +307,10 @@ fn matches(
 fn matches_near_prior(
     query: &Query<'_>,
     layer: &LayerPoints,
+    picked: Option<&[u32]>,
     prior: &Prior,
     settings: &LocalizeSettings,
-) -> Result<Vec<(u32, u32)>, MatchError> {
+) -> Vec<(u32, u32)> {
     let guided = GuidedSettings {
         pose_sigma_m: prior.sigma_position_m,
         pose_sigma_rad: prior.sigma_orientation_deg.to_radians(),
@@ -316,19 +327,19 @@ fn matches_near_prior(
             &guided,
         )
     };
-    let Some(picked) = candidate_points(query.features, layer, &settings.retrieval)? else {
-        return Ok(search(layer));
+    let Some(picked) = picked else {
+        return search(layer);
     };
     let mut part = LayerPoints::empty(layer.descriptors.kind);
-    part.descriptors = subset(&layer.descriptors, &picked);
-    for &i in &picked {
+    part.descriptors = subset(&layer.descriptors, picked);
+    for &i in picked {
         part.positions.push(layer.positions[i as usize]);
         part.covariances.push(layer.covariances[i as usize]);
     }
-    Ok(search(&part)
+    search(&part)
         .into_iter()
         .map(|(q, t)| (q, picked[t as usize]))
-        .collect())
+        .collect()
 }
 
 struct LayerFit {
@@ -426,9 +437,11 @@ pub fn localize(
             .map(|k| Point2::new(k.x as f64, k.y as f64))
             .collect(),
         features: &features,
+        // Once per query: the retry near a prior searches the same retrieved points.
+        static_candidates: candidate_points(&features, static_layer, &settings.retrieval)?,
     };
     let first = solve(&query, static_layer, dynamic_layer, method, None, settings);
-    let Some(prior) = prior else {
+    let Some(prior) = settings.prior.in_use(prior) else {
         return first;
     };
     let gate = settings.prior.gate_sigma;
@@ -479,6 +492,8 @@ struct Query<'a> {
     camera: &'a PinholeCamera,
     keypoints: Vec<Point2<f64>>,
     features: &'a Features,
+    /// The static points retrieval picks for it (None: all of them).
+    static_candidates: Option<Vec<u32>>,
 }
 
 /// The method's answer for `query`; with `near` the static layer is matched only near where
@@ -492,9 +507,10 @@ fn solve(
     settings: &LocalizeSettings,
 ) -> Result<Localization, LocalizeError> {
     let (camera, keypoints, features) = (query.camera, &query.keypoints, query.features);
+    let picked = query.static_candidates.as_deref();
     let static_pairs = match near {
-        None => matches(features, static_layer, &settings.retrieval)?,
-        Some(prior) => matches_near_prior(query, static_layer, prior, settings)?,
+        None => matches_among(features, static_layer, picked)?,
+        Some(prior) => matches_near_prior(query, static_layer, picked, prior, settings),
     };
     // CVPO and joint match the dynamic layer guided by P_s when there is one (see guided.rs);
     // direct, the DirectEVS-like baseline, matches everything against everything.

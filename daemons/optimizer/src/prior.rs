@@ -43,6 +43,14 @@ impl Default for PriorSettings {
     }
 }
 
+impl PriorSettings {
+    /// `prior` when these settings use priors at all (a gate of 0 turns them off: no refusal
+    /// and no retry near them).
+    pub fn in_use<'a>(&self, prior: Option<&'a Prior>) -> Option<&'a Prior> {
+        prior.filter(|_| self.gate_sigma > 0.0)
+    }
+}
+
 impl Prior {
     /// The prior of a request, None when it carries none or a non-finite or zero-length
     /// orientation (the gateway checks requests; this keeps the optimizer safe on its own).
