@@ -224,6 +224,15 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let body = Json(json!({"error": {"code": self.code, "message": self.message}}));
         let mut response = (self.status, body).into_response();
+        // A body refused for its size is left unread on the connection, so the connection
+        // cannot carry another request: say so, or a client that pools connections sends its
+        // next request into the closing socket ("peer disconnected").
+        if self.status == StatusCode::PAYLOAD_TOO_LARGE {
+            response.headers_mut().insert(
+                axum::http::header::CONNECTION,
+                axum::http::HeaderValue::from_static("close"),
+            );
+        }
         if let Some(s) = self.retry_after {
             if let Ok(v) = s.to_string().parse() {
                 response

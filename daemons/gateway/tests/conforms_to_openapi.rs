@@ -214,6 +214,21 @@ fn every_answer_is_declared_and_shaped_as_documented() {
         &json!({"id": "e", "camera": camera(64, 48)}),
     );
     expect(413, post(Some(&token), &ct, &body));
+    // The refused body is left unread, so the answer closes the connection and says so.
+    let refused = agent
+        .post(format!("{base}/v1/localize"))
+        .header("Content-Type", &ct)
+        .header("Authorization", &format!("Bearer {token}"))
+        .send(&body[..])
+        .unwrap();
+    assert_eq!(refused.status().as_u16(), 413);
+    assert_eq!(
+        refused
+            .headers()
+            .get("connection")
+            .and_then(|v| v.to_str().ok()),
+        Some("close")
+    );
     let (ct, body) = multipart(&png(64, 48), &json!({"id": "f", "camera": camera(64, 48)}));
     let mut limited = None;
     for _ in 0..20 {
