@@ -43,7 +43,7 @@ test: prereqs
 	$(CARGO) build --workspace --bins
 	target/debug/evsbox models install xfeat --models-dir .evsbox/models
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
-	$(CARGO) test --workspace
+	$(CARGO) test --workspace --no-fail-fast
 
 bench: prereqs
 	$(CARGO) build --release --workspace --bins

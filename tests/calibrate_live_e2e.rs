@@ -115,7 +115,10 @@ fn live_views_from_capture_calibrate_the_rgb_camera() {
         text(&lonely)
     );
 
-    let calibrate = live(&domain, "12", "90")
+    // The timeout only catches a hang: how long the views take depends on how fast this
+    // machine searches frames, and the frames looked at are a random pick, never a fixed
+    // phase of the replay's loop.
+    let calibrate = live(&domain, "12", "600")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -145,8 +148,21 @@ fn live_views_from_capture_calibrate_the_rgb_camera() {
         12
     );
     // The views stay with the calibration, and guidance was printed.
-    let views = std::fs::read_dir(out.join("views")).unwrap().count();
-    assert_eq!(views, 1);
+    let views: Vec<_> = std::fs::read_dir(out.join("views"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(views.len(), 1);
+    // Repeats were skipped: each pose is held for three identical frames, and no two views
+    // kept are the same image.
+    let mut images: Vec<Vec<u8>> = std::fs::read_dir(&views[0])
+        .unwrap()
+        .map(|e| std::fs::read(e.unwrap().path()).unwrap())
+        .collect();
+    assert_eq!(images.len(), 12);
+    images.sort();
+    images.dedup();
+    assert_eq!(images.len(), 12, "two views are the same frame");
     assert!(
         text(&output).contains("view 12/12 taken"),
         "{}",

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{evsbox_ok, metric, wait_until, Domain};
+use evsbox_e2e::{evsbox_ok, metric, wait_until, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;
@@ -79,7 +79,7 @@ fn dynamic_features_lie_on_the_walking_people() {
     for daemon in ["mapserver", "depth", "tracker", "preprocess"] {
         domain.spawn_daemon(daemon, &["--config", config_arg]);
     }
-    assert!(wait_until(Duration::from_secs(15), || {
+    assert!(wait_until(PATIENCE, || {
         ["mapserver", "depth", "tracker", "preprocess"]
             .iter()
             .all(|d| domain.status_of(d)["alive"] == true)
@@ -93,7 +93,7 @@ fn dynamic_features_lie_on_the_walking_people() {
     let mut off_people = 0usize;
     let mut elongated = 0usize;
     let mut frames = std::collections::BTreeSet::new();
-    let deadline = Instant::now() + Duration::from_secs(30);
+    let deadline = Instant::now() + PATIENCE;
     while frames.len() < 40 && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(5));
         features
@@ -152,7 +152,7 @@ fn dynamic_features_lie_on_the_walking_people() {
         "every covariance is elongated along the viewing ray"
     );
     assert!(
-        wait_until(Duration::from_secs(5), || {
+        wait_until(PATIENCE, || {
             metric(&domain.status_of("mapserver"), "feature_msgs_in") > 0.0
                 && metric(&domain.status_of("mapserver"), "dynamic_points") > 0.0
         }),

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use evsbox_cli::query::multipart_body;
 use evsbox_cli::status::{DaemonStatus, StatusReader};
-use evsbox_e2e::{free_port, issue_token, office_with_map, Domain};
+use evsbox_e2e::{free_port, issue_token, office_with_map, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::services::DAEMONS;
 use evsbox_sim::layout::{read_poses, ColmapCamera};
@@ -99,7 +99,7 @@ fn each_killed_daemon_restarts_and_the_pipeline_recovers_within_two_seconds() {
         && metric(of(&statuses, "mapserver"), "feature_msgs_in") > 0.0)
     {
         assert!(
-            start.elapsed() < Duration::from_secs(40),
+            start.elapsed() < PATIENCE,
             "pipeline never ran: {statuses:#?}"
         );
         statuses = poll(&mut reader);

@@ -8,7 +8,7 @@ use std::time::Duration;
 use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
 use evsbox_capture::raw_file::write_events;
 use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_FILE, INDEX_HEADER};
-use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;
@@ -86,7 +86,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
     let pairs: Inbox<u8, FramePairHeader> = Inbox::open(&node, &FRAME_PAIRS).unwrap();
     let _tracker = domain.spawn_daemon("tracker", &["--config", config_arg]);
     let _preprocess = domain.spawn_daemon("preprocess", &["--config", config_arg]);
-    assert!(wait_until(Duration::from_secs(10), || {
+    assert!(wait_until(PATIENCE, || {
         domain.status_of("preprocess")["alive"] == true
             && domain.status_of("tracker")["alive"] == true
     }));
@@ -94,7 +94,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
 
     let mut seen = Vec::new();
     let mut count_planes: Vec<(u64, Vec<u8>)> = Vec::new();
-    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let deadline = std::time::Instant::now() + PATIENCE;
     // drained every 2 ms: a frame-pair subscriber buffers only two pairs
     while (seen.len() as u64) < FRAMES && std::time::Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(2));
@@ -148,7 +148,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
         );
         assert_eq!(*complete, 1, "frame {k}");
     }
-    assert!(wait_until(Duration::from_secs(5), || metric(
+    assert!(wait_until(PATIENCE, || metric(
         &domain.status_of("tracker"),
         "frame_pairs_in"
     ) >= FRAMES as f64));

@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{free_port, Domain};
+use evsbox_e2e::{free_port, Domain, PATIENCE};
 use mdns_sd::{ServiceDaemon, ServiceEvent};
 use nix::sys::signal::Signal;
 
@@ -28,7 +28,7 @@ fn a_browsing_phone_finds_the_gateway_and_sees_it_leave() {
     let gateway = domain.spawn_daemon("gateway", &["--config", config.to_str().unwrap()]);
 
     let fullname = format!("{instance}._evsbox._tcp.local.");
-    let deadline = Instant::now() + Duration::from_secs(20);
+    let deadline = Instant::now() + PATIENCE;
     let resolved = loop {
         let left = deadline.saturating_duration_since(Instant::now());
         match events.recv_timeout(left) {
@@ -71,7 +71,7 @@ fn a_browsing_phone_finds_the_gateway_and_sees_it_leave() {
         domain.signal_and_wait(gateway, Signal::SIGTERM, Duration::from_secs(10)),
         Some(0)
     );
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + PATIENCE;
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         match events.recv_timeout(left) {

@@ -3,7 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 use nix::sys::signal::Signal;
 
 #[test]
@@ -11,7 +11,7 @@ fn sigkilled_capture_is_dead_then_reconnects() {
     let mut domain = Domain::new("restart");
     let _preprocess = domain.spawn_daemon("preprocess", &[]);
     let capture = domain.spawn_daemon("capture", &[]);
-    assert!(wait_until(Duration::from_secs(10), || {
+    assert!(wait_until(PATIENCE, || {
         metric(&domain.status_of("preprocess"), "chunks_in") >= 100.0
     }));
 
@@ -31,7 +31,7 @@ fn sigkilled_capture_is_dead_then_reconnects() {
     let before = metric(&domain.status_of("preprocess"), "chunks_in");
     let restarted = domain.spawn_daemon("capture", &[]);
     assert!(
-        wait_until(Duration::from_secs(10), || {
+        wait_until(PATIENCE, || {
             let p = domain.status_of("preprocess");
             metric(&p, "chunks_in") >= before + 100.0 && metric(&p, "producer_restarts") >= 1.0
         }),

@@ -270,6 +270,12 @@ pub fn metric(status: &serde_json::Value, name: &str) -> f64 {
     status["metrics"][name].as_f64().unwrap_or(0.0)
 }
 
+/// How long a test waits for something that must happen: long enough that only a hang reaches
+/// it, however slow this machine is or however busy its cores (a debug build, a real-time
+/// replay, a test running beside the others); a wait returns as soon as its condition holds.
+/// Timing that is itself a promise of the product (a restart within 2 s) is asserted apart.
+pub const PATIENCE: Duration = Duration::from_secs(120);
+
 /// Polls `condition` every 50 ms until it holds or `timeout` passes; returns whether it held.
 pub fn wait_until(timeout: Duration, mut condition: impl FnMut() -> bool) -> bool {
     let deadline = Instant::now() + timeout;

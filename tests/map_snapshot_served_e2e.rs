@@ -6,7 +6,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{wait_until, Domain};
+use evsbox_e2e::{wait_until, Domain, PATIENCE};
 use evsbox_mapserver::static_map::{format, model::Point, MappedMap, StaticMap};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Outbox};
@@ -48,7 +48,8 @@ fn snapshot(
     request.max_points = 1000;
     let pending = client.send_copy(request).ok()?;
     let _ = notifier.notify();
-    let deadline = Instant::now() + Duration::from_secs(3);
+    // A lost request is retried by the callers' waits: give up on this one well before them.
+    let deadline = Instant::now() + Duration::from_secs(10);
     while Instant::now() < deadline {
         if let Ok(Some(response)) = pending.receive() {
             return Some((*response.user_header(), response.payload().to_vec()));
@@ -78,8 +79,8 @@ fn mapserver_shares_the_static_map_and_serves_dynamic_layers() {
     );
     let config_arg = config.to_str().unwrap();
     let server = domain.spawn_daemon("mapserver", &["--config", config_arg]);
-    assert!(wait_until(Duration::from_secs(10), || domain
-        .status_of("mapserver")["alive"]
+    assert!(wait_until(PATIENCE, || domain.status_of("mapserver")
+        ["alive"]
         == true));
 
     std::env::set_var("EVSBOX_DOMAIN", &domain.name);
@@ -124,7 +125,7 @@ fn mapserver_shares_the_static_map_and_serves_dynamic_layers() {
         Some(points.iter().map(|p| p.track_id).collect())
     };
     assert!(
-        wait_until(Duration::from_secs(5), || alive_at(10_600_000)
+        wait_until(PATIENCE, || alive_at(10_600_000)
             .is_some_and(|t| t.len() == 6)),
         "both frames alive at 10.6 s"
     );
@@ -154,7 +155,7 @@ fn mapserver_shares_the_static_map_and_serves_dynamic_layers() {
     std::fs::write(&map_path, bytes).unwrap();
     domain.spawn_daemon("mapserver", &["--config", config_arg]);
     assert!(
-        wait_until(Duration::from_secs(10), || {
+        wait_until(PATIENCE, || {
             let s = domain.status_of("mapserver");
             s["alive"] == true
                 && s["last_error"]

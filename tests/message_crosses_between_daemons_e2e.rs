@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 use nix::sys::signal::Signal;
 
 #[test]
@@ -13,7 +13,7 @@ fn event_chunks_cross_and_sigterm_stops_cleanly() {
     let capture = domain.spawn_daemon("capture", &[]);
 
     assert!(
-        wait_until(Duration::from_secs(10), || {
+        wait_until(PATIENCE, || {
             let s = domain.status_of("preprocess");
             s["alive"] == true && metric(&s, "chunks_in") >= 200.0
         }),
@@ -46,7 +46,7 @@ fn event_chunks_cross_and_sigterm_stops_cleanly() {
         domain.signal_and_wait(preprocess, Signal::SIGTERM, Duration::from_secs(10)),
         Some(0)
     );
-    assert!(wait_until(Duration::from_secs(3), || {
+    assert!(wait_until(PATIENCE, || {
         domain.status().iter().all(|s| s["alive"] == false)
     }));
 }

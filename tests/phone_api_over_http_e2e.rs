@@ -6,7 +6,9 @@
 use std::time::Duration;
 
 use evsbox_cli::query::multipart_body;
-use evsbox_e2e::{bin, evsbox_ok, free_port, issue_token, office_with_map, wait_until, Domain};
+use evsbox_e2e::{
+    bin, evsbox_ok, free_port, issue_token, office_with_map, wait_until, Domain, PATIENCE,
+};
 use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
@@ -90,7 +92,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
             .into(),
         base: format!("http://127.0.0.1:{port}"),
     };
-    assert!(wait_until(Duration::from_secs(20), || {
+    assert!(wait_until(PATIENCE, || {
         ["mapserver", "optimizer", "gateway"]
             .iter()
             .all(|d| domain.status_of(d)["alive"] == true)

@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{metric, office_with_map, wait_until, Domain};
+use evsbox_e2e::{metric, office_with_map, wait_until, Domain, PATIENCE};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
@@ -34,7 +34,7 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     let config_arg = config.to_str().unwrap();
     domain.spawn_daemon("mapserver", &["--config", config_arg]);
     domain.spawn_daemon("optimizer", &["--config", config_arg]);
-    assert!(wait_until(Duration::from_secs(15), || {
+    assert!(wait_until(PATIENCE, || {
         domain.status_of("mapserver")["alive"] == true
             && domain.status_of("optimizer")["alive"] == true
     }));
@@ -53,7 +53,7 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
         *request.user_header_mut() = header;
         let pending = request.send().unwrap();
         let _ = notifier.notify();
-        let deadline = Instant::now() + Duration::from_secs(20);
+        let deadline = Instant::now() + PATIENCE;
         while Instant::now() < deadline {
             if let Ok(Some(response)) = pending.receive() {
                 return *response.payload();
@@ -193,7 +193,7 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     assert_eq!(metric(&status, "invalid_requests"), 3.0, "{status}");
     // The prior's counters, as the next heartbeat reports them.
     assert!(
-        wait_until(Duration::from_secs(5), || {
+        wait_until(PATIENCE, || {
             let status = domain.status_of("optimizer");
             metric(&status, "prior_admitted") == 1.0 && metric(&status, "refused_by_prior") == 1.0
         }),

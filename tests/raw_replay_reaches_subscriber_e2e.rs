@@ -1,11 +1,9 @@
 //! Promise: the capture daemon replays a RAW recording through the real decoder and iceoryx2,
 //! and its subscriber receives every event and every frame trigger of the file.
 
-use std::time::Duration;
-
 use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
 use evsbox_capture::raw_file::write_events;
-use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 
 #[test]
 fn every_event_of_a_recording_arrives() {
@@ -53,13 +51,13 @@ fn every_event_of_a_recording_arrives() {
         ),
     );
     let _preprocess = domain.spawn_daemon("preprocess", &[]);
-    assert!(wait_until(Duration::from_secs(10), || domain
-        .status_of("preprocess")["alive"]
+    assert!(wait_until(PATIENCE, || domain.status_of("preprocess")
+        ["alive"]
         == true));
     let _capture = domain.spawn_daemon("capture", &["--config", config.to_str().unwrap()]);
 
     assert!(
-        wait_until(Duration::from_secs(15), || {
+        wait_until(PATIENCE, || {
             metric(&domain.status_of("preprocess"), "events_in") >= cd_count as f64
         }),
         "not all events arrived: {:?}",

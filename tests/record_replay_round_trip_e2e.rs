@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use evsbox_capture::codec::{AnyDecoder, Event};
 use evsbox_capture::raw_file::RawReader;
 use evsbox_capture::rgb::folder::{read_png, INDEX_FILE};
-use evsbox_e2e::{bin, synthetic_week, text, Domain};
+use evsbox_e2e::{bin, synthetic_week, text, Domain, PATIENCE};
 
 fn events_of(path: &Path) -> Vec<Event> {
     let mut reader = RawReader::open(path).unwrap();
@@ -64,10 +64,7 @@ fn start_recorder(domain: &Domain, out: &Path, seconds: f64) -> Child {
     partial.push(".partial");
     let start = Instant::now();
     while !Path::new(&partial).exists() {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "recorder never subscribed"
-        );
+        assert!(start.elapsed() < PATIENCE, "recorder never subscribed");
         std::thread::sleep(Duration::from_millis(20));
     }
     child

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use evsbox_e2e::{wait_until, Domain};
+use evsbox_e2e::{wait_until, Domain, PATIENCE};
 use evsbox_schemas::services::DAEMONS;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -14,7 +14,7 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
     let mut domain = Domain::new("supervisor");
     let supervisor = domain.spawn_supervisor(&[]);
     assert!(
-        wait_until(Duration::from_secs(20), || {
+        wait_until(PATIENCE, || {
             let s = domain.status();
             DAEMONS
                 .iter()
@@ -56,7 +56,7 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
     }));
     // … and alive again with a new process
     assert!(
-        wait_until(Duration::from_secs(5), || {
+        wait_until(PATIENCE, || {
             let s = domain.status_of("tracker");
             s["alive"] == true && s["pid"].as_u64() != Some(old_pid as u64)
         }),

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use evsbox_e2e::{metric, wait_until, Domain};
+use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 use nix::sys::signal::Signal;
 
 #[test]
@@ -13,7 +13,7 @@ fn missing_camera_is_reported_and_retried() {
     let config = domain.config_file("usb.toml", "[capture]\nevent_source = \"usb\"\n");
     let capture = domain.spawn_daemon("capture", &["--config", config.to_str().unwrap()]);
     assert!(
-        wait_until(Duration::from_secs(10), || {
+        wait_until(PATIENCE, || {
             let c = domain.status_of("capture");
             c["alive"] == true && metric(&c, "usb_errors") >= 1.0
         }),
@@ -46,7 +46,7 @@ fn missing_rgb_cameras_are_reported_and_retried() {
         );
         let capture = domain.spawn_daemon("capture", &["--config", config.to_str().unwrap()]);
         assert!(
-            wait_until(Duration::from_secs(10), || {
+            wait_until(PATIENCE, || {
                 let c = domain.status_of("capture");
                 c["alive"] == true
                     && c["last_error"]

@@ -765,7 +765,7 @@ fn main() -> anyhow::Result<()> {
                             &evsbox_cli::calibrate::live::LiveSettings {
                                 views,
                                 timeout: std::time::Duration::from_secs_f64(timeout),
-                                frames_per_second: 5.0,
+                                frames_per_second: 30.0,
                             },
                             &stop,
                         )?;

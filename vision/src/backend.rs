@@ -38,7 +38,9 @@ pub struct Chosen {
     pub extractor: Box<dyn FeatureExtractor + Send>,
     /// What was chosen and why, for the log and the heartbeat.
     pub note: String,
-    /// True when XFeat was wanted but ORB runs instead (say it as a warning).
+    /// True when something is wrong now: XFeat is installed but could not be opened, and ORB
+    /// runs instead (a warning, and the daemon reports itself degraded). ORB under `auto`
+    /// where no model was installed is what that configuration asks for, not a fault.
     pub fallback: bool,
 }
 
@@ -71,7 +73,8 @@ pub fn choose_extractor(
     if preference == Preference::Orb {
         return orb("features: ORB (configured)".into(), false);
     }
-    let xfeat = if model.is_file() {
+    let installed = model.is_file();
+    let xfeat = if installed {
         OnnxRuntime::get(None)
             .map_err(|e| FeatureError::Backend(e.to_string()))
             .and_then(|runtime| XFeatExtractor::open(runtime, &model, intra_threads, max_features))
@@ -88,7 +91,8 @@ pub fn choose_extractor(
             fallback: false,
         }),
         (Err(e), Preference::XFeat) => Err(e),
-        (Err(e), _) => orb(format!("features: ORB fallback: {e}"), true),
+        (Err(e), _) if installed => orb(format!("features: ORB fallback: {e}"), true),
+        (Err(e), _) => orb(format!("features: ORB (auto: {e})"), false),
     }
 }
 
@@ -114,17 +118,18 @@ mod tests {
     use super::*;
 
     #[test]
-    fn without_a_model_auto_falls_back_to_orb_and_says_why() {
+    fn without_a_model_auto_runs_orb_and_says_why() {
         let empty = std::env::temp_dir().join("evsbox-no-models-here");
         let chosen = choose_extractor(Preference::Auto, &empty, 500, 1).unwrap();
         assert_eq!(
             chosen.extractor.kind(),
             crate::features::DescriptorKind::Orb
         );
-        assert!(chosen.fallback);
+        // Nothing is broken: `auto` without a model is ORB by design.
+        assert!(!chosen.fallback);
         let why = chosen.note;
         assert!(
-            why.contains("ORB fallback") && why.contains("evsbox models install xfeat"),
+            why.contains("ORB (auto") && why.contains("evsbox models install xfeat"),
             "{why}"
         );
         let e = choose_extractor(Preference::XFeat, &empty, 500, 1)
@@ -133,5 +138,19 @@ mod tests {
         assert!(e.to_string().contains("no XFeat model"), "{e}");
         let orb = choose_extractor(Preference::Orb, &empty, 500, 1).unwrap();
         assert!(orb.note.contains("configured") && !orb.fallback);
+    }
+
+    #[test]
+    fn an_installed_model_that_cannot_be_opened_is_a_fallback() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("xfeat")).unwrap();
+        std::fs::write(dir.path().join("xfeat/xfeat.onnx"), b"not an ONNX graph").unwrap();
+        let chosen = choose_extractor(Preference::Auto, dir.path(), 500, 1).unwrap();
+        assert_eq!(
+            chosen.extractor.kind(),
+            crate::features::DescriptorKind::Orb
+        );
+        assert!(chosen.fallback, "{}", chosen.note);
+        assert!(chosen.note.contains("ORB fallback"), "{}", chosen.note);
     }
 }

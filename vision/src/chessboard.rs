@@ -237,12 +237,40 @@ impl Board {
     }
 }
 
+/// How hard [`find_corners_with`] looks for a chessboard.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Search {
+    /// Every threshold and dilation OpenCV tries, at full resolution: for stored views, where
+    /// a missed board is a lost view and time does not matter.
+    Thorough,
+    /// For frames streaming from a camera while a technician moves the board: a quick check
+    /// first (`CALIB_CB_FAST_CHECK`, which makes a frame without a board cheap; without it a
+    /// failed search is OpenCV's slow path), and the search on a copy at most
+    /// [`LIVE_SEARCH_WIDTH`] wide, the corners then refined on the full image. A frame missed
+    /// here costs nothing: the next one comes a frame period later.
+    Live,
+}
+
+/// The widest image [`Search::Live`] searches at full size (a 2048×1536 frame is searched at
+/// a quarter of its pixels; sub-pixel refinement still runs on all of them).
+pub const LIVE_SEARCH_WIDTH: u32 = 1024;
+
 /// The board's corners in `image`, sub-pixel refined: a chessboard's all of them (row-major as
 /// [`Board::object_points`]) or none; a ChArUco board's those found, by id, when at least
-/// [`Board::min_corners`]. None when the board is not (usably) seen.
+/// [`Board::min_corners`]. None when the board is not (usably) seen. Searches thoroughly.
 pub fn find_corners(
     image: &GrayImage<'_>,
     board: &Board,
+) -> Result<Option<BoardCorners>, CalibrateError> {
+    find_corners_with(image, board, Search::Thorough)
+}
+
+/// [`find_corners`] with the chosen [`Search`] (a ChArUco board is always searched the same
+/// way: marker detection has no slow path of this kind).
+pub fn find_corners_with(
+    image: &GrayImage<'_>,
+    board: &Board,
+    search: Search,
 ) -> Result<Option<BoardCorners>, CalibrateError> {
     let mat = Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, image.pixels)
         .map_err(cv)?;
@@ -250,16 +278,44 @@ pub fn find_corners(
         return find_charuco_corners(&mat, board, &charuco, &dictionary);
     }
     let size = Size::new(board.cols as i32, board.rows as i32);
+    let mut flags =
+        opencv::calib3d::CALIB_CB_ADAPTIVE_THRESH | opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    let mut scale = 1.0f32;
     let mut corners: Vector<Point2f> = Vector::new();
-    let found = opencv::calib3d::find_chessboard_corners(
-        &mat,
-        size,
-        &mut corners,
-        opencv::calib3d::CALIB_CB_ADAPTIVE_THRESH | opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE,
-    )
-    .map_err(cv)?;
+    let found = if search == Search::Live {
+        flags |= opencv::calib3d::CALIB_CB_FAST_CHECK;
+        if image.width as u32 > LIVE_SEARCH_WIDTH {
+            scale = image.width as f32 / LIVE_SEARCH_WIDTH as f32;
+            let small_size = Size::new(
+                LIVE_SEARCH_WIDTH as i32,
+                (image.height as f32 / scale).round().max(1.0) as i32,
+            );
+            let mut small = Mat::default();
+            opencv::imgproc::resize(
+                &mat,
+                &mut small,
+                small_size,
+                0.0,
+                0.0,
+                opencv::imgproc::INTER_AREA,
+            )
+            .map_err(cv)?;
+            opencv::calib3d::find_chessboard_corners(&small, size, &mut corners, flags)
+                .map_err(cv)?
+        } else {
+            opencv::calib3d::find_chessboard_corners(&mat, size, &mut corners, flags).map_err(cv)?
+        }
+    } else {
+        opencv::calib3d::find_chessboard_corners(&mat, size, &mut corners, flags).map_err(cv)?
+    };
     if !found || corners.len() != (board.cols * board.rows) as usize {
         return Ok(None);
+    }
+    if scale != 1.0 {
+        corners = corners
+            .iter()
+            .map(|p| Point2f::new(p.x * scale, p.y * scale))
+            .collect();
     }
     let criteria = TermCriteria::new(
         opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
@@ -267,6 +323,7 @@ pub fn find_corners(
         1e-3,
     )
     .map_err(cv)?;
+    // An 11 px half-window reaches the true corner from where a 2× smaller search put it.
     opencv::imgproc::corner_sub_pix(
         &mat,
         &mut corners,

@@ -8,6 +8,8 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -15,7 +17,7 @@ use nalgebra::Point2;
 
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::capture_to_preprocess::{PixelFormat, RgbFrameHeader};
-use evsbox_vision::chessboard::{find_corners, Board};
+use evsbox_vision::chessboard::{find_corners_with, Board, Search};
 use evsbox_vision::features::GrayImage;
 
 /// Knobs of a live session.
@@ -25,7 +27,8 @@ pub struct LiveSettings {
     pub views: usize,
     /// Give up after this long.
     pub timeout: Duration,
-    /// Frames looked at per second of capture time at most (detection is the cost).
+    /// Frames looked at per second of capture time at most (detection is the cost; a camera's
+    /// frame rate or more looks at every frame the detector can keep up with).
     pub frames_per_second: f64,
 }
 
@@ -129,8 +132,52 @@ fn region_name(row: usize, col: usize) -> String {
     format!("{} {}", rows[row.min(3)], cols[col.min(3)])
 }
 
+/// A frame handed to the detector thread.
+struct LookFrame {
+    width: u32,
+    height: u32,
+    gray: Vec<u8>,
+}
+
+/// What the detector found in one frame.
+enum Look {
+    /// The board, whole (its corners), in this frame.
+    Found(LookFrame, Vec<Point2<f64>>),
+    /// No board, or not all of it.
+    NotFound,
+    /// Detection itself failed (OpenCV error): the session stops with it.
+    Failed(anyhow::Error),
+}
+
+/// The frame the detector looks at next: one picked uniformly among the due frames that
+/// arrived since it last took one (a reservoir of one). Whatever a look costs on this machine,
+/// the frames looked at then cannot lock onto a period of the scene — a looped replay, a board
+/// swung back and forth — as "the newest frame when the detector is free" would.
+#[derive(Default)]
+struct NextLook {
+    frame: Option<LookFrame>,
+    /// Due frames offered since the detector last took one.
+    offered: u64,
+    /// The session is over: the detector ends.
+    closed: bool,
+}
+
+/// Counters of a live session, for guidance and for the final message.
+#[derive(Debug, Default, Clone, Copy)]
+struct LiveCounts {
+    frames_seen: u64,
+    looked_at: u64,
+    board_found: u64,
+    repeats: u64,
+}
+
 /// Takes `settings.views` views of `board` from capture's RGB frames into `dir` (PNG), printing
-/// guidance to stderr; returns the files written.
+/// guidance to stderr; returns the views taken.
+///
+/// The frames are drained as fast as capture publishes them (a subscriber that falls behind
+/// only loses frames), and the board is searched for on a second thread ([`Search::Live`]), at
+/// most `settings.frames_per_second` frames per second of capture time: guidance comes at
+/// frame rate when detection keeps up, and at the rate detection allows otherwise.
 pub fn take_rgb_views(
     config: &EvsboxConfig,
     board: &Board,
@@ -143,106 +190,233 @@ pub fn take_rgb_views(
 
     let node = create_node(config, &format!("evsbox-calibrate-{}", std::process::id()))?;
     let rgb: Inbox<u8, RgbFrameHeader> = Inbox::open(&node, &RGB_FRAMES)?;
-    let started = Instant::now();
-    // Paced by the frames' own (event-clock) times, not by arrival: frames can arrive in
-    // bursts (a replay, a stalled link), and a burst holds different poses.
-    let every_us = (1e6 / settings.frames_per_second.max(0.1)) as u64;
-    let mut last_look_us: Option<u64> = None;
-    let mut taken: Vec<Placement> = Vec::new();
-    let mut covered = [[false; 4]; 4];
-    let mut frames_seen = 0u64;
-    let mut failure: Option<anyhow::Error> = None;
     eprintln!(
         "evsbox calibrate: live — show the board {}×{} to the RGB camera; move it between views (all regions of the image, tilted, near and far)",
         board.cols, board.rows
     );
+    let next = Arc::new((Mutex::new(NextLook::default()), Condvar::new()));
+    let (looks_tx, looks) = std::sync::mpsc::channel::<Look>();
+    let detector = {
+        let next = Arc::clone(&next);
+        let board = *board;
+        std::thread::Builder::new()
+            .name("board-detector".into())
+            .spawn(move || detect_boards(&next, &board, &looks_tx))
+            .context("starting the board detector thread")?
+    };
+    let result = take_views(&rgb, &next, &looks, dir, settings, stop);
+    {
+        let (slot, wake) = &*next;
+        slot.lock().unwrap_or_else(|p| p.into_inner()).closed = true;
+        wake.notify_all();
+    }
+    let _ = detector.join();
+    result
+}
+
+/// The detector thread: takes the next frame to look at, searches it, reports the look.
+fn detect_boards(next: &(Mutex<NextLook>, Condvar), board: &Board, looks: &Sender<Look>) {
+    let (slot, wake) = next;
+    loop {
+        let frame = {
+            let mut state = slot.lock().unwrap_or_else(|p| p.into_inner());
+            loop {
+                if state.closed {
+                    return;
+                }
+                if let Some(frame) = state.frame.take() {
+                    state.offered = 0;
+                    break frame;
+                }
+                state = wake.wait(state).unwrap_or_else(|p| p.into_inner());
+            }
+        };
+        let look = match GrayImage::new(frame.width as usize, frame.height as usize, &frame.gray)
+            .map_err(anyhow::Error::from)
+            .and_then(|image| {
+                find_corners_with(&image, board, Search::Live).map_err(anyhow::Error::from)
+            }) {
+            Ok(Some(corners)) => Look::Found(frame, corners.points),
+            Ok(None) => Look::NotFound,
+            Err(e) => Look::Failed(e),
+        };
+        if looks.send(look).is_err() {
+            return;
+        }
+    }
+}
+
+/// The session's main loop: drains frames, offers the due ones to the detector, keeps the new
+/// views it reports and prints guidance, until enough views, a stop or the timeout.
+fn take_views(
+    rgb: &evsbox_runtime::ipc::Inbox<u8, RgbFrameHeader>,
+    next: &(Mutex<NextLook>, Condvar),
+    looks: &Receiver<Look>,
+    dir: &Path,
+    settings: &LiveSettings,
+    stop: &AtomicBool,
+) -> anyhow::Result<usize> {
+    use rand::Rng;
+
+    let started = Instant::now();
+    let mut rng = rand::rng();
+    // Paced by the frames' own (event-clock) times, not by arrival: frames can arrive in
+    // bursts (a replay, a stalled link), and a burst holds different poses.
+    let every_us = (1e6 / settings.frames_per_second.max(0.1)) as u64;
+    let mut last_due_us: Option<u64> = None;
+    let mut taken: Vec<Placement> = Vec::new();
+    let mut covered = [[false; 4]; 4];
+    let mut counts = LiveCounts::default();
+    let mut last_guidance = Instant::now();
+    let mut since_guidance = LiveCounts::default();
+    let (slot, wake) = next;
     while taken.len() < settings.views && !stop.load(Ordering::Relaxed) {
         if started.elapsed() > settings.timeout {
             // An empty views directory would only puzzle the next technician; remove_dir
             // leaves one that holds views.
             let _ = std::fs::remove_dir(dir);
             bail!(
-                "{} of {} views in {:.0} s ({frames_seen} frames seen): {}",
+                "{} of {} views in {:.0} s ({} frames seen, {} looked at, the board found whole in {}, {} of them repeats of a view taken): {}",
                 taken.len(),
                 settings.views,
                 settings.timeout.as_secs_f64(),
-                if frames_seen == 0 {
+                counts.frames_seen,
+                counts.looked_at,
+                counts.board_found,
+                counts.repeats,
+                if counts.frames_seen == 0 {
                     "no frame arrived — is capture running (evsbox status)?"
-                } else {
+                } else if counts.board_found == counts.repeats {
                     "the board was rarely found whole — show all of it, well lit, and hold it still a moment"
+                } else {
+                    "move the board to new places between views"
                 }
             );
         }
         let got = rgb.drain(
             |header, pixels| {
-                frames_seen += 1;
+                counts.frames_seen += 1;
                 let t = header.event_clock_t_us;
-                let due = last_look_us.is_none_or(|last| t < last || t >= last + every_us);
-                if failure.is_some() || !due || taken.len() >= settings.views {
+                // A time before the last due one is a restarted clock (a replay looping,
+                // capture restarted): due again.
+                let due = last_due_us.is_none_or(|last| t < last || t >= last + every_us);
+                if !due {
                     return;
                 }
-                last_look_us = Some(t);
-                let Some((w, h, gray)) = frame_gray(header, pixels) else {
-                    return;
-                };
-                let corners = match GrayImage::new(w as usize, h as usize, &gray)
-                    .map_err(anyhow::Error::from)
-                    .and_then(|image| find_corners(&image, board).map_err(anyhow::Error::from))
-                {
-                    Ok(Some(c)) => c,
-                    Ok(None) => return,
-                    Err(e) => {
-                        failure = Some(e);
-                        return;
-                    }
-                };
-                let place = placement(&corners.points, w, h);
-                if !is_new(place, &taken) {
-                    return;
-                }
-                let path = dir.join(format!("view{:02}.png", taken.len()));
-                if let Err(e) = write_gray(&path, w, h, &gray) {
-                    failure = Some(e);
-                    return;
-                }
-                taken.push(place);
-                for p in &corners.points {
-                    let (c, r) = (
-                        (p.x / w as f64 * 4.0) as usize,
-                        (p.y / h as f64 * 4.0) as usize,
-                    );
-                    if c < 4 && r < 4 {
-                        covered[r][c] = true;
+                last_due_us = Some(t);
+                let mut state = slot.lock().unwrap_or_else(|p| p.into_inner());
+                state.offered += 1;
+                // The k-th offered frame replaces the held one with probability 1/k: each of
+                // them is then equally likely to be the one looked at.
+                if state.frame.is_none() || rng.random_range(0..state.offered) == 0 {
+                    if let Some((width, height, gray)) = frame_gray(header, pixels) {
+                        state.frame = Some(LookFrame {
+                            width,
+                            height,
+                            gray,
+                        });
+                        wake.notify_one();
                     }
                 }
-                let empty: Vec<String> = (0..16)
-                    .filter(|&k| !covered[k / 4][k % 4])
-                    .map(|k| region_name(k / 4, k % 4))
-                    .collect();
-                eprintln!(
-                    "evsbox calibrate: view {}/{} taken (board at {:.0} %, {:.0} % of the image, {:.0} % wide){}",
-                    taken.len(),
-                    settings.views,
-                    place.0 * 100.0,
-                    place.1 * 100.0,
-                    place.2 * 100.0,
-                    if empty.is_empty() {
-                        String::new()
-                    } else {
-                        format!("; not covered yet: {}", empty.join(", "))
-                    }
-                );
             },
             |e| tracing::warn!(error = %e, "RGB frame refused"),
         )?;
-        if let Some(e) = failure.take() {
-            return Err(e);
+        let mut looked = false;
+        while let Ok(look) = looks.try_recv() {
+            looked = true;
+            counts.looked_at += 1;
+            since_guidance.looked_at += 1;
+            let (frame, corners) = match look {
+                Look::Failed(e) => return Err(e),
+                Look::NotFound => continue,
+                Look::Found(frame, corners) => (frame, corners),
+            };
+            counts.board_found += 1;
+            since_guidance.board_found += 1;
+            let place = placement(&corners, frame.width, frame.height);
+            if !is_new(place, &taken) {
+                counts.repeats += 1;
+                since_guidance.repeats += 1;
+                continue;
+            }
+            let path = dir.join(format!("view{:02}.png", taken.len()));
+            write_gray(&path, frame.width, frame.height, &frame.gray)?;
+            taken.push(place);
+            for p in &corners {
+                let (c, r) = (
+                    (p.x / frame.width as f64 * 4.0) as usize,
+                    (p.y / frame.height as f64 * 4.0) as usize,
+                );
+                if c < 4 && r < 4 {
+                    covered[r][c] = true;
+                }
+            }
+            let empty: Vec<String> = (0..16)
+                .filter(|&k| !covered[k / 4][k % 4])
+                .map(|k| region_name(k / 4, k % 4))
+                .collect();
+            eprintln!(
+                "evsbox calibrate: view {}/{} taken (board at {:.0} %, {:.0} % of the image, {:.0} % wide){}",
+                taken.len(),
+                settings.views,
+                place.0 * 100.0,
+                place.1 * 100.0,
+                place.2 * 100.0,
+                if empty.is_empty() {
+                    String::new()
+                } else {
+                    format!("; not covered yet: {}", empty.join(", "))
+                }
+            );
+            last_guidance = Instant::now();
+            since_guidance = LiveCounts::default();
         }
-        if got == 0 {
-            std::thread::sleep(Duration::from_millis(5));
+        // No view for a while: say what the camera sees, so that the technician knows
+        // whether the board is found at all.
+        if last_guidance.elapsed() >= GUIDANCE_EVERY && taken.len() < settings.views {
+            eprintln!("evsbox calibrate: {}", guidance(&since_guidance, counts));
+            last_guidance = Instant::now();
+            since_guidance = LiveCounts::default();
+        }
+        if got == 0 && !looked {
+            std::thread::sleep(Duration::from_millis(2));
         }
     }
+    eprintln!(
+        "evsbox calibrate: {} views taken in {:.1} s from {} frames ({} looked at, the board found whole in {}, {} repeats of a view skipped)",
+        taken.len(),
+        started.elapsed().as_secs_f64(),
+        counts.frames_seen,
+        counts.looked_at,
+        counts.board_found,
+        counts.repeats
+    );
     Ok(taken.len())
+}
+
+/// How often guidance is repeated while no view is taken.
+const GUIDANCE_EVERY: Duration = Duration::from_secs(3);
+
+/// One line about the last few seconds, when they gave no view.
+fn guidance(recent: &LiveCounts, total: LiveCounts) -> String {
+    if total.frames_seen == 0 {
+        "waiting for frames from capture".into()
+    } else if recent.looked_at == 0 {
+        format!(
+            "{} frames seen, none looked at yet (the detector is busy)",
+            total.frames_seen
+        )
+    } else if recent.board_found == 0 {
+        format!(
+            "board not found in the last {} frames looked at — show all of it, well lit",
+            recent.looked_at
+        )
+    } else {
+        format!(
+            "board found in {} of the last {} frames, all near views already taken — move it somewhere new",
+            recent.board_found, recent.looked_at
+        )
+    }
 }
 
 fn write_gray(path: &Path, w: u32, h: u32, gray: &[u8]) -> anyhow::Result<()> {

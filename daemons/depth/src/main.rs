@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::Context;
 use evsbox_depth::geometric::GeometricDepth;
 use evsbox_depth::recurrent::RecurrentDepth;
-use evsbox_depth::stage::DepthStage;
+use evsbox_depth::stage::{DepthStage, StageError};
 use evsbox_depth::{load_calibration, load_static_points, DepthBackend, DepthConfig};
 use evsbox_runtime::config::FeaturesSection;
 use evsbox_runtime::ipc::FixedInbox;
@@ -137,12 +137,18 @@ fn main() -> anyhow::Result<()> {
                         let started = std::time::Instant::now();
                         match stage.on_tracks(t) {
                             Ok(frame) => frames.push((frame, started.elapsed())),
-                            Err(e) => refused.push((t.frame_id, e.to_string())),
+                            Err(e) => refused.push((t.frame_id, e)),
                         }
                     }
                 });
                 for (frame_id, e) in refused {
-                    health.error_about(Subject::Frame(frame_id), e);
+                    match e {
+                        // Counted in `startup_drops` below; a start-up transient is no error.
+                        StageError::BeforeFirstPair(_) => {
+                            tracing::debug!(frame_id, "start-up: {e}")
+                        }
+                        e => health.error_about(Subject::Frame(frame_id), e),
+                    }
                 }
                 for (frame, took) in frames {
                     health.gauge("frame_ms", took.as_secs_f64() * 1e3);
@@ -158,6 +164,7 @@ fn main() -> anyhow::Result<()> {
                     health.set_counter("boxes_with_depth", stage.stats.boxes_with_depth);
                     health.set_counter("boxes_without_depth", stage.stats.boxes_without_depth);
                     health.set_counter("network_resets", stage.network_resets());
+                    health.set_counter("startup_drops", stage.stats.startup_drops);
                 }
                 drained.map(|n| health.add("tracks_in", n as u64))
             }

@@ -1,10 +1,11 @@
 //! RAW replay: feeds a recording through the decoder at real-time pace (event clock mapped to
-//! the wall clock) or as fast as possible, once or in a loop (times keep increasing across
-//! loops so that consumers see one monotonic clock).
+//! the wall clock, event by event) or as fast as possible, once or in a loop (times keep
+//! increasing across loops so that consumers see one monotonic clock).
 //!
 //! Owns: pacing and looping. Never: blocks for longer than the budget it is given (the
 //! daemon's loop must keep its heartbeat), or loads the file whole.
 
+use std::collections::VecDeque;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -66,6 +67,64 @@ impl<S: EventSink> EventSink for Clocked<'_, S> {
     }
 }
 
+/// A decoded event held until its time comes (real-time pacing), loop offset applied.
+#[derive(Debug, Clone, Copy)]
+enum Held {
+    Cd(u64, u16, u16, Polarity),
+    Vector(u64, u16, u16, u32, Polarity),
+    Trigger(u64, u8, TriggerEdge),
+}
+
+impl Held {
+    fn t_us(&self) -> u64 {
+        match *self {
+            Held::Cd(t, ..) | Held::Vector(t, ..) | Held::Trigger(t, ..) => t,
+        }
+    }
+
+    fn emit<S: EventSink>(self, sink: &mut S) {
+        match self {
+            Held::Cd(t, x, y, p) => sink.cd(t, x, y, p),
+            Held::Vector(t, x, y, mask, p) => sink.cd_vector(t, x, y, mask, p),
+            Held::Trigger(t, channel, edge) => sink.trigger(t, channel, edge),
+        }
+    }
+}
+
+/// Decodes into the hold queue (real-time pacing): adds the loop offset and notes the first
+/// time; the stream's clock advances only as events are released.
+struct Holding<'a> {
+    queue: &'a mut VecDeque<Held>,
+    offset: u64,
+    first: &'a mut Option<u64>,
+}
+
+impl Holding<'_> {
+    #[inline]
+    fn see(&mut self, t: u64) -> u64 {
+        let t = t + self.offset;
+        self.first.get_or_insert(t);
+        t
+    }
+}
+
+impl EventSink for Holding<'_> {
+    #[inline]
+    fn cd(&mut self, t: u64, x: u16, y: u16, p: Polarity) {
+        let t = self.see(t);
+        self.queue.push_back(Held::Cd(t, x, y, p));
+    }
+    #[inline]
+    fn cd_vector(&mut self, t: u64, x: u16, y: u16, mask: u32, p: Polarity) {
+        let t = self.see(t);
+        self.queue.push_back(Held::Vector(t, x, y, mask, p));
+    }
+    fn trigger(&mut self, t: u64, channel: u8, edge: TriggerEdge) {
+        let t = self.see(t);
+        self.queue.push_back(Held::Trigger(t, channel, edge));
+    }
+}
+
 /// A replay in progress.
 pub struct RawReplay {
     reader: RawReader,
@@ -73,6 +132,10 @@ pub struct RawReplay {
     pacing: Pacing,
     looping: bool,
     buffer: Vec<u8>,
+    /// Real-time pacing: events of the last piece read whose time has not come yet. A piece
+    /// of a quiet recording can span seconds; released whole, it would reach consumers in
+    /// bursts (and the RGB frames that follow the event clock with it).
+    held: VecDeque<Held>,
     started: Option<Instant>,
     first_t: Option<u64>,
     latest_t: u64,
@@ -92,7 +155,7 @@ impl RawReplay {
             reader.header.height,
         );
         let piece = match pacing {
-            // small pieces in real time: pacing is checked per piece, so a piece is the burst
+            // small pieces in real time: the events of one piece are held until their time
             Pacing::RealTime => 8 << 10,
             Pacing::AsFastAsPossible => 1 << 20,
         };
@@ -102,6 +165,7 @@ impl RawReplay {
             pacing,
             looping,
             buffer: vec![0; piece],
+            held: VecDeque::new(),
             started: None,
             first_t: None,
             latest_t: 0,
@@ -147,9 +211,14 @@ impl RawReplay {
         loop {
             if self.pacing == Pacing::RealTime {
                 if let Some(first) = self.first_t {
-                    let due = started.elapsed().as_micros() as u64;
-                    if self.latest_t - first > due {
-                        return Ok(ReplayState::Running);
+                    let due = first + started.elapsed().as_micros() as u64;
+                    while let Some(event) = self.held.front().copied() {
+                        if event.t_us() > due {
+                            return Ok(ReplayState::Running);
+                        }
+                        self.held.pop_front();
+                        self.latest_t = event.t_us();
+                        event.emit(sink);
                     }
                 }
             }
@@ -171,6 +240,15 @@ impl RawReplay {
                 // first event of the first pass, which had no offset: the file's own first time.
                 let file_first = self.first_t.unwrap_or(0).min(self.latest_t);
                 self.offset = self.latest_t + 1 - file_first;
+                continue;
+            }
+            if self.pacing == Pacing::RealTime {
+                let mut holding = Holding {
+                    queue: &mut self.held,
+                    offset: self.offset,
+                    first: &mut self.first_t,
+                };
+                self.decoder.decode(&self.buffer[..n], &mut holding);
                 continue;
             }
             let mut clocked = Clocked {
@@ -234,6 +312,37 @@ mod tests {
         );
         assert_eq!(events[1000].t_us(), events[999].t_us() + 1);
         assert_eq!(events[2000].t_us(), events[1999].t_us() + 1);
+    }
+
+    #[test]
+    fn a_quiet_recording_is_released_event_by_event_in_real_time() {
+        let dir = tempfile::tempdir().unwrap();
+        // 40 events 25 ms apart: one read piece holds all 1 s of them.
+        let path = recording(dir.path(), 40, 25_000);
+        let mut replay = RawReplay::open(&path, Pacing::RealTime, false).unwrap();
+        let mut events: Vec<Event> = Vec::new();
+        // The first pump reads the piece and releases the first event: the replay's clock
+        // starts there, between these two instants.
+        let started = Instant::now();
+        replay.pump(&mut events, Duration::from_millis(10)).unwrap();
+        let first_done = started.elapsed().as_micros() as u64;
+        assert_eq!(events.len(), 1);
+        while started.elapsed() < Duration::from_millis(300) {
+            std::thread::sleep(Duration::from_millis(2));
+            let before = started.elapsed().as_micros() as u64;
+            replay.pump(&mut events, Duration::from_millis(10)).unwrap();
+            let after = started.elapsed().as_micros() as u64;
+            // Exactly the events whose time has come, whatever this machine's speed: all of
+            // those due before the pump, none due only after it.
+            let due_by = |wall_us: u64| (wall_us / 25_000 + 1).min(40) as usize;
+            assert!(
+                events.len() >= due_by(before.saturating_sub(first_done))
+                    && events.len() <= due_by(after),
+                "{} events released {before}..{after} µs after the start",
+                events.len()
+            );
+            assert_eq!(replay.clock_us(), events.last().map_or(0, Event::t_us));
+        }
     }
 
     #[test]
