@@ -111,62 +111,72 @@ fn main() -> anyhow::Result<()> {
     daemon.health.note(&notes.join("; "));
     let stop = daemon.run(&[pairs.listener(), tracks.listener()], |health, event| {
         let result = match event {
-            LoopEvent::Input(0) => {
-                let mut refused = Vec::new();
-                let mut rejected = Vec::new();
-                let drained = pairs.drain(
-                    |header, payload| {
+            // Pairs first, whichever input woke the loop: a frame's tracks always follow its
+            // pair, and handled before a pair still waiting they would find none.
+            LoopEvent::Input(_) => {
+                let pairs_done = {
+                    let mut refused = Vec::new();
+                    let mut rejected = Vec::new();
+                    let drained = pairs.drain(
+                        |header, payload| {
+                            if let Some(stage) = &mut stage {
+                                if let Err(e) = stage.on_pair(header, payload) {
+                                    refused.push((Subject::Frame(header.frame_id), e.to_string()));
+                                }
+                            }
+                        },
+                        |e| rejected.push((Subject::Daemon, e.to_string())),
+                    );
+                    for (subject, e) in refused.into_iter().chain(rejected) {
+                        health.error_about(subject, e);
+                    }
+                    drained.map(|n| health.add_with_rate("frame_pairs_in", n as u64))
+                };
+                let tracks_done = {
+                    let mut frames = Vec::new();
+                    let mut refused = Vec::new();
+                    let drained = tracks.drain(|t| {
                         if let Some(stage) = &mut stage {
-                            if let Err(e) = stage.on_pair(header, payload) {
-                                refused.push((Subject::Frame(header.frame_id), e.to_string()));
+                            let started = std::time::Instant::now();
+                            match stage.on_tracks(t) {
+                                Ok(frame) => frames.push((frame, started.elapsed())),
+                                Err(e) => refused.push((t.frame_id, e)),
                             }
                         }
-                    },
-                    |e| rejected.push((Subject::Daemon, e.to_string())),
-                );
-                for (subject, e) in refused.into_iter().chain(rejected) {
-                    health.error_about(subject, e);
-                }
-                drained.map(|n| health.add_with_rate("frame_pairs_in", n as u64))
-            }
-            LoopEvent::Input(_) => {
-                let mut frames = Vec::new();
-                let mut refused = Vec::new();
-                let drained = tracks.drain(|t| {
-                    if let Some(stage) = &mut stage {
-                        let started = std::time::Instant::now();
-                        match stage.on_tracks(t) {
-                            Ok(frame) => frames.push((frame, started.elapsed())),
-                            Err(e) => refused.push((t.frame_id, e)),
+                    });
+                    for (frame_id, e) in refused {
+                        match e {
+                            // Counted in `startup_drops` below; a start-up transient is no error.
+                            StageError::BeforeFirstPair(_) => {
+                                tracing::debug!(frame_id, "start-up: {e}")
+                            }
+                            e => health.error_about(Subject::Frame(frame_id), e),
                         }
                     }
-                });
-                for (frame_id, e) in refused {
-                    match e {
-                        // Counted in `startup_drops` below; a start-up transient is no error.
-                        StageError::BeforeFirstPair(_) => {
-                            tracing::debug!(frame_id, "start-up: {e}")
+                    for (frame, took) in frames {
+                        health.gauge("frame_ms", took.as_secs_f64() * 1e3);
+                        if frame.features.is_empty() {
+                            continue;
                         }
-                        e => health.error_about(Subject::Frame(frame_id), e),
+                        match features_out.send_copy(frame.header, &frame.features) {
+                            Ok(()) => {
+                                health.add_with_rate("features_out", frame.features.len() as u64)
+                            }
+                            Err(e) => health.error(e),
+                        }
                     }
-                }
-                for (frame, took) in frames {
-                    health.gauge("frame_ms", took.as_secs_f64() * 1e3);
-                    if frame.features.is_empty() {
-                        continue;
+                    if let Some(stage) = &stage {
+                        health.set_counter("boxes_with_depth", stage.stats.boxes_with_depth);
+                        health.set_counter("boxes_without_depth", stage.stats.boxes_without_depth);
+                        health.set_counter("network_resets", stage.network_resets());
+                        health.set_counter("startup_drops", stage.stats.startup_drops);
                     }
-                    match features_out.send_copy(frame.header, &frame.features) {
-                        Ok(()) => health.add_with_rate("features_out", frame.features.len() as u64),
-                        Err(e) => health.error(e),
-                    }
+                    drained.map(|n| health.add("tracks_in", n as u64))
+                };
+                if let Err(e) = pairs_done {
+                    health.error(e);
                 }
-                if let Some(stage) = &stage {
-                    health.set_counter("boxes_with_depth", stage.stats.boxes_with_depth);
-                    health.set_counter("boxes_without_depth", stage.stats.boxes_without_depth);
-                    health.set_counter("network_resets", stage.network_resets());
-                    health.set_counter("startup_drops", stage.stats.startup_drops);
-                }
-                drained.map(|n| health.add("tracks_in", n as u64))
+                tracks_done
             }
             _ => Ok(()),
         };
