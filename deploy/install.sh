@@ -75,7 +75,12 @@ extra_of() {
       "SupplementaryGroups=video" ;;
     gateway) printf '%s\n' \
       "# HTTP on the LAN and mDNS announcement (netlink lists the interfaces)." \
-      "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK" ;;
+      "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK" \
+      "# Bounded under abuse: a descriptor per open connection, and the memory the image" \
+      "# limits allow (idle about 70 MiB; a refused image is never decoded). Past MemoryMax" \
+      "# the kernel reclaims, then kills: systemd restarts the gateway, the box stays up." \
+      "LimitNOFILE=4096" \
+      "MemoryMax=512M" ;;
     *) printf '%s\n' "RestrictAddressFamilies=AF_UNIX" ;;
   esac
 }

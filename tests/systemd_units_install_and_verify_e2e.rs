@@ -66,6 +66,12 @@ fn every_unit_is_staged_and_verifies_without_a_warning() {
                 unit.display()
             );
         }
+        // The one daemon on the LAN has its descriptors and memory bounded.
+        if daemon == "gateway" {
+            for line in ["LimitNOFILE=4096", "MemoryMax=512M"] {
+                assert!(body.lines().any(|l| l == line), "gateway: no line `{line}`");
+            }
+        }
         for placeholder in ["@DAEMON@", "@ROLE@", "@BINDIR@", "@EXTRA@"] {
             assert!(
                 !body.contains(placeholder),

@@ -147,7 +147,7 @@ fn main() -> anyhow::Result<()> {
                     for (frame_id, e) in refused {
                         match e {
                             // Counted in `startup_drops` below; a start-up transient is no error.
-                            StageError::BeforeFirstPair(_) => {
+                            StageError::StartupDrop(_) => {
                                 tracing::debug!(frame_id, "start-up: {e}")
                             }
                             e => health.error_about(Subject::Frame(frame_id), e),

@@ -41,10 +41,11 @@ pub enum StageError {
     /// Tracks of a frame whose pair is not (or no longer) held.
     #[error("tracks of frame {0} arrived without its frame pair (dropped or too late)")]
     NoPair(u64),
-    /// Tracks of a frame whose pair went out before this daemon had subscribed (the tracker
-    /// started first): a start-up transient, counted, not an error.
-    #[error("tracks of frame {0} arrived before this daemon's first frame pair (start-up)")]
-    BeforeFirstPair(u64),
+    /// Tracks without their pair during the warm-up ([`WARMUP_TRACKS`]): the pair went out
+    /// before this daemon had subscribed (the tracker started first), or while the first
+    /// frames' model runs were slow. A start-up transient, counted, not an error.
+    #[error("tracks of frame {0} arrived without its frame pair during start-up")]
+    StartupDrop(u64),
     /// The calibration is for another camera shape.
     #[error("calibration is for a {calibrated_w}×{calibrated_h} event camera, the pair's event plane is {width}×{height}; recalibrate or fix preprocess' resize")]
     Geometry {
@@ -95,14 +96,15 @@ pub struct StageStats {
     pub boxes_without_depth: u64,
     /// Features published.
     pub features: u64,
-    /// Tracks dropped at start-up because their pair was published before the subscription
-    /// (see [`StageError::BeforeFirstPair`]).
+    /// Tracks without their pair during the warm-up (see [`StageError::StartupDrop`]).
     pub startup_drops: u64,
+    /// Tracks messages handled.
+    pub tracks_seen: u64,
 }
 
-/// At most this many tracks messages are start-up drops: a pipeline whose tracks keep missing
-/// their pairs after that is reported as an error, whatever the reason.
-pub const MAX_STARTUP_DROPS: u64 = 32;
+/// The warm-up: the first this many tracks messages (5 s at 30 Hz). A pipeline whose tracks
+/// still miss their pairs after it is reported as an error, whatever the reason.
+pub const WARMUP_TRACKS: u64 = 150;
 
 struct StoredPair {
     frame_id: u64,
@@ -124,11 +126,6 @@ pub struct DepthStage {
     extractor: Box<dyn FeatureExtractor + Send>,
     settings: StageSettings,
     pairs: VecDeque<StoredPair>,
-    /// The first pair this stage held: tracks of older frames at start-up had their pair
-    /// published before the subscription.
-    first_pair: Option<u64>,
-    /// Some tracks were matched to their pair: the start-up is over.
-    matched_any: bool,
     /// Counters.
     pub stats: StageStats,
 }
@@ -172,8 +169,6 @@ impl DepthStage {
             extractor,
             settings,
             pairs: VecDeque::new(),
-            first_pair: None,
-            matched_any: false,
             stats: StageStats::default(),
         }
     }
@@ -226,7 +221,6 @@ impl DepthStage {
             let rgb = resample(&rgb, rw, rh, 3, nw, nh);
             network.step(header.window_end_us, &events, &rgb)?;
         }
-        self.first_pair.get_or_insert(header.frame_id);
         self.pairs.push_back(StoredPair {
             frame_id: header.frame_id,
             t_us: header.window_end_us,
@@ -243,19 +237,18 @@ impl DepthStage {
 
     /// Turns the tracks of a held frame into dynamic features.
     pub fn on_tracks(&mut self, tracks: &Tracks) -> Result<DynamicFrame, StageError> {
+        self.stats.tracks_seen += 1;
         let Some(index) = self
             .pairs
             .iter()
             .position(|p| p.frame_id == tracks.frame_id)
         else {
-            let before_start = self.first_pair.is_none_or(|first| tracks.frame_id < first);
-            if !self.matched_any && before_start && self.stats.startup_drops < MAX_STARTUP_DROPS {
+            if self.stats.tracks_seen <= WARMUP_TRACKS {
                 self.stats.startup_drops += 1;
-                return Err(StageError::BeforeFirstPair(tracks.frame_id));
+                return Err(StageError::StartupDrop(tracks.frame_id));
             }
             return Err(StageError::NoPair(tracks.frame_id));
         };
-        self.matched_any = true;
         let pair = &self.pairs[index];
         // The RGB change against the frame before, when it is still held at the same size.
         let previous = index
@@ -638,40 +631,32 @@ mod tests {
     }
 
     #[test]
-    fn tracks_before_the_first_pair_are_start_up_drops_and_later_ones_errors() {
+    fn tracks_without_a_pair_are_start_up_drops_only_during_the_warm_up() {
         let mut stage = stage();
         let whole = [100.0, 60.0, 120.0, 120.0];
         // The tracker started first: tracks of frames whose pairs went out unseen.
         let err = stage.on_tracks(&tracks(9, whole)).unwrap_err();
-        assert!(matches!(err, StageError::BeforeFirstPair(9)), "{err}");
+        assert!(matches!(err, StageError::StartupDrop(9)), "{err}");
         let (h, p) = pair(10, PixelFormat::Rgb8, (100, 60, 120, 120));
         stage.on_pair(&h, &p).unwrap();
-        let err = stage.on_tracks(&tracks(8, whole)).unwrap_err();
-        assert!(matches!(err, StageError::BeforeFirstPair(8)), "{err}");
-        assert_eq!(stage.stats.startup_drops, 2);
         stage.on_tracks(&tracks(10, whole)).unwrap();
-        // Once tracks met their pair, a missing pair is a fault again.
-        let err = stage.on_tracks(&tracks(7, whole)).unwrap_err();
-        assert!(matches!(err, StageError::NoPair(7)), "{err}");
-        let err = stage.on_tracks(&tracks(11, whole)).unwrap_err();
-        assert!(matches!(err, StageError::NoPair(11)), "{err}");
-        assert_eq!(stage.stats.startup_drops, 2);
-
-        // And the warm-up is bounded: pairs that never come are reported after a while.
-        let mut stage = self::stage();
-        let kinds: Vec<bool> = (0..MAX_STARTUP_DROPS + 3)
-            .map(|k| {
-                matches!(
-                    stage.on_tracks(&tracks(k, whole)),
-                    Err(StageError::BeforeFirstPair(_))
-                )
-            })
-            .collect();
-        assert_eq!(
-            kinds.iter().filter(|&&startup| startup).count() as u64,
-            MAX_STARTUP_DROPS
-        );
-        assert!(!kinds[kinds.len() - 1]);
+        // Through the warm-up, a missing pair is a start-up drop …
+        let mut kinds = Vec::new();
+        for k in 0..WARMUP_TRACKS {
+            kinds.push(match stage.on_tracks(&tracks(11 + k, whole)) {
+                Err(StageError::StartupDrop(_)) => "startup",
+                Err(StageError::NoPair(_)) => "error",
+                _ => "other",
+            });
+        }
+        assert_eq!(stage.stats.tracks_seen, WARMUP_TRACKS + 2);
+        assert_eq!(stage.stats.startup_drops, WARMUP_TRACKS - 1);
+        assert!(kinds[..WARMUP_TRACKS as usize - 2]
+            .iter()
+            .all(|&k| k == "startup"));
+        // … and after it a fault, reported.
+        assert_eq!(kinds[kinds.len() - 1], "error");
+        assert_eq!(kinds.iter().filter(|&&k| k == "error").count(), 2);
     }
 
     #[test]

@@ -1,9 +1,9 @@
 //! The phones' HTTP API (design.md §5): `POST /v1/localize` (multipart: `image` JPEG/PNG +
 //! `request` JSON), `GET /v1/stream` (WebSocket, continuous queries), `GET /v1/health`,
 //! `GET /v1/map`. Every failure is a JSON error with its
-//! HTTP status — 400 malformed, 401 no or bad token, 413 too large, 415 not JPEG/PNG, 422 not
-//! localized, 429 over the device's rate, 503 optimizer busy or down — and never takes the
-//! server down. Queries go to the optimizer through a bounded queue (`Job`), so a flood waits
+//! HTTP status — 400 malformed, 401 no or bad token (with `WWW-Authenticate`), 405 a method
+//! the endpoint does not take, 413 too large, 415 not JPEG/PNG, 422 not localized, 429 over the
+//! device's rate, 503 optimizer busy or down — and never takes the server down. Queries go to the optimizer through a bounded queue (`Job`), so a flood waits
 //! in no one's way: beyond the queue the answer is 503 at once.
 //!
 //! Owns: HTTP, authentication, limits, the JSON shapes. Never: IPC (the bridge in `main.rs`).
@@ -113,10 +113,13 @@ impl AppState {
     /// The device id of a valid bearer token; the file is re-read when it changes, so that
     /// `evsbox token issue|revoke` takes effect without a restart.
     fn authenticate(&self, headers: &HeaderMap) -> Result<String, ApiError> {
+        // The scheme's name is case-insensitive (RFC 9110 §11.1): `bearer` and `BEARER` too.
         let bearer = headers
             .get(axum::http::header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
+            .and_then(|v| v.trim_start().split_once(' '))
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+            .map(|(_, token)| token.trim())
             .ok_or_else(|| ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "send `Authorization: Bearer <token>` (issue one with `evsbox token issue NAME`)"))?;
         let modified = std::fs::metadata(&self.tokens_path)
             .and_then(|m| m.modified())
@@ -233,6 +236,13 @@ impl IntoResponse for ApiError {
                 axum::http::HeaderValue::from_static("close"),
             );
         }
+        // Every 401 names the scheme to use (RFC 9110 §11.6.1).
+        if self.status == StatusCode::UNAUTHORIZED {
+            response.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer realm=\"evsbox\""),
+            );
+        }
         if let Some(s) = self.retry_after {
             if let Ok(v) = s.to_string().parse() {
                 response
@@ -345,19 +355,29 @@ impl PriorJson {
     }
 }
 
+/// The camera models a query may name (COLMAP's names) and their ids on the wire: the one list
+/// that both the parser and `/v1/map` read.
+const CAMERA_MODELS: [(&str, u32); 6] = [
+    ("SIMPLE_PINHOLE", 0),
+    ("PINHOLE", 1),
+    ("SIMPLE_RADIAL", 2),
+    ("RADIAL", 3),
+    ("OPENCV", 4),
+    ("OPENCV_FISHEYE", 5),
+];
+
 fn model_id(name: &str) -> Option<u32> {
-    Some(match name {
-        "SIMPLE_PINHOLE" => 0,
-        "PINHOLE" => 1,
-        "SIMPLE_RADIAL" => 2,
-        "RADIAL" => 3,
-        "OPENCV" => 4,
-        "OPENCV_FISHEYE" => 5,
-        _ => return None,
-    })
+    CAMERA_MODELS
+        .iter()
+        .find(|(known, _)| *known == name)
+        .map(|&(_, id)| id)
 }
 
-fn decode_gray(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), ApiError> {
+/// Decodes a JPEG or PNG query image to gray, refusing before any decoding what its header
+/// shows to be wrong: an image that declares more than `max_pixels` (a 100 KiB PNG can
+/// declare 30000×30000 and would take gigabytes to decode), and a truncated file (no JPEG
+/// end-of-image marker, no PNG IEND chunk), which a decoder would otherwise fill with gray.
+fn decode_gray(bytes: &[u8], max_pixels: usize) -> Result<(u32, u32, Vec<u8>), ApiError> {
     use opencv::prelude::*;
     let is_png = bytes.starts_with(b"\x89PNG\r\n\x1a\n");
     let is_jpeg = bytes.starts_with(&[0xFF, 0xD8, 0xFF]);
@@ -375,6 +395,20 @@ fn decode_gray(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), ApiError> {
             "the image cannot be decoded (truncated or corrupt)",
         )
     };
+    let declared = imagesize::blob_size(bytes).map_err(|_| undecodable())?;
+    if declared.width.saturating_mul(declared.height) > max_pixels {
+        return Err(ApiError::bad(format!(
+            "the image declares {}×{}, more pixels than the camera's {max_pixels}",
+            declared.width, declared.height
+        )));
+    }
+    if !is_complete(bytes, is_png) {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "malformed",
+            "the image is truncated (no end-of-image marker)",
+        ));
+    }
     let buffer = opencv::core::Vector::<u8>::from_slice(bytes);
     let gray = opencv::imgcodecs::imdecode(&buffer, opencv::imgcodecs::IMREAD_GRAYSCALE)
         .map_err(|_| undecodable())?;
@@ -385,29 +419,72 @@ fn decode_gray(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), ApiError> {
     Ok((gray.cols() as u32, gray.rows() as u32, pixels))
 }
 
+/// Whether an encoded image ends as its format requires: a JPEG with its EOI marker (a few
+/// padding bytes after it are tolerated, as some cameras write them), a PNG with its IEND
+/// chunk.
+fn is_complete(bytes: &[u8], is_png: bool) -> bool {
+    if is_png {
+        // The IEND chunk: length 0, type, CRC — the last 12 bytes.
+        return bytes.len() >= 12 && &bytes[bytes.len() - 8..bytes.len() - 4] == b"IEND";
+    }
+    let tail = &bytes[bytes.len().saturating_sub(16)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+}
+
+/// How long a refused request's body is read (and dropped) before the answer goes out.
+const REFUSED_BODY_WAIT: Duration = Duration::from_secs(2);
+
+/// Reads and drops what comes of a refused request's body, keeping none of it, until it ends
+/// or `wait` passes: a client still sending would otherwise see a broken pipe instead of the
+/// answer.
+async fn discard_body(body: axum::body::Body, wait: Duration) {
+    use http_body_util::BodyExt;
+    let mut body = body;
+    let drain = async { while let Some(Ok(_frame)) = body.frame().await {} };
+    let _ = tokio::time::timeout(wait, drain).await;
+}
+
 async fn localize(
     State(state): State<Arc<AppState>>,
-    headers: HeaderMap,
-    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+    request: axum::extract::Request,
 ) -> Result<Json<serde_json::Value>, ApiError> {
+    use axum::extract::FromRequest;
     let started = Instant::now();
-    let result = match state
-        .authenticate(&headers)
-        .and_then(|device| state.admit(&device).map(|_| device))
-    {
-        Ok(device) => localize_inner(&state, &device, multipart, started).await,
-        Err(e) => {
-            // Read the body (within the limit) before answering: a client still sending its
-            // image would otherwise see a broken pipe instead of the 401 or 429.
-            if let Ok(mut m) = multipart {
-                while let Ok(Some(field)) = m.next_field().await {
-                    if field.bytes().await.is_err() {
-                        break;
-                    }
-                }
-            }
-            Err(e)
+    let headers = request.headers().clone();
+    // A body declared over the limit is refused from the header, never parsed: what comes
+    // of it is dropped for at most REFUSED_BODY_WAIT (a gigabyte that never comes holds
+    // nothing open for long), then the 413 goes out and the connection closes.
+    let declared = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    let too_large = declared.filter(|&n| n > state.limits.max_body_bytes as u64);
+    let result = match too_large {
+        Some(n) => {
+            discard_body(request.into_body(), REFUSED_BODY_WAIT).await;
+            Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                &format!(
+                    "the body declares {n} bytes, over the {}-byte limit",
+                    state.limits.max_body_bytes
+                ),
+            ))
         }
+        None => match state
+            .authenticate(&headers)
+            .and_then(|device| state.admit(&device).map(|_| device))
+        {
+            Ok(device) => {
+                let multipart = Multipart::from_request(request, &state).await;
+                localize_inner(&state, &device, multipart, started).await
+            }
+            Err(e) => {
+                // Refused bodies cost no memory: dropped as they come (see discard_body).
+                discard_body(request.into_body(), REFUSED_BODY_WAIT).await;
+                Err(e)
+            }
+        },
     };
     let counter = match &result {
         Ok(_) => &state.counters.localized,
@@ -530,7 +607,7 @@ async fn answer_query(
             ),
         ));
     }
-    let (w, h, gray) = tokio::task::spawn_blocking(move || decode_gray(&image))
+    let (w, h, gray) = tokio::task::spawn_blocking(move || decode_gray(&image, pixels_claimed))
         .await
         .map_err(|_| ApiError::internal())??;
     if (w, h) != (camera.width, camera.height) {
@@ -633,9 +710,19 @@ async fn answer_query(
 async fn stream(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
-    upgrade: axum::extract::ws::WebSocketUpgrade,
+    upgrade: Result<
+        axum::extract::ws::WebSocketUpgrade,
+        axum::extract::ws::rejection::WebSocketUpgradeRejection,
+    >,
 ) -> Result<Response, ApiError> {
+    // The token first: a client without one learns that (401), not how to upgrade.
     let device = state.authenticate(&headers)?;
+    let upgrade = upgrade.map_err(|e| {
+        ApiError::bad(format!(
+            "/v1/stream is a WebSocket: send the upgrade headers ({})",
+            e.body_text()
+        ))
+    })?;
     let limit = state.limits.max_body_bytes;
     Ok(upgrade
         .max_message_size(limit)
@@ -727,17 +814,35 @@ async fn map(
     Ok(Json(json!({
         "frame": "map",
         "map_version": state.counters.map_version.load(Ordering::Relaxed),
-        "camera_models": ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
+        "camera_models": CAMERA_MODELS.iter().map(|(name, _)| *name).collect::<Vec<_>>(),
         "methods": ["static", "direct", "cvpo", "joint"],
         "max_image_pixels": state.limits.max_image_pixels,
     })))
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        "this endpoint does not take that method (see docs/openapi.json)",
+    )
+}
+
+/// HTTP/1.1 requires `Host` (RFC 9112 §3.2); HTTP/2 carries the authority in the URI.
+async fn require_host(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let has_host = request.headers().contains_key(axum::http::header::HOST)
+        || request.uri().authority().is_some();
+    if !has_host {
+        return ApiError::bad("the request has no Host header").into_response();
+    }
+    next.run(request).await
 }
 
 async fn not_found() -> ApiError {
     ApiError::new(
         StatusCode::NOT_FOUND,
         "not_found",
-        "no such endpoint (see docs/openapi.yaml)",
+        "no such endpoint (see docs/openapi.json)",
     )
 }
 
@@ -750,6 +855,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/map", get(map))
         .route("/v1/stream", get(stream))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn(require_host))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
 }
@@ -757,6 +864,51 @@ pub fn router(state: Arc<AppState>) -> Router {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use opencv::core::VectorToVec;
+
+    fn png_of(width: u32, height: u32) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        let mut encoder = png::Encoder::new(&mut bytes, width, height);
+        encoder.set_color(png::ColorType::Grayscale);
+        let mut writer = encoder.write_header().unwrap();
+        writer
+            .write_image_data(&vec![128u8; (width * height) as usize])
+            .unwrap();
+        drop(writer);
+        bytes
+    }
+
+    #[test]
+    fn an_image_is_judged_by_its_header_before_it_is_decoded() {
+        let (w, h, gray) = decode_gray(&png_of(48, 36), 48 * 36).unwrap();
+        assert_eq!((w, h, gray.len()), (48, 36, 48 * 36));
+        // A bomb: its header declares 30000×30000 (the IDAT would inflate to 900 MB): refused
+        // from the header, nothing decoded.
+        let mut bomb = png_of(48, 36);
+        bomb[16..20].copy_from_slice(&30000u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&30000u32.to_be_bytes());
+        let e = decode_gray(&bomb, 480 * 360).unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
+        assert!(e.message.contains("30000×30000"), "{}", e.message);
+        // Truncated files are malformed (400), whatever a decoder would make of them.
+        let whole = png_of(48, 36);
+        let e = decode_gray(&whole[..whole.len() - 20], 48 * 36).unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
+        let mut jpeg = opencv::core::Vector::<u8>::new();
+        let mat = opencv::core::Mat::new_rows_cols_with_default(
+            36,
+            48,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(90.0),
+        )
+        .unwrap();
+        opencv::imgcodecs::imencode(".jpg", &mat, &mut jpeg, &opencv::core::Vector::new()).unwrap();
+        let jpeg = jpeg.to_vec();
+        assert_eq!(decode_gray(&jpeg, 48 * 36).unwrap().0, 48);
+        let e = decode_gray(&jpeg[..jpeg.len() * 2 / 3], 48 * 36).unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
+        assert!(e.message.contains("truncated"), "{}", e.message);
+    }
 
     #[test]
     fn a_prior_is_checked_before_it_reaches_the_optimizer() {

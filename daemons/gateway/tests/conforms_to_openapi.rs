@@ -347,3 +347,219 @@ fn the_stream_answers_each_query_message_in_the_documented_shapes() {
     let error: Value = serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
     assert_eq!(error["error"]["code"], "malformed");
 }
+
+/// A stand-in optimizer that answers every query "not localized".
+fn refusing_optimizer() -> tokio::sync::mpsc::Sender<Job> {
+    let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(4);
+    std::thread::spawn(move || {
+        while let Some(job) = jobs_out.blocking_recv() {
+            let mut reply = LocalizeReply::zeroed();
+            reply.query_id = job.header.query_id;
+            reply.status = LocalizeStatus::NotLocalized as u32;
+            reply.reason = FixedStr::new("not localized: 0 inliers");
+            let _ = job.reply.send(Some(reply));
+        }
+    });
+    jobs_in
+}
+
+#[test]
+fn abuse_and_standards_are_answered_in_the_contract() {
+    let doc = openapi();
+    let dir = tempfile::tempdir().unwrap();
+    let tokens_path = dir.path().join("tokens.json");
+    let (token, _) = TokenStore::open(&tokens_path)
+        .unwrap()
+        .issue("prober")
+        .unwrap();
+    let limits = Limits {
+        max_body_bytes: 1 << 20,
+        burst: 100.0,
+        ..Limits::default()
+    };
+    let state = AppState::new(tokens_path, limits, refusing_optimizer());
+    let (_runtime, address) = serve(state);
+    let base = format!("http://{address}");
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let read = |mut response: ureq::http::Response<ureq::Body>| -> (u16, Value, Option<String>) {
+        let www = response
+            .headers()
+            .get("www-authenticate")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        let status = response.status().as_u16();
+        let text = response.body_mut().read_to_string().unwrap();
+        let body = serde_json::from_str(&text)
+            .unwrap_or_else(|e| panic!("status {status}: not JSON ({e}): {text:?}"));
+        (status, body, www)
+    };
+
+    // Every 401 names its scheme; the scheme's name is case-insensitive.
+    let (status, body, www) = read(agent.get(format!("{base}/v1/map")).call().unwrap());
+    assert_eq!(status, 401);
+    conforms(&doc, "/v1/map", "get", status, &body);
+    assert_eq!(www.as_deref(), Some("Bearer realm=\"evsbox\""));
+    for scheme in ["bearer", "BEARER", "Bearer"] {
+        let (status, body, _) = read(
+            agent
+                .get(format!("{base}/v1/map"))
+                .header("Authorization", &format!("{scheme} {token}"))
+                .call()
+                .unwrap(),
+        );
+        assert_eq!(status, 200, "{scheme}: {body}");
+        // What /v1/map lists is what a query may name.
+        let models = body["camera_models"].as_array().unwrap().clone();
+        assert!(models.contains(&json!("OPENCV_FISHEYE")), "{body}");
+        for model in models {
+            let request = json!({"id": "m", "camera": {"model": model, "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}});
+            let (ct, payload) = multipart(&png(64, 48), &request);
+            let (status, answer, _) = read(
+                agent
+                    .post(format!("{base}/v1/localize"))
+                    .header("Content-Type", &ct)
+                    .header("Authorization", &format!("Bearer {token}"))
+                    .send(&payload[..])
+                    .unwrap(),
+            );
+            assert!(
+                !answer.to_string().contains("unknown camera model"),
+                "{model}: {status} {answer}"
+            );
+        }
+    }
+    let (status, _, www) = read(
+        agent
+            .get(format!("{base}/v1/map"))
+            .header("Authorization", "Bearer not-a-token")
+            .call()
+            .unwrap(),
+    );
+    assert_eq!((status, www.is_some()), (401, true));
+
+    // A method an endpoint does not take: 405, in the Error shape.
+    for (method, path) in [
+        ("GET", "/v1/localize"),
+        ("PUT", "/v1/map"),
+        ("POST", "/v1/health"),
+    ] {
+        let request = ureq::http::Request::builder()
+            .method(method)
+            .uri(format!("{base}{path}"))
+            .body(())
+            .unwrap();
+        let (status, body, _) = read(agent.run(request).unwrap());
+        assert_eq!(status, 405, "{method} {path}: {body}");
+        assert_eq!(body["error"]["code"], "method_not_allowed");
+        let declared = doc["paths"][path]
+            .as_object()
+            .unwrap()
+            .keys()
+            .next()
+            .unwrap()
+            .clone();
+        conforms(&doc, path, &declared, status, &body);
+    }
+
+    // The stream without upgrade headers: the token first (401), then the upgrade (400).
+    let (status, body, _) = read(agent.get(format!("{base}/v1/stream")).call().unwrap());
+    assert_eq!(status, 401, "{body}");
+    let (status, body, _) = read(
+        agent
+            .get(format!("{base}/v1/stream"))
+            .header("Authorization", &format!("Bearer {token}"))
+            .call()
+            .unwrap(),
+    );
+    assert_eq!(status, 400, "{body}");
+    conforms(&doc, "/v1/stream", "get", status, &body);
+
+    // A decompression bomb is refused from its header, before any decoding.
+    let mut bomb = png(48, 36);
+    bomb[16..20].copy_from_slice(&30000u32.to_be_bytes());
+    bomb[20..24].copy_from_slice(&30000u32.to_be_bytes());
+    let request = json!({"id": "bomb", "camera": {"model": "PINHOLE", "width": 480, "height": 360, "params": [400.0, 400.0, 240.0, 180.0]}});
+    let post = |image: &[u8], request: &Value| {
+        let (ct, payload) = multipart(image, request);
+        read(
+            agent
+                .post(format!("{base}/v1/localize"))
+                .header("Content-Type", &ct)
+                .header("Authorization", &format!("Bearer {token}"))
+                .send(&payload[..])
+                .unwrap(),
+        )
+    };
+    let (status, body, _) = post(&bomb, &request);
+    assert_eq!(status, 400, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("30000×30000"),
+        "{body}"
+    );
+    conforms(&doc, "/v1/localize", "post", status, &body);
+
+    // A truncated JPEG is malformed (400), not a query that failed to localize (422).
+    let jpeg = {
+        use opencv::prelude::*;
+        let image = opencv::core::Mat::new_rows_cols_with_default(
+            48,
+            64,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(90.0),
+        )
+        .unwrap();
+        assert!(!image.empty());
+        let mut out = opencv::core::Vector::<u8>::new();
+        opencv::imgcodecs::imencode(".jpg", &image, &mut out, &opencv::core::Vector::new())
+            .unwrap();
+        out.to_vec()
+    };
+    let request = json!({"id": "cut", "camera": {"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}});
+    let (status, _, _) = post(&jpeg, &request);
+    assert_eq!(status, 422, "the whole JPEG reaches the optimizer");
+    let (status, body, _) = post(&jpeg[..jpeg.len() * 2 / 3], &request);
+    assert_eq!(status, 400, "{body}");
+    conforms(&doc, "/v1/localize", "post", status, &body);
+
+    use std::io::{Read, Write};
+    // A body declared at 1 GiB, of which 1 KiB comes: 413 from the header, no wait for the
+    // rest (the client here never sends it, and never closes).
+    let mut socket = std::net::TcpStream::connect(address).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    socket
+        .write_all(
+            format!(
+                "POST /v1/localize HTTP/1.1\r\nHost: box\r\nAuthorization: Bearer {token}\r\nContent-Type: multipart/form-data; boundary=x\r\nContent-Length: 1073741824\r\n\r\n"
+            )
+            .as_bytes(),
+        )
+        .unwrap();
+    socket.write_all(&[b'x'; 1024]).unwrap();
+    let mut answer = vec![0u8; 4096];
+    let n = socket.read(&mut answer).unwrap();
+    let answer = String::from_utf8_lossy(&answer[..n]).to_string();
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    assert!(answer.contains("declares 1073741824 bytes"), "{answer}");
+
+    // HTTP/1.1 without Host: 400 in the Error shape.
+    let mut socket = std::net::TcpStream::connect(address).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    socket
+        .write_all(b"GET /v1/health HTTP/1.1\r\nConnection: close\r\n\r\n")
+        .unwrap();
+    let mut raw = String::new();
+    socket.read_to_string(&mut raw).unwrap();
+    assert!(raw.starts_with("HTTP/1.1 400"), "{raw}");
+    let body: Value = serde_json::from_str(raw.split("\r\n\r\n").nth(1).unwrap()).unwrap();
+    conforms(&doc, "/v1/health", "get", 400, &body);
+}
