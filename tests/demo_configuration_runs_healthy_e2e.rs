@@ -72,7 +72,7 @@ fn the_demo_configuration_runs_every_daemon_healthy() {
     std::fs::create_dir_all(demo.join("shm")).unwrap();
     let mut domain = Domain::new("demo");
     let config = domain.config_file("demo.toml", &moved);
-    domain.spawn_supervisor(&["--config", config.to_str().unwrap()]);
+    let supervisor = domain.spawn_supervisor(&["--config", config.to_str().unwrap()]);
 
     let everyone_running = |statuses: &[serde_json::Value]| {
         DAEMONS.iter().all(|d| {
@@ -111,5 +111,10 @@ fn the_demo_configuration_runs_every_daemon_healthy() {
     assert!(
         depth["note"].as_str().unwrap().contains("XFeat"),
         "the demo runs XFeat: {depth}"
+    );
+    // Stopped as an operator stops it: every daemon with it.
+    assert_eq!(
+        domain.signal_and_wait(supervisor, nix::sys::signal::Signal::SIGTERM, PATIENCE),
+        Some(0)
     );
 }

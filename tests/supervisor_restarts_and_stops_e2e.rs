@@ -80,3 +80,47 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
         );
     }
 }
+
+/// Promise: a supervisor that dies without stopping its daemons (SIGKILL, the OOM killer)
+/// leaves no orphans: the kernel sends each daemon SIGTERM, and they stop.
+#[test]
+fn a_killed_supervisor_leaves_no_daemon_running() {
+    let mut domain = Domain::new("supervisor-killed");
+    let supervisor = domain.spawn_supervisor(&[]);
+    assert!(
+        wait_until(PATIENCE, || {
+            let s = domain.status();
+            DAEMONS
+                .iter()
+                .all(|d| s.iter().any(|x| x["daemon"] == *d && x["alive"] == true))
+        }),
+        "not all daemons alive: {:?}",
+        domain.status()
+    );
+    let pids: Vec<i32> = domain
+        .status()
+        .iter()
+        .filter_map(|s| s["pid"].as_u64().map(|p| p as i32))
+        .collect();
+    assert_eq!(pids.len(), DAEMONS.len());
+    assert_eq!(
+        domain.signal_and_wait(supervisor, Signal::SIGKILL, Duration::from_secs(15)),
+        None
+    );
+    // Reaped by init once they exit; until then `kill(pid, 0)` still finds a zombie, so look
+    // at the process state instead.
+    let running = |pid: i32| {
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .ok()
+            .and_then(|stat| {
+                stat.rsplit_once(") ")
+                    .and_then(|(_, rest)| rest.chars().next())
+            })
+            .is_some_and(|state| state != 'Z' && state != 'X')
+    };
+    assert!(
+        wait_until(PATIENCE, || pids.iter().all(|&pid| !running(pid))),
+        "orphaned daemons still run: {:?}",
+        pids.iter().filter(|&&pid| running(pid)).collect::<Vec<_>>()
+    );
+}

@@ -137,6 +137,23 @@ impl Supervised {
         // Own process group: a Ctrl-C in the terminal reaches only the supervisor, which then
         // stops the daemons in order instead of all of them racing.
         std::os::unix::process::CommandExt::process_group(&mut command, 0);
+        // And if the supervisor itself dies (SIGKILL, OOM), its daemons get SIGTERM from the
+        // kernel and stop cleanly, rather than running on as orphans that nothing supervises
+        // (a looping replay would replay forever).
+        let supervisor = std::process::id();
+        // SAFETY: the closure runs in the child between fork and exec and only makes two
+        // async-signal-safe system calls (prctl, getppid).
+        unsafe {
+            std::os::unix::process::CommandExt::pre_exec(&mut command, move || {
+                nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
+                    .map_err(std::io::Error::from)?;
+                // The supervisor may have died before the line above took effect.
+                if nix::unistd::getppid().as_raw() as u32 != supervisor {
+                    return Err(std::io::Error::other("the supervisor is gone"));
+                }
+                Ok(())
+            });
+        }
         command
             .env("EVSBOX_SUPERVISED", "1")
             .stdin(Stdio::null())
