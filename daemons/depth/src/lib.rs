@@ -141,12 +141,11 @@ pub fn load_static_points(
     ),
     StaticPointsError,
 > {
-    let map = evsbox_mapserver::static_map::format::MappedMap::open(path, false).map_err(|e| {
-        StaticPointsError {
+    let map =
+        evsbox_static_map::format::MappedMap::open(path, false).map_err(|e| StaticPointsError {
             path: path.display().to_string(),
             message: e.to_string(),
-        }
-    })?;
+        })?;
     let points = map
         .points()
         .iter()

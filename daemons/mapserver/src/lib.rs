@@ -6,7 +6,9 @@
 #![warn(missing_docs)]
 
 pub mod dynamic_map;
-pub mod static_map;
+/// The static map lives in its own library crate (depth and the optimizer read it too); it is
+/// re-exported here under its old path.
+pub use evsbox_static_map as static_map;
 
 use std::path::{Path, PathBuf};
 

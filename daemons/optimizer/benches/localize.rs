@@ -16,14 +16,14 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 
-use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
-use evsbox_mapserver::static_map::model::{Image, Observation, Point, TrackElement};
-use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::prior::Prior;
 use evsbox_optimizer::Method;
 use evsbox_sim::venue::ScenePreset;
 use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
+use evsbox_static_map::build::{build, BuildOptions, PosedInput};
+use evsbox_static_map::model::{Image, Observation, Point, TrackElement};
+use evsbox_static_map::{format, MappedMap};
 use evsbox_vision::features::{
     rgb_to_gray, DescriptorKind, FeatureExtractor, GrayImage, OrbExtractor,
 };

@@ -56,7 +56,7 @@ impl LayerPoints {
     /// The static layer of a map file: every point with its descriptor, no covariance, and
     /// its covisibility index when the map is larger than retrieval's brute-force limit.
     pub fn from_static_map(
-        map: &evsbox_mapserver::static_map::MappedMap,
+        map: &evsbox_static_map::MappedMap,
         retrieval: &RetrievalSettings,
     ) -> Option<Self> {
         let kind = map.descriptor_kind()?;

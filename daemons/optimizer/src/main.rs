@@ -2,7 +2,6 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::LayerPoints;
 use evsbox_optimizer::{answer, MapView, OptimizerConfig, PriorOutcome};
 use evsbox_runtime::config::FeaturesSection;
@@ -10,6 +9,7 @@ use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
 use evsbox_schemas::optimizer_to_mapserver::layers;
 use evsbox_schemas::prelude::*;
+use evsbox_static_map::MappedMap;
 
 /// The static layer of the map file the mapserver names, kept while its path and version
 /// stay the same.

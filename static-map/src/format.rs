@@ -649,7 +649,7 @@ impl MappedMap {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::static_map::model::model_by_name;
+    use crate::model::model_by_name;
 
     pub(crate) fn sample() -> StaticMap {
         StaticMap {
