@@ -9,10 +9,8 @@ use evsbox_schemas::services::DAEMONS;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 
-#[test]
-fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
-    let mut domain = Domain::new("supervisor");
-    let supervisor = domain.spawn_supervisor(&[]);
+/// Waits until `evsbox status` lists every daemon alive.
+fn wait_all_alive(domain: &Domain) {
     assert!(
         wait_until(PATIENCE, || {
             let s = domain.status();
@@ -23,6 +21,13 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
         "not all daemons alive: {:?}",
         domain.status()
     );
+}
+
+#[test]
+fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
+    let mut domain = Domain::new("supervisor");
+    let supervisor = domain.spawn_supervisor(&[]);
+    wait_all_alive(&domain);
 
     // The monitoring summary agrees with the per-daemon list, and its exit code with its verdict.
     let output = domain
@@ -87,16 +92,7 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
 fn a_killed_supervisor_leaves_no_daemon_running() {
     let mut domain = Domain::new("supervisor-killed");
     let supervisor = domain.spawn_supervisor(&[]);
-    assert!(
-        wait_until(PATIENCE, || {
-            let s = domain.status();
-            DAEMONS
-                .iter()
-                .all(|d| s.iter().any(|x| x["daemon"] == *d && x["alive"] == true))
-        }),
-        "not all daemons alive: {:?}",
-        domain.status()
-    );
+    wait_all_alive(&domain);
     let pids: Vec<i32> = domain
         .status()
         .iter()

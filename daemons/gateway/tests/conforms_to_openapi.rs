@@ -127,15 +127,21 @@ fn multipart(image: &[u8], request: &Value) -> (String, Vec<u8>) {
     (format!("multipart/form-data; boundary={b}"), body)
 }
 
-#[test]
-fn every_answer_is_declared_and_shaped_as_documented() {
-    let doc = openapi();
+/// A token file in a fresh directory (kept alive by the caller) with one device's token.
+fn token_file(device: &str) -> (tempfile::TempDir, std::path::PathBuf, String) {
     let dir = tempfile::tempdir().unwrap();
     let tokens_path = dir.path().join("tokens.json");
     let (token, _) = TokenStore::open(&tokens_path)
         .unwrap()
-        .issue("tester")
+        .issue(device)
         .unwrap();
+    (dir, tokens_path, token)
+}
+
+#[test]
+fn every_answer_is_declared_and_shaped_as_documented() {
+    let doc = openapi();
+    let (_dir, tokens_path, token) = token_file("tester");
     let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(4);
     // Stand-in optimizer: 64-px-wide queries are localized, others are not.
     std::thread::spawn(move || {
@@ -275,12 +281,7 @@ fn every_answer_is_declared_and_shaped_as_documented() {
 fn the_stream_answers_each_query_message_in_the_documented_shapes() {
     let doc = openapi();
     assert!(doc["paths"]["/v1/stream"]["get"]["responses"]["101"].is_object());
-    let dir = tempfile::tempdir().unwrap();
-    let tokens_path = dir.path().join("tokens.json");
-    let (token, _) = TokenStore::open(&tokens_path)
-        .unwrap()
-        .issue("walker")
-        .unwrap();
+    let (_dir, tokens_path, token) = token_file("walker");
     let (jobs_in, mut jobs_out) = tokio::sync::mpsc::channel::<Job>(4);
     std::thread::spawn(move || {
         while let Some(job) = jobs_out.blocking_recv() {
@@ -366,12 +367,7 @@ fn refusing_optimizer() -> tokio::sync::mpsc::Sender<Job> {
 #[test]
 fn abuse_and_standards_are_answered_in_the_contract() {
     let doc = openapi();
-    let dir = tempfile::tempdir().unwrap();
-    let tokens_path = dir.path().join("tokens.json");
-    let (token, _) = TokenStore::open(&tokens_path)
-        .unwrap()
-        .issue("prober")
-        .unwrap();
+    let (_dir, tokens_path, token) = token_file("prober");
     let limits = Limits {
         max_body_bytes: 1 << 20,
         burst: 100.0,
