@@ -535,26 +535,22 @@ pub fn attach_descriptors(
     let mut per_observation: HashMap<(u32, u32), Vec<u8>> = HashMap::new();
     for image in &map.images {
         let path = images_dir.join(&image.name);
-        let Some(gray) = path
-            .to_str()
-            .and_then(|p| opencv::imgcodecs::imread(p, opencv::imgcodecs::IMREAD_GRAYSCALE).ok())
-        else {
-            warn(format!(
-                "{}: cannot be read; its observations get no descriptor",
-                path.display()
-            ));
-            continue;
+        let decoded = std::fs::read(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|bytes| {
+                evsbox_vision::image_codec::decode_gray(&bytes).map_err(|e| e.to_string())
+            });
+        let gray = match decoded {
+            Ok(gray) => gray,
+            Err(why) => {
+                warn(format!(
+                    "{}: cannot be read ({why}); its observations get no descriptor",
+                    path.display()
+                ));
+                continue;
+            }
         };
-        use opencv::prelude::*;
-        let (w, h) = (gray.cols() as usize, gray.rows() as usize);
-        if w == 0 || h == 0 {
-            warn(format!(
-                "{}: cannot be decoded; its observations get no descriptor",
-                path.display()
-            ));
-            continue;
-        }
-        let pixels = gray.data_bytes().map_err(FeatureError::from)?.to_vec();
+        let (w, h, pixels) = (gray.width as usize, gray.height as usize, gray.pixels);
         let features = OrbExtractor::new(max_features)?.extract(&GrayImage::new(w, h, &pixels)?)?;
         for (idx, o) in image.observations.iter().enumerate() {
             if o.point3d_id.is_none() {
@@ -614,21 +610,16 @@ pub fn point_of(p: &Point) -> Point3<f64> {
     Point3::new(p.xyz[0], p.xyz[1], p.xyz[2])
 }
 
-/// Reads an image file (PNG, JPEG, … through OpenCV) as interleaved 8-bit RGB.
+/// Reads an image file (PNG or JPEG, EXIF orientation applied) as interleaved 8-bit RGB.
 pub fn load_rgb(path: &Path) -> Result<(u32, u32, Vec<u8>), BuildError> {
-    use opencv::prelude::*;
-    let unreadable =
-        || BuildError::Input(format!("{}: cannot be read as an image", path.display()));
-    let name = path.to_str().ok_or_else(unreadable)?;
-    let bgr = opencv::imgcodecs::imread(name, opencv::imgcodecs::IMREAD_COLOR)
-        .map_err(FeatureError::from)?;
-    if bgr.cols() <= 0 || bgr.rows() <= 0 {
-        return Err(unreadable());
-    }
-    let bytes = bgr.data_bytes().map_err(FeatureError::from)?;
-    let rgb = bytes
-        .chunks_exact(3)
-        .flat_map(|p| [p[2], p[1], p[0]])
-        .collect();
-    Ok((bgr.cols() as u32, bgr.rows() as u32, rgb))
+    let unreadable = |why: String| {
+        BuildError::Input(format!(
+            "{}: cannot be read as an image: {why}",
+            path.display()
+        ))
+    };
+    let bytes = std::fs::read(path).map_err(|e| unreadable(e.to_string()))?;
+    let rgb =
+        evsbox_vision::image_codec::decode_rgb(&bytes).map_err(|e| unreadable(e.to_string()))?;
+    Ok((rgb.width, rgb.height, rgb.pixels))
 }

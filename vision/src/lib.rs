@@ -18,6 +18,7 @@ pub mod depth;
 pub mod extrinsics;
 pub mod features;
 pub mod fusion;
+pub mod image_codec;
 pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pnp;

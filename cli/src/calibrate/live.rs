@@ -420,12 +420,8 @@ fn guidance(recent: &LiveCounts, total: LiveCounts) -> String {
 }
 
 fn write_gray(path: &Path, w: u32, h: u32, gray: &[u8]) -> anyhow::Result<()> {
-    let mat = opencv::core::Mat::new_rows_cols_with_data(h as i32, w as i32, gray)?;
-    let name = path.to_str().context("view path is not UTF-8")?;
-    if !opencv::imgcodecs::imwrite(name, &mat, &opencv::core::Vector::new())? {
-        bail!("writing {}", path.display());
-    }
-    Ok(())
+    let png = evsbox_vision::image_codec::encode_png_gray(w, h, gray)?;
+    std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

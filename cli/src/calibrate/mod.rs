@@ -77,19 +77,10 @@ struct Report<'a> {
 }
 
 fn read_gray(path: &Path) -> anyhow::Result<(u32, u32, Vec<u8>)> {
-    let name = path.to_str().context("image path is not UTF-8")?;
-    let mat = opencv::imgcodecs::imread(name, opencv::imgcodecs::IMREAD_GRAYSCALE)
-        .with_context(|| format!("reading {}", path.display()))?;
-    use opencv::prelude::*;
-    if mat.empty() {
-        bail!("{}: not an image OpenCV can read", path.display());
-    }
-    let (w, h) = (mat.cols() as u32, mat.rows() as u32);
-    let data = mat
-        .data_bytes()
-        .with_context(|| format!("{}: pixels", path.display()))?
-        .to_vec();
-    Ok((w, h, data))
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let gray = evsbox_vision::image_codec::decode_gray(&bytes)
+        .with_context(|| format!("{}: not a JPEG or PNG that can be read", path.display()))?;
+    Ok((gray.width, gray.height, gray.pixels))
 }
 
 /// The image files of `dir` (PNG, JPEG), sorted by name.

@@ -378,16 +378,15 @@ fn model_id(name: &str) -> Option<u32> {
 /// declare 30000×30000 and would take gigabytes to decode), and a truncated file (no JPEG
 /// end-of-image marker, no PNG IEND chunk), which a decoder would otherwise fill with gray.
 fn decode_gray(bytes: &[u8], max_pixels: usize) -> Result<(u32, u32, Vec<u8>), ApiError> {
-    use opencv::prelude::*;
-    let is_png = bytes.starts_with(b"\x89PNG\r\n\x1a\n");
-    let is_jpeg = bytes.starts_with(&[0xFF, 0xD8, 0xFF]);
-    if !is_png && !is_jpeg {
+    use evsbox_vision::image_codec;
+    let Some(format) = image_codec::sniff(bytes) else {
         return Err(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",
             "the image must be JPEG or PNG",
         ));
-    }
+    };
+    let is_png = format == image::ImageFormat::Png;
     let undecodable = || {
         ApiError::new(
             StatusCode::BAD_REQUEST,
@@ -409,14 +408,8 @@ fn decode_gray(bytes: &[u8], max_pixels: usize) -> Result<(u32, u32, Vec<u8>), A
             "the image is truncated (no end-of-image marker)",
         ));
     }
-    let buffer = opencv::core::Vector::<u8>::from_slice(bytes);
-    let gray = opencv::imgcodecs::imdecode(&buffer, opencv::imgcodecs::IMREAD_GRAYSCALE)
-        .map_err(|_| undecodable())?;
-    if gray.rows() <= 0 || gray.cols() <= 0 {
-        return Err(undecodable());
-    }
-    let pixels = gray.data_bytes().map_err(|_| undecodable())?.to_vec();
-    Ok((gray.cols() as u32, gray.rows() as u32, pixels))
+    let gray = image_codec::decode_gray(bytes).map_err(|_| undecodable())?;
+    Ok((gray.width, gray.height, gray.pixels))
 }
 
 /// Whether an encoded image ends as its format requires: a JPEG with its EOI marker (a few
@@ -864,7 +857,6 @@ pub fn router(state: Arc<AppState>) -> Router {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opencv::core::VectorToVec;
 
     fn png_of(width: u32, height: u32) -> Vec<u8> {
         let mut bytes = Vec::new();
@@ -894,16 +886,10 @@ mod tests {
         let whole = png_of(48, 36);
         let e = decode_gray(&whole[..whole.len() - 20], 48 * 36).unwrap_err();
         assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
-        let mut jpeg = opencv::core::Vector::<u8>::new();
-        let mat = opencv::core::Mat::new_rows_cols_with_default(
-            36,
-            48,
-            opencv::core::CV_8UC1,
-            opencv::core::Scalar::all(90.0),
-        )
-        .unwrap();
-        opencv::imgcodecs::imencode(".jpg", &mat, &mut jpeg, &opencv::core::Vector::new()).unwrap();
-        let jpeg = jpeg.to_vec();
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpeg)
+            .encode(&[90u8; 48 * 36], 48, 36, image::ExtendedColorType::L8)
+            .unwrap();
         assert_eq!(decode_gray(&jpeg, 48 * 36).unwrap().0, 48);
         let e = decode_gray(&jpeg[..jpeg.len() * 2 / 3], 48 * 36).unwrap_err();
         assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
