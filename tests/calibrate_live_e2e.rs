@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
 use evsbox_e2e::{text, Domain};
+use evsbox_evt::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
 use evsbox_sim::views::chessboard_image;
 use evsbox_vision::camera::PinholeCamera;
 
@@ -29,7 +29,7 @@ fn session(dir: &std::path::Path) {
     std::fs::create_dir_all(&rgb).unwrap();
     let (cols, rows, square) = (9u32, 6u32, 0.025);
     let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
-    let mut index = format!("{}\n", evsbox_capture::rgb::folder::INDEX_HEADER);
+    let mut index = format!("{}\n", evsbox_dataset::frames::INDEX_HEADER);
     let mut events = Vec::new();
     let mut rgb_pixels = Vec::new();
     for k in 0..45u64 {
@@ -46,8 +46,7 @@ fn session(dir: &std::path::Path) {
             rgb_pixels = gray.iter().flat_map(|&v| [v, v, v]).collect();
         }
         let name = format!("{k:06}.png");
-        evsbox_capture::rgb::folder::write_png_rgb(&rgb.join(&name), 640, 480, &rgb_pixels)
-            .unwrap();
+        evsbox_dataset::frames::write_png_rgb(&rgb.join(&name), 640, 480, &rgb_pixels).unwrap();
         let t = 10_000 + k * 100_000;
         index.push_str(&format!("{k},{},{t},5000,{name}\n", t * 1000));
         events.push(Event::Trigger(TriggerEvent {
@@ -71,7 +70,7 @@ fn session(dir: &std::path::Path) {
     }
     events.sort_by_key(|e| e.t_us());
     std::fs::write(rgb.join("frames.csv"), index).unwrap();
-    evsbox_capture::raw_file::write_events(
+    evsbox_evt::raw_file::write_events(
         &dir.join("events.raw"),
         EventFormat::Evt3,
         640,

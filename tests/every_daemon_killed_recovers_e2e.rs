@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use evsbox_cli::query::multipart_body;
 use evsbox_cli::status::{DaemonStatus, StatusReader};
-use evsbox_e2e::{free_port, issue_token, office_with_map, Domain, PATIENCE};
+use evsbox_e2e::{free_port, issue_token, shared_office_with_map, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::services::DAEMONS;
 use evsbox_sim::layout::{read_poses, ColmapCamera};
@@ -36,7 +36,7 @@ fn metric(s: &DaemonStatus, name: &str) -> f64 {
 #[test]
 fn each_killed_daemon_restarts_and_the_pipeline_recovers_within_two_seconds() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, map) = office_with_map(dir.path(), 4.0);
+    let (dataset, map) = shared_office_with_map(4.0);
     let session = dataset.join("sessions/week1");
     let tokens = dir.path().join("tokens.json");
     let token = issue_token(&tokens, "recovery-phone");

@@ -5,10 +5,7 @@
 
 use std::time::Duration;
 
-use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
-use evsbox_capture::raw_file::write_events;
-use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_FILE, INDEX_HEADER};
-use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
+use evsbox_e2e::{metric, paired_recording, wait_until, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;
@@ -21,56 +18,9 @@ const EXPOSURE: u64 = 10_000;
 fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
     let mut domain = Domain::new("pairs");
     let dir = tempfile::tempdir().unwrap();
-    let first_edge = 100_000u64;
-    let mut events = Vec::new();
-    let mut in_exposure = vec![0u64; FRAMES as usize];
-    // events run on past the last exposure so that every window is covered
-    for k in 0..(FRAMES * PERIOD / 100 + 1_000) {
-        let t = 50_000 + k * 100;
-        let frame = (t.saturating_sub(first_edge)) / PERIOD;
-        let phase = t.saturating_sub(first_edge) % PERIOD;
-        if t >= first_edge && phase < 100 && frame < FRAMES {
-            let edge = first_edge + frame * PERIOD;
-            events.push(Event::Trigger(TriggerEvent {
-                t_us: edge,
-                channel: 0,
-                edge: TriggerEdge::Rising,
-            }));
-        }
-        let n = 1 + k % 5;
-        for i in 0..n {
-            events.push(Event::Cd(CdEvent {
-                t_us: t.max(events.last().map_or(0, |e: &Event| e.t_us())),
-                x: ((k * 13 + i * 7) % 1280) as u16,
-                y: ((k * 3) % 720) as u16,
-                polarity: if i % 2 == 0 {
-                    Polarity::On
-                } else {
-                    Polarity::Off
-                },
-            }));
-        }
-        if t >= first_edge && frame < FRAMES && phase < EXPOSURE {
-            in_exposure[frame as usize] += n;
-        }
-    }
-    let raw = dir.path().join("events.raw");
-    write_events(&raw, EventFormat::Evt3, 1280, 720, &events).unwrap();
-    let frames_dir = dir.path().join("rgb");
-    std::fs::create_dir(&frames_dir).unwrap();
-    let mut index = format!("{INDEX_HEADER}\n");
-    for f in 0..FRAMES {
-        let pixels: Vec<u8> = (0..64 * 48 * 3)
-            .map(|i| ((i as u64 + f) % 251) as u8)
-            .collect();
-        write_png_rgb(&frames_dir.join(format!("{f:06}.png")), 64, 48, &pixels).unwrap();
-        index.push_str(&format!(
-            "{f},{},{},{EXPOSURE},{f:06}.png\n",
-            f * PERIOD * 1000,
-            first_edge + f * PERIOD
-        ));
-    }
-    std::fs::write(frames_dir.join(INDEX_FILE), index).unwrap();
+    let recording = paired_recording(dir.path(), FRAMES, PERIOD, EXPOSURE);
+    let (raw, frames_dir) = (&recording.raw, &recording.rgb);
+    let (first_edge, in_exposure) = (recording.first_edge_us, &recording.events_in_exposure);
     let config = domain.config_file(
         "rec.toml",
         &format!(

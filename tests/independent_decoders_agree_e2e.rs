@@ -16,11 +16,11 @@
 use std::path::Path;
 use std::process::Command;
 
-use evsbox_capture::codec::{
+use evsbox_e2e::{bin, python, text};
+use evsbox_evt::codec::{
     CdEvent, Event, EventFormat, Evt21Endianness, Polarity, TriggerEdge, TriggerEvent,
 };
-use evsbox_capture::raw_file::write_events;
-use evsbox_e2e::{bin, python, text};
+use evsbox_evt::raw_file::write_events;
 
 fn scene() -> Vec<Event> {
     let mut events = Vec::new();

@@ -1,7 +1,9 @@
-//! Promise: a SIGKILLed publisher is shown dead within 2 s; when it starts again it cleans
-//! up what the dead one left and its subscriber receives from it again.
+//! Promise: a SIGKILLed publisher is shown dead by the first status after it is gone (its
+//! process is checked, not only its heartbeat's age — a stale heartbeat alone takes
+//! `HEARTBEAT_DEAD_AFTER_MS`, which `evsbox status`'s unit tests cover); when it starts again
+//! it cleans up what the dead one left and its subscriber receives from it again.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
 use nix::sys::signal::Signal;
@@ -15,18 +17,13 @@ fn sigkilled_capture_is_dead_then_reconnects() {
         metric(&domain.status_of("preprocess"), "chunks_in") >= 100.0
     }));
 
-    let killed_at = Instant::now();
     assert_eq!(
         domain.signal_and_wait(capture, Signal::SIGKILL, Duration::from_secs(5)),
         None
     );
-    assert!(
-        wait_until(Duration::from_secs(2), || domain.status_of("capture")
-            ["alive"]
-            == false),
-        "capture not shown dead"
-    );
-    assert!(killed_at.elapsed() < Duration::from_secs(2) + Duration::from_millis(800));
+    // Reaped: the next status must say so, whatever its heartbeat's age.
+    let after_kill = domain.status_of("capture");
+    assert_eq!(after_kill["alive"], false, "{after_kill}");
 
     let before = metric(&domain.status_of("preprocess"), "chunks_in");
     let restarted = domain.spawn_daemon("capture", &[]);

@@ -103,6 +103,50 @@ pub fn office_with_map(dir: &std::path::Path, duration_s: f64) -> (PathBuf, Path
     (dataset, map)
 }
 
+/// [`office_with_map`] made once per build of the `evsbox` binary and shared by every test
+/// binary that asks for the same duration (they read it, never write it): generating and
+/// mapping the office takes longer than most tests that use it. It lives under
+/// `target/tmp/e2e-shared/`, keyed by the binary's modification time, so a rebuilt generator
+/// makes a fresh one; a lock file serializes test binaries that start at once.
+pub fn shared_office_with_map(duration_s: f64) -> (PathBuf, PathBuf) {
+    let evsbox = bin("evsbox");
+    let stamp = std::fs::metadata(&evsbox)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    let shared = evsbox
+        .parent()
+        .and_then(|debug| debug.parent())
+        .expect("target directory")
+        .join("tmp")
+        .join("e2e-shared");
+    std::fs::create_dir_all(&shared).expect("shared test data directory");
+    let lock = std::fs::File::create(shared.join("lock")).expect("lock file");
+    lock.lock().expect("lock on the shared test data");
+    let root = shared.join(format!("office-{duration_s}s-{stamp}"));
+    let (dataset, map) = (root.join("office"), root.join("office.evsmap"));
+    if !map.is_file() {
+        let partial = shared.join(format!("partial-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&partial);
+        std::fs::create_dir_all(&partial).expect("partial directory");
+        office_with_map(&partial, duration_s);
+        // Data of older builds is no use to anyone.
+        for old in std::fs::read_dir(&shared).into_iter().flatten().flatten() {
+            if old
+                .file_name()
+                .to_string_lossy()
+                .starts_with(&format!("office-{duration_s}s-"))
+            {
+                let _ = std::fs::remove_dir_all(old.path());
+            }
+        }
+        std::fs::rename(&partial, &root).expect("shared office committed");
+    }
+    drop(lock);
+    (dataset, map)
+}
+
 /// `evsbox map build` of a dataset's `reference` directory into `map`, with `extra` arguments.
 pub fn build_map(reference: &std::path::Path, map: &std::path::Path, extra: &[&str]) {
     let mut args = vec![
@@ -297,4 +341,85 @@ pub fn text(output: &Output) -> String {
         String::from_utf8_lossy(&output.stdout),
         String::from_utf8_lossy(&output.stderr)
     )
+}
+
+/// A recording in the dataset layout (`events.raw`, `rgb/frames.csv`, 64×48 RGB PNGs) made
+/// for checking frame pairs: a 1280×720 EVT3 stream with a rising trigger edge per frame,
+/// CD events every 100 µs running on past the last exposure, and the number of events that
+/// fall in each frame's exposure.
+pub struct PairedRecording {
+    /// The RAW file.
+    pub raw: PathBuf,
+    /// The RGB folder.
+    pub rgb: PathBuf,
+    /// The first frame's trigger edge (exposure start), µs.
+    pub first_edge_us: u64,
+    /// CD events in [edge, edge + exposure) of each frame.
+    pub events_in_exposure: Vec<u64>,
+}
+
+/// Writes a [`PairedRecording`] of `frames` frames, `period_us` apart, exposed `exposure_us`.
+pub fn paired_recording(
+    dir: &std::path::Path,
+    frames: u64,
+    period_us: u64,
+    exposure_us: u64,
+) -> PairedRecording {
+    use evsbox_dataset::frames::{write_png_rgb, INDEX_FILE, INDEX_HEADER};
+    use evsbox_evt::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+    let first_edge = 100_000u64;
+    let mut events = Vec::new();
+    let mut in_exposure = vec![0u64; frames as usize];
+    for k in 0..(frames * period_us / 100 + 1_000) {
+        let t = 50_000 + k * 100;
+        let frame = (t.saturating_sub(first_edge)) / period_us;
+        let phase = t.saturating_sub(first_edge) % period_us;
+        if t >= first_edge && phase < 100 && frame < frames {
+            events.push(Event::Trigger(TriggerEvent {
+                t_us: first_edge + frame * period_us,
+                channel: 0,
+                edge: TriggerEdge::Rising,
+            }));
+        }
+        let n = 1 + k % 5;
+        for i in 0..n {
+            events.push(Event::Cd(CdEvent {
+                t_us: t.max(events.last().map_or(0, |e: &Event| e.t_us())),
+                x: ((k * 13 + i * 7) % 1280) as u16,
+                y: ((k * 3) % 720) as u16,
+                polarity: if i % 2 == 0 {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                },
+            }));
+        }
+        if t >= first_edge && frame < frames && phase < exposure_us {
+            in_exposure[frame as usize] += n;
+        }
+    }
+    let raw = dir.join(evsbox_dataset::EVENTS_FILE);
+    evsbox_evt::raw_file::write_events(&raw, EventFormat::Evt3, 1280, 720, &events)
+        .expect("RAW written");
+    let rgb = dir.join(evsbox_dataset::RGB_DIR);
+    std::fs::create_dir(&rgb).expect("RGB folder");
+    let mut index = format!("{INDEX_HEADER}\n");
+    for f in 0..frames {
+        let pixels: Vec<u8> = (0..64 * 48 * 3)
+            .map(|i| ((i as u64 + f) % 251) as u8)
+            .collect();
+        write_png_rgb(&rgb.join(format!("{f:06}.png")), 64, 48, &pixels).expect("PNG written");
+        index.push_str(&format!(
+            "{f},{},{},{exposure_us},{f:06}.png\n",
+            f * period_us * 1000,
+            first_edge + f * period_us
+        ));
+    }
+    std::fs::write(rgb.join(INDEX_FILE), index).expect("index written");
+    PairedRecording {
+        raw,
+        rgb,
+        first_edge_us: first_edge,
+        events_in_exposure: in_exposure,
+    }
 }

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use evsbox_cli::query::multipart_body;
 use evsbox_e2e::{
-    bin, evsbox_ok, free_port, issue_token, office_with_map, wait_until, Domain, PATIENCE,
+    bin, evsbox_ok, free_port, issue_token, shared_office_with_map, wait_until, Domain, PATIENCE,
 };
 use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::Signal;
@@ -54,7 +54,7 @@ impl Client {
 #[test]
 fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, map) = office_with_map(dir.path(), 4.0);
+    let (dataset, map) = shared_office_with_map(4.0);
     let tokens = dir.path().join("tokens.json");
     let token = issue_token(&tokens, "phone-1");
     let revoked = issue_token(&tokens, "old-phone");

@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_e2e::{metric, office_with_map, wait_until, Domain, PATIENCE};
+use evsbox_e2e::{metric, shared_office_with_map, wait_until, Domain, PATIENCE};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
@@ -18,7 +18,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 #[test]
 fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, map) = office_with_map(dir.path(), 4.0);
+    let (dataset, map) = shared_office_with_map(4.0);
     let shm = dir.path().join("shm");
     std::fs::create_dir_all(&shm).unwrap();
     let mut domain = Domain::new("localize");

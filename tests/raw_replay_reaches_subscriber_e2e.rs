@@ -1,9 +1,9 @@
 //! Promise: the capture daemon replays a RAW recording through the real decoder and iceoryx2,
 //! and its subscriber receives every event and every frame trigger of the file.
 
-use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
-use evsbox_capture::raw_file::write_events;
 use evsbox_e2e::{metric, wait_until, Domain, PATIENCE};
+use evsbox_evt::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+use evsbox_evt::raw_file::write_events;
 
 #[test]
 fn every_event_of_a_recording_arrives() {

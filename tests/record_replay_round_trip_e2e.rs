@@ -8,10 +8,10 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use evsbox_capture::codec::{AnyDecoder, Event};
-use evsbox_capture::raw_file::RawReader;
-use evsbox_capture::rgb::folder::{read_png, INDEX_FILE};
+use evsbox_dataset::frames::{read_png, INDEX_FILE};
 use evsbox_e2e::{bin, synthetic_week, text, Domain, PATIENCE};
+use evsbox_evt::codec::{AnyDecoder, Event};
+use evsbox_evt::raw_file::RawReader;
 
 fn events_of(path: &Path) -> Vec<Event> {
     let mut reader = RawReader::open(path).unwrap();

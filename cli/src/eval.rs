@@ -14,13 +14,15 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use evsbox_capture::codec::{AnyDecoder, EventSink, Polarity, TriggerEdge};
-use evsbox_capture::raw_file::RawReader;
+use evsbox_dataset::frames::INDEX_FILE;
+use evsbox_dataset::{EVENTS_FILE, RGB_DIR};
 use evsbox_depth::geometric::{GeometricDepth, GeometricSettings};
 use evsbox_depth::stage::{DepthStage, StageSettings};
-use evsbox_preprocess::event_image::EventImage;
-use evsbox_preprocess::frame_pair::build_payload;
-use evsbox_preprocess::WindowMode;
+use evsbox_evt::codec::{AnyDecoder, EventSink, Polarity, TriggerEdge};
+use evsbox_evt::raw_file::RawReader;
+use evsbox_preprocess::event_window::EventWindow;
+use evsbox_preprocess::step::{Preprocessor, RgbIn};
+use evsbox_preprocess::PreprocessConfig;
 use evsbox_schemas::capture_to_preprocess::{PackedEvent, PixelFormat};
 use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
 use evsbox_sim::layout::read_manifest;
@@ -110,12 +112,9 @@ pub enum EvalError {
 /// How the stages are set up (the daemons' config sections).
 #[derive(Debug, Clone)]
 pub struct EvalSettings {
-    /// `[preprocess] window`.
-    pub window: WindowMode,
-    /// `[preprocess] window_us`.
-    pub window_us: u64,
-    /// `[preprocess] blur_kernel`.
-    pub blur_kernel: u32,
+    /// `[preprocess]`, whole: window, blur, resize and the event camera's calibration shape
+    /// the pairs exactly as the daemon's.
+    pub preprocess: PreprocessConfig,
     /// The tracker's detector.
     pub detector: DetectorConfig,
     /// The tracker's multi-object tracking.
@@ -141,9 +140,7 @@ impl Default for EvalSettings {
     /// The shipped defaults of `config/evsbox.toml`.
     fn default() -> Self {
         Self {
-            window: WindowMode::Trailing,
-            window_us: 33_333,
-            blur_kernel: 5,
+            preprocess: PreprocessConfig::default(),
             detector: DetectorConfig::default(),
             tracking: TrackingConfig::default(),
             rgb_confirm: Some(ConfirmSettings::default()),
@@ -282,6 +279,49 @@ fn read_events(raw: &Path) -> Result<(usize, usize, Vec<PackedEvent>), EvalError
     Ok((w, h, events.0))
 }
 
+/// What [`frame_pairs`] hands each pair to: its header and payload.
+pub type PairVisitor<'a> = dyn FnMut(&FramePairHeader, &[u8]) -> Result<(), EvalError> + 'a;
+
+/// The FramePairs of a recorded session (`events.raw` and `rgb/`), in frame order, built by
+/// the preprocess daemon's own step ([`Preprocessor`]) with `preprocess`: what the daemons
+/// would publish for it, byte for byte, given every event in time.
+pub fn frame_pairs(
+    dir: &Path,
+    preprocess: &PreprocessConfig,
+    visit: &mut PairVisitor<'_>,
+) -> Result<(), EvalError> {
+    let rgb_dir = dir.join(RGB_DIR);
+    let (w, h, events) = read_events(&dir.join(EVENTS_FILE))?;
+    let frames = read_frames(&rgb_dir.join(INDEX_FILE))?;
+    let mut preprocessor = Preprocessor::new(preprocess)
+        .map_err(|e| file_error(Path::new(&preprocess.calibration_file), e))?;
+    // The whole session as one chunk from time 0, as capture would have published it over
+    // the session (the daemon's history bound only drops what no later frame needs).
+    let mut window = EventWindow::new(u64::MAX / 4);
+    window.push(0, events.last().map_or(0, |e| e.dt_us as u64), &events);
+    drop(events);
+    let mut header = FramePairHeader::zeroed();
+    let mut payload = Vec::new();
+    for frame in &frames {
+        let png = rgb_dir.join(&frame.file);
+        let (rw, rh, rgb) =
+            evsbox_mapserver::static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
+        let span = preprocessor.window_of(frame.exposure_start_us, frame.exposure_us);
+        let rgb = RgbIn {
+            frame_id: frame.id,
+            width: rw as usize,
+            height: rh as usize,
+            format: PixelFormat::Rgb8,
+            pixels: &rgb,
+        };
+        preprocessor
+            .pair(rgb, span, true, (w, h), &window, &mut header, &mut payload)
+            .map_err(|e| file_error(&png, e))?;
+        visit(&header, &payload)?;
+    }
+    Ok(())
+}
+
 /// Scores one session directory.
 pub fn evaluate_session(
     name: &str,
@@ -301,8 +341,6 @@ pub fn evaluate_session_collecting(
     settings: &EvalSettings,
     collect: &mut dyn FnMut(u64, &[evsbox_schemas::depth_to_mapserver::DynamicFeature]),
 ) -> Result<SessionScore, EvalError> {
-    let (w, h, events) = read_events(&dir.join("events.raw"))?;
-    let frames = read_frames(&dir.join("rgb/frames.csv"))?;
     let (truth, dont_care, solids) = read_truth(&dir.join("gt/objects.csv"))?;
     let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
     if let Some(confirm) = settings.rgb_confirm {
@@ -319,50 +357,27 @@ pub fn evaluate_session_collecting(
         ..SessionScore::default()
     };
     let mut last_id: HashMap<u32, u64> = HashMap::new();
-    let mut image = EventImage::new(w, h);
-    let mut payload = Vec::new();
-    for frame in &frames {
-        let (begin, end) = settings.window.window(
-            frame.exposure_start_us,
-            frame.exposure_us,
-            settings.window_us,
-        );
-        image.clear();
-        image.accumulate(0, &events, begin, end);
-        image.finish_blurred(settings.blur_kernel as usize);
-        let png = dir.join("rgb").join(&frame.file);
-        let (rw, rh, rgb) =
-            evsbox_mapserver::static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
-        let mut header = FramePairHeader::zeroed();
-        header.frame_id = frame.id;
-        header.window_begin_us = begin;
-        header.window_end_us = end;
-        header.blur_kernel = settings.blur_kernel;
-        header.complete = 1;
-        build_payload(
-            &rgb,
-            rw as usize,
-            rh as usize,
-            PixelFormat::Rgb8,
-            &image,
-            &mut header,
-            &mut payload,
-        );
+    frame_pairs(dir, &settings.preprocess, &mut |header, payload| {
+        let frame_id = header.frame_id;
+        let in_frame = |e: String| EvalError::File {
+            path: dir.display().to_string(),
+            message: format!("frame {frame_id}: {e}"),
+        };
         let published = tracker
-            .process(&header, &payload)
-            .map_err(|e| file_error(&png, e))?;
+            .process(header, payload)
+            .map_err(|e| in_frame(e.to_string()))?;
         depth
-            .on_pair(&header, &payload)
-            .map_err(|e| file_error(&png, e))?;
+            .on_pair(header, payload)
+            .map_err(|e| in_frame(e.to_string()))?;
         let dynamic = depth
             .on_tracks(&published)
-            .map_err(|e| file_error(&png, e))?;
+            .map_err(|e| in_frame(e.to_string()))?;
         collect(dynamic.header.t_us, &dynamic.features);
-        if frame.id < WARM_UP_FRAMES {
-            continue;
+        if frame_id < WARM_UP_FRAMES {
+            return Ok(());
         }
         score.frames += 1;
-        let people = solids.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]);
+        let people = solids.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]);
         let centre = Point3::from(world_from_rgb.translation.vector);
         for f in &dynamic.features {
             score.dynamic_features += 1;
@@ -387,7 +402,7 @@ pub fn evaluate_session_collecting(
             })
             .collect();
         let mut matched = vec![false; tracks.len()];
-        for (object, b) in truth.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]) {
+        for (object, b) in truth.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]) {
             let best = tracks
                 .iter()
                 .enumerate()
@@ -405,13 +420,14 @@ pub fn evaluate_session_collecting(
                 _ => score.false_negatives += 1,
             }
         }
-        let small = dont_care.get(&frame.id).map(Vec::as_slice).unwrap_or(&[]);
+        let small = dont_care.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]);
         score.false_positives += tracks
             .iter()
             .zip(&matched)
             .filter(|(t, m)| !**m && !small.iter().any(|b| t.1.iou(b) >= 0.5))
             .count() as u64;
-    }
+        Ok(())
+    })?;
     let (tp, fp, fn_) = (
         score.true_positives as f64,
         score.false_positives as f64,

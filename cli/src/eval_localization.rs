@@ -56,19 +56,6 @@ pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
     }
 }
 
-/// Parses `static,cvpo,…`.
-pub fn parse_methods(list: &str) -> anyhow::Result<Vec<Method>> {
-    list.split(',')
-        .map(|m| match m.trim() {
-            "static" => Ok(Method::Static),
-            "direct" => Ok(Method::Direct),
-            "cvpo" => Ok(Method::Cvpo),
-            "joint" => Ok(Method::Joint),
-            other => bail!("unknown method `{other}` (static, direct, cvpo, joint)"),
-        })
-        .collect()
-}
-
 fn method_name(m: Method) -> &'static str {
     match m {
         Method::Static => "static",
@@ -282,8 +269,7 @@ fn dynamic_affinity(
     {
         return String::new();
     }
-    let hamming =
-        |a: &[u8], b: &[u8]| -> u32 { a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum() };
+    let hamming = evsbox_vision::features::hamming_bits;
     let pixel_distance = |k: usize, uv: &nalgebra::Point2<f64>| {
         let kp = &features.keypoints[k];
         ((kp.x as f64 - uv.x).powi(2) + (kp.y as f64 - uv.y).powi(2)).sqrt()

@@ -7,12 +7,11 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use evsbox_capture::codec::{
-    AnyEncoder, CountingSink, EncodeError, Event, EventFormat, EventSink, Evt21Endianness,
-    Polarity, TriggerEdge,
+use evsbox_evt::codec::{
+    AnyEncoder, CountingSink, EncodeError, Event, EventFormat, EventSink, Polarity, TriggerEdge,
 };
-use evsbox_capture::event_file::{EventFile, EventFileError};
-use evsbox_capture::raw_file::{RawFileError, RawHeader, RawWriter};
+use evsbox_evt::event_file::{EventFile, EventFileError};
+use evsbox_evt::raw_file::{RawFileError, RawHeader, RawWriter};
 use serde::Serialize;
 
 use crate::progress::Progress;
@@ -176,19 +175,6 @@ pub fn export(path: &Path, cd_csv: &Path, trigger_csv: &Path) -> Result<u64, Eve
     Ok(file.decode_errors())
 }
 
-/// Parses a `--format` value.
-pub fn parse_format(name: &str) -> Result<EventFormat, EventsError> {
-    match name {
-        "evt2" => Ok(EventFormat::Evt2),
-        "evt21" => Ok(EventFormat::Evt21(Evt21Endianness::Legacy)),
-        "evt21-little" => Ok(EventFormat::Evt21(Evt21Endianness::Little)),
-        "evt3" => Ok(EventFormat::Evt3),
-        other => Err(EventsError::Usage(format!(
-            "unknown format {other:?}: use evt2, evt21 (legacy byte order), evt21-little or evt3"
-        ))),
-    }
-}
-
 /// Re-encodes `input` into `output` in `format`, keeping the header's other keys. Returns the
 /// input's decode errors (events inside corrupt words are lost, the rest converted).
 pub fn convert(input: &Path, output: &Path, format: EventFormat) -> Result<u64, EventsError> {
@@ -199,14 +185,11 @@ pub fn convert(input: &Path, output: &Path, format: EventFormat) -> Result<u64, 
         .unwrap_or_else(|| RawHeader::new(format, file.width, file.height));
     header.format = format;
     header.sync_format_keys();
-    header.set(
-        "evsbox_version",
-        evsbox_capture::raw_file::RECORDING_VERSION,
-    );
+    header.set("evsbox_version", evsbox_evt::raw_file::RECORDING_VERSION);
     let mut writer = RawWriter::create(output, &header)?;
     let mut encoder = match format {
         EventFormat::Evt3 => {
-            AnyEncoder::Evt3(evsbox_capture::codec::evt3::Evt3Encoder::new(file.width))
+            AnyEncoder::Evt3(evsbox_evt::codec::evt3::Evt3Encoder::new(file.width))
         }
         f => AnyEncoder::new(f),
     };

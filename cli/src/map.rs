@@ -48,28 +48,17 @@ pub fn show(map_path: &Path) -> anyhow::Result<MapInfo> {
 }
 
 pub(crate) fn pinhole_of(camera: &ColmapCamera, path: &Path) -> anyhow::Result<PinholeCamera> {
-    let p = &camera.params;
-    let cam = match (camera.model.as_str(), p.len()) {
-        ("PINHOLE", 4) => PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3]),
-        ("OPENCV", 8) => PinholeCamera {
-            distortion: [p[4], p[5], p[6], p[7], 0.0],
-            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
-        },
-        ("OPENCV_FISHEYE", 8) => PinholeCamera {
-            distortion: [p[4], p[5], p[6], p[7], 0.0],
-            model: evsbox_vision::camera::LensModel::KannalaBrandt,
-            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
-        },
-        ("FULL_OPENCV", 12) => PinholeCamera {
-            distortion: [p[4], p[5], p[6], p[7], p[8]],
-            ..PinholeCamera::ideal(camera.width, camera.height, p[0], p[1], p[2], p[3])
-        },
-        (model, n) => bail!(
-            "{}: camera model {model} with {n} parameters is not supported for building; use PINHOLE, OPENCV, OPENCV_FISHEYE or FULL_OPENCV",
-            path.display()
-        ),
-    };
-    Ok(cam)
+    use evsbox_vision::colmap_camera::{camera_from_colmap, model_by_name, CONVERTIBLE};
+    let model = model_by_name(&camera.model).with_context(|| {
+        format!(
+            "{}: unknown camera model {}; use one of {}",
+            path.display(),
+            camera.model,
+            CONVERTIBLE.join(", ")
+        )
+    })?;
+    camera_from_colmap(model, camera.width, camera.height, &camera.params)
+        .with_context(|| format!("{}: camera", path.display()))
 }
 
 /// `evsbox map build --images DIR --poses FILE [--camera FILE] --out MAP`.

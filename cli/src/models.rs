@@ -305,7 +305,8 @@ pub fn install(
             std::fs::remove_dir_all(&target)
                 .map_err(|e| step("replacing the old model")(e.to_string()))?;
         }
-        std::fs::rename(&partial, &target).map_err(|e| step("installing")(e.to_string()))?;
+        evsbox_dataset::durable::commit_rename(&partial, &target)
+            .map_err(|e| step("installing")(e.to_string()))?;
         Ok(manifest)
     })();
     if result.is_err() {

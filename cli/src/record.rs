@@ -17,10 +17,10 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use evsbox_capture::codec::evt3::Evt3Encoder;
-use evsbox_capture::codec::{AnyEncoder, CdEvent, Event, EventFormat, TriggerEvent};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
-use evsbox_capture::rgb::folder::{write_png, INDEX_FILE, INDEX_HEADER};
+use evsbox_dataset::frames::{write_png, Channels, INDEX_FILE, INDEX_HEADER};
+use evsbox_evt::codec::evt3::Evt3Encoder;
+use evsbox_evt::codec::{AnyEncoder, CdEvent, Event, EventFormat, TriggerEvent};
+use evsbox_evt::raw_file::{RawHeader, RawWriter};
 use evsbox_schemas::capture_to_preprocess::{
     EventChunkHeader, EventKind, PackedEvent, PairingState, PixelFormat, RgbFrameHeader,
 };
@@ -98,10 +98,10 @@ pub enum RecordError {
     },
     /// Writing the event file failed.
     #[error("events: {0}")]
-    Raw(#[from] evsbox_capture::raw_file::RawFileError),
+    Raw(#[from] evsbox_evt::raw_file::RawFileError),
     /// Encoding events failed.
     #[error("events: {0}")]
-    Encode(#[from] evsbox_capture::codec::EncodeError),
+    Encode(#[from] evsbox_evt::codec::EncodeError),
     /// Not a recording, or a newer one.
     #[error("{path}: {message}")]
     Manifest {
@@ -123,7 +123,7 @@ struct FrameJob {
     file: PathBuf,
     width: u32,
     height: u32,
-    color: png::ColorType,
+    color: Channels,
     pixels: Vec<u8>,
 }
 
@@ -154,7 +154,7 @@ impl Recorder {
         if partial.exists() {
             std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
         }
-        std::fs::create_dir_all(partial.join("rgb")).map_err(io(&partial))?;
+        std::fs::create_dir_all(partial.join(evsbox_dataset::RGB_DIR)).map_err(io(&partial))?;
         let (sender, receiver) = mpsc::sync_channel::<FrameJob>(FRAME_QUEUE);
         let receiver = std::sync::Arc::new(std::sync::Mutex::new(receiver));
         let writers = (0..PNG_WRITERS)
@@ -192,7 +192,7 @@ impl Recorder {
             manifest: RecordingManifest {
                 format: "evsbox-recording".into(),
                 version: RECORDING_VERSION,
-                events: "events.raw".into(),
+                events: evsbox_dataset::EVENTS_FILE.into(),
                 ..RecordingManifest::default()
             },
         })
@@ -205,7 +205,7 @@ impl Recorder {
         events: &[PackedEvent],
     ) -> Result<(), RecordError> {
         if self.raw.is_none() {
-            let path = self.partial.join("events.raw");
+            let path = self.partial.join(evsbox_dataset::EVENTS_FILE);
             let mut raw_header = RawHeader::new(EventFormat::Evt3, header.width, header.height);
             raw_header.set("evsbox_recorded_by", "evsbox record");
             let writer = RawWriter::create(&path, &raw_header)?;
@@ -250,8 +250,8 @@ impl Recorder {
     pub fn on_frame(&mut self, header: &RgbFrameHeader, pixels: &[u8]) {
         let format = PixelFormat::from_u32(header.pixel_format);
         let (color, channels) = match format {
-            Some(PixelFormat::Rgb8) | Some(PixelFormat::Bgr8) => (png::ColorType::Rgb, 3),
-            Some(PixelFormat::Mono8) => (png::ColorType::Grayscale, 1),
+            Some(PixelFormat::Rgb8) | Some(PixelFormat::Bgr8) => (Channels::Rgb, 3),
+            Some(PixelFormat::Mono8) => (Channels::Gray, 1),
             _ => {
                 self.manifest.unsupported_frames += 1;
                 return;
@@ -275,7 +275,7 @@ impl Recorder {
         }
         let name = format!("{:06}.png", header.frame_id);
         let job = FrameJob {
-            file: self.partial.join("rgb").join(&name),
+            file: self.partial.join(evsbox_dataset::RGB_DIR).join(&name),
             width: header.width,
             height: header.height,
             color,
@@ -314,16 +314,16 @@ impl Recorder {
             Some((writer, _)) => writer.finish()?,
             None => {
                 // No event came: still a valid (empty) RAW file, so that replay says so.
-                let path = self.partial.join("events.raw");
+                let path = self.partial.join(evsbox_dataset::EVENTS_FILE);
                 RawWriter::create(&path, &RawHeader::new(EventFormat::Evt3, 0, 0))?.finish()?;
             }
         }
         if self.manifest.rgb_frames > 0 {
-            let index = self.partial.join("rgb").join(INDEX_FILE);
+            let index = self.partial.join(evsbox_dataset::RGB_DIR).join(INDEX_FILE);
             std::fs::write(&index, &self.index).map_err(io(&index))?;
-            self.manifest.rgb = "rgb".into();
+            self.manifest.rgb = evsbox_dataset::RGB_DIR.into();
         } else {
-            let _ = std::fs::remove_dir(self.partial.join("rgb"));
+            let _ = std::fs::remove_dir(self.partial.join(evsbox_dataset::RGB_DIR));
         }
         self.manifest.missed_chunks = missed_chunks;
         self.manifest.missed_frames = missed_frames;
@@ -334,10 +334,7 @@ impl Recorder {
         std::fs::File::open(&manifest_path)
             .and_then(|f| f.sync_all())
             .map_err(io(&manifest_path))?;
-        std::fs::rename(&self.partial, &self.out).map_err(io(&self.out))?;
-        if let Some(parent) = self.out.parent() {
-            let _ = std::fs::File::open(parent).and_then(|d| d.sync_all());
-        }
+        evsbox_dataset::durable::commit_rename(&self.partial, &self.out).map_err(io(&self.out))?;
         Ok(self.manifest.clone())
     }
 }
@@ -483,8 +480,8 @@ pub fn replay_overlay(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use evsbox_capture::codec::{AnyDecoder, Polarity};
-    use evsbox_capture::raw_file::RawReader;
+    use evsbox_evt::codec::{AnyDecoder, Polarity};
+    use evsbox_evt::raw_file::RawReader;
     use evsbox_schemas::capture_to_preprocess::{Polarity as P, TriggerEdge as E};
 
     fn chunk(base: u64, events: &[PackedEvent]) -> EventChunkHeader {
@@ -566,9 +563,9 @@ mod tests {
             index,
             format!("{INDEX_HEADER}\n7,123,1005,900,000007.png\n")
         );
-        let (w, h, format, data) =
-            evsbox_capture::rgb::folder::read_png(&out.join("rgb/000007.png")).unwrap();
-        assert_eq!((w, h, format), (2, 2, PixelFormat::Rgb8));
+        let (w, h, channels, data) =
+            evsbox_dataset::frames::read_png(&out.join("rgb/000007.png")).unwrap();
+        assert_eq!((w, h, channels), (2, 2, Channels::Rgb));
         assert_eq!(
             data,
             vec![3, 2, 1, 6, 5, 4, 9, 8, 7, 12, 11, 10],

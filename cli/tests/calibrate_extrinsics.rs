@@ -6,8 +6,8 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
-use evsbox_capture::codec::EventFormat;
 use evsbox_cli::calibrate::extrinsics::{extrinsics, WorldTag, WorldTags};
+use evsbox_evt::codec::EventFormat;
 use evsbox_sim::render::Rays;
 use evsbox_sim::views::{tags_image, ShownTag};
 use evsbox_vision::apriltag::tag_cells;
@@ -152,7 +152,7 @@ fn recording(dir: &std::path::Path, t: &Truth) -> Vec<WorldTag> {
     }
     std::fs::write(dir.join("rgb").join("frames.csv"), index).unwrap();
     events.sort_by_key(|e| e.t_us());
-    evsbox_capture::raw_file::write_events(
+    evsbox_evt::raw_file::write_events(
         &dir.join("events.raw"),
         EventFormat::Evt3,
         ew as u16,

@@ -13,7 +13,7 @@ use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
 use evsbox_vision::calibration::{ExtrinsicsFile, IntrinsicsFile, StoredPose};
 
 fn write_rgb_png(path: &std::path::Path, w: u32, h: u32, rgb: &[u8]) {
-    evsbox_capture::rgb::folder::write_png_rgb(path, w, h, rgb).unwrap();
+    evsbox_dataset::frames::write_png_rgb(path, w, h, rgb).unwrap();
 }
 
 fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {

@@ -328,7 +328,7 @@ fn real_photos_agree_with_opencvs_own_calibration() {
 /// event camera with known intrinsics: at every blink the black squares' pixels fire (ON when
 /// they turn white, OFF back), plus background noise.
 fn blinking_recording(path: &std::path::Path, camera: &PinholeCamera) {
-    use evsbox_capture::codec::EventFormat;
+    use evsbox_evt::codec::EventFormat;
     let (cols, rows, square) = (9u32, 6u32, 0.03);
     let centre = Vector3::new(4.0 * square, 2.5 * square, 0.0);
     let (w, h) = (camera.width as usize, camera.height as usize);
@@ -355,7 +355,7 @@ fn blinking_recording(path: &std::path::Path, camera: &PinholeCamera) {
         ));
     }
     events.sort_by_key(|e| e.t_us());
-    evsbox_capture::raw_file::write_events(path, EventFormat::Evt3, w as u16, h as u16, &events)
+    evsbox_evt::raw_file::write_events(path, EventFormat::Evt3, w as u16, h as u16, &events)
         .unwrap();
 }
 

@@ -7,7 +7,8 @@
 //! features yet, so `cvpo` falls back to the static estimate; the bounds hold today's level.
 
 use evsbox_cli::eval::EvalSettings;
-use evsbox_cli::eval_localization::{errors, evaluate, parse_methods, parse_prior_sigmas};
+use evsbox_cli::eval_localization::{errors, evaluate, parse_prior_sigmas};
+use evsbox_optimizer::Method;
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -30,7 +31,7 @@ fn phone_queries_are_localized_and_scored() {
         &mut |_, _, _| {},
     )
     .unwrap();
-    let methods = parse_methods("static,cvpo,joint").unwrap();
+    let methods = [Method::Static, Method::Cvpo, Method::Joint];
     let rows = evaluate(
         &out,
         None,
@@ -52,7 +53,6 @@ fn phone_queries_are_localized_and_scored() {
         j.ape_m.unwrap() <= s.ape_m.unwrap() + 0.01,
         "{j:?} vs {s:?}"
     );
-    assert!(parse_methods("static,warp").is_err());
 
     // With the queries' drifting priors (σ 0.3 m, 3°), every right answer of this daytime
     // session is admitted: a prior read in the wrong convention, or a gate too tight, would
@@ -61,7 +61,7 @@ fn phone_queries_are_localized_and_scored() {
         prior: Some(parse_prior_sigmas("0.3,3").unwrap()),
         ..EvalSettings::default()
     };
-    let static_only = parse_methods("static").unwrap();
+    let static_only = [Method::Static];
     let gated = evaluate(&out, None, &static_only, &with_prior, &Default::default()).unwrap();
     assert!(gated[0].localized >= s.localized, "{:?} vs {s:?}", gated[0]);
     assert!(

@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use evsbox_capture::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
-use evsbox_capture::raw_file::write_events;
+use evsbox_evt::codec::{CdEvent, Event, EventFormat, Polarity, TriggerEdge, TriggerEvent};
+use evsbox_evt::raw_file::write_events;
 
 fn evsbox(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_evsbox"))
@@ -222,5 +222,9 @@ fn bad_inputs_get_clear_errors() {
         "evt4",
     ]);
     assert!(!ok);
-    assert!(err.contains("unknown format"), "{err}");
+    assert!(err.contains("invalid value 'evt4'"), "{err}");
+    assert!(
+        err.contains("evt21-little"),
+        "the formats are listed: {err}"
+    );
 }

@@ -2,7 +2,7 @@
 //! CD event must lie inside the sensor. Run: `cargo fuzz run decode_any_format` (nightly).
 #![no_main]
 
-use evsbox_capture::codec::{AnyDecoder, Event, EventFormat, Evt21Endianness};
+use evsbox_evt::codec::{AnyDecoder, Event, EventFormat, Evt21Endianness};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -1,7 +1,7 @@
 //! RAW header parsing on arbitrary bytes: an error or a header, never a panic.
 #![no_main]
 
-use evsbox_capture::raw_file::RawHeader;
+use evsbox_evt::raw_file::RawHeader;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -9,13 +9,13 @@
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use evsbox_capture::codec::{AnyDecoder, EventFormat, EventSink, Polarity, TriggerEdge};
 use evsbox_capture::pairing::{FrameStamp, Pairer, Pairing, PairingConfig, PairingStats};
 use evsbox_capture::rgb::live::LiveRgb;
 use evsbox_capture::rgb::u3v::{U3vSettings, U3vSource};
 use evsbox_capture::rgb::v4l2::V4l2Source;
 use evsbox_capture::rgb::RgbSource;
 use evsbox_capture::usb::live::{LiveConfig, LiveSource};
+use evsbox_evt::codec::{AnyDecoder, EventFormat, EventSink, Polarity, TriggerEdge};
 
 use crate::simulation::{FrameTiming, Measurement};
 

@@ -7,23 +7,8 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use crate::message_header::MessageHeader;
 
-/// Polarity of a contrast-detection (CD) event.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Polarity {
-    /// Brightness decreased.
-    Off,
-    /// Brightness increased.
-    On,
-}
-
-/// Edge of an external-trigger event.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum TriggerEdge {
-    /// Falling edge (value 0 on the wire).
-    Falling,
-    /// Rising edge (value 1 on the wire).
-    Rising,
-}
+// The event vocabulary is owned by the codecs' crate; the wire format reuses it.
+pub use evsbox_evt::{Polarity, TriggerEdge};
 
 /// What a [`PackedEvent`] is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -9,16 +9,6 @@ use crate::message_header::MessageHeader;
 /// Largest descriptor in bytes (XFeat: 64 × f32).
 pub const MAX_DESCRIPTOR_BYTES: usize = 256;
 
-/// Descriptor family; a map and a query of different kinds cannot be matched.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u32)]
-pub enum DescriptorKind {
-    /// ORB, 32 bytes binary (Hamming).
-    Orb = 1,
-    /// XFeat, 64 × f32 L2-normalized.
-    XFeat = 2,
-}
-
 /// One feature on a moving object, back-projected into the map frame.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
@@ -34,7 +24,9 @@ pub struct DynamicFeature {
     pub pixel: [f32; 2],
     /// Bytes of `descriptor` in use.
     pub descriptor_len: u32,
-    /// [`DescriptorKind`] as u32.
+    /// The descriptor family as u32, the values of `evsbox_vision::features::DescriptorKind`
+    /// (1 ORB, 32 bytes binary; 2 XFeat, 64 × f32 L2-normalized): the wire keeps the number,
+    /// the vision crate owns its meaning.
     pub descriptor_kind: u32,
     /// Descriptor bytes.
     pub descriptor: [u8; MAX_DESCRIPTOR_BYTES],
@@ -52,7 +44,7 @@ pub struct DynamicFeaturesHeader {
     pub t_us: u64,
     /// Features in the payload.
     pub count: u32,
-    /// [`DescriptorKind`] of all of them.
+    /// Descriptor family of all of them (`evsbox_vision::features::DescriptorKind` values).
     pub descriptor_kind: u32,
 }
 

@@ -12,29 +12,62 @@ use crate::message_header::MessageHeader;
 /// Largest query image the gateway forwards, in pixels (4032 × 3024, a 12 MP phone).
 pub const MAX_QUERY_PIXELS: usize = 4032 * 3024;
 
-/// COLMAP camera model ids (the numbers COLMAP writes in cameras.bin).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The localization method a query asks for, as it goes on the wire (`method`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u32)]
-pub enum CameraModelId {
-    /// f, cx, cy
-    SimplePinhole = 0,
-    /// fx, fy, cx, cy
-    Pinhole = 1,
-    /// f, cx, cy, k
-    SimpleRadial = 2,
-    /// f, cx, cy, k1, k2
-    Radial = 3,
-    /// fx, fy, cx, cy, k1, k2, p1, p2
-    OpenCv = 4,
-    /// fx, fy, cx, cy, k1, k2, k3, k4
-    OpenCvFisheye = 5,
+pub enum MethodId {
+    /// The optimizer's configured default (`[optimizer] method`).
+    Default = 0,
+    /// The static map only.
+    Static = 1,
+    /// DirectEVS-like: one PnP over static and dynamic points alike.
+    Direct = 2,
+    /// Cross-view pose optimization (paper eq. 8–10).
+    Cvpo = 3,
+    /// One covariance-weighted refinement over both layers' inliers.
+    Joint = 4,
+}
+
+impl MethodId {
+    /// The methods a phone may name, in the order of the API's documentation.
+    pub const NAMED: [MethodId; 4] = [Self::Static, Self::Direct, Self::Cvpo, Self::Joint];
+
+    /// The API's name (`static`, `direct`, `cvpo`, `joint`; `default` for 0).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Default => "default",
+            Self::Static => "static",
+            Self::Direct => "direct",
+            Self::Cvpo => "cvpo",
+            Self::Joint => "joint",
+        }
+    }
+
+    /// The method of an API name (not `default`: leaving it out asks for that).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::NAMED.into_iter().find(|m| m.name() == name)
+    }
+
+    /// The method of a wire value.
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::Default]
+            .into_iter()
+            .chain(Self::NAMED)
+            .find(|m| *m as u32 == value)
+    }
+
+    /// The API names of [`MethodId::NAMED`].
+    pub fn names() -> [&'static str; 4] {
+        Self::NAMED.map(Self::name)
+    }
 }
 
 /// Intrinsics of the query camera.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
 pub struct QueryCamera {
-    /// [`CameraModelId`] as u32.
+    /// COLMAP camera model id (the number COLMAP writes in cameras.bin; the table is
+    /// `evsbox_vision::colmap_camera::CAMERA_MODELS`).
     pub model: u32,
     /// Image size.
     pub width: u32,
@@ -78,7 +111,7 @@ pub struct LocalizeRequestHeader {
     pub camera: QueryCamera,
     /// Optional prior.
     pub prior: PosePrior,
-    /// Method to run: 0 configured default, 1 static only, 2 direct, 3 CVPO.
+    /// [`MethodId`] as u32: 0 configured default, 1 static, 2 direct, 3 CVPO, 4 joint.
     pub method: u32,
     /// Padding; zero.
     pub reserved: u32,

@@ -63,7 +63,7 @@ pub struct MapPoint {
     pub layer: u32,
     /// Track id for dynamic points, 0 otherwise.
     pub track_id: u64,
-    /// [`crate::depth_to_mapserver::DescriptorKind`] as u32.
+    /// The descriptor family as u32 (values of `evsbox_vision::features::DescriptorKind`).
     pub descriptor_kind: u32,
     /// Bytes of `descriptor` in use.
     pub descriptor_len: u32,

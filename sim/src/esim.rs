@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, Poisson};
 use serde::{Deserialize, Serialize};
 
-use evsbox_capture::codec::{CdEvent, Polarity};
+use evsbox_evt::codec::{CdEvent, Polarity};
 
 /// Sensor parameters of the simulated event camera.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -4,7 +4,6 @@
 //!
 //! Owns: file names, column names and their conventions. Never: generation.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Isometry3;
@@ -111,27 +110,11 @@ pub struct ColmapCamera {
 }
 
 impl ColmapCamera {
-    /// The OPENCV model of `camera` (k3 must be zero; FULL_OPENCV otherwise).
+    /// The COLMAP model of `camera` (`evsbox_vision::colmap_camera::colmap_from_camera`).
     pub fn from_pinhole(camera: &PinholeCamera) -> Self {
-        let [k1, k2, p1, p2, k3] = camera.distortion;
-        let (model, mut params) = if k3 == 0.0 {
-            (
-                "OPENCV",
-                vec![camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2],
-            )
-        } else {
-            (
-                "FULL_OPENCV",
-                vec![
-                    camera.fx, camera.fy, camera.cx, camera.cy, k1, k2, p1, p2, k3,
-                ],
-            )
-        };
-        if model == "FULL_OPENCV" {
-            params.extend([0.0, 0.0, 0.0]);
-        }
+        let (model, params) = evsbox_vision::colmap_camera::colmap_from_camera(camera);
         Self {
-            model: model.to_string(),
+            model: model.name.to_string(),
             width: camera.width,
             height: camera.height,
             params,
@@ -358,21 +341,7 @@ pub fn read_manifest(dir: &Path) -> Result<DatasetManifest, LayoutError> {
     Ok(manifest)
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory, fsync and rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
-}
+pub use evsbox_dataset::durable::write_atomic;
 
 /// Writes `value` as pretty JSON, atomically.
 pub fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {

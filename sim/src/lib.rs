@@ -18,6 +18,7 @@ pub mod rig;
 pub mod rng;
 pub mod session;
 pub mod solid;
+pub mod spec;
 pub mod texture;
 pub mod venue;
 pub mod views;

@@ -14,12 +14,11 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use evsbox_capture::codec::evt3::Evt3Encoder;
-use evsbox_capture::codec::{Event, EventFormat, TriggerEdge, TriggerEvent};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
-use evsbox_capture::rgb::folder::{write_png_rgb, INDEX_HEADER};
+use evsbox_dataset::frames::{write_png_rgb, INDEX_HEADER};
+use evsbox_evt::codec::evt3::Evt3Encoder;
+use evsbox_evt::codec::{Event, EventFormat, TriggerEdge, TriggerEvent};
+use evsbox_evt::raw_file::{RawHeader, RawWriter};
 
-use crate::dataset::{QualitySettings, SessionSpec, SimError};
 use crate::esim::{log_intensity, EsimConfig, EventSimulator};
 use crate::exposure::{auto_exposure, develop};
 use crate::layout::{
@@ -30,6 +29,7 @@ use crate::render::{render, Layer, Overlay, Rays, Shot};
 use crate::rig::{phone_camera, BoxRig};
 use crate::rng::stream;
 use crate::solid::Solid;
+use crate::spec::{QualitySettings, SessionSpec, SimError};
 use crate::venue::Venue;
 use crate::walkers::{people, PhoneTrace, Walker};
 
@@ -182,7 +182,7 @@ pub fn write_session(
     let lighting = venue.lighting(spec.lighting);
     let walkers = people(venue, &scene, seed, &spec.name);
     let duration_us = (settings.duration_s * 1e6).round() as u64;
-    for sub in ["rgb", "phone/images", "gt"] {
+    for sub in [evsbox_dataset::RGB_DIR, "phone/images", "gt"] {
         std::fs::create_dir_all(dir.join(sub)).map_err(|e| io_error(&dir.join(sub), e))?;
     }
 
@@ -218,7 +218,7 @@ pub fn write_session(
     };
 
     // Event stream.
-    let raw_path = dir.join("events.raw");
+    let raw_path = dir.join(evsbox_dataset::EVENTS_FILE);
     let mut header = RawHeader::new(
         EventFormat::Evt3,
         rig.event_camera.width as u16,
@@ -379,7 +379,7 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
         lighting: spec.lighting_name().to_string(),
         start_local: spec.start_local(),
         duration_us,
-        events: "events.raw".into(),
+        events: evsbox_dataset::EVENTS_FILE.into(),
         cd_events: cd_count,
         event_noise_rate_hz: Some(esim_config.noise_rate_hz),
         trigger_pairs: trigger_count / 2,
@@ -476,7 +476,7 @@ impl<'a> FrameWriter<'a> {
         }
         let pixels = develop(&radiance, self.exposure, rng);
         let name = format!("{:06}.png", frame.id);
-        let path = self.dir.join("rgb").join(&name);
+        let path = self.dir.join(evsbox_dataset::RGB_DIR).join(&name);
         write_png_rgb(&path, base.width as u32, base.height as u32, &pixels)
             .map_err(|e| io_error(&path, e))?;
         let device_ns = RGB_CLOCK_OFFSET_NS
@@ -489,7 +489,10 @@ impl<'a> FrameWriter<'a> {
     }
 
     fn finish(self) -> Result<(), SimError> {
-        let path = self.dir.join("rgb/frames.csv");
+        let path = self
+            .dir
+            .join(evsbox_dataset::RGB_DIR)
+            .join(evsbox_dataset::frames::INDEX_FILE);
         write_atomic(&path, self.index.as_bytes()).map_err(|e| io_error(&path, e))
     }
 }

@@ -253,8 +253,8 @@ pub fn blinking_events(
     toggles: u64,
     half_period_us: u64,
     noise_state: &mut u64,
-) -> Vec<evsbox_capture::codec::Event> {
-    use evsbox_capture::codec::{CdEvent, Event, Polarity};
+) -> Vec<evsbox_evt::codec::Event> {
+    use evsbox_evt::codec::{CdEvent, Event, Polarity};
     let mut events = Vec::with_capacity(blinking.len() * toggles as usize);
     for toggle in 0..toggles {
         let t0 = start_us + toggle * half_period_us;

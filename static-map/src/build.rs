@@ -23,7 +23,7 @@ use evsbox_vision::triangulation::{
 };
 use evsbox_vision::xfeat::CosineMatcher;
 
-use super::model::{model_by_name, Camera, Image, Observation, Point, StaticMap, TrackElement};
+use super::model::{Camera, Image, Observation, Point, StaticMap, TrackElement};
 
 /// Knobs of `evsbox map build`.
 #[derive(Debug, Clone)]
@@ -308,37 +308,16 @@ pub fn build_with(
             None => {
                 let id = camera_ids.len() as u32 + 1;
                 camera_ids.push((input.camera, id));
-                let c = input.camera;
-                let d = c.distortion;
-                let (name, params) = match c.model {
-                    evsbox_vision::camera::LensModel::KannalaBrandt => (
-                        "OPENCV_FISHEYE",
-                        vec![c.fx, c.fy, c.cx + 0.5, c.cy + 0.5, d[0], d[1], d[2], d[3]],
-                    ),
-                    evsbox_vision::camera::LensModel::BrownConrady => (
-                        "FULL_OPENCV",
-                        vec![
-                            c.fx,
-                            c.fy,
-                            c.cx + 0.5,
-                            c.cy + 0.5,
-                            d[0],
-                            d[1],
-                            d[2],
-                            d[3],
-                            d[4],
-                            0.0,
-                            0.0,
-                            0.0,
-                        ],
-                    ),
-                };
+                // COLMAP puts pixel centres at +0.5; evsbox (OpenCV) at integers.
+                let (model, mut params) =
+                    evsbox_vision::colmap_camera::colmap_from_camera(&input.camera);
+                params[2] += 0.5;
+                params[3] += 0.5;
                 map.cameras.push(Camera {
                     id,
-                    model: model_by_name(name)
-                        .ok_or_else(|| BuildError::Input("camera table".into()))?,
-                    width: c.width as u64,
-                    height: c.height as u64,
+                    model,
+                    width: input.camera.width as u64,
+                    height: input.camera.height as u64,
                     params,
                 });
                 id
@@ -502,8 +481,7 @@ fn representative(kind: DescriptorKind, descriptors: &[&[u8]]) -> Vec<u8> {
 
 /// The descriptor with the smallest summed Hamming distance to the others.
 fn medoid(descriptors: &[&[u8]]) -> Vec<u8> {
-    let distance =
-        |a: &[u8], b: &[u8]| -> u32 { a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum() };
+    let distance = evsbox_vision::features::hamming_bits;
     descriptors
         .iter()
         .min_by_key(|a| descriptors.iter().map(|b| distance(a, b)).sum::<u32>())

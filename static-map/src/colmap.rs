@@ -516,15 +516,7 @@ pub fn write_text(map: &StaticMap, dir: &Path) -> Result<(), ColmapError> {
 }
 
 fn write_file(path: &Path, text: &str) -> Result<(), ColmapError> {
-    use std::io::Write;
-    let tmp = path.with_extension("txt.tmp");
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(text.as_bytes())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|source| ColmapError::Io {
+    evsbox_dataset::durable::write_atomic(path, text.as_bytes()).map_err(|source| ColmapError::Io {
         path: path.to_path_buf(),
         source,
     })

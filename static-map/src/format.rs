@@ -10,7 +10,6 @@
 //!
 //! Owns: the byte layout, its checks and the mapped reader. Never: COLMAP parsing or building.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use bytemuck::{Pod, Zeroable};
@@ -309,26 +308,7 @@ pub fn write(map: &StaticMap, path: &Path) -> Result<(), MapFileError> {
         path: path.to_path_buf(),
         source,
     };
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "map".into());
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        std::fs::File::open(dir)?.sync_all()
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+    evsbox_dataset::durable::write_atomic(path, &bytes).map_err(io)
 }
 
 /// A map file mapped read-only, checked, with typed views of its sections.

@@ -2,97 +2,15 @@
 //! points (position, colour, error, track), plus one descriptor per point. Import, build and
 //! export work on this; the daemon and the optimizer read the file form (`format.rs`) mapped.
 //!
-//! Owns: the in-memory model and COLMAP's camera-model table. Never: file layout.
+//! Owns: the in-memory model. Never: file layout, or a camera-model table of its own (the
+//! vision crate's `colmap_camera` is the one).
 
 use evsbox_vision::features::DescriptorKind;
 
-/// A COLMAP camera model: id, name, number of parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct CameraModel {
-    /// COLMAP model id.
-    pub id: u32,
-    /// COLMAP model name.
-    pub name: &'static str,
-    /// Parameters.
-    pub params: usize,
-}
-
-/// Every model COLMAP defines (src/colmap/sensor/models.h), by id.
-pub const CAMERA_MODELS: [CameraModel; 12] = [
-    CameraModel {
-        id: 0,
-        name: "SIMPLE_PINHOLE",
-        params: 3,
-    },
-    CameraModel {
-        id: 1,
-        name: "PINHOLE",
-        params: 4,
-    },
-    CameraModel {
-        id: 2,
-        name: "SIMPLE_RADIAL",
-        params: 4,
-    },
-    CameraModel {
-        id: 3,
-        name: "RADIAL",
-        params: 5,
-    },
-    CameraModel {
-        id: 4,
-        name: "OPENCV",
-        params: 8,
-    },
-    CameraModel {
-        id: 5,
-        name: "OPENCV_FISHEYE",
-        params: 8,
-    },
-    CameraModel {
-        id: 6,
-        name: "FULL_OPENCV",
-        params: 12,
-    },
-    CameraModel {
-        id: 7,
-        name: "FOV",
-        params: 5,
-    },
-    CameraModel {
-        id: 8,
-        name: "SIMPLE_RADIAL_FISHEYE",
-        params: 4,
-    },
-    CameraModel {
-        id: 9,
-        name: "RADIAL_FISHEYE",
-        params: 5,
-    },
-    CameraModel {
-        id: 10,
-        name: "THIN_PRISM_FISHEYE",
-        params: 12,
-    },
-    CameraModel {
-        id: 11,
-        name: "RAD_TAN_THIN_PRISM_FISHEYE",
-        params: 16,
-    },
-];
-
-/// Largest parameter count of any model.
-pub const MAX_CAMERA_PARAMS: usize = 16;
-
-/// The model with `id`.
-pub fn model_by_id(id: u32) -> Option<CameraModel> {
-    CAMERA_MODELS.iter().copied().find(|m| m.id == id)
-}
-
-/// The model named `name`.
-pub fn model_by_name(name: &str) -> Option<CameraModel> {
-    CAMERA_MODELS.iter().copied().find(|m| m.name == name)
-}
+// COLMAP's model table is the vision crate's (one table for maps, queries and datasets).
+pub use evsbox_vision::colmap_camera::{
+    model_by_id, model_by_name, CameraModel, CAMERA_MODELS, MAX_CAMERA_PARAMS,
+};
 
 /// A camera (COLMAP's cameras.txt line).
 #[derive(Debug, Clone, PartialEq)]
@@ -110,38 +28,16 @@ pub struct Camera {
 }
 
 impl Camera {
-    /// The evsbox pinhole model of this camera, for the models that map onto it exactly.
+    /// The evsbox pinhole model of this camera, for the models that map onto it exactly
+    /// (parameters as stored, so in COLMAP's pixel-centre convention).
     pub fn pinhole(&self) -> Option<evsbox_vision::camera::PinholeCamera> {
-        use evsbox_vision::camera::PinholeCamera;
-        let p = &self.params;
-        let (w, h) = (self.width as u32, self.height as u32);
-        let cam = match self.model.name {
-            "SIMPLE_PINHOLE" => PinholeCamera::ideal(w, h, p[0], p[0], p[1], p[2]),
-            "PINHOLE" => PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3]),
-            "SIMPLE_RADIAL" => PinholeCamera {
-                distortion: [p[3], 0.0, 0.0, 0.0, 0.0],
-                ..PinholeCamera::ideal(w, h, p[0], p[0], p[1], p[2])
-            },
-            "RADIAL" => PinholeCamera {
-                distortion: [p[3], p[4], 0.0, 0.0, 0.0],
-                ..PinholeCamera::ideal(w, h, p[0], p[0], p[1], p[2])
-            },
-            "OPENCV" => PinholeCamera {
-                distortion: [p[4], p[5], p[6], p[7], 0.0],
-                ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
-            },
-            "OPENCV_FISHEYE" => PinholeCamera {
-                distortion: [p[4], p[5], p[6], p[7], 0.0],
-                model: evsbox_vision::camera::LensModel::KannalaBrandt,
-                ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
-            },
-            "FULL_OPENCV" if p[9..12].iter().all(|&k| k == 0.0) => PinholeCamera {
-                distortion: [p[4], p[5], p[6], p[7], p[8]],
-                ..PinholeCamera::ideal(w, h, p[0], p[1], p[2], p[3])
-            },
-            _ => return None,
-        };
-        Some(cam)
+        evsbox_vision::colmap_camera::camera_from_colmap(
+            self.model,
+            self.width as u32,
+            self.height as u32,
+            &self.params,
+        )
+        .ok()
     }
 }
 

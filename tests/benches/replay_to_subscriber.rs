@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 use criterion::Criterion;
 use evsbox_capture::chunker::{ChunkInfo, ChunkPolicy, Chunker};
-use evsbox_capture::codec::{AnyDecoder, AnyEncoder, CdEvent, Event, EventFormat, Polarity};
-use evsbox_capture::raw_file::{RawHeader, RawWriter};
+use evsbox_evt::codec::{AnyDecoder, AnyEncoder, CdEvent, Event, EventFormat, Polarity};
+use evsbox_evt::raw_file::{RawHeader, RawWriter};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;

@@ -337,7 +337,14 @@ fn words(d: &[u8]) -> [u64; 4] {
     w
 }
 
-/// Hamming distance of two 256-bit descriptors as words.
+/// Hamming distance of two binary descriptors: the bits in which they differ. The one
+/// definition every stage uses; the matcher's inner loop below is the same distance on
+/// descriptors packed as four words.
+pub fn hamming_bits(a: &[u8], b: &[u8]) -> u32 {
+    a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
+}
+
+/// [`hamming_bits`] of two 256-bit descriptors packed as words.
 #[inline(always)]
 fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {
     (a[0] ^ b[0]).count_ones()

@@ -14,6 +14,7 @@ pub mod backend;
 pub mod calibration;
 pub mod camera;
 pub mod chessboard;
+pub mod colmap_camera;
 pub mod depth;
 pub mod extrinsics;
 pub mod features;

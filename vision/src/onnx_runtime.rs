@@ -74,7 +74,11 @@ pub fn candidate_paths(configured: Option<&Path>) -> Vec<PathBuf> {
 
 /// The first existing candidate.
 pub fn find_library(configured: Option<&Path>) -> Result<PathBuf, OrtLoadError> {
-    let candidates = candidate_paths(configured);
+    first_existing(&candidate_paths(configured))
+}
+
+/// The first of `candidates` that is a file, or NotFound naming them all.
+fn first_existing(candidates: &[PathBuf]) -> Result<PathBuf, OrtLoadError> {
     candidates
         .iter()
         .find(|p| p.is_file())
@@ -232,14 +236,20 @@ mod tests {
 
     #[test]
     fn missing_library_is_an_error_that_says_what_to_install() {
-        let err = find_library(Some(Path::new("/nonexistent/libonnxruntime.so")));
-        // ORT_DYLIB_PATH or the default location may hold a real library on this machine;
-        // only when neither does is NotFound expected.
-        if let Err(err) = err {
-            let text = err.to_string();
-            assert!(text.contains("/nonexistent/libonnxruntime.so"), "{text}");
-            assert!(text.contains("deploy/prereqs.sh"), "{text}");
-        }
+        let missing = PathBuf::from("/nonexistent/libonnxruntime.so");
+        let text = first_existing(std::slice::from_ref(&missing))
+            .unwrap_err()
+            .to_string();
+        assert!(text.contains("/nonexistent/libonnxruntime.so"), "{text}");
+        assert!(text.contains("deploy/prereqs.sh"), "{text}");
+        // The first candidate that exists wins, whatever comes after it.
+        let present = PathBuf::from("/etc/hostname");
+        let chosen = first_existing(&[missing.clone(), present.clone(), missing]).unwrap();
+        assert_eq!(chosen, present);
+        // The configured path comes first, then the environment's, then the default.
+        let paths = candidate_paths(Some(Path::new("/configured.so")));
+        assert_eq!(paths.first(), Some(&PathBuf::from("/configured.so")));
+        assert_eq!(paths.last(), Some(&PathBuf::from(DEFAULT_ORT_LIBRARY)));
         // /etc/hostname exists but is not a library: a Load error, not a panic.
         let err = check_library_file(Path::new("/etc/hostname")).unwrap_err();
         assert!(err.to_string().contains("not a shared library"), "{err}");

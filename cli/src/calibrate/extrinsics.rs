@@ -89,7 +89,9 @@ struct ViewReport {
 
 /// One row of `rgb/frames.csv`: event-clock time and file.
 fn frame_index(recording: &Path) -> anyhow::Result<Vec<(u64, String)>> {
-    let path = recording.join("rgb").join("frames.csv");
+    let path = recording
+        .join(evsbox_dataset::RGB_DIR)
+        .join(evsbox_dataset::frames::INDEX_FILE);
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
             "reading {} (record with evsbox record --out DIR)",
@@ -185,7 +187,7 @@ pub fn extrinsics(
         Some(path) => read_world_tags(path)?,
         None => BTreeMap::new(),
     };
-    let raw = recording.join("events.raw");
+    let raw = recording.join(evsbox_dataset::EVENTS_FILE);
     let (w, h, windows) = blink_frames(&raw, window_ms)?;
     if (w, h) != (event.camera.width, event.camera.height) {
         bail!(
@@ -218,7 +220,7 @@ pub fn extrinsics(
         let mut chosen: Option<(String, Vec<TagDetection>)> = None;
         if !event_tags.is_empty() || !known.is_empty() {
             for (_, file) in candidates {
-                let path = recording.join("rgb").join(file);
+                let path = recording.join(evsbox_dataset::RGB_DIR).join(file);
                 let (fw, fh, gray) = read_gray(&path)?;
                 if (fw, fh) != (rgb.camera.width, rgb.camera.height) {
                     bail!(

@@ -101,18 +101,10 @@ fn images_in(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Writes `bytes` to `path` atomically (temporary file, fsync, rename).
+/// Writes `bytes` to `path` atomically (`evsbox_dataset::durable`).
 fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        use std::io::Write;
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
+    evsbox_dataset::durable::write_atomic(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The OpenCV FileStorage YAML of a camera.
@@ -706,8 +698,8 @@ impl BlinkWindows {
     }
 }
 
-impl evsbox_capture::codec::EventSink for BlinkWindows {
-    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: evsbox_capture::codec::Polarity) {
+impl evsbox_evt::codec::EventSink for BlinkWindows {
+    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: evsbox_evt::codec::Polarity) {
         let start = *self.start_us.get_or_insert(t_us);
         if t_us >= start + self.window_us {
             self.close();
@@ -717,13 +709,13 @@ impl evsbox_capture::codec::EventSink for BlinkWindows {
         if x < self.width && y < self.height {
             let i = y * self.width + x;
             match polarity {
-                evsbox_capture::codec::Polarity::On => self.on[i] = self.on[i].saturating_add(1),
-                evsbox_capture::codec::Polarity::Off => self.off[i] = self.off[i].saturating_add(1),
+                evsbox_evt::codec::Polarity::On => self.on[i] = self.on[i].saturating_add(1),
+                evsbox_evt::codec::Polarity::Off => self.off[i] = self.off[i].saturating_add(1),
             }
         }
     }
 
-    fn trigger(&mut self, _: u64, _: u8, _: evsbox_capture::codec::TriggerEdge) {}
+    fn trigger(&mut self, _: u64, _: u8, _: evsbox_evt::codec::TriggerEdge) {}
 }
 
 fn soften(frame: &[u8], width: usize, height: usize) -> anyhow::Result<Vec<u8>> {
@@ -825,7 +817,7 @@ fn found_in_words(corners: &Option<BoardCorners>, board: &Board) -> String {
 /// width and height and (window start µs, frame) in time order.
 #[allow(clippy::type_complexity)]
 fn blink_frames(raw: &Path, window_ms: u64) -> anyhow::Result<(u32, u32, Vec<(u64, Vec<u8>)>)> {
-    let mut reader = evsbox_capture::raw_file::RawReader::open(raw)?;
+    let mut reader = evsbox_evt::raw_file::RawReader::open(raw)?;
     let (format, w, h) = (
         reader.header.format,
         reader.header.width,
@@ -834,7 +826,7 @@ fn blink_frames(raw: &Path, window_ms: u64) -> anyhow::Result<(u32, u32, Vec<(u6
     if w == 0 || h == 0 {
         bail!("{}: the RAW header gives no sensor geometry", raw.display());
     }
-    let mut decoder = evsbox_capture::codec::AnyDecoder::new(format, w, h);
+    let mut decoder = evsbox_evt::codec::AnyDecoder::new(format, w, h);
     let pixels = w as usize * h as usize;
     let mut windows = BlinkWindows {
         width: w as usize,

@@ -119,8 +119,8 @@ fn combine(poses: &[Isometry3<f64>]) -> (Isometry3<f64>, Vec<usize>) {
 
 /// The images of `input`: a directory of PNG/JPEG, or a recording (its `rgb/`).
 fn inputs(input: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    let rgb = input.join("rgb");
-    let dir = if rgb.join("frames.csv").is_file() {
+    let rgb = input.join(evsbox_dataset::RGB_DIR);
+    let dir = if rgb.join(evsbox_dataset::frames::INDEX_FILE).is_file() {
         rgb
     } else {
         input.to_path_buf()

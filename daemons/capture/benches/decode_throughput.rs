@@ -7,7 +7,7 @@
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, Throughput};
-use evsbox_capture::codec::{
+use evsbox_evt::codec::{
     reference, AnyDecoder, AnyEncoder, CdEvent, Event, EventFormat, EventSink, Polarity,
     TriggerEdge,
 };

@@ -7,17 +7,16 @@
 #![warn(missing_docs)]
 
 pub mod chunker;
-pub mod codec;
-pub mod dat_file;
-pub mod event_file;
 pub mod pairing;
-pub mod raw_file;
+pub mod release;
 pub mod rgb;
 pub mod sources;
 pub mod test_pattern;
 pub mod usb;
 pub mod worker;
 
+// The codecs and event files live in their own crate; `crate::codec` etc. name them here.
+use evsbox_evt::{codec, raw_file};
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use serde::Deserialize;
 

@@ -5,8 +5,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use evsbox_capture::chunker::{ChunkConsumer, ChunkInfo, ChunkPolicy, Chunker};
-use evsbox_capture::codec::{AnyDecoder, EventFormat};
 use evsbox_capture::pairing::{FrameStamp, Pairer, Pairing, PairingConfig};
+use evsbox_capture::release::{release_due, AwaitingPairing};
 use evsbox_capture::rgb::folder::FolderSource;
 use evsbox_capture::rgb::live::LiveRgb;
 use evsbox_capture::rgb::u3v::{U3vSettings, U3vSource};
@@ -16,6 +16,7 @@ use evsbox_capture::sources::raw_replay::{Pacing, RawReplay, ReplayState};
 use evsbox_capture::test_pattern::TestPattern;
 use evsbox_capture::usb::live::{LiveConfig, LiveSource};
 use evsbox_capture::{CaptureConfig, ChunkMode, EventSourceKind, ReplayPacing, RgbSourceKind};
+use evsbox_evt::codec::{AnyDecoder, EventFormat};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
@@ -160,8 +161,7 @@ fn main() -> anyhow::Result<()> {
         expected_host_latency_us: config.rgb_expected_latency_us,
         ..PairingConfig::default()
     });
-    let mut awaiting_pairing: std::collections::VecDeque<RgbFrame> =
-        std::collections::VecDeque::new();
+    let mut awaiting_pairing = AwaitingPairing::default();
     let mut decisions: Vec<Pairing> = Vec::new();
     let mut rgb_errors_seen = 0u64;
 
@@ -353,22 +353,14 @@ fn main() -> anyhow::Result<()> {
         };
         if let (Some(frames), Some(clock)) = (rgb_source.as_mut(), event_clock) {
             loop {
-                while let Some((_, event_t, exposure)) = frames.peek() {
-                    if event_t.is_some_and(|t| t + exposure as u64 > clock) {
-                        break;
+                let released = release_due(frames, clock, &mut || chunker.flush(), &mut |frame| {
+                    match publish_frame(&mut rgb_out, &frame) {
+                        Ok(()) => health.add_with_rate("rgb_frames", 1),
+                        Err(e) => health.error(e),
                     }
-                    chunker.flush();
-                    match frames.next_frame() {
-                        Ok(Some(frame)) => match publish_frame(&mut rgb_out, &frame) {
-                            Ok(()) => health.add_with_rate("rgb_frames", 1),
-                            Err(e) => health.error(e),
-                        },
-                        Ok(None) => break,
-                        Err(e) => {
-                            health.error(e);
-                            break;
-                        }
-                    }
+                });
+                if let Err(e) = released {
+                    health.error(e);
                 }
                 match replay_pass {
                     Some((passes, offset)) if passes > rgb_passes => {
@@ -395,33 +387,18 @@ fn main() -> anyhow::Result<()> {
                     device_t_us: frame.device_timestamp_ns / 1000,
                     host_us,
                 });
-                awaiting_pairing.push_back(frame);
+                awaiting_pairing.push(frame);
             }
             pairer.poll(&mut decisions);
             for decision in decisions.drain(..) {
-                let (id, event_t) = match decision {
-                    Pairing::Paired {
-                        frame_id,
-                        edge_t_us,
-                    } => (frame_id, Some(edge_t_us)),
-                    Pairing::Unpaired { frame_id } => (frame_id, None),
-                };
-                while let Some(mut frame) = awaiting_pairing.pop_front() {
-                    if frame.frame_id != id {
-                        continue;
-                    }
-                    frame.event_t_us = event_t;
+                if let Some(frame) = awaiting_pairing.decide(&decision) {
                     if let Err(e) = publish_frame(&mut rgb_out, &frame) {
                         health.error(e);
                     }
-                    break;
                 }
             }
-            // a camera that restarts its frame ids, or decisions that never come, must not
-            // grow the queue without bound
-            while awaiting_pairing.len() > 64 {
-                awaiting_pairing.pop_front();
-            }
+            awaiting_pairing.trim();
+            health.set_counter("rgb_frames_dropped_undecided", awaiting_pairing.dropped());
             let stats = pairer.stats();
             health.set_counter("rgb_frames", live.counters.frames.load(Ordering::Relaxed));
             health.set_counter("rgb_dropped", live.counters.dropped.load(Ordering::Relaxed));

@@ -24,7 +24,7 @@ use serde_json::json;
 use tokio::sync::{mpsc, oneshot};
 
 use evsbox_schemas::gateway_to_optimizer::{
-    LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MAX_QUERY_PIXELS,
+    LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MethodId, MAX_QUERY_PIXELS,
 };
 
 use crate::tokens::TokenStore;
@@ -355,22 +355,16 @@ impl PriorJson {
     }
 }
 
-/// The camera models a query may name (COLMAP's names) and their ids on the wire: the one list
-/// that both the parser and `/v1/map` read.
-const CAMERA_MODELS: [(&str, u32); 6] = [
-    ("SIMPLE_PINHOLE", 0),
-    ("PINHOLE", 1),
-    ("SIMPLE_RADIAL", 2),
-    ("RADIAL", 3),
-    ("OPENCV", 4),
-    ("OPENCV_FISHEYE", 5),
-];
+/// The camera models a query may name: COLMAP's names of the models the optimizer converts
+/// (`evsbox_vision::colmap_camera`, the one list that the parser, `/v1/map` and the
+/// optimizer read); their ids go on the wire.
+const CAMERA_MODELS: [&str; 7] = evsbox_vision::colmap_camera::CONVERTIBLE;
 
 fn model_id(name: &str) -> Option<u32> {
     CAMERA_MODELS
-        .iter()
-        .find(|(known, _)| *known == name)
-        .map(|&(_, id)| id)
+        .contains(&name)
+        .then(|| evsbox_vision::colmap_camera::model_by_name(name).map(|m| m.id))
+        .flatten()
 }
 
 /// Decodes a JPEG or PNG query image to gray, refusing before any decoding what its header
@@ -582,12 +576,23 @@ async fn answer_query(
     let camera = &request.camera;
     let model = model_id(&camera.model).ok_or_else(|| {
         ApiError::bad(format!(
-            "unknown camera model `{}` (COLMAP names: PINHOLE, OPENCV, …)",
-            camera.model
+            "unknown camera model `{}` (COLMAP names: {})",
+            camera.model,
+            CAMERA_MODELS.join(", ")
         ))
     })?;
     if camera.params.len() > 12 || camera.params.iter().any(|p| !p.is_finite()) {
         return Err(ApiError::bad("camera params: at most 12 finite numbers"));
+    }
+    // The optimizer converts the same way; refusing here answers at once, with the reason.
+    if let Some(colmap) = evsbox_vision::colmap_camera::model_by_id(model) {
+        evsbox_vision::colmap_camera::camera_from_colmap(
+            colmap,
+            camera.width,
+            camera.height,
+            &camera.params,
+        )
+        .map_err(|e| ApiError::bad(format!("camera: {e}")))?;
     }
     let pixels_claimed = camera.width as usize * camera.height as usize;
     if pixels_claimed > state.limits.max_image_pixels {
@@ -618,17 +623,14 @@ async fn answer_query(
     header.camera.param_count = camera.params.len() as u32;
     header.camera.params[..camera.params.len()].copy_from_slice(&camera.params);
     header.method = match request.method.as_deref() {
-        None => 0,
-        Some("static") => 1,
-        Some("direct") => 2,
-        Some("cvpo") => 3,
-        Some("joint") => 4,
-        Some(other) => {
-            return Err(ApiError::bad(format!(
-                "unknown method `{other}` (static, direct, cvpo, joint)"
-            )))
-        }
-    };
+        None => MethodId::Default,
+        Some(name) => MethodId::from_name(name).ok_or_else(|| {
+            ApiError::bad(format!(
+                "unknown method `{name}` ({})",
+                MethodId::names().join(", ")
+            ))
+        })?,
+    } as u32;
     if let Some(prior) = &request.prior {
         prior.check().map_err(ApiError::bad)?;
         header.prior.valid = 1;
@@ -807,8 +809,8 @@ async fn map(
     Ok(Json(json!({
         "frame": "map",
         "map_version": state.counters.map_version.load(Ordering::Relaxed),
-        "camera_models": CAMERA_MODELS.iter().map(|(name, _)| *name).collect::<Vec<_>>(),
-        "methods": ["static", "direct", "cvpo", "joint"],
+        "camera_models": CAMERA_MODELS,
+        "methods": MethodId::names(),
         "max_image_pixels": state.limits.max_image_pixels,
     })))
 }

@@ -128,16 +128,7 @@ impl TokenStore {
             tokens: self.tokens.clone(),
         })
         .map_err(|e| io(std::io::Error::other(e)))?;
-        let tmp = self
-            .path
-            .with_extension(format!("tmp-{}", std::process::id()));
-        {
-            use std::io::Write;
-            let mut f = std::fs::File::create(&tmp).map_err(io)?;
-            f.write_all(text.as_bytes()).map_err(io)?;
-            f.sync_all().map_err(io)?;
-        }
-        std::fs::rename(&tmp, &self.path).map_err(io)
+        evsbox_dataset::durable::write_atomic(&self.path, text.as_bytes()).map_err(io)
     }
 
     /// Issues a token for device `name`; returns it (shown once) and its record.

@@ -9,7 +9,6 @@
 //! Owns: the dynamic and scene-update layers and static weights. Never: IPC or the static file.
 
 use std::collections::{HashMap, VecDeque};
-use std::io::Write;
 use std::path::Path;
 
 use bytemuck::{Pod, Zeroable};
@@ -380,13 +379,7 @@ impl DynamicMap {
         }
         let crc = crc32fast::hash(&bytes);
         bytes.extend_from_slice(&crc.to_le_bytes());
-        let tmp = path.with_extension("tmp");
-        {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-        }
-        std::fs::rename(&tmp, path)
+        evsbox_dataset::durable::write_atomic(path, &bytes)
     }
 
     /// Restores layers saved by [`DynamicMap::save`]. Static weights are kept only when the

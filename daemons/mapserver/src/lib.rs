@@ -132,9 +132,9 @@ impl SharedStaticMap {
             .map(|m| m.version() == original.version() && m.file_bytes() == original.file_bytes())
             .unwrap_or(false);
         if !reusable {
-            let tmp = shared_dir.join(format!(".{name}.tmp-{}", std::process::id()));
+            let tmp = evsbox_dataset::durable::temporary_beside(&shared);
             std::fs::copy(source, &tmp).map_err(share_err)?;
-            std::fs::rename(&tmp, &shared).map_err(share_err)?;
+            evsbox_dataset::durable::commit_rename(&tmp, &shared).map_err(share_err)?;
         }
         if let Ok(entries) = std::fs::read_dir(shared_dir) {
             for e in entries.flatten() {

@@ -16,7 +16,7 @@ use nalgebra::{Isometry3, Point2};
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{DescriptorKind, Descriptors};
 
-use crate::localize::LayerPoints;
+use crate::layer::LayerPoints;
 
 /// Knobs of the guided search.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,10 +49,7 @@ impl Default for GuidedSettings {
 /// Descriptor distance in 0..1 (ORB: Hamming bits / 256; XFeat: 1 − cosine similarity).
 fn distance(kind: DescriptorKind, a: &[u8], b: &[u8]) -> f32 {
     match kind {
-        DescriptorKind::Orb => {
-            let bits: u32 = a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum();
-            bits as f32 / 256.0
-        }
+        DescriptorKind::Orb => evsbox_vision::features::hamming_bits(a, b) as f32 / 256.0,
         DescriptorKind::XFeat => {
             let dot: f32 = a
                 .chunks_exact(4)

@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod guided;
+pub mod layer;
 pub mod localize;
 pub mod prior;
 pub mod retrieval;
@@ -15,7 +16,7 @@ pub mod retrieval;
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{
-    FusionWinner, LocalizeReply, LocalizeRequestHeader, LocalizeStatus, QueryCamera,
+    FusionWinner, LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MethodId, QueryCamera,
     MAX_QUERY_PIXELS,
 };
 use evsbox_vision::camera::PinholeCamera;
@@ -140,46 +141,14 @@ impl OptimizerConfig {
     }
 }
 
-/// The query camera as a camera model; COLMAP models without a Brown–Conrady equivalent are
-/// refused with their name.
+/// The query camera as a camera model; COLMAP models without an exact equivalent are
+/// refused with their name (`evsbox_vision::colmap_camera`, the one conversion).
 pub fn camera_of(camera: &QueryCamera) -> Result<PinholeCamera, String> {
-    let p = &camera.params[..(camera.param_count as usize).min(camera.params.len())];
-    let (w, h) = (camera.width, camera.height);
-    let model = |fx: f64, fy: f64, cx: f64, cy: f64, d: [f64; 5]| {
-        let mut c = PinholeCamera::ideal(w, h, fx, fy, cx, cy);
-        c.distortion = d;
-        c
-    };
-    let need = |n: usize, name: &str| {
-        if p.len() == n {
-            Ok(())
-        } else {
-            Err(format!(
-                "camera model {name} takes {n} parameters, got {}",
-                p.len()
-            ))
-        }
-    };
-    let camera = match camera.model {
-        0 => need(3, "SIMPLE_PINHOLE").map(|_| model(p[0], p[0], p[1], p[2], [0.0; 5]))?,
-        1 => need(4, "PINHOLE").map(|_| model(p[0], p[1], p[2], p[3], [0.0; 5]))?,
-        2 => need(4, "SIMPLE_RADIAL")
-            .map(|_| model(p[0], p[0], p[1], p[2], [p[3], 0.0, 0.0, 0.0, 0.0]))?,
-        3 => {
-            need(5, "RADIAL").map(|_| model(p[0], p[0], p[1], p[2], [p[3], p[4], 0.0, 0.0, 0.0]))?
-        }
-        4 => need(8, "OPENCV")
-            .map(|_| model(p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], 0.0]))?,
-        5 => need(8, "OPENCV_FISHEYE").map(|_| PinholeCamera {
-            model: evsbox_vision::camera::LensModel::KannalaBrandt,
-            ..model(p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], 0.0])
-        })?,
-        other => return Err(format!("unknown camera model id {other}")),
-    };
-    if !(camera.fx > 0.0 && camera.fy > 0.0) {
-        return Err("focal lengths must be positive".into());
-    }
-    Ok(camera)
+    let params = &camera.params[..(camera.param_count as usize).min(camera.params.len())];
+    let model = evsbox_vision::colmap_camera::model_by_id(camera.model)
+        .ok_or_else(|| format!("unknown camera model id {}", camera.model))?;
+    evsbox_vision::colmap_camera::camera_from_colmap(model, camera.width, camera.height, params)
+        .map_err(|e| e.to_string())
 }
 
 /// Why a request is unusable, if it is.
@@ -293,12 +262,12 @@ pub fn answer(
         return (reply, PriorOutcome::NotUsed);
     };
     reply.map_version = map.map_version;
-    let method = match header.method {
-        1 => Method::Static,
-        2 => Method::Direct,
-        3 => Method::Cvpo,
-        4 => Method::Joint,
-        _ => default_method,
+    let method = match MethodId::from_u32(header.method) {
+        Some(MethodId::Static) => Method::Static,
+        Some(MethodId::Direct) => Method::Direct,
+        Some(MethodId::Cvpo) => Method::Cvpo,
+        Some(MethodId::Joint) => Method::Joint,
+        Some(MethodId::Default) | None => default_method,
     };
     // Checked above: the camera converts and the pixels are width × height.
     let camera = match camera_of(&header.camera) {

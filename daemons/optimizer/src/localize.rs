@@ -17,9 +17,6 @@
 //!
 //! Owns: the per-query pipeline. Never: IPC, image decoding.
 
-use std::collections::HashMap;
-use std::sync::Arc;
-
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point2, Point3};
 
 use evsbox_vision::camera::PinholeCamera;
@@ -34,147 +31,10 @@ use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
 use evsbox_vision::xfeat::CosineMatcher;
 
 use crate::guided::{guided_matches, GuidedSettings};
+pub use crate::layer::LayerPoints;
 use crate::prior::{Prior, PriorSettings};
-use crate::retrieval::{strongest, subset, CovisibilityIndex, RetrievalSettings};
+use crate::retrieval::{strongest, subset, RetrievalSettings};
 use crate::Method;
-
-/// Points of one map layer with their descriptors.
-#[derive(Debug, Clone)]
-pub struct LayerPoints {
-    /// World positions, m.
-    pub positions: Vec<Point3<f64>>,
-    /// Covariances, m² (zero for static points).
-    pub covariances: Vec<Matrix3<f64>>,
-    /// One descriptor per point.
-    pub descriptors: Descriptors,
-    /// Which reference images see which points, for maps too large to match whole (static
-    /// layers above [`RetrievalSettings::brute_force_max_points`]).
-    pub covisibility: Option<Arc<CovisibilityIndex>>,
-}
-
-impl LayerPoints {
-    /// The static layer of a map file: every point with its descriptor, no covariance, and
-    /// its covisibility index when the map is larger than retrieval's brute-force limit.
-    pub fn from_static_map(
-        map: &evsbox_static_map::MappedMap,
-        retrieval: &RetrievalSettings,
-    ) -> Option<Self> {
-        let kind = map.descriptor_kind()?;
-        let mut layer = Self::empty(kind);
-        let mut layer_index_of_id = HashMap::new();
-        for (i, p) in map.points().iter().enumerate() {
-            let d = map.descriptor(i);
-            if d.len() == kind.bytes() {
-                layer_index_of_id.insert(p.id, layer.positions.len() as u32);
-                layer
-                    .positions
-                    .push(Point3::new(p.xyz[0], p.xyz[1], p.xyz[2]));
-                layer.covariances.push(Matrix3::zeros());
-                layer.descriptors.push(d);
-            }
-        }
-        if layer.len() > retrieval.brute_force_max_points {
-            let observations = map.observations();
-            let image_points: Vec<Vec<u32>> = map
-                .images()
-                .iter()
-                .map(|image| {
-                    let start = (image.observations_start as usize).min(observations.len());
-                    let end = start
-                        .saturating_add(image.observations_len as usize)
-                        .min(observations.len());
-                    observations[start..end]
-                        .iter()
-                        .filter(|o| o.point3d_id >= 0)
-                        .filter_map(|o| layer_index_of_id.get(&(o.point3d_id as u64)).copied())
-                        .collect()
-                })
-                .collect();
-            layer.covisibility = Some(Arc::new(CovisibilityIndex::build(
-                &layer.descriptors,
-                image_points,
-                retrieval,
-            )));
-        }
-        Some(layer)
-    }
-
-    /// Adds a point whose covariance is stored as an upper triangle, when its descriptor is
-    /// of the layer's kind and size.
-    fn push_stored(
-        &mut self,
-        position: [f64; 3],
-        covariance: [f32; 6],
-        descriptor_kind: u32,
-        descriptor: &[u8],
-    ) {
-        let kind = self.descriptors.kind;
-        if descriptor_kind != kind as u32 || descriptor.len() != kind.bytes() {
-            return;
-        }
-        let [xx, xy, xz, yy, yz, zz] = covariance.map(|v| v as f64);
-        self.positions.push(Point3::from(position));
-        self.covariances
-            .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
-        self.descriptors.push(descriptor);
-    }
-
-    /// A dynamic layer from DynamicFeatures of `kind` (others are left out).
-    pub fn from_dynamic(
-        features: &[evsbox_schemas::depth_to_mapserver::DynamicFeature],
-        kind: DescriptorKind,
-    ) -> Self {
-        let mut layer = Self::empty(kind);
-        for f in features {
-            let len = (f.descriptor_len as usize).min(f.descriptor.len());
-            layer.push_stored(
-                f.position,
-                f.covariance,
-                f.descriptor_kind,
-                &f.descriptor[..len],
-            );
-        }
-        layer
-    }
-
-    /// The dynamic and scene-update points of a mapserver snapshot of `kind`.
-    pub fn from_map_points(
-        points: &[evsbox_schemas::optimizer_to_mapserver::MapPoint],
-        kind: DescriptorKind,
-    ) -> Self {
-        let mut layer = Self::empty(kind);
-        for p in points {
-            let len = (p.descriptor_len as usize).min(p.descriptor.len());
-            layer.push_stored(
-                p.position,
-                p.covariance,
-                p.descriptor_kind,
-                &p.descriptor[..len],
-            );
-        }
-        layer
-    }
-
-    /// An empty layer of `kind`.
-    pub fn empty(kind: DescriptorKind) -> Self {
-        Self {
-            positions: Vec::new(),
-            covariances: Vec::new(),
-            descriptors: Descriptors::empty(kind),
-            covisibility: None,
-        }
-    }
-
-    /// Points.
-    pub fn len(&self) -> usize {
-        self.positions.len()
-    }
-
-    /// No points.
-    pub fn is_empty(&self) -> bool {
-        self.positions.is_empty()
-    }
-}
 
 /// Why a query was not localized.
 #[derive(Debug, thiserror::Error)]

@@ -9,6 +9,7 @@
 pub mod event_image;
 pub mod event_window;
 pub mod frame_pair;
+pub mod step;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use evsbox_schemas::capture_to_preprocess::{
@@ -64,6 +65,22 @@ pub struct PreprocessConfig {
     pub history_ms: u64,
     /// Event camera intrinsics JSON (empty = no undistortion).
     pub calibration_file: String,
+}
+
+impl Default for PreprocessConfig {
+    /// The shipped defaults of `config/evsbox.toml`.
+    fn default() -> Self {
+        Self {
+            blur_kernel: 5,
+            window: WindowMode::Trailing,
+            window_us: 33_333,
+            wait_bound_ms: 50,
+            resize_width: 0,
+            resize_height: 0,
+            history_ms: 500,
+            calibration_file: String::new(),
+        }
+    }
 }
 
 /// Why the calibration could not be used.

@@ -4,10 +4,9 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use evsbox_preprocess::event_image::EventImage;
 use evsbox_preprocess::event_window::EventWindow;
-use evsbox_preprocess::frame_pair::{build_payload, resize_u8};
-use evsbox_preprocess::{load_event_camera, InputStats, PreprocessConfig};
+use evsbox_preprocess::step::{Preprocessor, RgbIn};
+use evsbox_preprocess::{InputStats, PreprocessConfig};
 use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
@@ -32,21 +31,13 @@ fn main() -> anyhow::Result<()> {
         Inbox::open(&daemon.node, &RGB_FRAMES).context("RGB frame subscriber")?;
     let mut pairs: Outbox<u8, FramePairHeader> =
         Outbox::open(&daemon.node, &FRAME_PAIRS).context("frame pair publisher")?;
-    let undistort_map = if config.calibration_file.is_empty() {
-        None
-    } else {
-        let camera = load_event_camera(&config.calibration_file)?;
-        Some((
-            (camera.width as usize, camera.height as usize),
-            evsbox_vision::undistort::undistort_map(&camera),
-        ))
-    };
+    let mut step = Preprocessor::new(&config)?;
     daemon.health.note(&format!(
         "blur {}x{}, window {:?}, {}",
         config.blur_kernel,
         config.blur_kernel,
         config.window,
-        if undistort_map.is_some() {
+        if step.undistorts() {
             "undistorting event planes"
         } else {
             "no undistortion configured"
@@ -56,7 +47,6 @@ fn main() -> anyhow::Result<()> {
     let mut stats = InputStats::default();
     let mut window = EventWindow::new(config.history_ms * 1000);
     let mut pending: VecDeque<Pending> = VecDeque::new();
-    let mut image: Option<EventImage> = None;
     let mut payload = Vec::new();
     let mut geometry = (1280usize, 720usize);
     let (mut published, mut incomplete, mut unpaired_frames) = (0u64, 0u64, 0u64);
@@ -85,11 +75,8 @@ fn main() -> anyhow::Result<()> {
                                 unpaired_frames += 1;
                                 return;
                             }
-                            let (begin_us, end_us) = config.window.window(
-                                h.event_clock_t_us,
-                                h.exposure_us as u64,
-                                config.window_us,
-                            );
+                            let (begin_us, end_us) =
+                                step.window_of(h.event_clock_t_us, h.exposure_us as u64);
                             pending.push_back(Pending {
                                 header: *h,
                                 pixels: pixels.to_vec(),
@@ -115,60 +102,37 @@ fn main() -> anyhow::Result<()> {
                 let Some(frame) = pending.pop_front() else {
                     break;
                 };
-                if image
-                    .as_ref()
-                    .is_some_and(|i| (i.width, i.height) != geometry)
-                {
-                    image = None;
-                }
-                let image = image.get_or_insert_with(|| EventImage::new(geometry.0, geometry.1));
-                image.clear();
-                window.for_each_in(frame.begin_us, frame.end_us, |base, evs| {
-                    image.accumulate(base, evs, frame.begin_us, frame.end_us)
-                });
-                let mut undistorted = false;
-                if let Some((size, map)) = &undistort_map {
-                    if *size == geometry {
-                        image.undistort(map);
-                        undistorted = true;
-                    } else {
-                        health.error(format!(
-                            "calibration is for {}x{} but the sensor is {}x{}; not undistorting",
-                            size.0, size.1, geometry.0, geometry.1
-                        ));
-                    }
-                }
-                image.finish_blurred(config.blur_kernel as usize);
-                let format =
-                    PixelFormat::from_u32(frame.header.pixel_format).unwrap_or(PixelFormat::Mono8);
-                let channels = format.bytes_per_pixel();
-                let (w, h) = (frame.header.width as usize, frame.header.height as usize);
-                let (rw, rh) = if config.resize_width > 0 {
-                    (config.resize_width as usize, config.resize_height as usize)
-                } else {
-                    (w, h)
+                let rgb = RgbIn {
+                    frame_id: frame.header.frame_id,
+                    width: frame.header.width as usize,
+                    height: frame.header.height as usize,
+                    format: PixelFormat::from_u32(frame.header.pixel_format)
+                        .unwrap_or(PixelFormat::Mono8),
+                    pixels: &frame.pixels,
                 };
-                if frame.pixels.len() < w * h * channels {
-                    health.error_about(
-                        Subject::Frame(frame.header.frame_id),
-                        format!(
-                            "frame {} has {} bytes, {w}x{h} {format:?} needs {}",
-                            frame.header.frame_id,
-                            frame.pixels.len(),
-                            w * h * channels
-                        ),
-                    );
-                    continue;
-                }
-                let resized = resize_u8(&frame.pixels[..w * h * channels], w, h, channels, rw, rh);
                 let mut header = FramePairHeader::zeroed();
-                header.frame_id = frame.header.frame_id;
-                header.window_begin_us = frame.begin_us;
-                header.window_end_us = frame.end_us;
-                header.blur_kernel = config.blur_kernel;
-                header.complete = complete as u32;
-                header.undistorted = undistorted as u32;
-                build_payload(&resized, rw, rh, format, image, &mut header, &mut payload);
+                let window_us = (frame.begin_us, frame.end_us);
+                let notes = match step.pair(
+                    rgb,
+                    window_us,
+                    complete,
+                    geometry,
+                    &window,
+                    &mut header,
+                    &mut payload,
+                ) {
+                    Ok(notes) => notes,
+                    Err(e) => {
+                        health.error_about(Subject::Frame(frame.header.frame_id), e.to_string());
+                        continue;
+                    }
+                };
+                if let Some((calibration, sensor)) = notes.calibration_mismatch {
+                    health.error(format!(
+                        "calibration is for {}x{} but the sensor is {}x{}; not undistorting",
+                        calibration.0, calibration.1, sensor.0, sensor.1
+                    ));
+                }
                 match pairs.send_copy(header, &payload) {
                     Ok(()) => {
                         published += 1;

@@ -1,6 +1,6 @@
-//! A folder of images with a timestamp index, for replay and tests: `frames.csv` with the
-//! header `frame_id,device_timestamp_ns,event_t_us,exposure_us,file` (event_t_us may be empty
-//! when the frame was never paired) and 8-bit PNG images (gray or RGB) beside it.
+//! A folder of images with a timestamp index, for replay and tests: the RGB side of a
+//! recording (`evsbox_dataset::frames`: `frames.csv` and 8-bit PNG images beside it;
+//! event_t_us may be empty when the frame was never paired).
 //!
 //! Owns: index parsing and image loading. Never: loads more than one image ahead.
 
@@ -10,10 +10,7 @@ use evsbox_schemas::capture_to_preprocess::PixelFormat;
 
 use super::{RgbError, RgbFrame, RgbSource};
 
-/// Index file name.
-pub const INDEX_FILE: &str = "frames.csv";
-/// Its header line.
-pub const INDEX_HEADER: &str = "frame_id,device_timestamp_ns,event_t_us,exposure_us,file";
+use evsbox_dataset::frames::{self, Channels, INDEX_FILE, INDEX_HEADER};
 
 #[derive(Debug, Clone)]
 struct Entry {
@@ -129,61 +126,15 @@ impl FolderSource {
     }
 }
 
-/// Reads an 8-bit gray or RGB PNG.
+/// Reads an 8-bit gray or RGB PNG frame.
 pub fn read_png(path: &Path) -> Result<(u32, u32, PixelFormat, Vec<u8>), RgbError> {
-    let file = std::fs::File::open(path).map_err(|e| file_error(path, e))?;
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
-    decoder.set_transformations(png::Transformations::STRIP_16 | png::Transformations::EXPAND);
-    let mut reader = decoder.read_info().map_err(|e| file_error(path, e))?;
-    let mut data = vec![0; reader.output_buffer_size().unwrap_or(0)];
-    let info = reader
-        .next_frame(&mut data)
-        .map_err(|e| file_error(path, e))?;
-    data.truncate(info.buffer_size());
-    let format = match info.color_type {
-        png::ColorType::Grayscale => PixelFormat::Mono8,
-        png::ColorType::Rgb => PixelFormat::Rgb8,
-        png::ColorType::Rgba => {
-            let rgb: Vec<u8> = data
-                .chunks_exact(4)
-                .flat_map(|p| [p[0], p[1], p[2]])
-                .collect();
-            return Ok((info.width, info.height, PixelFormat::Rgb8, rgb));
-        }
-        other => {
-            return Err(file_error(
-                path,
-                format!("unsupported PNG color type {other:?}"),
-            ))
-        }
+    let (width, height, channels, data) =
+        frames::read_png(path).map_err(|e| file_error(path, e))?;
+    let format = match channels {
+        Channels::Gray => PixelFormat::Mono8,
+        Channels::Rgb => PixelFormat::Rgb8,
     };
-    Ok((info.width, info.height, format, data))
-}
-
-/// Writes an 8-bit RGB PNG (for recordings and tests).
-pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), RgbError> {
-    write_png(path, width, height, png::ColorType::Rgb, rgb)
-}
-
-/// Writes an 8-bit PNG of `color` (RGB or gray), fast compression: recordings must keep up
-/// with the camera.
-pub fn write_png(
-    path: &Path,
-    width: u32,
-    height: u32,
-    color: png::ColorType,
-    pixels: &[u8],
-) -> Result<(), RgbError> {
-    let file = std::fs::File::create(path).map_err(|e| file_error(path, e))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    encoder.set_compression(png::Compression::Fast);
-    encoder.set_color(color);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header().map_err(|e| file_error(path, e))?;
-    writer
-        .write_image_data(pixels)
-        .map_err(|e| file_error(path, e))?;
-    writer.finish().map_err(|e| file_error(path, e))
+    Ok((width, height, format, data))
 }
 
 impl RgbSource for FolderSource {
@@ -224,7 +175,7 @@ mod tests {
     #[test]
     fn a_loop_shifts_times_and_continues_frame_ids() {
         let dir = tempfile::tempdir().unwrap();
-        write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
+        frames::write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
         std::fs::write(
             dir.path().join(INDEX_FILE),
             format!("{INDEX_HEADER}\n0,1000,5000,10000,f0.png\n1,34333,38333,10000,f0.png\n"),
@@ -247,7 +198,7 @@ mod tests {
     #[test]
     fn reads_index_and_images() {
         let dir = tempfile::tempdir().unwrap();
-        write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
+        frames::write_png_rgb(&dir.path().join("f0.png"), 4, 2, &[9u8; 24]).unwrap();
         std::fs::write(
             dir.path().join(INDEX_FILE),
             format!("{INDEX_HEADER}\n0,1000,5000,10000,f0.png\n1,34333,,10000,f0.png\n"),

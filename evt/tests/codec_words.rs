@@ -1,12 +1,10 @@
 //! Hand-assembled words from the format specification (`event-camera.md` §2–4), each with the
 //! exact events and counters a decoder must produce.
 
-use evsbox_capture::codec::evt3::{erc_count_words, others_words};
-use evsbox_capture::codec::{
-    evt2, AnyDecoder, CdEvent, Event, EventFormat, Evt21Endianness, Polarity,
-};
+use evsbox_evt::codec::evt3::{erc_count_words, others_words};
+use evsbox_evt::codec::{evt2, AnyDecoder, CdEvent, Event, EventFormat, Evt21Endianness, Polarity};
 
-fn evt3(words: &[u16]) -> (Vec<Event>, evsbox_capture::codec::DecodeStats) {
+fn evt3(words: &[u16]) -> (Vec<Event>, evsbox_evt::codec::DecodeStats) {
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
     let mut d = AnyDecoder::new(EventFormat::Evt3, 1280, 720);
     let mut events = Vec::new();

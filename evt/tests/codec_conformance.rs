@@ -2,7 +2,7 @@
 //! round trips of random streams, the same stream split at every byte offset and in random
 //! pieces, time wraps, and corrupt or truncated input that must never panic.
 
-use evsbox_capture::codec::{
+use evsbox_evt::codec::{
     AnyDecoder, AnyEncoder, CdEvent, Event, EventFormat, Evt21Endianness, Polarity, TriggerEdge,
     TriggerEvent,
 };
@@ -235,7 +235,7 @@ proptest! {
     /// event for event, in stream order.
     #[test]
     fn fast_decoders_agree_with_the_reference(events in stream()) {
-        use evsbox_capture::codec::reference;
+        use evsbox_evt::codec::reference;
         for (format, reference_decode) in [
             (EventFormat::Evt3, reference::decode_evt3::<Vec<Event>> as fn(&[u8], u16, u16, &mut Vec<Event>)),
             (EventFormat::Evt2, reference::decode_evt2::<Vec<Event>>),

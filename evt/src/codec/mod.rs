@@ -15,7 +15,7 @@ pub mod reference;
 
 use std::time::{Duration, Instant};
 
-pub use evsbox_schemas::capture_to_preprocess::{Polarity, TriggerEdge};
+pub use crate::{Polarity, TriggerEdge};
 
 /// An event format of the RAW payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -1,0 +1,118 @@
+//! `evsbox eval`: localization accuracy per scene, session and method, and `eval perception`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Subcommand};
+
+use super::{print_json_or, Context, MethodArg};
+
+/// Evaluates the pipeline on a dataset with ground truth: phone localization (APE, AOE per
+/// scene, session and method, as the paper's Tables 2–3), or `perception`.
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct EvalArgs {
+    #[command(subcommand)]
+    command: Option<EvalCommand>,
+    /// Dataset directory (docs/dataset.md).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Static map (.evsmap); default: built from the dataset's reference images.
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// Methods, comma-separated.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "static,direct,cvpo,joint"
+    )]
+    methods: Vec<MethodArg>,
+    /// Machine-readable output: a list of rows {scene, session, method, ape_m, aoe_deg,
+    /// localized, queries}.
+    #[arg(long)]
+    json: bool,
+    /// One line per query and method on stderr: inliers per layer, the dynamic points in
+    /// view of the phone's true pose, which estimate was kept and why.
+    #[arg(long)]
+    per_query: bool,
+    /// Send each query's prior (the dataset's drifting VIO-like pose) with this 1-σ
+    /// uncertainty, `METRES,DEGREES` (e.g. 0.3,3): the optimizer refuses answers it rules
+    /// out and retries near it ([optimizer] prior_gate_sigma). Default: no prior.
+    #[arg(long, value_name = "METRES,DEGREES")]
+    prior: Option<String>,
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Tracking precision/recall at IoU ≥ 0.5 and id switches of the classical tracker, and
+    /// the 3D error of the dynamic points of the depth stage.
+    Perception {
+        /// Dataset directory (docs/dataset.md) with gt/objects.csv per session.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Static map (.evsmap) for the depth's foot-line source.
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+impl EvalArgs {
+    /// Runs the evaluation with the stages configured as the daemons are.
+    pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
+        let config = &ctx.config;
+        let prior = self
+            .prior
+            .as_deref()
+            .map(evsbox_cli::eval_localization::parse_prior_sigmas)
+            .transpose()?;
+        let optimizer: evsbox_optimizer::OptimizerConfig = config.section("optimizer")?;
+        let tracker: evsbox_tracker::TrackerConfig = config.section("tracker")?;
+        let preprocess: evsbox_preprocess::PreprocessConfig = config.section("preprocess")?;
+        let depth: evsbox_depth::DepthConfig = config.section("depth")?;
+        let features: evsbox_runtime::config::FeaturesSection = config.section("features")?;
+        let settings = |static_map: Option<PathBuf>| evsbox_cli::eval::EvalSettings {
+            preprocess: preprocess.clone(),
+            detector: tracker.detector(),
+            tracking: tracker.tracking(),
+            rgb_confirm: tracker.rgb_confirm.then(|| tracker.confirm()),
+            depth: depth.geometric(),
+            stage: depth.stage(),
+            features: (
+                features.backend.clone(),
+                features.models_dir.clone(),
+                features.max_features,
+                features.intra_threads,
+            ),
+            static_map,
+            per_query: self.per_query,
+            prior,
+        };
+        match self.command {
+            Some(EvalCommand::Perception { dataset, map, json }) => {
+                let report = evsbox_cli::eval::evaluate(&dataset, &settings(map))?;
+                print_json_or(json, &report, || evsbox_cli::eval::render(&report))?;
+            }
+            None => {
+                let Some(dataset) = &self.dataset else {
+                    anyhow::bail!("evsbox eval needs --dataset DIR (or a subcommand: perception)");
+                };
+                let methods: Vec<_> = self.methods.iter().map(|m| m.method()).collect();
+                let rows = evsbox_cli::eval_localization::evaluate(
+                    dataset,
+                    self.map.as_deref(),
+                    &methods,
+                    &settings(self.map.clone()),
+                    &optimizer.localize(),
+                )?;
+                print_json_or(self.json, &rows, || {
+                    evsbox_cli::eval_localization::render(&rows)
+                })?;
+            }
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}

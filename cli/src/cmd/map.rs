@@ -1,0 +1,165 @@
+//! `evsbox map`: static maps — import, build, show, export.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Subcommand, ValueEnum};
+use evsbox_cli::map;
+
+use super::{print_json_or, Context};
+
+/// The local features a map is built with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FeaturesArg {
+    /// ORB (always available).
+    Orb,
+    /// XFeat (needs `evsbox models install xfeat`).
+    Xfeat,
+    /// XFeat when installed, ORB otherwise.
+    Auto,
+}
+
+impl FeaturesArg {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Orb => "orb",
+            Self::Xfeat => "xfeat",
+            Self::Auto => "auto",
+        }
+    }
+}
+
+/// Static maps: import a COLMAP model, build from posed images, show, export.
+#[derive(Subcommand)]
+pub enum MapCommand {
+    /// Imports a COLMAP sparse model (cameras, images, points3D; .txt or .bin).
+    Import {
+        /// Directory of the model.
+        #[arg(long)]
+        colmap: PathBuf,
+        /// Directory of the model's images: each 3D point then gets an ORB descriptor.
+        #[arg(long)]
+        images: Option<PathBuf>,
+        /// Map file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Builds a map from posed images (extract, match, verify, triangulate, filter).
+    Build {
+        /// Directory the image names of the pose table are relative to.
+        #[arg(long)]
+        images: PathBuf,
+        /// Pose table (docs/dataset.md: name + wfc_* or cfw_* columns).
+        #[arg(long)]
+        poses: PathBuf,
+        /// COLMAP camera JSON (default: camera.json beside the pose table).
+        #[arg(long)]
+        camera: Option<PathBuf>,
+        /// Map file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Features per image.
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+        max_features: u32,
+        /// Local features of the map. Phone queries are matched with the map's kind.
+        #[arg(long, value_enum, default_value = "orb")]
+        features: FeaturesArg,
+        /// Models directory for --features xfeat|auto (default: $EVSBOX_MODELS_DIR or
+        /// /var/lib/evsbox/models).
+        #[arg(long)]
+        models_dir: Option<PathBuf>,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Summarizes a map file (checksum verified).
+    Info {
+        /// Map file.
+        map: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Writes a map as a COLMAP text model.
+    Export {
+        /// Map file.
+        map: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        colmap_txt: PathBuf,
+    },
+}
+
+fn print_info(info: &evsbox_mapserver::static_map::MapInfo, json: bool) -> anyhow::Result<()> {
+    print_json_or(json, info, || map::render_info(info))
+}
+
+impl MapCommand {
+    /// Imports, builds, shows or exports.
+    pub fn run(self, _ctx: &Context) -> anyhow::Result<ExitCode> {
+        match self {
+            MapCommand::Import {
+                colmap,
+                images,
+                out,
+                json,
+            } => print_info(&map::import(&colmap, images.as_deref(), &out)?, json)?,
+            MapCommand::Build {
+                images,
+                poses,
+                camera,
+                out,
+                max_features,
+                features,
+                models_dir,
+                json,
+            } => {
+                let max_features = max_features as usize;
+                let options = evsbox_mapserver::static_map::build::BuildOptions {
+                    max_features,
+                    ..Default::default()
+                };
+                let models_dir = models_dir.unwrap_or_else(evsbox_cli::models::default_dir);
+                let mut chosen = evsbox_vision::backend::choose_configured(
+                    features.name(),
+                    &models_dir.to_string_lossy(),
+                    max_features,
+                    1,
+                )?;
+                if features == FeaturesArg::Auto {
+                    chosen.log();
+                }
+                let (report, info) = map::build_map_with(
+                    &images,
+                    &poses,
+                    camera.as_deref(),
+                    &out,
+                    &options,
+                    Some(&mut *chosen.extractor),
+                )?;
+                if json {
+                    let both = serde_json::json!({"build": report, "map": info});
+                    println!("{}", serde_json::to_string_pretty(&both)?);
+                } else {
+                    eprintln!(
+                        "{} images, {} features, {} pairs, {} matches, {} verified, {} tracks → {} points (mean error {:.2} px)",
+                        report.images, report.features, report.pairs, report.matches, report.verified, report.tracks, report.points, report.mean_error_px
+                    );
+                    print!("{}", map::render_info(&info));
+                }
+            }
+            MapCommand::Info { map: path, json } => print_info(&map::show(&path)?, json)?,
+            MapCommand::Export {
+                map: path,
+                colmap_txt,
+            } => {
+                map::export(&path, &colmap_txt)?;
+                println!("COLMAP text model written to {}", colmap_txt.display());
+            }
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}

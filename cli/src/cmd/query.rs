@@ -1,0 +1,61 @@
+//! `evsbox query`: one phone-like query to a gateway.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+
+use super::{verdict, Context, MethodArg};
+
+/// Sends one phone-like query to a gateway and prints the answer.
+#[derive(Args)]
+pub struct QueryArgs {
+    /// Gateway URL, e.g. http://evsbox.local:8870.
+    #[arg(long)]
+    url: String,
+    /// Device token.
+    #[arg(long)]
+    token: String,
+    /// JPEG or PNG image.
+    #[arg(long)]
+    image: PathBuf,
+    /// Camera: MODEL:width,height,params… (COLMAP model names).
+    #[arg(long)]
+    camera: String,
+    /// Capture time on the box clock, µs (0 = now).
+    #[arg(long, default_value_t = 0)]
+    timestamp: u64,
+    /// Method (default: the optimizer's).
+    #[arg(long, value_enum)]
+    method: Option<MethodArg>,
+    /// The phone's own pose estimate, camera-to-world in the map frame:
+    /// X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]. An answer it rules out is refused (422).
+    #[arg(long, value_name = "X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]")]
+    prior: Option<String>,
+}
+
+impl QueryArgs {
+    /// Sends the query; exit 1 unless the gateway answered 200.
+    pub fn run(self, _ctx: &Context) -> anyhow::Result<ExitCode> {
+        let camera = evsbox_cli::query::parse_camera(&self.camera)?;
+        let prior = self
+            .prior
+            .as_deref()
+            .map(evsbox_cli::query::parse_prior)
+            .transpose()?;
+        let (status, answer) = evsbox_cli::query::query(
+            &self.url,
+            &self.token,
+            &self.image,
+            &camera,
+            self.timestamp,
+            self.method.map(|m| m.id().name()),
+            prior.as_ref(),
+        )?;
+        println!("{}", serde_json::to_string_pretty(&answer)?);
+        if status != 200 {
+            eprintln!("HTTP {status}");
+        }
+        Ok(verdict(status == 200))
+    }
+}

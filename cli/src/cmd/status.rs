@@ -1,0 +1,48 @@
+//! `evsbox status`: the daemons' heartbeats as a table, JSON, or one health verdict.
+
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use evsbox_cli::status::{default_window, render_table, StatusReader};
+
+use super::{print_json_or, verdict, Context};
+
+/// One line per daemon from its heartbeat: alive/dead, uptime, rates, counters, last error.
+#[derive(Args)]
+pub struct StatusArgs {
+    /// Machine-readable output.
+    #[arg(long)]
+    json: bool,
+    /// Keep polling until every daemon is alive or this many seconds pass (exit 1 then).
+    #[arg(long, value_parser = super::number_within(0.0, 86_400.0, false))]
+    wait_alive: Option<f64>,
+    /// One JSON health summary for monitoring (healthy, degraded and dead daemons with
+    /// what is known, systemd unit states included); exit 1 when not healthy.
+    #[arg(long)]
+    health: bool,
+}
+
+impl StatusArgs {
+    /// Prints the statuses; the exit code says whether what was asked for holds.
+    pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
+        let mut reader = StatusReader::new(&ctx.config)?;
+        let mut statuses = reader.poll(default_window())?;
+        if let Some(limit) = self.wait_alive {
+            let deadline = Instant::now() + Duration::from_secs_f64(limit);
+            while !statuses.iter().all(|s| s.alive) && Instant::now() < deadline {
+                statuses = reader.poll(Duration::from_millis(200))?;
+            }
+        }
+        if self.health {
+            let summary =
+                evsbox_cli::status::summarize(&statuses, evsbox_cli::status::systemd_unit_state);
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            return Ok(verdict(summary.healthy));
+        }
+        print_json_or(self.json, &statuses, || render_table(&statuses))?;
+        Ok(verdict(
+            self.wait_alive.is_none() || statuses.iter().all(|s| s.alive),
+        ))
+    }
+}

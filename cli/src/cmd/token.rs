@@ -1,0 +1,86 @@
+//! `evsbox token`: the phone API's device tokens.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Subcommand};
+
+use super::Context;
+
+/// Device tokens of the phone API: issue (printed once), revoke, list.
+#[derive(Args)]
+pub struct TokenArgs {
+    #[command(subcommand)]
+    command: TokenCommand,
+    /// Token file (default: the `[gateway] tokens_file` of the config).
+    #[arg(long, global = true)]
+    tokens_file: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum TokenCommand {
+    /// Issues a token for a device; it is printed once and stored only as a hash.
+    Issue {
+        /// Device name (for the list and the logs).
+        name: String,
+    },
+    /// Revokes a token by its id.
+    Revoke {
+        /// Token id (from `evsbox token list`).
+        id: String,
+    },
+    /// Lists the tokens (ids, names, dates; never the secrets).
+    List {
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+impl TokenArgs {
+    /// Issues, revokes or lists.
+    pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
+        let path = match self.tokens_file {
+            Some(p) => p,
+            None => {
+                let gateway: evsbox_gateway::GatewayConfig = ctx.config.section("gateway")?;
+                PathBuf::from(gateway.tokens_file)
+            }
+        };
+        let mut store = evsbox_gateway::tokens::TokenStore::open(&path)?;
+        match self.command {
+            TokenCommand::Issue { name } => {
+                let (token, record) = store.issue(&name)?;
+                eprintln!(
+                    "token {} for {} (shown once; stored hashed in {})",
+                    record.id,
+                    record.name,
+                    path.display()
+                );
+                println!("{token}");
+            }
+            TokenCommand::Revoke { id } => {
+                store.revoke(&id)?;
+                eprintln!("token {id} revoked");
+            }
+            TokenCommand::List { json } => {
+                super::print_json_or(json, store.list(), || {
+                    store
+                        .list()
+                        .iter()
+                        .map(|t| {
+                            format!(
+                                "{}  {:<24} issued {}  {}\n",
+                                t.id,
+                                t.name,
+                                t.issued_unix_s,
+                                if t.revoked { "revoked" } else { "live" }
+                            )
+                        })
+                        .collect()
+                })?;
+            }
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}
