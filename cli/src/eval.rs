@@ -244,21 +244,23 @@ struct FrameEntry {
 }
 
 fn read_frames(index: &Path) -> Result<Vec<FrameEntry>, EvalError> {
-    let text = std::fs::read_to_string(index).map_err(|e| file_error(index, e))?;
-    let mut frames = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        frames.push(FrameEntry {
-            id: number(index, n + 1, f.first())?,
-            exposure_start_us: number(index, n + 1, f.get(2))?,
-            exposure_us: number(index, n + 1, f.get(3))?,
-            file: f
-                .get(4)
-                .ok_or_else(|| file_error(index, format!("line {}: no file name", n + 1)))?
-                .to_string(),
-        });
-    }
-    Ok(frames)
+    let rows = evsbox_dataset::frames::read_index(index).map_err(|e| file_error(index, e))?;
+    rows.into_iter()
+        .map(|row| {
+            let exposure_start_us = row.event_t_us.ok_or_else(|| {
+                file_error(
+                    index,
+                    format!("frame {} has no event time (never paired)", row.frame_id),
+                )
+            })?;
+            Ok(FrameEntry {
+                id: row.frame_id,
+                exposure_start_us,
+                exposure_us: row.exposure_us as u64,
+                file: row.file,
+            })
+        })
+        .collect()
 }
 
 fn read_events(raw: &Path) -> Result<(usize, usize, Vec<PackedEvent>), EvalError> {

@@ -1,103 +1,91 @@
 //! Progress on stderr for work that takes more than a second: percentage, amount and rate,
-//! redrawn at most twice a second, nothing at all for quick jobs.
+//! redrawn at most twice a second, nothing at all for quick jobs or when stderr is not a
+//! terminal (indicatif's draw target decides), and one "done" line at the end of a job that
+//! showed progress.
 //!
 //! Owns: the progress line. Never: writes to stdout (which may carry JSON or CSV).
 
-use std::io::Write;
 use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Jobs shorter than this show nothing.
+const QUIET_FOR: Duration = Duration::from_secs(1);
 
 /// A progress line for one job.
 pub struct Progress {
+    bar: ProgressBar,
     label: String,
     started: Instant,
-    last_draw: Option<Instant>,
-    drew: bool,
-}
-
-fn human_bytes(b: u64) -> String {
-    let b = b as f64;
-    if b >= 1e9 {
-        format!("{:.2} GB", b / 1e9)
-    } else if b >= 1e6 {
-        format!("{:.1} MB", b / 1e6)
-    } else {
-        format!("{:.0} kB", b / 1e3)
-    }
-}
-
-fn percent(done: u64, total: u64) -> f64 {
-    if total > 0 {
-        100.0 * done as f64 / total as f64
-    } else {
-        100.0
-    }
+    shown: bool,
+    stages: bool,
 }
 
 impl Progress {
     /// Starts timing `label`.
     pub fn new(label: &str) -> Self {
+        let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::hidden());
+        bar.set_prefix(label.to_string());
         Self {
+            bar,
             label: label.to_string(),
             started: Instant::now(),
-            last_draw: None,
-            drew: false,
+            shown: false,
+            stages: false,
         }
     }
 
     /// Reports `done` of `total` bytes.
     pub fn update(&mut self, done: u64, total: u64) {
-        let Some(secs) = self.due() else { return };
-        let percent = percent(done, total);
-        let _ = write!(
-            std::io::stderr(),
-            "\r{}: {percent:5.1}% ({} of {}, {}/s)   ",
-            self.label,
-            human_bytes(done),
-            human_bytes(total),
-            human_bytes((done as f64 / secs) as u64)
-        );
+        if self.bar.length().is_none() {
+            self.bar.set_style(
+                ProgressStyle::with_template(
+                    "{prefix}: {percent:>3}% ({binary_bytes} of {binary_total_bytes}, {binary_bytes_per_sec}, {eta} left)",
+                )
+                .expect("a valid template"),
+            );
+        }
+        self.bar.set_length(total);
+        self.bar.set_position(done);
+        self.show_when_due();
     }
 
     /// Reports `done` of `total` items of `stage` (a job of several stages).
     pub fn update_stage(&mut self, stage: &str, done: u64, total: u64) {
-        let Some(secs) = self.due() else { return };
-        let percent = percent(done, total);
-        let _ = write!(
-            std::io::stderr(),
-            "\r{}: {stage} {percent:5.1}%, {secs:.0} s elapsed{}",
-            self.label,
-            " ".repeat(10)
-        );
+        if !self.stages {
+            self.stages = true;
+            self.bar.set_style(
+                ProgressStyle::with_template("{prefix}: {msg} {percent:>3}%, {elapsed} elapsed")
+                    .expect("a valid template"),
+            );
+        }
+        self.bar.set_message(stage.to_string());
+        self.bar.set_length(total.max(1));
+        self.bar.set_position(done);
+        self.show_when_due();
     }
 
-    /// Seconds since the start when a line is due (after the first second, at most twice a
-    /// second), marking it drawn; None otherwise.
-    fn due(&mut self) -> Option<f64> {
-        let now = Instant::now();
-        let elapsed = now.duration_since(self.started);
-        if elapsed < Duration::from_secs(1)
-            || self
-                .last_draw
-                .is_some_and(|t| now.duration_since(t) < Duration::from_millis(500))
-        {
-            return None;
+    /// Starts drawing once the job has run for [`QUIET_FOR`].
+    fn show_when_due(&mut self) {
+        if !self.shown && self.started.elapsed() >= QUIET_FOR {
+            self.shown = true;
+            self.bar
+                .set_draw_target(ProgressDrawTarget::stderr_with_hz(2));
         }
-        self.last_draw = Some(now);
-        self.drew = true;
-        Some(elapsed.as_secs_f64())
     }
 
     /// Ends the line if one was drawn.
     pub fn finish(&mut self) {
-        if self.drew {
-            let _ = writeln!(
-                std::io::stderr(),
-                "\r{}: done in {:.1} s{}",
-                self.label,
-                self.started.elapsed().as_secs_f64(),
-                " ".repeat(30)
-            );
-            self.drew = false;
+        if self.shown {
+            self.bar.finish_and_clear();
+            if !self.bar.is_hidden() {
+                eprintln!(
+                    "{}: done in {:.1} s",
+                    self.label,
+                    self.started.elapsed().as_secs_f64()
+                );
+            }
+            self.shown = false;
         }
     }
 }

@@ -12,6 +12,104 @@ pub const INDEX_FILE: &str = "frames.csv";
 /// Its header line.
 pub const INDEX_HEADER: &str = "frame_id,device_timestamp_ns,event_t_us,exposure_us,file";
 
+/// One row of `frames.csv`.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct FrameRow {
+    /// Camera frame counter.
+    pub frame_id: u64,
+    /// The camera's exposure-start timestamp, ns.
+    pub device_timestamp_ns: u64,
+    /// Exposure start on the event clock, µs; None for a frame never paired.
+    pub event_t_us: Option<u64>,
+    /// Exposure, µs.
+    pub exposure_us: u32,
+    /// Image file, relative to the RGB folder.
+    pub file: String,
+}
+
+/// A `frames.csv` that cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum IndexError {
+    /// Opening or reading failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The index.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The first line is not [`INDEX_HEADER`].
+    #[error("{}: line 1: the header must be `{INDEX_HEADER}`", path.display())]
+    Header {
+        /// The index.
+        path: PathBuf,
+    },
+    /// A row does not parse.
+    #[error("{}: line {line}: {column}: {source}", path.display())]
+    Row {
+        /// The index.
+        path: PathBuf,
+        /// 1-based line.
+        line: u64,
+        /// The column at fault (`row` when the row as a whole is wrong).
+        column: &'static str,
+        /// What the CSV reader said.
+        source: csv::Error,
+    },
+}
+
+/// Reads the rows of a `frames.csv` (blank lines skipped, fields trimmed).
+pub fn read_index(path: &Path) -> Result<Vec<FrameRow>, IndexError> {
+    let file = std::fs::File::open(path).map_err(|source| IndexError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(std::io::BufReader::new(file));
+    let header_ok = reader
+        .headers()
+        .map(|h| h.iter().collect::<Vec<_>>().join(",") == INDEX_HEADER)
+        .unwrap_or(false);
+    if !header_ok {
+        return Err(IndexError::Header {
+            path: path.to_path_buf(),
+        });
+    }
+    reader
+        .deserialize()
+        .map(|row| {
+            row.map_err(|source| {
+                let column = match source.kind() {
+                    csv::ErrorKind::Deserialize { err, .. } => err
+                        .field()
+                        .and_then(|i| INDEX_HEADER.split(',').nth(i as usize)),
+                    _ => None,
+                };
+                IndexError::Row {
+                    path: path.to_path_buf(),
+                    line: source.position().map_or(0, |p| p.line()),
+                    column: column.unwrap_or("row"),
+                    source,
+                }
+            })
+        })
+        .collect()
+}
+
+/// Writes `rows` as a `frames.csv` body (header included), for an atomic write.
+pub fn index_text(rows: &[FrameRow]) -> String {
+    let mut text = format!("{INDEX_HEADER}\n");
+    for r in rows {
+        let event = r.event_t_us.map(|t| t.to_string()).unwrap_or_default();
+        text.push_str(&format!(
+            "{},{},{event},{},{}\n",
+            r.frame_id, r.device_timestamp_ns, r.exposure_us, r.file
+        ));
+    }
+    text
+}
+
 /// The channels of an 8-bit frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Channels {
@@ -144,6 +242,39 @@ pub fn write_png(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_index_reads_back_what_was_written_and_bad_rows_name_their_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(INDEX_FILE);
+        let rows = vec![
+            FrameRow {
+                frame_id: 7,
+                device_timestamp_ns: 123,
+                event_t_us: Some(1005),
+                exposure_us: 900,
+                file: "000007.png".into(),
+            },
+            FrameRow {
+                frame_id: 8,
+                device_timestamp_ns: 33_456,
+                event_t_us: None,
+                exposure_us: 900,
+                file: "000008.png".into(),
+            },
+        ];
+        std::fs::write(&path, index_text(&rows)).unwrap();
+        assert_eq!(read_index(&path).unwrap(), rows);
+        std::fs::write(
+            &path,
+            format!("{INDEX_HEADER}\n1,2,3,4,a.png\n1,x,3,4,b.png\n"),
+        )
+        .unwrap();
+        let e = read_index(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3: device_timestamp_ns"), "{e}");
+        std::fs::write(&path, "t,file\n").unwrap();
+        assert!(matches!(read_index(&path), Err(IndexError::Header { .. })));
+    }
 
     #[test]
     fn frames_round_trip_and_rgba_loses_only_its_alpha() {

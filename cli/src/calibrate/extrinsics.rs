@@ -92,23 +92,18 @@ fn frame_index(recording: &Path) -> anyhow::Result<Vec<(u64, String)>> {
     let path = recording
         .join(evsbox_dataset::RGB_DIR)
         .join(evsbox_dataset::frames::INDEX_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "reading {} (record with evsbox record --out DIR)",
-            path.display()
-        )
-    })?;
+    let index = evsbox_dataset::frames::read_index(&path)
+        .with_context(|| "the recording's RGB index (record with evsbox record --out DIR)")?;
     let mut rows = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let fields: Vec<&str> = line.split(',').collect();
-        if fields.len() != 5 {
-            bail!("{}:{}: expected 5 fields", path.display(), n + 1);
-        }
-        let t: u64 = fields[2]
-            .trim()
-            .parse()
-            .with_context(|| format!("{}:{}: event_t_us", path.display(), n + 1))?;
-        rows.push((t, fields[4].trim().to_string()));
+    for row in index {
+        let t = row.event_t_us.with_context(|| {
+            format!(
+                "{}: frame {} was never paired with a trigger edge",
+                path.display(),
+                row.frame_id
+            )
+        })?;
+        rows.push((t, row.file));
     }
     Ok(rows)
 }
@@ -361,7 +356,7 @@ pub fn extrinsics(
     let yaml_path = out.join("extrinsics.yaml");
     write_atomic(
         &yaml_path,
-        opencv_yaml(&event_from_rgb, solution.rms_px).as_bytes(),
+        opencv_yaml(&event_from_rgb, solution.rms_px)?.as_bytes(),
     )?;
     let report_path = out.join("extrinsics.report.json");
     let report = serde_json::json!({
@@ -394,16 +389,20 @@ pub fn extrinsics(
 
 /// OpenCV FileStorage of the extrinsics as `stereoCalibrate` writes them (first camera the
 /// event camera): `R`, `T` map event-camera points into the RGB camera.
-fn opencv_yaml(event_from_rgb: &Isometry3<f64>, rms_px: f64) -> String {
+fn opencv_yaml(event_from_rgb: &Isometry3<f64>, rms_px: f64) -> anyhow::Result<String> {
+    use super::StorageEntry;
     let rgb_from_event = event_from_rgb.inverse();
-    let r = rgb_from_event.rotation.to_rotation_matrix();
-    let m = r.matrix();
+    let m = rgb_from_event.rotation.to_rotation_matrix().into_inner();
+    // nalgebra stores columns first; FileStorage wants rows.
+    let r: Vec<f64> = (0..3)
+        .flat_map(|i| (0..3).map(move |j| m[(i, j)]))
+        .collect();
     let t = rgb_from_event.translation.vector;
-    format!(
-        "%YAML:1.0\n---\nR: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:e}, {:e}, {:e}, {:e}, {:e}, {:e}, {:e}, {:e}, {:e} ]\nT: !!opencv-matrix\n   rows: 3\n   cols: 1\n   dt: d\n   data: [ {:e}, {:e}, {:e} ]\nrms_px: {:e}\n",
-        m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(2, 0)], m[(2, 1)], m[(2, 2)],
-        t.x, t.y, t.z, rms_px
-    )
+    super::opencv_storage_yaml(&[
+        StorageEntry::Matrix("R", 3, 3, &r),
+        StorageEntry::Matrix("T", 3, 1, &[t.x, t.y, t.z]),
+        StorageEntry::Real("rms_px", rms_px),
+    ])
 }
 
 /// The technician's summary.

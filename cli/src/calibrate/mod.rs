@@ -107,20 +107,57 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// The OpenCV FileStorage YAML of a camera.
-pub fn opencv_yaml(calibration: &Calibration) -> String {
+/// One entry of an OpenCV FileStorage file.
+pub(crate) enum StorageEntry<'a> {
+    /// A string.
+    Text(&'a str, &'a str),
+    /// An integer.
+    Int(&'a str, i32),
+    /// A real number.
+    Real(&'a str, f64),
+    /// A `rows` × `cols` matrix of doubles, row-major.
+    Matrix(&'a str, usize, usize, &'a [f64]),
+}
+
+/// `entries` as an OpenCV FileStorage YAML document, written by OpenCV's own FileStorage
+/// (in memory), so that `cv::FileStorage` and every OpenCV binding read it back.
+pub(crate) fn opencv_storage_yaml(entries: &[StorageEntry<'_>]) -> anyhow::Result<String> {
+    use opencv::core::{FileStorage, FileStorageTrait, FileStorage_Mode, Mat};
+    let flags = FileStorage_Mode::WRITE as i32
+        | FileStorage_Mode::MEMORY as i32
+        | FileStorage_Mode::FORMAT_YAML as i32;
+    let mut storage = FileStorage::new(".yaml", flags, "")?;
+    for entry in entries {
+        match *entry {
+            StorageEntry::Text(name, value) => opencv::core::write_str(&mut storage, name, value)?,
+            StorageEntry::Int(name, value) => opencv::core::write_i32(&mut storage, name, value)?,
+            StorageEntry::Real(name, value) => opencv::core::write_f64(&mut storage, name, value)?,
+            StorageEntry::Matrix(name, rows, cols, data) => {
+                let mat = Mat::new_rows_cols_with_data(rows as i32, cols as i32, data)?;
+                opencv::core::write_mat(&mut storage, name, &mat)?
+            }
+        }
+    }
+    Ok(storage.release_and_get_string()?)
+}
+
+/// The OpenCV FileStorage YAML of a camera: `camera_matrix`, `distortion_coefficients` (four
+/// for cv::fisheye, five for the default model), the image size and the RMS.
+pub fn opencv_yaml(calibration: &Calibration) -> anyhow::Result<String> {
     let c = &calibration.camera;
-    let d = c.distortion;
-    // cv::fisheye reads four coefficients (k1..k4), the default model five.
     let (model, terms) = match c.model {
         LensModel::KannalaBrandt => ("fisheye", 4),
         LensModel::BrownConrady => ("pinhole", 5),
     };
-    let coefficients: Vec<String> = d[..terms].iter().map(|v| format!("{v:e}")).collect();
-    format!(
-        "%YAML:1.0\n---\nmodel: {model}\nimage_width: {}\nimage_height: {}\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:e}, 0., {:e}, 0., {:e}, {:e}, 0., 0., 1. ]\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: {terms}\n   dt: d\n   data: [ {} ]\nrms_px: {:e}\n",
-        c.width, c.height, c.fx, c.cx, c.fy, c.cy, coefficients.join(", "), calibration.rms_px
-    )
+    let k = [c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0];
+    opencv_storage_yaml(&[
+        StorageEntry::Text("model", model),
+        StorageEntry::Int("image_width", c.width as i32),
+        StorageEntry::Int("image_height", c.height as i32),
+        StorageEntry::Matrix("camera_matrix", 3, 3, &k),
+        StorageEntry::Matrix("distortion_coefficients", 1, terms, &c.distortion[..terms]),
+        StorageEntry::Real("rms_px", calibration.rms_px),
+    ])
 }
 
 /// Runs `evsbox calibrate rgb-intrinsics`.
@@ -282,7 +319,7 @@ pub fn solve_and_write(
     };
     write_atomic(&json_path, serde_json::to_string_pretty(&file)?.as_bytes())?;
     let yaml_path = out.join(format!("{stem}.yaml"));
-    write_atomic(&yaml_path, opencv_yaml(&calibration).as_bytes())?;
+    write_atomic(&yaml_path, opencv_yaml(&calibration)?.as_bytes())?;
     let report = Report {
         version: CALIBRATION_VERSION,
         command: &command,
@@ -855,4 +892,48 @@ fn blink_frames(raw: &Path, window_ms: u64) -> anyhow::Result<(u32, u32, Vec<(u6
         );
     }
     Ok((w as u32, h as u32, windows.frames))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn opencv_reads_back_the_yaml_it_wrote() {
+        use opencv::core::{FileStorage, FileStorageTraitConst, FileStorage_Mode};
+        use opencv::prelude::*;
+        let calibration = Calibration {
+            camera: evsbox_vision::camera::PinholeCamera {
+                distortion: [0.1, -0.02, 0.003, 0.0, 0.0],
+                model: LensModel::KannalaBrandt,
+                ..evsbox_vision::camera::PinholeCamera::ideal(1280, 960, 600.5, 601.0, 640.2, 479.8)
+            },
+            rms_px: 0.25,
+            view_rms_px: Vec::new(),
+            used: Vec::new(),
+            rejected: Vec::new(),
+            empty_cells: Vec::new(),
+            cells: 4,
+            corners_rejected: 0,
+        };
+        let yaml = opencv_yaml(&calibration).unwrap();
+        assert!(yaml.starts_with("%YAML:1.0"), "{yaml}");
+        let flags = FileStorage_Mode::READ as i32 | FileStorage_Mode::MEMORY as i32;
+        let storage = FileStorage::new(&yaml, flags, "").unwrap();
+        let k = storage.get("camera_matrix").unwrap().mat().unwrap();
+        assert_eq!(*k.at_2d::<f64>(0, 0).unwrap(), 600.5);
+        assert_eq!(*k.at_2d::<f64>(1, 2).unwrap(), 479.8);
+        let d = storage
+            .get("distortion_coefficients")
+            .unwrap()
+            .mat()
+            .unwrap();
+        assert_eq!(d.cols(), 4, "cv::fisheye takes four terms");
+        assert_eq!(*d.at_2d::<f64>(0, 1).unwrap(), -0.02);
+        assert_eq!(
+            storage.get("model").unwrap().to_string().unwrap(),
+            "fisheye"
+        );
+        assert_eq!(storage.get("image_width").unwrap().to_i32().unwrap(), 1280);
+    }
 }

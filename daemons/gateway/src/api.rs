@@ -8,7 +8,7 @@
 //!
 //! Owns: HTTP, authentication, limits, the JSON shapes. Never: IPC (the bridge in `main.rs`).
 
-use std::collections::HashMap;
+use std::num::NonZeroU32;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -66,9 +66,17 @@ impl Default for Limits {
     }
 }
 
-struct Bucket {
-    tokens: f64,
-    at: Instant,
+/// The per-device token buckets: governor's GCRA, keyed by device name. Devices are those
+/// holding a token, so the map stays as small as the token file.
+type DeviceLimiter = governor::DefaultKeyedRateLimiter<String>;
+
+fn device_limiter(limits: &Limits) -> DeviceLimiter {
+    let period = Duration::from_secs_f64(1.0 / limits.rate_per_s.max(1e-3));
+    let burst = NonZeroU32::new(limits.burst.max(1.0) as u32).unwrap_or(NonZeroU32::MIN);
+    let quota = governor::Quota::with_period(period)
+        .unwrap_or_else(|| governor::Quota::per_second(NonZeroU32::MIN))
+        .allow_burst(burst);
+    governor::RateLimiter::keyed(quota)
 }
 
 /// Counters for `/v1/health` and the heartbeat.
@@ -90,7 +98,7 @@ pub struct AppState {
     tokens: Mutex<(Option<std::time::SystemTime>, Option<TokenStore>)>,
     limits: Limits,
     jobs: mpsc::Sender<Job>,
-    buckets: Mutex<HashMap<String, Bucket>>,
+    limiter: DeviceLimiter,
     next_query: AtomicU64,
     /// Counters.
     pub counters: Counters,
@@ -104,7 +112,7 @@ impl AppState {
             tokens: Mutex::new((None, None)),
             limits,
             jobs,
-            buckets: Mutex::new(HashMap::new()),
+            limiter: device_limiter(&limits),
             next_query: AtomicU64::new(1),
             counters: Counters::default(),
         })
@@ -153,31 +161,24 @@ impl AppState {
 
     /// Token bucket per device.
     fn admit(&self, device: &str) -> Result<(), ApiError> {
-        let mut buckets = self.buckets.lock().map_err(|_| ApiError::internal())?;
-        let now = Instant::now();
-        let bucket = buckets.entry(device.to_string()).or_insert(Bucket {
-            tokens: self.limits.burst,
-            at: now,
-        });
-        let refill = now.duration_since(bucket.at).as_secs_f64() * self.limits.rate_per_s;
-        bucket.tokens = (bucket.tokens + refill).min(self.limits.burst);
-        bucket.at = now;
-        if bucket.tokens < 1.0 {
-            let wait = ((1.0 - bucket.tokens) / self.limits.rate_per_s)
-                .ceil()
-                .max(1.0);
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "rate_limited",
-                &format!(
-                    "over {} queries/s for this device; retry in {wait} s",
-                    self.limits.rate_per_s
-                ),
-            )
-            .retry_after(wait as u64));
-        }
-        bucket.tokens -= 1.0;
-        Ok(())
+        use governor::clock::Clock;
+        let Err(not_until) = self.limiter.check_key(&device.to_string()) else {
+            return Ok(());
+        };
+        let wait = not_until
+            .wait_time_from(governor::clock::DefaultClock::default().now())
+            .as_secs_f64()
+            .ceil()
+            .max(1.0);
+        Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            &format!(
+                "over {} queries/s for this device; retry in {wait} s",
+                self.limits.rate_per_s
+            ),
+        )
+        .retry_after(wait as u64))
     }
 }
 
@@ -505,6 +506,23 @@ async fn localize(
     result
 }
 
+/// Whether a multipart error is the body limit being reached: axum reports it as 413 when the
+/// limit trips between fields, but a field cut off by it surfaces as a stream error whose
+/// source chain holds the `LengthLimitError`.
+fn over_body_limit(e: &axum::extract::multipart::MultipartError) -> bool {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        return true;
+    }
+    let mut source = std::error::Error::source(e);
+    while let Some(cause) = source {
+        if cause.is::<http_body_util::LengthLimitError>() {
+            return true;
+        }
+        source = cause.source();
+    }
+    false
+}
+
 async fn localize_inner(
     state: &Arc<AppState>,
     device: &str,
@@ -522,23 +540,20 @@ async fn localize_inner(
             Ok(Some(f)) => f,
             Ok(None) => break,
             Err(e) => {
-                let text = e.body_text();
-                return Err(
-                    if e.status() == StatusCode::PAYLOAD_TOO_LARGE || text.contains("limit") {
-                        ApiError::new(
-                            StatusCode::PAYLOAD_TOO_LARGE,
-                            "too_large",
-                            &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
-                        )
-                    } else {
-                        ApiError::bad(text)
-                    },
-                );
+                return Err(if over_body_limit(&e) {
+                    ApiError::new(
+                        StatusCode::PAYLOAD_TOO_LARGE,
+                        "too_large",
+                        &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
+                    )
+                } else {
+                    ApiError::bad(e.body_text())
+                });
             }
         };
         let name = field.name().unwrap_or("").to_string();
         let bytes = field.bytes().await.map_err(|e| {
-            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            if over_body_limit(&e) {
                 ApiError::new(
                     StatusCode::PAYLOAD_TOO_LARGE,
                     "too_large",
@@ -896,6 +911,27 @@ mod tests {
         let e = decode_gray(&jpeg[..jpeg.len() * 2 / 3], 48 * 36).unwrap_err();
         assert_eq!(e.status, StatusCode::BAD_REQUEST, "{}", e.message);
         assert!(e.message.contains("truncated"), "{}", e.message);
+    }
+
+    #[test]
+    fn a_device_gets_its_burst_then_waits_for_the_rate() {
+        let limits = Limits {
+            rate_per_s: 0.5,
+            burst: 3.0,
+            ..Limits::default()
+        };
+        let (jobs, _queue) = mpsc::channel(1);
+        let state = AppState::new(PathBuf::from("/nonexistent"), limits, jobs);
+        for _ in 0..3 {
+            assert!(state.admit("phone-a").is_ok());
+        }
+        let refused = state.admit("phone-a").unwrap_err();
+        assert_eq!(refused.status, StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(refused.retry_after, Some(2), "one query per 2 s");
+        assert!(
+            state.admit("phone-b").is_ok(),
+            "other devices keep their own bucket"
+        );
     }
 
     #[test]

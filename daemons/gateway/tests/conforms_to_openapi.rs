@@ -545,6 +545,28 @@ fn abuse_and_standards_are_answered_in_the_contract() {
     assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
     assert!(answer.contains("declares 1073741824 bytes"), "{answer}");
 
+    // A chunked body (no Content-Length to judge it by) that runs past the limit inside the
+    // image part: 413 when the limit trips, not a 400 about a broken stream.
+    let mut socket = std::net::TcpStream::connect(address).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    let part = format!("--x\r\nContent-Disposition: form-data; name=\"image\"; filename=\"q.png\"\r\nContent-Type: image/png\r\n\r\n{}", "p".repeat(2 << 20));
+    socket
+        .write_all(
+            format!(
+                "POST /v1/localize HTTP/1.1\r\nHost: box\r\nAuthorization: Bearer {token}\r\nContent-Type: multipart/form-data; boundary=x\r\nTransfer-Encoding: chunked\r\n\r\n{:x}\r\n{part}\r\n",
+                part.len()
+            )
+            .as_bytes(),
+        )
+        .ok(); // the server may answer and stop reading before all of it is sent
+    let mut answer = vec![0u8; 4096];
+    let n = socket.read(&mut answer).unwrap();
+    let answer = String::from_utf8_lossy(&answer[..n]).to_string();
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    assert!(answer.contains("the body exceeds"), "{answer}");
+
     // HTTP/1.1 without Host: 400 in the Error shape.
     let mut socket = std::net::TcpStream::connect(address).unwrap();
     socket

@@ -43,52 +43,34 @@ impl FolderSource {
     /// Opens `dir` and reads its index.
     pub fn open(dir: &Path) -> Result<Self, RgbError> {
         let index = dir.join(INDEX_FILE);
-        let text = std::fs::read_to_string(&index).map_err(|e| file_error(&index, e))?;
-        let mut lines = text.lines().enumerate();
-        match lines.next() {
-            Some((_, h)) if h.trim() == INDEX_HEADER => {}
-            _ => {
-                return Err(RgbError::Index {
-                    path: index.display().to_string(),
-                    line: 1,
-                    message: format!("the header must be `{INDEX_HEADER}`"),
-                })
-            }
-        }
-        let mut entries = Vec::new();
-        for (n, line) in lines {
-            if line.trim().is_empty() {
-                continue;
-            }
-            let bad = |message: &str| RgbError::Index {
+        let rows = frames::read_index(&index).map_err(|e| match e {
+            frames::IndexError::Io { source, .. } => file_error(&index, source),
+            frames::IndexError::Header { .. } => RgbError::Index {
                 path: index.display().to_string(),
-                line: n + 1,
-                message: message.to_string(),
-            };
-            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-            let [id, device, event, exposure, file] = fields[..] else {
-                return Err(bad("expected 5 comma-separated fields"));
-            };
-            entries.push(Entry {
-                frame_id: id.parse().map_err(|_| bad("frame_id is not a number"))?,
-                device_timestamp_ns: device
-                    .parse()
-                    .map_err(|_| bad("device_timestamp_ns is not a number"))?,
-                event_t_us: if event.is_empty() {
-                    None
-                } else {
-                    Some(
-                        event
-                            .parse()
-                            .map_err(|_| bad("event_t_us is not a number"))?,
-                    )
-                },
-                exposure_us: exposure
-                    .parse()
-                    .map_err(|_| bad("exposure_us is not a number"))?,
-                file: dir.join(file),
-            });
-        }
+                line: 1,
+                message: format!("the header must be `{INDEX_HEADER}`"),
+            },
+            frames::IndexError::Row {
+                line,
+                column,
+                source,
+                ..
+            } => RgbError::Index {
+                path: index.display().to_string(),
+                line: line as usize,
+                message: format!("{column}: {source}"),
+            },
+        })?;
+        let entries = rows
+            .into_iter()
+            .map(|row| Entry {
+                frame_id: row.frame_id,
+                device_timestamp_ns: row.device_timestamp_ns,
+                event_t_us: row.event_t_us,
+                exposure_us: row.exposure_us,
+                file: dir.join(row.file),
+            })
+            .collect();
         Ok(Self {
             entries,
             next: 0,
