@@ -523,6 +523,20 @@ fn over_body_limit(e: &axum::extract::multipart::MultipartError) -> bool {
     false
 }
 
+/// The answer to a multipart error: 413 for the body limit, 400 with the parser's words
+/// otherwise.
+fn multipart_error(e: &axum::extract::multipart::MultipartError, limit: usize) -> ApiError {
+    if over_body_limit(e) {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            &format!("the body exceeds {limit} bytes"),
+        )
+    } else {
+        ApiError::bad(e.body_text())
+    }
+}
+
 async fn localize_inner(
     state: &Arc<AppState>,
     device: &str,
@@ -539,30 +553,13 @@ async fn localize_inner(
         let field = match multipart.next_field().await {
             Ok(Some(f)) => f,
             Ok(None) => break,
-            Err(e) => {
-                return Err(if over_body_limit(&e) {
-                    ApiError::new(
-                        StatusCode::PAYLOAD_TOO_LARGE,
-                        "too_large",
-                        &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
-                    )
-                } else {
-                    ApiError::bad(e.body_text())
-                });
-            }
+            Err(e) => return Err(multipart_error(&e, state.limits.max_body_bytes)),
         };
         let name = field.name().unwrap_or("").to_string();
-        let bytes = field.bytes().await.map_err(|e| {
-            if over_body_limit(&e) {
-                ApiError::new(
-                    StatusCode::PAYLOAD_TOO_LARGE,
-                    "too_large",
-                    &format!("the body exceeds {} bytes", state.limits.max_body_bytes),
-                )
-            } else {
-                ApiError::bad(e.body_text())
-            }
-        })?;
+        let bytes = field
+            .bytes()
+            .await
+            .map_err(|e| multipart_error(&e, state.limits.max_body_bytes))?;
         match name.as_str() {
             "image" => image = Some(bytes),
             "request" => request = Some(bytes),
