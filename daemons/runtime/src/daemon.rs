@@ -73,10 +73,10 @@ pub enum StartError {
 pub enum RunError {
     /// WaitSet creation or attachment failed.
     #[error("event loop set-up failed: {0}")]
-    Setup(String),
+    Setup(#[source] crate::ipc::Cause),
     /// Waiting failed.
     #[error("event loop wait failed: {0}")]
-    Wait(String),
+    Wait(#[source] crate::ipc::Cause),
 }
 
 /// How the loop ended.
@@ -185,16 +185,16 @@ impl Daemon {
     ) -> Result<StopReason, RunError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
-            .map_err(|e| RunError::Setup(format!("{e:?}")))?;
+            .map_err(|e| RunError::Setup(Box::new(e)))?;
         let tick_guard = waitset
             .attach_interval(self.tick)
-            .map_err(|e| RunError::Setup(format!("{e:?}")))?;
+            .map_err(|e| RunError::Setup(Box::new(e)))?;
         let mut input_guards = Vec::with_capacity(inputs.len());
         for listener in inputs {
             input_guards.push(
                 waitset
                     .attach_notification(*listener)
-                    .map_err(|e| RunError::Setup(format!("{e:?}")))?,
+                    .map_err(|e| RunError::Setup(Box::new(e)))?,
             );
         }
         let mut timer_guards = Vec::with_capacity(timers.len());
@@ -202,7 +202,7 @@ impl Daemon {
             timer_guards.push(
                 waitset
                     .attach_interval(*period)
-                    .map_err(|e| RunError::Setup(format!("{e:?}")))?,
+                    .map_err(|e| RunError::Setup(Box::new(e)))?,
             );
         }
         if self.health.state() == DaemonState::Starting {
@@ -232,7 +232,7 @@ impl Daemon {
         let reason = match result {
             Ok(WaitSetRunResult::Interrupt) => StopReason::Interrupted,
             Ok(_) => StopReason::Terminated,
-            Err(e) => return Err(RunError::Wait(format!("{e:?}"))),
+            Err(e) => return Err(RunError::Wait(Box::new(e))),
         };
         systemd::notify_stopping();
         self.health.set_state(DaemonState::Stopping);

@@ -29,6 +29,9 @@ use crate::config::EvsboxConfig;
 /// The embedded iceoryx2 settings (`config/iceoryx2.toml`).
 pub const EMBEDDED_ICEORYX2_CONFIG: &str = include_str!("../../../config/iceoryx2.toml");
 
+/// iceoryx2's error, kept as the source of ours (its own type varies by call).
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// Why the node could not be created.
 #[derive(Debug, thiserror::Error)]
 pub enum NodeError {
@@ -46,7 +49,8 @@ pub enum NodeError {
         /// node name
         name: String,
         /// iceoryx2's reason
-        cause: String,
+        #[source]
+        cause: Cause,
     },
 }
 
@@ -67,7 +71,8 @@ pub enum ServiceOpenError {
         /// service name
         service: String,
         /// iceoryx2's reason
-        cause: String,
+        #[source]
+        cause: Cause,
     },
 }
 
@@ -82,7 +87,8 @@ pub enum PortError {
         /// service name
         service: String,
         /// iceoryx2's reason
-        cause: String,
+        #[source]
+        cause: Cause,
     },
     /// Loaning, sending or receiving failed.
     #[error("{operation} on {service} failed: {cause}")]
@@ -92,7 +98,8 @@ pub enum PortError {
         /// service name
         service: String,
         /// iceoryx2's reason
-        cause: String,
+        #[source]
+        cause: Cause,
     },
     /// A payload larger than the service allows.
     #[error("{len} elements exceed the {max} that {service} allows")]
@@ -137,7 +144,7 @@ pub fn create_node(config: &EvsboxConfig, name: &str) -> Result<Node<ipc::Servic
     let iox = iceoryx2_config(config)?;
     let node_name = NodeName::new(name).map_err(|e| NodeError::Create {
         name: name.to_string(),
-        cause: format!("{e:?}"),
+        cause: Box::new(e),
     })?;
     // Signals are handled by evsbox itself (WaitSet and Node::wait report them), so iceoryx2's
     // default handler stays on: it turns SIGTERM/SIGINT into a termination request.
@@ -147,7 +154,7 @@ pub fn create_node(config: &EvsboxConfig, name: &str) -> Result<Node<ipc::Servic
         .create::<ipc::Service>()
         .map_err(|e| NodeError::Create {
             name: name.to_string(),
-            cause: e.to_string(),
+            cause: Box::new(e),
         })?;
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
@@ -193,7 +200,7 @@ pub fn schema_attributes_for_version(version: &str) -> AttributeSpecifier {
 fn service_name(name: &str) -> Result<ServiceName, ServiceOpenError> {
     ServiceName::new(name).map_err(|e| ServiceOpenError::Iceoryx2 {
         service: name.to_string(),
-        cause: format!("invalid name: {e:?}"),
+        cause: Box::new(e),
     })
 }
 
@@ -208,7 +215,7 @@ fn map_open_error(service: &str, err: PublishSubscribeOpenOrCreateError) -> Serv
         },
         other => ServiceOpenError::Iceoryx2 {
             service: service.to_string(),
-            cause: format!("{other:?}"),
+            cause: Box::new(other),
         },
     }
 }
@@ -275,23 +282,23 @@ fn wakeup_service(
         .open_or_create_with_attributes(&schema_verifier())
         .map_err(|e| ServiceOpenError::Iceoryx2 {
             service: name,
-            cause: format!("{e:?}"),
+            cause: Box::new(e),
         })
 }
 
-fn create_error(port: &'static str, spec: &PubSubSpec, cause: impl Debug) -> PortError {
+fn create_error(port: &'static str, spec: &PubSubSpec, cause: impl Into<Cause>) -> PortError {
     PortError::Create {
         port,
         service: spec.name.to_string(),
-        cause: format!("{cause:?}"),
+        cause: cause.into(),
     }
 }
 
-fn io_error(operation: &'static str, spec: &PubSubSpec, cause: impl Debug) -> PortError {
+fn io_error(operation: &'static str, spec: &PubSubSpec, cause: impl Into<Cause>) -> PortError {
     PortError::Io {
         operation,
         service: spec.name.to_string(),
-        cause: format!("{cause:?}"),
+        cause: cause.into(),
     }
 }
 

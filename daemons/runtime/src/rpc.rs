@@ -34,7 +34,7 @@ pub type LocalizeService =
 fn name(spec: &RequestResponseSpec) -> Result<ServiceName, ServiceOpenError> {
     ServiceName::new(spec.name).map_err(|e| ServiceOpenError::Iceoryx2 {
         service: spec.name.to_string(),
-        cause: format!("{e:?}"),
+        cause: Box::new(e),
     })
 }
 
@@ -49,7 +49,7 @@ fn map_error(spec: &RequestResponseSpec, e: RequestResponseOpenOrCreateError) ->
         },
         other => ServiceOpenError::Iceoryx2 {
             service: spec.name.to_string(),
-            cause: format!("{other:?}"),
+            cause: Box::new(other),
         },
     }
 }
@@ -99,7 +99,7 @@ pub fn localize_client(service: &LocalizeService) -> Result<LocalizeClient, Serv
         .create()
         .map_err(|e| ServiceOpenError::Iceoryx2 {
             service: LOCALIZE.name.to_string(),
-            cause: format!("client: {e:?}"),
+            cause: Box::new(e),
         })
 }
 
@@ -112,7 +112,7 @@ pub fn open_wakeup(
     let wake = wakeup_service_name(spec.name);
     let service_name = ServiceName::new(&wake).map_err(|e| ServiceOpenError::Iceoryx2 {
         service: wake.clone(),
-        cause: format!("{e:?}"),
+        cause: Box::new(e),
     })?;
     node.service_builder(&service_name)
         .event()
@@ -122,6 +122,6 @@ pub fn open_wakeup(
         .open_or_create_with_attributes(&schema_verifier())
         .map_err(|e| ServiceOpenError::Iceoryx2 {
             service: wake,
-            cause: format!("{e:?}"),
+            cause: Box::new(e),
         })
 }
