@@ -77,7 +77,7 @@ fn eval_pairs_equal_the_daemons_pairs_when_calibrated_and_resized() {
     let mut from_daemons: BTreeMap<u64, (String, Vec<u8>)> = BTreeMap::new();
     let deadline = std::time::Instant::now() + PATIENCE;
     while (from_daemons.len() as u64) < FRAMES && std::time::Instant::now() < deadline {
-        // A frame-pair subscriber buffers two pairs: drain often.
+        // A frame-pair subscriber buffers four pairs: drain often.
         std::thread::sleep(Duration::from_millis(2));
         pairs
             .drain(

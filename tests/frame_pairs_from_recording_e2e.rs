@@ -45,7 +45,7 @@ fn one_frame_pair_per_frame_with_the_events_of_its_exposure() {
     let mut seen = Vec::new();
     let mut count_planes: Vec<(u64, Vec<u8>)> = Vec::new();
     let deadline = std::time::Instant::now() + PATIENCE;
-    // drained every 2 ms: a frame-pair subscriber buffers only two pairs
+    // drained every 2 ms: a frame-pair subscriber buffers only four pairs
     while (seen.len() as u64) < FRAMES && std::time::Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(2));
         pairs

@@ -147,7 +147,11 @@ pub const FRAME_PAIRS: PubSubSpec = PubSubSpec {
     max_elements: MAX_FRAME_PAIR_BYTES,
     max_publishers: 2,
     max_subscribers: 3,
-    subscriber_buffer: 2,
+    // Four frame periods (133 ms at 30 Hz): the depth stage holds a pair until its tracks
+    // come, and a stall of its XFeat step longer than two periods on a loaded box lost pairs
+    // with a buffer of two (seen twice in CI: "tracks of frame N arrived without its frame
+    // pair"). Costs 6 more samples of 15 MB of shared memory.
+    subscriber_buffer: 4,
     subscriber_borrowed: 1,
     history: 0,
     publisher_loans: 2,
