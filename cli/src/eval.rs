@@ -300,8 +300,8 @@ pub fn frame_pairs(
     // The whole session as one chunk from time 0, as capture would have published it over
     // the session (the daemon's history bound only drops what no later frame needs).
     let mut window = EventWindow::new(u64::MAX / 4);
-    window.push(0, events.last().map_or(0, |e| e.dt_us as u64), &events);
-    drop(events);
+    let last_t_us = events.last().map_or(0, |e| e.dt_us as u64);
+    window.push_owned(0, last_t_us, events);
     let mut header = FramePairHeader::zeroed();
     let mut payload = Vec::new();
     for frame in &frames {

@@ -56,15 +56,6 @@ pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
     }
 }
 
-fn method_name(m: Method) -> &'static str {
-    match m {
-        Method::Static => "static",
-        Method::Direct => "direct",
-        Method::Cvpo => "cvpo",
-        Method::Joint => "joint",
-    }
-}
-
 /// APE (m) and AOE (deg) of `estimate` against `truth` (camera-to-world), eqs. 11–12.
 pub fn errors(estimate: &nalgebra::Isometry3<f64>, truth: &nalgebra::Isometry3<f64>) -> (f64, f64) {
     let ape = (estimate.translation.vector - truth.translation.vector).norm();
@@ -203,7 +194,7 @@ pub fn evaluate(
                     eprintln!(
                         "{} {} {} {}: {} dynamic points, {in_view} in view{affinity}; {outcome}",
                         session.name,
-                        method_name(method),
+                        method.id().name(),
                         query.name,
                         t,
                         dynamic_layer.len()
@@ -219,7 +210,7 @@ pub fn evaluate(
             rows.push(Row {
                 scene: manifest.scene.clone(),
                 session: session.name.clone(),
-                method: method_name(method).into(),
+                method: method.id().name().into(),
                 ape_m: (localized > 0).then(|| ape / localized as f64),
                 aoe_deg: (localized > 0).then(|| aoe / localized as f64),
                 localized,

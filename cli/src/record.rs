@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use evsbox_dataset::frames::{write_png, Channels, INDEX_FILE, INDEX_HEADER};
+use evsbox_dataset::frames::{write_png, Channels, FrameRow, INDEX_FILE, INDEX_HEADER};
 use evsbox_evt::codec::evt3::Evt3Encoder;
 use evsbox_evt::codec::{AnyEncoder, CdEvent, Event, EventFormat, TriggerEvent};
 use evsbox_evt::raw_file::{RawHeader, RawWriter};
@@ -284,15 +284,15 @@ impl Recorder {
         let Some(frames) = &self.frames else { return };
         match frames.try_send(job) {
             Ok(()) => {
-                let event_t = if header.pairing == PairingState::Paired as u32 {
-                    header.event_clock_t_us.to_string()
-                } else {
-                    String::new()
+                let row = FrameRow {
+                    frame_id: header.frame_id,
+                    device_timestamp_ns: header.device_timestamp_ns,
+                    event_t_us: (header.pairing == PairingState::Paired as u32)
+                        .then_some(header.event_clock_t_us),
+                    exposure_us: header.exposure_us,
+                    file: name,
                 };
-                self.index.push_str(&format!(
-                    "{},{},{},{},{}\n",
-                    header.frame_id, header.device_timestamp_ns, event_t, header.exposure_us, name
-                ));
+                self.index.push_str(&row.line());
                 self.manifest.rgb_frames += 1;
             }
             Err(_) => self.manifest.dropped_frames += 1,

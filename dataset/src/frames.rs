@@ -97,15 +97,22 @@ pub fn read_index(path: &Path) -> Result<Vec<FrameRow>, IndexError> {
         .collect()
 }
 
+impl FrameRow {
+    /// The row as a line of `frames.csv`, newline included (no event time: an empty field).
+    pub fn line(&self) -> String {
+        let event = self.event_t_us.map(|t| t.to_string()).unwrap_or_default();
+        format!(
+            "{},{},{event},{},{}\n",
+            self.frame_id, self.device_timestamp_ns, self.exposure_us, self.file
+        )
+    }
+}
+
 /// Writes `rows` as a `frames.csv` body (header included), for an atomic write.
 pub fn index_text(rows: &[FrameRow]) -> String {
     let mut text = format!("{INDEX_HEADER}\n");
     for r in rows {
-        let event = r.event_t_us.map(|t| t.to_string()).unwrap_or_default();
-        text.push_str(&format!(
-            "{},{},{event},{},{}\n",
-            r.frame_id, r.device_timestamp_ns, r.exposure_us, r.file
-        ));
+        text.push_str(&r.line());
     }
     text
 }

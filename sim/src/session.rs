@@ -14,7 +14,7 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use evsbox_dataset::frames::{write_png_rgb, INDEX_HEADER};
+use evsbox_dataset::frames::{write_png_rgb, FrameRow, INDEX_HEADER};
 use evsbox_evt::codec::evt3::Evt3Encoder;
 use evsbox_evt::codec::{Event, EventFormat, TriggerEdge, TriggerEvent};
 use evsbox_evt::raw_file::{RawHeader, RawWriter};
@@ -481,10 +481,14 @@ impl<'a> FrameWriter<'a> {
             .map_err(|e| io_error(&path, e))?;
         let device_ns = RGB_CLOCK_OFFSET_NS
             + (frame.start_us as f64 * 1000.0 * (1.0 + RGB_CLOCK_DRIFT)).round() as u64;
-        self.index.push_str(&format!(
-            "{},{device_ns},{},{},{name}\n",
-            frame.id, frame.start_us, self.exposure.time_us
-        ));
+        let row = FrameRow {
+            frame_id: frame.id,
+            device_timestamp_ns: device_ns,
+            event_t_us: Some(frame.start_us),
+            exposure_us: self.exposure.time_us,
+            file: name,
+        };
+        self.index.push_str(&row.line());
         Ok(())
     }
 

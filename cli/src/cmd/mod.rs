@@ -103,12 +103,7 @@ impl MethodArg {
 
     /// The optimizer's method.
     pub fn method(self) -> evsbox_optimizer::Method {
-        match self {
-            Self::Static => evsbox_optimizer::Method::Static,
-            Self::Direct => evsbox_optimizer::Method::Direct,
-            Self::Cvpo => evsbox_optimizer::Method::Cvpo,
-            Self::Joint => evsbox_optimizer::Method::Joint,
-        }
+        evsbox_optimizer::Method::of_id(self.id()).expect("every named method is the optimizer's")
     }
 }
 

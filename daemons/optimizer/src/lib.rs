@@ -40,6 +40,25 @@ pub enum Method {
     Joint,
 }
 
+impl Method {
+    /// Its id on the wire and name in the API (the one mapping between the two).
+    pub fn id(self) -> MethodId {
+        match self {
+            Method::Static => MethodId::Static,
+            Method::Direct => MethodId::Direct,
+            Method::Cvpo => MethodId::Cvpo,
+            Method::Joint => MethodId::Joint,
+        }
+    }
+
+    /// The method a request names; None for the configured default.
+    pub fn of_id(id: MethodId) -> Option<Self> {
+        [Method::Static, Method::Direct, Method::Cvpo, Method::Joint]
+            .into_iter()
+            .find(|m| m.id() == id)
+    }
+}
+
 /// `[optimizer]` section.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -262,13 +281,9 @@ pub fn answer(
         return (reply, PriorOutcome::NotUsed);
     };
     reply.map_version = map.map_version;
-    let method = match MethodId::from_u32(header.method) {
-        Some(MethodId::Static) => Method::Static,
-        Some(MethodId::Direct) => Method::Direct,
-        Some(MethodId::Cvpo) => Method::Cvpo,
-        Some(MethodId::Joint) => Method::Joint,
-        Some(MethodId::Default) | None => default_method,
-    };
+    let method = MethodId::from_u32(header.method)
+        .and_then(Method::of_id)
+        .unwrap_or(default_method);
     // Checked above: the camera converts and the pixels are width × height.
     let camera = match camera_of(&header.camera) {
         Ok(c) => c,

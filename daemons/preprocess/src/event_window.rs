@@ -40,6 +40,12 @@ impl EventWindow {
         let mut buffer = self.spare.pop().unwrap_or_default();
         buffer.clear();
         buffer.extend_from_slice(events);
+        self.push_owned(base_t_us, last_t_us, buffer);
+    }
+
+    /// Adds a chunk the caller already owns (no copy: the evaluation hands over a whole
+    /// session's events).
+    pub fn push_owned(&mut self, base_t_us: u64, last_t_us: u64, buffer: Vec<PackedEvent>) {
         self.clock_us = self.clock_us.max(last_t_us);
         self.chunks.push_back(Chunk {
             base_t_us,
