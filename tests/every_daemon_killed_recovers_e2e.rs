@@ -9,7 +9,7 @@
 
 use std::time::{Duration, Instant};
 
-use evsbox_cli::query::multipart_body;
+use evsbox_api::multipart::multipart_body;
 use evsbox_cli::status::{DaemonStatus, StatusReader};
 use evsbox_e2e::{free_port, issue_token, shared_office_with_map, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;

@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use evsbox_cli::query::multipart_body;
+use evsbox_api::multipart::multipart_body;
 use evsbox_e2e::{
     bin, evsbox_ok, free_port, issue_token, shared_office_with_map, wait_until, Domain, PATIENCE,
 };

@@ -59,7 +59,7 @@ pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
     if !(values.len() == 7 || values.len() == 9) {
         bail!("--prior is X,Y,Z,QW,QX,QY,QZ with an optional SIGMA_M,SIGMA_DEG (9 or 7 numbers)");
     }
-    let prior = evsbox_gateway::api::PriorJson {
+    let prior = evsbox_api::PriorJson {
         position: [values[0], values[1], values[2]],
         orientation: [values[3], values[4], values[5], values[6]],
         position_sigma_m: values.get(7).copied(),
@@ -69,7 +69,7 @@ pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
     Ok(serde_json::to_value(prior)?)
 }
 
-pub use evsbox_gateway::api::multipart_body;
+use evsbox_api::multipart::multipart_body;
 
 /// Sends one query; returns the HTTP status and the JSON answer.
 pub fn query(

@@ -145,8 +145,7 @@ fn main() -> anyhow::Result<()> {
     std::fs::write(&json, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", json.display()))?;
     if let Some(plot_path) = plot {
-        plot::write_jitter_plot(&plot_path, &measurement.timings, report.jitter_us.p99)
-            .map_err(anyhow::Error::msg)?;
+        plot::write_jitter_plot(&plot_path, &measurement.timings, report.jitter_us.p99)?;
     }
     println!(
         "{} frames, {} paired, {} unmatched ({} missing edges), {} double edges; latency p50 {:.1} µs p99 {:.1} µs; jitter p99 {:.1} µs; drift {:.2} ppm",

@@ -7,11 +7,28 @@ use std::path::Path;
 
 use crate::simulation::FrameTiming;
 
+/// Why the plot was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    /// The file could not be created.
+    #[error("{path}")]
+    Create {
+        /// File.
+        path: std::path::PathBuf,
+        /// The OS's reason.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Encoding or writing the PNG failed.
+    #[error("writing the PNG")]
+    Encode(#[from] png::EncodingError),
+}
+
 const W: usize = 1200;
 const H: usize = 400;
 
 /// Writes the plot of `timings` (jitter) to `path`.
-pub fn write_jitter_plot(path: &Path, timings: &[FrameTiming], p99: f64) -> Result<(), String> {
+pub fn write_jitter_plot(path: &Path, timings: &[FrameTiming], p99: f64) -> Result<(), PlotError> {
     let mut rgb = vec![255u8; W * H * 3];
     let mut put = |x: usize, y: usize, c: [u8; 3]| {
         if x < W && y < H {
@@ -37,11 +54,14 @@ pub fn write_jitter_plot(path: &Path, timings: &[FrameTiming], p99: f64) -> Resu
             put(x + dx, y + dy, [30, 80, 200]);
         }
     }
-    let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let file = std::fs::File::create(path).map_err(|source| PlotError::Create {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header().map_err(|e| e.to_string())?;
-    writer.write_image_data(&rgb).map_err(|e| e.to_string())?;
-    writer.finish().map_err(|e| e.to_string())
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(&rgb)?;
+    Ok(writer.finish()?)
 }

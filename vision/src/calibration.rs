@@ -102,12 +102,13 @@ pub struct ExtrinsicsFile {
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
     /// A file could not be read.
-    #[error("{file}: {message} (calibrate the box with `evsbox calibrate`, or point the config at a calibration directory)")]
+    #[error("{file}: {source} (calibrate the box with `evsbox calibrate`, or point the config at a calibration directory)")]
     Unreadable {
         /// File name.
         file: String,
-        /// Why.
-        message: String,
+        /// The OS's reason.
+        #[source]
+        source: std::io::Error,
     },
     /// A file is not valid JSON of its format.
     #[error("{file}: not a calibration file: {message}")]
@@ -189,12 +190,12 @@ fn check_pose(file: &str, name: &str, pose: &StoredPose) -> Result<(), Calibrati
 impl CalibrationSet {
     /// Parses the three files, read through `read(file name)`.
     pub fn load_with(
-        mut read: impl FnMut(&str) -> Result<String, String>,
+        mut read: impl FnMut(&str) -> std::io::Result<String>,
     ) -> Result<Self, CalibrationError> {
         let mut text = |file: &str| {
-            read(file).map_err(|message| CalibrationError::Unreadable {
+            read(file).map_err(|source| CalibrationError::Unreadable {
                 file: file.into(),
-                message,
+                source,
             })
         };
         let event: IntrinsicsFile = parse(EVENT_INTRINSICS, &text(EVENT_INTRINSICS)?)?;
@@ -222,7 +223,8 @@ impl CalibrationSet {
     pub fn read_dir(dir: &std::path::Path) -> Result<Self, CalibrationError> {
         Self::load_with(|name| {
             let path = dir.join(name);
-            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))
+            std::fs::read_to_string(&path)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
         })
     }
 
@@ -319,7 +321,10 @@ mod tests {
         let mut files = files();
         let missing = CalibrationSet::load_with(|f| {
             if f == RGB_INTRINSICS {
-                Err("no such file".into())
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "no such file",
+                ))
             } else {
                 Ok(files[f].clone())
             }

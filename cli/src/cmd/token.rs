@@ -42,12 +42,9 @@ impl TokenArgs {
     pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
         let path = match self.tokens_file {
             Some(p) => p,
-            None => {
-                let gateway: evsbox_gateway::GatewayConfig = ctx.config.section("gateway")?;
-                PathBuf::from(gateway.tokens_file)
-            }
+            None => ctx.config.value("gateway.tokens_file")?,
         };
-        let mut store = evsbox_gateway::tokens::TokenStore::open(&path)?;
+        let mut store = evsbox_api::tokens::TokenStore::open(&path)?;
         match self.command {
             TokenCommand::Issue { name } => {
                 let (token, record) = store.issue(&name)?;

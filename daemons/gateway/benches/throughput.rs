@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 
-use evsbox_gateway::api::{multipart_body, router, AppState, Job, Limits};
+use evsbox_api::multipart::multipart_body;
+use evsbox_gateway::api::{router, AppState, Job, Limits};
 use evsbox_gateway::tokens::TokenStore;
 use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
 use evsbox_mapserver::static_map::{format, MappedMap};

@@ -19,15 +19,18 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::{Deserialize, Serialize};
-use serde_json::json;
 use tokio::sync::{mpsc, oneshot};
 
 use evsbox_schemas::gateway_to_optimizer::{
     LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MethodId, MAX_QUERY_PIXELS,
 };
 
-use crate::tokens::TokenStore;
+use evsbox_api::answer::{
+    AccuracyJson, ErrorAnswer, ErrorBody, Health, InliersJson, LocalizeAnswer, MapInfo, PoseJson,
+    StreamErrorAnswer, TimingsJson,
+};
+use evsbox_api::request::LocalizeRequest;
+use evsbox_api::tokens::TokenStore;
 
 /// One query for the optimizer, answered on `reply`.
 pub struct Job {
@@ -215,7 +218,18 @@ impl ApiError {
 
     /// The stream's form: the error object with the HTTP status it would have had.
     fn to_json(&self) -> serde_json::Value {
-        json!({"status": self.status.as_u16(), "error": {"code": self.code, "message": self.message}})
+        serde_json::to_value(StreamErrorAnswer {
+            status: self.status.as_u16(),
+            error: self.body(),
+        })
+        .unwrap_or_default()
+    }
+
+    fn body(&self) -> ErrorBody {
+        ErrorBody {
+            code: self.code.to_string(),
+            message: self.message.clone(),
+        }
     }
 
     fn retry_after(mut self, seconds: u64) -> Self {
@@ -226,7 +240,7 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = Json(json!({"error": {"code": self.code, "message": self.message}}));
+        let body = Json(ErrorAnswer { error: self.body() });
         let mut response = (self.status, body).into_response();
         // A body refused for its size is left unread on the connection, so the connection
         // cannot carry another request: say so, or a client that pools connections sends its
@@ -252,107 +266,6 @@ impl IntoResponse for ApiError {
             }
         }
         response
-    }
-}
-
-/// The multipart body of a `POST /v1/localize` and its content type, for `image` bytes (JPEG
-/// or PNG, told apart by their signature) and the `request` JSON: what a client sends.
-pub fn multipart_body(
-    image: &[u8],
-    image_name: &str,
-    request: &serde_json::Value,
-) -> (String, Vec<u8>) {
-    let boundary = format!(
-        "evsbox-{:016x}",
-        std::process::id() as u64 ^ 0x9e37_79b9_7f4a_7c15
-    );
-    let content_type = if image.starts_with(b"\x89PNG") {
-        "image/png"
-    } else {
-        "image/jpeg"
-    };
-    let mut body = Vec::new();
-    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\nContent-Type: application/json\r\n\r\n").as_bytes());
-    body.extend_from_slice(request.to_string().as_bytes());
-    body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"{image_name}\"\r\nContent-Type: {content_type}\r\n\r\n").as_bytes());
-    body.extend_from_slice(image);
-    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
-
-/// The `request` part of `POST /v1/localize`.
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct LocalizeRequest {
-    /// Caller's id, echoed.
-    pub id: String,
-    /// Capture time on the box clock, µs (0 = now).
-    #[serde(default)]
-    pub timestamp: u64,
-    /// Camera.
-    pub camera: CameraJson,
-    /// Optional prior pose (camera-to-world).
-    #[serde(default)]
-    pub prior: Option<PriorJson>,
-    /// Optional method: static, direct, cvpo, joint.
-    #[serde(default)]
-    pub method: Option<String>,
-}
-
-/// Camera of a request, COLMAP model names and parameter order.
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct CameraJson {
-    /// COLMAP model name.
-    pub model: String,
-    /// Width, px.
-    pub width: u32,
-    /// Height, px.
-    pub height: u32,
-    /// Parameters.
-    pub params: Vec<f64>,
-}
-
-/// A prior pose.
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct PriorJson {
-    /// Position, m.
-    pub position: [f64; 3],
-    /// Orientation qw, qx, qy, qz.
-    pub orientation: [f64; 4],
-    /// One σ of the position, m.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub position_sigma_m: Option<f64>,
-    /// One σ of the orientation, deg.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub orientation_sigma_deg: Option<f64>,
-}
-
-impl PriorJson {
-    /// Why the prior cannot be used, if it cannot: every number finite, a non-zero
-    /// orientation quaternion, and σ above 0 where given.
-    pub fn check(&self) -> Result<(), String> {
-        if self
-            .position
-            .iter()
-            .chain(&self.orientation)
-            .any(|v| !v.is_finite())
-        {
-            return Err("prior: position and orientation must be finite numbers".into());
-        }
-        if self.orientation.iter().map(|v| v * v).sum::<f64>() < 1e-12 {
-            return Err("prior: the orientation quaternion [qw, qx, qy, qz] is zero".into());
-        }
-        for (name, sigma) in [
-            ("position_sigma_m", self.position_sigma_m),
-            ("orientation_sigma_deg", self.orientation_sigma_deg),
-        ] {
-            if sigma.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
-                return Err(format!("prior: {name} must be a number above 0"));
-            }
-        }
-        Ok(())
     }
 }
 
@@ -435,7 +348,7 @@ async fn discard_body(body: axum::body::Body, wait: Duration) {
 async fn localize(
     State(state): State<Arc<AppState>>,
     request: axum::extract::Request,
-) -> Result<Json<serde_json::Value>, ApiError> {
+) -> Result<Json<LocalizeAnswer>, ApiError> {
     use axum::extract::FromRequest;
     let started = Instant::now();
     let headers = request.headers().clone();
@@ -483,7 +396,7 @@ async fn localize(
     match &result {
         Ok(Json(answer)) => tracing::debug!(
             daemon = "gateway",
-            id = answer["id"].as_str().unwrap_or_default(),
+            id = answer.id.as_str(),
             ms = started.elapsed().as_millis() as u64,
             "query answered"
         ),
@@ -542,7 +455,7 @@ async fn localize_inner(
     device: &str,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
     started: Instant,
-) -> Result<Json<serde_json::Value>, ApiError> {
+) -> Result<Json<LocalizeAnswer>, ApiError> {
     let mut multipart = multipart.map_err(|e| {
         ApiError::bad(format!(
             "expected multipart/form-data with `image` and `request`: {e}"
@@ -582,9 +495,10 @@ async fn answer_query(
     request: &[u8],
     image: Vec<u8>,
     started: Instant,
-) -> Result<Json<serde_json::Value>, ApiError> {
+) -> Result<Json<LocalizeAnswer>, ApiError> {
     let request: LocalizeRequest =
         serde_json::from_slice(request).map_err(|e| ApiError::bad(format!("request JSON: {e}")))?;
+    let method = request.check().map_err(ApiError::bad)?;
     let camera = &request.camera;
     let model = model_id(&camera.model).ok_or_else(|| {
         ApiError::bad(format!(
@@ -593,9 +507,6 @@ async fn answer_query(
             CAMERA_MODELS.join(", ")
         ))
     })?;
-    if camera.params.len() > 12 || camera.params.iter().any(|p| !p.is_finite()) {
-        return Err(ApiError::bad("camera params: at most 12 finite numbers"));
-    }
     // The optimizer converts the same way; refusing here answers at once, with the reason.
     if let Some(colmap) = evsbox_vision::colmap_camera::model_by_id(model) {
         evsbox_vision::colmap_camera::camera_from_colmap(
@@ -634,17 +545,8 @@ async fn answer_query(
     header.camera.height = h;
     header.camera.param_count = camera.params.len() as u32;
     header.camera.params[..camera.params.len()].copy_from_slice(&camera.params);
-    header.method = match request.method.as_deref() {
-        None => MethodId::Default,
-        Some(name) => MethodId::from_name(name).ok_or_else(|| {
-            ApiError::bad(format!(
-                "unknown method `{name}` ({})",
-                MethodId::names().join(", ")
-            ))
-        })?,
-    } as u32;
+    header.method = method as u32;
     if let Some(prior) = &request.prior {
-        prior.check().map_err(ApiError::bad)?;
         header.prior.valid = 1;
         header.prior.position = prior.position;
         header.prior.orientation = prior.orientation;
@@ -687,15 +589,28 @@ async fn answer_query(
         .store(reply.map_version, Ordering::Relaxed);
     let reason = reply.reason.as_str().to_string();
     match reply.status {
-        s if s == LocalizeStatus::Localized as u32 => Ok(Json(json!({
-            "id": request.id,
-            "pose": {"position": reply.position, "orientation": reply.orientation, "frame": "map"},
-            "accuracy": {"position_m": reply.accuracy_position_m, "orientation_deg": reply.accuracy_orientation_deg},
-            "inliers": {"static": reply.inliers_static, "dynamic": reply.inliers_dynamic},
-            "map_version": reply.map_version,
-            "timings_ms": {"total": started.elapsed().as_secs_f64() * 1e3, "optimizer": reply.timings_ms[0]},
-            "method_note": reason,
-        }))),
+        s if s == LocalizeStatus::Localized as u32 => Ok(Json(LocalizeAnswer {
+            id: request.id,
+            pose: PoseJson {
+                position: reply.position,
+                orientation: reply.orientation,
+                frame: "map".into(),
+            },
+            accuracy: AccuracyJson {
+                position_m: reply.accuracy_position_m,
+                orientation_deg: reply.accuracy_orientation_deg,
+            },
+            inliers: InliersJson {
+                static_map: reply.inliers_static,
+                dynamic: reply.inliers_dynamic,
+            },
+            map_version: reply.map_version,
+            timings_ms: TimingsJson {
+                total: started.elapsed().as_secs_f64() * 1e3,
+                optimizer: reply.timings_ms[0] as f64,
+            },
+            method_note: reason,
+        })),
         s if s == LocalizeStatus::NotLocalized as u32 => Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "not_localized",
@@ -792,7 +707,7 @@ async fn serve_stream(
         };
         counter.fetch_add(1, Ordering::Relaxed);
         let text = match result {
-            Ok(Json(v)) => v.to_string(),
+            Ok(Json(answer)) => serde_json::to_string(&answer).unwrap_or_default(),
             Err(e) => e.to_json().to_string(),
         };
         if socket.send(Message::Text(text.into())).await.is_err() {
@@ -801,30 +716,30 @@ async fn serve_stream(
     }
 }
 
-async fn health(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+async fn health(State(state): State<Arc<AppState>>) -> Json<Health> {
     let c = &state.counters;
-    Json(json!({
-        "status": "ok",
-        "version": env!("CARGO_PKG_VERSION"),
-        "queue_free": state.jobs.capacity(),
-        "localized": c.localized.load(Ordering::Relaxed),
-        "client_errors": c.client_errors.load(Ordering::Relaxed),
-        "unavailable": c.unavailable.load(Ordering::Relaxed),
-    }))
+    Json(Health {
+        status: "ok".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        queue_free: state.jobs.capacity(),
+        localized: c.localized.load(Ordering::Relaxed),
+        client_errors: c.client_errors.load(Ordering::Relaxed),
+        unavailable: c.unavailable.load(Ordering::Relaxed),
+    })
 }
 
 async fn map(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
-) -> Result<Json<serde_json::Value>, ApiError> {
+) -> Result<Json<MapInfo>, ApiError> {
     state.authenticate(&headers)?;
-    Ok(Json(json!({
-        "frame": "map",
-        "map_version": state.counters.map_version.load(Ordering::Relaxed),
-        "camera_models": CAMERA_MODELS,
-        "methods": MethodId::names(),
-        "max_image_pixels": state.limits.max_image_pixels,
-    })))
+    Ok(Json(MapInfo {
+        frame: "map".into(),
+        map_version: state.counters.map_version.load(Ordering::Relaxed),
+        camera_models: CAMERA_MODELS.map(String::from).to_vec(),
+        methods: MethodId::names().map(String::from).to_vec(),
+        max_image_pixels: state.limits.max_image_pixels,
+    }))
 }
 
 async fn method_not_allowed() -> ApiError {
@@ -929,28 +844,5 @@ mod tests {
             state.admit("phone-b").is_ok(),
             "other devices keep their own bucket"
         );
-    }
-
-    #[test]
-    fn a_prior_is_checked_before_it_reaches_the_optimizer() {
-        let good = PriorJson {
-            position: [1.0, 2.0, 1.5],
-            orientation: [1.0, 0.0, 0.0, 0.0],
-            position_sigma_m: Some(0.3),
-            orientation_sigma_deg: None,
-        };
-        assert!(good.check().is_ok());
-        let mut bad = good.clone();
-        bad.position[1] = f64::NAN;
-        assert!(bad.check().unwrap_err().contains("finite"));
-        let mut bad = good.clone();
-        bad.orientation = [0.0; 4];
-        assert!(bad.check().unwrap_err().contains("zero"));
-        let mut bad = good.clone();
-        bad.position_sigma_m = Some(0.0);
-        assert!(bad.check().unwrap_err().contains("position_sigma_m"));
-        let mut bad = good;
-        bad.orientation_sigma_deg = Some(f64::INFINITY);
-        assert!(bad.check().unwrap_err().contains("orientation_sigma_deg"));
     }
 }

@@ -9,11 +9,25 @@ use std::collections::HashMap;
 
 use mdns_sd::{ServiceDaemon, ServiceInfo};
 
+/// Why the box could not announce itself; the mDNS library's error is kept as the source.
+#[derive(Debug, thiserror::Error)]
+pub enum DiscoveryError {
+    /// The instance or host name makes no valid record.
+    #[error("mDNS service record")]
+    Record(#[source] mdns_sd::Error),
+    /// The responder could not start (no multicast socket).
+    #[error("mDNS responder")]
+    Responder(#[source] mdns_sd::Error),
+    /// The responder refused the record.
+    #[error("mDNS registration")]
+    Registration(#[source] mdns_sd::Error),
+}
+
 /// DNS-SD service type of the phone API.
 pub const SERVICE_TYPE: &str = "_evsbox._tcp.local.";
 
 /// The service record for an instance named `instance` on host `host` listening on `port`.
-pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo, String> {
+pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo, DiscoveryError> {
     let properties: HashMap<String, String> = [
         ("path", "/v1"),
         ("api", "1"),
@@ -29,15 +43,15 @@ pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo
     );
     ServiceInfo::new(SERVICE_TYPE, instance, &host_name, (), port, properties)
         .map(ServiceInfo::enable_addr_auto)
-        .map_err(|e| format!("mDNS service record: {e}"))
+        .map_err(DiscoveryError::Record)
 }
 
 /// Announces the record; the returned daemon keeps announcing until dropped or shut down.
-pub fn announce(info: ServiceInfo) -> Result<ServiceDaemon, String> {
-    let daemon = ServiceDaemon::new().map_err(|e| format!("mDNS responder: {e}"))?;
+pub fn announce(info: ServiceInfo) -> Result<ServiceDaemon, DiscoveryError> {
+    let daemon = ServiceDaemon::new().map_err(DiscoveryError::Responder)?;
     daemon
         .register(info)
-        .map_err(|e| format!("mDNS registration: {e}"))?;
+        .map_err(DiscoveryError::Registration)?;
     Ok(daemon)
 }
 

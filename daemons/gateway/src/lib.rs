@@ -1,5 +1,5 @@
-//! Gateway (a *bridge*): the phones' HTTP API on the LAN (design.md §5, `api.rs`), device
-//! tokens (`tokens.rs`), discovery by mDNS/DNS-SD (`discovery.rs`), forwarding each query to
+//! Gateway (a *bridge*): the phones' HTTP API on the LAN (design.md §5, `api.rs`; its JSON
+//! shapes and the token file are `evsbox-api`'s), discovery by mDNS/DNS-SD (`discovery.rs`), forwarding each query to
 //! the optimizer through a bounded queue.
 //!
 //! Owns: the `[gateway]` section. Never: IPC (that is `main.rs`).
@@ -7,7 +7,7 @@
 
 pub mod api;
 pub mod discovery;
-pub mod tokens;
+pub use evsbox_api::tokens;
 
 use std::net::SocketAddr;
 

@@ -109,7 +109,8 @@ fn main() -> anyhow::Result<()> {
                 Some(responder)
             }
             Err(e) => {
-                tracing::warn!(error = %e, "no mDNS announcement (is multicast allowed on this network?); phones need the address");
+                let e = anyhow::Error::new(e);
+                tracing::warn!(error = format!("{e:#}"), "no mDNS announcement (is multicast allowed on this network?); phones need the address");
                 None
             }
         }

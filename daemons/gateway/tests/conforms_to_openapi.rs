@@ -1,6 +1,6 @@
 //! Promise: every answer the phone API gives — each success and each error status — is
 //! declared for its path and method in `docs/openapi.json` and has the declared shape
-//! (required properties, types, enums and constants, recursively). The server runs in-process
+//! (validated with JSON Schema 2020-12, OpenAPI 3.1's dialect, by the jsonschema crate). The server runs in-process
 //! on a real socket with a stand-in optimizer behind the queue.
 
 use std::sync::Arc;
@@ -12,79 +12,93 @@ use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{LocalizeReply, LocalizeStatus};
 use serde_json::{json, Value};
 
-fn resolve<'a>(doc: &'a Value, node: &'a Value) -> &'a Value {
-    match node.get("$ref").and_then(Value::as_str) {
-        Some(r) => {
-            let mut at = doc;
-            for part in r.trim_start_matches("#/").split('/') {
-                at = &at[part];
-            }
-            resolve(doc, at)
-        }
-        None => node,
-    }
+/// The JSON pointer of `path` as a token (RFC 6901: `~` → `~0`, `/` → `~1`).
+fn pointer_token(text: &str) -> String {
+    text.replace('~', "~0").replace('/', "~1")
 }
 
-/// Checks `value` against `schema`; returns the first mismatch as a path and reason.
-fn check(doc: &Value, schema: &Value, value: &Value, path: &str) -> Result<(), String> {
-    let schema = resolve(doc, schema);
-    if let Some(c) = schema.get("const") {
-        if c != value {
-            return Err(format!("{path}: {value} is not the constant {c}"));
-        }
-    }
-    if let Some(options) = schema.get("enum").and_then(Value::as_array) {
-        if !options.contains(value) {
-            return Err(format!("{path}: {value} is not one of {options:?}"));
-        }
-    }
-    let ok = match schema.get("type").and_then(Value::as_str) {
-        Some("object") => value.is_object(),
-        Some("array") => value.is_array(),
-        Some("string") => value.is_string(),
-        Some("integer") => value.is_u64() || value.is_i64(),
-        Some("number") => value.is_number(),
-        _ => true,
-    };
-    if !ok {
-        return Err(format!("{path}: {value} is not of type {}", schema["type"]));
-    }
-    if let Some(required) = schema.get("required").and_then(Value::as_array) {
-        for key in required.iter().filter_map(Value::as_str) {
-            if value.get(key).is_none() {
-                return Err(format!("{path}: required `{key}` missing in {value}"));
-            }
-        }
-    }
-    if let Some(properties) = schema.get("properties").and_then(Value::as_object) {
-        for (key, sub) in properties {
-            if let Some(v) = value.get(key) {
-                check(doc, sub, v, &format!("{path}.{key}"))?;
-            }
-        }
-    }
-    if let (Some(items), Some(list)) = (schema.get("items"), value.as_array()) {
-        for (i, v) in list.iter().enumerate() {
-            check(doc, items, v, &format!("{path}[{i}]"))?;
-        }
-    }
-    Ok(())
-}
-
+/// Checks `body` against the schema the document declares for `status` of `method path`,
+/// with a JSON Schema 2020-12 validator (OpenAPI 3.1's dialect). The whole document is the
+/// root, so the schema's `$ref`s into `#/components` resolve as an OpenAPI tool resolves them.
 fn conforms(doc: &Value, path: &str, method: &str, status: u16, body: &Value) {
     let operation = &doc["paths"][path][method];
     assert!(
         operation.is_object(),
         "{method} {path} is not in the OpenAPI document"
     );
-    let response = operation["responses"]
+    let mut response = operation["responses"]
         .get(status.to_string())
         .unwrap_or_else(|| {
             panic!("{method} {path} answered {status}, which the document does not declare")
         });
-    let response = resolve(doc, response);
-    let schema = &response["content"]["application/json"]["schema"];
-    check(doc, schema, body, "$").unwrap_or_else(|e| panic!("{method} {path} {status}: {e}"));
+    let mut pointer = format!(
+        "#/paths/{}/{method}/responses/{status}",
+        pointer_token(path)
+    );
+    if let Some(shared) = response.get("$ref").and_then(Value::as_str) {
+        pointer = shared.to_string();
+        response = doc
+            .pointer(shared.trim_start_matches('#'))
+            .unwrap_or_else(|| panic!("{shared} is not in the document"));
+    }
+    assert!(
+        response["content"]["application/json"]["schema"].is_object(),
+        "{method} {path} {status} declares no JSON schema"
+    );
+    let schema = format!(
+        "{pointer}/content/{}/schema",
+        pointer_token("application/json")
+    );
+    matches_schema(doc, &schema, body, &format!("{method} {path} {status}"));
+}
+
+/// Asserts that `body` is valid against the schema at `pointer` (`#/…`) of the document.
+fn matches_schema(doc: &Value, pointer: &str, body: &Value, what: &str) {
+    let errors = schema_errors(doc, pointer, body, what);
+    assert!(
+        errors.is_empty(),
+        "{what}: {body} does not conform: {errors:?}"
+    );
+}
+
+/// Every way `body` breaks the schema at `pointer`, each with the instance path.
+fn schema_errors(doc: &Value, pointer: &str, body: &Value, what: &str) -> Vec<String> {
+    let mut root = doc.clone();
+    root["$ref"] = json!(pointer);
+    let validator = jsonschema::options()
+        .with_draft(jsonschema::Draft::Draft202012)
+        .build(&root)
+        .unwrap_or_else(|e| panic!("the schema of {what} does not build: {e}"));
+    validator
+        .iter_errors(body)
+        .map(|e| format!("{}: {e}", e.instance_path()))
+        .collect()
+}
+
+#[test]
+fn the_validator_refuses_answers_that_break_the_document() {
+    let doc = openapi();
+    let answer = json!({
+        "id": "q", "pose": {"position": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "frame": "map"},
+        "accuracy": {"position_m": 0.1, "orientation_deg": 1.0},
+        "inliers": {"static": 10, "dynamic": 0}, "map_version": 1,
+        "timings_ms": {"total": 1.0, "optimizer": 1.0}, "method_note": "static"
+    });
+    let localization = "#/components/schemas/Localization";
+    assert_eq!(
+        schema_errors(&doc, localization, &answer, "a whole answer"),
+        Vec::<String>::new()
+    );
+    let mut no_pose = answer.clone();
+    no_pose.as_object_mut().unwrap().remove("pose");
+    assert!(!schema_errors(&doc, localization, &no_pose, "no pose").is_empty());
+    let mut short = answer.clone();
+    short["pose"]["orientation"] = json!("north");
+    let errors = schema_errors(&doc, localization, &short, "a string orientation");
+    assert!(
+        errors.iter().any(|e| e.starts_with("/pose/orientation")),
+        "{errors:?}"
+    );
 }
 
 fn openapi() -> Value {
@@ -320,13 +334,12 @@ fn the_stream_answers_each_query_message_in_the_documented_shapes() {
         let answer: Value =
             serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
         assert_eq!(answer["id"], format!("walk-{k}"));
-        check(
+        matches_schema(
             &doc,
-            &doc["components"]["schemas"]["Localization"],
+            "#/components/schemas/Localization",
             &answer,
-            "$",
-        )
-        .unwrap();
+            "stream answer",
+        );
     }
     socket
         .send(tungstenite::Message::Binary(
@@ -335,13 +348,12 @@ fn the_stream_answers_each_query_message_in_the_documented_shapes() {
         .unwrap();
     let error: Value = serde_json::from_str(socket.read().unwrap().to_text().unwrap()).unwrap();
     assert_eq!(error["status"], 400);
-    check(
+    matches_schema(
         &doc,
-        &doc["components"]["schemas"]["StreamError"],
+        "#/components/schemas/StreamError",
         &error,
-        "$",
-    )
-    .unwrap();
+        "stream error",
+    );
     socket
         .send(tungstenite::Message::Text("hello".into()))
         .unwrap();

@@ -52,30 +52,126 @@ impl Default for DynamicMapConfig {
     }
 }
 
+/// A `[mapserver]` layer setting outside its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("mapserver.{key} = {value}: {allowed}")]
+pub struct OutOfRange {
+    /// The key in `[mapserver]`.
+    pub key: &'static str,
+    /// The value found.
+    pub value: f64,
+    /// What is allowed.
+    pub allowed: &'static str,
+}
+
+/// Why a saved state file was not restored. The layers stay as they were.
+#[derive(Debug, thiserror::Error)]
+pub enum StateError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Read {
+        /// File.
+        path: std::path::PathBuf,
+        /// The OS's reason.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not a state file, damaged, cut short, or of another format.
+    #[error("{path}: {why}")]
+    Unusable {
+        /// File.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        why: Unusable,
+    },
+}
+
+/// What is wrong with a state file.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Unusable {
+    /// No magic.
+    #[error("not a map-state file")]
+    NotState,
+    /// The CRC does not match.
+    #[error("checksum mismatch")]
+    Checksum,
+    /// Written by another format version.
+    #[error("state format {0}, this evsbox writes {STATE_VERSION}")]
+    Format(u32),
+    /// Shorter than its counts say.
+    #[error("truncated")]
+    Truncated,
+}
+
+/// What [`DynamicMap::load`] restored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Restored {
+    /// Dynamic features.
+    pub dynamic: usize,
+    /// Scene-update points.
+    pub scene_update: usize,
+    /// Whether the static weights were kept (same static map).
+    pub static_weights: bool,
+}
+
+impl std::fmt::Display for Restored {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} dynamic features, {} scene-update points{}",
+            self.dynamic,
+            self.scene_update,
+            if self.static_weights {
+                ", static weights"
+            } else {
+                " (static weights reset: another static map)"
+            }
+        )
+    }
+}
+
 impl DynamicMapConfig {
-    /// Checks ranges; the message names the key.
-    pub fn check(&self) -> Result<(), String> {
+    /// Checks ranges; the error names the key (`mapserver.<key>`).
+    pub fn check(&self) -> Result<(), OutOfRange> {
+        let fail = |key: &'static str, value: f64, allowed: &'static str| {
+            Err(OutOfRange {
+                key,
+                value,
+                allowed,
+            })
+        };
         if !self.short_term_s.is_finite() || self.short_term_s <= 0.0 {
-            return Err("short_term_s must be > 0".into());
+            return fail("short_term_s", self.short_term_s, "> 0");
         }
         if !self.long_term_s.is_finite() || self.long_term_s < self.short_term_s {
-            return Err("long_term_s must be ≥ short_term_s".into());
+            return fail("long_term_s", self.long_term_s, "≥ short_term_s");
         }
-        if !self.stationary_radius_m.is_finite()
-            || self.stationary_radius_m <= 0.0
-            || !self.downweight_radius_m.is_finite()
-            || self.downweight_radius_m < 0.0
-        {
-            return Err("stationary_radius_m must be > 0 and downweight_radius_m ≥ 0".into());
+        if !self.stationary_radius_m.is_finite() || self.stationary_radius_m <= 0.0 {
+            return fail("stationary_radius_m", self.stationary_radius_m, "> 0");
+        }
+        if !self.downweight_radius_m.is_finite() || self.downweight_radius_m < 0.0 {
+            return fail("downweight_radius_m", self.downweight_radius_m, "≥ 0");
         }
         if !(0.0..=1.0).contains(&self.downweight_factor) {
-            return Err("downweight_factor must be within 0..1".into());
+            return fail(
+                "downweight_factor",
+                self.downweight_factor as f64,
+                "within 0..=1",
+            );
         }
         if self.max_dynamic_features == 0 || self.max_dynamic_features > 10_000_000 {
-            return Err("max_dynamic_features must be within 1..10000000".into());
+            return fail(
+                "max_dynamic_features",
+                self.max_dynamic_features as f64,
+                "within 1..=10000000",
+            );
         }
         if self.max_scene_update_points > 10_000_000 {
-            return Err("max_scene_update_points must be at most 10000000".into());
+            return fail(
+                "max_scene_update_points",
+                self.max_scene_update_points as f64,
+                "at most 10000000",
+            );
         }
         Ok(())
     }
@@ -385,20 +481,21 @@ impl DynamicMap {
     /// Restores layers saved by [`DynamicMap::save`]. Static weights are kept only when the
     /// file was saved over the same static map version and size. Returns a description of
     /// what was restored.
-    pub fn load(&mut self, path: &Path, static_map_version: u64) -> Result<String, String> {
-        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let bad = |what: &str| {
-            format!(
-                "{}: {what}; starting with empty dynamic layers",
-                path.display()
-            )
+    pub fn load(&mut self, path: &Path, static_map_version: u64) -> Result<Restored, StateError> {
+        let bytes = std::fs::read(path).map_err(|source| StateError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let bad = |why: Unusable| StateError::Unusable {
+            path: path.to_path_buf(),
+            why,
         };
         if bytes.len() < 36 || &bytes[..8] != STATE_MAGIC {
-            return Err(bad("not a map-state file"));
+            return Err(bad(Unusable::NotState));
         }
         let (body, crc) = bytes.split_at(bytes.len() - 4);
         if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().unwrap_or([0; 4])) {
-            return Err(bad("checksum mismatch"));
+            return Err(bad(Unusable::Checksum));
         }
         let mut at = 8;
         let u64_at = |at: &mut usize| -> Option<u64> {
@@ -408,29 +505,27 @@ impl DynamicMap {
         };
         let version = u32::from_le_bytes(body[8..12].try_into().unwrap_or([0; 4]));
         if version != STATE_VERSION {
-            return Err(bad(&format!(
-                "state format {version}, this evsbox writes {STATE_VERSION}"
-            )));
+            return Err(bad(Unusable::Format(version)));
         }
         at += 4;
-        let saved_static = u64_at(&mut at).ok_or_else(|| bad("truncated"))?;
-        let layers_version = u64_at(&mut at).ok_or_else(|| bad("truncated"))?;
+        let saved_static = u64_at(&mut at).ok_or_else(|| bad(Unusable::Truncated))?;
+        let layers_version = u64_at(&mut at).ok_or_else(|| bad(Unusable::Truncated))?;
         let record = std::mem::size_of::<StoredFeature>();
         let mut layers = [VecDeque::new(), VecDeque::new()];
         for layer in &mut layers {
-            let n = u64_at(&mut at).ok_or_else(|| bad("truncated"))? as usize;
+            let n = u64_at(&mut at).ok_or_else(|| bad(Unusable::Truncated))? as usize;
             let bytes = body
                 .get(at..at.saturating_add(n.saturating_mul(record)))
-                .ok_or_else(|| bad("truncated"))?;
+                .ok_or_else(|| bad(Unusable::Truncated))?;
             for chunk in bytes.chunks_exact(record) {
                 layer.push_back(bytemuck::pod_read_unaligned::<StoredFeature>(chunk));
             }
             at += n * record;
         }
-        let n = u64_at(&mut at).ok_or_else(|| bad("truncated"))? as usize;
+        let n = u64_at(&mut at).ok_or_else(|| bad(Unusable::Truncated))? as usize;
         let weights: Vec<f32> = body
             .get(at..at.saturating_add(n.saturating_mul(4)))
-            .ok_or_else(|| bad("truncated"))?
+            .ok_or_else(|| bad(Unusable::Truncated))?
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])))
             .collect();
@@ -446,16 +541,11 @@ impl DynamicMap {
                 .filter(|&i| self.static_weights[i as usize] < 1.0)
                 .collect();
         }
-        Ok(format!(
-            "{} dynamic features, {} scene-update points{}",
-            self.dynamic.len(),
-            self.scene_update.len(),
-            if weights_kept {
-                ", static weights"
-            } else {
-                " (static weights reset: another static map)"
-            }
-        ))
+        Ok(Restored {
+            dynamic: self.dynamic.len(),
+            scene_update: self.scene_update.len(),
+            static_weights: weights_kept,
+        })
     }
 }
 
@@ -596,7 +686,7 @@ mod tests {
         map.save(&path, 42).unwrap();
         let mut back = DynamicMap::new(config(), vec![[0.0; 3]; 4]);
         let said = back.load(&path, 42).unwrap();
-        assert!(said.contains("10 dynamic features"), "{said}");
+        assert_eq!((said.dynamic, said.static_weights), (10, true), "{said}");
         let (mut a, mut b) = (Vec::new(), Vec::new());
         map.snapshot(24_000, 7, 100, &mut a);
         back.snapshot(24_000, 7, 100, &mut b);
@@ -610,7 +700,16 @@ mod tests {
         bytes[20] ^= 1;
         std::fs::write(&path, bytes).unwrap();
         let e = back.load(&path, 42).unwrap_err();
-        assert!(e.contains("checksum"), "{e}");
+        assert!(
+            matches!(
+                e,
+                StateError::Unusable {
+                    why: Unusable::Checksum,
+                    ..
+                }
+            ),
+            "{e}"
+        );
         assert_eq!(back.counts().dynamic, 10);
     }
 }

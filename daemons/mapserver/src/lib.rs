@@ -89,7 +89,7 @@ impl Validate for MapServerConfig {
         }
         self.dynamic()
             .check()
-            .map_err(|m| invalid("mapserver", m, "see config/evsbox.toml"))
+            .map_err(|e| invalid(&format!("mapserver.{}", e.key), e.value, e.allowed))
     }
 }
 
@@ -178,7 +178,7 @@ impl MapServer {
     }
 
     /// Restores persisted layers; Ok(None) when there is no state file yet.
-    pub fn restore(&mut self) -> Result<Option<String>, String> {
+    pub fn restore(&mut self) -> Result<Option<dynamic_map::Restored>, dynamic_map::StateError> {
         let Some(path) = &self.state_file else {
             return Ok(None);
         };
@@ -369,7 +369,7 @@ mod tests {
         server.persist().unwrap();
         let mut again = MapServer::new(&c, None);
         let said = again.restore().unwrap().unwrap();
-        assert!(said.contains("2 dynamic features"), "{said}");
+        assert_eq!(said.dynamic, 2, "{said}");
         assert_eq!(again.answer(&request(600)).1.len(), 2);
     }
 }

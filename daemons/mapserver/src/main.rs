@@ -58,7 +58,9 @@ fn main() -> anyhow::Result<()> {
     match server.restore() {
         Ok(Some(restored)) => tracing::info!(%restored, "dynamic layers restored"),
         Ok(None) => {}
-        Err(e) => daemon.health.error(e),
+        Err(e) => daemon
+            .health
+            .error(format!("{e}; starting with empty dynamic layers")),
     }
     // What survived the previous run (a restart after a crash must not lose the layers).
     let (restored, _) = server.layers();

@@ -137,7 +137,7 @@ impl Validate for OptimizerConfig {
         self.localize()
             .retrieval
             .check()
-            .map_err(|why| invalid("optimizer.retrieval_images", self.retrieval_images, &why))?;
+            .map_err(|why| invalid(why.key, why.value, &why.allowed))?;
         Ok(())
     }
 }
@@ -160,42 +160,81 @@ impl OptimizerConfig {
     }
 }
 
+/// Why a query cannot be answered, from its header and pixels alone. The optimizer checks
+/// again what the gateway checked: it must not trust its peer.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RequestError {
+    /// A camera model id that COLMAP does not define.
+    #[error("unknown camera model id {0}")]
+    UnknownModel(u32),
+    /// A COLMAP camera that does not convert.
+    #[error(transparent)]
+    Camera(#[from] evsbox_vision::colmap_camera::ColmapCameraError),
+    /// An image size of zero or above the limit.
+    #[error("image size {width}x{height} outside 1..={MAX_QUERY_PIXELS} pixels")]
+    ImageSize {
+        /// Width, px.
+        width: u32,
+        /// Height, px.
+        height: u32,
+    },
+    /// Pixels that do not fill the image.
+    #[error("image has {bytes} bytes, {width}x{height} gray needs {}", *width as usize * *height as usize)]
+    PixelCount {
+        /// Bytes sent.
+        bytes: usize,
+        /// Width, px.
+        width: u32,
+        /// Height, px.
+        height: u32,
+    },
+    /// A parameter count of zero or above the wire's room.
+    #[error("camera has {0} parameters")]
+    ParameterCount(u32),
+    /// A parameter that is not a finite number.
+    #[error("camera parameters must be finite")]
+    NotFinite,
+}
+
 /// The query camera as a camera model; COLMAP models without an exact equivalent are
 /// refused with their name (`evsbox_vision::colmap_camera`, the one conversion).
-pub fn camera_of(camera: &QueryCamera) -> Result<PinholeCamera, String> {
+pub fn camera_of(camera: &QueryCamera) -> Result<PinholeCamera, RequestError> {
     let params = &camera.params[..(camera.param_count as usize).min(camera.params.len())];
     let model = evsbox_vision::colmap_camera::model_by_id(camera.model)
-        .ok_or_else(|| format!("unknown camera model id {}", camera.model))?;
-    evsbox_vision::colmap_camera::camera_from_colmap(model, camera.width, camera.height, params)
-        .map_err(|e| e.to_string())
+        .ok_or(RequestError::UnknownModel(camera.model))?;
+    Ok(evsbox_vision::colmap_camera::camera_from_colmap(
+        model,
+        camera.width,
+        camera.height,
+        params,
+    )?)
 }
 
 /// Why a request is unusable, if it is.
-pub fn check_request(header: &LocalizeRequestHeader, pixels: &[u8]) -> Result<(), String> {
+pub fn check_request(header: &LocalizeRequestHeader, pixels: &[u8]) -> Result<(), RequestError> {
     let camera = &header.camera;
     let area = camera.width as usize * camera.height as usize;
     if camera.width == 0 || camera.height == 0 || area > MAX_QUERY_PIXELS {
-        return Err(format!(
-            "image size {}x{} outside 1..={} pixels",
-            camera.width, camera.height, MAX_QUERY_PIXELS
-        ));
+        return Err(RequestError::ImageSize {
+            width: camera.width,
+            height: camera.height,
+        });
     }
     if pixels.len() != area {
-        return Err(format!(
-            "image has {} bytes, {}x{} gray needs {area}",
-            pixels.len(),
-            camera.width,
-            camera.height
-        ));
+        return Err(RequestError::PixelCount {
+            bytes: pixels.len(),
+            width: camera.width,
+            height: camera.height,
+        });
     }
     if camera.param_count == 0 || camera.param_count as usize > camera.params.len() {
-        return Err(format!("camera has {} parameters", camera.param_count));
+        return Err(RequestError::ParameterCount(camera.param_count));
     }
     if camera.params[..camera.param_count as usize]
         .iter()
         .any(|p| !p.is_finite())
     {
-        return Err("camera parameters must be finite".into());
+        return Err(RequestError::NotFinite);
     }
     camera_of(camera).map(|_| ())
 }
@@ -261,7 +300,11 @@ pub fn answer(
         reply.reason = FixedStr::new(reason);
     };
     if let Err(reason) = check_request(header, pixels) {
-        fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
+        fail(
+            &mut reply,
+            LocalizeStatus::InvalidRequest,
+            &reason.to_string(),
+        );
         return (reply, PriorOutcome::NotUsed);
     }
     let Some(map) = map else {
@@ -288,7 +331,11 @@ pub fn answer(
     let camera = match camera_of(&header.camera) {
         Ok(c) => c,
         Err(reason) => {
-            fail(&mut reply, LocalizeStatus::InvalidRequest, &reason);
+            fail(
+                &mut reply,
+                LocalizeStatus::InvalidRequest,
+                &reason.to_string(),
+            );
             return (reply, PriorOutcome::NotUsed);
         }
     };
@@ -446,8 +493,8 @@ mod tests {
         c.params[..3].copy_from_slice(&[400.0, 320.0, 240.0]);
         assert_eq!(camera_of(&c).unwrap().fy, 400.0);
         c.param_count = 4;
-        assert!(camera_of(&c)
-            .unwrap_err()
-            .contains("SIMPLE_PINHOLE takes 3"));
+        let e = camera_of(&c).unwrap_err();
+        assert!(matches!(e, RequestError::Camera(_)), "{e:?}");
+        assert!(e.to_string().contains("SIMPLE_PINHOLE takes 3"), "{e}");
     }
 }

@@ -310,7 +310,7 @@ pub fn localize(
     let (map_alone, refused) = match first {
         Ok(answer) => match prior.admits(&answer.world_from_camera, &answer.covariance, gate) {
             Ok(()) => return Ok(answer),
-            Err(why) => (why, true),
+            Err(why) => (why.to_string(), true),
         },
         Err(LocalizeError::NotLocalized(why)) => (why, false),
         Err(e) => return Err(e),
@@ -334,7 +334,7 @@ pub fn localize(
         Ok(mut answer) => {
             prior
                 .admits(&answer.world_from_camera, &answer.covariance, gate)
-                .map_err(|why| near_prior(why, true))?;
+                .map_err(|why| near_prior(why.to_string(), true))?;
             answer.reason = format!(
                 "{}, matched near the prior (the map alone: {map_alone})",
                 answer.reason

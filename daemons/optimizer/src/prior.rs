@@ -89,7 +89,7 @@ impl Prior {
         pose: &Isometry3<f64>,
         covariance: &Matrix6<f64>,
         gate_sigma: f64,
-    ) -> Result<(), String> {
+    ) -> Result<(), Disagreement> {
         if gate_sigma <= 0.0 {
             return Ok(());
         }
@@ -102,13 +102,35 @@ impl Prior {
         let allowed_m = gate_sigma * self.sigma_position_m.hypot(answer_m);
         let allowed_deg = gate_sigma * self.sigma_orientation_deg.hypot(answer_deg);
         if apart_m > allowed_m || apart_deg > allowed_deg {
-            return Err(format!(
-                "the pose is {apart_m:.2} m and {apart_deg:.1}° from the prior, more than \
-                 {gate_sigma} σ allow ({allowed_m:.2} m, {allowed_deg:.1}°)"
-            ));
+            return Err(Disagreement {
+                apart_m,
+                apart_deg,
+                gate_sigma,
+                allowed_m,
+                allowed_deg,
+            });
         }
         Ok(())
     }
+}
+
+/// How far a pose lies from the prior, against what the gate allows.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error(
+    "the pose is {apart_m:.2} m and {apart_deg:.1}° from the prior, more than {gate_sigma} σ \
+     allow ({allowed_m:.2} m, {allowed_deg:.1}°)"
+)]
+pub struct Disagreement {
+    /// Distance between the positions, m.
+    pub apart_m: f64,
+    /// Angle between the orientations, deg.
+    pub apart_deg: f64,
+    /// The gate, in σ.
+    pub gate_sigma: f64,
+    /// The distance the gate allows, m.
+    pub allowed_m: f64,
+    /// The angle the gate allows, deg.
+    pub allowed_deg: f64,
 }
 
 #[cfg(test)]
@@ -155,7 +177,8 @@ mod tests {
         assert!(prior.admits(&near, &tight, 3.0).is_ok());
         let far = Isometry3::translation(0.35, 0.0, 0.0);
         let why = prior.admits(&far, &tight, 3.0).unwrap_err();
-        assert!(why.contains("0.35 m"), "{why}");
+        assert!((why.apart_m - 0.35).abs() < 1e-9, "{why}");
+        assert!(why.to_string().contains("0.35 m"), "{why}");
         // The answer's own uncertainty widens the gate.
         let loose = Matrix6::identity() * 0.04;
         assert!(prior.admits(&far, &loose, 3.0).is_ok());
@@ -164,7 +187,7 @@ mod tests {
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 10f64.to_radians()),
         );
         let why = prior.admits(&turned, &tight, 3.0).unwrap_err();
-        assert!(why.contains("10.0°"), "{why}");
+        assert!(why.to_string().contains("10.0°"), "{why}");
         assert!(prior.admits(&turned, &tight, 0.0).is_ok(), "gate off");
     }
 }

@@ -44,19 +44,44 @@ impl Default for RetrievalSettings {
 }
 
 impl RetrievalSettings {
-    /// Checks ranges; the message names the key.
-    pub fn check(&self) -> Result<(), String> {
-        if self.summary_per_image == 0 || self.summary_per_image > 10_000 {
-            return Err("retrieval_summary_per_image must be within 1..10000".into());
-        }
-        if self.vote_features == 0 || self.vote_features > 100_000 {
-            return Err("retrieval_vote_features must be within 1..100000".into());
-        }
-        if self.images == 0 || self.images > 1_000 {
-            return Err("retrieval_images must be within 1..1000".into());
+    /// Checks ranges; the error names the configuration key.
+    pub fn check(&self) -> Result<(), OutOfRange> {
+        let ranges = [
+            (
+                "optimizer.retrieval_summary_per_image",
+                self.summary_per_image,
+                10_000,
+            ),
+            (
+                "optimizer.retrieval_vote_features",
+                self.vote_features,
+                100_000,
+            ),
+            ("optimizer.retrieval_images", self.images, 1_000),
+        ];
+        for (key, value, most) in ranges {
+            if value == 0 || value > most {
+                return Err(OutOfRange {
+                    key,
+                    value,
+                    allowed: format!("within 1..={most}"),
+                });
+            }
         }
         Ok(())
     }
+}
+
+/// A retrieval setting outside its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key} = {value}: {allowed}")]
+pub struct OutOfRange {
+    /// The configuration key.
+    pub key: &'static str,
+    /// The value found.
+    pub value: usize,
+    /// What is allowed.
+    pub allowed: String,
 }
 
 /// The covisibility index of one static layer.

@@ -271,6 +271,30 @@ impl EvsboxConfig {
         &self.merged
     }
 
+    /// One setting by its dotted key (`gateway.tokens_file`), for a tool that needs one value
+    /// of a daemon's section without linking that daemon. A missing key is an error that
+    /// names it.
+    pub fn value<T: DeserializeOwned>(&self, key: &str) -> Result<T, ConfigError> {
+        let mut value: Option<&toml::Value> = None;
+        for (i, part) in key.split('.').enumerate() {
+            value = match (i, value) {
+                (0, _) => self.merged.get(part),
+                (_, Some(toml::Value::Table(t))) => t.get(part),
+                _ => None,
+            };
+        }
+        let value = value.cloned().ok_or_else(|| ConfigError::Parse {
+            origin: self.origin.clone(),
+            message: format!("no key {key}"),
+        })?;
+        value
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse {
+                origin: self.origin.clone(),
+                message: format!("{key}: {}", e.message()),
+            })
+    }
+
     /// A daemon's own section, deserialized and validated.
     pub fn section<T: DeserializeOwned + Validate>(&self, name: &str) -> Result<T, ConfigError> {
         let value: T = section_of(&self.merged, &self.origin, name)?;
@@ -332,6 +356,24 @@ mod tests {
             EvsboxConfig::from_overlay("test", Some("[runtime]\nstop_timeout_s = 9\n")).unwrap();
         assert_eq!(config.runtime.stop_timeout_s, 9);
         assert_eq!(config.runtime.shm_headroom_mib, 64);
+    }
+
+    #[test]
+    fn one_setting_is_read_by_its_dotted_key() {
+        let config = EvsboxConfig::from_overlay(
+            "test",
+            Some("[gateway]\ntokens_file = \"/var/lib/evsbox/t.json\"\n"),
+        )
+        .unwrap();
+        let path: std::path::PathBuf = config.value("gateway.tokens_file").unwrap();
+        assert_eq!(path, std::path::Path::new("/var/lib/evsbox/t.json"));
+        let missing = config.value::<String>("gateway.nothing").unwrap_err();
+        assert!(
+            missing.to_string().contains("no key gateway.nothing"),
+            "{missing}"
+        );
+        let wrong = config.value::<u32>("gateway.tokens_file").unwrap_err();
+        assert!(wrong.to_string().contains("gateway.tokens_file"), "{wrong}");
     }
 
     #[test]

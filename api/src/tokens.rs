@@ -38,22 +38,35 @@ struct TokenFile {
 /// Why the token file could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenError {
-    /// Reading or writing failed.
-    #[error("{path}: {message}")]
+    /// Reading or writing the file failed.
+    #[error("{path}: {source}")]
     Io {
         /// File.
-        path: String,
-        /// Why.
-        message: String,
+        path: PathBuf,
+        /// The OS's reason.
+        #[source]
+        source: std::io::Error,
     },
-    /// Not a token file, or a newer one.
-    #[error("{path}: {message}")]
+    /// Not a token file.
+    #[error("{path}: not a token file: {source}")]
     Format {
         /// File.
-        path: String,
-        /// Why.
-        message: String,
+        path: PathBuf,
+        /// The parser's reason.
+        #[source]
+        source: serde_json::Error,
     },
+    /// A file written by a newer evsbox.
+    #[error("{path}: version {version} is newer than {TOKENS_VERSION}; update evsbox")]
+    Newer {
+        /// File.
+        path: PathBuf,
+        /// Its version.
+        version: u32,
+    },
+    /// The OS gave no random bytes for a secret.
+    #[error("no random bytes from /dev/urandom: {0}")]
+    Random(#[source] std::io::Error),
     /// No such token id.
     #[error("no token with id {0} (see `evsbox token list`)")]
     Unknown(String),
@@ -82,28 +95,24 @@ fn random_bytes(n: usize) -> Result<Vec<u8>, std::io::Error> {
 impl TokenStore {
     /// Opens the file at `path` (a missing file is an empty store).
     pub fn open(path: &Path) -> Result<Self, TokenError> {
-        let shown = path.display().to_string();
         let tokens = match std::fs::read_to_string(path) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-            Err(e) => {
+            Err(source) => {
                 return Err(TokenError::Io {
-                    path: shown,
-                    message: e.to_string(),
+                    path: path.to_path_buf(),
+                    source,
                 })
             }
             Ok(text) => {
                 let file: TokenFile =
-                    serde_json::from_str(&text).map_err(|e| TokenError::Format {
-                        path: shown.clone(),
-                        message: e.to_string(),
+                    serde_json::from_str(&text).map_err(|source| TokenError::Format {
+                        path: path.to_path_buf(),
+                        source,
                     })?;
                 if file.version > TOKENS_VERSION {
-                    return Err(TokenError::Format {
-                        path: shown,
-                        message: format!(
-                            "version {} is newer than {TOKENS_VERSION}; update evsbox",
-                            file.version
-                        ),
+                    return Err(TokenError::Newer {
+                        path: path.to_path_buf(),
+                        version: file.version,
                     });
                 }
                 file.tokens
@@ -116,9 +125,9 @@ impl TokenStore {
     }
 
     fn save(&self) -> Result<(), TokenError> {
-        let io = |e: std::io::Error| TokenError::Io {
-            path: self.path.display().to_string(),
-            message: e.to_string(),
+        let io = |source: std::io::Error| TokenError::Io {
+            path: self.path.clone(),
+            source,
         };
         if let Some(dir) = self.path.parent() {
             std::fs::create_dir_all(dir).map_err(io)?;
@@ -136,12 +145,8 @@ impl TokenStore {
         if name.is_empty() || name.len() > 64 || name.chars().any(|c| c.is_control()) {
             return Err(TokenError::BadName);
         }
-        let io = |e: std::io::Error| TokenError::Io {
-            path: "/dev/urandom".into(),
-            message: e.to_string(),
-        };
-        let id = hex::encode(random_bytes(6).map_err(io)?);
-        let secret = hex::encode(random_bytes(32).map_err(io)?);
+        let id = hex::encode(random_bytes(6).map_err(TokenError::Random)?);
+        let secret = hex::encode(random_bytes(32).map_err(TokenError::Random)?);
         let token = format!("evsbox_{id}_{secret}");
         let record = StoredToken {
             id,
@@ -214,9 +219,13 @@ mod tests {
         assert!(matches!(store.revoke("nope"), Err(TokenError::Unknown(_))));
         assert!(matches!(store.issue(""), Err(TokenError::BadName)));
         std::fs::write(&path, "{\"version\": 9, \"tokens\": []}").unwrap();
-        assert!(TokenStore::open(&path)
-            .unwrap_err()
-            .to_string()
-            .contains("newer"));
+        assert!(matches!(
+            TokenStore::open(&path),
+            Err(TokenError::Newer { version: 9, .. })
+        ));
+        std::fs::write(&path, "not json").unwrap();
+        let e = TokenStore::open(&path).unwrap_err();
+        assert!(matches!(e, TokenError::Format { .. }), "{e}");
+        assert!(std::error::Error::source(&e).is_some(), "the cause is kept");
     }
 }
