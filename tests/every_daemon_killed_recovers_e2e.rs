@@ -11,10 +11,10 @@ use std::time::{Duration, Instant};
 
 use evsbox_api::multipart::multipart_body;
 use evsbox_cli::status::{DaemonStatus, StatusReader};
+use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::{free_port, issue_token, shared_office_with_map, Domain, PATIENCE};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::services::DAEMONS;
-use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use serde_json::json;

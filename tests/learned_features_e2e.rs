@@ -7,9 +7,9 @@
 
 use std::path::{Path, PathBuf};
 
+use evsbox_dataset::layout::{read_poses, ColmapCamera, PosedImage};
 use evsbox_e2e::{build_map, evsbox_ok};
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
-use evsbox_sim::layout::{read_poses, ColmapCamera, PosedImage};
 use evsbox_sim::venue::ScenePreset;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{

@@ -6,10 +6,10 @@
 use std::time::Duration;
 
 use evsbox_api::multipart::multipart_body;
+use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::{
     bin, evsbox_ok, free_port, issue_token, shared_office_with_map, wait_until, Domain, PATIENCE,
 };
-use evsbox_sim::layout::{read_poses, ColmapCamera};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 

@@ -3,9 +3,9 @@
 //! queries (ground-truth poses), map points matched by descriptor reproject onto their matched
 //! keypoints with a median error under 1.5 px.
 
+use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::evsbox_ok;
 use evsbox_mapserver::static_map::MappedMap;
-use evsbox_sim::layout::{read_poses, ColmapCamera};
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{
     DescriptorKind, DescriptorMatcher, Descriptors, FeatureExtractor, GrayImage, HammingMatcher,

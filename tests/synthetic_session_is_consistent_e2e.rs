@@ -9,8 +9,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera, SessionManifest};
 use evsbox_e2e::{bin, python, text};
-use evsbox_sim::layout::{read_manifest, read_poses, ColmapCamera, SessionManifest};
 use evsbox_vision::camera::PinholeCamera;
 use nalgebra::Point3;
 use opencv::core::{Point2f, Size, TermCriteria, Vector};

@@ -15,6 +15,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use evsbox_dataset::frames::INDEX_FILE;
+use evsbox_dataset::layout::read_manifest;
 use evsbox_dataset::{EVENTS_FILE, RGB_DIR};
 use evsbox_depth::geometric::{GeometricDepth, GeometricSettings};
 use evsbox_depth::stage::{DepthStage, StageSettings};
@@ -25,7 +26,6 @@ use evsbox_preprocess::step::{Preprocessor, RgbIn};
 use evsbox_preprocess::PreprocessConfig;
 use evsbox_schemas::capture_to_preprocess::{PackedEvent, PixelFormat};
 use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
-use evsbox_sim::layout::read_manifest;
 use evsbox_sim::solid::{Solid, SolidKind};
 use evsbox_sim::texture::Texture;
 use evsbox_tracker::classical::ClassicalTracker;
@@ -98,7 +98,10 @@ pub struct PerceptionReport {
 pub enum EvalError {
     /// The dataset.
     #[error(transparent)]
-    Layout(#[from] evsbox_sim::layout::LayoutError),
+    Layout(#[from] evsbox_dataset::layout::LayoutError),
+    /// A CSV table of the session (frames.csv, gt/objects.csv).
+    #[error(transparent)]
+    Table(#[from] evsbox_dataset::table::TableError),
     /// A file.
     #[error("{path}: {message}")]
     File {
@@ -173,19 +176,6 @@ fn file_error(path: &Path, e: impl std::fmt::Display) -> EvalError {
     }
 }
 
-fn number<T: std::str::FromStr>(
-    path: &Path,
-    line: usize,
-    field: Option<&&str>,
-) -> Result<T, EvalError> {
-    field.and_then(|f| f.parse().ok()).ok_or_else(|| {
-        file_error(
-            path,
-            format!("line {line}: a field is missing or not a number"),
-        )
-    })
-}
-
 /// Ground truth per frame: people to find (object id, box), don't-care boxes, and every
 /// person's 3D box (visible or not).
 type Truth = (
@@ -195,41 +185,44 @@ type Truth = (
 );
 
 fn read_truth(path: &Path) -> Result<Truth, EvalError> {
-    let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+    let rows = evsbox_dataset::objects::read_objects(path)?;
     let (mut find, mut dont_care, mut solids) = (HashMap::new(), HashMap::new(), HashMap::new());
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let frame: u64 = number(path, n + 1, f.first())?;
-        let g64 = |i: usize| -> Result<f64, EvalError> { number(path, n + 1, f.get(i)) };
-        solids.entry(frame).or_insert_with(Vec::new).push(Solid {
-            id: number(path, n + 1, f.get(2))?,
-            kind: SolidKind::Person,
-            center: [g64(4)?, g64(5)?, g64(6)?],
-            half_extents: [g64(7)?, g64(8)?, g64(9)?],
-            yaw_rad: g64(10)?,
-            texture: Texture::Noise {
-                base: [0.5; 3],
-                contrast: 0.0,
-                scale_m: 1.0,
-                seed: 0,
-            },
-        });
-        let pixels: u32 = number(path, n + 1, f.get(20))?;
-        if pixels == 0 {
+    for row in rows {
+        solids
+            .entry(row.frame_id)
+            .or_insert_with(Vec::new)
+            .push(Solid {
+                id: row.object_id,
+                kind: SolidKind::Person,
+                center: row.center,
+                half_extents: row.half,
+                yaw_rad: row.yaw_rad,
+                texture: Texture::Noise {
+                    base: [0.5; 3],
+                    contrast: 0.0,
+                    scale_m: 1.0,
+                    seed: 0,
+                },
+            });
+        // Detection is scored in the event camera, where the tracker looks.
+        let Some([x0, y0, x1, y1]) = row.event.bounds.filter(|_| row.event.pixels > 0) else {
             continue;
-        }
-        let g = |i: usize| -> Result<f32, EvalError> { number(path, n + 1, f.get(i)) };
-        let b = BoundingBox {
-            x: g(16)?,
-            y: g(17)?,
-            w: g(18)? - g(16)? + 1.0,
-            h: g(19)? - g(17)? + 1.0,
         };
-        if pixels < MIN_PIXELS {
-            dont_care.entry(frame).or_insert_with(Vec::new).push(b);
+        let b = BoundingBox {
+            x: x0 as f32,
+            y: y0 as f32,
+            w: (x1 - x0) as f32 + 1.0,
+            h: (y1 - y0) as f32 + 1.0,
+        };
+        if row.event.pixels < MIN_PIXELS {
+            dont_care
+                .entry(row.frame_id)
+                .or_insert_with(Vec::new)
+                .push(b);
         } else {
-            let object: u32 = number(path, n + 1, f.get(2))?;
-            find.entry(frame).or_insert_with(Vec::new).push((object, b));
+            find.entry(row.frame_id)
+                .or_insert_with(Vec::new)
+                .push((row.object_id, b));
         }
     }
     Ok((find, dont_care, solids))
@@ -244,7 +237,7 @@ struct FrameEntry {
 }
 
 fn read_frames(index: &Path) -> Result<Vec<FrameEntry>, EvalError> {
-    let rows = evsbox_dataset::frames::read_index(index).map_err(|e| file_error(index, e))?;
+    let rows = evsbox_dataset::frames::read_index(index)?;
     rows.into_iter()
         .map(|row| {
             let exposure_start_us = row.event_t_us.ok_or_else(|| {
@@ -343,7 +336,7 @@ pub fn evaluate_session_collecting(
     settings: &EvalSettings,
     collect: &mut dyn FnMut(u64, &[evsbox_schemas::depth_to_mapserver::DynamicFeature]),
 ) -> Result<SessionScore, EvalError> {
-    let (truth, dont_care, solids) = read_truth(&dir.join("gt/objects.csv"))?;
+    let (truth, dont_care, solids) = read_truth(&dir.join(evsbox_dataset::objects::OBJECTS_FILE))?;
     let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
     if let Some(confirm) = settings.rgb_confirm {
         let mapping = BoxMapping::Calibrated {

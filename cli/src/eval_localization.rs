@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use serde::Serialize;
 
+use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_mapserver::static_map::MappedMap;
@@ -21,7 +22,6 @@ use evsbox_optimizer::prior::Prior;
 use evsbox_optimizer::Method;
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
 use evsbox_schemas::optimizer_to_mapserver::layers;
-use evsbox_sim::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 
 use crate::eval::{evaluate_session_collecting, EvalSettings};

@@ -15,8 +15,6 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
-
 use evsbox_dataset::frames::{write_png, Channels, FrameRow, INDEX_FILE, INDEX_HEADER};
 use evsbox_evt::codec::evt3::Evt3Encoder;
 use evsbox_evt::codec::{AnyEncoder, CdEvent, Event, EventFormat, TriggerEvent};
@@ -25,62 +23,13 @@ use evsbox_schemas::capture_to_preprocess::{
     EventChunkHeader, EventKind, PackedEvent, PairingState, PixelFormat, RgbFrameHeader,
 };
 
-/// Manifest file of a recording.
-pub const MANIFEST_FILE: &str = "recording.json";
-/// Manifest format version written; readers refuse newer ones.
-pub const RECORDING_VERSION: u32 = 1;
+pub use evsbox_dataset::layout::{
+    RecordingManifest, RECORDING_FORMAT, RECORDING_MANIFEST as MANIFEST_FILE, RECORDING_VERSION,
+};
 /// Frames waiting for the PNG writers before new ones are dropped (and counted).
 const FRAME_QUEUE: usize = 64;
 /// PNG writer threads.
 const PNG_WRITERS: usize = 2;
-
-/// What a recording holds (`recording.json`).
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct RecordingManifest {
-    /// Always "evsbox-recording".
-    pub format: String,
-    /// [`RECORDING_VERSION`].
-    pub version: u32,
-    /// Event file, relative to the recording.
-    pub events: String,
-    /// RGB folder, relative to the recording ("" when no frame came).
-    pub rgb: String,
-    /// Sensor geometry of the events.
-    pub width: u16,
-    /// Sensor geometry of the events.
-    pub height: u16,
-    /// CD events recorded.
-    pub cd_events: u64,
-    /// Trigger edges recorded.
-    pub triggers: u64,
-    /// Event chunks recorded.
-    pub chunks: u64,
-    /// RGB frames recorded.
-    pub rgb_frames: u64,
-    /// Event chunks lost before they reached the recorder (sequence gaps).
-    pub missed_chunks: u64,
-    /// RGB frames lost before they reached the recorder (sequence gaps).
-    pub missed_frames: u64,
-    /// RGB frames dropped because the PNG writers fell behind, or that could not be written.
-    pub dropped_frames: u64,
-    /// RGB frames not recorded because their pixel format has no PNG form here.
-    pub unsupported_frames: u64,
-    /// Decode errors capture reported while this was recorded.
-    pub decode_errors: u64,
-    /// Event time of the first and last event, µs.
-    pub first_t_us: u64,
-    /// Event time of the last event, µs.
-    pub last_t_us: u64,
-    /// Wall-clock seconds recorded.
-    pub duration_s: f64,
-}
-
-impl RecordingManifest {
-    /// Everything that did not make it into the recording.
-    pub fn lost(&self) -> u64 {
-        self.missed_chunks + self.missed_frames + self.dropped_frames + self.unsupported_frames
-    }
-}
 
 /// Why a recording could not be made or read.
 #[derive(Debug, thiserror::Error)]
@@ -103,13 +52,8 @@ pub enum RecordError {
     #[error("events: {0}")]
     Encode(#[from] evsbox_evt::codec::EncodeError),
     /// Not a recording, or a newer one.
-    #[error("{path}: {message}")]
-    Manifest {
-        /// Manifest path.
-        path: PathBuf,
-        /// What is wrong.
-        message: String,
-    },
+    #[error(transparent)]
+    Manifest(#[from] evsbox_dataset::layout::LayoutError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
@@ -190,7 +134,7 @@ impl Recorder {
             writers,
             started: Instant::now(),
             manifest: RecordingManifest {
-                format: "evsbox-recording".into(),
+                format: RECORDING_FORMAT.into(),
                 version: RECORDING_VERSION,
                 events: evsbox_dataset::EVENTS_FILE.into(),
                 ..RecordingManifest::default()
@@ -341,29 +285,7 @@ impl Recorder {
 
 /// Reads a recording's manifest; refuses newer versions and other files.
 pub fn read_manifest(dir: &Path) -> Result<RecordingManifest, RecordError> {
-    let path = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let manifest: RecordingManifest =
-        serde_json::from_str(&text).map_err(|e| RecordError::Manifest {
-            path: path.clone(),
-            message: format!("not a recording manifest: {e}"),
-        })?;
-    if manifest.format != "evsbox-recording" {
-        return Err(RecordError::Manifest {
-            path,
-            message: format!("format is {:?}, not evsbox-recording", manifest.format),
-        });
-    }
-    if manifest.version > RECORDING_VERSION {
-        return Err(RecordError::Manifest {
-            path,
-            message: format!(
-                "version {} is newer than this evsbox reads ({RECORDING_VERSION}): update evsbox",
-                manifest.version
-            ),
-        });
-    }
-    Ok(manifest)
+    Ok(evsbox_dataset::layout::read_recording_manifest(dir)?)
 }
 
 /// Records the capture daemon's output of `config`'s domain into `out` for `duration` (or
@@ -587,7 +509,7 @@ mod tests {
         .unwrap();
         let err = read_manifest(dir.path()).unwrap_err().to_string();
         assert!(
-            err.contains("newer") && err.contains("update evsbox"),
+            err.contains("newer") && err.contains("upgrade evsbox"),
             "{err}"
         );
     }

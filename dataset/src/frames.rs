@@ -28,73 +28,11 @@ pub struct FrameRow {
 }
 
 /// A `frames.csv` that cannot be read.
-#[derive(Debug, thiserror::Error)]
-pub enum IndexError {
-    /// Opening or reading failed.
-    #[error("{}: {source}", path.display())]
-    Io {
-        /// The index.
-        path: PathBuf,
-        /// The cause.
-        source: std::io::Error,
-    },
-    /// The first line is not [`INDEX_HEADER`].
-    #[error("{}: line 1: the header must be `{INDEX_HEADER}`", path.display())]
-    Header {
-        /// The index.
-        path: PathBuf,
-    },
-    /// A row does not parse.
-    #[error("{}: line {line}: {column}: {source}", path.display())]
-    Row {
-        /// The index.
-        path: PathBuf,
-        /// 1-based line.
-        line: u64,
-        /// The column at fault (`row` when the row as a whole is wrong).
-        column: &'static str,
-        /// What the CSV reader said.
-        source: csv::Error,
-    },
-}
+pub use crate::table::TableError as IndexError;
 
 /// Reads the rows of a `frames.csv` (blank lines skipped, fields trimmed).
 pub fn read_index(path: &Path) -> Result<Vec<FrameRow>, IndexError> {
-    let file = std::fs::File::open(path).map_err(|source| IndexError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_reader(std::io::BufReader::new(file));
-    let header_ok = reader
-        .headers()
-        .map(|h| h.iter().collect::<Vec<_>>().join(",") == INDEX_HEADER)
-        .unwrap_or(false);
-    if !header_ok {
-        return Err(IndexError::Header {
-            path: path.to_path_buf(),
-        });
-    }
-    reader
-        .deserialize()
-        .map(|row| {
-            row.map_err(|source| {
-                let column = match source.kind() {
-                    csv::ErrorKind::Deserialize { err, .. } => err
-                        .field()
-                        .and_then(|i| INDEX_HEADER.split(',').nth(i as usize)),
-                    _ => None,
-                };
-                IndexError::Row {
-                    path: path.to_path_buf(),
-                    line: source.position().map_or(0, |p| p.line()),
-                    column: column.unwrap_or("row"),
-                    source,
-                }
-            })
-        })
-        .collect()
+    crate::table::read_rows(path, INDEX_HEADER)
 }
 
 impl FrameRow {

@@ -7,14 +7,14 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::layout::{
-    write_json, DatasetManifest, ExtrinsicsFile, IntrinsicsFile, SessionEntry, StoredPose,
-    DATASET_FORMAT, DATASET_VERSION,
-};
 use crate::rig::BoxRig;
 use crate::session::{write_reference, write_session, SessionInputs};
 pub use crate::spec::{Quality, QualitySettings, SessionSpec, SimError};
 use crate::venue::{ScenePreset, Venue};
+use evsbox_dataset::layout::{
+    write_json, DatasetManifest, SessionEntry, StoredPose, DATASET_FORMAT, DATASET_VERSION,
+};
+use evsbox_vision::calibration::{ExtrinsicsFile, IntrinsicsFile};
 
 /// Options of `evsbox sim`.
 #[derive(Debug, Clone)]

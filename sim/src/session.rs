@@ -15,15 +15,13 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
 use evsbox_dataset::frames::{write_png_rgb, FrameRow, INDEX_HEADER};
+use evsbox_dataset::objects;
 use evsbox_evt::codec::evt3::Evt3Encoder;
 use evsbox_evt::codec::{Event, EventFormat, TriggerEdge, TriggerEvent};
 use evsbox_evt::raw_file::{RawHeader, RawWriter};
 
 use crate::esim::{log_intensity, EsimConfig, EventSimulator};
 use crate::exposure::{auto_exposure, develop};
-use crate::layout::{
-    write_atomic, write_json, write_poses, ColmapCamera, PosedImage, SessionManifest,
-};
 use crate::lighting::{luminance, Lighting, LightingKind};
 use crate::render::{render, Layer, Overlay, Rays, Shot};
 use crate::rig::{phone_camera, BoxRig};
@@ -32,6 +30,9 @@ use crate::solid::Solid;
 use crate::spec::{QualitySettings, SessionSpec, SimError};
 use crate::venue::Venue;
 use crate::walkers::{people, PhoneTrace, Walker};
+use evsbox_dataset::layout::{
+    write_atomic, write_json, write_poses, ColmapCamera, PosedImage, SessionManifest,
+};
 
 /// RGB frame period at 30 Hz, µs.
 pub const FRAME_PERIOD_US: u64 = 33_333;
@@ -89,10 +90,11 @@ impl Footprint {
         });
     }
 
-    fn csv(&self) -> String {
-        match self.bounds {
-            Some(b) => format!("{},{},{},{},{}", b[0], b[1], b[2], b[3], self.pixels),
-            None => ",,,,0".to_string(),
+    /// The file's form (gt/objects.csv); a camera is far below 2³² pixels.
+    fn row(&self) -> objects::Footprint {
+        objects::Footprint {
+            bounds: self.bounds.map(|b| b.map(|v| v as u32)),
+            pixels: self.pixels as u32,
         }
     }
 }
@@ -285,10 +287,7 @@ pub fn write_session(
     let mut t_prev = 0u64;
     let mut frame_index = FrameWriter::new(dir, exposure, settings.rgb_blur_samples)?;
     let mut next_frame = 0usize;
-    let mut objects_csv = String::from(
-        "frame_id,t_us,object_id,kind,center_x,center_y,center_z,half_x,half_y,half_z,yaw_rad,\
-rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event_pixels\n",
-    );
+    let mut objects_csv = format!("{}\n", objects::OBJECTS_HEADER);
     let mut develop_rng = stream(seed, &format!("rgb-noise/{}", spec.name));
     let mut slot_start = 0u64;
     while slot_start < duration_us {
@@ -348,16 +347,18 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
                 if a.pixels == 0 && b.pixels == 0 {
                     continue;
                 }
-                let [cx, cy, cz] = m.center;
-                let [hx, hy, hz] = m.half_extents;
-                objects_csv.push_str(&format!(
-                    "{},{mid},{},person,{cx:.4},{cy:.4},{cz:.4},{hx:.3},{hy:.3},{hz:.3},{:.5},{},{}\n",
-                    frame.id,
-                    m.id,
-                    m.yaw_rad,
-                    a.csv(),
-                    b.csv()
-                ));
+                let row = objects::ObjectRow {
+                    frame_id: frame.id,
+                    t_us: mid,
+                    object_id: m.id,
+                    kind: "person".into(),
+                    center: m.center,
+                    half: m.half_extents,
+                    yaw_rad: m.yaw_rad,
+                    rgb: a.row(),
+                    event: b.row(),
+                };
+                objects_csv.push_str(&row.line());
             }
             next_frame += 1;
         }
@@ -366,7 +367,7 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
     }
     writer.finish().map_err(|e| io_error(&raw_path, e))?;
     frame_index.finish()?;
-    let objects_path = dir.join("gt/objects.csv");
+    let objects_path = dir.join(objects::OBJECTS_FILE);
     write_atomic(&objects_path, objects_csv.as_bytes()).map_err(|e| io_error(&objects_path, e))?;
     let changes_path = dir.join("gt/changes.json");
     write_json(&changes_path, &venue.changes_until(spec.day))
@@ -390,7 +391,7 @@ rgb_x0,rgb_y0,rgb_x1,rgb_y1,rgb_pixels,event_x0,event_y0,event_x1,event_y1,event
         queries: "phone/queries.csv".into(),
         query_count,
         people: walkers.len() as u64,
-        objects: Some("gt/objects.csv".into()),
+        objects: Some(objects::OBJECTS_FILE.into()),
         changes: Some("gt/changes.json".into()),
     })
 }
@@ -576,7 +577,7 @@ fn write_queries(
     let path = dir.join("phone/queries.csv");
     write_poses(&path, &table).map_err(|e| io_error(&path, e))?;
     let camera_path = dir.join("phone/camera.json");
-    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera))
+    write_json(&camera_path, &ColmapCamera::from(&camera))
         .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len() as u64)
 }
@@ -658,7 +659,7 @@ pub fn write_reference(
     let path = dir.join("poses.csv");
     write_poses(&path, &table).map_err(|e| io_error(&path, e))?;
     let camera_path = dir.join("camera.json");
-    write_json(&camera_path, &ColmapCamera::from_pinhole(&camera))
+    write_json(&camera_path, &ColmapCamera::from(&camera))
         .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len())
 }

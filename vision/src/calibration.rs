@@ -7,7 +7,7 @@
 //! three files of a directory it is handed (`read_dir`); `load_with` takes the texts from the
 //! caller, for tests and other stores.
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::PinholeCamera;
@@ -36,40 +36,7 @@ pub struct IntrinsicsFile {
     pub source: String,
 }
 
-/// A rigid transform as stored: unit quaternion (w, x, y, z) and translation (m).
-/// `a_from_b` maps points of frame b into frame a: p_a = R p_b + t.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct StoredPose {
-    /// Rotation, w x y z.
-    pub rotation_wxyz: [f64; 4],
-    /// Translation, m.
-    pub translation: [f64; 3],
-}
-
-impl StoredPose {
-    /// From an isometry.
-    pub fn from_isometry(pose: &Isometry3<f64>) -> Self {
-        let q = pose.rotation.quaternion();
-        let t = pose.translation.vector;
-        Self {
-            rotation_wxyz: [q.w, q.i, q.j, q.k],
-            translation: [t.x, t.y, t.z],
-        }
-    }
-
-    /// To an isometry (the quaternion renormalized).
-    pub fn to_isometry(&self) -> Isometry3<f64> {
-        let [w, x, y, z] = self.rotation_wxyz;
-        Isometry3::from_parts(
-            Translation3::new(
-                self.translation[0],
-                self.translation[1],
-                self.translation[2],
-            ),
-            UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-        )
-    }
-}
+pub use evsbox_dataset::pose::StoredPose;
 
 /// `calibration/extrinsics.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

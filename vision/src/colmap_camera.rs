@@ -150,6 +150,19 @@ pub fn camera_from_colmap(
     Ok(camera)
 }
 
+/// A dataset's camera file (`camera.json`) in COLMAP's terms, from a camera model.
+impl From<&PinholeCamera> for evsbox_dataset::layout::ColmapCamera {
+    fn from(camera: &PinholeCamera) -> Self {
+        let (model, params) = colmap_from_camera(camera);
+        Self {
+            model: model.name.to_string(),
+            width: camera.width,
+            height: camera.height,
+            params,
+        }
+    }
+}
+
 /// The COLMAP model and parameters of `camera`: OPENCV_FISHEYE for Kannala–Brandt, OPENCV for
 /// Brown–Conrady without k3, FULL_OPENCV (k4..k6 = 0) with it.
 pub fn colmap_from_camera(camera: &PinholeCamera) -> (CameraModel, Vec<f64>) {

@@ -10,7 +10,7 @@ use evsbox_schemas::capture_to_preprocess::PixelFormat;
 
 use super::{RgbError, RgbFrame, RgbSource};
 
-use evsbox_dataset::frames::{self, Channels, INDEX_FILE, INDEX_HEADER};
+use evsbox_dataset::frames::{self, Channels, INDEX_FILE};
 
 #[derive(Debug, Clone)]
 struct Entry {
@@ -45,10 +45,10 @@ impl FolderSource {
         let index = dir.join(INDEX_FILE);
         let rows = frames::read_index(&index).map_err(|e| match e {
             frames::IndexError::Io { source, .. } => file_error(&index, source),
-            frames::IndexError::Header { .. } => RgbError::Index {
+            frames::IndexError::Header { expected, .. } => RgbError::Index {
                 path: index.display().to_string(),
                 line: 1,
-                message: format!("the header must be `{INDEX_HEADER}`"),
+                message: format!("the header must be `{expected}`"),
             },
             frames::IndexError::Row {
                 line,
@@ -153,6 +153,7 @@ impl RgbSource for FolderSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use evsbox_dataset::frames::INDEX_HEADER;
 
     #[test]
     fn a_loop_shifts_times_and_continues_frame_ids() {

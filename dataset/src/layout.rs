@@ -1,6 +1,6 @@
 //! The dataset layout (docs/dataset.md): manifests, camera files and the pose tables, with
-//! writers for the simulator and readers for every tool that consumes a dataset (map build,
-//! evaluation, replay). `evsbox record` writes the same layout.
+//! the writers the simulator uses and the one reader of each for every tool that consumes a
+//! dataset (map build, evaluation, replay). `evsbox record` writes the same layout.
 //!
 //! Owns: file names, column names and their conventions. Never: generation.
 
@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-use evsbox_vision::camera::PinholeCamera;
+pub use crate::pose::StoredPose;
 
 /// `format` value of dataset.json.
 pub const DATASET_FORMAT: &str = "evsbox-dataset";
@@ -93,10 +93,9 @@ pub struct SessionManifest {
     pub changes: Option<String>,
 }
 
-pub use evsbox_vision::calibration::{ExtrinsicsFile, IntrinsicsFile, StoredPose};
-
 /// Camera of the phone or reference images in COLMAP's terms (`model` = OPENCV with params
-/// fx, fy, cx, cy, k1, k2, p1, p2), as the gateway's requests carry it.
+/// fx, fy, cx, cy, k1, k2, p1, p2), as the gateway's requests carry it. Converting it to a
+/// camera model is `evsbox_vision::colmap_camera`'s (`From<&PinholeCamera>` and back).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ColmapCamera {
     /// COLMAP model name.
@@ -107,19 +106,6 @@ pub struct ColmapCamera {
     pub height: u32,
     /// Model parameters in COLMAP's order.
     pub params: Vec<f64>,
-}
-
-impl ColmapCamera {
-    /// The COLMAP model of `camera` (`evsbox_vision::colmap_camera::colmap_from_camera`).
-    pub fn from_pinhole(camera: &PinholeCamera) -> Self {
-        let (model, params) = evsbox_vision::colmap_camera::colmap_from_camera(camera);
-        Self {
-            model: model.name.to_string(),
-            width: camera.width,
-            height: camera.height,
-            params,
-        }
-    }
 }
 
 /// Header of the reference and query pose tables. `wfc_*`: world_from_camera (camera centre
@@ -209,23 +195,26 @@ pub fn write_poses(path: &Path, images: &[PosedImage]) -> std::io::Result<()> {
 /// Reads a pose table by its column names: `name` and either the `wfc_*` or the `cfw_*`
 /// columns are required; `timestamp_us` and `prior_*` are optional.
 pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
-    let text = std::fs::read_to_string(path).map_err(|source| LayoutError::Io {
+    let file = std::fs::File::open(path).map_err(|source| LayoutError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let parse_error = |line: usize, message: String| LayoutError::Parse {
+    let parse_error = |line: u64, message: String| LayoutError::Parse {
         path: path.to_path_buf(),
-        line,
+        line: line as usize,
         message,
     };
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines
-        .next()
-        .ok_or_else(|| parse_error(1, "empty file: expected a header line".into()))?
-        .split(',')
-        .map(str::trim)
-        .collect();
-    let column = |name: &str| header.iter().position(|h| *h == name);
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(std::io::BufReader::new(file));
+    let header = reader
+        .headers()
+        .map_err(|e| parse_error(1, e.to_string()))?
+        .clone();
+    if header.is_empty() {
+        return Err(parse_error(1, "empty file: expected a header line".into()));
+    }
+    let column = |name: &str| header.iter().position(|h| h == name);
     let name_col = column("name")
         .ok_or_else(|| parse_error(1, "no `name` column (see docs/dataset.md)".into()))?;
     let group = |prefix: &str| -> Option<[usize; 7]> {
@@ -247,18 +236,13 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
     }
     let ts_col = column("timestamp_us");
     let mut out = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let line_no = n + 2;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        if fields.len() != header.len() {
-            return Err(parse_error(
-                line_no,
-                format!("{} fields, the header has {}", fields.len(), header.len()),
-            ));
-        }
+    for record in reader.records() {
+        // A row of another width is the csv reader's error, with its line.
+        let fields = record.map_err(|e| {
+            let line = e.position().map_or(0, |p| p.line());
+            parse_error(line, e.to_string())
+        })?;
+        let line_no = fields.position().map_or(0, |p| p.line());
         let pose_at = |cols: [usize; 7]| -> Result<Option<Isometry3<f64>>, LayoutError> {
             if cols.iter().all(|&c| fields[c].is_empty()) {
                 return Ok(None);
@@ -266,7 +250,10 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
             let mut v = [0.0f64; 7];
             for (k, &c) in cols.iter().enumerate() {
                 v[k] = fields[c].parse().map_err(|_| {
-                    parse_error(line_no, format!("`{}` is not a number", fields[c]))
+                    parse_error(
+                        line_no,
+                        format!("{}: `{}` is not a number", &header[c], &fields[c]),
+                    )
                 })?;
             }
             let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]).sqrt();
@@ -291,7 +278,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
         }
         .ok_or_else(|| parse_error(line_no, "the pose columns are empty".into()))?;
         let timestamp_us =
-            match ts_col.map(|c| fields[c]) {
+            match ts_col.map(|c| &fields[c]) {
                 None | Some("") => None,
                 Some(s) => Some(s.parse().map_err(|_| {
                     parse_error(line_no, format!("timestamp `{s}` is not an integer"))
@@ -310,38 +297,137 @@ pub fn read_poses(path: &Path) -> Result<Vec<PosedImage>, LayoutError> {
     Ok(out)
 }
 
-/// Reads and checks `dataset.json` in `dir`.
-pub fn read_manifest(dir: &Path) -> Result<DatasetManifest, LayoutError> {
-    let path = dir.join("dataset.json");
-    let text = std::fs::read_to_string(&path).map_err(|source| LayoutError::Io {
-        path: path.clone(),
+/// A versioned JSON manifest (`dataset.json`, `recording.json`): one reader checks its
+/// `format` and refuses a version newer than this evsbox reads.
+pub trait Manifest: serde::de::DeserializeOwned {
+    /// The `format` value it must carry.
+    const FORMAT: &'static str;
+    /// The newest version this evsbox reads.
+    const VERSION: u32;
+    /// Its `format` value.
+    fn format(&self) -> &str;
+    /// Its `version` value.
+    fn version(&self) -> u32;
+}
+
+/// Reads and checks the manifest at `path`.
+pub fn read_versioned<T: Manifest>(path: &Path) -> Result<T, LayoutError> {
+    let text = std::fs::read_to_string(path).map_err(|source| LayoutError::Io {
+        path: path.to_path_buf(),
         source,
     })?;
-    let manifest: DatasetManifest =
-        serde_json::from_str(&text).map_err(|e| LayoutError::Parse {
-            path: path.clone(),
-            line: e.line(),
-            message: e.to_string(),
-        })?;
-    if manifest.format != DATASET_FORMAT {
+    let manifest: T = serde_json::from_str(&text).map_err(|e| LayoutError::Parse {
+        path: path.to_path_buf(),
+        line: e.line(),
+        message: format!("not a {} manifest: {e}", T::FORMAT),
+    })?;
+    if manifest.format() != T::FORMAT {
         return Err(LayoutError::Unsupported {
-            path,
-            message: format!("format `{}`, expected `{DATASET_FORMAT}`", manifest.format),
+            path: path.to_path_buf(),
+            message: format!("format `{}`, expected `{}`", manifest.format(), T::FORMAT),
         });
     }
-    if manifest.version > DATASET_VERSION {
+    if manifest.version() > T::VERSION {
         return Err(LayoutError::Unsupported {
-            path,
+            path: path.to_path_buf(),
             message: format!(
-                "layout version {} is newer than this evsbox reads ({DATASET_VERSION}): upgrade evsbox",
-                manifest.version
+                "version {} is newer than this evsbox reads ({}): upgrade evsbox",
+                manifest.version(),
+                T::VERSION
             ),
         });
     }
     Ok(manifest)
 }
 
-pub use evsbox_dataset::durable::write_atomic;
+impl Manifest for DatasetManifest {
+    const FORMAT: &'static str = DATASET_FORMAT;
+    const VERSION: u32 = DATASET_VERSION;
+    fn format(&self) -> &str {
+        &self.format
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+
+/// Reads and checks `dataset.json` in `dir`.
+pub fn read_manifest(dir: &Path) -> Result<DatasetManifest, LayoutError> {
+    read_versioned(&dir.join("dataset.json"))
+}
+
+/// Manifest file of a recording (`evsbox record`).
+pub const RECORDING_MANIFEST: &str = "recording.json";
+/// `format` value of a recording's manifest.
+pub const RECORDING_FORMAT: &str = "evsbox-recording";
+/// Recording manifest version written; readers refuse newer ones.
+pub const RECORDING_VERSION: u32 = 1;
+
+/// What a recording holds (`recording.json`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct RecordingManifest {
+    /// Always [`RECORDING_FORMAT`].
+    pub format: String,
+    /// [`RECORDING_VERSION`].
+    pub version: u32,
+    /// Event file, relative to the recording.
+    pub events: String,
+    /// RGB folder, relative to the recording ("" when no frame came).
+    pub rgb: String,
+    /// Sensor geometry of the events.
+    pub width: u16,
+    /// Sensor geometry of the events.
+    pub height: u16,
+    /// CD events recorded.
+    pub cd_events: u64,
+    /// Trigger edges recorded.
+    pub triggers: u64,
+    /// Event chunks recorded.
+    pub chunks: u64,
+    /// RGB frames recorded.
+    pub rgb_frames: u64,
+    /// Event chunks lost before they reached the recorder (sequence gaps).
+    pub missed_chunks: u64,
+    /// RGB frames lost before they reached the recorder (sequence gaps).
+    pub missed_frames: u64,
+    /// RGB frames dropped because the PNG writers fell behind, or that could not be written.
+    pub dropped_frames: u64,
+    /// RGB frames not recorded because their pixel format has no PNG form here.
+    pub unsupported_frames: u64,
+    /// Decode errors capture reported while this was recorded.
+    pub decode_errors: u64,
+    /// Event time of the first and last event, µs.
+    pub first_t_us: u64,
+    /// Event time of the last event, µs.
+    pub last_t_us: u64,
+    /// Wall-clock seconds recorded.
+    pub duration_s: f64,
+}
+
+impl RecordingManifest {
+    /// Everything that did not make it into the recording.
+    pub fn lost(&self) -> u64 {
+        self.missed_chunks + self.missed_frames + self.dropped_frames + self.unsupported_frames
+    }
+}
+
+impl Manifest for RecordingManifest {
+    const FORMAT: &'static str = RECORDING_FORMAT;
+    const VERSION: u32 = RECORDING_VERSION;
+    fn format(&self) -> &str {
+        &self.format
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+
+/// Reads and checks a recording's `recording.json` in `dir`.
+pub fn read_recording_manifest(dir: &Path) -> Result<RecordingManifest, LayoutError> {
+    read_versioned(&dir.join(RECORDING_MANIFEST))
+}
+
+pub use crate::durable::write_atomic;
 
 /// Writes `value` as pretty JSON, atomically.
 pub fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
