@@ -43,7 +43,7 @@ fn xfeat() -> XFeatExtractor {
 }
 
 fn load_gray(path: &Path) -> (usize, usize, Vec<u8>) {
-    let (w, h, rgb) = evsbox_mapserver::static_map::build::load_rgb(path).unwrap();
+    let (w, h, rgb) = evsbox_static_map::build::load_rgb(path).unwrap();
     (w as usize, h as usize, rgb_to_gray(&rgb))
 }
 
@@ -337,7 +337,7 @@ fn localize_session(
     use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
     use evsbox_optimizer::Method;
     let settings = LocalizeSettings::default();
-    let mapped = evsbox_mapserver::static_map::MappedMap::open(map, true).unwrap();
+    let mapped = evsbox_static_map::MappedMap::open(map, true).unwrap();
     let static_layer = LayerPoints::from_static_map(&mapped, &settings.retrieval).unwrap();
     let dynamic_layer = LayerPoints::empty(static_layer.descriptors.kind);
     let phone = dataset.join("sessions").join(session).join("phone");

@@ -7,11 +7,11 @@
 use std::time::{Duration, Instant};
 
 use evsbox_e2e::{wait_until, Domain, PATIENCE};
-use evsbox_mapserver::static_map::{format, model::Point, MappedMap, StaticMap};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::{create_node, Outbox};
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
+use evsbox_static_map::{format, model::Point, MappedMap, StaticMap};
 use nix::sys::signal::Signal;
 
 fn static_map(points: usize) -> StaticMap {

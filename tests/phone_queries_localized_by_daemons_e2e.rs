@@ -7,11 +7,11 @@ use std::time::{Duration, Instant};
 
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::{metric, shared_office_with_map, wait_until, Domain, PATIENCE};
-use evsbox_mapserver::static_map::build::load_rgb;
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
+use evsbox_static_map::build::load_rgb;
 use evsbox_vision::features::rgb_to_gray;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 

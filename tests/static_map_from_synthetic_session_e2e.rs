@@ -5,7 +5,7 @@
 
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::evsbox_ok;
-use evsbox_mapserver::static_map::MappedMap;
+use evsbox_static_map::MappedMap;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{
     DescriptorKind, DescriptorMatcher, Descriptors, FeatureExtractor, GrayImage, HammingMatcher,
@@ -85,8 +85,7 @@ fn built_map_reprojects_into_held_out_phone_images() {
     let mut errors = Vec::new();
     let mut matched = 0;
     for query in read_poses(&phone.join("queries.csv")).unwrap() {
-        let (w, h, rgb) =
-            evsbox_mapserver::static_map::build::load_rgb(&phone.join(&query.name)).unwrap();
+        let (w, h, rgb) = evsbox_static_map::build::load_rgb(&phone.join(&query.name)).unwrap();
         let gray = evsbox_vision::features::rgb_to_gray(&rgb);
         let features = orb
             .extract(&GrayImage::new(w as usize, h as usize, &gray).unwrap())

@@ -288,8 +288,10 @@ pub fn frame_pairs(
     let rgb_dir = dir.join(RGB_DIR);
     let (w, h, events) = read_events(&dir.join(EVENTS_FILE))?;
     let frames = read_frames(&rgb_dir.join(INDEX_FILE))?;
-    let mut preprocessor = Preprocessor::new(preprocess)
-        .map_err(|e| file_error(Path::new(&preprocess.calibration_file), e))?;
+    let mut preprocessor = Preprocessor::new(preprocess).map_err(|e| {
+        let file = preprocess.calibration_file.as_deref();
+        file_error(file.unwrap_or(Path::new("preprocess.calibration_file")), e)
+    })?;
     // The whole session as one chunk from time 0, as capture would have published it over
     // the session (the daemon's history bound only drops what no later frame needs).
     let mut window = EventWindow::new(u64::MAX / 4);
@@ -300,7 +302,7 @@ pub fn frame_pairs(
     for frame in &frames {
         let png = rgb_dir.join(&frame.file);
         let (rw, rh, rgb) =
-            evsbox_mapserver::static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
+            evsbox_static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
         let span = preprocessor.window_of(frame.exposure_start_us, frame.exposure_us);
         let rgb = RgbIn {
             frame_id: frame.id,

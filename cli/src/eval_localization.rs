@@ -15,13 +15,13 @@ use serde::Serialize;
 
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
-use evsbox_mapserver::static_map::build::load_rgb;
-use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::prior::Prior;
 use evsbox_optimizer::Method;
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
 use evsbox_schemas::optimizer_to_mapserver::layers;
+use evsbox_static_map::build::load_rgb;
+use evsbox_static_map::MappedMap;
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 
 use crate::eval::{evaluate_session_collecting, EvalSettings};

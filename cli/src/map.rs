@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
-use evsbox_mapserver::static_map::build::{
+use evsbox_static_map::build::{
     attach_descriptors, build_with, load_rgb, BuildOptions, BuildReport, PosedInput,
 };
-use evsbox_mapserver::static_map::{colmap, format, info, MapInfo, MappedMap};
+use evsbox_static_map::{colmap, format, info, MapInfo, MappedMap};
 use evsbox_vision::camera::PinholeCamera;
 
 use crate::progress::Progress;

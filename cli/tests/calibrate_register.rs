@@ -7,9 +7,9 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 use evsbox_cli::calibrate::register::{register, FeatureSettings};
-use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
 use evsbox_sim::venue::ScenePreset;
 use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
+use evsbox_static_map::build::{build, BuildOptions, PosedInput};
 use evsbox_vision::calibration::{ExtrinsicsFile, IntrinsicsFile, StoredPose};
 
 fn write_rgb_png(path: &std::path::Path, w: u32, h: u32, rgb: &[u8]) {
@@ -39,7 +39,7 @@ fn the_box_images_register_it_in_the_static_map() {
         .collect();
     let (map, _) = build(&inputs, &BuildOptions::default(), &mut |_, _, _| {}).unwrap();
     let map_path = dir.path().join("office.evsmap");
-    evsbox_mapserver::static_map::format::write(&map, &map_path).unwrap();
+    evsbox_static_map::format::write(&map, &map_path).unwrap();
 
     // The box's RGB camera between two reference views; four frames of it (sensor noise
     // differs), and one taken after somebody turned the box.

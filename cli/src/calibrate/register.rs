@@ -16,9 +16,9 @@ use anyhow::{bail, Context};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
-use evsbox_mapserver::static_map::MappedMap;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::Method;
+use evsbox_static_map::MappedMap;
 use evsbox_vision::calibration::{ExtrinsicsFile, StoredPose, CALIBRATION_VERSION, EXTRINSICS};
 use evsbox_vision::features::{DescriptorKind, GrayImage};
 

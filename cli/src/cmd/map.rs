@@ -93,7 +93,7 @@ pub enum MapCommand {
     },
 }
 
-fn print_info(info: &evsbox_mapserver::static_map::MapInfo, json: bool) -> anyhow::Result<()> {
+fn print_info(info: &evsbox_static_map::MapInfo, json: bool) -> anyhow::Result<()> {
     print_json_or(json, info, || map::render_info(info))
 }
 
@@ -118,7 +118,7 @@ impl MapCommand {
                 json,
             } => {
                 let max_features = max_features as usize;
-                let options = evsbox_mapserver::static_map::build::BuildOptions {
+                let options = evsbox_static_map::build::BuildOptions {
                     max_features,
                     ..Default::default()
                 };

@@ -19,6 +19,7 @@ pub mod worker;
 use evsbox_evt::{codec, raw_file};
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use serde::Deserialize;
+use std::path::PathBuf;
 
 /// Which event source feeds the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -80,8 +81,9 @@ pub struct CaptureConfig {
     pub chunk_us: u32,
     /// Events per chunk.
     pub chunk_events: u32,
-    /// RAW file to replay.
-    pub replay_file: String,
+    /// RAW file to replay (source `replay`).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub replay_file: Option<PathBuf>,
     /// Replay speed.
     pub replay_pacing: ReplayPacing,
     /// Replay in a loop.
@@ -95,7 +97,8 @@ pub struct CaptureConfig {
     /// RGB source.
     pub rgb_source: RgbSourceKind,
     /// Folder of the folder source.
-    pub rgb_folder: String,
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub rgb_folder: Option<PathBuf>,
     /// V4L2 device node.
     pub rgb_device: String,
     /// V4L2 FourCC.
@@ -110,8 +113,9 @@ pub struct CaptureConfig {
     pub rgb_exposure_us: u32,
     /// Frame rate, Hz.
     pub rgb_frame_rate_hz: f64,
-    /// VSync output line ("" = none).
-    pub rgb_vsync_line: String,
+    /// VSync output line (absent = leave as is).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub rgb_vsync_line: Option<String>,
     /// Pairing bootstrap latency, µs.
     pub rgb_expected_latency_us: i64,
     /// Test-pattern rate, events/s.
@@ -140,7 +144,7 @@ impl Validate for CaptureConfig {
                 "must be 1..=65536",
             ));
         }
-        if self.event_source == EventSourceKind::RawReplay && self.replay_file.is_empty() {
+        if self.event_source == EventSourceKind::RawReplay && self.replay_file.is_none() {
             return Err(invalid(
                 "capture.replay_file",
                 "\"\"",
@@ -162,7 +166,7 @@ impl Validate for CaptureConfig {
                 "transfers 1..=64, size 16..=4096 KiB",
             ));
         }
-        if self.rgb_source == RgbSourceKind::Folder && self.rgb_folder.is_empty() {
+        if self.rgb_source == RgbSourceKind::Folder && self.rgb_folder.is_none() {
             return Err(invalid(
                 "capture.rgb_folder",
                 "\"\"",

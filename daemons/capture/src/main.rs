@@ -117,8 +117,14 @@ fn main() -> anyhow::Result<()> {
         RgbSourceKind::None => {}
         RgbSourceKind::Folder => {
             rgb_source = Some(
-                FolderSource::open(config.rgb_folder.as_ref())
-                    .with_context(|| format!("capture.rgb_folder = {:?}", config.rgb_folder))?,
+                // Validated: the folder source has its folder.
+                FolderSource::open(
+                    config
+                        .rgb_folder
+                        .as_deref()
+                        .unwrap_or(std::path::Path::new("")),
+                )
+                .with_context(|| format!("capture.rgb_folder = {:?}", config.rgb_folder))?,
             )
         }
         RgbSourceKind::U3v => {
@@ -127,8 +133,7 @@ fn main() -> anyhow::Result<()> {
                 exposure_us: config.rgb_exposure_us as f64,
                 gain_db: None,
                 frame_rate_hz: config.rgb_frame_rate_hz,
-                vsync_line: (!config.rgb_vsync_line.is_empty())
-                    .then(|| config.rgb_vsync_line.clone()),
+                vsync_line: config.rgb_vsync_line.clone(),
                 vsync_source: "ExposureActive".into(),
             };
             live_rgb = Some(LiveRgb::spawn(
@@ -182,13 +187,17 @@ fn main() -> anyhow::Result<()> {
                 ReplayPacing::Realtime => Pacing::RealTime,
                 ReplayPacing::Fast => Pacing::AsFastAsPossible,
             };
-            let replay =
-                RawReplay::open(config.replay_file.as_ref(), pacing, config.replay_loop)
-                    .with_context(|| format!("capture.replay_file = {:?}", config.replay_file))?;
+            // Validated: the replay source has its file.
+            let file = config
+                .replay_file
+                .as_deref()
+                .unwrap_or(std::path::Path::new(""));
+            let replay = RawReplay::open(file, pacing, config.replay_loop)
+                .with_context(|| format!("capture.replay_file = {}", file.display()))?;
             (width, height) = replay.geometry();
             daemon.health.note(&format!(
                 "event source: replay of {} ({:?}{})",
-                config.replay_file,
+                file.display(),
                 config.replay_pacing,
                 if config.replay_loop { ", looping" } else { "" }
             ));

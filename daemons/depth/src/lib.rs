@@ -12,6 +12,7 @@ pub mod recurrent;
 pub mod stage;
 
 use std::path::Path;
+use std::path::PathBuf;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use evsbox_vision::calibration::{CalibrationError, CalibrationSet};
@@ -36,8 +37,9 @@ pub struct DepthConfig {
     pub backend: DepthBackend,
     /// Directory of the calibration files (`evsbox calibrate` writes them).
     pub calibration_dir: String,
-    /// Static map file whose points give the surface people stand on ("" = none).
-    pub static_map: String,
+    /// Static map file whose points give the surface people stand on (absent = none).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub static_map: Option<PathBuf>,
     /// Floor height in the map frame, m.
     pub floor_z_m: f64,
     /// Uncertainty of a box's bottom edge, px.

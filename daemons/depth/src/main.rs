@@ -42,13 +42,8 @@ fn main() -> anyhow::Result<()> {
             None
         }
         Ok(calibration) => {
-            let (static_points, map_kind) = if config.static_map.is_empty() {
-                notes.push(
-                    "no static map configured (depth.static_map): foot-line source off".into(),
-                );
-                (Vec::new(), None)
-            } else {
-                match load_static_points(Path::new(&config.static_map)) {
+            let (static_points, map_kind) = if let Some(map) = &config.static_map {
+                match load_static_points(map) {
                     Ok(loaded) => loaded,
                     Err(e) => {
                         tracing::warn!(error = %e, "static map points unavailable");
@@ -56,6 +51,11 @@ fn main() -> anyhow::Result<()> {
                         (Vec::new(), None)
                     }
                 }
+            } else {
+                notes.push(
+                    "no static map configured (depth.static_map): foot-line source off".into(),
+                );
+                (Vec::new(), None)
             };
             // Dynamic features must be matchable with the map's: with `auto`, an ORB map gets
             // ORB dynamic features even where XFeat is installed.

@@ -17,12 +17,12 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use evsbox_api::multipart::multipart_body;
 use evsbox_gateway::api::{router, AppState, Job, Limits};
 use evsbox_gateway::tokens::TokenStore;
-use evsbox_mapserver::static_map::build::{build, BuildOptions, PosedInput};
-use evsbox_mapserver::static_map::{format, MappedMap};
 use evsbox_optimizer::localize::{LayerPoints, LocalizeSettings};
 use evsbox_optimizer::{answer, MapView, Method};
 use evsbox_sim::venue::ScenePreset;
 use evsbox_sim::views::{office_ring, office_ring_pose, phone_like, shoot};
+use evsbox_static_map::build::{build, BuildOptions, PosedInput};
+use evsbox_static_map::{format, MappedMap};
 use evsbox_vision::features::{DescriptorKind, OrbExtractor};
 
 const CLIENTS: usize = 20;

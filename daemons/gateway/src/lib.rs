@@ -32,8 +32,9 @@ pub struct GatewayConfig {
     pub queue: usize,
     /// Longest wait for the optimizer, ms.
     pub optimizer_timeout_ms: u64,
-    /// DNS-SD instance name announced on the LAN ("" = no announcement).
-    pub mdns_instance: String,
+    /// DNS-SD instance name announced on the LAN (absent = no announcement).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub mdns_instance: Option<String>,
 }
 
 impl GatewayConfig {
@@ -104,7 +105,7 @@ mod tests {
             burst: 8,
             queue: 8,
             optimizer_timeout_ms: 5000,
-            mdns_instance: String::new(),
+            mdns_instance: None,
         }
     }
 

@@ -89,29 +89,26 @@ fn main() -> anyhow::Result<()> {
         }
     });
     // Discovery is a convenience: without multicast the API still serves on its address.
-    let announcement = if config.mdns_instance.is_empty() {
-        None
-    } else {
-        match discovery::service_info(
-            &config.mdns_instance,
-            &discovery::host_name(),
-            address.port(),
-        )
-        .and_then(discovery::announce)
-        {
-            Ok(responder) => {
-                tracing::info!(
-                    instance = %config.mdns_instance,
-                    service = discovery::SERVICE_TYPE,
-                    port = address.port(),
-                    "announced on the LAN by mDNS"
-                );
-                Some(responder)
-            }
-            Err(e) => {
-                let e = anyhow::Error::new(e);
-                tracing::warn!(error = format!("{e:#}"), "no mDNS announcement (is multicast allowed on this network?); phones need the address");
-                None
+    let announcement = match &config.mdns_instance {
+        None => None,
+        Some(instance) => {
+            match discovery::service_info(instance, &discovery::host_name(), address.port())
+                .and_then(discovery::announce)
+            {
+                Ok(responder) => {
+                    tracing::info!(
+                        instance = %instance,
+                        service = discovery::SERVICE_TYPE,
+                        port = address.port(),
+                        "announced on the LAN by mDNS"
+                    );
+                    Some(responder)
+                }
+                Err(e) => {
+                    let e = anyhow::Error::new(e);
+                    tracing::warn!(error = format!("{e:#}"), "no mDNS announcement (is multicast allowed on this network?); phones need the address");
+                    None
+                }
             }
         }
     };
@@ -122,7 +119,7 @@ fn main() -> anyhow::Result<()> {
         if announcement.is_some() {
             format!(
                 "; announced as {}.{}",
-                config.mdns_instance,
+                config.mdns_instance.as_deref().unwrap_or_default(),
                 discovery::SERVICE_TYPE
             )
         } else {

@@ -32,12 +32,14 @@ pub const STATUS_NO_STATIC_MAP: u32 = 1;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MapServerConfig {
-    /// Static map file, empty = none.
-    pub static_map: String,
+    /// Static map file (absent = none).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub static_map: Option<PathBuf>,
     /// Directory for the shared-memory copy of the static map.
     pub shared_dir: String,
-    /// Directory for the persisted dynamic layers, empty = not persisted.
-    pub state_dir: String,
+    /// Directory for the persisted dynamic layers (absent = not persisted).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub state_dir: Option<PathBuf>,
     /// Seconds between saves of the dynamic layers.
     pub persist_interval_s: f64,
     /// See [`DynamicMapConfig`].
@@ -166,8 +168,10 @@ impl MapServer {
             .as_ref()
             .map(|s| s.map.points().iter().map(|p| p.xyz).collect())
             .unwrap_or_default();
-        let state_file = (!config.state_dir.is_empty())
-            .then(|| Path::new(&config.state_dir).join("dynamic_layers.bin"));
+        let state_file = config
+            .state_dir
+            .as_ref()
+            .map(|dir| dir.join("dynamic_layers.bin"));
         Self {
             static_map,
             dynamic: DynamicMap::new(config.dynamic(), positions),
@@ -288,7 +292,7 @@ mod tests {
             .section("mapserver")
             .unwrap();
         c.shared_dir = dir.join("shm").display().to_string();
-        c.state_dir = dir.join("state").display().to_string();
+        c.state_dir = Some(dir.join("state"));
         std::fs::create_dir_all(&c.shared_dir).unwrap();
         c
     }

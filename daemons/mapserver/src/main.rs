@@ -20,37 +20,36 @@ fn main() -> anyhow::Result<()> {
     };
     let config: MapServerConfig = daemon.config.section("mapserver")?;
     let domain = daemon.config.runtime.domain.clone();
-    let static_map = if config.static_map.is_empty() {
-        daemon.health.set_state(DaemonState::Degraded);
-        daemon
-            .health
-            .note("no static map configured (mapserver.static_map): serving dynamic layers only");
-        None
-    } else {
-        let started = Instant::now();
-        match SharedStaticMap::load(
-            Path::new(&config.static_map),
-            Path::new(&config.shared_dir),
-            &domain,
-        ) {
-            Ok(map) => {
-                tracing::info!(
-                    points = map.map.points().len(),
-                    version = map.map.version(),
-                    shared = %map.map.path().display(),
-                    ms = started.elapsed().as_millis() as u64,
-                    "static map loaded"
-                );
-                Some(map)
-            }
-            Err(e) => {
-                // Keep serving the dynamic layers: a bad map file must not take the box down.
-                daemon.health.set_state(DaemonState::Degraded);
-                daemon.health.error(format!("static map not loaded: {e}"));
-                daemon
-                    .health
-                    .note("static map failed to load: see last_error");
-                None
+    let static_map = match &config.static_map {
+        None => {
+            daemon.health.set_state(DaemonState::Degraded);
+            daemon.health.note(
+                "no static map configured (mapserver.static_map): serving dynamic layers only",
+            );
+            None
+        }
+        Some(static_map) => {
+            let started = Instant::now();
+            match SharedStaticMap::load(static_map, Path::new(&config.shared_dir), &domain) {
+                Ok(map) => {
+                    tracing::info!(
+                        points = map.map.points().len(),
+                        version = map.map.version(),
+                        shared = %map.map.path().display(),
+                        ms = started.elapsed().as_millis() as u64,
+                        "static map loaded"
+                    );
+                    Some(map)
+                }
+                Err(e) => {
+                    // Keep serving the dynamic layers: a bad map file must not take the box down.
+                    daemon.health.set_state(DaemonState::Degraded);
+                    daemon.health.error(format!("static map not loaded: {e}"));
+                    daemon
+                        .health
+                        .note("static map failed to load: see last_error");
+                    None
+                }
             }
         }
     };

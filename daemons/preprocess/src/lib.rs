@@ -16,6 +16,7 @@ use evsbox_schemas::capture_to_preprocess::{
     EventChunkHeader, EventKind, PackedEvent, TriggerEdge,
 };
 use serde::Deserialize;
+use std::path::PathBuf;
 
 /// Which events belong to a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -63,8 +64,9 @@ pub struct PreprocessConfig {
     pub resize_height: u32,
     /// Event history, ms.
     pub history_ms: u64,
-    /// Event camera intrinsics JSON (empty = no undistortion).
-    pub calibration_file: String,
+    /// Event camera intrinsics JSON (absent = no undistortion).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub calibration_file: Option<PathBuf>,
 }
 
 impl Default for PreprocessConfig {
@@ -78,7 +80,7 @@ impl Default for PreprocessConfig {
             resize_width: 0,
             resize_height: 0,
             history_ms: 500,
-            calibration_file: String::new(),
+            calibration_file: None,
         }
     }
 }
@@ -95,10 +97,10 @@ pub struct CalibrationError {
 
 /// Loads the event camera model for undistortion.
 pub fn load_event_camera(
-    path: &str,
+    path: &std::path::Path,
 ) -> Result<evsbox_vision::camera::PinholeCamera, CalibrationError> {
     let err = |message: String| CalibrationError {
-        path: path.to_string(),
+        path: path.display().to_string(),
         message,
     };
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
@@ -257,7 +259,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let good = dir.path().join("k.json");
         std::fs::write(&good, r#"{"width":1280,"height":720,"fx":900,"fy":900,"cx":640,"cy":360,"dist":[-0.1,0.01,0,0,0]}"#).unwrap();
-        let camera = load_event_camera(good.to_str().unwrap()).unwrap();
+        let camera = load_event_camera(&good).unwrap();
         assert_eq!((camera.width, camera.distortion[0]), (1280, -0.1));
         let bad = dir.path().join("bad.json");
         std::fs::write(
@@ -265,10 +267,10 @@ mod tests {
             r#"{"width":0,"height":720,"fx":900,"fy":900,"cx":640,"cy":360,"dist":[0,0,0,0,0]}"#,
         )
         .unwrap();
-        assert!(load_event_camera(bad.to_str().unwrap())
+        assert!(load_event_camera(&bad)
             .unwrap_err()
             .to_string()
             .contains("non-zero"));
-        assert!(load_event_camera("/nonexistent.json").is_err());
+        assert!(load_event_camera(std::path::Path::new("/nonexistent.json")).is_err());
     }
 }

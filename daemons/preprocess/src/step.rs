@@ -75,14 +75,14 @@ pub struct Preprocessor {
 impl Preprocessor {
     /// The step of a `[preprocess]` section; loads its calibration file when one is named.
     pub fn new(config: &PreprocessConfig) -> Result<Self, CalibrationError> {
-        let undistort = if config.calibration_file.is_empty() {
-            None
-        } else {
-            let camera = load_event_camera(&config.calibration_file)?;
+        let undistort = if let Some(file) = &config.calibration_file {
+            let camera = load_event_camera(file)?;
             Some((
                 (camera.width as usize, camera.height as usize),
                 evsbox_vision::undistort::undistort_map(&camera),
             ))
+        } else {
+            None
         };
         Ok(Self {
             window: config.window,

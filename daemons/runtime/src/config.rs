@@ -50,6 +50,18 @@ pub enum ConfigError {
     },
 }
 
+/// Reads an optional setting: a missing key is `None`. So is `""`, the form that meant
+/// "none" before optional keys (config/evsbox.toml up to 0.1); it is still read, so that an
+/// operator's older overlay keeps working, but new files leave the key out.
+pub fn optional<'de, D, T>(deserializer: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: From<String>,
+{
+    let text: Option<String> = Option::deserialize(deserializer)?;
+    Ok(text.filter(|t| !t.is_empty()).map(T::from))
+}
+
 /// A configuration section that checks its own values.
 pub trait Validate {
     /// Returns the first invalid key, with what is allowed.
@@ -83,8 +95,9 @@ pub enum LogOutput {
 pub struct RuntimeSection {
     /// Isolation domain.
     pub domain: String,
-    /// iceoryx2 config file, empty = embedded.
-    pub iceoryx2_config: String,
+    /// iceoryx2 config file (absent = the embedded one).
+    #[serde(default, deserialize_with = "optional")]
+    pub iceoryx2_config: Option<PathBuf>,
     /// Shared-memory directory to check.
     pub shm_dir: PathBuf,
     /// Free-space margin, MiB.
@@ -374,6 +387,23 @@ mod tests {
         );
         let wrong = config.value::<u32>("gateway.tokens_file").unwrap_err();
         assert!(wrong.to_string().contains("gateway.tokens_file"), "{wrong}");
+    }
+
+    #[test]
+    fn an_optional_setting_is_none_when_left_out_or_reset_with_an_empty_value() {
+        #[derive(Deserialize)]
+        struct Section {
+            #[serde(default, deserialize_with = "optional")]
+            map: Option<PathBuf>,
+        }
+        let read = |text: &str| toml::from_str::<Section>(text).unwrap().map;
+        assert_eq!(read(""), None);
+        assert_eq!(read("map = \"\""), None);
+        assert_eq!(
+            read("map = \"/m.evsmap\""),
+            Some(PathBuf::from("/m.evsmap"))
+        );
+        assert!(toml::from_str::<Section>("map = 3").is_err());
     }
 
     #[test]

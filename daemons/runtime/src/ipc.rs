@@ -115,15 +115,16 @@ pub enum PortError {
 
 /// Loads the iceoryx2 config for `config`'s domain.
 pub fn iceoryx2_config(config: &EvsboxConfig) -> Result<iceoryx2::config::Config, NodeError> {
-    let (origin, text) = if config.runtime.iceoryx2_config.is_empty() {
-        ("embedded".to_string(), EMBEDDED_ICEORYX2_CONFIG.to_string())
-    } else {
-        let path = &config.runtime.iceoryx2_config;
-        let text = std::fs::read_to_string(path).map_err(|e| NodeError::Iceoryx2Config {
-            origin: path.clone(),
-            message: e.to_string(),
-        })?;
-        (path.clone(), text)
+    let (origin, text) = match &config.runtime.iceoryx2_config {
+        None => ("embedded".to_string(), EMBEDDED_ICEORYX2_CONFIG.to_string()),
+        Some(path) => {
+            let origin = path.display().to_string();
+            let text = std::fs::read_to_string(path).map_err(|e| NodeError::Iceoryx2Config {
+                origin: origin.clone(),
+                message: e.to_string(),
+            })?;
+            (origin, text)
+        }
     };
     let mut iox: iceoryx2::config::Config =
         toml::from_str(&text).map_err(|e: toml::de::Error| NodeError::Iceoryx2Config {
