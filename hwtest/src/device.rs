@@ -20,7 +20,7 @@ use evsbox_evt::codec::{AnyDecoder, EventFormat, EventSink, Polarity, TriggerEdg
 use crate::simulation::{FrameTiming, Measurement};
 
 /// Which RGB camera to use.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RgbCamera {
     /// First USB3 Vision camera.
     U3v,

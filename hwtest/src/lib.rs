@@ -7,6 +7,7 @@
 //! Owns: the simulation, the measurement and its report. Never: changes camera settings.
 #![warn(missing_docs)]
 
+pub mod args;
 pub mod device;
 pub mod plot;
 pub mod report;

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
+use evsbox_hwtest::args::{DeviceArgs, FaultArgs};
 use evsbox_hwtest::simulation::{self, SimulationConfig};
 use evsbox_hwtest::{plot, report};
 
@@ -42,15 +43,8 @@ enum Command {
         /// Simulated latency jitter (σ), µs.
         #[arg(long, default_value_t = 2.0)]
         jitter_us: f64,
-        /// Simulated RGB clock drift, ppm.
-        #[arg(long, default_value_t = 0.0)]
-        drift_ppm: f64,
-        /// Simulated share of lost edges.
-        #[arg(long, default_value_t = 0.0)]
-        drop_rate: f64,
-        /// Simulated share of doubled rising edges.
-        #[arg(long, default_value_t = 0.0)]
-        double_rate: f64,
+        #[command(flatten)]
+        faults: FaultArgs,
         /// Simulated late start of the event camera, s.
         #[arg(long, default_value_t = 0.0)]
         late_start_s: f64,
@@ -60,15 +54,8 @@ enum Command {
         /// Busy threads that load the CPU during the run (0 = none).
         #[arg(long, default_value_t = 0)]
         cpu_load: usize,
-        /// RGB camera for --device: "u3v" or a V4L2 device node such as /dev/video0.
-        #[arg(long, default_value = "u3v")]
-        rgb: String,
-        /// RGB frame rate for --device, Hz.
-        #[arg(long, default_value_t = 30.0)]
-        fps: f64,
-        /// Frame host arrival minus edge host arrival for --device, µs.
-        #[arg(long, default_value_t = 15_000)]
-        expected_latency_us: i64,
+        #[command(flatten)]
+        rgb: DeviceArgs,
     },
 }
 
@@ -80,21 +67,17 @@ fn main() -> anyhow::Result<()> {
         json,
         plot,
         jitter_us,
-        drift_ppm,
-        drop_rate,
-        double_rate,
+        faults,
         late_start_s,
         seed,
         cpu_load,
         rgb,
-        fps,
-        expected_latency_us,
     } = Cli::parse().command;
     if device == simulate {
         bail!("give exactly one of --device (the real box) and --simulate");
     }
-    if !(0.0..=1.0).contains(&drop_rate) || !(0.0..=1.0).contains(&double_rate) || minutes <= 0.0 {
-        bail!("--drop-rate and --double-rate must be within 0..=1 and --minutes positive");
+    if minutes <= 0.0 {
+        bail!("--minutes must be positive");
     }
     let stop = Arc::new(AtomicBool::new(false));
     let load: Vec<_> = (0..cpu_load)
@@ -110,12 +93,8 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     let measurement = if device {
-        let camera = if rgb == "u3v" {
-            evsbox_hwtest::device::RgbCamera::U3v
-        } else {
-            evsbox_hwtest::device::RgbCamera::V4l2(rgb.clone())
-        };
-        let result = evsbox_hwtest::device::run(minutes, camera, fps, expected_latency_us);
+        let result =
+            evsbox_hwtest::device::run(minutes, rgb.camera(), rgb.fps, rgb.expected_latency_us);
         if result.is_err() {
             stop.store(true, Ordering::Relaxed);
         }
@@ -124,9 +103,9 @@ fn main() -> anyhow::Result<()> {
         simulation::run(&SimulationConfig {
             minutes,
             jitter_us,
-            drift_ppm,
-            drop_rate,
-            double_rate,
+            drift_ppm: faults.drift_ppm,
+            drop_rate: faults.drop_rate,
+            double_rate: faults.double_rate,
             late_start_s,
             seed,
             ..SimulationConfig::default()

@@ -22,14 +22,7 @@ use super::write_atomic;
 pub enum SyncSource {
     /// The box's cameras (`rgb`: "u3v" or a V4L2 node), at `fps`, with the frame-after-edge
     /// host latency expected for pairing.
-    Device {
-        /// RGB camera.
-        rgb: String,
-        /// Frame rate, Hz.
-        fps: f64,
-        /// Frame host arrival minus edge host arrival, µs.
-        expected_latency_us: i64,
-    },
+    Device(evsbox_hwtest::args::DeviceArgs),
     /// The harness's simulated pair, with injected faults (a technician's rehearsal, tests).
     Simulated(SimulationConfig),
 }
@@ -62,23 +55,13 @@ pub fn sync_check(
     }
     let minutes = seconds / 60.0;
     let (measurement, mode) = match source {
-        SyncSource::Device {
-            rgb,
-            fps,
-            expected_latency_us,
-        } => {
-            let camera = if rgb == "u3v" {
-                evsbox_hwtest::device::RgbCamera::U3v
-            } else {
-                evsbox_hwtest::device::RgbCamera::V4l2(rgb.clone())
-            };
-            (
-                evsbox_hwtest::device::run(minutes, camera, *fps, *expected_latency_us).context(
+        SyncSource::Device(rgb) => (
+            evsbox_hwtest::device::run(minutes, rgb.camera(), rgb.fps, rgb.expected_latency_us)
+                .context(
                     "measuring the box's cameras (is capture stopped? it holds the cameras)",
                 )?,
-                "device",
-            )
-        }
+            "device",
+        ),
         SyncSource::Simulated(config) => (
             simulation::run(&SimulationConfig { minutes, ..*config }),
             "simulate",

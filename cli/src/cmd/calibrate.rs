@@ -123,24 +123,10 @@ pub enum CalibrateCommand {
         /// Length of the check, s.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
-        /// RGB camera for --device: "u3v" or a V4L2 node such as /dev/video0.
-        #[arg(long, default_value = "u3v")]
-        rgb: String,
-        /// RGB frame rate, Hz.
-        #[arg(long, default_value_t = 30.0)]
-        fps: f64,
-        /// Frame host arrival minus edge host arrival for --device, µs.
-        #[arg(long, default_value_t = 15_000)]
-        expected_latency_us: i64,
-        /// Simulated share of lost edges.
-        #[arg(long, default_value_t = 0.0, value_parser = number_within(0.0, 1.0, false))]
-        drop_rate: f64,
-        /// Simulated share of doubled rising edges.
-        #[arg(long, default_value_t = 0.0, value_parser = number_within(0.0, 1.0, false))]
-        double_rate: f64,
-        /// Simulated RGB clock drift, ppm.
-        #[arg(long, default_value_t = 0.0)]
-        drift_ppm: f64,
+        #[command(flatten)]
+        rgb: evsbox_hwtest::args::DeviceArgs,
+        #[command(flatten)]
+        faults: evsbox_hwtest::args::FaultArgs,
         /// Calibration directory (sync_check.json is written there).
         #[arg(long, default_value = "/var/lib/evsbox/calibration")]
         out: PathBuf,
@@ -304,27 +290,19 @@ impl CalibrateCommand {
                 simulate: _,
                 seconds,
                 rgb,
-                fps,
-                expected_latency_us,
-                drop_rate,
-                double_rate,
-                drift_ppm,
+                faults,
                 out,
                 json,
             } => {
                 use evsbox_cli::calibrate::sync_check::{render, sync_check, SyncSource};
                 let source = if device {
-                    SyncSource::Device {
-                        rgb,
-                        fps,
-                        expected_latency_us,
-                    }
+                    SyncSource::Device(rgb)
                 } else {
                     SyncSource::Simulated(evsbox_hwtest::simulation::SimulationConfig {
-                        fps,
-                        drop_rate,
-                        double_rate,
-                        drift_ppm,
+                        fps: rgb.fps,
+                        drop_rate: faults.drop_rate,
+                        double_rate: faults.double_rate,
+                        drift_ppm: faults.drift_ppm,
                         ..Default::default()
                     })
                 };
