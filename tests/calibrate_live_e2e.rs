@@ -122,6 +122,8 @@ fn live_views_from_capture_calibrate_the_rgb_camera() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // Not a wait for a condition: a technician may start the calibration before capture, and
+    // this puts capture's start after the CLI's (the CLI waits for frames up to its timeout).
     std::thread::sleep(Duration::from_millis(500));
     domain.spawn_daemon("capture", &["--config", config.to_str().unwrap()]);
     let started = Instant::now();

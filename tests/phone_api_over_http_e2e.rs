@@ -36,6 +36,20 @@ impl Client {
         )
     }
 
+    /// Posts until the device's bucket has refilled (it refills at the device's rate): the
+    /// first answer that is not 429.
+    fn post_within_the_rate(&self, token: &str, content_type: &str, body: &[u8]) -> (u16, Value) {
+        let mut answer = (0, Value::Null);
+        assert!(
+            wait_until(PATIENCE, || {
+                answer = self.post(Some(token), content_type, body);
+                answer.0 != 429
+            }),
+            "the device's bucket never refilled"
+        );
+        answer
+    }
+
     fn get(&self, path: &str, token: Option<&str>) -> (u16, Value) {
         let mut request = self.agent.get(format!("{}{path}", self.base));
         if let Some(t) = token {
@@ -267,16 +281,16 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
         }
     }
     assert!(limited > 0, "no 429 in a flood of 30");
-    std::thread::sleep(Duration::from_millis(1500));
-    let (status, answer) = client.post(Some(&token), &ct, &good_body);
+    let (status, answer) = client.post_within_the_rate(&token, &ct, &good_body);
     assert!(status == 200 || status == 422, "{status} {answer}");
     let (status, info) = client.get("/v1/map", Some(&token));
     assert_eq!(status, 200);
     assert!(info["map_version"].as_u64().unwrap() > 0, "{info}");
     // The optimizer goes away: 503, and the gateway keeps serving.
+    // Its exit is awaited; the query past the device's rate limit is answered from the
+    // gateway's own timeout.
     domain.signal_and_wait(optimizer, Signal::SIGTERM, Duration::from_secs(10));
-    std::thread::sleep(Duration::from_millis(1000));
-    let (status, answer) = client.post(Some(&token), &ct, &good_body);
+    let (status, answer) = client.post_within_the_rate(&token, &ct, &good_body);
     assert_eq!(status, 503, "{answer}");
     assert_eq!(client.get("/v1/health", None).0, 200);
 }
