@@ -8,6 +8,7 @@
 
 pub mod chunker;
 pub mod pairing;
+pub mod pump;
 pub mod release;
 pub mod rgb;
 pub mod sources;
