@@ -9,22 +9,28 @@
 //!
 //! Owns: the perception evaluation. Never: tracking logic (evsbox-tracker).
 
-use std::collections::HashMap;
+use std::cell::RefCell;
+use std::collections::{HashMap, VecDeque};
 use std::path::Path;
+use std::rc::Rc;
 
 use serde::Serialize;
 
-use evsbox_dataset::frames::INDEX_FILE;
+use evsbox_capture::chunker::ChunkPolicy;
+use evsbox_capture::pump::{ChunkSink, EventSource, FrameSink, Pump};
+use evsbox_capture::rgb::folder::FolderSource;
+use evsbox_capture::rgb::RgbFrame;
+use evsbox_capture::sources::raw_replay::{Pacing, RawReplay};
 use evsbox_dataset::layout::read_manifest;
 use evsbox_dataset::{EVENTS_FILE, RGB_DIR};
 use evsbox_depth::geometric::{GeometricDepth, GeometricSettings};
 use evsbox_depth::stage::{DepthStage, StageSettings};
-use evsbox_evt::codec::{AnyDecoder, EventSink, Polarity, TriggerEdge};
-use evsbox_evt::raw_file::RawReader;
 use evsbox_preprocess::event_window::EventWindow;
 use evsbox_preprocess::step::{Preprocessor, RgbIn};
 use evsbox_preprocess::PreprocessConfig;
-use evsbox_schemas::capture_to_preprocess::{PackedEvent, PixelFormat};
+use evsbox_runtime::health::Health;
+use evsbox_schemas::capture_to_preprocess::EventChunkHeader;
+use evsbox_schemas::capture_to_preprocess::PackedEvent;
 use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
 use evsbox_sim::solid::{Solid, SolidKind};
 use evsbox_sim::texture::Texture;
@@ -37,6 +43,8 @@ use nalgebra::{Point3, Vector3};
 
 /// Smallest visible size of a person that must be found, px.
 pub const MIN_PIXELS: u32 = 200;
+/// Chunk length of `[capture] chunk_us` in the shipped config, µs.
+const CHUNK_US: u64 = 1000;
 /// Frames a track needs before it is scored.
 const WARM_UP_FRAMES: u64 = 5;
 
@@ -157,18 +165,6 @@ impl Default for EvalSettings {
     }
 }
 
-/// Events as capture publishes them: one chunk from time 0 (a session lasts far less than the
-/// 71 minutes a u32 of microseconds holds).
-struct Collect(Vec<PackedEvent>);
-
-impl EventSink for Collect {
-    fn cd(&mut self, t_us: u64, x: u16, y: u16, polarity: Polarity) {
-        self.0.push(PackedEvent::cd(t_us as u32, x, y, polarity));
-    }
-
-    fn trigger(&mut self, _t_us: u64, _channel: u8, _edge: TriggerEdge) {}
-}
-
 fn file_error(path: &Path, e: impl std::fmt::Display) -> EvalError {
     EvalError::File {
         path: path.display().to_string(),
@@ -228,93 +224,131 @@ fn read_truth(path: &Path) -> Result<Truth, EvalError> {
     Ok((find, dont_care, solids))
 }
 
-/// One RGB frame of a session.
-struct FrameEntry {
-    id: u64,
-    exposure_start_us: u64,
-    exposure_us: u64,
-    file: String,
-}
-
-fn read_frames(index: &Path) -> Result<Vec<FrameEntry>, EvalError> {
-    let rows = evsbox_dataset::frames::read_index(index)?;
-    rows.into_iter()
-        .map(|row| {
-            let exposure_start_us = row.event_t_us.ok_or_else(|| {
-                file_error(
-                    index,
-                    format!("frame {} has no event time (never paired)", row.frame_id),
-                )
-            })?;
-            Ok(FrameEntry {
-                id: row.frame_id,
-                exposure_start_us,
-                exposure_us: row.exposure_us as u64,
-                file: row.file,
-            })
-        })
-        .collect()
-}
-
-fn read_events(raw: &Path) -> Result<(usize, usize, Vec<PackedEvent>), EvalError> {
-    let mut reader = RawReader::open(raw).map_err(|e| file_error(raw, e))?;
-    let (w, h) = (reader.header.width as usize, reader.header.height as usize);
-    let mut decoder = AnyDecoder::new(reader.header.format, w as u16, h as u16);
-    let mut events = Collect(Vec::new());
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = reader
-            .read_payload(&mut buf)
-            .map_err(|e| file_error(raw, e))?;
-        if n == 0 {
-            break;
-        }
-        decoder.decode(&buf[..n], &mut events);
-    }
-    Ok((w, h, events.0))
-}
-
 /// What [`frame_pairs`] hands each pair to: its header and payload.
 pub type PairVisitor<'a> = dyn FnMut(&FramePairHeader, &[u8]) -> Result<(), EvalError> + 'a;
 
-/// The FramePairs of a recorded session (`events.raw` and `rgb/`), in frame order, built by
-/// the preprocess daemon's own step ([`Preprocessor`]) with `preprocess`: what the daemons
-/// would publish for it, byte for byte, given every event in time.
+/// What capture's pump put out, in its order.
+enum Captured {
+    Chunk(EventChunkHeader, Vec<PackedEvent>),
+    Frame(RgbFrame),
+}
+
+/// Both of the pump's sinks: a queue in the order of output, as one subscriber of both
+/// services would see it.
+#[derive(Clone, Default)]
+struct CaptureQueue(Rc<RefCell<VecDeque<Captured>>>);
+
+impl ChunkSink for CaptureQueue {
+    type Error = std::convert::Infallible;
+    fn send(
+        &mut self,
+        header: EventChunkHeader,
+        events: &[PackedEvent],
+    ) -> Result<(), Self::Error> {
+        let chunk = Captured::Chunk(header, events.to_vec());
+        self.0.borrow_mut().push_back(chunk);
+        Ok(())
+    }
+}
+
+impl FrameSink for CaptureQueue {
+    type Error = std::convert::Infallible;
+    fn send(&mut self, frame: &RgbFrame) -> Result<(), Self::Error> {
+        self.0
+            .borrow_mut()
+            .push_back(Captured::Frame(frame.clone()));
+        Ok(())
+    }
+}
+
+/// The FramePairs of a recorded session (`events.raw` and `rgb/`), in frame order: the
+/// session goes through the capture daemon's own pump (a fast replay, chunks of
+/// `[capture] chunk_us` = 1 ms, frames released by the event clock) and the preprocess
+/// daemon's own step ([`Preprocessor`]) with `preprocess` — what the daemons publish for it,
+/// byte for byte, given every event in time.
 pub fn frame_pairs(
     dir: &Path,
     preprocess: &PreprocessConfig,
     visit: &mut PairVisitor<'_>,
 ) -> Result<(), EvalError> {
+    let raw = dir.join(EVENTS_FILE);
     let rgb_dir = dir.join(RGB_DIR);
-    let (w, h, events) = read_events(&dir.join(EVENTS_FILE))?;
-    let frames = read_frames(&rgb_dir.join(INDEX_FILE))?;
+    let replay =
+        RawReplay::open(&raw, Pacing::AsFastAsPossible, false).map_err(|e| file_error(&raw, e))?;
+    let (w, h) = replay.geometry();
+    let frames = FolderSource::open(&rgb_dir).map_err(|e| file_error(&rgb_dir, e))?;
     let mut preprocessor = Preprocessor::new(preprocess).map_err(|e| {
         let file = preprocess.calibration_file.as_deref();
         file_error(file.unwrap_or(Path::new("preprocess.calibration_file")), e)
     })?;
-    // The whole session as one chunk from time 0, as capture would have published it over
-    // the session (the daemon's history bound only drops what no later frame needs).
+    let queue = CaptureQueue::default();
+    let mut pump = Pump::new(
+        EventSource::Replay {
+            replay: Box::new(replay),
+            finished: false,
+        },
+        (w, h),
+        ChunkPolicy::Time { slice_us: CHUNK_US },
+        std::time::Duration::from_millis(3),
+        CHUNK_US,
+        queue.clone(),
+        queue.clone(),
+        Some(frames),
+        None,
+    );
+    let mut health = Health::new("eval");
+    // The daemon's history bound only drops what no later frame needs: keep everything.
     let mut window = EventWindow::new(u64::MAX / 4);
-    let last_t_us = events.last().map_or(0, |e| e.dt_us as u64);
-    window.push_owned(0, last_t_us, events);
     let mut header = FramePairHeader::zeroed();
     let mut payload = Vec::new();
-    for frame in &frames {
-        let png = rgb_dir.join(&frame.file);
-        let (rw, rh, rgb) =
-            evsbox_static_map::build::load_rgb(&png).map_err(|e| file_error(&png, e))?;
-        let span = preprocessor.window_of(frame.exposure_start_us, frame.exposure_us);
-        let rgb = RgbIn {
-            frame_id: frame.id,
-            width: rw as usize,
-            height: rh as usize,
-            format: PixelFormat::Rgb8,
-            pixels: &rgb,
-        };
-        preprocessor
-            .pair(rgb, span, true, (w, h), &window, &mut header, &mut payload)
-            .map_err(|e| file_error(&png, e))?;
-        visit(&header, &payload)?;
+    loop {
+        let finished = pump.finished();
+        pump.tick(&mut health);
+        while let Some(out) = queue.0.borrow_mut().pop_front() {
+            match out {
+                Captured::Chunk(h, events) => {
+                    window.push_owned(h.base_t_us, h.last_t_us.max(h.base_t_us), events)
+                }
+                Captured::Frame(frame) => {
+                    let Some(exposure_start_us) = frame.event_t_us else {
+                        return Err(file_error(
+                            &rgb_dir,
+                            format!("frame {} has no event time (never paired)", frame.frame_id),
+                        ));
+                    };
+                    let span = preprocessor.window_of(exposure_start_us, frame.exposure_us as u64);
+                    let rgb = RgbIn {
+                        frame_id: frame.frame_id,
+                        width: frame.width as usize,
+                        height: frame.height as usize,
+                        format: frame.format,
+                        pixels: &frame.data,
+                    };
+                    preprocessor
+                        .pair(
+                            rgb,
+                            span,
+                            true,
+                            (w as usize, h as usize),
+                            &window,
+                            &mut header,
+                            &mut payload,
+                        )
+                        .map_err(|e| file_error(&rgb_dir, e))?;
+                    visit(&header, &payload)?;
+                }
+            }
+        }
+        // One tick after the end releases the frames the clock had not passed yet.
+        if finished {
+            break;
+        }
+    }
+    if health.errors_total() > 0 {
+        return Err(file_error(
+            &raw,
+            "capture reported errors replaying the session",
+        ));
     }
     Ok(())
 }
