@@ -141,11 +141,18 @@ printf '%s\n' "${installed[@]}" > "$work/manifest"
 install -D -m 0644 "$work/manifest" "$DESTDIR$MANIFEST"
 
 if [ -n "$DESTDIR" ]; then
-  say "staged under $DESTDIR (nothing enabled)"
+  say "staged under $DESTDIR (nothing enabled; on the box, \`evsbox tls init --dir /var/lib/evsbox/tls\` makes the phone API's certificate)"
   exit 0
 fi
 systemd-sysusers /etc/sysusers.d/evsbox.conf
 systemd-tmpfiles --create /etc/tmpfiles.d/evsbox.conf
+# The phone API's per-box certificate under a local CA (kept when it exists: phones enrolled
+# with its fingerprint or its CA keep working).
+if [ ! -e /var/lib/evsbox/tls/box.pem ]; then
+  "$BINDIR/evsbox" tls init --dir /var/lib/evsbox/tls
+  chown -R evsbox:evsbox /var/lib/evsbox/tls
+fi
+say "phone API certificate: $("$BINDIR/evsbox" tls show --dir /var/lib/evsbox/tls)"
 if command -v udevadm >/dev/null; then
   udevadm control --reload || true
   udevadm trigger --subsystem-match=usb || true

@@ -28,6 +28,18 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// `evsbox query --camera`'s form of a dataset's camera: `MODEL:w,h,p1,p2,…`.
+pub fn camera_arg(camera: &evsbox_dataset::layout::ColmapCamera) -> String {
+    let params: Vec<String> = camera.params.iter().map(|p| p.to_string()).collect();
+    format!(
+        "{}:{},{},{}",
+        camera.model,
+        camera.width,
+        camera.height,
+        params.join(",")
+    )
+}
+
 /// A TCP port on 127.0.0.1 that was free a moment ago.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -200,7 +212,7 @@ impl Domain {
         name.truncate(32);
         let dir = tempfile::tempdir().expect("temp dir");
         let overlay = format!(
-            "[gateway]\nlisten = \"127.0.0.1:0\"\nmdns_instance = \"\"\ntokens_file = {:?}\n",
+            "[gateway]\nlisten = \"127.0.0.1:0\"\nmdns_instance = \"\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\n",
             dir.path().join("tokens.json").display().to_string()
         );
         std::fs::write(dir.path().join(HERMETIC_CONFIG), overlay).expect("write config");
@@ -216,6 +228,23 @@ impl Domain {
         let path = self.dir.path().join(file);
         std::fs::write(&path, toml).expect("write config");
         path
+    }
+
+    /// Starts `daemons` with the config overlay `config` and waits until each is alive and
+    /// something accepts on `port` (the gateway): what a phone-API test starts from.
+    pub fn start_phone_api(&mut self, daemons: &[&str], config: &std::path::Path, port: u16) {
+        let config = config.to_str().expect("config path");
+        for daemon in daemons {
+            self.spawn_daemon(daemon, &["--config", config]);
+        }
+        assert!(
+            wait_until(PATIENCE, || {
+                daemons.iter().all(|d| self.status_of(d)["alive"] == true)
+                    && std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+            }),
+            "the daemons did not come up: {:#?}",
+            self.status()
+        );
     }
 
     /// A command for `binary` in this domain, output captured.

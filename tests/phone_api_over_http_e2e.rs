@@ -8,7 +8,8 @@ use std::time::Duration;
 use evsbox_api::multipart::multipart_body;
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::{
-    bin, evsbox_ok, free_port, issue_token, shared_office_with_map, wait_until, Domain, PATIENCE,
+    bin, camera_arg, evsbox_ok, free_port, issue_token, shared_office_with_map, wait_until, Domain,
+    PATIENCE,
 };
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
@@ -87,7 +88,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let config = domain.config_file(
         "http.toml",
         &format!(
-            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntokens_file = {:?}\nmax_body_mib = 1\nrate_per_s = 2.0\nburst = 20\nqueue = 2\noptimizer_timeout_ms = 3000\n",
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\nmax_body_mib = 1\nrate_per_s = 2.0\nburst = 20\nqueue = 2\noptimizer_timeout_ms = 3000\n",
             map.display().to_string(),
             shm.display().to_string(),
             dir.path().join("state").display().to_string(),
@@ -126,18 +127,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let queries = read_poses(&phone.join("queries.csv")).unwrap();
 
     // The phone-like client binary, against ground truth.
-    let camera_arg = format!(
-        "{}:{},{},{}",
-        colmap.model,
-        colmap.width,
-        colmap.height,
-        colmap
-            .params
-            .iter()
-            .map(|p| p.to_string())
-            .collect::<Vec<_>>()
-            .join(",")
-    );
+    let camera_arg = camera_arg(&colmap);
     let (mut localized, mut refused, mut errors) = (0, 0, Vec::new());
     for q in &queries {
         let output = std::process::Command::new(bin("evsbox"))

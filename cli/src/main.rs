@@ -49,6 +49,8 @@ enum Command {
     Token(cmd::token::TokenArgs),
     /// Sends one phone-like query to a gateway and prints the answer.
     Query(cmd::query::QueryArgs),
+    /// The phone API's TLS certificate: make the per-box one, or show its fingerprint.
+    Tls(cmd::tls::TlsArgs),
     /// Generates a synthetic dataset (docs/dataset.md): a venue rendered for the box's event
     /// and RGB cameras over sessions of weeks and months, reference images, phone queries with
     /// ground truth and the box calibration.
@@ -94,6 +96,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Replay(args) => args.run(&ctx),
         Command::Token(args) => args.run(&ctx),
         Command::Query(args) => args.run(&ctx),
+        Command::Tls(args) => args.run(&ctx),
         Command::Sim(args) => {
             let options = evsbox_cli::sim::options(&args)?;
             let report = evsbox_cli::sim::run(&options)?;

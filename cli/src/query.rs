@@ -1,6 +1,7 @@
 //! `evsbox query --url URL --token T --image IMG --camera MODEL:w,h,p1,p2,…` — a phone-like
-//! client of the gateway: one multipart `POST /v1/localize`, the answer printed. Plain HTTP
-//! on the LAN (the gateway does not terminate TLS; put a reverse proxy in front for that).
+//! client of the gateway: one multipart `POST /v1/localize`, the answer printed. Over
+//! `https://` the box's certificate is verified against its CA (`--ca`) or a pinned
+//! fingerprint (`--pin`), as a phone app does; `http://` is for a loopback gateway.
 //!
 //! Owns: building the request. Never: localization.
 
@@ -71,16 +72,27 @@ pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
 
 use evsbox_api::multipart::multipart_body;
 
+/// Where a query goes, and as whom.
+#[derive(Debug, Clone, Copy)]
+pub struct Gateway<'a> {
+    /// `https://box:8870` (or `http://` on loopback).
+    pub url: &'a str,
+    /// How the box's certificate is trusted (https only).
+    pub trust: Option<&'a evsbox_tls::client::Trust>,
+    /// The device token.
+    pub token: &'a str,
+}
+
 /// Sends one query; returns the HTTP status and the JSON answer.
 pub fn query(
-    url: &str,
-    token: &str,
+    gateway: &Gateway<'_>,
     image: &Path,
     camera: &CameraArg,
     timestamp: u64,
     method: Option<&str>,
     prior: Option<&serde_json::Value>,
 ) -> anyhow::Result<(u16, serde_json::Value)> {
+    let Gateway { url, trust, token } = *gateway;
     let bytes = std::fs::read(image).with_context(|| format!("reading {}", image.display()))?;
     let mut request = serde_json::json!({
         "id": image.file_name().and_then(|n| n.to_str()).unwrap_or("query"),
@@ -94,6 +106,17 @@ pub fn query(
         request["prior"] = p.clone();
     }
     let (content_type, body) = multipart_body(&bytes, "query", &request);
+    if url.starts_with("https://") {
+        let trust = trust.context(
+            "an https:// gateway needs --ca FILE (the box's ca.pem) or --pin FINGERPRINT (`evsbox tls show` on the box)",
+        )?;
+        let (status, text) = post_tls(url, trust, token, &content_type, body)?;
+        let json = serde_json::from_str(&text).unwrap_or(serde_json::json!({"raw": text}));
+        return Ok((status, json));
+    }
+    if trust.is_some() {
+        bail!("--ca and --pin are for an https:// gateway");
+    }
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_global(Some(std::time::Duration::from_secs(30)))
@@ -113,6 +136,59 @@ pub fn query(
         .context("reading the answer")?;
     let json = serde_json::from_str(&text).unwrap_or(serde_json::json!({"raw": text}));
     Ok((status, json))
+}
+
+/// `POST /v1/localize` over TLS, trusting `trust`: a rustls handshake (the box certificate
+/// verified as configured) and one HTTP/1.1 request by hyper. Returns the status and body.
+fn post_tls(
+    url: &str,
+    trust: &evsbox_tls::client::Trust,
+    token: &str,
+    content_type: &str,
+    body: Vec<u8>,
+) -> anyhow::Result<(u16, String)> {
+    use http_body_util::BodyExt;
+    let uri: hyper::Uri = format!("{}/v1/localize", url.trim_end_matches('/'))
+        .parse()
+        .with_context(|| format!("--url {url} is not a URL"))?;
+    let host = uri
+        .host()
+        .context("--url has no host")?
+        .trim_matches(['[', ']'])
+        .to_string();
+    let port = uri.port_u16().unwrap_or(443);
+    let config = evsbox_tls::client::client_config(trust)?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the client runtime")?;
+    runtime.block_on(async move {
+        let patience = std::time::Duration::from_secs(30);
+        let tcp = tokio::time::timeout(patience, tokio::net::TcpStream::connect((host.as_str(), port)))
+            .await
+            .with_context(|| format!("connecting to {host}:{port}: no answer in 30 s"))?
+            .with_context(|| format!("connecting to {host}:{port}"))?;
+        let name = rustls_pki_types::ServerName::try_from(host.clone())
+            .with_context(|| format!("{host} is not a host name or address"))?;
+        let tls = tokio_rustls::TlsConnector::from(std::sync::Arc::new(config))
+            .connect(name, tcp)
+            .await
+            .with_context(|| format!("TLS with {host}:{port} (is it the box, and is its certificate the one trusted?)"))?;
+        let (mut sender, connection) =
+            hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(tls)).await?;
+        tokio::spawn(connection);
+        let request = hyper::Request::post(uri.path())
+            .header(hyper::header::HOST, format!("{host}:{port}"))
+            .header(hyper::header::AUTHORIZATION, format!("Bearer {token}"))
+            .header(hyper::header::CONTENT_TYPE, content_type)
+            .body(http_body_util::Full::new(hyper::body::Bytes::from(body)))?;
+        let response = tokio::time::timeout(patience, sender.send_request(request))
+            .await
+            .context("no answer in 30 s")??;
+        let status = response.status().as_u16();
+        let bytes = response.into_body().collect().await?.to_bytes();
+        Ok((status, String::from_utf8_lossy(&bytes).into_owned()))
+    })
 }
 
 #[cfg(test)]

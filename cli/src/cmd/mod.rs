@@ -14,6 +14,7 @@ pub mod query;
 pub mod record;
 pub mod run;
 pub mod status;
+pub mod tls;
 pub mod token;
 
 use std::path::PathBuf;

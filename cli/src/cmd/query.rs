@@ -10,9 +10,17 @@ use super::{verdict, Context, MethodArg};
 /// Sends one phone-like query to a gateway and prints the answer.
 #[derive(Args)]
 pub struct QueryArgs {
-    /// Gateway URL, e.g. http://evsbox.local:8870.
+    /// Gateway URL, e.g. https://evsbox.local:8870 (http:// only to a loopback gateway or
+    /// one with allow_plaintext).
     #[arg(long)]
     url: String,
+    /// For https: trust the box certificates this CA signed (the box's `ca.pem`).
+    #[arg(long, value_name = "FILE", conflicts_with = "pin")]
+    ca: Option<PathBuf>,
+    /// For https: trust exactly the certificate with this SHA-256 fingerprint
+    /// (`evsbox tls show`), whatever its name.
+    #[arg(long, value_name = "SHA-256 FP")]
+    pin: Option<String>,
     /// Device token.
     #[arg(long)]
     token: String,
@@ -43,9 +51,14 @@ impl QueryArgs {
             .as_deref()
             .map(evsbox_cli::query::parse_prior)
             .transpose()?;
+        let trust = evsbox_tls::client::trust_of(self.ca.as_deref(), self.pin.as_deref())?;
+        let gateway = evsbox_cli::query::Gateway {
+            url: &self.url,
+            trust: trust.as_ref(),
+            token: &self.token,
+        };
         let (status, answer) = evsbox_cli::query::query(
-            &self.url,
-            &self.token,
+            &gateway,
             &self.image,
             &camera,
             self.timestamp,

@@ -321,7 +321,7 @@ impl<C: ChunkSink, F: FrameSink> Pump<C, F> {
                     });
                     self.usb_was_connected = connected;
                 }
-                let failures = counters.failures.load(Ordering::Relaxed);
+                let failures = counters.failures.load(Ordering::Acquire);
                 if failures > self.usb_failures_seen {
                     self.usb_failures_seen = failures;
                     if let Ok(last) = counters.last_error.lock() {
@@ -425,7 +425,7 @@ impl<C: ChunkSink, F: FrameSink> Pump<C, F> {
         health.set_counter("double_edges", stats.double_edges);
         health.gauge("clock_offset_us", stats.offset_us);
         health.gauge("clock_drift_ppm", stats.drift_ppm);
-        let errors = counters.errors.load(Ordering::Relaxed);
+        let errors = counters.errors.load(Ordering::Acquire);
         if errors > live.errors_seen {
             live.errors_seen = errors;
             if let Ok(last) = counters.last_error.lock() {

@@ -192,7 +192,13 @@ fn throughput(c: &mut Criterion) {
         .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
         .expect("bind");
     let base = format!("http://{}", listener.local_addr().expect("address"));
-    runtime.spawn(async move { axum::serve(listener, router(state)).await });
+    runtime.spawn(evsbox_gateway::serve::serve(
+        listener,
+        router(state),
+        evsbox_gateway::serve::ServeSettings::default(),
+        Arc::default(),
+        None,
+    ));
 
     let mut group = c.benchmark_group(format!("gateway_{QUERIES_PER_ROUND}_queries_640x480"));
     group

@@ -1,6 +1,8 @@
 //! Discovery on the LAN by mDNS/DNS-SD (RFC 6762/6763): the gateway announces itself as
 //! `<instance>._evsbox._tcp.local.` with its port and a TXT record (`path=/v1`, `api=1`, the
-//! OpenAPI version), so that a phone app finds the box without typing an address.
+//! OpenAPI version, and `tls=1` with the certificate's `fp=SHA-256 AA:…` when the API is
+//! served over TLS), so that a phone app finds the box, and what to pin, without typing an
+//! address.
 //!
 //! Owns: the service record. Never: the HTTP server. A network without multicast only loses
 //! discovery — the caller logs it and keeps serving.
@@ -26,9 +28,15 @@ pub enum DiscoveryError {
 /// DNS-SD service type of the phone API.
 pub const SERVICE_TYPE: &str = "_evsbox._tcp.local.";
 
-/// The service record for an instance named `instance` on host `host` listening on `port`.
-pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo, DiscoveryError> {
-    let properties: HashMap<String, String> = [
+/// The service record for an instance named `instance` on host `host` listening on `port`,
+/// over TLS with the certificate of `fingerprint` (`SHA-256 AA:…`) when given.
+pub fn service_info(
+    instance: &str,
+    host: &str,
+    port: u16,
+    fingerprint: Option<&str>,
+) -> Result<ServiceInfo, DiscoveryError> {
+    let mut properties: HashMap<String, String> = [
         ("path", "/v1"),
         ("api", "1"),
         ("openapi", "3.1.0"),
@@ -37,6 +45,13 @@ pub fn service_info(instance: &str, host: &str, port: u16) -> Result<ServiceInfo
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
     .collect();
+    properties.insert(
+        "tls".into(),
+        if fingerprint.is_some() { "1" } else { "0" }.into(),
+    );
+    if let Some(fp) = fingerprint {
+        properties.insert("fp".into(), fp.to_string());
+    }
     let host_name = format!(
         "{}.local.",
         host.trim_end_matches('.').trim_end_matches(".local")
@@ -70,16 +85,20 @@ mod tests {
 
     #[test]
     fn the_record_names_the_api_and_its_port() {
-        let info = service_info("lobby box", "nuc-7", 8870).unwrap();
+        let info = service_info("lobby box", "nuc-7", 8870, Some("SHA-256 AB:CD")).unwrap();
         assert_eq!(info.get_type(), SERVICE_TYPE);
         assert_eq!(info.get_fullname(), "lobby box._evsbox._tcp.local.");
         assert_eq!(info.get_hostname(), "nuc-7.local.");
         assert_eq!(info.get_port(), 8870);
         assert_eq!(info.get_property_val_str("path"), Some("/v1"));
         assert_eq!(info.get_property_val_str("auth"), Some("bearer"));
+        assert_eq!(info.get_property_val_str("tls"), Some("1"));
+        assert_eq!(info.get_property_val_str("fp"), Some("SHA-256 AB:CD"));
         assert!(info.is_addr_auto());
         assert_eq!(
-            service_info("x", "nuc-7.local.", 1).unwrap().get_hostname(),
+            service_info("x", "nuc-7.local.", 1, None)
+                .unwrap()
+                .get_hostname(),
             "nuc-7.local."
         );
     }

@@ -7,9 +7,11 @@
 
 pub mod api;
 pub mod discovery;
+pub mod serve;
 pub use evsbox_api::tokens;
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
 use serde::Deserialize;
@@ -32,12 +34,64 @@ pub struct GatewayConfig {
     pub queue: usize,
     /// Longest wait for the optimizer, ms.
     pub optimizer_timeout_ms: u64,
+    /// Longest wait for a request's header, ms (slowloris).
+    pub header_read_timeout_ms: u64,
+    /// Connections served at once; more are closed at accept.
+    pub max_connections: usize,
+    /// The certificate chain (PEM) the phone API serves, with `tls_key`; re-read when it
+    /// changes. Absent: plain HTTP, allowed on loopback or with `allow_plaintext`.
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub tls_cert: Option<PathBuf>,
+    /// The certificate's private key (PEM).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub tls_key: Option<PathBuf>,
+    /// Serve plain HTTP on a LAN address (a warning in the log and the heartbeat).
+    pub allow_plaintext: bool,
     /// DNS-SD instance name announced on the LAN (absent = no announcement).
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub mdns_instance: Option<String>,
 }
 
+/// How the phone API is served.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Transport {
+    /// TLS with this certificate chain and key.
+    Tls {
+        /// Certificate chain, PEM.
+        cert: PathBuf,
+        /// Key, PEM.
+        key: PathBuf,
+    },
+    /// Plain HTTP: on loopback, or on the LAN because the operator allowed it.
+    Plain {
+        /// On a LAN address (tokens cross the network in the clear).
+        exposed: bool,
+    },
+}
+
 impl GatewayConfig {
+    /// TLS or plain, as configured (validated: a LAN address without TLS needs
+    /// `allow_plaintext`).
+    pub fn transport(&self) -> Transport {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Transport::Tls {
+                cert: cert.clone(),
+                key: key.clone(),
+            },
+            _ => Transport::Plain {
+                exposed: !self.listen_addr().is_ok_and(|a| a.ip().is_loopback()),
+            },
+        }
+    }
+
+    /// How connections are held.
+    pub fn serve_settings(&self) -> serve::ServeSettings {
+        serve::ServeSettings {
+            header_read_timeout: std::time::Duration::from_millis(self.header_read_timeout_ms),
+            max_connections: self.max_connections,
+        }
+    }
+
     /// The API's limits.
     pub fn limits(&self) -> api::Limits {
         api::Limits {
@@ -88,6 +142,40 @@ impl Validate for GatewayConfig {
                 "1..=1024, optimizer_timeout_ms 1..=120000",
             ));
         }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err(invalid(
+                "gateway.tls_key",
+                format!("{:?}", self.tls_key),
+                "tls_cert and tls_key go together",
+            ));
+        }
+        if self.transport() == (Transport::Plain { exposed: true }) && !self.allow_plaintext {
+            return Err(invalid(
+                "gateway.tls_cert",
+                "(none)",
+                &format!(
+                    "the phone API would listen on {} without TLS, and phones refuse cleartext \
+                     HTTP: set tls_cert and tls_key (`evsbox tls init` makes them), listen on \
+                     loopback, or set allow_plaintext = true",
+                    self.listen
+                ),
+            ));
+        }
+        if !(100..=120_000).contains(&self.header_read_timeout_ms) {
+            return Err(invalid(
+                "gateway.header_read_timeout_ms",
+                self.header_read_timeout_ms,
+                "100..=120000",
+            ));
+        }
+        // The unit's LimitNOFILE is 4096; the rest is for the daemon's own files.
+        if !(1..=3072).contains(&self.max_connections) {
+            return Err(invalid(
+                "gateway.max_connections",
+                self.max_connections,
+                "1..=3072 (the unit allows 4096 descriptors)",
+            ));
+        }
         Ok(())
     }
 }
@@ -105,13 +193,42 @@ mod tests {
             burst: 8,
             queue: 8,
             optimizer_timeout_ms: 5000,
+            header_read_timeout_ms: 10_000,
+            max_connections: 512,
+            tls_cert: None,
+            tls_key: None,
+            allow_plaintext: false,
             mdns_instance: None,
         }
     }
 
     #[test]
+    fn a_lan_address_needs_tls_or_an_explicit_plaintext_setting() {
+        assert_eq!(
+            config("127.0.0.1:8870").transport(),
+            Transport::Plain { exposed: false }
+        );
+        let lan = config("0.0.0.0:8870");
+        let e = lan.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("allow_plaintext") && e.contains("evsbox tls init"),
+            "{e}"
+        );
+        let mut allowed = lan.clone();
+        allowed.allow_plaintext = true;
+        assert!(allowed.validate().is_ok());
+        assert_eq!(allowed.transport(), Transport::Plain { exposed: true });
+        let mut tls = lan.clone();
+        tls.tls_cert = Some("/t/box.pem".into());
+        assert!(tls.validate().is_err(), "a certificate without its key");
+        tls.tls_key = Some("/t/box.key".into());
+        assert!(tls.validate().is_ok());
+        assert!(matches!(tls.transport(), Transport::Tls { .. }));
+    }
+
+    #[test]
     fn listen_address_and_limits_are_checked() {
-        assert!(config("0.0.0.0:8870").validate().is_ok());
+        assert!(config("127.0.0.1:8870").validate().is_ok());
         let err = config("localhost").validate().unwrap_err();
         assert!(err.to_string().contains("gateway.listen"));
         let mut c = config("0.0.0.0:8870");

@@ -3,17 +3,20 @@
 //! out one at a time, each answer or its absence comes back to the waiting HTTP request).
 
 use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use evsbox_gateway::api::{router, AppState, Job};
 use evsbox_gateway::discovery;
-use evsbox_gateway::GatewayConfig;
+use evsbox_gateway::serve::{serve, ServeCounters};
+use evsbox_gateway::{GatewayConfig, Transport};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
+use evsbox_tls::server::ReloadingCertificate;
 
 /// Forwards jobs to the optimizer until the queue closes.
 fn bridge(
@@ -83,17 +86,48 @@ fn main() -> anyhow::Result<()> {
     // The port the OS gave (listen = "…:0" in tests), for the note and the announcement.
     let address = listener.local_addr().unwrap_or(address);
     let app = router(state.clone());
-    runtime.spawn(async move {
-        if let Err(e) = axum::serve(listener, app).await {
-            tracing::error!(error = %e, "HTTP server stopped");
+    let serve_counters = Arc::new(ServeCounters::default());
+    // TLS, or plain HTTP where the config allows it (validated: loopback, or allow_plaintext).
+    let (tls, fingerprint) = match config.transport() {
+        Transport::Tls { cert, key } => {
+            let certificate = Arc::new(
+                ReloadingCertificate::open(&cert, &key)
+                    .context("gateway.tls_cert / tls_key (`evsbox tls init` makes them)")?,
+            );
+            let fingerprint = certificate.fingerprint();
+            tracing::info!(cert = %cert.display(), %fingerprint, "phone API over TLS");
+            let server = evsbox_tls::server::server_config(certificate)?;
+            (
+                Some(tokio_rustls::TlsAcceptor::from(Arc::new(server))),
+                Some(fingerprint),
+            )
         }
-    });
+        Transport::Plain { exposed } => {
+            if exposed {
+                tracing::warn!(listen = %address, "phone API in plain HTTP on the LAN (gateway.allow_plaintext): device tokens cross the network in the clear, and iOS and Android apps refuse it by default");
+            }
+            (None, None)
+        }
+    };
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    runtime.spawn(serve(
+        listener,
+        app,
+        config.serve_settings(),
+        Arc::clone(&serve_counters),
+        tls,
+    ));
     // Discovery is a convenience: without multicast the API still serves on its address.
     let announcement = match &config.mdns_instance {
         None => None,
         Some(instance) => {
-            match discovery::service_info(instance, &discovery::host_name(), address.port())
-                .and_then(discovery::announce)
+            match discovery::service_info(
+                instance,
+                &discovery::host_name(),
+                address.port(),
+                fingerprint.as_deref(),
+            )
+            .and_then(discovery::announce)
             {
                 Ok(responder) => {
                     tracing::info!(
@@ -114,7 +148,16 @@ fn main() -> anyhow::Result<()> {
     };
     daemon.health.set_state(DaemonState::Running);
     daemon.health.note(&format!(
-        "phone API on http://{address} (tokens in {}){}",
+        "phone API on {scheme}://{address} ({}; tokens in {}){}",
+        match (&fingerprint, config.transport()) {
+            // The heartbeat's note is short: the head of it, the whole in the log and in
+            // `evsbox tls show`.
+            (Some(fp), _) => format!("TLS, certificate {}…", &fp[..fp.len().min(31)]),
+            (None, Transport::Plain { exposed: true }) => {
+                "PLAIN HTTP ON THE LAN: tokens travel in the clear (allow_plaintext)".to_string()
+            }
+            (None, _) => "plain HTTP, loopback only".to_string(),
+        },
         config.tokens_file,
         if announcement.is_some() {
             format!(
@@ -132,6 +175,13 @@ fn main() -> anyhow::Result<()> {
             health.set_counter("localized", c.localized.load(Ordering::Relaxed));
             health.set_counter("client_errors", c.client_errors.load(Ordering::Relaxed));
             health.set_counter("unavailable", c.unavailable.load(Ordering::Relaxed));
+            let s = &serve_counters;
+            health.set_counter(
+                "refused_connections",
+                s.refused_connections.load(Ordering::Relaxed),
+            );
+            health.set_counter("accept_errors", s.accept_errors.load(Ordering::Relaxed));
+            health.set_counter("tls_failures", s.tls_failures.load(Ordering::Relaxed));
         }
     })?;
     if let Some(responder) = announcement {

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use evsbox_gateway::api::{router, AppState, Job, Limits};
+use evsbox_gateway::serve::ServeSettings;
 use evsbox_gateway::tokens::TokenStore;
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{LocalizeReply, LocalizeStatus};
@@ -114,8 +115,74 @@ fn serve(state: Arc<AppState>) -> (tokio::runtime::Runtime, std::net::SocketAddr
         .unwrap();
     let address = listener.local_addr().unwrap();
     let app = router(state);
-    runtime.spawn(async move { axum::serve(listener, app).await });
+    let settings = ServeSettings {
+        header_read_timeout: HEADER_READ_TIMEOUT,
+        max_connections: 64,
+    };
+    runtime.spawn(evsbox_gateway::serve::serve(
+        listener,
+        app,
+        settings,
+        Arc::default(),
+        None,
+    ));
     (runtime, address)
+}
+
+/// The test server's header deadline (the shipped default is 10 s).
+const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(1);
+
+#[test]
+fn a_client_trickling_its_header_is_disconnected() {
+    use std::io::{Read, Write};
+    let (jobs, _queue) = tokio::sync::mpsc::channel(1);
+    let state = AppState::new("/nonexistent".into(), Limits::default(), jobs);
+    let (_runtime, address) = serve(state);
+    // Slowloris: a byte of header every 100 ms, never the blank line that ends it. Before
+    // the deadline existed such a socket stayed open as long as the client kept trickling.
+    let mut socket = std::net::TcpStream::connect(address).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    socket
+        .write_all(b"GET /v1/health HTTP/1.1\r\nHost: box\r\n")
+        .unwrap();
+    let started = std::time::Instant::now();
+    let mut closed = false;
+    let mut byte = [0u8; 512];
+    while started.elapsed() < HEADER_READ_TIMEOUT * 20 {
+        if socket.write_all(b"X").is_err() {
+            closed = true;
+            break;
+        }
+        match socket.read(&mut byte) {
+            // The server's 408, or its close.
+            Ok(_) => {
+                closed = true;
+                break;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(_) => {
+                closed = true;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(
+        closed,
+        "a socket trickling its header was kept for {:?}",
+        started.elapsed()
+    );
+    // A client that sends its request at once is served as before.
+    let mut prompt = std::net::TcpStream::connect(address).unwrap();
+    prompt
+        .write_all(b"GET /v1/health HTTP/1.1\r\nHost: box\r\nConnection: close\r\n\r\n")
+        .unwrap();
+    let mut answer = String::new();
+    prompt.read_to_string(&mut answer).unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
 }
 
 fn png(w: u32, h: u32) -> Vec<u8> {

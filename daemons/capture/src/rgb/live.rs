@@ -95,9 +95,10 @@ impl LiveRgb {
 }
 
 fn record(counters: &LiveRgbCounters, e: &RgbError) {
-    counters.errors.fetch_add(1, Ordering::Relaxed);
     tracing::warn!(error = %e, "RGB camera unavailable");
+    // The message before the count: a reader that sees the count grow reads this error.
     if let Ok(mut last) = counters.last_error.lock() {
         *last = e.to_string();
     }
+    counters.errors.fetch_add(1, Ordering::Release);
 }

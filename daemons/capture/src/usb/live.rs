@@ -140,11 +140,13 @@ fn supervise(
         match result {
             Ok(()) => return,
             Err(e) => {
-                counters.failures.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(error = %e, retry_in_s = backoff.as_secs_f64(), "event camera unavailable");
+                // The message first: a reader that sees the count grow reads this error, not
+                // an empty or older one (the daemon reported "" once when the count led).
                 if let Ok(mut last) = counters.last_error.lock() {
                     *last = e.to_string();
                 }
+                counters.failures.fetch_add(1, Ordering::Release);
             }
         }
         if started.elapsed() > Duration::from_secs(10) {
