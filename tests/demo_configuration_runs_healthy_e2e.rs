@@ -52,6 +52,7 @@ fn the_demo_configuration_runs_every_daemon_healthy() {
             &format!("{:?}", models.display().to_string()),
         )
         .replace("127.0.0.1:8870", &format!("127.0.0.1:{port}"))
+        .replace("127.0.0.1:8871", &format!("127.0.0.1:{}", free_port()))
         .replace("mdns_instance = \"evsbox-demo\"", "mdns_instance = \"\"")
         .replace(
             "[mapserver]\n",

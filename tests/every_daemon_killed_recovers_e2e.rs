@@ -51,7 +51,7 @@ fn each_killed_daemon_restarts_and_the_pipeline_recovers() {
              [depth]\ncalibration_dir = {:?}\n\
              [mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\npersist_interval_s = 1.0\n\
              [features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"cvpo\"\n\
-             [gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\nmdns_instance = \"\"\noptimizer_timeout_ms = 1500\n",
+             [gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\ntokens_file = {:?}\nmdns_instance = \"\"\noptimizer_timeout_ms = 1500\n",
             session.join("events.raw").display().to_string(),
             session.join("rgb").display().to_string(),
             dataset.join("calibration").display().to_string(),

@@ -19,7 +19,7 @@ fn a_browsing_phone_finds_the_gateway_and_sees_it_leave() {
     let config = domain.config_file(
         "gateway.toml",
         &format!(
-            "[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nmdns_instance = \"{instance}\"\ntokens_file = {:?}\n",
+            "[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\nmdns_instance = \"{instance}\"\ntokens_file = {:?}\n",
             tokens.display().to_string()
         ),
     );

@@ -212,7 +212,7 @@ impl Domain {
         name.truncate(32);
         let dir = tempfile::tempdir().expect("temp dir");
         let overlay = format!(
-            "[gateway]\nlisten = \"127.0.0.1:0\"\nmdns_instance = \"\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\n",
+            "[gateway]\nlisten = \"127.0.0.1:0\"\nmdns_instance = \"\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\ntokens_file = {:?}\n",
             dir.path().join("tokens.json").display().to_string()
         );
         std::fs::write(dir.path().join(HERMETIC_CONFIG), overlay).expect("write config");

@@ -88,7 +88,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let config = domain.config_file(
         "http.toml",
         &format!(
-            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\nmax_body_mib = 1\nrate_per_s = 2.0\nburst = 20\nqueue = 2\noptimizer_timeout_ms = 3000\n",
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\ntokens_file = {:?}\nmax_body_mib = 1\nrate_per_s = 2.0\nburst = 20\nqueue = 2\noptimizer_timeout_ms = 3000\n",
             map.display().to_string(),
             shm.display().to_string(),
             dir.path().join("state").display().to_string(),

@@ -61,7 +61,7 @@ fn a_phone_query_works_over_tls_with_the_box_ca_or_a_pinned_fingerprint() {
     let config = domain.config_file(
         "tls.toml",
         &format!(
-            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = \"\"\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = {:?}\ntls_key = {:?}\ntokens_file = {:?}\nmdns_instance = \"\"\n",
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = \"\"\n[features]\nbackend = \"orb\"\n[optimizer]\nmethod = \"static\"\n[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = {:?}\ntls_key = {:?}\nadmin_listen = \"\"\ntokens_file = {:?}\nmdns_instance = \"\"\n",
             map.display().to_string(),
             shm.display().to_string(),
             tls.join("box.pem").display().to_string(),

@@ -90,7 +90,7 @@ fn main() {
     let config = domain.config_file(
         "gateway.toml",
         &format!(
-            "[gateway]\nlisten = \"127.0.0.1:{port}\"\nmdns_instance = \"\"\ntls_cert = \"\"\ntls_key = \"\"\ntokens_file = {:?}\n\
+            "[gateway]\nlisten = \"127.0.0.1:{port}\"\nmdns_instance = \"\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\ntokens_file = {:?}\n\
              optimizer_timeout_ms = 200\nrate_per_s = 1000\nburst = 1000\n",
             tokens.display().to_string()
         ),

@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod discovery;
+pub mod metrics;
 pub mod serve;
 pub use evsbox_api::tokens;
 
@@ -47,6 +48,9 @@ pub struct GatewayConfig {
     pub tls_key: Option<PathBuf>,
     /// Serve plain HTTP on a LAN address (a warning in the log and the heartbeat).
     pub allow_plaintext: bool,
+    /// The admin listener (`GET /metrics` for Prometheus), loopback only; absent = off.
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub admin_listen: Option<String>,
     /// DNS-SD instance name announced on the LAN (absent = no announcement).
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub mdns_instance: Option<String>,
@@ -82,6 +86,25 @@ impl GatewayConfig {
                 exposed: !self.listen_addr().is_ok_and(|a| a.ip().is_loopback()),
             },
         }
+    }
+
+    /// The admin listener's address, validated to be loopback.
+    pub fn admin_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
+        let Some(text) = &self.admin_listen else {
+            return Ok(None);
+        };
+        let address: SocketAddr = text
+            .parse()
+            .map_err(|_| invalid("gateway.admin_listen", text, "IP:PORT, e.g. 127.0.0.1:8871"))?;
+        if !address.ip().is_loopback() {
+            // Off loopback it needs an admin token (issue #24 part 3), which is not built yet.
+            return Err(invalid(
+                "gateway.admin_listen",
+                text,
+                "a loopback address (reach it from elsewhere with `ssh -L 8871:127.0.0.1:8871 box`)",
+            ));
+        }
+        Ok(Some(address))
     }
 
     /// How connections are held.
@@ -142,6 +165,7 @@ impl Validate for GatewayConfig {
                 "1..=1024, optimizer_timeout_ms 1..=120000",
             ));
         }
+        self.admin_addr()?;
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err(invalid(
                 "gateway.tls_key",
@@ -198,6 +222,7 @@ mod tests {
             tls_cert: None,
             tls_key: None,
             allow_plaintext: false,
+            admin_listen: Some("127.0.0.1:8871".into()),
             mdns_instance: None,
         }
     }
@@ -231,6 +256,13 @@ mod tests {
         assert!(config("127.0.0.1:8870").validate().is_ok());
         let err = config("localhost").validate().unwrap_err();
         assert!(err.to_string().contains("gateway.listen"));
+        let mut lan_admin = config("127.0.0.1:8870");
+        lan_admin.admin_listen = Some("0.0.0.0:8871".into());
+        let e = lan_admin.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("gateway.admin_listen") && e.contains("loopback"),
+            "{e}"
+        );
         let mut c = config("0.0.0.0:8870");
         c.queue = 0;
         assert!(c.validate().is_err());

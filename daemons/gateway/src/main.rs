@@ -9,14 +9,35 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use evsbox_gateway::api::{router, AppState, Job};
 use evsbox_gateway::discovery;
+use evsbox_gateway::metrics::{admin_router, Heartbeats};
 use evsbox_gateway::serve::{serve, ServeCounters};
 use evsbox_gateway::{GatewayConfig, Transport};
 use evsbox_runtime::config::EvsboxConfig;
-use evsbox_runtime::ipc::create_node;
+use evsbox_runtime::ipc::{create_node, FixedInbox};
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
 use evsbox_tls::server::ReloadingCertificate;
+
+/// Keeps the latest heartbeat of each daemon for `/metrics`, until the process ends.
+fn monitor(config: EvsboxConfig, heartbeats: Heartbeats) -> anyhow::Result<()> {
+    let node = create_node(&config, "gateway-monitor")?;
+    let inbox = FixedInbox::<Heartbeat>::open(&node, &HEARTBEATS, 1)?;
+    loop {
+        inbox.drain(|beat| {
+            if let Ok(mut latest) = heartbeats.lock() {
+                let name = beat.daemon.as_str().to_string();
+                let newer = latest
+                    .get(&name)
+                    .is_none_or(|old| old.header.publish_time_ns <= beat.header.publish_time_ns);
+                if newer {
+                    latest.insert(name, *beat);
+                }
+            }
+        })?;
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
 
 /// Forwards jobs to the optimizer until the queue closes.
 fn bridge(
@@ -110,6 +131,34 @@ fn main() -> anyhow::Result<()> {
         }
     };
     let scheme = if tls.is_some() { "https" } else { "http" };
+    // The admin listener: the box's metrics from every daemon's heartbeat.
+    if let Some(admin) = config.admin_addr()? {
+        let heartbeats = Heartbeats::default();
+        let (monitor_config, beats) = (daemon.config.clone(), Arc::clone(&heartbeats));
+        std::thread::Builder::new()
+            .name("heartbeat-monitor".into())
+            .spawn(move || {
+                if let Err(e) = monitor(monitor_config, beats) {
+                    tracing::error!(
+                        error = format!("{e:#}"),
+                        "metrics: heartbeat monitor stopped"
+                    );
+                }
+            })
+            .context("starting the heartbeat monitor")?;
+        let listener = runtime
+            .block_on(tokio::net::TcpListener::bind(admin))
+            .with_context(|| format!("cannot listen on {admin} (gateway.admin_listen)"))?;
+        let admin = listener.local_addr().unwrap_or(admin);
+        tracing::info!(metrics = %format!("http://{admin}/metrics"), "admin listener");
+        runtime.spawn(serve(
+            listener,
+            admin_router(heartbeats),
+            config.serve_settings(),
+            Arc::new(ServeCounters::default()),
+            None,
+        ));
+    }
     runtime.spawn(serve(
         listener,
         app,
