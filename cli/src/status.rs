@@ -225,15 +225,8 @@ impl StatusReader {
         let until = Instant::now() + window;
         loop {
             let latest = &mut self.latest;
-            self.inbox.drain(|hb| {
-                let name = hb.daemon.as_str().to_string();
-                let newer = latest
-                    .get(&name)
-                    .is_none_or(|old| old.header.publish_time_ns <= hb.header.publish_time_ns);
-                if newer {
-                    latest.insert(name, *hb);
-                }
-            })?;
+            self.inbox
+                .drain(|hb| evsbox_schemas::daemons_to_monitor::keep_latest(latest, hb))?;
             if Instant::now() >= until {
                 break;
             }

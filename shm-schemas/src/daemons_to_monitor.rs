@@ -108,6 +108,18 @@ pub struct Heartbeat {
     pub last_error_time_ns: u64,
 }
 
+/// Keeps `beat` in `latest` (by daemon name) unless a newer one of that daemon is there:
+/// what every reader of the heartbeats does with them (`evsbox status`, `/metrics`).
+pub fn keep_latest(latest: &mut std::collections::BTreeMap<String, Heartbeat>, beat: &Heartbeat) {
+    let name = beat.daemon.as_str();
+    let newer = latest
+        .get(name)
+        .is_none_or(|old| old.header.publish_time_ns <= beat.header.publish_time_ns);
+    if newer {
+        latest.insert(name.to_string(), *beat);
+    }
+}
+
 impl Heartbeat {
     /// Metrics in use as (name, kind, value).
     pub fn metrics(&self) -> impl Iterator<Item = (&str, u32, f64)> + '_ {

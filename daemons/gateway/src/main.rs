@@ -26,13 +26,7 @@ fn monitor(config: EvsboxConfig, heartbeats: Heartbeats) -> anyhow::Result<()> {
     loop {
         inbox.drain(|beat| {
             if let Ok(mut latest) = heartbeats.lock() {
-                let name = beat.daemon.as_str().to_string();
-                let newer = latest
-                    .get(&name)
-                    .is_none_or(|old| old.header.publish_time_ns <= beat.header.publish_time_ns);
-                if newer {
-                    latest.insert(name, *beat);
-                }
+                keep_latest(&mut latest, beat);
             }
         })?;
         std::thread::sleep(Duration::from_millis(100));
