@@ -174,11 +174,17 @@ fn post_tls(
             .connect(name, tcp)
             .await
             .with_context(|| format!("TLS with {host}:{port} (is it the box, and is its certificate the one trusted?)"))?;
+        // RFC 9110 §7.2: an IPv6 literal goes in brackets.
+        let authority = if host.contains(':') {
+            format!("[{host}]:{port}")
+        } else {
+            format!("{host}:{port}")
+        };
         let (mut sender, connection) =
             hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(tls)).await?;
         tokio::spawn(connection);
         let request = hyper::Request::post(uri.path())
-            .header(hyper::header::HOST, format!("{host}:{port}"))
+            .header(hyper::header::HOST, authority)
             .header(hyper::header::AUTHORIZATION, format!("Bearer {token}"))
             .header(hyper::header::CONTENT_TYPE, content_type)
             .body(http_body_util::Full::new(hyper::body::Bytes::from(body)))?;
