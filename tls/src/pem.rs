@@ -66,7 +66,6 @@ pub fn colon_hex(bytes: &[u8]) -> String {
 /// Reads a fingerprint as an operator copies it: with or without the `SHA-256 ` prefix and
 /// the colons, in either case.
 pub fn parse_fingerprint(text: &str) -> Result<[u8; 32], TlsError> {
-    let bad = || TlsError::Fingerprint(text.to_string());
     let hex: String = text
         .trim()
         .trim_start_matches("SHA-256")
@@ -75,13 +74,8 @@ pub fn parse_fingerprint(text: &str) -> Result<[u8; 32], TlsError> {
         .chars()
         .filter(|c| *c != ':')
         .collect();
-    if hex.len() != 64 {
-        return Err(bad());
-    }
     let mut out = [0u8; 32];
-    for (i, byte) in out.iter_mut().enumerate() {
-        *byte = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| bad())?;
-    }
+    hex::decode_to_slice(&hex, &mut out).map_err(|_| TlsError::Fingerprint(text.to_string()))?;
     Ok(out)
 }
 

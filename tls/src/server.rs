@@ -80,10 +80,11 @@ impl ReloadingCertificate {
 
     /// The certificate now in use, re-read first if its files changed.
     pub fn current(&self) -> Arc<CertifiedKey> {
-        let Ok(mut current) = self.current.lock() else {
-            // A panic while holding the lock cannot happen below; refuse rather than guess.
-            return self.fallback();
-        };
+        // Nothing below panics while holding the lock; a poisoned one still holds a whole key.
+        let mut current = self
+            .current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         if current.checked.elapsed() >= self.recheck {
             current.checked = Instant::now();
             let stamps = (modified(&self.cert), modified(&self.key));
@@ -114,13 +115,6 @@ impl ReloadingCertificate {
             .first()
             .map(|c| crate::pem::fingerprint(c))
             .unwrap_or_default()
-    }
-
-    fn fallback(&self) -> Arc<CertifiedKey> {
-        match self.current.lock() {
-            Ok(c) => Arc::clone(&c.key),
-            Err(poisoned) => Arc::clone(&poisoned.into_inner().key),
-        }
     }
 }
 
