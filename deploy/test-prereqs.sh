@@ -2,7 +2,8 @@
 # Installs what the test suite needs beyond deploy/prereqs.sh: a Python venv with the
 # independent event decoders and COLMAP's own model reader/writer (pycolmap) that the tests
 # compare evsbox against, and the ONNX builder that makes the contract test models
-# (tests/models/contract_models.py). PyPI, pinned. Idempotent.
+# (tests/models/contract_models.py), and Debian's chromium for the operator page's browser
+# test. PyPI, pinned. Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
@@ -14,6 +15,16 @@ if ! command -v systemd-analyze >/dev/null; then
   say "installing systemd (for systemd-analyze)"
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
+fi
+# A real browser for the operator page's test (tests/demo_configuration_runs_healthy_e2e.rs):
+# Debian's chromium, run headless over the DevTools protocol.
+if ! command -v chromium >/dev/null; then
+  SUDO=(); [ "$(id -u)" -ne 0 ] && SUDO=(sudo)
+  say "installing chromium (headless, for the operator page's browser test)"
+  if ! "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null; then
+    "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null
+  fi
 fi
 # Real chessboard photos for the calibration test (OpenCV's left01..14.jpg, 9×6 inner
 # corners), from the Debian package opencv-doc, unpacked here without installing it.

@@ -1,7 +1,10 @@
 //! Per-device bearer tokens: issued by the operator (`evsbox token issue NAME`), stored only as
 //! SHA-256 hashes in one versioned JSON file written atomically, revocable, listed without
 //! their secrets. A token is `evsbox_<id>_<secret>`; the id names the device in logs and rate
-//! limits, the secret is 32 random bytes from the OS.
+//! limits, the secret is 32 random bytes from the OS. A token has a role: a *device* token
+//! queries the phone API, an *admin* token (`evsbox token issue NAME --admin`) opens the
+//! operator's page and `/metrics` when the admin listener is on the LAN; neither does the
+//! other's work.
 //!
 //! Owns: the token file. Never: HTTP.
 
@@ -13,6 +16,27 @@ use sha2::{Digest, Sha256};
 
 /// Token file format version.
 pub const TOKENS_VERSION: u32 = 1;
+
+/// What a token may do.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// A phone: the phone API only.
+    #[default]
+    Device,
+    /// An operator: the admin listener (page, `/metrics`) only.
+    Admin,
+}
+
+impl Role {
+    /// Its name in the file and in `evsbox token list`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Device => "device",
+            Role::Admin => "admin",
+        }
+    }
+}
 
 /// One device's token, as stored.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -27,6 +51,9 @@ pub struct StoredToken {
     pub issued_unix_s: u64,
     /// Revoked tokens stay listed.
     pub revoked: bool,
+    /// Its role (files of version 1 without it hold device tokens).
+    #[serde(default)]
+    pub role: Role,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -140,8 +167,17 @@ impl TokenStore {
         evsbox_dataset::durable::write_atomic(&self.path, text.as_bytes()).map_err(io)
     }
 
-    /// Issues a token for device `name`; returns it (shown once) and its record.
+    /// Issues a device token for `name`; returns it (shown once) and its record.
     pub fn issue(&mut self, name: &str) -> Result<(String, StoredToken), TokenError> {
+        self.issue_with_role(name, Role::Device)
+    }
+
+    /// Issues a token of `role` for `name`; returns it (shown once) and its record.
+    pub fn issue_with_role(
+        &mut self,
+        name: &str,
+        role: Role,
+    ) -> Result<(String, StoredToken), TokenError> {
         if name.is_empty() || name.len() > 64 || name.chars().any(|c| c.is_control()) {
             return Err(TokenError::BadName);
         }
@@ -157,6 +193,7 @@ impl TokenStore {
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
             revoked: false,
+            role,
         };
         self.tokens.push(record.clone());
         self.save()?;
@@ -179,19 +216,72 @@ impl TokenStore {
         &self.tokens
     }
 
-    /// The id of the live token `bearer`, if it is one.
+    /// The id of the live device token `bearer`, if it is one (an admin token is not).
     pub fn verify(&self, bearer: &str) -> Option<&str> {
+        self.verify_role(bearer, Role::Device)
+    }
+
+    /// The id of the live token `bearer` of `role`, if it is one.
+    pub fn verify_role(&self, bearer: &str, role: Role) -> Option<&str> {
         let id = bearer.strip_prefix("evsbox_")?.split('_').next()?;
         let digest = hash(bearer);
         self.tokens
             .iter()
-            .find(|t| t.id == id && !t.revoked && t.sha256 == digest)
+            .find(|t| t.id == id && !t.revoked && t.role == role && t.sha256 == digest)
             .map(|t| t.id.as_str())
     }
 
-    /// Live tokens.
+    /// Live device tokens.
     pub fn live(&self) -> usize {
-        self.tokens.iter().filter(|t| !t.revoked).count()
+        self.live_of(Role::Device)
+    }
+
+    /// Live tokens of `role`.
+    pub fn live_of(&self, role: Role) -> usize {
+        self.tokens
+            .iter()
+            .filter(|t| !t.revoked && t.role == role)
+            .count()
+    }
+}
+
+/// The token of an `Authorization` header value with the Bearer scheme (the scheme's name is
+/// case-insensitive, RFC 9110 §11.1: `bearer` and `BEARER` too).
+pub fn bearer(authorization: &str) -> Option<&str> {
+    authorization
+        .trim_start()
+        .split_once(' ')
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .map(|(_, token)| token.trim())
+}
+
+/// The token file as a server reads it: opened again whenever its modification time changes,
+/// so that `evsbox token issue|revoke` takes effect without a restart.
+#[derive(Debug)]
+pub struct TokenCache {
+    path: PathBuf,
+    cached: std::sync::Mutex<(Option<std::time::SystemTime>, Option<TokenStore>)>,
+}
+
+impl TokenCache {
+    /// A cache of the file at `path` (read at first use).
+    pub fn new(path: PathBuf) -> Self {
+        Self {
+            path,
+            cached: std::sync::Mutex::new((None, None)),
+        }
+    }
+
+    /// `read` applied to the current file; None when it cannot be read.
+    pub fn with<T>(&self, read: impl FnOnce(&TokenStore) -> T) -> Option<T> {
+        let modified = std::fs::metadata(&self.path)
+            .and_then(|m| m.modified())
+            .ok();
+        let mut cache = self.cached.lock().ok()?;
+        if cache.1.is_none() || cache.0 != modified {
+            *cache = (modified, TokenStore::open(&self.path).ok());
+        }
+        cache.1.as_ref().map(read)
     }
 }
 
@@ -218,12 +308,47 @@ mod tests {
         assert_eq!(TokenStore::open(&path).unwrap().verify(&token), None);
         assert!(matches!(store.revoke("nope"), Err(TokenError::Unknown(_))));
         assert!(matches!(store.issue(""), Err(TokenError::BadName)));
+        // Roles: an admin token opens the admin listener only, a device token the phone API.
+        let mut store = TokenStore::open(&path).unwrap();
+        let (admin, record) = store.issue_with_role("operator", Role::Admin).unwrap();
+        let (device, _) = store.issue("phone").unwrap();
+        let store = TokenStore::open(&path).unwrap();
+        assert_eq!(
+            store.verify(&admin),
+            None,
+            "an admin token is no device token"
+        );
+        assert_eq!(
+            store.verify_role(&admin, Role::Admin),
+            Some(record.id.as_str())
+        );
+        assert_eq!(store.verify_role(&device, Role::Admin), None);
+        assert_eq!((store.live(), store.live_of(Role::Admin)), (1, 1));
+        // A version-1 file written before roles holds device tokens.
+        let old = r#"{"version": 1, "tokens": [{"id": "ab", "name": "n", "sha256": "00", "issued_unix_s": 1, "revoked": false}]}"#;
+        std::fs::write(&path, old).unwrap();
+        assert_eq!(
+            TokenStore::open(&path).unwrap().list()[0].role,
+            Role::Device
+        );
         std::fs::write(&path, "{\"version\": 9, \"tokens\": []}").unwrap();
         assert!(matches!(
             TokenStore::open(&path),
             Err(TokenError::Newer { version: 9, .. })
         ));
+        assert_eq!(bearer("Bearer abc "), Some("abc"));
+        assert_eq!(bearer("BEARER abc"), Some("abc"));
+        assert_eq!(bearer("Basic abc"), None);
+        // The cache reads the file again when it changes.
+        std::fs::write(&path, old).unwrap();
+        let cache = TokenCache::new(path.clone());
+        assert_eq!(cache.with(|s| s.live()), Some(1));
         std::fs::write(&path, "not json").unwrap();
+        assert_eq!(
+            cache.with(|s| s.live()),
+            None,
+            "an unreadable file opens nothing"
+        );
         let e = TokenStore::open(&path).unwrap_err();
         assert!(matches!(e, TokenError::Format { .. }), "{e}");
         assert!(std::error::Error::source(&e).is_some(), "the cause is kept");

@@ -146,7 +146,9 @@ pub const FRAME_PAIRS: PubSubSpec = PubSubSpec {
     element_bytes: 1,
     max_elements: MAX_FRAME_PAIR_BYTES,
     max_publishers: 2,
-    max_subscribers: 3,
+    // Tracker, depth, the gateway's operator page, and one spare for a restarting daemon
+    // whose dead port is not yet reclaimed.
+    max_subscribers: 4,
     // Four frame periods (133 ms at 30 Hz): the depth stage holds a pair until its tracks
     // come, and a stall of its XFeat step longer than two periods on a loaded box lost pairs
     // with a buffer of two (seen twice in CI: "tracks of frame N arrived without its frame

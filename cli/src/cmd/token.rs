@@ -1,13 +1,16 @@
-//! `evsbox token`: the phone API's device tokens.
+//! `evsbox token`: the phone API's device tokens and the operator's admin tokens.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
 
+use evsbox_api::tokens::Role;
+
 use super::Context;
 
-/// Device tokens of the phone API: issue (printed once), revoke, list.
+/// Tokens: device tokens for the phone API, admin tokens for the operator's page on the LAN;
+/// issue (printed once), revoke, list.
 #[derive(Args)]
 pub struct TokenArgs {
     #[command(subcommand)]
@@ -23,6 +26,10 @@ enum TokenCommand {
     Issue {
         /// Device name (for the list and the logs).
         name: String,
+        /// An admin token (the operator's page and /metrics when `[gateway] admin_listen` is
+        /// on the LAN), which the phone API refuses.
+        #[arg(long)]
+        admin: bool,
     },
     /// Revokes a token by its id.
     Revoke {
@@ -46,10 +53,12 @@ impl TokenArgs {
         };
         let mut store = evsbox_api::tokens::TokenStore::open(&path)?;
         match self.command {
-            TokenCommand::Issue { name } => {
-                let (token, record) = store.issue(&name)?;
+            TokenCommand::Issue { name, admin } => {
+                let role = if admin { Role::Admin } else { Role::Device };
+                let (token, record) = store.issue_with_role(&name, role)?;
                 eprintln!(
-                    "token {} for {} (shown once; stored hashed in {})",
+                    "{} token {} for {} (shown once; stored hashed in {})",
+                    role.as_str(),
                     record.id,
                     record.name,
                     path.display()
@@ -67,9 +76,10 @@ impl TokenArgs {
                         .iter()
                         .map(|t| {
                             format!(
-                                "{}  {:<24} issued {}  {}\n",
+                                "{}  {:<24} {:<6} issued {}  {}\n",
                                 t.id,
                                 t.name,
+                                t.role.as_str(),
                                 t.issued_unix_s,
                                 if t.revoked { "revoked" } else { "live" }
                             )

@@ -11,7 +11,7 @@
 use std::num::NonZeroU32;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, Multipart, State};
@@ -30,7 +30,9 @@ use evsbox_api::answer::{
     StreamErrorAnswer, TimingsJson,
 };
 use evsbox_api::request::LocalizeRequest;
-use evsbox_api::tokens::TokenStore;
+use evsbox_api::tokens::TokenCache;
+
+use crate::operator::{QueryRecord, RecentQueries};
 
 /// One query for the optimizer, answered on `reply`.
 pub struct Job {
@@ -97,69 +99,104 @@ pub struct Counters {
 
 /// Shared state of the server.
 pub struct AppState {
-    tokens_path: PathBuf,
-    tokens: Mutex<(Option<std::time::SystemTime>, Option<TokenStore>)>,
+    tokens: TokenCache,
     limits: Limits,
     jobs: mpsc::Sender<Job>,
     limiter: DeviceLimiter,
     next_query: AtomicU64,
     /// Counters.
     pub counters: Counters,
+    /// The last queries' outcomes, for the operator's page.
+    pub recent: Arc<RecentQueries>,
 }
 
 impl AppState {
     /// State for tokens in `tokens_path`, queries onto `jobs`.
     pub fn new(tokens_path: PathBuf, limits: Limits, jobs: mpsc::Sender<Job>) -> Arc<Self> {
         Arc::new(Self {
-            tokens_path,
-            tokens: Mutex::new((None, None)),
+            tokens: TokenCache::new(tokens_path),
             limits,
             jobs,
             limiter: device_limiter(&limits),
             next_query: AtomicU64::new(1),
             counters: Counters::default(),
+            recent: Arc::new(RecentQueries::default()),
         })
+    }
+
+    /// Counts a query's outcome and keeps it for the operator's page.
+    fn finish(
+        &self,
+        device: &str,
+        result: &Result<Json<LocalizeAnswer>, ApiError>,
+        started: Instant,
+    ) {
+        let counter = match result {
+            Ok(_) => &self.counters.localized,
+            Err(e) if e.status == StatusCode::SERVICE_UNAVAILABLE => &self.counters.unavailable,
+            Err(_) => &self.counters.client_errors,
+        };
+        counter.fetch_add(1, Ordering::Relaxed);
+        let unix_ms = evsbox_schemas::message_header::wall_clock_ns() / 1_000_000;
+        let total_ms = started.elapsed().as_secs_f64() * 1e3;
+        self.recent.push(match result {
+            Ok(Json(a)) => QueryRecord {
+                unix_ms,
+                device: device.to_string(),
+                status: 200,
+                code: "localized".into(),
+                reason: a.method_note.clone(),
+                position: Some(a.pose.position),
+                accuracy_m: Some(a.accuracy.position_m),
+                inliers: Some([a.inliers.static_map, a.inliers.dynamic]),
+                total_ms,
+            },
+            Err(e) => QueryRecord {
+                unix_ms,
+                device: device.to_string(),
+                status: e.status.as_u16(),
+                code: e.code.to_string(),
+                reason: e.message.clone(),
+                position: None,
+                accuracy_m: None,
+                inliers: None,
+                total_ms,
+            },
+        });
     }
 
     /// The device id of a valid bearer token; the file is re-read when it changes, so that
     /// `evsbox token issue|revoke` takes effect without a restart.
     fn authenticate(&self, headers: &HeaderMap) -> Result<String, ApiError> {
-        // The scheme's name is case-insensitive (RFC 9110 §11.1): `bearer` and `BEARER` too.
         let bearer = headers
             .get(axum::http::header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.trim_start().split_once(' '))
-            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
-            .map(|(_, token)| token.trim())
+            .and_then(evsbox_api::tokens::bearer)
             .ok_or_else(|| ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "send `Authorization: Bearer <token>` (issue one with `evsbox token issue NAME`)"))?;
-        let modified = std::fs::metadata(&self.tokens_path)
-            .and_then(|m| m.modified())
-            .ok();
-        let mut cache = self.tokens.lock().map_err(|_| ApiError::internal())?;
-        if cache.1.is_none() || cache.0 != modified {
-            *cache = (modified, TokenStore::open(&self.tokens_path).ok());
-        }
-        let store = cache.1.as_ref().ok_or_else(|| {
-            ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "the token file cannot be read",
-            )
-        })?;
-        if store.live() == 0 {
-            return Err(ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "no device tokens issued: run `evsbox token issue NAME` on the box",
-            ));
-        }
-        store.verify(bearer).map(str::to_string).ok_or_else(|| {
-            ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "unknown or revoked token",
-            )
-        })
+        self.tokens
+            .with(|store| {
+                if store.live() == 0 {
+                    return Err(ApiError::new(
+                        StatusCode::UNAUTHORIZED,
+                        "unauthorized",
+                        "no device tokens issued: run `evsbox token issue NAME` on the box",
+                    ));
+                }
+                store.verify(bearer).map(str::to_string).ok_or_else(|| {
+                    ApiError::new(
+                        StatusCode::UNAUTHORIZED,
+                        "unauthorized",
+                        "unknown or revoked token",
+                    )
+                })
+            })
+            .unwrap_or_else(|| {
+                Err(ApiError::new(
+                    StatusCode::UNAUTHORIZED,
+                    "unauthorized",
+                    "the token file cannot be read",
+                ))
+            })
     }
 
     /// Token bucket per device.
@@ -360,6 +397,7 @@ async fn localize(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.trim().parse::<u64>().ok());
     let too_large = declared.filter(|&n| n > state.limits.max_body_bytes as u64);
+    let mut who = String::new();
     let result = match too_large {
         Some(n) => {
             discard_body(request.into_body(), REFUSED_BODY_WAIT).await;
@@ -378,7 +416,8 @@ async fn localize(
         {
             Ok(device) => {
                 let multipart = Multipart::from_request(request, &state).await;
-                localize_inner(&state, &device, multipart, started).await
+                who = device;
+                localize_inner(&state, &who, multipart, started).await
             }
             Err(e) => {
                 // Refused bodies cost no memory: dropped as they come (see discard_body).
@@ -387,12 +426,7 @@ async fn localize(
             }
         },
     };
-    let counter = match &result {
-        Ok(_) => &state.counters.localized,
-        Err(e) if e.status == StatusCode::SERVICE_UNAVAILABLE => &state.counters.unavailable,
-        Err(_) => &state.counters.client_errors,
-    };
-    counter.fetch_add(1, Ordering::Relaxed);
+    state.finish(&who, &result, started);
     match &result {
         Ok(Json(answer)) => tracing::debug!(
             daemon = "gateway",
@@ -700,12 +734,7 @@ async fn serve_stream(
                 }
             }
         };
-        let counter = match &result {
-            Ok(_) => &state.counters.localized,
-            Err(e) if e.status == StatusCode::SERVICE_UNAVAILABLE => &state.counters.unavailable,
-            Err(_) => &state.counters.client_errors,
-        };
-        counter.fetch_add(1, Ordering::Relaxed);
+        state.finish(&device, &result, started);
         let text = match result {
             Ok(Json(answer)) => serde_json::to_string(&answer).unwrap_or_default(),
             Err(e) => e.to_json().to_string(),

@@ -8,6 +8,7 @@
 pub mod api;
 pub mod discovery;
 pub mod metrics;
+pub mod operator;
 pub mod serve;
 pub use evsbox_api::tokens;
 
@@ -48,7 +49,9 @@ pub struct GatewayConfig {
     pub tls_key: Option<PathBuf>,
     /// Serve plain HTTP on a LAN address (a warning in the log and the heartbeat).
     pub allow_plaintext: bool,
-    /// The admin listener (`GET /metrics` for Prometheus), loopback only; absent = off.
+    /// The admin listener (the operator's page, `GET /metrics` for Prometheus); absent = off.
+    /// On loopback it is open; on a LAN address it needs TLS (or `allow_plaintext`) and takes
+    /// an admin token.
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub admin_listen: Option<String>,
     /// DNS-SD instance name announced on the LAN (absent = no announcement).
@@ -88,7 +91,8 @@ impl GatewayConfig {
         }
     }
 
-    /// The admin listener's address, validated to be loopback.
+    /// The admin listener's address, validated: off loopback only with TLS or
+    /// `allow_plaintext` (it then takes admin tokens, which must not cross the LAN in the clear).
     pub fn admin_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
         let Some(text) = &self.admin_listen else {
             return Ok(None);
@@ -96,15 +100,29 @@ impl GatewayConfig {
         let address: SocketAddr = text
             .parse()
             .map_err(|_| invalid("gateway.admin_listen", text, "IP:PORT, e.g. 127.0.0.1:8871"))?;
-        if !address.ip().is_loopback() {
-            // Off loopback it needs an admin token (issue #24 part 3), which is not built yet.
+        let tls = matches!(self.transport(), Transport::Tls { .. });
+        if !address.ip().is_loopback() && !tls && !self.allow_plaintext {
             return Err(invalid(
                 "gateway.admin_listen",
                 text,
-                "a loopback address (reach it from elsewhere with `ssh -L 8871:127.0.0.1:8871 box`)",
+                "a loopback address, or TLS (tls_cert and tls_key) for a LAN address: it takes \
+                 admin tokens (reach a loopback page with `ssh -L 8871:127.0.0.1:8871 box`)",
             ));
         }
         Ok(Some(address))
+    }
+
+    /// Who may use the admin listener at `address`: anyone on loopback, admin tokens on the
+    /// LAN (served over TLS when the phone API is).
+    pub fn admin_access(&self, address: SocketAddr) -> operator::AdminAccess {
+        if address.ip().is_loopback() {
+            operator::AdminAccess::Open
+        } else {
+            operator::AdminAccess::Token {
+                tokens_file: PathBuf::from(&self.tokens_file),
+                tls: matches!(self.transport(), Transport::Tls { .. }),
+            }
+        }
     }
 
     /// How connections are held.
@@ -260,9 +278,23 @@ mod tests {
         lan_admin.admin_listen = Some("0.0.0.0:8871".into());
         let e = lan_admin.validate().unwrap_err().to_string();
         assert!(
-            e.contains("gateway.admin_listen") && e.contains("loopback"),
+            e.contains("gateway.admin_listen") && e.contains("TLS"),
             "{e}"
         );
+        // With TLS the admin listener may be on the LAN, and then takes admin tokens.
+        lan_admin.tls_cert = Some("/t/box.pem".into());
+        lan_admin.tls_key = Some("/t/box.key".into());
+        assert!(lan_admin.validate().is_ok());
+        let lan: SocketAddr = "192.168.1.5:8871".parse().unwrap();
+        assert!(matches!(
+            lan_admin.admin_access(lan),
+            operator::AdminAccess::Token { tls: true, .. }
+        ));
+        let local: SocketAddr = "127.0.0.1:8871".parse().unwrap();
+        assert!(matches!(
+            lan_admin.admin_access(local),
+            operator::AdminAccess::Open
+        ));
         let mut c = config("0.0.0.0:8870");
         c.queue = 0;
         assert!(c.validate().is_err());

@@ -1,6 +1,8 @@
 //! gateway daemon: wires config, the HTTP server (tokio, on its own threads) and the bridge
 //! to the optimizer (a thread with its own iceoryx2 node: queries from the bounded queue go
-//! out one at a time, each answer or its absence comes back to the waiting HTTP request).
+//! out one at a time, each answer or its absence comes back to the waiting HTTP request), and
+//! the admin listener's monitor (a thread with its own node: heartbeats, frame pairs, tracks
+//! and map snapshots for the operator's page and `/metrics`).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -9,7 +11,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use evsbox_gateway::api::{router, AppState, Job};
 use evsbox_gateway::discovery;
-use evsbox_gateway::metrics::{admin_router, Heartbeats};
+use evsbox_gateway::operator::{
+    admin_router, encode_frame, CalibrationStatus, FrameTracks, LiveLayers, OperatorView,
+    StaticTopDown, TOP_DOWN_DYNAMIC_POINTS,
+};
 use evsbox_gateway::serve::{serve, ServeCounters};
 use evsbox_gateway::{GatewayConfig, Transport};
 use evsbox_runtime::config::EvsboxConfig;
@@ -19,17 +24,116 @@ use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
 use evsbox_tls::server::ReloadingCertificate;
 
-/// Keeps the latest heartbeat of each daemon for `/metrics`, until the process ends.
-fn monitor(config: EvsboxConfig, heartbeats: Heartbeats) -> anyhow::Result<()> {
+/// How often the page's slower data is refreshed: an encoded frame pair and the mapserver's
+/// dynamic points each second, the calibration files every five.
+const FRAME_EVERY: Duration = Duration::from_secs(1);
+const CALIBRATION_EVERY: Duration = Duration::from_secs(5);
+
+/// Feeds the operator's page and `/metrics` until the process ends: the latest heartbeat of
+/// each daemon, a frame pair a second (encoded), every tracks message, the mapserver's live
+/// layers and its static map from above, the calibration directory.
+fn monitor(config: EvsboxConfig, view: Arc<OperatorView>) -> anyhow::Result<()> {
+    use evsbox_runtime::ipc::Inbox;
+    use evsbox_schemas::optimizer_to_mapserver::{layers, MapSnapshotRequest};
+    use evsbox_schemas::preprocess_to_tracker::FramePairHeader;
     let node = create_node(&config, "gateway-monitor")?;
-    let inbox = FixedInbox::<Heartbeat>::open(&node, &HEARTBEATS, 1)?;
+    let heartbeats = FixedInbox::<Heartbeat>::open(&node, &HEARTBEATS, 1)?;
+    let tracks = FixedInbox::<Tracks>::open(&node, &TRACKS, 1)?;
+    let pairs: Inbox<u8, FramePairHeader> = Inbox::open(&node, &FRAME_PAIRS)?;
+    let snapshots = rpc::open_map_snapshot(&node)?;
+    let map_client = snapshots
+        .client_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("map snapshot client: {e:?}"))?;
+    let map_notifier = rpc::open_wakeup(&node, &MAP_SNAPSHOT)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("map snapshot notifier: {e:?}"))?;
+    let calibration_dir: Option<std::path::PathBuf> = config
+        .value::<String>("depth.calibration_dir")
+        .ok()
+        .filter(|d| !d.is_empty())
+        .map(Into::into);
+    let (mut last_frame, mut last_calibration) = (None::<Instant>, None::<Instant>);
+    let mut pending = None;
     loop {
-        inbox.drain(|beat| {
-            if let Ok(mut latest) = heartbeats.lock() {
+        heartbeats.drain(|beat| {
+            if let Ok(mut latest) = view.heartbeats.lock() {
                 keep_latest(&mut latest, beat);
             }
         })?;
-        std::thread::sleep(Duration::from_millis(100));
+        tracks.drain(|t| view.push_tracks(FrameTracks::from(t)))?;
+        let due = last_frame.is_none_or(|t| t.elapsed() >= FRAME_EVERY);
+        let mut newest = None;
+        pairs.drain(
+            |header, payload| {
+                if due {
+                    newest = Some(encode_frame(header, payload));
+                }
+            },
+            |e| tracing::debug!(error = %e, "operator page: frame pair refused"),
+        )?;
+        match newest {
+            Some(Ok(images)) => {
+                view.set_frame(images);
+                last_frame = Some(Instant::now());
+            }
+            Some(Err(e)) => {
+                tracing::debug!(error = %e, "operator page: frame pair not shown");
+                last_frame = Some(Instant::now());
+            }
+            None => {}
+        }
+        // The mapserver's layers at the latest frame's time, one request at a time.
+        if pending.is_none() && due {
+            let mut ask = MapSnapshotRequest::zeroed();
+            ask.t_us = view.latest_t_us().unwrap_or(0);
+            ask.layers = layers::DYNAMIC | layers::SCENE_UPDATE;
+            ask.max_points = TOP_DOWN_DYNAMIC_POINTS;
+            if let Ok(p) = map_client.send_copy(ask) {
+                let _ = map_notifier.notify();
+                pending = Some((p, Instant::now()));
+            }
+            if last_frame.is_none() {
+                // No frames (capture stopped): ask again in a second, not every 100 ms.
+                last_frame = Some(Instant::now());
+            }
+        }
+        if let Some((p, asked)) = &pending {
+            match p.receive() {
+                Ok(Some(response)) => {
+                    let descriptor = *response.user_header();
+                    view.set_live(LiveLayers::from_snapshot(&descriptor, response.payload()));
+                    let path = descriptor.static_map_path.as_str().to_string();
+                    let key = (descriptor.static_map_version, path.clone());
+                    if !path.is_empty() && view.static_version().as_ref() != Some(&key) {
+                        match evsbox_static_map::format::MappedMap::open(
+                            std::path::Path::new(&path),
+                            false,
+                        ) {
+                            Ok(map) => {
+                                let xyz: Vec<[f64; 3]> =
+                                    map.points().iter().map(|p| p.xyz).collect();
+                                view.set_static_map(StaticTopDown::from_points(
+                                    descriptor.static_map_version,
+                                    &path,
+                                    &xyz,
+                                ));
+                            }
+                            Err(e) => tracing::warn!(error = %e, "operator page: static map"),
+                        }
+                    }
+                    pending = None;
+                }
+                _ if asked.elapsed() > Duration::from_secs(5) => pending = None,
+                _ => {}
+            }
+        }
+        if last_calibration.is_none_or(|t| t.elapsed() >= CALIBRATION_EVERY) {
+            view.set_calibration(CalibrationStatus::read(calibration_dir.as_deref()));
+            last_calibration = Some(Instant::now());
+        }
+        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -127,30 +231,42 @@ fn main() -> anyhow::Result<()> {
     let scheme = if tls.is_some() { "https" } else { "http" };
     // The admin listener: the box's metrics from every daemon's heartbeat.
     if let Some(admin) = config.admin_addr()? {
-        let heartbeats = Heartbeats::default();
-        let (monitor_config, beats) = (daemon.config.clone(), Arc::clone(&heartbeats));
+        let view = OperatorView::new(Arc::clone(&state.recent));
+        let (monitor_config, fed) = (daemon.config.clone(), Arc::clone(&view));
         std::thread::Builder::new()
-            .name("heartbeat-monitor".into())
+            .name("operator-monitor".into())
             .spawn(move || {
-                if let Err(e) = monitor(monitor_config, beats) {
+                if let Err(e) = monitor(monitor_config, fed) {
                     tracing::error!(
                         error = format!("{e:#}"),
-                        "metrics: heartbeat monitor stopped"
+                        "operator page and metrics: monitor stopped"
                     );
                 }
             })
-            .context("starting the heartbeat monitor")?;
+            .context("starting the operator monitor")?;
         let listener = runtime
             .block_on(tokio::net::TcpListener::bind(admin))
             .with_context(|| format!("cannot listen on {admin} (gateway.admin_listen)"))?;
         let admin = listener.local_addr().unwrap_or(admin);
-        tracing::info!(metrics = %format!("http://{admin}/metrics"), "admin listener");
+        let access = config.admin_access(admin);
+        // On the LAN the page takes admin tokens, so it is served over the phone API's TLS.
+        let admin_tls = match access {
+            evsbox_gateway::operator::AdminAccess::Open => None,
+            _ => tls.clone(),
+        };
+        let admin_scheme = if admin_tls.is_some() { "https" } else { "http" };
+        tracing::info!(
+            page = %format!("{admin_scheme}://{admin}/"),
+            metrics = %format!("{admin_scheme}://{admin}/metrics"),
+            admin_tokens = !matches!(access, evsbox_gateway::operator::AdminAccess::Open),
+            "admin listener: the operator's page and Prometheus metrics"
+        );
         runtime.spawn(serve(
             listener,
-            admin_router(heartbeats),
+            admin_router(view, access),
             config.serve_settings(),
             Arc::new(ServeCounters::default()),
-            None,
+            admin_tls,
         ));
     }
     runtime.spawn(serve(

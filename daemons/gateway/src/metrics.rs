@@ -4,7 +4,8 @@
 //! fresh), `evsbox_uptime_seconds` and `evsbox_state{state="…"}` per daemon, in the text
 //! exposition format 0.0.4 that Prometheus scrapes.
 //!
-//! Owns: the exposition. Never: IPC (`main.rs` hands in the latest heartbeats).
+//! Owns: the exposition. Never: IPC (`main.rs` hands in the latest heartbeats) or routes
+//! (`operator.rs` serves it beside the operator's page).
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -117,29 +118,6 @@ pub fn exposition(
 
 /// The latest heartbeat of each daemon, as the monitor thread keeps it.
 pub type Heartbeats = std::sync::Arc<std::sync::Mutex<BTreeMap<String, Heartbeat>>>;
-
-/// The admin listener's routes: `GET /metrics`.
-pub fn admin_router(heartbeats: Heartbeats) -> axum::Router {
-    use axum::routing::get;
-    axum::Router::new().route(
-        "/metrics",
-        get(move || {
-            let heartbeats = std::sync::Arc::clone(&heartbeats);
-            async move {
-                let now = evsbox_schemas::message_header::wall_clock_ns();
-                let dead_after_ns =
-                    evsbox_schemas::daemons_to_monitor::HEARTBEAT_DEAD_AFTER_MS * 1_000_000;
-                let text = match heartbeats.lock() {
-                    Ok(beats) => exposition(&beats, |b| {
-                        now.saturating_sub(b.header.publish_time_ns) < dead_after_ns
-                    }),
-                    Err(_) => String::new(),
-                };
-                ([(axum::http::header::CONTENT_TYPE, CONTENT_TYPE)], text)
-            }
-        }),
-    )
-}
 
 #[cfg(test)]
 mod tests {
