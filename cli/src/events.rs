@@ -73,6 +73,12 @@ pub struct EventStats {
     pub last_t_us: Option<u64>,
     /// Protocol errors found.
     pub decode_errors: u64,
+    /// Monitoring words: ERC counts and other OTHERS words (EVT 2.x/3.0), not errors.
+    pub monitoring_words: u64,
+    /// Sum of the ERC input counts (events the sensor produced before its rate control).
+    pub erc_in_count: u64,
+    /// Sum of the ERC output counts (events it let through).
+    pub erc_out_count: u64,
 }
 
 /// Counts the events of `path`.
@@ -82,6 +88,7 @@ pub fn stats(path: &Path) -> Result<EventStats, EventsError> {
     let mut progress = Progress::new("stats");
     file.read_all(&mut counts, |d, t| progress.update(d, t))?;
     progress.finish();
+    let decoded = file.stats();
     Ok(EventStats {
         format: file.kind.name().to_string(),
         width: file.width,
@@ -94,6 +101,9 @@ pub fn stats(path: &Path) -> Result<EventStats, EventsError> {
         first_t_us: counts.first_t_us,
         last_t_us: counts.last_t_us,
         decode_errors: file.decode_errors(),
+        monitoring_words: decoded.erc_words + decoded.other_words,
+        erc_in_count: decoded.erc_in_count,
+        erc_out_count: decoded.erc_out_count,
     })
 }
 
@@ -104,9 +114,10 @@ pub fn render_stats(s: &EventStats) -> String {
         _ => "no events".into(),
     };
     format!(
-        "format {} {}x{}\nCD events {} (on {}, off {})\ntrigger edges: rising {}, falling {}\ntime {}\ndecode errors {}\n",
+        "format {} {}x{}\nCD events {} (on {}, off {})\ntrigger edges: rising {}, falling {}\ntime {}\nmonitoring words {} (ERC in {}, out {})\ndecode errors {}\n",
         s.format, s.width, s.height, s.cd_events, s.cd_on, s.cd_off, s.ext_triggers_rising,
-        s.ext_triggers_falling, span, s.decode_errors
+        s.ext_triggers_falling, span, s.monitoring_words, s.erc_in_count, s.erc_out_count,
+        s.decode_errors
     )
 }
 

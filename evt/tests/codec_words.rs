@@ -106,6 +106,35 @@ fn evt3_erc_counts_and_triggers() {
     }
 }
 
+/// The pattern of a real EVK4 (IMX636) recording: every ~400 µs a monitoring block of the two
+/// ERC counts and a bare OTHERS 0xE0FF, between sparse CD words. It decodes with no error.
+#[test]
+fn evt3_monitoring_blocks_of_a_real_imx636_decode_without_errors() {
+    use evsbox_evt::codec::evt3::monitoring_block_words;
+    let mut words = vec![0x8000, 0x6064];
+    for k in 0..50u16 {
+        words.extend([0x0010 + k, 0x2000 + k, 0x6100 + k]); // ADDR_Y, ADDR_X, TIME_LOW
+        words.extend(monitoring_block_words(1000 + k as u32, 900));
+    }
+    // A bare OTHERS right before another group, and as the very last word.
+    words.extend([0xE0FF, 0xE0FF]);
+    words.extend(monitoring_block_words(5, 5));
+    words.push(0xE0FF);
+    let (events, stats) = evt3(&words);
+    assert_eq!(stats.errors(), 0, "{stats:?}");
+    assert_eq!(events.len(), 50);
+    assert_eq!(stats.erc_words, 102);
+    assert_eq!(stats.other_words, 54, "each 0x0FF is one monitoring word");
+    assert_eq!(
+        stats.erc_in_count,
+        (0..50).map(|k| 1000 + k).sum::<u64>() + 5
+    );
+    // A group cut inside its payload is still an error.
+    let (_, stats) = evt3(&[0x8000, 0xE014, 0xF001, 0x2001]);
+    assert_eq!(stats.unknown_words, 1);
+    assert_eq!(stats.errors(), 1);
+}
+
 #[test]
 fn evt3_wrap_when_time_high_drops_by_2048_or_more() {
     let (events, stats) = evt3(&[0x8FFF, 0x0001, 0x2001, 0x8000, 0x2002]);

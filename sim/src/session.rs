@@ -327,6 +327,12 @@ pub fn write_session(
         encoder
             .encode(&batch, &mut bytes)
             .map_err(|e| io_error(&raw_path, e))?;
+        // A monitoring block per slot, as a real IMX636 interleaves its ERC counts (and the
+        // bare OTHERS 0x0FF after them) with the events: nothing is dropped, in = out.
+        let in_slot = batch.iter().filter(|e| matches!(e, Event::Cd(_))).count() as u32;
+        encoder
+            .monitoring_block(t_prev.max(slot_start), in_slot, in_slot, &mut bytes)
+            .map_err(|e| io_error(&raw_path, e))?;
         writer
             .write_payload(&bytes)
             .map_err(|e| io_error(&raw_path, e))?;

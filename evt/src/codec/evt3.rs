@@ -101,7 +101,9 @@ impl Evt3Decoder {
         if self.pending_byte.take().is_some() {
             self.state.stats.truncated_bytes += 1;
         }
-        self.state.close_others(true);
+        // A bare OTHERS word at the very end is whole; one cut inside its payload is not.
+        let cut = self.state.others.is_some_and(|g| g.continued > 0);
+        self.state.close_others(cut);
     }
 
     /// Decodes `bytes`, continuing from the previous call.
@@ -289,9 +291,17 @@ impl Evt3State {
             self.t_us = self.time_high << 12;
             return;
         }
-        if self.others.is_some() && kind != CONTINUED_12 && kind != CONTINUED_4 {
-            self.close_others(true);
-            Self::error(log, "OTHERS group interrupted", w, offset);
+        if let Some(group) = self.others {
+            if kind != CONTINUED_12 && kind != CONTINUED_4 {
+                if group.continued == 0 {
+                    // A subtype that takes no payload is whole by itself: the IMX636 ends each
+                    // monitoring block (the two ERC counts) with a bare 0xE0FF every ~400 µs.
+                    self.close_others(false);
+                } else {
+                    self.close_others(true);
+                    Self::error(log, "OTHERS group interrupted", w, offset);
+                }
+            }
         }
         match kind {
             ADDR_Y => {
@@ -437,6 +447,29 @@ pub fn erc_count_words(input: bool, count: u32) -> [u16; 4] {
     others_words(if input { ERC_IN } else { ERC_OUT }, count & 0x3F_FFFF)
 }
 
+/// The OTHERS subtype that ends an IMX636 monitoring block, alone, without a payload.
+pub const MONITORING_END: u16 = 0x0FF;
+
+/// The words of one monitoring block as an IMX636 (EVK4) sends it about every 400 µs: the ERC
+/// input and output counts, then a bare OTHERS 0x0FF.
+pub fn monitoring_block_words(erc_in: u32, erc_out: u32) -> [u16; 9] {
+    let (i, o) = (
+        erc_count_words(true, erc_in),
+        erc_count_words(false, erc_out),
+    );
+    [
+        i[0],
+        i[1],
+        i[2],
+        i[3],
+        o[0],
+        o[1],
+        o[2],
+        o[3],
+        (OTHERS << 12) | MONITORING_END,
+    ]
+}
+
 fn push(out: &mut Vec<u8>, word: u16) {
     out.extend_from_slice(&word.to_le_bytes());
 }
@@ -532,6 +565,23 @@ impl Evt3Encoder {
             }
         }
         self.row.clear();
+    }
+
+    /// Appends a monitoring block ([`monitoring_block_words`]) at `t_us` (not before the last
+    /// encoded time), as a real camera's stream carries one between its events.
+    pub fn monitoring_block(
+        &mut self,
+        t_us: u64,
+        erc_in: u32,
+        erc_out: u32,
+        out: &mut Vec<u8>,
+    ) -> Result<(), EncodeError> {
+        check_order(&mut self.last_t, t_us)?;
+        self.set_time(t_us, out);
+        for w in monitoring_block_words(erc_in, erc_out) {
+            push(out, w);
+        }
+        Ok(())
     }
 
     /// Appends the encoding of `events` (time-ordered) to `out`.
