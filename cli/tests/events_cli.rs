@@ -81,12 +81,15 @@ fn stats_json_has_exactly_the_contract_keys() {
             "cd_off",
             "cd_on",
             "decode_errors",
+            "erc_in_count",
+            "erc_out_count",
             "ext_triggers_falling",
             "ext_triggers_rising",
             "first_t_us",
             "format",
             "height",
             "last_t_us",
+            "monitoring_words",
             "width"
         ]
     );
