@@ -335,6 +335,14 @@ impl Drop for Domain {
             let _ = child.kill();
             let _ = child.wait();
         }
+        // What the test's domain left in /dev/shm and /tmp/iceoryx2 goes with it (`evsbox
+        // stop` removes a stopped domain's files): a suite run must not leave thousands.
+        let _ = self
+            .command("evsbox")
+            .arg("stop")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
     }
 }
 

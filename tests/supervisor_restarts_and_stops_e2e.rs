@@ -1,6 +1,7 @@
 //! Promise: `evsbox run` starts every daemon, `evsbox status` lists them alive, a killed
 //! daemon is shown dead and is restarted, and SIGTERM to the supervisor stops everything with
-//! exit code 0.
+//! exit code 0 and leaves nothing of the domain in /dev/shm or iceoryx2's directory. Under
+//! `run --only`, `status --wait-alive` waits for the daemons that run, not for all seven.
 
 use std::time::Duration;
 
@@ -84,6 +85,54 @@ fn all_daemons_alive_killed_one_restarted_then_clean_stop() {
             "daemon {pid} still runs"
         );
     }
+    assert_eq!(
+        files_of(&domain),
+        Vec::<String>::new(),
+        "left after the stop"
+    );
+}
+
+/// The files of `domain` in /dev/shm and /tmp/iceoryx2 (iceoryx2's root path in the shipped
+/// config).
+fn files_of(domain: &Domain) -> Vec<String> {
+    ["/dev/shm", "/tmp/iceoryx2"]
+        .iter()
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flat_map(|entries| entries.flatten())
+        .filter_map(|e| e.file_name().to_str().map(str::to_string))
+        .filter(|n| evsbox_runtime::leftovers::is_domain_file(n, &domain.name))
+        .collect()
+}
+
+#[test]
+fn status_waits_for_the_daemons_run_only_starts() {
+    let mut domain = Domain::new("only");
+    let supervisor = domain.spawn_supervisor(&["--only", "capture"]);
+    let started = std::time::Instant::now();
+    let output = domain
+        .command("evsbox")
+        .args(["status", "--wait-alive", "30"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "status --wait-alive did not see capture alive in 30 s: {}",
+        evsbox_e2e::text(&output)
+    );
+    assert!(started.elapsed() < Duration::from_secs(30));
+    assert!(
+        !files_of(&domain).is_empty(),
+        "a running domain has its files"
+    );
+    assert_eq!(
+        domain.signal_and_wait(supervisor, Signal::SIGTERM, Duration::from_secs(15)),
+        Some(0)
+    );
+    assert_eq!(
+        files_of(&domain),
+        Vec::<String>::new(),
+        "left after the stop"
+    );
 }
 
 /// Promise: a supervisor that dies without stopping its daemons (SIGKILL, the OOM killer)

@@ -22,3 +22,28 @@ pub fn supervisor_pid_file(domain: &str) -> PathBuf {
 pub fn default_log_file(domain: &str) -> PathBuf {
     runtime_dir(domain).join("run.log")
 }
+
+/// The daemons the supervisor of `domain` runs, one name per line (what `status --wait-alive`
+/// waits for under `run --only`).
+pub fn supervised_file(domain: &str) -> PathBuf {
+    runtime_dir(domain).join("supervised")
+}
+
+/// The daemons a running supervisor of `domain` supervises, when one runs and says so.
+pub fn supervised_daemons(domain: &str) -> Option<Vec<String>> {
+    let pid: i32 = std::fs::read_to_string(supervisor_pid_file(domain))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    // A stale file of a supervisor that was killed says nothing.
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None).ok()?;
+    let text = std::fs::read_to_string(supervised_file(domain)).ok()?;
+    let names: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(str::to_string)
+        .collect();
+    (!names.is_empty()).then_some(names)
+}

@@ -230,6 +230,9 @@ pub fn run(options: &SupervisorOptions, stop: Arc<AtomicBool>) -> Result<(), Sup
     }
     std::fs::write(&pid_file, std::process::id().to_string())
         .map_err(io_error(format!("writing {}", pid_file.display())))?;
+    let supervised = crate::paths::supervised_file(&options.domain);
+    std::fs::write(&supervised, options.daemons.join("\n") + "\n")
+        .map_err(io_error(format!("writing {}", supervised.display())))?;
 
     for daemon in &mut daemons {
         daemon.spawn(options.config.as_deref())?;
@@ -264,6 +267,7 @@ pub fn run(options: &SupervisorOptions, stop: Arc<AtomicBool>) -> Result<(), Sup
     log_line("supervisor | stopping all daemons");
     shutdown(&mut daemons, options.stop_timeout);
     let _ = std::fs::remove_file(&pid_file);
+    let _ = std::fs::remove_file(&supervised);
     log_line("supervisor | stopped");
     Ok(())
 }

@@ -46,7 +46,30 @@ impl RunArgs {
             stop_timeout: Duration::from_secs(ctx.config.runtime.stop_timeout_s + 1),
         };
         supervisor::run(&options, supervisor::install_stop_flag()?)?;
+        remove_leftovers(ctx);
         Ok(ExitCode::SUCCESS)
+    }
+}
+
+/// Removes what the stopped domain left in /dev/shm and iceoryx2's directory (the static
+/// map's shared copy included); says so, or why not.
+fn remove_leftovers(ctx: &Context) {
+    let shared_dir: Option<PathBuf> = ctx
+        .config
+        .value::<String>("mapserver.shared_dir")
+        .ok()
+        .filter(|d| !d.is_empty())
+        .map(Into::into);
+    let extra: Vec<&Path> = shared_dir.iter().map(PathBuf::as_path).collect();
+    match evsbox_runtime::leftovers::remove_domain_leftovers(&ctx.config, &extra) {
+        Ok(removed) if removed.files.is_empty() && removed.dead_nodes == 0 => {}
+        Ok(removed) => eprintln!(
+            "evsbox: removed {} file(s) of domain {:?} from shared memory ({} dead node(s) cleaned)",
+            removed.files.len(),
+            ctx.domain,
+            removed.dead_nodes
+        ),
+        Err(e) => eprintln!("evsbox: the domain's shared-memory files stay: {e}"),
     }
 }
 
@@ -93,11 +116,13 @@ impl ReplayArgs {
             stop_timeout: Duration::from_secs(ctx.config.runtime.stop_timeout_s + 1),
         };
         supervisor::run(&options, supervisor::install_stop_flag()?)?;
+        remove_leftovers(ctx);
         Ok(ExitCode::SUCCESS)
     }
 }
 
-/// Stop a supervisor started with `evsbox run` (for example with --detach).
+/// Stop a supervisor started with `evsbox run` (for example with --detach), then remove what
+/// the domain left in shared memory once none of its daemons runs.
 #[derive(Args)]
 pub struct StopArgs {}
 
@@ -110,8 +135,31 @@ impl StopArgs {
         } else {
             println!("no evsbox supervisor runs for domain {domain:?}");
         }
+        // Whatever stopped the daemons (the supervisor, systemd, a kill), nothing of the
+        // domain stays in shared memory once none runs.
+        remove_leftovers(ctx);
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// The command that stops this domain's supervisor, from any shell: the domain and the
+/// configuration spelled out where they are not the defaults.
+fn stop_command(ctx: &Context) -> String {
+    let mut command = String::new();
+    if std::env::var_os(evsbox_runtime::config::DOMAIN_ENV).is_some() {
+        command.push_str(&format!(
+            "{}={} ",
+            evsbox_runtime::config::DOMAIN_ENV,
+            ctx.domain
+        ));
+    }
+    command.push_str("evsbox ");
+    if let Some(config) = &ctx.config_path {
+        let absolute = std::path::absolute(config).unwrap_or_else(|_| config.clone());
+        command.push_str(&format!("--config {} ", absolute.display()));
+    }
+    command.push_str("stop");
+    command
 }
 
 /// Re-runs `evsbox run` in the background with its output in a log file, and returns once
@@ -150,9 +198,10 @@ fn detach_self(
     while Instant::now() < deadline {
         if std::fs::read_to_string(&pid_file).is_ok_and(|p| p.trim() == child.id().to_string()) {
             println!(
-                "evsbox supervisor running in the background (pid {}), logs in {}; stop it with `evsbox stop`",
+                "evsbox supervisor running in the background (pid {}), logs in {}; stop it with `{}`",
                 child.id(),
-                log_file.display()
+                log_file.display(),
+                stop_command(ctx)
             );
             return Ok(());
         }

@@ -14,7 +14,8 @@ pub struct StatusArgs {
     /// Machine-readable output.
     #[arg(long)]
     json: bool,
-    /// Keep polling until every daemon is alive or this many seconds pass (exit 1 then).
+    /// Keep polling until every daemon is alive or this many seconds pass (exit 1 then);
+    /// under a supervisor started with `run --only`, the daemons it runs.
     #[arg(long, value_parser = super::number_within(0.0, 86_400.0, false))]
     wait_alive: Option<f64>,
     /// One JSON health summary for monitoring (healthy, degraded and dead daemons with
@@ -28,9 +29,16 @@ impl StatusArgs {
     pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
         let mut reader = StatusReader::new(&ctx.config)?;
         let mut statuses = reader.poll(default_window())?;
+        let expected = evsbox_cli::paths::supervised_daemons(&ctx.domain);
+        let all_alive = |statuses: &[evsbox_cli::status::DaemonStatus]| {
+            statuses
+                .iter()
+                .filter(|s| expected.as_ref().is_none_or(|e| e.contains(&s.daemon)))
+                .all(|s| s.alive)
+        };
         if let Some(limit) = self.wait_alive {
             let deadline = Instant::now() + Duration::from_secs_f64(limit);
-            while !statuses.iter().all(|s| s.alive) && Instant::now() < deadline {
+            while !all_alive(&statuses) && Instant::now() < deadline {
                 statuses = reader.poll(Duration::from_millis(200))?;
             }
         }
@@ -41,8 +49,6 @@ impl StatusArgs {
             return Ok(verdict(summary.healthy));
         }
         print_json_or(self.json, &statuses, || render_table(&statuses))?;
-        Ok(verdict(
-            self.wait_alive.is_none() || statuses.iter().all(|s| s.alive),
-        ))
+        Ok(verdict(self.wait_alive.is_none() || all_alive(&statuses)))
     }
 }

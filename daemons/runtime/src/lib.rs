@@ -24,6 +24,7 @@ pub mod config;
 pub mod daemon;
 pub mod health;
 pub mod ipc;
+pub mod leftovers;
 pub mod logging;
 pub mod rpc;
 pub mod shm;
