@@ -8,6 +8,7 @@ pub mod calibrate;
 pub mod eval;
 pub mod eval_localization;
 pub mod events;
+pub mod localize;
 pub mod map;
 pub mod models;
 pub mod paths;

@@ -49,6 +49,8 @@ enum Command {
     Token(cmd::token::TokenArgs),
     /// Sends one phone-like query to a gateway and prints the answer.
     Query(cmd::query::QueryArgs),
+    /// Localize images against a map file offline, with the optimizer's own step.
+    Localize(cmd::localize::LocalizeArgs),
     /// The phone API's TLS certificate: make the per-box one, or show its fingerprint.
     Tls(cmd::tls::TlsArgs),
     /// Generates a synthetic dataset (docs/dataset.md): a venue rendered for the box's event
@@ -96,6 +98,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Replay(args) => args.run(&ctx),
         Command::Token(args) => args.run(&ctx),
         Command::Query(args) => args.run(&ctx),
+        Command::Localize(args) => args.run(&ctx),
         Command::Tls(args) => args.run(&ctx),
         Command::Sim(args) => {
             let options = evsbox_cli::sim::options(&args)?;

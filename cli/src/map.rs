@@ -11,6 +11,7 @@ use evsbox_static_map::build::{
 };
 use evsbox_static_map::{colmap, format, info, MapInfo, MappedMap};
 use evsbox_vision::camera::PinholeCamera;
+use nalgebra::Isometry3;
 
 use crate::progress::Progress;
 
@@ -94,25 +95,88 @@ pub fn build_map_with(
         })?)
         .with_context(|| format!("parsing {}", camera_path.display()))?;
     let camera = pinhole_of(&colmap_camera, &camera_path)?;
+    let posed: Vec<(String, PinholeCamera, Isometry3<f64>)> = table
+        .into_iter()
+        .map(|row| (row.name, camera, row.world_from_camera))
+        .collect();
+    build_posed(images, &posed, out, options, extractor)
+}
+
+/// `evsbox map build --colmap DIR --images DIR --out MAP`: a map from a COLMAP model's posed
+/// images (its cameras and poses; its points, if any, are not used: the map is triangulated
+/// again with our features), as photogrammetry tools and surveys export them.
+pub fn build_map_from_colmap(
+    colmap_dir: &Path,
+    images: &Path,
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
+    let model = colmap::read_model(colmap_dir)?;
+    let mut posed = Vec::with_capacity(model.images.len());
+    for image in &model.images {
+        let camera = model
+            .cameras
+            .iter()
+            .find(|c| c.id == image.camera_id)
+            .with_context(|| {
+                format!(
+                    "{}: image {} names camera {}, which cameras.txt does not have",
+                    colmap_dir.display(),
+                    image.name,
+                    image.camera_id
+                )
+            })?;
+        let pinhole = camera.pinhole().with_context(|| {
+            format!(
+                "{}: camera {} ({:?}) has no pinhole equivalent; use PINHOLE, SIMPLE_PINHOLE or an OpenCV model",
+                colmap_dir.display(),
+                camera.id,
+                camera.model
+            )
+        })?;
+        posed.push((
+            image.name.clone(),
+            pinhole,
+            evsbox_static_map::build::image_world_from_camera(image),
+        ));
+    }
+    if posed.len() < 2 {
+        bail!(
+            "{}: {} posed image(s); a map needs at least two",
+            colmap_dir.display(),
+            posed.len()
+        );
+    }
+    build_posed(images, &posed, out, options, extractor)
+}
+
+/// Loads the posed images (name, camera, world-from-camera) from `images` and builds the map.
+fn build_posed(
+    images: &Path,
+    posed: &[(String, PinholeCamera, Isometry3<f64>)],
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
     let mut progress = Progress::new("evsbox map build");
-    let mut inputs = Vec::with_capacity(table.len());
-    for (k, row) in table.iter().enumerate() {
-        let (w, h, rgb) = load_rgb(&images.join(&row.name))?;
+    let mut inputs = Vec::with_capacity(posed.len());
+    for (k, (name, camera, world_from_camera)) in posed.iter().enumerate() {
+        let (w, h, rgb) = load_rgb(&images.join(name))?;
         if (w, h) != (camera.width, camera.height) {
             bail!(
-                "{}: {w}×{h}, the camera is {}×{}",
-                row.name,
+                "{name}: {w}×{h}, the camera is {}×{}",
                 camera.width,
                 camera.height
             );
         }
         inputs.push(PosedInput {
-            name: row.name.clone(),
-            camera,
-            world_from_camera: row.world_from_camera,
+            name: name.clone(),
+            camera: *camera,
+            world_from_camera: *world_from_camera,
             rgb,
         });
-        progress.update_stage("loading images", k as u64 + 1, table.len() as u64);
+        progress.update_stage("loading images", k as u64 + 1, posed.len() as u64);
     }
     let (mut map, report) = build_with(&inputs, options, extractor, &mut |stage, done, total| {
         progress.update_stage(stage, done, total)

@@ -47,14 +47,19 @@ pub enum MapCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Builds a map from posed images (extract, match, verify, triangulate, filter).
+    /// Builds a map from posed images (extract, match, verify, triangulate, filter): a pose
+    /// table, or a COLMAP model's cameras and poses (points, if any, are triangulated again).
     Build {
-        /// Directory the image names of the pose table are relative to.
+        /// Directory the image names of the pose table (or model) are relative to.
         #[arg(long)]
         images: PathBuf,
         /// Pose table (docs/dataset.md: name + wfc_* or cfw_* columns).
+        #[arg(long, required_unless_present = "colmap", conflicts_with = "colmap")]
+        poses: Option<PathBuf>,
+        /// A COLMAP model (cameras, images; .txt or .bin) whose poses to build from, e.g. one
+        /// with poses and no points, as a survey or a photogrammetry tool exports it.
         #[arg(long)]
-        poses: PathBuf,
+        colmap: Option<PathBuf>,
         /// COLMAP camera JSON (default: camera.json beside the pose table).
         #[arg(long)]
         camera: Option<PathBuf>,
@@ -110,6 +115,7 @@ impl MapCommand {
             MapCommand::Build {
                 images,
                 poses,
+                colmap,
                 camera,
                 out,
                 max_features,
@@ -132,14 +138,24 @@ impl MapCommand {
                 if features == FeaturesArg::Auto {
                     chosen.log();
                 }
-                let (report, info) = map::build_map_with(
-                    &images,
-                    &poses,
-                    camera.as_deref(),
-                    &out,
-                    &options,
-                    Some(&mut *chosen.extractor),
-                )?;
+                let (report, info) = match (&poses, &colmap) {
+                    (_, Some(model)) => map::build_map_from_colmap(
+                        model,
+                        &images,
+                        &out,
+                        &options,
+                        Some(&mut *chosen.extractor),
+                    )?,
+                    (Some(poses), None) => map::build_map_with(
+                        &images,
+                        poses,
+                        camera.as_deref(),
+                        &out,
+                        &options,
+                        Some(&mut *chosen.extractor),
+                    )?,
+                    (None, None) => anyhow::bail!("give --poses FILE or --colmap DIR"),
+                };
                 if json {
                     let both = serde_json::json!({"build": report, "map": info});
                     println!("{}", serde_json::to_string_pretty(&both)?);

@@ -8,6 +8,7 @@
 pub mod calibrate;
 pub mod eval;
 pub mod events;
+pub mod localize;
 pub mod map;
 pub mod models;
 pub mod query;

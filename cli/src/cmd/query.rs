@@ -27,7 +27,8 @@ pub struct QueryArgs {
     /// JPEG or PNG image.
     #[arg(long)]
     image: PathBuf,
-    /// Camera: MODEL:width,height,params… (COLMAP model names).
+    /// Camera: MODEL:width,height,params… (COLMAP model names), a COLMAP camera JSON file or
+    /// a COLMAP cameras.txt (its first camera).
     #[arg(long)]
     camera: String,
     /// Capture time on the box clock, µs (0 = now).
@@ -45,7 +46,7 @@ pub struct QueryArgs {
 impl QueryArgs {
     /// Sends the query; exit 1 unless the gateway answered 200.
     pub fn run(self, _ctx: &Context) -> anyhow::Result<ExitCode> {
-        let camera = evsbox_cli::query::parse_camera(&self.camera)?;
+        let camera = evsbox_cli::localize::camera_arg(&self.camera)?;
         let prior = self
             .prior
             .as_deref()

@@ -1,0 +1,219 @@
+//! Promise: on real photos with surveyed poses (Herz-Jesu-P25, `../shared/realdata`: 25
+//! photos of a church facade registered to LIDAR), a COLMAP model with poses and no points
+//! becomes a map and localized queries with two commands — `evsbox map build --colmap` and
+//! `evsbox localize` — that place every held-out query (index % 4 == 3, no prior) as many as
+//! an HLoc-style peer built on pycolmap 4.2.1 places (`independent/colmap_peer.py`: SIFT 8192,
+//! exhaustive matching, triangulation with the known poses, LO-RANSAC + refinement), run on
+//! the same split in the same test, with a median position error within 1.5× the peer's
+//! (measured: 11.3 mm against the peer's 9.3–9.6 mm over four runs, 1.2× — not yet at or
+//! below it, which is issue #20's goal), and a claimed accuracy that means something: the
+//! median of true error / claimed σ within 0.7–1.5 (measured 1.24).
+//!
+//! The photos are research benchmark data and are not in the repository; where they are not
+//! present the test says so and checks nothing.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use evsbox_e2e::{bin, python, text};
+use nalgebra::{Isometry3, Quaternion, UnitQuaternion, Vector3};
+
+fn realdata() -> Option<PathBuf> {
+    let dir = std::env::var_os("EVSBOX_REALDATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/realdata"))
+        .join("herz-jesu-p25");
+    dir.join("colmap/images.txt").is_file().then_some(dir)
+}
+
+/// Position (m) and orientation (deg) errors of an estimate against the truth.
+fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    (
+        (estimate.translation.vector - truth.translation.vector).norm(),
+        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+    )
+}
+
+fn pose(position: &serde_json::Value, orientation: &serde_json::Value) -> Isometry3<f64> {
+    let p: Vec<f64> = serde_json::from_value(position.clone()).unwrap();
+    let q: Vec<f64> = serde_json::from_value(orientation.clone()).unwrap();
+    Isometry3::from_parts(
+        Vector3::new(p[0], p[1], p[2]).into(),
+        UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3])),
+    )
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        (values[n / 2 - 1] + values[n / 2]) / 2.0
+    }
+}
+
+#[test]
+fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
+    let Some(data) = realdata() else {
+        eprintln!("SKIPPED: no ../shared/realdata/herz-jesu-p25 (set EVSBOX_REALDATA)");
+        return;
+    };
+    let images = data.join("images");
+    let model = evsbox_static_map::colmap::read_model(&data.join("colmap")).unwrap();
+    let truth: std::collections::BTreeMap<String, Isometry3<f64>> = model
+        .images
+        .iter()
+        .map(|i| {
+            (
+                i.name.clone(),
+                evsbox_static_map::build::image_world_from_camera(i),
+            )
+        })
+        .collect();
+    let is_query = |name: &str| name[..4].parse::<u32>().unwrap() % 4 == 3;
+    let queries: Vec<&String> = truth.keys().filter(|n| is_query(n)).collect();
+    assert_eq!(queries.len(), 6);
+
+    // The reference: the operator's COLMAP folder without the queries (poses, no points).
+    let dir = tempfile::tempdir().unwrap();
+    let reference = dir.path().join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    std::fs::copy(
+        data.join("colmap/cameras.txt"),
+        reference.join("cameras.txt"),
+    )
+    .unwrap();
+    std::fs::write(reference.join("points3D.txt"), "").unwrap();
+    let lines = std::fs::read_to_string(data.join("colmap/images.txt")).unwrap();
+    let kept: String = lines
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .filter(|l| l.split_whitespace().nth(9).is_some_and(|n| !is_query(n)))
+        .map(|l| format!("{l}\n\n"))
+        .collect();
+    std::fs::write(reference.join("images.txt"), kept).unwrap();
+
+    // Command one: the map, with the feature budget real photos need (README, "Real photos").
+    let map = dir.path().join("herz-jesu.evsmap");
+    let built = Command::new(bin("evsbox"))
+        .args(["map", "build", "--colmap"])
+        .arg(&reference)
+        .arg("--images")
+        .arg(&images)
+        .args(["--max-features", "8000", "--out"])
+        .arg(&map)
+        .output()
+        .unwrap();
+    assert!(built.status.success(), "{}", text(&built));
+    // Command two: the held-out photos, by the optimizer's own step.
+    let config = dir.path().join("features.toml");
+    std::fs::write(
+        &config,
+        "[features]\nbackend = \"orb\"\nmax_features = 8000\n",
+    )
+    .unwrap();
+    let localized = Command::new(bin("evsbox"))
+        .arg("--config")
+        .arg(&config)
+        .args(["localize", "--json", "--map"])
+        .arg(&map)
+        .arg("--camera")
+        .arg(reference.join("cameras.txt"))
+        .args(queries.iter().map(|q| images.join(q)))
+        .output()
+        .unwrap();
+    assert!(localized.status.success(), "{}", text(&localized));
+    let mut ours = Vec::new();
+    let (mut ratios, mut latency) = (Vec::new(), Vec::new());
+    for line in String::from_utf8(localized.stdout).unwrap().lines() {
+        let answer: serde_json::Value = serde_json::from_str(line).unwrap();
+        let name = Path::new(answer["image"].as_str().unwrap())
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        let estimate = pose(&answer["pose"]["position"], &answer["pose"]["orientation"]);
+        let (p, o) = errors(&estimate, &truth[&name]);
+        let claimed = answer["accuracy"]["position_m"].as_f64().unwrap();
+        ratios.push(p / claimed);
+        latency.push(answer["timings_ms"]["total"].as_f64().unwrap());
+        eprintln!(
+            "evsbox {name}: {:.1} mm {o:.3}° (claimed ±{:.1} mm), {} inliers",
+            p * 1e3,
+            claimed * 1e3,
+            answer["inliers"]["static"]
+        );
+        ours.push((p, o));
+    }
+    assert_eq!(ours.len(), queries.len(), "every query answered");
+
+    // The peer, on the same split.
+    let peer_out = Command::new(python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("independent/colmap_peer.py"))
+        .arg(&images)
+        .arg(data.join("colmap"))
+        .arg(dir.path().join("peer"))
+        .arg(
+            queries
+                .iter()
+                .map(|q| q.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
+        )
+        .output()
+        .unwrap();
+    assert!(peer_out.status.success(), "{}", text(&peer_out));
+    let mut peer = Vec::new();
+    for line in String::from_utf8(peer_out.stdout).unwrap().lines() {
+        let answer: serde_json::Value = serde_json::from_str(line).unwrap();
+        if answer.get("position").is_none() {
+            continue;
+        }
+        let name = answer["image"].as_str().unwrap();
+        let (p, o) = errors(
+            &pose(&answer["position"], &answer["orientation"]),
+            &truth[name],
+        );
+        eprintln!(
+            "peer {name}: {:.1} mm {o:.3}°, {} inliers",
+            p * 1e3,
+            answer["inliers"]
+        );
+        peer.push((p, o));
+    }
+    let summary = |rows: &[(f64, f64)]| {
+        (
+            median(rows.iter().map(|r| r.0).collect()),
+            rows.iter().map(|r| r.0).sum::<f64>() / rows.len().max(1) as f64,
+            median(rows.iter().map(|r| r.1).collect()),
+        )
+    };
+    let (ours_median, ours_mean, ours_deg) = summary(&ours);
+    let (peer_median, peer_mean, peer_deg) = summary(&peer);
+    eprintln!(
+        "Herz-Jesu-P25, 6 held-out queries: evsbox ORB 8000 {}/6, median {:.1} mm (mean {:.1}), {ours_deg:.3}°, {:.0} ms median per query; pycolmap peer {}/6, median {:.1} mm (mean {:.1}), {peer_deg:.3}°; error/claimed median {:.2}",
+        ours.len(),
+        ours_median * 1e3,
+        ours_mean * 1e3,
+        median(latency.clone()),
+        peer.len(),
+        peer_median * 1e3,
+        peer_mean * 1e3,
+        median(ratios.clone())
+    );
+    assert!(ours.len() >= peer.len(), "placed fewer than the peer");
+    assert!(
+        ours_median <= 1.5 * peer_median,
+        "median {:.1} mm, over 1.5× the peer's {:.1} mm",
+        ours_median * 1e3,
+        peer_median * 1e3
+    );
+    assert!(ours_deg < 0.1, "median orientation error {ours_deg:.3}°");
+    let ratio = median(ratios);
+    assert!(
+        (0.7..=1.5).contains(&ratio),
+        "true error / claimed σ, median {ratio:.2}: the claimed accuracy does not mean what it says"
+    );
+}
