@@ -43,6 +43,14 @@ fn pose(position: &serde_json::Value, orientation: &serde_json::Value) -> Isomet
     )
 }
 
+/// A directory holding `images/` (a link to the data's) for a transforms.json beside it.
+fn data_dir_link(data: &Path, work: &Path) -> PathBuf {
+    let dir = work.join("scan");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::os::unix::fs::symlink(data.join("images"), dir.join("images")).unwrap();
+    dir
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     let n = values.len();
@@ -148,6 +156,94 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         ours.push((p, o));
     }
     assert_eq!(ours.len(), queries.len(), "every query answered");
+
+    // The same reference as a phone scanning app exports it (nerfstudio transforms.json,
+    // OpenGL axes): the same map, the same answers.
+    let camera = &model.cameras[0];
+    let frames: Vec<serde_json::Value> = model
+        .images
+        .iter()
+        .filter(|i| !is_query(&i.name))
+        .map(|i| {
+            let wfc = evsbox_static_map::build::image_world_from_camera(i);
+            let gl = wfc.rotation.to_rotation_matrix().matrix()
+                * nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+            let t = wfc.translation.vector;
+            let row = |r: usize| serde_json::json!([gl[(r, 0)], gl[(r, 1)], gl[(r, 2)], t[r]]);
+            serde_json::json!({
+                "file_path": format!("images/{}", i.name),
+                "transform_matrix": [row(0), row(1), row(2), [0.0, 0.0, 0.0, 1.0]],
+            })
+        })
+        .collect();
+    let transforms = data_dir_link(&data, dir.path());
+    std::fs::write(
+        transforms.join("transforms.json"),
+        serde_json::json!({
+            "camera_model": "OPENCV",
+            "fl_x": camera.params[0], "fl_y": camera.params[1],
+            // This cameras.txt puts pixel centres at integers; nerfstudio at +0.5.
+            "cx": camera.params[2] + 0.5, "cy": camera.params[3] + 0.5,
+            "w": camera.width, "h": camera.height,
+            "frames": frames,
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let from_app = dir.path().join("from-app.evsmap");
+    let built = Command::new(bin("evsbox"))
+        .args(["map", "build", "--transforms"])
+        .arg(transforms.join("transforms.json"))
+        .args(["--max-features", "8000", "--out"])
+        .arg(&from_app)
+        .output()
+        .unwrap();
+    assert!(built.status.success(), "{}", text(&built));
+    let again = Command::new(bin("evsbox"))
+        .arg("--config")
+        .arg(&config)
+        .args(["localize", "--json", "--map"])
+        .arg(&from_app)
+        .arg("--camera")
+        .arg(reference.join("cameras.txt"))
+        .args(queries.iter().map(|q| images.join(q)))
+        .output()
+        .unwrap();
+    assert!(again.status.success(), "{}", text(&again));
+    // The same poses and pixels to the last bit but the principal point (c + 0.5 − 0.5):
+    // the answers differ only as much as the map's noise, which this measures (up to 6 mm a
+    // query here).
+    let mut from_app = Vec::new();
+    for (line, (p, _)) in String::from_utf8(again.stdout).unwrap().lines().zip(&ours) {
+        let answer: serde_json::Value = serde_json::from_str(line).unwrap();
+        let name = Path::new(answer["image"].as_str().unwrap())
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        let estimate = pose(&answer["pose"]["position"], &answer["pose"]["orientation"]);
+        let (q, _) = errors(&estimate, &truth[&name]);
+        eprintln!(
+            "transforms.json map {name}: {:.1} mm (COLMAP map {:.1} mm)",
+            q * 1e3,
+            p * 1e3
+        );
+        from_app.push(q);
+    }
+    assert_eq!(
+        from_app.len(),
+        ours.len(),
+        "every query placed from the transforms.json map"
+    );
+    let (app_median, colmap_median) =
+        (median(from_app), median(ours.iter().map(|o| o.0).collect()));
+    assert!(
+        (0.7..=1.4).contains(&(app_median / colmap_median)),
+        "median {:.1} mm from the transforms.json map against {:.1} mm from the COLMAP one",
+        app_median * 1e3,
+        colmap_median * 1e3
+    );
 
     // The peer, on the same split.
     let peer_out = Command::new(python())

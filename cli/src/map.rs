@@ -151,6 +151,126 @@ pub fn build_map_from_colmap(
     build_posed(images, &posed, out, options, extractor)
 }
 
+/// The posed images of a nerfstudio / instant-ngp `transforms.json` (what phone scanning apps
+/// export): per-file `transform_matrix` camera-to-world in OpenGL axes (x right, y up, z
+/// backwards), intrinsics `fl_x fl_y cx cy w h` with optional OpenCV distortion `k1 k2 p1 p2`
+/// at the top or per frame, in COLMAP's pixel convention (centres at +0.5), `file_path`
+/// relative to the file's directory. Returns (file path, camera, world-from-camera in
+/// OpenCV axes).
+pub fn read_transforms(
+    path: &Path,
+) -> anyhow::Result<Vec<(String, PinholeCamera, Isometry3<f64>)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let frames = json["frames"]
+        .as_array()
+        .with_context(|| format!("{}: no `frames` array", path.display()))?;
+    let number = |frame: &serde_json::Value, key: &str| -> Option<f64> {
+        frame[key].as_f64().or_else(|| json[key].as_f64())
+    };
+    let mut posed = Vec::with_capacity(frames.len());
+    for (k, frame) in frames.iter().enumerate() {
+        let what = |field: &str| format!("{}: frame {k}: {field}", path.display());
+        let file = frame["file_path"]
+            .as_str()
+            .with_context(|| what("no file_path"))?
+            .trim_start_matches("./")
+            .to_string();
+        let need = |key: &str| number(frame, key).with_context(|| what(&format!("no {key}")));
+        let (w, h) = (need("w")?, need("h")?);
+        let (fx, fy, cx, cy) = (
+            need("fl_x")?,
+            number(frame, "fl_y").unwrap_or(need("fl_x")?),
+            need("cx")?,
+            need("cy")?,
+        );
+        let distortion: Vec<f64> = ["k1", "k2", "p1", "p2"]
+            .iter()
+            .map(|key| number(frame, key).unwrap_or(0.0))
+            .collect();
+        let fisheye = json["camera_model"].as_str() == Some("OPENCV_FISHEYE");
+        if fisheye {
+            bail!("{}: camera_model OPENCV_FISHEYE is not supported by map build; undistort the images first", path.display());
+        }
+        // nerfstudio samples pixel i at i + 0.5 (COLMAP's convention); evsbox's cameras put
+        // pixel centres at integers (OpenCV's).
+        let (cx, cy) = (cx - 0.5, cy - 0.5);
+        let colmap = ColmapCamera {
+            model: if distortion.iter().any(|d| *d != 0.0) {
+                "OPENCV"
+            } else {
+                "PINHOLE"
+            }
+            .into(),
+            width: w as u32,
+            height: h as u32,
+            params: if distortion.iter().any(|d| *d != 0.0) {
+                [vec![fx, fy, cx, cy], distortion].concat()
+            } else {
+                vec![fx, fy, cx, cy]
+            },
+        };
+        let camera = pinhole_of(&colmap, path)?;
+        let rows: Vec<Vec<f64>> = serde_json::from_value(frame["transform_matrix"].clone())
+            .with_context(|| what("transform_matrix must be a 4×4 array of numbers"))?;
+        if rows.len() < 3 || rows.iter().take(3).any(|r| r.len() != 4) {
+            bail!("{}", what("transform_matrix must be 4×4"));
+        }
+        let m = nalgebra::Matrix3::from_fn(|r, c| rows[r][c]);
+        // OpenGL to OpenCV camera axes: y and z flipped.
+        let m = m * nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, -1.0));
+        let orthonormal = (m.transpose() * m - nalgebra::Matrix3::identity())
+            .abs()
+            .max()
+            < 1e-3
+            && m.determinant() > 0.0;
+        if !orthonormal {
+            bail!(
+                "{}",
+                what("transform_matrix's rotation is not orthonormal (scaled scenes are not supported)")
+            );
+        }
+        let world_from_camera = Isometry3::from_parts(
+            nalgebra::Translation3::new(rows[0][3], rows[1][3], rows[2][3]),
+            nalgebra::UnitQuaternion::from_rotation_matrix(
+                &nalgebra::Rotation3::from_matrix_unchecked(m),
+            ),
+        );
+        posed.push((file, camera, world_from_camera));
+    }
+    if posed.len() < 2 {
+        bail!(
+            "{}: {} frame(s); a map needs at least two",
+            path.display(),
+            posed.len()
+        );
+    }
+    Ok(posed)
+}
+
+/// `evsbox map build --transforms FILE --out MAP`: a map from a `transforms.json`
+/// ([`read_transforms`]); the images are found relative to `images` (default: the file's
+/// directory).
+pub fn build_map_from_transforms(
+    transforms: &Path,
+    images: Option<&Path>,
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
+    let posed = read_transforms(transforms)?;
+    let dir = match images {
+        Some(d) => d.to_path_buf(),
+        None => transforms
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default(),
+    };
+    build_posed(&dir, &posed, out, options, extractor)
+}
+
 /// Loads the posed images (name, camera, world-from-camera) from `images` and builds the map.
 fn build_posed(
     images: &Path,
@@ -207,4 +327,49 @@ pub fn render_info(info: &MapInfo) -> String {
         info.bbox_max[2],
         info.file_bytes
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_transforms_json_gives_opencv_poses_and_colmap_centred_intrinsics() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("transforms.json");
+        // An OpenGL camera at (1, 2, 3) with identity rotation looks down the world's −z.
+        let frame = |m: serde_json::Value| serde_json::json!({"file_path": "./images/a.png", "transform_matrix": m});
+        let identity = serde_json::json!([[1, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]]);
+        let text = serde_json::json!({
+            "fl_x": 500.0, "fl_y": 510.0, "cx": 320.5, "cy": 240.5, "w": 640, "h": 480,
+            "frames": [frame(identity.clone()), frame(identity)],
+        });
+        std::fs::write(&path, text.to_string()).unwrap();
+        let posed = read_transforms(&path).unwrap();
+        let (file, camera, wfc) = &posed[0];
+        assert_eq!(file, "images/a.png");
+        assert_eq!((camera.fx, camera.fy), (500.0, 510.0));
+        assert!((camera.cx - 320.0).abs() < 1e-12 && (camera.cy - 240.0).abs() < 1e-12);
+        let forward = wfc.rotation * nalgebra::Vector3::new(0.0, 0.0, 1.0);
+        assert!((forward - nalgebra::Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-12);
+        let down = wfc.rotation * nalgebra::Vector3::new(0.0, 1.0, 0.0);
+        assert!(
+            (down - nalgebra::Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12,
+            "image y is down"
+        );
+        assert_eq!(
+            wfc.translation.vector,
+            nalgebra::Vector3::new(1.0, 2.0, 3.0)
+        );
+        // A scaled rotation, and a file without frames, are refused with the reason.
+        let scaled = serde_json::json!([[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]);
+        let text = serde_json::json!({"fl_x": 500.0, "cx": 320.5, "cy": 240.5, "w": 640, "h": 480,
+            "frames": [frame(scaled.clone()), frame(scaled)]});
+        std::fs::write(&path, text.to_string()).unwrap();
+        let e = format!("{:#}", read_transforms(&path).unwrap_err());
+        assert!(e.contains("orthonormal"), "{e}");
+        std::fs::write(&path, "{}").unwrap();
+        let e = format!("{:#}", read_transforms(&path).unwrap_err());
+        assert!(e.contains("frames"), "{e}");
+    }
 }

@@ -49,6 +49,9 @@ impl LocalizeArgs {
             features.max_features,
         )?;
         let files = image_files(&self.images)?;
+        if files.is_empty() {
+            anyhow::bail!("no JPEG or PNG images in {:?}", self.images);
+        }
         let mut placed = 0;
         for file in &files {
             let answer = localizer.localize(file, &camera);

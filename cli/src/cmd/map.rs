@@ -50,12 +50,17 @@ pub enum MapCommand {
     /// Builds a map from posed images (extract, match, verify, triangulate, filter): a pose
     /// table, or a COLMAP model's cameras and poses (points, if any, are triangulated again).
     Build {
-        /// Directory the image names of the pose table (or model) are relative to.
-        #[arg(long)]
-        images: PathBuf,
+        /// Directory the image names of the pose table (or model, or transforms file) are
+        /// relative to (with --transforms, default: the file's directory).
+        #[arg(long, required_unless_present = "transforms")]
+        images: Option<PathBuf>,
         /// Pose table (docs/dataset.md: name + wfc_* or cfw_* columns).
-        #[arg(long, required_unless_present = "colmap", conflicts_with = "colmap")]
+        #[arg(long, required_unless_present_any = ["colmap", "transforms"], conflicts_with_all = ["colmap", "transforms"])]
         poses: Option<PathBuf>,
+        /// A nerfstudio / instant-ngp transforms.json (phone scanning apps export it; OpenGL
+        /// axes, converted).
+        #[arg(long, conflicts_with = "colmap")]
+        transforms: Option<PathBuf>,
         /// A COLMAP model (cameras, images; .txt or .bin) whose poses to build from, e.g. one
         /// with poses and no points, as a survey or a photogrammetry tool exports it.
         #[arg(long)]
@@ -115,6 +120,7 @@ impl MapCommand {
             MapCommand::Build {
                 images,
                 poses,
+                transforms,
                 colmap,
                 camera,
                 out,
@@ -138,23 +144,30 @@ impl MapCommand {
                 if features == FeaturesArg::Auto {
                     chosen.log();
                 }
-                let (report, info) = match (&poses, &colmap) {
-                    (_, Some(model)) => map::build_map_from_colmap(
-                        model,
-                        &images,
+                let extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor> =
+                    Some(&mut *chosen.extractor);
+                let (report, info) = match (&poses, &colmap, &transforms, &images) {
+                    (_, _, Some(file), _) => map::build_map_from_transforms(
+                        file,
+                        images.as_deref(),
                         &out,
                         &options,
-                        Some(&mut *chosen.extractor),
+                        extractor,
                     )?,
-                    (Some(poses), None) => map::build_map_with(
-                        &images,
+                    (_, Some(model), None, Some(images)) => {
+                        map::build_map_from_colmap(model, images, &out, &options, extractor)?
+                    }
+                    (Some(poses), None, None, Some(images)) => map::build_map_with(
+                        images,
                         poses,
                         camera.as_deref(),
                         &out,
                         &options,
-                        Some(&mut *chosen.extractor),
+                        extractor,
                     )?,
-                    (None, None) => anyhow::bail!("give --poses FILE or --colmap DIR"),
+                    _ => anyhow::bail!(
+                        "give --images DIR with --poses FILE or --colmap DIR, or --transforms FILE"
+                    ),
                 };
                 if json {
                     let both = serde_json::json!({"build": report, "map": info});
