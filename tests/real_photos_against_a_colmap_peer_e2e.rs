@@ -43,6 +43,40 @@ fn pose(position: &serde_json::Value, orientation: &serde_json::Value) -> Isomet
     )
 }
 
+/// `evsbox --config CONFIG localize --json --map MAP --camera CAMERA IMAGES…`: each answer
+/// with its image's file name.
+fn localize(
+    config: &Path,
+    map: &Path,
+    camera: &Path,
+    images: &[PathBuf],
+) -> Vec<(String, serde_json::Value)> {
+    let output = Command::new(bin("evsbox"))
+        .arg("--config")
+        .arg(config)
+        .args(["localize", "--json", "--map"])
+        .arg(map)
+        .arg("--camera")
+        .arg(camera)
+        .args(images)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", text(&output));
+    String::from_utf8(output.stdout)
+        .unwrap()
+        .lines()
+        .map(|line| {
+            let answer: serde_json::Value = serde_json::from_str(line).unwrap();
+            let name = Path::new(answer["image"].as_str().unwrap())
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .into_owned();
+            (name, answer)
+        })
+        .collect()
+}
+
 /// A directory holding `images/` (a link to the data's) for a transforms.json beside it.
 fn data_dir_link(data: &Path, work: &Path) -> PathBuf {
     let dir = work.join("scan");
@@ -121,27 +155,11 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         "[features]\nbackend = \"orb\"\nmax_features = 8000\n",
     )
     .unwrap();
-    let localized = Command::new(bin("evsbox"))
-        .arg("--config")
-        .arg(&config)
-        .args(["localize", "--json", "--map"])
-        .arg(&map)
-        .arg("--camera")
-        .arg(reference.join("cameras.txt"))
-        .args(queries.iter().map(|q| images.join(q)))
-        .output()
-        .unwrap();
-    assert!(localized.status.success(), "{}", text(&localized));
+    let query_files: Vec<PathBuf> = queries.iter().map(|q| images.join(q)).collect();
+    let cameras_txt = reference.join("cameras.txt");
     let mut ours = Vec::new();
     let (mut ratios, mut latency) = (Vec::new(), Vec::new());
-    for line in String::from_utf8(localized.stdout).unwrap().lines() {
-        let answer: serde_json::Value = serde_json::from_str(line).unwrap();
-        let name = Path::new(answer["image"].as_str().unwrap())
-            .file_name()
-            .unwrap()
-            .to_str()
-            .unwrap()
-            .to_string();
+    for (name, answer) in localize(&config, &map, &cameras_txt, &query_files) {
         let estimate = pose(&answer["pose"]["position"], &answer["pose"]["orientation"]);
         let (p, o) = errors(&estimate, &truth[&name]);
         let claimed = answer["accuracy"]["position_m"].as_f64().unwrap();
@@ -190,38 +208,23 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         .to_string(),
     )
     .unwrap();
-    let from_app = dir.path().join("from-app.evsmap");
+    let from_app_map = dir.path().join("from-app.evsmap");
     let built = Command::new(bin("evsbox"))
         .args(["map", "build", "--transforms"])
         .arg(transforms.join("transforms.json"))
         .args(["--max-features", "8000", "--out"])
-        .arg(&from_app)
+        .arg(&from_app_map)
         .output()
         .unwrap();
     assert!(built.status.success(), "{}", text(&built));
-    let again = Command::new(bin("evsbox"))
-        .arg("--config")
-        .arg(&config)
-        .args(["localize", "--json", "--map"])
-        .arg(&from_app)
-        .arg("--camera")
-        .arg(reference.join("cameras.txt"))
-        .args(queries.iter().map(|q| images.join(q)))
-        .output()
-        .unwrap();
-    assert!(again.status.success(), "{}", text(&again));
     // The same poses and pixels to the last bit but the principal point (c + 0.5 − 0.5):
     // the answers differ only as much as the map's noise, which this measures (up to 6 mm a
     // query here).
     let mut from_app = Vec::new();
-    for (line, (p, _)) in String::from_utf8(again.stdout).unwrap().lines().zip(&ours) {
-        let answer: serde_json::Value = serde_json::from_str(line).unwrap();
-        let name = Path::new(answer["image"].as_str().unwrap())
-            .file_name()
-            .unwrap()
-            .to_str()
-            .unwrap()
-            .to_string();
+    for ((name, answer), (p, _)) in localize(&config, &from_app_map, &cameras_txt, &query_files)
+        .into_iter()
+        .zip(&ours)
+    {
         let estimate = pose(&answer["pose"]["position"], &answer["pose"]["orientation"]);
         let (q, _) = errors(&estimate, &truth[&name]);
         eprintln!(
