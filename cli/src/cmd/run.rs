@@ -46,14 +46,15 @@ impl RunArgs {
             stop_timeout: Duration::from_secs(ctx.config.runtime.stop_timeout_s + 1),
         };
         supervisor::run(&options, supervisor::install_stop_flag()?)?;
-        remove_leftovers(ctx);
+        remove_leftovers(ctx, false);
         Ok(ExitCode::SUCCESS)
     }
 }
 
 /// Removes what the stopped domain left in /dev/shm and iceoryx2's directory (the static
-/// map's shared copy included); says so, or why not.
-fn remove_leftovers(ctx: &Context) {
+/// map's shared copy included); says so, or why not (unless `quiet_if_running`: daemons that
+/// something else runs, systemd for one, are no news).
+fn remove_leftovers(ctx: &Context, quiet_if_running: bool) {
     let shared_dir: Option<PathBuf> = ctx
         .config
         .value::<String>("mapserver.shared_dir")
@@ -69,6 +70,7 @@ fn remove_leftovers(ctx: &Context) {
             ctx.domain,
             removed.dead_nodes
         ),
+        Err(evsbox_runtime::leftovers::LeftoverError::Busy { .. }) if quiet_if_running => {}
         Err(e) => eprintln!("evsbox: the domain's shared-memory files stay: {e}"),
     }
 }
@@ -116,7 +118,7 @@ impl ReplayArgs {
             stop_timeout: Duration::from_secs(ctx.config.runtime.stop_timeout_s + 1),
         };
         supervisor::run(&options, supervisor::install_stop_flag()?)?;
-        remove_leftovers(ctx);
+        remove_leftovers(ctx, false);
         Ok(ExitCode::SUCCESS)
     }
 }
@@ -130,14 +132,15 @@ impl StopArgs {
     /// Stops the domain's supervisor, if one runs.
     pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
         let domain = &ctx.domain;
-        if supervisor::stop_running(domain, Duration::from_secs(15))? {
+        let stopped = supervisor::stop_running(domain, Duration::from_secs(15))?;
+        if stopped {
             println!("evsbox supervisor of domain {domain:?} stopped");
         } else {
             println!("no evsbox supervisor runs for domain {domain:?}");
         }
         // Whatever stopped the daemons (the supervisor, systemd, a kill), nothing of the
         // domain stays in shared memory once none runs.
-        remove_leftovers(ctx);
+        remove_leftovers(ctx, !stopped);
         Ok(ExitCode::SUCCESS)
     }
 }

@@ -56,6 +56,7 @@ fn monitor(config: EvsboxConfig, view: Arc<OperatorView>) -> anyhow::Result<()> 
         .map(Into::into);
     let (mut last_frame, mut last_calibration) = (None::<Instant>, None::<Instant>);
     let mut pending = None;
+    let mut unreadable_map = None;
     loop {
         heartbeats.drain(|beat| {
             if let Ok(mut latest) = view.heartbeats.lock() {
@@ -106,21 +107,20 @@ fn monitor(config: EvsboxConfig, view: Arc<OperatorView>) -> anyhow::Result<()> 
                     view.set_live(LiveLayers::from_snapshot(&descriptor, response.payload()));
                     let path = descriptor.static_map_path.as_str().to_string();
                     let key = (descriptor.static_map_version, path.clone());
-                    if !path.is_empty() && view.static_version().as_ref() != Some(&key) {
-                        match evsbox_static_map::format::MappedMap::open(
+                    // Once per map version; a file that cannot be mapped is said once.
+                    if !path.is_empty()
+                        && view.static_version().as_ref() != Some(&key)
+                        && unreadable_map.as_ref() != Some(&key)
+                    {
+                        match StaticTopDown::open(
                             std::path::Path::new(&path),
-                            false,
+                            descriptor.static_map_version,
                         ) {
-                            Ok(map) => {
-                                let xyz: Vec<[f64; 3]> =
-                                    map.points().iter().map(|p| p.xyz).collect();
-                                view.set_static_map(StaticTopDown::from_points(
-                                    descriptor.static_map_version,
-                                    &path,
-                                    &xyz,
-                                ));
+                            Ok(top) => view.set_static_map(top),
+                            Err(e) => {
+                                tracing::warn!(error = %e, "operator page: static map not drawn");
+                                unreadable_map = Some(key);
                             }
-                            Err(e) => tracing::warn!(error = %e, "operator page: static map"),
                         }
                     }
                     pending = None;

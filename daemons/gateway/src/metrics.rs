@@ -116,6 +116,12 @@ pub fn exposition(
     text
 }
 
+/// Whether `beat` is fresh at wall-clock `now_ns` (younger than the dead-after bound).
+pub fn is_fresh(beat: &Heartbeat, now_ns: u64) -> bool {
+    let dead_after_ns = evsbox_schemas::daemons_to_monitor::HEARTBEAT_DEAD_AFTER_MS * 1_000_000;
+    now_ns.saturating_sub(beat.header.publish_time_ns) < dead_after_ns
+}
+
 /// The latest heartbeat of each daemon, as the monitor thread keeps it.
 pub type Heartbeats = std::sync::Arc<std::sync::Mutex<BTreeMap<String, Heartbeat>>>;
 

@@ -30,14 +30,14 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use evsbox_api::tokens::{bearer, Role, TokenCache};
 use evsbox_schemas::capture_to_preprocess::PixelFormat;
-use evsbox_schemas::daemons_to_monitor::{DaemonState, Heartbeat, HEARTBEAT_DEAD_AFTER_MS};
+use evsbox_schemas::daemons_to_monitor::{DaemonState, Heartbeat};
 use evsbox_schemas::message_header::wall_clock_ns;
 use evsbox_schemas::optimizer_to_mapserver::{MapLayer, MapPoint, MapSnapshotDescriptor};
 use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
 use evsbox_schemas::tracker_to_depth::Tracks;
 use serde::Serialize;
 
-use crate::metrics::{exposition, Heartbeats, CONTENT_TYPE};
+use crate::metrics::{exposition, is_fresh, Heartbeats, CONTENT_TYPE};
 
 /// Queries the page lists (the newest first).
 pub const RECENT_QUERIES: usize = 32;
@@ -281,6 +281,17 @@ pub struct StaticTopDown {
 }
 
 impl StaticTopDown {
+    /// The map file at `path` (mapped read-only, as the optimizer maps it), from above.
+    pub fn open(path: &Path, version: u64) -> Result<Self, evsbox_static_map::MapFileError> {
+        let map = evsbox_static_map::format::MappedMap::open(path, false)?;
+        let xyz: Vec<[f64; 3]> = map.points().iter().map(|p| p.xyz).collect();
+        Ok(Self::from_points(
+            version,
+            &path.display().to_string(),
+            &xyz,
+        ))
+    }
+
     /// From the positions of a map's points, thinned evenly to [`TOP_DOWN_STATIC_POINTS`].
     pub fn from_points(version: u64, path: &str, xyz: &[[f64; 3]]) -> Self {
         let mut bounds = [
@@ -607,17 +618,13 @@ impl OperatorView {
     /// The page's data now.
     pub fn state(&self) -> PageState {
         let now = wall_clock_ns();
-        let dead_after_ns = HEARTBEAT_DEAD_AFTER_MS * 1_000_000;
         let mut daemons: Vec<DaemonView> = self
             .heartbeats
             .lock()
             .map(|beats| {
                 beats
                     .values()
-                    .map(|b| {
-                        let alive = now.saturating_sub(b.header.publish_time_ns) < dead_after_ns;
-                        daemon_view(b, alive)
-                    })
+                    .map(|b| daemon_view(b, is_fresh(b, now)))
                     .collect()
             })
             .unwrap_or_default();
@@ -898,11 +905,8 @@ async fn events(
 
 async fn metrics(State(state): State<AdminState>) -> Response {
     let now = wall_clock_ns();
-    let dead_after_ns = HEARTBEAT_DEAD_AFTER_MS * 1_000_000;
     let text = match state.view.heartbeats.lock() {
-        Ok(beats) => exposition(&beats, |b| {
-            now.saturating_sub(b.header.publish_time_ns) < dead_after_ns
-        }),
+        Ok(beats) => exposition(&beats, |b| is_fresh(b, now)),
         Err(_) => String::new(),
     };
     ([(header::CONTENT_TYPE, CONTENT_TYPE)], text).into_response()
