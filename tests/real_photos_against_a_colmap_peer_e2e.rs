@@ -1,6 +1,7 @@
 //! Promise: on real photos with surveyed poses (Herz-Jesu-P25, `../shared/realdata`: 25
 //! photos of a church facade registered to LIDAR), a COLMAP model with poses and no points
-//! becomes a map and localized queries with two commands — `evsbox map build --colmap` and
+//! (and the same reference as a nerfstudio `transforms.json` or a kapture dataset) becomes a
+//! map and localized queries with two commands — `evsbox map build --colmap` and
 //! `evsbox localize` — that place every held-out query (index % 4 == 3, no prior) as many as
 //! an HLoc-style peer built on pycolmap 4.2.1 places (`independent/colmap_peer.py`: SIFT 8192,
 //! exhaustive matching, triangulation with the known poses, LO-RANSAC + refinement), run on
@@ -246,6 +247,65 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         "median {:.1} mm from the transforms.json map against {:.1} mm from the COLMAP one",
         app_median * 1e3,
         colmap_median * 1e3
+    );
+
+    // And as kapture holds it (sensors.txt, records_camera.txt, trajectories.txt world to
+    // device): the same poses and camera as stored, so the same map.
+    let kapture = dir.path().join("kapture");
+    std::fs::create_dir_all(kapture.join("sensors")).unwrap();
+    std::os::unix::fs::symlink(&images, kapture.join("sensors/records_data")).unwrap();
+    let header = "# kapture format: 1.1\n";
+    let params: Vec<String> = camera.params.iter().map(|p| p.to_string()).collect();
+    std::fs::write(
+        kapture.join("sensors/sensors.txt"),
+        format!(
+            "{header}# sensor_id, name, sensor_type, [sensor_params]+\ncam0, facade, camera, PINHOLE, {}, {}, {}\n",
+            camera.width,
+            camera.height,
+            params.join(", ")
+        ),
+    )
+    .unwrap();
+    let (mut records, mut trajectories) = (header.to_string(), header.to_string());
+    for (t, i) in model
+        .images
+        .iter()
+        .filter(|i| !is_query(&i.name))
+        .enumerate()
+    {
+        records.push_str(&format!("{t}, cam0, {}\n", i.name));
+        let (q, v) = (i.qvec, i.tvec);
+        trajectories.push_str(&format!(
+            "{t}, cam0, {}, {}, {}, {}, {}, {}, {}\n",
+            q[0], q[1], q[2], q[3], v[0], v[1], v[2]
+        ));
+    }
+    std::fs::write(kapture.join("sensors/records_camera.txt"), records).unwrap();
+    std::fs::write(kapture.join("sensors/trajectories.txt"), trajectories).unwrap();
+    let kapture_map = dir.path().join("kapture.evsmap");
+    let built = Command::new(bin("evsbox"))
+        .args(["map", "build", "--kapture"])
+        .arg(&kapture)
+        .args(["--max-features", "8000", "--out"])
+        .arg(&kapture_map)
+        .output()
+        .unwrap();
+    assert!(built.status.success(), "{}", text(&built));
+    let from_kapture: Vec<f64> = localize(&config, &kapture_map, &cameras_txt, &query_files)
+        .into_iter()
+        .map(|(name, answer)| {
+            let estimate = pose(&answer["pose"]["position"], &answer["pose"]["orientation"]);
+            errors(&estimate, &truth[&name]).0
+        })
+        .collect();
+    assert_eq!(
+        from_kapture.len(),
+        ours.len(),
+        "every query placed from the kapture map"
+    );
+    assert!(
+        (median(from_kapture.clone()) - colmap_median).abs() < 1e-9,
+        "the kapture map is the COLMAP map: {from_kapture:?}"
     );
 
     // The peer, on the same split.

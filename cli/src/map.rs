@@ -15,6 +15,10 @@ use nalgebra::Isometry3;
 
 use crate::progress::Progress;
 
+/// One posed image of an import: its path (under the images directory), camera and
+/// world-from-camera.
+pub type PosedFile = (String, PinholeCamera, Isometry3<f64>);
+
 fn now_version() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -95,7 +99,7 @@ pub fn build_map_with(
         })?)
         .with_context(|| format!("parsing {}", camera_path.display()))?;
     let camera = pinhole_of(&colmap_camera, &camera_path)?;
-    let posed: Vec<(String, PinholeCamera, Isometry3<f64>)> = table
+    let posed: Vec<PosedFile> = table
         .into_iter()
         .map(|row| (row.name, camera, row.world_from_camera))
         .collect();
@@ -157,9 +161,7 @@ pub fn build_map_from_colmap(
 /// at the top or per frame, in COLMAP's pixel convention (centres at +0.5), `file_path`
 /// relative to the file's directory. Returns (file path, camera, world-from-camera in
 /// OpenCV axes).
-pub fn read_transforms(
-    path: &Path,
-) -> anyhow::Result<Vec<(String, PinholeCamera, Isometry3<f64>)>> {
+pub fn read_transforms(path: &Path) -> anyhow::Result<Vec<PosedFile>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let json: serde_json::Value =
@@ -271,10 +273,148 @@ pub fn build_map_from_transforms(
     build_posed(&dir, &posed, out, options, extractor)
 }
 
+/// The posed images of a kapture dataset (NAVER LABS' format, v1.x): cameras from
+/// `sensors/sensors.txt` (`id, name, camera, MODEL, w, h, params…`, COLMAP model names and
+/// parameters, as stored — the same convention as `--colmap`), images from
+/// `sensors/records_camera.txt` (`timestamp, device_id, image_path`, under
+/// `sensors/records_data/`), poses from `sensors/trajectories.txt` (`timestamp, device_id, qw,
+/// qx, qy, qz, tx, ty, tz`, world to device). Images without a pose are skipped and counted.
+/// Returns (path under records_data, camera, world-from-camera) and the skipped count.
+pub fn read_kapture(root: &Path) -> anyhow::Result<(Vec<PosedFile>, usize)> {
+    let sensors = root.join("sensors");
+    // Rows of a kapture CSV: comma-separated, spaces trimmed, `#` comments.
+    let rows = |file: &str| -> anyhow::Result<Vec<Vec<String>>> {
+        let path = sensors.join(file);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "reading {} (is {} a kapture dataset?)",
+                path.display(),
+                root.display()
+            )
+        })?;
+        Ok(text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+            .map(|l| l.split(',').map(|f| f.trim().to_string()).collect())
+            .collect())
+    };
+    let mut cameras = std::collections::HashMap::new();
+    for (k, row) in rows("sensors.txt")?.into_iter().enumerate() {
+        if row.get(2).map(String::as_str) != Some("camera") {
+            continue;
+        }
+        let what = || {
+            format!(
+                "{}: camera line {}",
+                sensors.join("sensors.txt").display(),
+                k + 1
+            )
+        };
+        if row.len() < 7 {
+            bail!(
+                "{}: expected id, name, camera, MODEL, width, height, params…",
+                what()
+            );
+        }
+        let number = |f: &String| {
+            f.parse::<f64>()
+                .with_context(|| format!("{}: `{f}` is not a number", what()))
+        };
+        let params: Vec<f64> = row[6..].iter().map(number).collect::<Result<_, _>>()?;
+        let colmap = ColmapCamera {
+            model: row[3].to_uppercase(),
+            width: number(&row[4])? as u32,
+            height: number(&row[5])? as u32,
+            params,
+        };
+        cameras.insert(
+            row[0].clone(),
+            pinhole_of(&colmap, &sensors.join("sensors.txt"))?,
+        );
+    }
+    let mut poses = std::collections::HashMap::new();
+    for (k, row) in rows("trajectories.txt")?.into_iter().enumerate() {
+        if row.len() != 9 {
+            bail!(
+                "{}: line {}: expected timestamp, device_id, qw, qx, qy, qz, tx, ty, tz",
+                sensors.join("trajectories.txt").display(),
+                k + 1
+            );
+        }
+        let v: Vec<f64> = row[2..]
+            .iter()
+            .map(|f| f.parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| {
+                format!(
+                    "{}: line {}: not a number",
+                    sensors.join("trajectories.txt").display(),
+                    k + 1
+                )
+            })?;
+        let camera_from_world = Isometry3::from_parts(
+            nalgebra::Translation3::new(v[4], v[5], v[6]),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                v[0], v[1], v[2], v[3],
+            )),
+        );
+        poses.insert(
+            (row[0].clone(), row[1].clone()),
+            camera_from_world.inverse(),
+        );
+    }
+    let mut posed = Vec::new();
+    let mut skipped = 0;
+    for row in rows("records_camera.txt")? {
+        if row.len() < 3 {
+            continue;
+        }
+        let (Some(camera), Some(world_from_camera)) = (
+            cameras.get(&row[1]),
+            poses.get(&(row[0].clone(), row[1].clone())),
+        ) else {
+            skipped += 1;
+            continue;
+        };
+        posed.push((
+            format!("records_data/{}", row[2]),
+            *camera,
+            *world_from_camera,
+        ));
+    }
+    if posed.len() < 2 {
+        bail!(
+            "{}: {} posed image(s); a map needs at least two",
+            root.display(),
+            posed.len()
+        );
+    }
+    Ok((posed, skipped))
+}
+
+/// `evsbox map build --kapture DIR --out MAP`: a map from a kapture dataset's posed images
+/// ([`read_kapture`]).
+pub fn build_map_from_kapture(
+    root: &Path,
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
+    let (posed, skipped) = read_kapture(root)?;
+    if skipped > 0 {
+        eprintln!(
+            "note: {skipped} image(s) of {} have no camera or pose and were left out",
+            root.display()
+        );
+    }
+    build_posed(&root.join("sensors"), &posed, out, options, extractor)
+}
+
 /// Loads the posed images (name, camera, world-from-camera) from `images` and builds the map.
 fn build_posed(
     images: &Path,
-    posed: &[(String, PinholeCamera, Isometry3<f64>)],
+    posed: &[PosedFile],
     out: &Path,
     options: &BuildOptions,
     extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
@@ -371,5 +511,47 @@ mod tests {
         std::fs::write(&path, "{}").unwrap();
         let e = format!("{:#}", read_transforms(&path).unwrap_err());
         assert!(e.contains("frames"), "{e}");
+    }
+
+    #[test]
+    fn a_kapture_dataset_gives_its_posed_images_or_says_what_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = format!("{:#}", read_kapture(dir.path()).unwrap_err());
+        assert!(
+            e.contains("sensors.txt") && e.contains("kapture dataset"),
+            "{e}"
+        );
+        let sensors = dir.path().join("sensors");
+        std::fs::create_dir_all(&sensors).unwrap();
+        std::fs::write(
+            sensors.join("sensors.txt"),
+            "# kapture format: 1.1\ncam0, , camera, PINHOLE, 640, 480, 500, 500, 319.5, 239.5\nimu, , accelerometer\n",
+        )
+        .unwrap();
+        std::fs::write(
+            sensors.join("records_camera.txt"),
+            "0, cam0, a.jpg\n1, cam0, b.jpg\n2, cam0, unposed.jpg\n",
+        )
+        .unwrap();
+        // World to device: a camera 2 m along world x has t = −2 along its own x.
+        std::fs::write(
+            sensors.join("trajectories.txt"),
+            "0, cam0, 1, 0, 0, 0, -2, 0, 0\n1, cam0, 1, 0, 0, 0, 0, 0, 0\n",
+        )
+        .unwrap();
+        let (posed, skipped) = read_kapture(dir.path()).unwrap();
+        assert_eq!((posed.len(), skipped), (2, 1));
+        assert_eq!(posed[0].0, "records_data/a.jpg");
+        assert_eq!(
+            posed[0].2.translation.vector,
+            nalgebra::Vector3::new(2.0, 0.0, 0.0)
+        );
+        assert_eq!((posed[0].1.cx, posed[0].1.width), (319.5, 640));
+        std::fs::write(sensors.join("trajectories.txt"), "0, cam0, 1, 0, 0\n").unwrap();
+        let e = format!("{:#}", read_kapture(dir.path()).unwrap_err());
+        assert!(
+            e.contains("trajectories.txt") && e.contains("line 1"),
+            "{e}"
+        );
     }
 }

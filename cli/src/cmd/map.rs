@@ -52,11 +52,14 @@ pub enum MapCommand {
     Build {
         /// Directory the image names of the pose table (or model, or transforms file) are
         /// relative to (with --transforms, default: the file's directory).
-        #[arg(long, required_unless_present = "transforms")]
+        #[arg(long, required_unless_present_any = ["transforms", "kapture"])]
         images: Option<PathBuf>,
         /// Pose table (docs/dataset.md: name + wfc_* or cfw_* columns).
-        #[arg(long, required_unless_present_any = ["colmap", "transforms"], conflicts_with_all = ["colmap", "transforms"])]
+        #[arg(long, required_unless_present_any = ["colmap", "transforms", "kapture"], conflicts_with_all = ["colmap", "transforms", "kapture"])]
         poses: Option<PathBuf>,
+        /// A kapture dataset (sensors/sensors.txt, records_camera.txt, trajectories.txt).
+        #[arg(long, conflicts_with_all = ["colmap", "transforms"])]
+        kapture: Option<PathBuf>,
         /// A nerfstudio / instant-ngp transforms.json (phone scanning apps export it; OpenGL
         /// axes, converted).
         #[arg(long, conflicts_with = "colmap")]
@@ -120,6 +123,7 @@ impl MapCommand {
             MapCommand::Build {
                 images,
                 poses,
+                kapture,
                 transforms,
                 colmap,
                 camera,
@@ -146,18 +150,21 @@ impl MapCommand {
                 }
                 let extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor> =
                     Some(&mut *chosen.extractor);
-                let (report, info) = match (&poses, &colmap, &transforms, &images) {
-                    (_, _, Some(file), _) => map::build_map_from_transforms(
+                let (report, info) = match (&poses, &colmap, &transforms, &images, &kapture) {
+                    (_, _, _, _, Some(root)) => {
+                        map::build_map_from_kapture(root, &out, &options, extractor)?
+                    }
+                    (_, _, Some(file), _, None) => map::build_map_from_transforms(
                         file,
                         images.as_deref(),
                         &out,
                         &options,
                         extractor,
                     )?,
-                    (_, Some(model), None, Some(images)) => {
+                    (_, Some(model), None, Some(images), None) => {
                         map::build_map_from_colmap(model, images, &out, &options, extractor)?
                     }
-                    (Some(poses), None, None, Some(images)) => map::build_map_with(
+                    (Some(poses), None, None, Some(images), None) => map::build_map_with(
                         images,
                         poses,
                         camera.as_deref(),
@@ -166,7 +173,7 @@ impl MapCommand {
                         extractor,
                     )?,
                     _ => anyhow::bail!(
-                        "give --images DIR with --poses FILE or --colmap DIR, or --transforms FILE"
+                        "give --images DIR with --poses FILE or --colmap DIR, or --transforms FILE, or --kapture DIR"
                     ),
                 };
                 if json {
