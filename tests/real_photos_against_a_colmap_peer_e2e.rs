@@ -16,6 +16,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use evsbox_cli::eval_localization::errors;
 use evsbox_e2e::{bin, python, text};
 use nalgebra::{Isometry3, Quaternion, UnitQuaternion, Vector3};
 
@@ -25,14 +26,6 @@ fn realdata() -> Option<PathBuf> {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/realdata"))
         .join("herz-jesu-p25");
     dir.join("colmap/images.txt").is_file().then_some(dir)
-}
-
-/// Position (m) and orientation (deg) errors of an estimate against the truth.
-fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
-    (
-        (estimate.translation.vector - truth.translation.vector).norm(),
-        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
-    )
 }
 
 fn pose(position: &serde_json::Value, orientation: &serde_json::Value) -> Isometry3<f64> {

@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use evsbox_optimizer::layer::LayerPoints;
 use evsbox_optimizer::localize::LocalizeSettings;
 use evsbox_optimizer::{answer, MapView, Method};
@@ -40,21 +40,22 @@ pub fn camera_arg(text: &str) -> anyhow::Result<CameraArg> {
             params: camera.params,
         });
     }
-    // cameras.txt: `CAMERA_ID MODEL WIDTH HEIGHT PARAMS…`, comments with #.
-    let line = content
-        .lines()
-        .map(str::trim)
-        .find(|l| !l.is_empty() && !l.starts_with('#'))
-        .with_context(|| format!("{}: no camera line", path.display()))?;
-    let fields: Vec<&str> = line.split_whitespace().collect();
-    if fields.len() < 5 {
-        bail!(
-            "{}: `{line}` is not CAMERA_ID MODEL WIDTH HEIGHT PARAMS…",
+    // cameras.txt: the map importer's own reader; its first camera.
+    let cameras = evsbox_static_map::colmap::read_cameras_text(path).with_context(|| {
+        format!(
+            "{}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS… lines",
             path.display()
-        );
-    }
-    parse_camera(&format!("{}:{}", fields[1], fields[2..].join(",")))
-        .with_context(|| format!("{}: {line}", path.display()))
+        )
+    })?;
+    let camera = cameras
+        .first()
+        .with_context(|| format!("{}: no camera line", path.display()))?;
+    Ok(CameraArg {
+        model: camera.model.name.to_string(),
+        width: camera.width as u32,
+        height: camera.height as u32,
+        params: camera.params.clone(),
+    })
 }
 
 /// One image's answer: the phone API's fields (`pose`, `accuracy`, `inliers`, `timings_ms`,

@@ -160,14 +160,14 @@ fn field<T: std::str::FromStr>(
         .map_err(|_| lines.error(line, format!("{what} `{s}` does not parse")))
 }
 
-fn read_text(dir: &Path) -> Result<StaticMap, ColmapError> {
-    let mut map = StaticMap::empty();
-    let path = dir.join("cameras.txt");
-    let text = String::from_utf8_lossy(&read(&path)?).into_owned();
+/// The cameras of a COLMAP `cameras.txt` (every line checked against its model).
+pub fn read_cameras_text(path: &Path) -> Result<Vec<Camera>, ColmapError> {
+    let text = String::from_utf8_lossy(&read(path)?).into_owned();
     let mut lines = Lines {
-        path: &path,
+        path,
         iter: text.lines().enumerate(),
     };
+    let mut cameras = Vec::new();
     while let Some((n, f)) = lines.next_data() {
         let model_name = *f.get(1).ok_or_else(|| lines.error(n, "missing MODEL"))?;
         let model = model_by_name(model_name)
@@ -187,7 +187,7 @@ fn read_text(dir: &Path) -> Result<StaticMap, ColmapError> {
         for i in 0..model.params {
             params.push(field(&lines, n, &f, 4 + i, "parameter")?);
         }
-        map.cameras.push(Camera {
+        cameras.push(Camera {
             id: field(&lines, n, &f, 0, "CAMERA_ID")?,
             model,
             width: field(&lines, n, &f, 2, "WIDTH")?,
@@ -195,6 +195,12 @@ fn read_text(dir: &Path) -> Result<StaticMap, ColmapError> {
             params,
         });
     }
+    Ok(cameras)
+}
+
+fn read_text(dir: &Path) -> Result<StaticMap, ColmapError> {
+    let mut map = StaticMap::empty();
+    map.cameras = read_cameras_text(&dir.join("cameras.txt"))?;
 
     let path = dir.join("images.txt");
     let text = String::from_utf8_lossy(&read(&path)?).into_owned();

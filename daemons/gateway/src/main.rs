@@ -28,6 +28,8 @@ use evsbox_tls::server::ReloadingCertificate;
 /// dynamic points each second, the calibration files every five.
 const FRAME_EVERY: Duration = Duration::from_secs(1);
 const CALIBRATION_EVERY: Duration = Duration::from_secs(5);
+/// The page's data is gathered while a browser asked for it this recently.
+const WATCHED_WITHIN: Duration = Duration::from_secs(10);
 
 /// Feeds the operator's page and `/metrics` until the process ends: the latest heartbeat of
 /// each daemon, a frame pair a second (encoded), every tracks message, the mapserver's live
@@ -64,7 +66,10 @@ fn monitor(config: EvsboxConfig, view: Arc<OperatorView>) -> anyhow::Result<()> 
             }
         })?;
         tracks.drain(|t| view.push_tracks(FrameTracks::from(t)))?;
-        let due = last_frame.is_none_or(|t| t.elapsed() >= FRAME_EVERY);
+        // Heartbeats and tracks always (cheap, and /metrics needs them); frames, snapshots
+        // and calibration only while a browser watches.
+        let watched = view.watched(WATCHED_WITHIN);
+        let due = watched && last_frame.is_none_or(|t| t.elapsed() >= FRAME_EVERY);
         let mut newest = None;
         pairs.drain(
             |header, payload| {
@@ -129,7 +134,7 @@ fn monitor(config: EvsboxConfig, view: Arc<OperatorView>) -> anyhow::Result<()> 
                 _ => {}
             }
         }
-        if last_calibration.is_none_or(|t| t.elapsed() >= CALIBRATION_EVERY) {
+        if watched && last_calibration.is_none_or(|t| t.elapsed() >= CALIBRATION_EVERY) {
             view.set_calibration(CalibrationStatus::read(calibration_dir.as_deref()));
             last_calibration = Some(Instant::now());
         }

@@ -550,6 +550,8 @@ pub struct OperatorView {
     calibration: Mutex<CalibrationStatus>,
     /// Recent queries (the phone API writes them).
     pub queries: Arc<RecentQueries>,
+    /// When a browser last asked for the page's data, ms since the Unix epoch.
+    viewed_ms: AtomicU64,
 }
 
 impl OperatorView {
@@ -559,6 +561,19 @@ impl OperatorView {
             queries,
             ..Default::default()
         })
+    }
+
+    /// Notes that a browser asked for the page's data now.
+    pub fn touch(&self) {
+        self.viewed_ms
+            .store(wall_clock_ns() / 1_000_000, Ordering::Relaxed);
+    }
+
+    /// Whether a browser asked within `window`: the monitor encodes frames and asks the
+    /// mapserver only then, so a box that nobody watches spends nothing on its page.
+    pub fn watched(&self, window: Duration) -> bool {
+        let now = wall_clock_ns() / 1_000_000;
+        now.saturating_sub(self.viewed_ms.load(Ordering::Relaxed)) <= window.as_millis() as u64
     }
 
     /// Keeps a new frame pair's images.
@@ -759,11 +774,13 @@ const LOGIN_HTML: &str = include_str!("../web/login.html");
 
 /// A JSON error in the contract's shape (`{"error": {code, message}}`).
 fn refusal(status: StatusCode, code: &str, message: &str) -> Response {
-    (
-        status,
-        Json(serde_json::json!({"error": {"code": code, "message": message}})),
-    )
-        .into_response()
+    let answer = evsbox_api::answer::ErrorAnswer {
+        error: evsbox_api::answer::ErrorBody {
+            code: code.to_string(),
+            message: message.to_string(),
+        },
+    };
+    (status, Json(answer)).into_response()
 }
 
 async fn require_admin(
@@ -842,10 +859,12 @@ fn text(content_type: &'static str, body: &'static str) -> Response {
 }
 
 async fn page_state(State(state): State<AdminState>) -> Json<PageState> {
+    state.view.touch();
     Json(state.view.state())
 }
 
 async fn static_map(State(state): State<AdminState>) -> Json<StaticTopDown> {
+    state.view.touch();
     let map = state
         .view
         .static_map
@@ -856,6 +875,7 @@ async fn static_map(State(state): State<AdminState>) -> Json<StaticTopDown> {
 }
 
 async fn event_image(State(state): State<AdminState>) -> Response {
+    state.view.touch();
     match state.view.images() {
         Some(f) => (
             [
@@ -870,6 +890,7 @@ async fn event_image(State(state): State<AdminState>) -> Response {
 }
 
 async fn rgb_image(State(state): State<AdminState>) -> Response {
+    state.view.touch();
     match state.view.images().and_then(|f| f.rgb_jpeg.clone()) {
         Some(jpeg) => (
             [
@@ -894,6 +915,7 @@ async fn events(
     let ticks = tokio::time::interval(Duration::from_secs(1));
     let stream = futures_util::stream::unfold((view, ticks), |(view, mut ticks)| async move {
         ticks.tick().await;
+        view.touch();
         let event = Event::default()
             .event("state")
             .json_data(view.state())
