@@ -80,7 +80,7 @@ pub struct OfflineAnswer {
     /// Why it was placed this way.
     #[serde(skip_serializing_if = "String::is_empty")]
     pub method_note: String,
-    /// Why it was not placed (`not_localized`, `invalid_request`, `map_unavailable`).
+    /// Why it was not placed: the phone API's codes (`not_localized`, `malformed`, `map_unavailable`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<evsbox_api::answer::ErrorBody>,
 }
@@ -159,11 +159,11 @@ impl OfflineLocalizer {
         };
         let (w, h, rgb) = match load_rgb(path) {
             Ok(x) => x,
-            Err(e) => return fail("invalid_request", e.to_string(), 0.0),
+            Err(e) => return fail("malformed", e.to_string(), 0.0),
         };
         if (w, h) != (camera.width, camera.height) {
             return fail(
-                "invalid_request",
+                "malformed",
                 format!(
                     "the image is {w}×{h}, the camera says {}×{}",
                     camera.width, camera.height
@@ -173,7 +173,7 @@ impl OfflineLocalizer {
         }
         let Some(model) = evsbox_vision::colmap_camera::model_by_name(&camera.model) else {
             return fail(
-                "invalid_request",
+                "malformed",
                 format!("unknown camera model {}", camera.model),
                 0.0,
             );
@@ -207,7 +207,7 @@ impl OfflineLocalizer {
         if reply.status != LocalizeStatus::Localized as u32 {
             let code = match reply.status {
                 s if s == LocalizeStatus::NotLocalized as u32 => "not_localized",
-                s if s == LocalizeStatus::InvalidRequest as u32 => "invalid_request",
+                s if s == LocalizeStatus::InvalidRequest as u32 => "malformed",
                 _ => "map_unavailable",
             };
             return fail(code, reason, total);
