@@ -119,6 +119,13 @@ fn the_demo_configuration_runs_every_daemon_healthy() {
         .unwrap();
     assert!(metric(mapserver, "feature_msgs_in") > 0.0, "{mapserver}");
     let depth = statuses.iter().find(|s| s["daemon"] == "depth").unwrap();
+    // A busy machine may make depth shed a frame now and then (counted, not an error), but it
+    // keeps up with the stream: most pairs become features.
+    assert!(metric(depth, "frame_pairs_in") > 0.0, "{depth}");
+    assert!(
+        metric(depth, "shed_frames") <= 0.25 * metric(depth, "frame_pairs_in"),
+        "depth is behind the stream: {depth}"
+    );
     assert!(
         depth["note"].as_str().unwrap().contains("XFeat"),
         "the demo runs XFeat: {depth}"

@@ -150,6 +150,14 @@ fn main() -> anyhow::Result<()> {
                             StageError::StartupDrop(_) => {
                                 tracing::debug!(frame_id, "start-up: {e}")
                             }
+                            // Counted in `shed_frames`: depth sheds frames while it is behind
+                            // real time; logged at the first and then at each doubling.
+                            StageError::Shed(_) => {
+                                let shed = stage.as_ref().map_or(0, |s| s.stats.shed_frames);
+                                if shed.is_power_of_two() {
+                                    tracing::warn!(frame_id, shed, "{e}");
+                                }
+                            }
                             e => health.error_about(Subject::Frame(frame_id), e),
                         }
                     }
@@ -170,6 +178,7 @@ fn main() -> anyhow::Result<()> {
                         health.set_counter("boxes_without_depth", stage.stats.boxes_without_depth);
                         health.set_counter("network_resets", stage.network_resets());
                         health.set_counter("startup_drops", stage.stats.startup_drops);
+                        health.set_counter("shed_frames", stage.stats.shed_frames);
                     }
                     drained.map(|n| health.add("tracks_in", n as u64))
                 };

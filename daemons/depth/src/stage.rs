@@ -4,9 +4,16 @@
 //! frame inside the box, each back-projected with equations 4–5 into the map frame with a
 //! covariance elongated along its viewing ray.
 //!
+//! Pairing is bounded and honest about load: a pair is held until its tracks come (at most
+//! [`HELD_PAIRS`]), and a frame whose pair this stage lost to its own backlog, either shed by
+//! the subscriber queue while the stage was busy or pushed out of the held set while the
+//! tracker lagged, is reported as shed ([`StageError::Shed`], counted), not as a fault. Only
+//! tracks of a frame the stage never saw and never lost are an error.
+//!
 //! Owns: pairing frames with their tracks and the DynamicFeature records. Never: IPC.
 
 use std::collections::VecDeque;
+use std::ops::Range;
 
 use nalgebra::Point2;
 
@@ -46,6 +53,11 @@ pub enum StageError {
     /// frames' model runs were slow. A start-up transient, counted, not an error.
     #[error("tracks of frame {0} arrived without its frame pair during start-up")]
     StartupDrop(u64),
+    /// Tracks of a frame whose pair this stage lost to its own backlog: the pair was skipped
+    /// in the pair stream (the subscriber queue overflowed while the stage was busy) or pushed
+    /// out of the held set while the tracker lagged. Load shedding, counted, not a fault.
+    #[error("tracks of frame {0}: its frame pair was shed while depth was behind")]
+    Shed(u64),
     /// The calibration is for another camera shape.
     #[error("calibration is for a {calibrated_w}×{calibrated_h} event camera, the pair's event plane is {width}×{height}; recalibrate or fix preprocess' resize")]
     Geometry {
@@ -100,6 +112,8 @@ pub struct StageStats {
     pub startup_drops: u64,
     /// Tracks messages handled.
     pub tracks_seen: u64,
+    /// Tracks whose pair was shed under load (see [`StageError::Shed`]).
+    pub shed_frames: u64,
 }
 
 /// The warm-up: the first this many tracks messages (5 s at 30 Hz). A pipeline whose tracks
@@ -115,8 +129,13 @@ struct StoredPair {
     gray: Vec<u8>,
 }
 
-/// Frames kept waiting for their tracks (the tracker answers within a frame or two).
-const HELD_PAIRS: usize = 8;
+/// Frames kept waiting for their tracks: one second at 30 Hz, so that a tracker that falls
+/// behind for a moment (a busy two-core box) still finds its pairs. Pairs are let go as soon
+/// as their tracks are handled, so in steady state two or three are held.
+pub const HELD_PAIRS: usize = 30;
+
+/// Lost frame ranges remembered to classify late tracks (older ones are long past).
+const REMEMBERED_LOSSES: usize = 64;
 
 /// The stage.
 pub struct DepthStage {
@@ -126,6 +145,10 @@ pub struct DepthStage {
     extractor: Box<dyn FeatureExtractor + Send>,
     settings: StageSettings,
     pairs: VecDeque<StoredPair>,
+    /// The newest pair's frame id, to see gaps in the pair stream.
+    last_pair: Option<u64>,
+    /// Frame ids whose pairs were lost to load (skipped in the stream, or pushed out).
+    lost: VecDeque<Range<u64>>,
     /// Counters.
     pub stats: StageStats,
 }
@@ -169,8 +192,32 @@ impl DepthStage {
             extractor,
             settings,
             pairs: VecDeque::new(),
+            last_pair: None,
+            lost: VecDeque::new(),
             stats: StageStats::default(),
         }
+    }
+
+    /// Pairs held now (bounded by [`HELD_PAIRS`]).
+    pub fn held_pairs(&self) -> usize {
+        self.pairs.len()
+    }
+
+    fn remember_lost(&mut self, ids: Range<u64>) {
+        if ids.is_empty() {
+            return;
+        }
+        match self.lost.back_mut() {
+            Some(last) if last.end == ids.start => last.end = ids.end,
+            _ => self.lost.push_back(ids),
+        }
+        while self.lost.len() > REMEMBERED_LOSSES {
+            self.lost.pop_front();
+        }
+    }
+
+    fn was_lost(&self, frame_id: u64) -> bool {
+        self.lost.iter().any(|r| r.contains(&frame_id))
     }
 
     /// Takes a frame pair.
@@ -221,6 +268,20 @@ impl DepthStage {
             let rgb = resample(&rgb, rw, rh, 3, nw, nh);
             network.step(header.window_end_us, &events, &rgb)?;
         }
+        match self.last_pair {
+            // The stream went on past frames this stage never got: shed by the queue.
+            Some(last) if header.frame_id > last + 1 => {
+                self.remember_lost(last + 1..header.frame_id)
+            }
+            // The source restarted (a replay from frame 0, a capture restart): old ids mean
+            // nothing any more.
+            Some(last) if header.frame_id <= last => {
+                self.lost.clear();
+                self.pairs.clear();
+            }
+            _ => {}
+        }
+        self.last_pair = Some(header.frame_id);
         self.pairs.push_back(StoredPair {
             frame_id: header.frame_id,
             t_us: header.window_end_us,
@@ -230,7 +291,9 @@ impl DepthStage {
             gray,
         });
         while self.pairs.len() > HELD_PAIRS {
-            self.pairs.pop_front();
+            if let Some(old) = self.pairs.pop_front() {
+                self.remember_lost(old.frame_id..old.frame_id + 1);
+            }
         }
         Ok(())
     }
@@ -243,12 +306,21 @@ impl DepthStage {
             .iter()
             .position(|p| p.frame_id == tracks.frame_id)
         else {
+            if self.was_lost(tracks.frame_id) {
+                self.stats.shed_frames += 1;
+                return Err(StageError::Shed(tracks.frame_id));
+            }
             if self.stats.tracks_seen <= WARMUP_TRACKS {
                 self.stats.startup_drops += 1;
                 return Err(StageError::StartupDrop(tracks.frame_id));
             }
             return Err(StageError::NoPair(tracks.frame_id));
         };
+        // Tracks come in frame order: older pairs will get none (the tracker skipped them),
+        // except the one before, kept for the RGB change.
+        let older = index.saturating_sub(1);
+        self.pairs.drain(..older);
+        let index = index - older;
         let pair = &self.pairs[index];
         // The RGB change against the frame before, when it is still held at the same size.
         let previous = index
@@ -657,6 +729,58 @@ mod tests {
         // … and after it a fault, reported.
         assert_eq!(kinds[kinds.len() - 1], "error");
         assert_eq!(kinds.iter().filter(|&&k| k == "error").count(), 2);
+    }
+
+    #[test]
+    fn pairs_lost_to_a_backlog_are_shed_not_errors_and_held_pairs_stay_bounded() {
+        let mut stage = stage();
+        let whole = [100.0, 60.0, 120.0, 120.0];
+        // Past the warm-up, so that a missing pair could only be a fault or shedding.
+        stage.stats.tracks_seen = WARMUP_TRACKS;
+        // A tracker that lags: a burst of pairs, more than are held, before any tracks.
+        let burst = HELD_PAIRS as u64 + 5;
+        for id in 1..=burst {
+            let (h, p) = pair(id, PixelFormat::Rgb8, (100, 60, 120, 120));
+            stage.on_pair(&h, &p).unwrap();
+        }
+        assert_eq!(stage.held_pairs(), HELD_PAIRS);
+        // The tracks of the five pushed-out frames are shed; the held ones are answered.
+        let mut outcome = Vec::new();
+        for id in 1..=burst {
+            outcome.push(match stage.on_tracks(&tracks(id, whole)) {
+                Ok(_) => "ok",
+                Err(StageError::Shed(f)) if f == id => "shed",
+                Err(_) => "error",
+            });
+        }
+        assert_eq!(outcome[..5], ["shed"; 5]);
+        assert!(outcome[5..].iter().all(|&o| o == "ok"), "{outcome:?}");
+        assert_eq!(stage.stats.shed_frames, 5);
+        // Answered pairs are let go: the newest and the one before it (its RGB change) stay.
+        assert_eq!(stage.held_pairs(), 2);
+        // A gap in the pair stream (the queue overflowed while the stage was busy): tracks of
+        // the skipped frames are shed …
+        let (h, p) = pair(burst + 4, PixelFormat::Rgb8, (100, 60, 120, 120));
+        stage.on_pair(&h, &p).unwrap();
+        for id in burst + 1..burst + 4 {
+            assert!(matches!(
+                stage.on_tracks(&tracks(id, whole)),
+                Err(StageError::Shed(f)) if f == id
+            ));
+        }
+        stage.on_tracks(&tracks(burst + 4, whole)).unwrap();
+        assert_eq!(stage.stats.shed_frames, 8);
+        // … but tracks of a frame this stage never saw nor lost are still a fault.
+        assert!(matches!(
+            stage.on_tracks(&tracks(burst + 50, whole)),
+            Err(StageError::NoPair(_))
+        ));
+        // A source restarting from frame 0 is not a gap, and nothing old is matched.
+        let (h, p) = pair(0, PixelFormat::Rgb8, (100, 60, 120, 120));
+        stage.on_pair(&h, &p).unwrap();
+        assert_eq!(stage.held_pairs(), 1);
+        stage.on_tracks(&tracks(0, whole)).unwrap();
+        assert_eq!(stage.stats.shed_frames, 8);
     }
 
     #[test]
