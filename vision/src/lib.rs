@@ -19,6 +19,7 @@ pub mod depth;
 pub mod extrinsics;
 pub mod features;
 pub mod fusion;
+pub mod holder;
 pub mod image_codec;
 pub mod onnx_runtime;
 pub mod opencv_backend;
