@@ -223,35 +223,33 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     let (ct2, body2) = multipart_body(b"GIF89a......", "q.gif", &request);
     let (status, answer) = client.post(Some(&token), &ct2, &body2);
     assert_eq!(status, 415, "{answer}");
-    let (ct3, body3) = multipart_body(
-        &png,
-        "q.png",
+    // Requests the gateway refuses before the optimizer: 400 `malformed`, the message saying
+    // what is wrong.
+    let malformed = |request: &Value, says: &str| {
+        let (ct, body) = multipart_body(&png, "q.png", request);
+        let (status, answer) = client.post(Some(&token), &ct, &body);
+        assert_eq!(
+            (status, answer["error"]["code"].as_str()),
+            (400, Some("malformed")),
+            "{answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.contains(says), "{answer}");
+    };
+    malformed(
         &json!({"id": "q", "camera": {"model": "WARP", "width": 1, "height": 1, "params": []}}),
-    );
-    let (status, answer) = client.post(Some(&token), &ct3, &body3);
-    assert_eq!(
-        (status, answer["error"]["code"].as_str()),
-        (400, Some("malformed")),
-        "{answer}"
+        "WARP",
     );
     // A prior whose orientation is no rotation at all.
-    let (ct5, body5) = multipart_body(
-        &png,
-        "q.png",
+    malformed(
         &json!({"id": "q", "camera": camera_json, "prior": {"position": [1.0, 2.0, 1.5], "orientation": [0.0, 0.0, 0.0, 0.0]}}),
+        "quaternion",
     );
-    let (status, answer) = client.post(Some(&token), &ct5, &body5);
-    assert_eq!(
-        (status, answer["error"]["code"].as_str()),
-        (400, Some("malformed")),
-        "{answer}"
-    );
-    assert!(
-        answer["error"]["message"]
-            .as_str()
-            .unwrap()
-            .contains("quaternion"),
-        "{answer}"
+    // A VIO trajectory whose times go back: the sample and the field are named.
+    let sample = |t_us: u64| json!({"t_us": t_us, "position": [0.0, 1.4, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0]});
+    malformed(
+        &json!({"id": "q", "camera": camera_json, "motion": [sample(2_000), sample(1_000)]}),
+        "motion[1].t_us",
     );
     let (status, answer) = client.post(
         Some(&token),

@@ -16,4 +16,4 @@ pub mod request;
 pub mod tokens;
 
 pub use answer::{ErrorAnswer, LocalizeAnswer};
-pub use request::{CameraJson, LocalizeRequest, PriorJson};
+pub use request::{CameraJson, LocalizeRequest, MotionSampleJson, PriorJson};

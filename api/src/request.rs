@@ -12,6 +12,13 @@ use evsbox_schemas::gateway_to_optimizer::MethodId;
 /// The most camera parameters a request may carry (COLMAP's largest model has 12).
 pub const MAX_CAMERA_PARAMS: usize = 12;
 
+/// The most samples of a phone's motion a request may carry.
+pub const MAX_MOTION_SAMPLES: usize = 200;
+
+/// The longest span of a phone's motion, µs (10 s: enough turns to tell people apart, short
+/// enough that VIO drift stays small).
+pub const MAX_MOTION_SPAN_US: u64 = 10_000_000;
+
 /// The `request` part of `POST /v1/localize`.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -29,6 +36,103 @@ pub struct LocalizeRequest {
     /// Optional method: static, direct, cvpo, joint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
+    /// Optional recent VIO trajectory of the phone (issue #22: which tracked person holds
+    /// it), oldest first.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<Vec<MotionSampleJson>>,
+}
+
+/// One sample of a phone's VIO trajectory, in its own odometry frame, gravity-aligned with
+/// y up as ARKit and ARCore give it.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSampleJson {
+    /// Time on the box clock, µs.
+    pub t_us: u64,
+    /// Camera position in the odometry frame, m.
+    pub position: [f64; 3],
+    /// Camera orientation in the odometry frame, qw, qx, qy, qz.
+    pub orientation: [f64; 4],
+}
+
+/// Why a phone's motion cannot be used. The message names the field and the sample.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MotionError {
+    /// More samples than the API takes.
+    #[error("motion: at most {MAX_MOTION_SAMPLES} samples, {0} sent")]
+    TooMany(usize),
+    /// A position or orientation that is not a finite number.
+    #[error("motion[{index}].{field}: must be finite numbers")]
+    NotFinite {
+        /// The sample.
+        index: usize,
+        /// `position` or `orientation`.
+        field: &'static str,
+    },
+    /// An orientation quaternion of zero length.
+    #[error("motion[{index}].orientation: the quaternion [qw, qx, qy, qz] is zero")]
+    ZeroOrientation {
+        /// The sample.
+        index: usize,
+    },
+    /// Times that do not increase.
+    #[error("motion[{index}].t_us: times must increase ({t_us} is not after {previous})")]
+    NotIncreasing {
+        /// The sample.
+        index: usize,
+        /// Its time.
+        t_us: u64,
+        /// The time before it.
+        previous: u64,
+    },
+    /// A trajectory longer than the API takes.
+    #[error("motion: spans {:.1} s, at most {} s", *span_us as f64 / 1e6, MAX_MOTION_SPAN_US / 1_000_000)]
+    TooLong {
+        /// First to last sample, µs.
+        span_us: u64,
+    },
+}
+
+/// Why `motion` cannot be used, if it cannot: at most [`MAX_MOTION_SAMPLES`] samples over at
+/// most [`MAX_MOTION_SPAN_US`], strictly increasing times, finite numbers, non-zero
+/// quaternions.
+pub fn check_motion(motion: &[MotionSampleJson]) -> Result<(), MotionError> {
+    if motion.len() > MAX_MOTION_SAMPLES {
+        return Err(MotionError::TooMany(motion.len()));
+    }
+    for (index, sample) in motion.iter().enumerate() {
+        if sample.position.iter().any(|v| !v.is_finite()) {
+            return Err(MotionError::NotFinite {
+                index,
+                field: "position",
+            });
+        }
+        if sample.orientation.iter().any(|v| !v.is_finite()) {
+            return Err(MotionError::NotFinite {
+                index,
+                field: "orientation",
+            });
+        }
+        if sample.orientation.iter().map(|v| v * v).sum::<f64>() < 1e-12 {
+            return Err(MotionError::ZeroOrientation { index });
+        }
+        if let Some(previous) = index.checked_sub(1).map(|i| motion[i].t_us) {
+            if sample.t_us <= previous {
+                return Err(MotionError::NotIncreasing {
+                    index,
+                    t_us: sample.t_us,
+                    previous,
+                });
+            }
+        }
+    }
+    if let (Some(first), Some(last)) = (motion.first(), motion.last()) {
+        let span_us = last.t_us - first.t_us;
+        if span_us > MAX_MOTION_SPAN_US {
+            return Err(MotionError::TooLong { span_us });
+        }
+    }
+    Ok(())
 }
 
 /// Why a request cannot be served, before its image is looked at.
@@ -46,6 +150,9 @@ pub enum RequestError {
     /// A prior that cannot be used.
     #[error(transparent)]
     Prior(#[from] PriorError),
+    /// A motion trajectory that cannot be used.
+    #[error(transparent)]
+    Motion(#[from] MotionError),
 }
 
 impl LocalizeRequest {
@@ -60,7 +167,7 @@ impl LocalizeRequest {
     }
 
     /// Every check that needs no camera table and no image: the method, the camera's
-    /// parameter list, the prior.
+    /// parameter list, the prior, the motion.
     pub fn check(&self) -> Result<MethodId, RequestError> {
         let method = self.method_id()?;
         let params = &self.camera.params;
@@ -69,6 +176,9 @@ impl LocalizeRequest {
         }
         if let Some(prior) = &self.prior {
             prior.check()?;
+        }
+        if let Some(motion) = &self.motion {
+            check_motion(motion)?;
         }
         Ok(method)
     }
@@ -185,6 +295,64 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("orientation_sigma_deg"));
+    }
+
+    fn walk(n: usize) -> Vec<MotionSampleJson> {
+        (0..n)
+            .map(|i| MotionSampleJson {
+                t_us: 1_000_000 + i as u64 * 50_000,
+                position: [0.1 * i as f64, 1.4, -0.05 * i as f64],
+                orientation: [1.0, 0.0, 0.0, 0.0],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_motion_trajectory_is_checked_and_its_fault_named() {
+        assert_eq!(check_motion(&walk(MAX_MOTION_SAMPLES)), Ok(()));
+        assert_eq!(check_motion(&[]), Ok(()));
+        assert_eq!(
+            check_motion(&walk(MAX_MOTION_SAMPLES + 1)),
+            Err(MotionError::TooMany(MAX_MOTION_SAMPLES + 1))
+        );
+        let mut bad = walk(10);
+        bad[4].position[2] = f64::NAN;
+        assert_eq!(
+            check_motion(&bad).unwrap_err().to_string(),
+            "motion[4].position: must be finite numbers"
+        );
+        let mut bad = walk(10);
+        bad[2].orientation = [0.0; 4];
+        assert_eq!(
+            check_motion(&bad),
+            Err(MotionError::ZeroOrientation { index: 2 })
+        );
+        let mut bad = walk(10);
+        bad[6].t_us = bad[5].t_us;
+        let e = check_motion(&bad).unwrap_err();
+        assert!(
+            matches!(e, MotionError::NotIncreasing { index: 6, .. }),
+            "{e}"
+        );
+        assert!(e.to_string().starts_with("motion[6].t_us"), "{e}");
+        let mut bad = walk(10);
+        bad[9].t_us = bad[0].t_us + MAX_MOTION_SPAN_US + 1;
+        assert!(check_motion(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("at most 10 s"));
+        // Through the request's own check, and in its JSON.
+        let text = format!(
+            r#"{{"id": "q", "camera": {{"model": "PINHOLE", "width": 64, "height": 48,
+               "params": [50, 50, 32, 24]}}, "motion": {}}}"#,
+            serde_json::to_string(&walk(3)).unwrap()
+        );
+        let mut request: LocalizeRequest = serde_json::from_str(&text).unwrap();
+        assert_eq!(request.check(), Ok(MethodId::Default));
+        request.motion.as_mut().unwrap()[1].t_us = 0;
+        assert!(matches!(request.check(), Err(RequestError::Motion(_))));
+        let unknown = text.replace("\"t_us\"", "\"time\"");
+        assert!(serde_json::from_str::<LocalizeRequest>(&unknown).is_err());
     }
 
     #[test]

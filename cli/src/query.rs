@@ -70,6 +70,48 @@ pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
     Ok(serde_json::to_value(prior)?)
 }
 
+/// Reads `--motion FILE.csv`: the phone's recent VIO trajectory, one sample a row under the
+/// header `t_us,x,y,z,qw,qx,qy,qz` (box-clock µs; camera position and orientation in the
+/// phone's odometry frame, y up as ARKit and ARCore give it), checked as the gateway checks it.
+pub fn read_motion_csv(path: &Path) -> anyhow::Result<serde_json::Value> {
+    #[derive(serde::Deserialize)]
+    struct Row {
+        t_us: u64,
+        x: f64,
+        y: f64,
+        z: f64,
+        qw: f64,
+        qx: f64,
+        qy: f64,
+        qz: f64,
+    }
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let mut motion = Vec::new();
+    for (line, row) in reader.deserialize::<Row>().enumerate() {
+        let r = row.with_context(|| {
+            format!(
+                "{} row {}: expected t_us,x,y,z,qw,qx,qy,qz",
+                path.display(),
+                line + 1
+            )
+        })?;
+        motion.push(evsbox_api::MotionSampleJson {
+            t_us: r.t_us,
+            position: [r.x, r.y, r.z],
+            orientation: [r.qw, r.qx, r.qy, r.qz],
+        });
+        if motion.len() > evsbox_api::request::MAX_MOTION_SAMPLES {
+            break;
+        }
+    }
+    evsbox_api::request::check_motion(&motion)
+        .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
+    Ok(serde_json::to_value(motion)?)
+}
+
 use evsbox_api::multipart::multipart_body;
 
 /// Where a query goes, and as whom.
@@ -91,6 +133,7 @@ pub fn query(
     timestamp: u64,
     method: Option<&str>,
     prior: Option<&serde_json::Value>,
+    motion: Option<&serde_json::Value>,
 ) -> anyhow::Result<(u16, serde_json::Value)> {
     let Gateway { url, trust, token } = *gateway;
     let bytes = std::fs::read(image).with_context(|| format!("reading {}", image.display()))?;
@@ -104,6 +147,9 @@ pub fn query(
     }
     if let Some(p) = prior {
         request["prior"] = p.clone();
+    }
+    if let Some(m) = motion {
+        request["motion"] = m.clone();
     }
     let (content_type, body) = multipart_body(&bytes, "query", &request);
     if url.starts_with("https://") {
@@ -209,6 +255,32 @@ mod tests {
         assert!(parse_camera("PINHOLE").is_err());
         assert!(parse_camera("PINHOLE:640.5,480,1").is_err());
         assert!(parse_camera("PINHOLE:a,b").is_err());
+    }
+
+    #[test]
+    fn a_motion_csv_becomes_the_request_array_or_says_which_row_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("vio.csv");
+        std::fs::write(
+            &path,
+            "t_us,x,y,z,qw,qx,qy,qz\n1000, 0.0, 1.4, 0.0, 1, 0, 0, 0\n51000,0.05,1.4,-0.02,1,0,0,0\n",
+        )
+        .unwrap();
+        let motion = read_motion_csv(&path).unwrap();
+        assert_eq!(motion.as_array().unwrap().len(), 2);
+        assert_eq!(motion[1]["t_us"], 51000);
+        assert_eq!(motion[1]["position"][2], -0.02);
+        std::fs::write(
+            &path,
+            "t_us,x,y,z,qw,qx,qy,qz\n1000,0,1.4,0,1,0,0,0\n500,0,1.4,0,1,0,0,0\n",
+        )
+        .unwrap();
+        let e = read_motion_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("motion[1].t_us"), "{e}");
+        std::fs::write(&path, "t_us,x,y,z,qw,qx,qy,qz\n1000,0,one,0,1,0,0,0\n").unwrap();
+        let e = format!("{:#}", read_motion_csv(&path).unwrap_err());
+        assert!(e.contains("row 1"), "{e}");
+        assert!(read_motion_csv(&dir.path().join("missing.csv")).is_err());
     }
 
     #[test]

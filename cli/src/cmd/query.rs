@@ -41,6 +41,10 @@ pub struct QueryArgs {
     /// X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]. An answer it rules out is refused (422).
     #[arg(long, value_name = "X,Y,Z,QW,QX,QY,QZ[,SIGMA_M,SIGMA_DEG]")]
     prior: Option<String>,
+    /// The phone's recent VIO trajectory, a CSV with the header t_us,x,y,z,qw,qx,qy,qz
+    /// (box-clock µs; odometry frame, y up as ARKit/ARCore): at most 200 rows over 10 s.
+    #[arg(long, value_name = "FILE.csv")]
+    motion: Option<PathBuf>,
 }
 
 impl QueryArgs {
@@ -51,6 +55,11 @@ impl QueryArgs {
             .prior
             .as_deref()
             .map(evsbox_cli::query::parse_prior)
+            .transpose()?;
+        let motion = self
+            .motion
+            .as_deref()
+            .map(evsbox_cli::query::read_motion_csv)
             .transpose()?;
         let trust = evsbox_tls::client::trust_of(self.ca.as_deref(), self.pin.as_deref())?;
         let gateway = evsbox_cli::query::Gateway {
@@ -65,6 +74,7 @@ impl QueryArgs {
             self.timestamp,
             self.method.map(|m| m.id().name()),
             prior.as_ref(),
+            motion.as_ref(),
         )?;
         println!("{}", serde_json::to_string_pretty(&answer)?);
         if status != 200 {
