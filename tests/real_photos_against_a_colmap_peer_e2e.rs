@@ -10,6 +10,9 @@
 //! below it, which is issue #20's goal), and a claimed accuracy that means something: the
 //! median of true error / claimed σ within 0.7–1.5 (measured 1.24).
 //!
+//! The same split imported as a dataset (`evsbox dataset import --query-every 4`) and scored
+//! by `evsbox eval` gives `evsbox localize`'s answers.
+//!
 //! The photos are research benchmark data and are not in the repository; where they are not
 //! present the test says so and checks nothing.
 
@@ -299,6 +302,55 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
     assert!(
         (median(from_kapture.clone()) - colmap_median).abs() < 1e-9,
         "the kapture map is the COLMAP map: {from_kapture:?}"
+    );
+
+    // The same split as a dataset (`evsbox dataset import`), scored by `evsbox eval`: the
+    // map built from the dataset's reference and the optimizer's joint step give the answers
+    // `evsbox localize` gave (the default method is joint), and the box's methods are said
+    // not to apply to photos without a recording.
+    let dataset = dir.path().join("dataset");
+    let imported = Command::new(bin("evsbox"))
+        .args(["dataset", "import", "--colmap"])
+        .arg(data.join("colmap"))
+        .arg("--images")
+        .arg(&images)
+        .args(["--query-every", "4", "--scene", "herz-jesu", "--out"])
+        .arg(&dataset)
+        .output()
+        .unwrap();
+    assert!(imported.status.success(), "{}", text(&imported));
+    let evaluated = Command::new(bin("evsbox"))
+        .arg("--config")
+        .arg(&config)
+        .args([
+            "eval",
+            "--json",
+            "--methods",
+            "static,direct,joint",
+            "--dataset",
+        ])
+        .arg(&dataset)
+        .output()
+        .unwrap();
+    assert!(evaluated.status.success(), "{}", text(&evaluated));
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&evaluated.stdout).unwrap();
+    let row = |method: &str| rows.iter().find(|r| r["method"] == method).unwrap();
+    for method in ["static", "joint"] {
+        assert_eq!(row(method)["localized"], 6, "{rows:?}");
+        assert!(row(method).get("not_applicable").is_none(), "{rows:?}");
+    }
+    assert!(row("direct")["not_applicable"].is_string(), "{rows:?}");
+    let ours_mean = ours.iter().map(|o| o.0).sum::<f64>() / ours.len() as f64;
+    let eval_mean = row("joint")["ape_m"].as_f64().unwrap();
+    eprintln!(
+        "evsbox eval on the imported dataset: joint {:.1} mm, static {:.1} mm (localize: {:.1} mm)",
+        eval_mean * 1e3,
+        row("static")["ape_m"].as_f64().unwrap() * 1e3,
+        ours_mean * 1e3
+    );
+    assert!(
+        (eval_mean - ours_mean).abs() < 1e-4,
+        "eval's joint mean {eval_mean} m, localize's {ours_mean} m"
     );
 
     // The peer, on the same split.

@@ -43,6 +43,10 @@ pub struct Row {
     pub localized: usize,
     /// Queries.
     pub queries: usize,
+    /// Why the method was not run on this session (it needs the box's recording, which an
+    /// imported photo dataset has none of).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub not_applicable: Option<String>,
 }
 
 /// Parses `--prior METRES,DEGREES` (both > 0).
@@ -99,7 +103,12 @@ pub fn evaluate(
                 &reference.join("poses.csv"),
                 None,
                 &out,
-                &Default::default(),
+                // The configured feature budget for the map as for the queries: ORB maps are
+                // extracted on every core by the builder, at its own `max_features`.
+                &evsbox_static_map::build::BuildOptions {
+                    max_features: *max_features,
+                    ..Default::default()
+                },
                 Some(&mut *chosen.extractor),
             )
             .context("building the static map from the reference images (or pass --map)")?;
@@ -111,15 +120,34 @@ pub fn evaluate(
     let static_layer = LayerPoints::from_static_map(&mapped, &localize_settings.retrieval)
         .with_context(|| format!("{}: the map has no descriptors", map_path.display()))?;
     let kind = static_layer.descriptors.kind;
-    let calibration_dir = dataset.join(&manifest.calibration);
-    let calibration = evsbox_depth::load_calibration(&calibration_dir)?;
+    // A session without a box recording (photos only, `evsbox dataset import`) has no
+    // dynamic layer: static and joint run on the map alone, the box's methods do not apply.
+    let recorded = |dir: &Path| dir.join("events.raw").is_file();
+    let calibration = if manifest
+        .sessions
+        .iter()
+        .any(|s| recorded(&dataset.join(&s.dir)))
+    {
+        Some(evsbox_depth::load_calibration(
+            &dataset.join(&manifest.calibration),
+        )?)
+    } else {
+        None
+    };
     let mut rows = Vec::new();
     for session in &manifest.sessions {
         let dir = dataset.join(&session.dir);
         let mut frames: Vec<(u64, Vec<DynamicFeature>)> = Vec::new();
-        evaluate_session_collecting(&session.name, &dir, &calibration, settings, &mut |t, f| {
-            frames.push((t, f.to_vec()))
-        })?;
+        let calibration = calibration.as_ref().filter(|_| recorded(&dir));
+        if let Some(calibration) = calibration {
+            evaluate_session_collecting(
+                &session.name,
+                &dir,
+                calibration,
+                settings,
+                &mut |t, f| frames.push((t, f.to_vec())),
+            )?;
+        }
         // The mapserver's own layers, so that the query sees what the daemon would serve.
         let mut dynamic_map = DynamicMap::new(
             DynamicMapConfig {
@@ -139,6 +167,19 @@ pub fn evaluate(
         let camera = crate::map::pinhole_of(&colmap, &camera_path)?;
         let queries = read_poses(&phone.join("queries.csv"))?;
         for &method in methods {
+            if calibration.is_none() && matches!(method, Method::Direct | Method::Cvpo) {
+                rows.push(Row {
+                    scene: manifest.scene.clone(),
+                    session: session.name.clone(),
+                    method: method.id().name().into(),
+                    ape_m: None,
+                    aoe_deg: None,
+                    localized: 0,
+                    queries: queries.len(),
+                    not_applicable: Some("no box recording in this session".into()),
+                });
+                continue;
+            }
             let (mut ape, mut aoe, mut localized) = (0.0, 0.0, 0usize);
             for query in &queries {
                 let t = query.timestamp_us.unwrap_or(0);
@@ -215,6 +256,7 @@ pub fn evaluate(
                 aoe_deg: (localized > 0).then(|| aoe / localized as f64),
                 localized,
                 queries: queries.len(),
+                not_applicable: None,
             });
         }
     }
@@ -321,6 +363,13 @@ pub fn render(rows: &[Row]) -> String {
     for r in rows {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
+        if let Some(why) = &r.not_applicable {
+            s.push_str(&format!(
+                "{:<10} {:<9} {:<8} n/a ({why})\n",
+                r.scene, r.session, r.method
+            ));
+            continue;
+        }
         s.push_str(&format!(
             "{:<10} {:<9} {:<8} {:>7}  {:>7}  {}/{}\n",
             r.scene,

@@ -5,6 +5,7 @@
 #![warn(missing_docs)]
 
 pub mod calibrate;
+pub mod dataset_import;
 pub mod eval;
 pub mod eval_localization;
 pub mod events;

@@ -66,6 +66,9 @@ enum Command {
     /// Static maps: import a COLMAP model, build from posed images, show, export.
     #[command(subcommand)]
     Map(cmd::map::MapCommand),
+    /// Datasets from posed photos (COLMAP, transforms.json, kapture), for `evsbox eval`.
+    #[command(subcommand)]
+    Dataset(cmd::dataset::DatasetCommand),
     /// Event files (RAW EVT 2.0/2.1/3.0, DAT): stats, CSV export, conversion, rendering.
     #[command(subcommand)]
     Events(cmd::events::EventsCommand),
@@ -113,6 +116,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => args.run(&ctx),
         Command::Models(command) => command.run(&ctx),
         Command::Map(command) => command.run(&ctx),
+        Command::Dataset(command) => command.run(&ctx),
         Command::Events(command) => command.run(&ctx),
     }
 }

@@ -106,16 +106,9 @@ pub fn build_map_with(
     build_posed(images, &posed, out, options, extractor)
 }
 
-/// `evsbox map build --colmap DIR --images DIR --out MAP`: a map from a COLMAP model's posed
-/// images (its cameras and poses; its points, if any, are not used: the map is triangulated
-/// again with our features), as photogrammetry tools and surveys export them.
-pub fn build_map_from_colmap(
-    colmap_dir: &Path,
-    images: &Path,
-    out: &Path,
-    options: &BuildOptions,
-    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
-) -> anyhow::Result<(BuildReport, MapInfo)> {
+/// The posed images of a COLMAP model (cameras and poses; points, if any, are not read):
+/// (image name, camera, world-from-camera), at least two.
+pub fn read_colmap_posed(colmap_dir: &Path) -> anyhow::Result<Vec<PosedFile>> {
     let model = colmap::read_model(colmap_dir)?;
     let mut posed = Vec::with_capacity(model.images.len());
     for image in &model.images {
@@ -152,6 +145,20 @@ pub fn build_map_from_colmap(
             posed.len()
         );
     }
+    Ok(posed)
+}
+
+/// `evsbox map build --colmap DIR --images DIR --out MAP`: a map from a COLMAP model's posed
+/// images (its cameras and poses; its points, if any, are not used: the map is triangulated
+/// again with our features), as photogrammetry tools and surveys export them.
+pub fn build_map_from_colmap(
+    colmap_dir: &Path,
+    images: &Path,
+    out: &Path,
+    options: &BuildOptions,
+    extractor: Option<&mut dyn evsbox_vision::features::FeatureExtractor>,
+) -> anyhow::Result<(BuildReport, MapInfo)> {
+    let posed = read_colmap_posed(colmap_dir)?;
     build_posed(images, &posed, out, options, extractor)
 }
 

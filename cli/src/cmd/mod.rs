@@ -6,6 +6,7 @@
 //! `process::exit` (codes are returned so that destructors run and output is flushed).
 
 pub mod calibrate;
+pub mod dataset;
 pub mod eval;
 pub mod events;
 pub mod localize;
