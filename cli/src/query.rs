@@ -90,7 +90,13 @@ pub fn read_motion_csv(path: &Path) -> anyhow::Result<serde_json::Value> {
         .from_path(path)
         .with_context(|| format!("reading {}", path.display()))?;
     let mut motion = Vec::new();
+    let mut rows = 0;
     for (line, row) in reader.deserialize::<Row>().enumerate() {
+        rows += 1;
+        // Past the API's limit only the count matters (the check below names it).
+        if motion.len() == evsbox_api::request::MAX_MOTION_SAMPLES {
+            continue;
+        }
         let r = row.with_context(|| {
             format!(
                 "{} row {}: expected t_us,x,y,z,qw,qx,qy,qz",
@@ -103,9 +109,13 @@ pub fn read_motion_csv(path: &Path) -> anyhow::Result<serde_json::Value> {
             position: [r.x, r.y, r.z],
             orientation: [r.qw, r.qx, r.qy, r.qz],
         });
-        if motion.len() > evsbox_api::request::MAX_MOTION_SAMPLES {
-            break;
-        }
+    }
+    if rows > motion.len() {
+        bail!(
+            "{}: {rows} samples; the phone API takes at most {} (10 s at 20 Hz)",
+            path.display(),
+            evsbox_api::request::MAX_MOTION_SAMPLES
+        );
     }
     evsbox_api::request::check_motion(&motion)
         .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
@@ -281,6 +291,12 @@ mod tests {
         let e = format!("{:#}", read_motion_csv(&path).unwrap_err());
         assert!(e.contains("row 1"), "{e}");
         assert!(read_motion_csv(&dir.path().join("missing.csv")).is_err());
+        let long: String = (0..250)
+            .map(|i| format!("{},0,1.4,0,1,0,0,0\n", 1000 + i * 20_000))
+            .collect();
+        std::fs::write(&path, format!("t_us,x,y,z,qw,qx,qy,qz\n{long}")).unwrap();
+        let e = read_motion_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("250 samples"), "{e}");
     }
 
     #[test]

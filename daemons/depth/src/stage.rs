@@ -270,7 +270,8 @@ impl DepthStage {
         }
         match self.last_pair {
             // The stream went on past frames this stage never got: shed by the queue.
-            Some(last) if header.frame_id > last + 1 => {
+            // (Frame ids come from another process: saturating, never an overflow.)
+            Some(last) if header.frame_id > last.saturating_add(1) => {
                 self.remember_lost(last + 1..header.frame_id)
             }
             // The source restarted (a replay from frame 0, a capture restart): old ids mean
@@ -292,7 +293,7 @@ impl DepthStage {
         });
         while self.pairs.len() > HELD_PAIRS {
             if let Some(old) = self.pairs.pop_front() {
-                self.remember_lost(old.frame_id..old.frame_id + 1);
+                self.remember_lost(old.frame_id..old.frame_id.saturating_add(1));
             }
         }
         Ok(())
@@ -323,10 +324,9 @@ impl DepthStage {
         let index = index - older;
         let pair = &self.pairs[index];
         // The RGB change against the frame before, when it is still held at the same size.
-        let previous = index
-            .checked_sub(1)
-            .map(|i| &self.pairs[i])
-            .filter(|p| p.frame_id + 1 == pair.frame_id && p.gray.len() == pair.gray.len());
+        let previous = index.checked_sub(1).map(|i| &self.pairs[i]).filter(|p| {
+            p.frame_id.checked_add(1) == Some(pair.frame_id) && p.gray.len() == pair.gray.len()
+        });
         let (ew, eh) = (
             pair.event_camera.width as usize,
             pair.event_camera.height as usize,
@@ -625,7 +625,7 @@ mod tests {
         }
         let mut header = FramePairHeader::zeroed();
         header.frame_id = frame;
-        header.window_end_us = frame * 33_333;
+        header.window_end_us = frame.wrapping_mul(33_333);
         let mut payload = Vec::new();
         let (w, h) = (w as u32, h as u32);
         assert!(header.push_plane(
@@ -775,6 +775,12 @@ mod tests {
             stage.on_tracks(&tracks(burst + 50, whole)),
             Err(StageError::NoPair(_))
         ));
+        // Ids at the very top of the range (another process's numbers) never overflow.
+        for id in [u64::MAX - 1, u64::MAX] {
+            let (h, p) = pair(id, PixelFormat::Rgb8, (100, 60, 120, 120));
+            stage.on_pair(&h, &p).unwrap();
+            stage.on_tracks(&tracks(id, whole)).unwrap();
+        }
         // A source restarting from frame 0 is not a gap, and nothing old is matched.
         let (h, p) = pair(0, PixelFormat::Rgb8, (100, 60, 120, 120));
         stage.on_pair(&h, &p).unwrap();
