@@ -346,6 +346,83 @@ impl Drop for Domain {
     }
 }
 
+/// Starts `domain`'s mapserver (serving `map`, state under `dir`) and optimizer (ORB queries)
+/// and waits until both are alive: where the optimizer's own tests start.
+pub fn start_mapserver_and_optimizer(
+    domain: &mut Domain,
+    dir: &std::path::Path,
+    map: &std::path::Path,
+) {
+    let shm = dir.join("shm");
+    std::fs::create_dir_all(&shm).expect("shm dir");
+    let config = domain.config_file(
+        "optimizer.toml",
+        &format!(
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n",
+            map.display().to_string(),
+            shm.display().to_string(),
+            dir.join("state").display().to_string(),
+        ),
+    );
+    let config = config.to_str().expect("config path");
+    domain.spawn_daemon("mapserver", &["--config", config]);
+    domain.spawn_daemon("optimizer", &["--config", config]);
+    assert!(wait_until(PATIENCE, || {
+        domain.status_of("mapserver")["alive"] == true
+            && domain.status_of("optimizer")["alive"] == true
+    }));
+}
+
+/// A client of the optimizer's localize service over iceoryx2, as the gateway is one.
+pub struct OptimizerClient {
+    client: evsbox_runtime::rpc::LocalizeClient,
+    notifier: iceoryx2::port::notifier::Notifier<iceoryx2::service::ipc::Service>,
+    _service: evsbox_runtime::rpc::LocalizeService,
+}
+
+impl OptimizerClient {
+    /// A client on `node` (whose process has `EVSBOX_DOMAIN` set to the daemons' domain).
+    pub fn open(node: &iceoryx2::node::Node<iceoryx2::service::ipc::Service>) -> Self {
+        let service = evsbox_runtime::rpc::open_localize(node).expect("localize service");
+        let client = evsbox_runtime::rpc::localize_client(&service).expect("localize client");
+        let notifier = evsbox_runtime::rpc::open_wakeup(node, &evsbox_schemas::services::LOCALIZE)
+            .expect("localize wake-up")
+            .notifier_builder()
+            .create()
+            .expect("localize notifier");
+        Self {
+            client,
+            notifier,
+            _service: service,
+        }
+    }
+
+    /// Sends one request and waits for its reply; panics when none comes within
+    /// [`PATIENCE`] (the optimizer hung or died: its status says which).
+    pub fn ask(
+        &self,
+        header: evsbox_schemas::gateway_to_optimizer::LocalizeRequestHeader,
+        pixels: &[u8],
+    ) -> evsbox_schemas::gateway_to_optimizer::LocalizeReply {
+        let request = self
+            .client
+            .loan_slice_uninit(pixels.len())
+            .expect("loan a request");
+        let mut request = request.write_from_slice(pixels);
+        *request.user_header_mut() = header;
+        let pending = request.send().expect("send a request");
+        let _ = self.notifier.notify();
+        let deadline = Instant::now() + PATIENCE;
+        while Instant::now() < deadline {
+            if let Ok(Some(response)) = pending.receive() {
+                return *response.payload();
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        panic!("no reply from the optimizer within {PATIENCE:?}");
+    }
+}
+
 /// Metric `name` of a status entry (0 when absent).
 pub fn metric(status: &serde_json::Value, name: &str) -> f64 {
     status["metrics"][name].as_f64().unwrap_or(0.0)

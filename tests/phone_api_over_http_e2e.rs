@@ -129,6 +129,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     // The phone-like client binary, against ground truth.
     let camera_arg = camera_arg(&colmap);
     let (mut localized, mut refused, mut errors) = (0, 0, Vec::new());
+    let mut placed = None;
     for q in &queries {
         let output = std::process::Command::new(bin("evsbox"))
             .args([
@@ -148,6 +149,7 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
         let answer: Value = serde_json::from_slice(&output.stdout).unwrap();
         if output.status.success() {
             localized += 1;
+            placed.get_or_insert(q);
             let p: Vec<f64> = answer["pose"]["position"]
                 .as_array()
                 .unwrap()
@@ -171,6 +173,43 @@ fn phones_localize_over_http_and_bad_requests_get_their_errors() {
     eprintln!("{localized}/{} localized over HTTP, mean position error {mean:.3} m ({refused} not localized)", queries.len());
     assert!(localized * 2 >= queries.len());
     assert!(mean < 0.3, "{mean}");
+
+    // A query with its VIO path (`--motion`): the gateway carries it to the optimizer, whose
+    // answer says which tracked person holds the phone — here nobody, as no perception daemon
+    // runs, and the reason says so.
+    let placed = placed.expect("a query was placed");
+    let vio = dir.path().join("vio.csv");
+    let t0 = placed.timestamp_us.unwrap_or(0).saturating_sub(3_000_000);
+    let rows: String = (0..30)
+        .map(|i| {
+            format!(
+                "{},{},1.4,{},1,0,0,0\n",
+                t0 + i * 100_000,
+                i as f64 * 0.1,
+                -(i as f64) * 0.05
+            )
+        })
+        .collect();
+    std::fs::write(&vio, format!("t_us,x,y,z,qw,qx,qy,qz\n{rows}")).unwrap();
+    let output = std::process::Command::new(bin("evsbox"))
+        .args(["query", "--url", &client.base, "--token", &token])
+        .args(["--camera", &camera_arg, "--motion"])
+        .arg(&vio)
+        .arg("--image")
+        .arg(phone.join(&placed.name))
+        .args(["--timestamp", &placed.timestamp_us.unwrap_or(0).to_string()])
+        .output()
+        .unwrap();
+    let answer: Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(output.status.success(), "{answer}");
+    assert_eq!(answer["holder"]["status"], "refused", "{answer}");
+    assert!(
+        answer["holder"]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("no track covers"),
+        "{answer}"
+    );
 
     // A prior 3 m from where the phone is: the gateway passes it on and the answer is refused
     // with the disagreement, over HTTP and through the client's --prior.

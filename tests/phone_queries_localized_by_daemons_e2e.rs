@@ -3,13 +3,13 @@
 //! the pose in the map frame and its accuracy; unusable requests get InvalidRequest with the
 //! reason and the optimizer keeps serving the next one.
 
-use std::time::{Duration, Instant};
-
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
-use evsbox_e2e::{metric, shared_office_with_map, wait_until, Domain, PATIENCE};
+use evsbox_e2e::{
+    metric, shared_office_with_map, start_mapserver_and_optimizer, wait_until, Domain,
+    OptimizerClient, PATIENCE,
+};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::create_node;
-use evsbox_runtime::rpc;
 use evsbox_schemas::prelude::*;
 use evsbox_static_map::build::load_rgb;
 use evsbox_vision::features::rgb_to_gray;
@@ -19,49 +19,12 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
     let dir = tempfile::tempdir().unwrap();
     let (dataset, map) = shared_office_with_map(4.0);
-    let shm = dir.path().join("shm");
-    std::fs::create_dir_all(&shm).unwrap();
     let mut domain = Domain::new("localize");
-    let config = domain.config_file(
-        "localize.toml",
-        &format!(
-            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n",
-            map.display().to_string(),
-            shm.display().to_string(),
-            dir.path().join("state").display().to_string(),
-        ),
-    );
-    let config_arg = config.to_str().unwrap();
-    domain.spawn_daemon("mapserver", &["--config", config_arg]);
-    domain.spawn_daemon("optimizer", &["--config", config_arg]);
-    assert!(wait_until(PATIENCE, || {
-        domain.status_of("mapserver")["alive"] == true
-            && domain.status_of("optimizer")["alive"] == true
-    }));
+    start_mapserver_and_optimizer(&mut domain, dir.path(), &map);
     std::env::set_var("EVSBOX_DOMAIN", &domain.name);
     let node = create_node(&EvsboxConfig::defaults().unwrap(), "e2e-phone").unwrap();
-    let service = rpc::open_localize(&node).unwrap();
-    let client = rpc::localize_client(&service).unwrap();
-    let notifier = rpc::open_wakeup(&node, &LOCALIZE)
-        .unwrap()
-        .notifier_builder()
-        .create()
-        .unwrap();
-    let ask = |header: LocalizeRequestHeader, pixels: &[u8]| -> LocalizeReply {
-        let request = client.loan_slice_uninit(pixels.len()).unwrap();
-        let mut request = request.write_from_slice(pixels);
-        *request.user_header_mut() = header;
-        let pending = request.send().unwrap();
-        let _ = notifier.notify();
-        let deadline = Instant::now() + PATIENCE;
-        while Instant::now() < deadline {
-            if let Ok(Some(response)) = pending.receive() {
-                return *response.payload();
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        panic!("no reply: {:?}", domain.status_of("optimizer"));
-    };
+    let optimizer = OptimizerClient::open(&node);
+    let ask = |header: LocalizeRequestHeader, pixels: &[u8]| optimizer.ask(header, pixels);
 
     let phone = dataset.join("sessions/week1/phone");
     let colmap: ColmapCamera =

@@ -22,6 +22,35 @@ pub struct LocalizeAnswer {
     pub timings_ms: TimingsJson,
     /// The optimizer's note on the method (which won, and why).
     pub method_note: String,
+    /// Which tracked person holds the phone, when the request carried its `motion`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub holder: Option<HolderJson>,
+}
+
+/// The box's answer to "which of the people I track holds this phone" (issue #22), from the
+/// request's motion and the box's tracks: the track, or why none.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+pub struct HolderJson {
+    /// `associated` or `refused`.
+    pub status: String,
+    /// The track, when associated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_id: Option<u64>,
+    /// Yaw of the phone's odometry frame in the map, deg, when associated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub odometry_yaw_deg: Option<f64>,
+    /// One σ of that yaw, deg.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub odometry_yaw_sigma_deg: Option<f64>,
+    /// RMS of the fit of the phone's path to the track's, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_m: Option<f64>,
+    /// The track's floor position (map x, y) at the query time, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floor_position: Option<[f64; 2]>,
+    /// Why no track was associated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }
 
 /// A pose in the map frame.
@@ -147,6 +176,7 @@ mod tests {
                 optimizer: 4.0,
             },
             method_note: "static".into(),
+            holder: None,
         };
         let json = serde_json::to_value(&answer).unwrap();
         assert_eq!(json["inliers"]["static"], 40);

@@ -15,5 +15,5 @@ pub mod multipart;
 pub mod request;
 pub mod tokens;
 
-pub use answer::{ErrorAnswer, LocalizeAnswer};
+pub use answer::{ErrorAnswer, HolderJson, LocalizeAnswer};
 pub use request::{CameraJson, LocalizeRequest, MotionSampleJson, PriorJson};

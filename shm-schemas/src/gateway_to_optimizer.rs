@@ -97,6 +97,41 @@ pub struct PosePrior {
     pub sigma_orientation_deg: f64,
 }
 
+/// The most motion samples a request carries (the phone API's limit).
+pub const MAX_MOTION_SAMPLES: usize = 200;
+
+/// One sample of the phone's VIO trajectory, in its odometry frame (gravity-aligned, y up,
+/// as ARKit and ARCore give it).
+#[derive(Clone, Copy, Debug, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct MotionSample {
+    /// Time on the box clock, µs.
+    pub t_us: u64,
+    /// Camera position, m.
+    pub position: [f64; 3],
+    /// Camera orientation (w, x, y, z).
+    pub orientation: [f64; 4],
+}
+
+/// The phone's recent trajectory (issue #22), oldest first; `count` 0 when none was sent.
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct PhoneMotion {
+    /// Samples in use.
+    pub count: u32,
+    /// Padding; zero.
+    pub reserved: u32,
+    /// The samples.
+    pub samples: [MotionSample; MAX_MOTION_SAMPLES],
+}
+
+impl PhoneMotion {
+    /// The samples in use (at most [`MAX_MOTION_SAMPLES`], whatever `count` says).
+    pub fn samples(&self) -> &[MotionSample] {
+        &self.samples[..(self.count as usize).min(MAX_MOTION_SAMPLES)]
+    }
+}
+
 /// Request user header; the payload is `width * height` gray bytes, row-major.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
@@ -117,6 +152,8 @@ pub struct LocalizeRequestHeader {
     pub reserved: u32,
     /// Client's request id, echoed (e.g. a UUID).
     pub client_id: FixedStr<64>,
+    /// The phone's recent VIO trajectory, when it sent one.
+    pub motion: PhoneMotion,
 }
 
 /// Outcome of a localization.
@@ -181,4 +218,40 @@ pub struct LocalizeReply {
     pub timings_ms: [f32; 8],
     /// Why it failed or why the winner won, in words.
     pub reason: FixedStr<128>,
+    /// Which tracked person holds the phone, when the request carried its motion.
+    pub holder: HolderReply,
+}
+
+/// Outcome of the holder association ([`HolderReply::status`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum HolderStatus {
+    /// The request carried no motion.
+    NotAsked = 0,
+    /// `track_id` holds the phone.
+    Associated = 1,
+    /// No track was associated; `reason` says why.
+    Refused = 2,
+}
+
+/// Which tracked person holds the phone, from the phone's motion and the box's tracks.
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct HolderReply {
+    /// [`HolderStatus`] as u32.
+    pub status: u32,
+    /// Padding; zero.
+    pub reserved: u32,
+    /// The associated track.
+    pub track_id: u64,
+    /// Yaw of the phone's odometry frame in the map, rad.
+    pub yaw_rad: f64,
+    /// σ of that yaw, rad.
+    pub yaw_sigma_rad: f64,
+    /// RMS of the fit's residuals, m.
+    pub residual_m: f64,
+    /// The track's floor position at the query time, map x, y, m.
+    pub floor: [f64; 2],
+    /// Why no track was associated, in words.
+    pub reason: FixedStr<160>,
 }

@@ -32,6 +32,8 @@ pub enum MessageKind {
     Heartbeat = 10,
     /// [`crate::optimizer_to_mapserver::MapVersionChanged`]
     MapVersionChanged = 11,
+    /// [`crate::optimizer_to_mapserver::TrackFloorsHeader`]
+    TrackFloors = 12,
 }
 
 /// First field of every message.
@@ -183,6 +185,7 @@ impl_message! {
     crate::optimizer_to_mapserver::MapSnapshotRequest => MapSnapshotRequest,
     crate::optimizer_to_mapserver::MapSnapshotDescriptor => MapSnapshotReply,
     crate::optimizer_to_mapserver::MapVersionChanged => MapVersionChanged,
+    crate::optimizer_to_mapserver::TrackFloorsHeader => TrackFloors,
     crate::gateway_to_optimizer::LocalizeRequestHeader => LocalizeRequest,
     crate::gateway_to_optimizer::LocalizeReply => LocalizeReply,
     crate::daemons_to_monitor::Heartbeat => Heartbeat,

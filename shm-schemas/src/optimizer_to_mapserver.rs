@@ -1,5 +1,6 @@
-//! optimizer → mapserver (request-response): "global map at time t", and the map-version
-//! notices the mapserver publishes.
+//! optimizer → mapserver (request-response): "global map at time t", and what the mapserver
+//! publishes for the optimizer: map-version notices and the floor positions of the tracked
+//! people (which of them holds a querying phone, issue #22).
 //!
 //! The static map is not copied: it lives in a memory-mapped file that readers map read-only;
 //! the reply names it and its version. Dynamic and scene-update points come back as the
@@ -109,6 +110,35 @@ pub struct MapVersionChanged {
     pub static_map_version: u64,
     /// Dynamic layers version now served.
     pub dynamic_version: u64,
+}
+
+/// Header of the tracked people's floor positions at one frame; the payload is a slice of
+/// [`TrackFloor`].
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[repr(C)]
+pub struct TrackFloorsHeader {
+    /// Kind [`crate::message_header::MessageKind::TrackFloors`].
+    pub header: MessageHeader,
+    /// Frame they come from.
+    pub frame_id: u64,
+    /// Observation time on the box clock, µs.
+    pub t_us: u64,
+    /// Tracks in the payload.
+    pub count: u32,
+    /// Padding; zero.
+    pub reserved: u32,
+}
+
+/// Where one tracked person stood on the floor at a frame, in the map frame.
+#[derive(Clone, Copy, Debug, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct TrackFloor {
+    /// The tracker's id.
+    pub track_id: u64,
+    /// Floor position (map x, y), m.
+    pub floor: [f64; 2],
+    /// One σ of the position per axis, m.
+    pub sigma_m: f64,
 }
 
 impl Default for MapPoint {

@@ -10,7 +10,8 @@ use crate::daemons_to_monitor::Heartbeat;
 use crate::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
 use crate::gateway_to_optimizer::{LocalizeReply, LocalizeRequestHeader, MAX_QUERY_PIXELS};
 use crate::optimizer_to_mapserver::{
-    MapPoint, MapSnapshotDescriptor, MapSnapshotRequest, MapVersionChanged,
+    MapPoint, MapSnapshotDescriptor, MapSnapshotRequest, MapVersionChanged, TrackFloor,
+    TrackFloorsHeader,
 };
 use crate::preprocess_to_tracker::FramePairHeader;
 use crate::tracker_to_depth::Tracks;
@@ -205,6 +206,23 @@ pub const MAP_VERSION: PubSubSpec = PubSubSpec {
     safe_overflow: true,
 };
 
+/// mapserver → optimizer: the tracked people's floor positions, one sample a frame. The
+/// optimizer reads them only when a query comes, so its queue is the history: 320 samples,
+/// over 10 s at 30 Hz, the longest phone trajectory the API takes; older ones are overwritten.
+pub const TRACK_FLOORS: PubSubSpec = PubSubSpec {
+    name: "evsbox/mapserver/track-floors",
+    header_bytes: size_of::<TrackFloorsHeader>(),
+    element_bytes: size_of::<TrackFloor>(),
+    max_elements: crate::tracker_to_depth::MAX_TRACKS,
+    max_publishers: 2,
+    max_subscribers: 2,
+    subscriber_buffer: 320,
+    subscriber_borrowed: 2,
+    history: 0,
+    publisher_loans: 2,
+    safe_overflow: true,
+};
+
 /// every daemon → monitors: heartbeats.
 pub const HEARTBEATS: PubSubSpec = PubSubSpec {
     name: "evsbox/health/heartbeat",
@@ -257,13 +275,14 @@ pub const DAEMONS: [&str; 7] = [
 ];
 
 /// All publish-subscribe services.
-pub const ALL_PUB_SUB: [PubSubSpec; 7] = [
+pub const ALL_PUB_SUB: [PubSubSpec; 8] = [
     EVENTS,
     RGB_FRAMES,
     FRAME_PAIRS,
     TRACKS,
     DYNAMIC_FEATURES,
     MAP_VERSION,
+    TRACK_FLOORS,
     HEARTBEATS,
 ];
 

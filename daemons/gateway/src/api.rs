@@ -26,8 +26,8 @@ use evsbox_schemas::gateway_to_optimizer::{
 };
 
 use evsbox_api::answer::{
-    AccuracyJson, ErrorAnswer, ErrorBody, Health, InliersJson, LocalizeAnswer, MapInfo, PoseJson,
-    StreamErrorAnswer, TimingsJson,
+    AccuracyJson, ErrorAnswer, ErrorBody, Health, HolderJson, InliersJson, LocalizeAnswer, MapInfo,
+    PoseJson, StreamErrorAnswer, TimingsJson,
 };
 use evsbox_api::request::LocalizeRequest;
 use evsbox_api::tokens::TokenCache;
@@ -588,6 +588,16 @@ async fn answer_query(
         header.prior.sigma_orientation_deg = prior.orientation_sigma_deg.unwrap_or(0.0);
     }
     header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
+    // Checked above (at most MAX_MOTION_SAMPLES, finite, increasing), so it fits.
+    if let Some(motion) = &request.motion {
+        let n = motion.len().min(header.motion.samples.len());
+        for (wire, sample) in header.motion.samples.iter_mut().zip(&motion[..n]) {
+            wire.t_us = sample.t_us;
+            wire.position = sample.position;
+            wire.orientation = sample.orientation;
+        }
+        header.motion.count = n as u32;
+    }
     let (tx, rx) = oneshot::channel();
     state
         .jobs
@@ -644,6 +654,7 @@ async fn answer_query(
                 optimizer: reply.timings_ms[0] as f64,
             },
             method_note: reason,
+            holder: holder_json(&reply.holder),
         })),
         s if s == LocalizeStatus::NotLocalized as u32 => Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -655,6 +666,32 @@ async fn answer_query(
             ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "map_unavailable", &reason)
                 .retry_after(5),
         ),
+    }
+}
+
+/// The reply's holder association as the API's JSON; None when the request sent no motion.
+fn holder_json(holder: &evsbox_schemas::gateway_to_optimizer::HolderReply) -> Option<HolderJson> {
+    use evsbox_schemas::gateway_to_optimizer::HolderStatus;
+    match holder.status {
+        s if s == HolderStatus::Associated as u32 => Some(HolderJson {
+            status: "associated".into(),
+            track_id: Some(holder.track_id),
+            odometry_yaw_deg: Some(holder.yaw_rad.to_degrees()),
+            odometry_yaw_sigma_deg: Some(holder.yaw_sigma_rad.to_degrees()),
+            residual_m: Some(holder.residual_m),
+            floor_position: Some(holder.floor),
+            reason: None,
+        }),
+        s if s == HolderStatus::Refused as u32 => Some(HolderJson {
+            status: "refused".into(),
+            track_id: None,
+            odometry_yaw_deg: None,
+            odometry_yaw_sigma_deg: None,
+            residual_m: None,
+            floor_position: None,
+            reason: Some(holder.reason.as_str().to_string()),
+        }),
+        _ => None,
     }
 }
 

@@ -90,6 +90,27 @@ fn the_validator_refuses_answers_that_break_the_document() {
         schema_errors(&doc, localization, &answer, "a whole answer"),
         Vec::<String>::new()
     );
+    // The holder, as the gateway writes it (`holder_json`): associated, or refused with why.
+    for holder in [
+        json!({"status": "associated", "track_id": 41, "odometry_yaw_deg": 40.0,
+               "odometry_yaw_sigma_deg": 0.3, "residual_m": 0.02, "floor_position": [4.6, 2.7]}),
+        json!({"status": "refused", "reason": "no track covers the phone's trajectory (0 tracks in view)"}),
+    ] {
+        let mut with_holder = answer.clone();
+        with_holder["holder"] = holder;
+        assert_eq!(
+            schema_errors(
+                &doc,
+                localization,
+                &with_holder,
+                "an answer with its holder"
+            ),
+            Vec::<String>::new()
+        );
+    }
+    let mut unknown_holder = answer.clone();
+    unknown_holder["holder"] = json!({"status": "maybe"});
+    assert!(!schema_errors(&doc, localization, &unknown_holder, "a holder status").is_empty());
     let mut no_pose = answer.clone();
     no_pose.as_object_mut().unwrap().remove("pose");
     assert!(!schema_errors(&doc, localization, &no_pose, "no pose").is_empty());

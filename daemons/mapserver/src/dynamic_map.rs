@@ -15,7 +15,7 @@ use bytemuck::{Pod, Zeroable};
 use serde::Deserialize;
 
 use evsbox_schemas::depth_to_mapserver::{DynamicFeature, MAX_DESCRIPTOR_BYTES};
-use evsbox_schemas::optimizer_to_mapserver::{MapLayer, MapPoint};
+use evsbox_schemas::optimizer_to_mapserver::{MapLayer, MapPoint, TrackFloor};
 
 /// Knobs of the dynamic layers (`[mapserver]` keys).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -552,9 +552,73 @@ impl DynamicMap {
 const STATE_MAGIC: &[u8; 8] = b"EVSDYN\r\n";
 const STATE_VERSION: u32 = 1;
 
+/// Where each tracked person of one frame stands on the floor, from that frame's dynamic
+/// features: the median x and y of the track's features (they lie on the person, at the box's
+/// depth for it), with the median of their horizontal σ — the features of one box share its
+/// depth, so their errors do not average out. Features with non-finite numbers are skipped;
+/// at most [`evsbox_schemas::tracker_to_depth::MAX_TRACKS`] tracks, in id order.
+pub fn track_floors(features: &[DynamicFeature]) -> Vec<TrackFloor> {
+    /// A track's feature x, y and horizontal σ values.
+    #[derive(Default)]
+    struct Values(Vec<f64>, Vec<f64>, Vec<f64>);
+    let mut by_track: std::collections::BTreeMap<u64, Values> = std::collections::BTreeMap::new();
+    for f in features {
+        let [x, y, _] = f.position;
+        let sigma = (((f.covariance[0] + f.covariance[3]) / 2.0) as f64).sqrt();
+        if !(x.is_finite() && y.is_finite() && sigma.is_finite()) {
+            continue;
+        }
+        let entry = by_track.entry(f.track_id).or_default();
+        entry.0.push(x);
+        entry.1.push(y);
+        entry.2.push(sigma);
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    by_track
+        .into_iter()
+        .take(evsbox_schemas::tracker_to_depth::MAX_TRACKS)
+        .map(|(track_id, Values(xs, ys, sigmas))| TrackFloor {
+            track_id,
+            floor: [median(xs), median(ys)],
+            // A floor position is never known better than a few centimetres: the person's
+            // own width and sway.
+            sigma_m: median(sigmas).max(0.05),
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_track_stands_at_the_median_of_its_features() {
+        let feature = |track_id: u64, x: f64, y: f64, variance: f32| DynamicFeature {
+            track_id,
+            position: [x, y, 1.0],
+            covariance: [variance, 0.0, 0.0, variance, 0.0, 1.0],
+            ..DynamicFeature::default()
+        };
+        let mut features = vec![
+            feature(4, 1.0, 2.0, 0.04),
+            feature(4, 1.2, 2.1, 0.04),
+            feature(4, 9.0, 9.0, 0.04), // an outlier does not move the median
+            feature(2, -3.0, 0.5, 0.0001),
+            feature(2, f64::NAN, 0.5, 0.0001),
+            feature(4, 5.0, 5.0, 0.04),
+        ];
+        features[5].covariance[0] = f32::INFINITY; // skipped, as the NaN one
+        let floors = track_floors(&features);
+        assert_eq!(floors.len(), 2);
+        assert_eq!((floors[0].track_id, floors[0].floor), (2, [-3.0, 0.5]));
+        assert!((floors[0].sigma_m - 0.05).abs() < 1e-12, "floored at 5 cm");
+        assert_eq!((floors[1].track_id, floors[1].floor), (4, [1.2, 2.1]));
+        assert!((floors[1].sigma_m - 0.2).abs() < 1e-6);
+        assert!(track_floors(&[]).is_empty());
+    }
 
     fn feature(track: u64, x: f64) -> DynamicFeature {
         let mut f: DynamicFeature = unsafe { core::mem::zeroed() };

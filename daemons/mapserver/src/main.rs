@@ -14,7 +14,11 @@ use evsbox_schemas::prelude::*;
 const HOUSEKEEPING: Duration = Duration::from_millis(200);
 
 fn main() -> anyhow::Result<()> {
-    let mut daemon = match Daemon::start("mapserver", DaemonArgs::from_env(), &[MAP_VERSION]) {
+    let mut daemon = match Daemon::start(
+        "mapserver",
+        DaemonArgs::from_env(),
+        &[MAP_VERSION, TRACK_FLOORS],
+    ) {
         Err(StartError::ConfigChecked) => return Ok(()),
         other => other?,
     };
@@ -78,6 +82,9 @@ fn main() -> anyhow::Result<()> {
         Inbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features subscriber")?;
     let mut versions = FixedOutbox::<MapVersionChanged>::open(&daemon.node, &MAP_VERSION)
         .context("map version")?;
+    // Where the tracked people stand, for the optimizer's holder association (issue #22).
+    let mut floors_out: Outbox<TrackFloor, TrackFloorsHeader> =
+        Outbox::open(&daemon.node, &TRACK_FLOORS).context("track floors publisher")?;
     let snapshot = rpc::open_map_snapshot(&daemon.node)?;
     let rpc_server = snapshot
         .server_builder()
@@ -102,13 +109,28 @@ fn main() -> anyhow::Result<()> {
         daemon.run_with_timers(&[features.listener(), &wakeup], &timers, |health, event| {
             match event {
                 LoopEvent::Input(0) => {
+                    let mut floors = Vec::new();
                     let drained = features.drain(
                         |header, slice| {
                             let n = (header.count as usize).min(slice.len());
                             server.on_features(header, &slice[..n]);
+                            let tracks = evsbox_mapserver::dynamic_map::track_floors(&slice[..n]);
+                            if !tracks.is_empty() {
+                                floors.push((header.frame_id, header.t_us, tracks));
+                            }
                         },
                         |e| health.error(e),
                     );
+                    for (frame_id, t_us, tracks) in floors {
+                        let mut header = TrackFloorsHeader::zeroed();
+                        header.frame_id = frame_id;
+                        header.t_us = t_us;
+                        header.count = tracks.len() as u32;
+                        match floors_out.send_copy(header, &tracks) {
+                            Ok(()) => health.add("track_floors_out", tracks.len() as u64),
+                            Err(e) => health.error(e),
+                        }
+                    }
                     match drained {
                         Ok(n) => health.add_with_rate("feature_msgs_in", n as u64),
                         Err(e) => health.error(e),

@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod guided;
+pub mod holder;
 pub mod layer;
 pub mod localize;
 pub mod prior;

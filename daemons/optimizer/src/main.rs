@@ -2,6 +2,8 @@
 
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
+use evsbox_optimizer::holder::TrackFloorHistory;
 use evsbox_optimizer::localize::LayerPoints;
 use evsbox_optimizer::{answer, MapView, OptimizerConfig, PriorOutcome};
 use evsbox_runtime::config::FeaturesSection;
@@ -43,6 +45,12 @@ fn main() -> anyhow::Result<()> {
         .notifier_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("map snapshot notifier: {e:?}"))?;
+    // The tracked people's floor positions: drained at each query, so the subscriber queue
+    // holds the last ~10 s between queries; the history keeps 12 s of at most 256 tracks.
+    let track_floors: Inbox<TrackFloor, TrackFloorsHeader> =
+        Inbox::open(&daemon.node, &TRACK_FLOORS).context("track floors subscriber")?;
+    let mut floor_history = TrackFloorHistory::new(12_000_000, 256);
+    let holder_settings = evsbox_vision::holder::AssociationSettings::default();
     let features: FeaturesSection = daemon.config.section("features")?;
     let mut chosen = evsbox_vision::backend::choose_configured(
         &features.backend,
@@ -146,7 +154,16 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     &mut *chosen.extractor
                 };
-            let (reply, prior) = answer(
+            if let Err(e) = track_floors.drain(
+                |floors, slice| {
+                    let n = (floors.count as usize).min(slice.len());
+                    floor_history.push(floors.t_us, &slice[..n]);
+                },
+                |e| health.error(e),
+            ) {
+                health.error(e);
+            }
+            let (mut reply, prior) = answer(
                 header,
                 request.payload(),
                 view.as_ref(),
@@ -154,6 +171,14 @@ fn main() -> anyhow::Result<()> {
                 config.method,
                 &settings,
             );
+            // Which tracked person holds the phone (reported; the fusion does not use it yet).
+            reply.holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
+            match reply.holder.status {
+                1 => health.add("holder_associated", 1),
+                2 => health.add("holder_refused", 1),
+                _ => {}
+            }
+            health.set_counter("tracks_followed", floor_history.tracks() as u64);
             health.gauge("localize_ms", reply.timings_ms[0] as f64);
             // How often phones' priors disagree with the map: a venue whose phones are refused
             // often has a map that no longer fits (or phones with a broken VIO).
