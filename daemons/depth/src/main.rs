@@ -112,30 +112,20 @@ fn main() -> anyhow::Result<()> {
     let stop = daemon.run(&[pairs.listener(), tracks.listener()], |health, event| {
         let result = match event {
             // Pairs first, whichever input woke the loop: a frame's tracks always follow its
-            // pair, and handled before a pair still waiting they would find none.
+            // pair, and handled before a pair still waiting they would find none. Tracks are
+            // taken off their queue, then the pairs are looked at once more, then the tracks
+            // handled: the tracker answers within milliseconds, so tracks taken now may be of a
+            // pair that reached this daemon's queue after the first look (preprocess delivered
+            // it before the tracker could answer it, so the second look finds it).
             LoopEvent::Input(_) => {
-                let pairs_done = {
-                    let mut refused = Vec::new();
-                    let mut rejected = Vec::new();
-                    let drained = pairs.drain(
-                        |header, payload| {
-                            if let Some(stage) = &mut stage {
-                                if let Err(e) = stage.on_pair(header, payload) {
-                                    refused.push((Subject::Frame(header.frame_id), e.to_string()));
-                                }
-                            }
-                        },
-                        |e| rejected.push((Subject::Daemon, e.to_string())),
-                    );
-                    for (subject, e) in refused.into_iter().chain(rejected) {
-                        health.error_about(subject, e);
-                    }
-                    drained.map(|n| health.add_with_rate("frame_pairs_in", n as u64))
-                };
+                let pairs_done = take_pairs(&pairs, &mut stage, health);
+                let mut arrived: Vec<Tracks> = Vec::new();
+                let taken = tracks.drain(|t| arrived.push(*t));
+                let pairs_again = take_pairs(&pairs, &mut stage, health);
                 let tracks_done = {
                     let mut frames = Vec::new();
                     let mut refused = Vec::new();
-                    let drained = tracks.drain(|t| {
+                    for t in &arrived {
                         if let Some(stage) = &mut stage {
                             let started = std::time::Instant::now();
                             match stage.on_tracks(t) {
@@ -143,7 +133,33 @@ fn main() -> anyhow::Result<()> {
                                 Err(e) => refused.push((t.frame_id, e)),
                             }
                         }
-                    });
+                    }
+                    // Tracks of a frame newer than every pair taken: its pair is on its way
+                    // (a busy moment between the two looks); one more look, one more try.
+                    let newest = stage.as_ref().and_then(|s| s.newest_pair());
+                    let (early, mut refused): (Vec<_>, Vec<_>) =
+                        refused.into_iter().partition(|(frame_id, e)| {
+                            matches!(e, StageError::NoPair(_))
+                                && newest.is_some_and(|n| *frame_id > n)
+                        });
+                    if !early.is_empty() {
+                        health.add("tracks_early", early.len() as u64);
+                        if let Err(e) = take_pairs(&pairs, &mut stage, health) {
+                            health.error(e);
+                        }
+                        for (frame_id, _) in early {
+                            let Some(t) = arrived.iter().find(|t| t.frame_id == frame_id) else {
+                                continue;
+                            };
+                            if let Some(stage) = &mut stage {
+                                let started = std::time::Instant::now();
+                                match stage.on_tracks(t) {
+                                    Ok(frame) => frames.push((frame, started.elapsed())),
+                                    Err(e) => refused.push((frame_id, e)),
+                                }
+                            }
+                        }
+                    }
                     for (frame_id, e) in refused {
                         match e {
                             // Counted in `startup_drops` below; a start-up transient is no error.
@@ -180,10 +196,12 @@ fn main() -> anyhow::Result<()> {
                         health.set_counter("startup_drops", stage.stats.startup_drops);
                         health.set_counter("shed_frames", stage.stats.shed_frames);
                     }
-                    drained.map(|n| health.add("tracks_in", n as u64))
+                    taken.map(|n| health.add("tracks_in", n as u64))
                 };
-                if let Err(e) = pairs_done {
-                    health.error(e);
+                for done in [pairs_done, pairs_again] {
+                    if let Err(e) = done {
+                        health.error(e);
+                    }
                 }
                 tracks_done
             }
@@ -195,4 +213,32 @@ fn main() -> anyhow::Result<()> {
     })?;
     tracing::info!(?stop, "depth stopped");
     Ok(())
+}
+
+/// Takes every waiting frame pair into the stage; refused pairs and rejected messages are
+/// counted and logged. Returns how many were taken.
+fn take_pairs(
+    pairs: &Inbox<u8, FramePairHeader>,
+    stage: &mut Option<DepthStage>,
+    health: &mut Health,
+) -> Result<usize, PortError> {
+    let mut refused = Vec::new();
+    let mut rejected = Vec::new();
+    let drained = pairs.drain(
+        |header, payload| {
+            if let Some(stage) = stage {
+                if let Err(e) = stage.on_pair(header, payload) {
+                    refused.push((Subject::Frame(header.frame_id), e.to_string()));
+                }
+            }
+        },
+        |e| rejected.push((Subject::Daemon, e.to_string())),
+    );
+    for (subject, e) in refused.into_iter().chain(rejected) {
+        health.error_about(subject, e);
+    }
+    if let Ok(n) = drained {
+        health.add_with_rate("frame_pairs_in", n as u64);
+    }
+    drained
 }

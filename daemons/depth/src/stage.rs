@@ -198,6 +198,11 @@ impl DepthStage {
         }
     }
 
+    /// The newest frame whose pair was taken.
+    pub fn newest_pair(&self) -> Option<u64> {
+        self.last_pair
+    }
+
     /// Pairs held now (bounded by [`HELD_PAIRS`]).
     pub fn held_pairs(&self) -> usize {
         self.pairs.len()
