@@ -192,13 +192,13 @@ pub fn import(
     }
     let (mut posed, source_dir) = source.read()?;
     posed.sort_by(|a, b| a.0.cmp(&b.0));
+    if let QuerySplit::Every(0) = split {
+        bail!("--query-every must be at least 1");
+    }
     let is_query = |index: usize, name: &str| match split {
         QuerySplit::Every(n) => index % n == n - 1,
         QuerySplit::Names(names) => names.contains(name),
     };
-    if let QuerySplit::Every(0) = split {
-        bail!("--query-every must be at least 1");
-    }
     if let QuerySplit::Names(names) = split {
         let known: BTreeSet<&str> = posed.iter().map(|p| p.0.as_str()).collect();
         if let Some(missing) = names.iter().find(|n| !known.contains(n.as_str())) {

@@ -234,8 +234,9 @@ pub enum HolderStatus {
     Refused = 2,
 }
 
-/// Which tracked person holds the phone, from the phone's motion and the box's tracks.
-#[derive(Clone, Copy, Debug, ZeroCopySend)]
+/// Which tracked person holds the phone, from the phone's motion and the box's tracks. Its
+/// default (all zero) is [`HolderStatus::NotAsked`].
+#[derive(Clone, Copy, Debug, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct HolderReply {
     /// [`HolderStatus`] as u32.

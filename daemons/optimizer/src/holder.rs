@@ -111,16 +111,7 @@ impl TrackFloorHistory {
         t_us: u64,
         settings: &AssociationSettings,
     ) -> HolderReply {
-        let mut reply = HolderReply {
-            status: HolderStatus::NotAsked as u32,
-            reserved: 0,
-            track_id: 0,
-            yaw_rad: 0.0,
-            yaw_sigma_rad: 0.0,
-            residual_m: 0.0,
-            floor: [0.0; 2],
-            reason: FixedStr::default(),
-        };
+        let mut reply = HolderReply::default();
         let samples = motion.samples();
         if samples.is_empty() {
             return reply;
