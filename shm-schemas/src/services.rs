@@ -133,7 +133,11 @@ pub const RGB_FRAMES: PubSubSpec = PubSubSpec {
     max_elements: MAX_RGB_FRAME_BYTES,
     max_publishers: 2,
     max_subscribers: 3,
-    subscriber_buffer: 3,
+    // Eight frame periods (266 ms at 30 Hz). A replay or camera that stalled and catches up
+    // sends frames back to back; with a buffer of three a loaded box lost two of twenty in
+    // CI (`rgb_frames_in` 18 of capture's 20). Costs 15 more samples of 9 MiB, touched only
+    // when used.
+    subscriber_buffer: 8,
     subscriber_borrowed: 1,
     history: 0,
     publisher_loans: 2,

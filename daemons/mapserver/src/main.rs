@@ -71,6 +71,12 @@ fn main() -> anyhow::Result<()> {
         "restored_points",
         (restored.dynamic + restored.scene_update) as u64,
     );
+    // Set before the first message is handled, not only at the housekeeping tick: a status
+    // read between the two must not show a restarted mapserver serving no static map (CI saw
+    // `static_points` 0 beside `feature_msgs_in` > 0).
+    daemon
+        .health
+        .set_counter("static_points", server.static_points() as u64);
     if server.static_points() > 0 {
         daemon.health.note(&format!(
             "static map v{} with {} points",

@@ -150,6 +150,8 @@ fn main() -> anyhow::Result<()> {
             health.set_counter("missed_chunks", events.sequence().missed);
             health.set_counter("producer_restarts", events.sequence().restarts);
             health.set_counter("rgb_frames_in", rgb.received());
+            // Frames capture sent that overflowed this daemon's queue while it was behind.
+            health.set_counter("missed_rgb_frames", rgb.sequence().missed);
             health.set_counter("unpaired_frames", unpaired_frames);
             health.set_counter("frame_pairs", published);
             health.set_counter("incomplete_pairs", incomplete);

@@ -26,12 +26,14 @@ pub enum LeftoverError {
     #[error(transparent)]
     Config(#[from] NodeError),
     /// Nodes of the domain still run.
-    #[error("{alive} node(s) of domain {domain:?} still run; stop them first")]
+    #[error("{alive} node(s) of domain {domain:?} still run; stop them first ({dead_nodes} dead node(s) cleaned)")]
     Busy {
         /// The domain.
         domain: String,
         /// Live nodes.
         alive: usize,
+        /// Dead nodes whose resources were cleaned all the same.
+        dead_nodes: usize,
     },
     /// The node list could not be read.
     #[error("listing the nodes of domain {domain:?}: {message}")]
@@ -82,7 +84,8 @@ fn directories(iox: &iceoryx2::config::Config, extra: &[&Path]) -> Vec<PathBuf> 
 
 /// Removes what the stopped domain of `config` left: the resources of its dead nodes, then
 /// every file of the domain (see [`is_domain_file`]) in `/dev/shm`, iceoryx2's root path and
-/// `extra_dirs`. Refuses while any node of the domain is alive.
+/// `extra_dirs`. While any node of the domain is alive it cleans only the dead nodes and
+/// answers [`LeftoverError::Busy`].
 pub fn remove_domain_leftovers(
     config: &EvsboxConfig,
     extra_dirs: &[&Path],
@@ -103,9 +106,9 @@ pub fn remove_domain_leftovers(
         domain: domain.clone(),
         message: format!("{e:?}"),
     })?;
-    if alive > 0 {
-        return Err(LeftoverError::Busy { domain, alive });
-    }
+    // A dead node's resources are its own: cleaning them is safe beside live nodes (iceoryx2
+    // does it whenever a node starts). Done first, so that a live watcher (`evsbox status`,
+    // a test's reader) does not keep a daemon the supervisor had to kill in /tmp/iceoryx2.
     let mut removed = Removed::default();
     for view in dead {
         if view
@@ -114,6 +117,13 @@ pub fn remove_domain_leftovers(
         {
             removed.dead_nodes += 1;
         }
+    }
+    if alive > 0 {
+        return Err(LeftoverError::Busy {
+            domain,
+            alive,
+            dead_nodes: removed.dead_nodes,
+        });
     }
     for dir in directories(&iox, extra_dirs) {
         let Ok(entries) = std::fs::read_dir(&dir) else {
