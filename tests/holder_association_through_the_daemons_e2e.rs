@@ -153,8 +153,17 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
     // No motion, no holder.
     let reply = ask(request(3, &held), &gray);
     assert_eq!(reply.holder.status, HolderStatus::NotAsked as u32);
+    // The counters reach the status with the optimizer's next heartbeat, not with its reply.
+    let counted = |s: &serde_json::Value| {
+        (
+            metric(s, "holder_associated"),
+            metric(s, "holder_refused"),
+            metric(s, "tracks_followed"),
+        )
+    };
+    wait_until(PATIENCE, || {
+        counted(&domain.status_of("optimizer")) == (1.0, 1.0, 3.0)
+    });
     let optimizer = domain.status_of("optimizer");
-    assert_eq!(metric(&optimizer, "holder_associated"), 1.0, "{optimizer}");
-    assert_eq!(metric(&optimizer, "holder_refused"), 1.0, "{optimizer}");
-    assert_eq!(metric(&optimizer, "tracks_followed"), 3.0, "{optimizer}");
+    assert_eq!(counted(&optimizer), (1.0, 1.0, 3.0), "{optimizer}");
 }

@@ -152,6 +152,10 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
         );
         assert_eq!(refused.position, [0.0; 3], "never a guessed pose");
     }
+    // Counted in the optimizer's next heartbeat, not with its reply.
+    wait_until(PATIENCE, || {
+        metric(&domain.status_of("optimizer"), "invalid_requests") >= 3.0
+    });
     let status = domain.status_of("optimizer");
     assert_eq!(metric(&status, "invalid_requests"), 3.0, "{status}");
     // The prior's counters, as the next heartbeat reports them.
