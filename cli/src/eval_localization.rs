@@ -16,7 +16,7 @@ use serde::Serialize;
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
-use evsbox_optimizer::prior::Prior;
+use evsbox_optimizer::prior::{Prior, PriorSource};
 use evsbox_optimizer::Method;
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
 use evsbox_schemas::optimizer_to_mapserver::layers;
@@ -197,6 +197,7 @@ pub fn evaluate(
                     .prior
                     .zip(query.prior)
                     .map(|((m, deg), pose)| Prior {
+                        source: PriorSource::Phone,
                         world_from_camera: pose,
                         sigma_position_m: m,
                         sigma_orientation_deg: deg,

@@ -194,14 +194,17 @@ impl OfflineLocalizer {
             dynamic_layer: &self.empty,
             map_version: self.map_version,
         };
-        let (reply, _) = answer(
+        // Offline: no box tracks anyone, so no holder.
+        let reply = answer(
             &header,
             &gray,
             Some(&view),
             &mut *self.extractor,
             self.method,
             &self.settings,
-        );
+            &evsbox_schemas::gateway_to_optimizer::HolderReply::default(),
+        )
+        .reply;
         let total = started.elapsed().as_secs_f64() * 1e3;
         let reason = reply.reason.as_str().to_string();
         if reply.status != LocalizeStatus::Localized as u32 {

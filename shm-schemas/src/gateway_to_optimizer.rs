@@ -184,6 +184,8 @@ pub enum FusionWinner {
     Dynamic = 2,
     /// Joint refinement over both sets.
     Joint = 3,
+    /// No map estimate: placed by the box's track of the phone's holder (issue #22).
+    HolderTrack = 4,
 }
 
 /// Reply to one localization request.

@@ -172,14 +172,16 @@ fn throughput(c: &mut Criterion) {
         let mut orb = OrbExtractor::new(2000).expect("ORB");
         let settings = LocalizeSettings::default();
         while let Some(job) = jobs_out.blocking_recv() {
-            let (reply, _) = answer(
+            let reply = answer(
                 &job.header,
                 &job.pixels,
                 Some(&view),
                 &mut orb,
                 Method::Cvpo,
                 &settings,
-            );
+                &Default::default(),
+            )
+            .reply;
             let _ = job.reply.send(Some(reply));
         }
     });

@@ -181,6 +181,7 @@ fn latency(c: &mut Criterion) {
         // case a prior adds).
         for (name, offset) in [("with_true_prior", 0.0), ("with_prior_3m_off_refused", 3.0)] {
             let prior = Prior {
+                source: evsbox_optimizer::prior::PriorSource::Phone,
                 world_from_camera: Isometry3::translation(offset, 0.0, 0.0) * truth,
                 sigma_position_m: 0.3,
                 sigma_orientation_deg: 3.0,

@@ -2,15 +2,22 @@
 //! positions that the mapserver publishes, kept over the last seconds, and a query's motion
 //! turned into a [`HolderReply`] by `evsbox_vision::holder`'s rule.
 //!
-//! This stage reports which person holds the phone; the pose fusion does not use it yet.
+//! An associated holder becomes a pose prior ([`holder_prior`]): the track's floor position
+//! at the query time at a phone's height, and the orientation of the phone's VIO turned by the
+//! fitted yaw of its odometry frame. `lib.rs` gates the map's answer with it, matches near it,
+//! and places by it a query the map cannot place.
 //!
-//! Owns: the bounded per-track history and the reply. Never: IPC, images of people, the fit
-//! itself (`evsbox_vision::holder`).
+//! Owns: the bounded per-track history, the reply and the prior it makes. Never: IPC, images
+//! of people, the fit itself (`evsbox_vision::holder`).
 
 use std::collections::{BTreeMap, VecDeque};
 
-use nalgebra::Vector2;
+use nalgebra::{
+    Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3,
+};
+use serde::Deserialize;
 
+use crate::prior::{Prior, PriorSource};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{HolderReply, HolderStatus, PhoneMotion};
 use evsbox_schemas::optimizer_to_mapserver::TrackFloor;
@@ -164,6 +171,107 @@ impl TrackFloorHistory {
     }
 }
 
+/// What the optimizer does with an associated holder (`[optimizer] holder_use`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HolderUse {
+    /// Reported in the answer only.
+    Off,
+    /// A prior like the phone's: the map's answer must agree with it, and a query the map
+    /// alone cannot place is matched again near it.
+    Gate,
+    /// As `gate`, and a query the map cannot place, or whose map pose the track rules out, is
+    /// placed by the track, with the track's larger accuracy.
+    #[default]
+    Place,
+}
+
+/// How a holder's track becomes a prior (`[optimizer] holder_*` keys).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HolderPriorSettings {
+    /// What the track is used for.
+    pub use_track: HolderUse,
+    /// Height of a held phone above the floor (map z = 0), m: VIO knows heights only from
+    /// where its session started.
+    pub phone_height_m: f64,
+    /// 1-σ of where the phone is against the track's floor position, m: a hand is up to an
+    /// arm's length from the body's middle and 1.0–1.6 m above the floor.
+    pub hand_sigma_m: f64,
+    /// 1-σ of the VIO's tilt (its gravity), degrees; the yaw's σ comes from the fit.
+    pub tilt_sigma_deg: f64,
+}
+
+impl Default for HolderPriorSettings {
+    fn default() -> Self {
+        Self {
+            use_track: HolderUse::Place,
+            phone_height_m: 1.3,
+            hand_sigma_m: 0.4,
+            tilt_sigma_deg: 3.0,
+        }
+    }
+}
+
+/// ARKit / ARCore odometry axes (x right, y up, z toward the viewer) to the map's floor-aligned
+/// axes (x, −z, y): the floor coordinates `floor_of_odometry` uses, z up.
+fn map_axes_from_odometry() -> Rotation3<f64> {
+    Rotation3::from_matrix_unchecked(Matrix3::new(
+        1.0, 0.0, 0.0, //
+        0.0, 0.0, -1.0, //
+        0.0, 1.0, 0.0,
+    ))
+}
+
+/// The phone's pose prior from its associated holder: camera (OpenCV axes: x right, y down,
+/// z forward) to map. None unless `holder` is associated, the settings use the track, and the
+/// motion has an orientation near the query time.
+pub fn holder_prior(
+    holder: &HolderReply,
+    motion: &PhoneMotion,
+    t_us: u64,
+    settings: &HolderPriorSettings,
+) -> Option<Prior> {
+    if holder.status != HolderStatus::Associated as u32 || settings.use_track == HolderUse::Off {
+        return None;
+    }
+    let samples = motion.samples();
+    let at = if t_us == 0 {
+        samples.last()?.t_us
+    } else {
+        t_us
+    };
+    // The VIO sample nearest the query: a phone turns less in 50 ms than the yaw's σ.
+    let nearest = samples.iter().min_by_key(|s| s.t_us.abs_diff(at))?;
+    let [w, x, y, z] = nearest.orientation;
+    let q = Quaternion::new(w, x, y, z);
+    if !(q.norm() > 1e-6 && q.coords.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    let odometry_from_phone_camera = UnitQuaternion::from_quaternion(q);
+    // ARKit's camera looks along its −z with y up; the map's cameras look along +z, y down.
+    let phone_camera_from_camera =
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
+            1.0, 0.0, 0.0, //
+            0.0, -1.0, 0.0, //
+            0.0, 0.0, -1.0,
+        )));
+    let map_from_odometry = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), holder.yaw_rad)
+        * UnitQuaternion::from_rotation_matrix(&map_axes_from_odometry());
+    let rotation = map_from_odometry * odometry_from_phone_camera * phone_camera_from_camera;
+    let position = Vector3::new(holder.floor[0], holder.floor[1], settings.phone_height_m);
+    if !position.iter().all(|v| v.is_finite()) || !holder.yaw_sigma_rad.is_finite() {
+        return None;
+    }
+    Some(Prior {
+        source: PriorSource::HolderTrack(holder.track_id),
+        world_from_camera: Isometry3::from_parts(Translation3::from(position), rotation),
+        sigma_position_m: settings.hand_sigma_m.hypot(holder.residual_m.max(0.0)),
+        sigma_orientation_deg: settings
+            .tilt_sigma_deg
+            .hypot(holder.yaw_sigma_rad.to_degrees()),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,6 +357,60 @@ mod tests {
             "{}",
             reply.reason.as_str()
         );
+    }
+
+    #[test]
+    fn an_associated_holder_is_a_prior_at_the_tracks_floor_facing_as_the_vio_turned_by_the_yaw() {
+        let mut motion = PhoneMotion {
+            count: 2,
+            reserved: 0,
+            samples: [MotionSample::default(); MAX_MOTION_SAMPLES],
+        };
+        // ARKit's identity: the camera looks along the odometry's −z, the floor's +v.
+        motion.samples[0].t_us = 1_000_000;
+        motion.samples[0].orientation = [0.0, 0.0, 1.0, 0.0]; // turned away: not the nearest
+        motion.samples[1].t_us = 2_000_000;
+        motion.samples[1].orientation = [1.0, 0.0, 0.0, 0.0];
+        let mut holder = HolderReply {
+            status: HolderStatus::Associated as u32,
+            track_id: 7,
+            yaw_rad: std::f64::consts::FRAC_PI_2,
+            yaw_sigma_rad: 4f64.to_radians(),
+            residual_m: 0.3,
+            floor: [2.0, -1.0],
+            ..HolderReply::default()
+        };
+        let settings = HolderPriorSettings::default();
+        let prior = holder_prior(&holder, &motion, 1_900_000, &settings).unwrap();
+        assert_eq!(prior.source, PriorSource::HolderTrack(7));
+        assert_eq!(
+            prior.world_from_camera.translation.vector,
+            Vector3::new(2.0, -1.0, 1.3)
+        );
+        // Odometry floor +v is map +y before the yaw; turned 90° it is map −x. The camera's
+        // forward (+z) points there, level, and its down (+y) is the map's −z.
+        let forward = prior.world_from_camera.rotation * Vector3::z();
+        let down = prior.world_from_camera.rotation * Vector3::y();
+        assert!(
+            (forward - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9,
+            "{forward}"
+        );
+        assert!(
+            (down - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-9,
+            "{down}"
+        );
+        assert!((prior.sigma_position_m - 0.5).abs() < 1e-9);
+        assert!((prior.sigma_orientation_deg - 5.0).abs() < 1e-9);
+        // Not associated, not used, or no orientation: no prior.
+        let off = HolderPriorSettings {
+            use_track: HolderUse::Off,
+            ..settings
+        };
+        assert!(holder_prior(&holder, &motion, 0, &off).is_none());
+        motion.samples[1].orientation = [0.0; 4];
+        assert!(holder_prior(&holder, &motion, 0, &settings).is_none());
+        holder.status = HolderStatus::Refused as u32;
+        assert!(holder_prior(&holder, &motion, 1_000_000, &settings).is_none());
     }
 
     #[test]

@@ -17,14 +17,15 @@ pub mod retrieval;
 use evsbox_runtime::config::{ConfigError, Validate};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{
-    FusionWinner, LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MethodId, QueryCamera,
-    MAX_QUERY_PIXELS,
+    FusionWinner, HolderReply, LocalizeReply, LocalizeRequestHeader, LocalizeStatus, MethodId,
+    QueryCamera, MAX_QUERY_PIXELS,
 };
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{FeatureExtractor, GrayImage};
 use evsbox_vision::fusion::Kept;
 
 use crate::localize::{localize, LayerPoints, LocalizeSettings};
+use crate::prior::PriorSource;
 use serde::Deserialize;
 
 /// Localization method.
@@ -85,26 +86,47 @@ pub struct OptimizerConfig {
     pub prior_sigma_position_m: f64,
     /// σ of a prior sent without one, degrees.
     pub prior_sigma_orientation_deg: f64,
+    /// What the track of the phone's holder is used for: off, gate, place.
+    pub holder_use: holder::HolderUse,
+    /// Height of a held phone above the floor, m.
+    pub holder_phone_height_m: f64,
+    /// 1-σ of the phone's position against its holder's floor position, m.
+    pub holder_hand_sigma_m: f64,
 }
 
 impl Validate for OptimizerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         use evsbox_runtime::config::invalid;
-        if !(self.alpha > 0.0 && self.alpha <= 100.0) {
-            return Err(invalid("optimizer.alpha", self.alpha, "within (0, 100]"));
-        }
+        // Every key that must be a positive number up to a bound.
+        let positive = |key: &str, value: f64, max: f64| {
+            if value > 0.0 && value <= max {
+                Ok(())
+            } else {
+                Err(invalid(key, value, &format!("within (0, {max}]")))
+            }
+        };
+        positive("optimizer.alpha", self.alpha, 100.0)?;
+        positive("optimizer.ransac_px", self.ransac_px, 50.0)?;
+        positive(
+            "optimizer.prior_sigma_position_m",
+            self.prior_sigma_position_m,
+            1000.0,
+        )?;
+        positive(
+            "optimizer.prior_sigma_orientation_deg",
+            self.prior_sigma_orientation_deg,
+            180.0,
+        )?;
+        positive(
+            "optimizer.holder_hand_sigma_m",
+            self.holder_hand_sigma_m,
+            10.0,
+        )?;
         if !(6..=10_000).contains(&self.min_inliers) {
             return Err(invalid(
                 "optimizer.min_inliers",
                 self.min_inliers,
                 "6..=10000",
-            ));
-        }
-        if !(self.ransac_px > 0.0 && self.ransac_px <= 50.0) {
-            return Err(invalid(
-                "optimizer.ransac_px",
-                self.ransac_px,
-                "within (0, 50]",
             ));
         }
         if !(1..=10_000).contains(&self.snapshot_timeout_ms) {
@@ -121,18 +143,11 @@ impl Validate for OptimizerConfig {
                 "within 0..=100 (0 = off)",
             ));
         }
-        if !(self.prior_sigma_position_m > 0.0 && self.prior_sigma_position_m <= 1000.0) {
+        if !(0.0..=3.0).contains(&self.holder_phone_height_m) {
             return Err(invalid(
-                "optimizer.prior_sigma_position_m",
-                self.prior_sigma_position_m,
-                "within (0, 1000]",
-            ));
-        }
-        if !(self.prior_sigma_orientation_deg > 0.0 && self.prior_sigma_orientation_deg <= 180.0) {
-            return Err(invalid(
-                "optimizer.prior_sigma_orientation_deg",
-                self.prior_sigma_orientation_deg,
-                "within (0, 180]",
+                "optimizer.holder_phone_height_m",
+                self.holder_phone_height_m,
+                "within 0..=3",
             ));
         }
         self.localize()
@@ -156,6 +171,12 @@ impl OptimizerConfig {
             gate_sigma: self.prior_gate_sigma,
             default_sigma_position_m: self.prior_sigma_position_m,
             default_sigma_orientation_deg: self.prior_sigma_orientation_deg,
+        };
+        settings.holder = holder::HolderPriorSettings {
+            use_track: self.holder_use,
+            phone_height_m: self.holder_phone_height_m,
+            hand_sigma_m: self.holder_hand_sigma_m,
+            ..holder::HolderPriorSettings::default()
         };
         settings
     }
@@ -283,8 +304,41 @@ pub enum PriorOutcome {
     Unplaced,
 }
 
+/// What one query's answer came to, for the optimizer's counters.
+#[derive(Debug, Clone, Copy)]
+pub struct Answered {
+    /// The reply (its `holder` is the association it was given).
+    pub reply: LocalizeReply,
+    /// What the phone's prior did.
+    pub prior: PriorOutcome,
+    /// What the holder's track did (as a prior; `Placed…` when it placed the query).
+    pub holder: PriorOutcome,
+    /// The map gave no acceptable pose, or one the track ruled out: placed by the track.
+    pub placed_by_track: bool,
+}
+
+impl Answered {
+    /// `reply` (given the association `holder`) that no prior shaped.
+    fn without_prior(mut reply: LocalizeReply, holder: &HolderReply) -> Self {
+        reply.holder = *holder;
+        Self {
+            reply,
+            prior: PriorOutcome::NotUsed,
+            holder: PriorOutcome::NotUsed,
+            placed_by_track: false,
+        }
+    }
+}
+
 /// The reply to a request — a pose with its accuracy, or a status with the reason, never a
-/// guessed pose — and what the request's prior did.
+/// guessed pose — and what the request's prior and its holder's track (`holder`: which
+/// tracked person holds the phone, already associated) did.
+///
+/// Of the phone's prior and the holder's track, the tighter in position is the prior that
+/// gates and guides the map's answer. With `holder_use = "place"`, a query the map cannot
+/// place, or whose map pose the track rules out, is placed by the track: its floor position
+/// at a phone's height, the VIO's orientation turned by the fitted yaw, with the track's
+/// (larger) accuracy and the reason.
 pub fn answer(
     header: &LocalizeRequestHeader,
     pixels: &[u8],
@@ -292,7 +346,8 @@ pub fn answer(
     extractor: &mut dyn FeatureExtractor,
     default_method: Method,
     settings: &LocalizeSettings,
-) -> (LocalizeReply, PriorOutcome) {
+    holder: &HolderReply,
+) -> Answered {
     let started = std::time::Instant::now();
     let mut reply = LocalizeReply::zeroed();
     reply.query_id = header.query_id;
@@ -306,7 +361,7 @@ pub fn answer(
             LocalizeStatus::InvalidRequest,
             &reason.to_string(),
         );
-        return (reply, PriorOutcome::NotUsed);
+        return Answered::without_prior(reply, holder);
     }
     let Some(map) = map else {
         fail(
@@ -314,7 +369,7 @@ pub fn answer(
             LocalizeStatus::MapUnavailable,
             "the mapserver did not answer in time",
         );
-        return (reply, PriorOutcome::NotUsed);
+        return Answered::without_prior(reply, holder);
     };
     let Some(static_layer) = map.static_layer else {
         fail(
@@ -322,7 +377,7 @@ pub fn answer(
             LocalizeStatus::MapUnavailable,
             "no static map loaded (mapserver.static_map)",
         );
-        return (reply, PriorOutcome::NotUsed);
+        return Answered::without_prior(reply, holder);
     };
     reply.map_version = map.map_version;
     let method = MethodId::from_u32(header.method)
@@ -337,17 +392,24 @@ pub fn answer(
                 LocalizeStatus::InvalidRequest,
                 &reason.to_string(),
             );
-            return (reply, PriorOutcome::NotUsed);
+            return Answered::without_prior(reply, holder);
         }
     };
     let image = match GrayImage::new(camera.width as usize, camera.height as usize, pixels) {
         Ok(i) => i,
         Err(e) => {
             fail(&mut reply, LocalizeStatus::InvalidRequest, &e.to_string());
-            return (reply, PriorOutcome::NotUsed);
+            return Answered::without_prior(reply, holder);
         }
     };
-    let prior = prior::Prior::from_wire(&header.prior, &settings.prior);
+    let phone_prior = prior::Prior::from_wire(&header.prior, &settings.prior);
+    let track_prior = holder::holder_prior(holder, &header.motion, header.t_us, &settings.holder);
+    // The tighter of the two in position gates and guides the answer.
+    let prior = match (phone_prior, track_prior) {
+        (Some(p), Some(t)) if t.sigma_position_m < p.sigma_position_m => Some(t),
+        (Some(p), _) => Some(p),
+        (None, t) => t,
+    };
     let outcome = match localize(
         extractor,
         &image,
@@ -377,13 +439,53 @@ pub fn answer(
             }
         }
     };
+    let in_use = settings.prior.in_use(prior.as_ref());
+    let track = in_use.filter(|p| matches!(p.source, PriorSource::HolderTrack(_)));
+    let placed_by_track = track.is_some_and(|track| {
+        let place = settings.holder.use_track == holder::HolderUse::Place
+            && matches!(outcome, PriorOutcome::Refused | PriorOutcome::Unplaced);
+        if place {
+            place_by_track(&mut reply, track);
+        }
+        place
+    });
     reply.timings_ms[0] = started.elapsed().as_secs_f32() * 1e3;
-    let outcome = if settings.prior.in_use(prior.as_ref()).is_some() {
-        outcome
-    } else {
-        PriorOutcome::NotUsed
-    };
-    (reply, outcome)
+    let mut answered = Answered::without_prior(reply, holder);
+    answered.placed_by_track = placed_by_track;
+    match in_use.map(|p| p.source) {
+        Some(PriorSource::Phone) => answered.prior = outcome,
+        Some(PriorSource::HolderTrack(_)) => answered.holder = outcome,
+        None => {}
+    }
+    answered
+}
+
+/// Answers with the holder's track in place of the map's pose (whose failure stays in the
+/// reason): the prior's pose, its σ as the accuracy and an isotropic covariance of them.
+fn place_by_track(reply: &mut LocalizeReply, track: &prior::Prior) {
+    let t = track.world_from_camera.translation.vector;
+    let q = track.world_from_camera.rotation;
+    let map_said = reply.reason.as_str().to_string();
+    reply.status = LocalizeStatus::Localized as u32;
+    reply.position = [t.x, t.y, t.z];
+    reply.orientation = [q.w, q.i, q.j, q.k];
+    let (var_m, var_rad) = (
+        track.sigma_position_m.powi(2),
+        track.sigma_orientation_deg.to_radians().powi(2),
+    );
+    let mut covariance = nalgebra::Matrix6::<f64>::zeros();
+    for i in 0..3 {
+        covariance[(i, i)] = var_m;
+        covariance[(i + 3, i + 3)] = var_rad;
+    }
+    reply.covariance.copy_from_slice(covariance.as_slice());
+    let (position_m, orientation_deg) = evsbox_vision::pnp::accuracy(&covariance);
+    reply.accuracy_position_m = position_m;
+    reply.accuracy_orientation_deg = orientation_deg;
+    reply.inliers_static = 0;
+    reply.inliers_dynamic = 0;
+    reply.winner = FusionWinner::HolderTrack as u32;
+    reply.reason = FixedStr::new(&format!("placed by {} ({map_said})", track.source));
 }
 
 #[cfg(test)]
@@ -413,8 +515,9 @@ mod tests {
             &mut orb,
             Method::Cvpo,
             &LocalizeSettings::default(),
+            &HolderReply::default(),
         )
-        .0
+        .reply
     }
 
     #[test]
@@ -474,6 +577,78 @@ mod tests {
             "{}",
             reply.reason.as_str()
         );
+    }
+
+    #[test]
+    fn a_query_the_map_cannot_place_is_placed_by_its_holders_track_when_asked_to() {
+        let mut header = request(64, 48);
+        header.camera.model = 1;
+        header.t_us = 5_000_000;
+        header.motion.count = 1;
+        header.motion.samples[0].t_us = 5_000_000;
+        header.motion.samples[0].orientation = [1.0, 0.0, 0.0, 0.0];
+        let empty = LayerPoints::empty(evsbox_vision::features::DescriptorKind::Orb);
+        let map = MapView {
+            static_layer: Some(&empty),
+            dynamic_layer: &empty,
+            map_version: 3,
+        };
+        let holder = HolderReply {
+            status: evsbox_schemas::gateway_to_optimizer::HolderStatus::Associated as u32,
+            track_id: 41,
+            yaw_rad: 0.0,
+            yaw_sigma_rad: 0.05,
+            residual_m: 0.1,
+            floor: [3.0, 4.0],
+            ..HolderReply::default()
+        };
+        let ask = |settings: &LocalizeSettings, holder: &HolderReply| {
+            let mut orb = evsbox_vision::features::OrbExtractor::new(500).unwrap();
+            answer(
+                &header,
+                &[0; 64 * 48],
+                Some(&map),
+                &mut orb,
+                Method::Joint,
+                settings,
+                holder,
+            )
+        };
+        let placed = ask(&LocalizeSettings::default(), &holder);
+        let reply = placed.reply;
+        assert_eq!(reply.status, LocalizeStatus::Localized as u32);
+        assert!(placed.placed_by_track);
+        assert_eq!(placed.holder, PriorOutcome::Unplaced);
+        assert_eq!(placed.prior, PriorOutcome::NotUsed);
+        assert_eq!(reply.winner, FusionWinner::HolderTrack as u32);
+        assert_eq!(reply.position, [3.0, 4.0, 1.3]);
+        assert_eq!(reply.holder.track_id, 41);
+        assert_eq!((reply.inliers_static, reply.inliers_dynamic), (0, 0));
+        let reason = reply.reason.as_str();
+        assert!(
+            reason.starts_with("placed by the box's track 41"),
+            "{reason}"
+        );
+        assert!(
+            reason.contains("not localized"),
+            "the map's failure stays: {reason}"
+        );
+        // The track's accuracy, not a map fix's: σ of the hand and the fit together.
+        assert!(
+            reply.accuracy_position_m > 0.4,
+            "{}",
+            reply.accuracy_position_m
+        );
+        // "gate": the track never places; without an association nothing does.
+        let mut gate = LocalizeSettings::default();
+        gate.holder.use_track = holder::HolderUse::Gate;
+        let refused = ask(&gate, &holder);
+        assert_eq!(refused.reply.status, LocalizeStatus::NotLocalized as u32);
+        assert!(!refused.placed_by_track);
+        assert_eq!(refused.reply.position, [0.0; 3]);
+        let alone = ask(&LocalizeSettings::default(), &HolderReply::default());
+        assert_eq!(alone.reply.status, LocalizeStatus::NotLocalized as u32);
+        assert_eq!(alone.holder, PriorOutcome::NotUsed);
     }
 
     #[test]

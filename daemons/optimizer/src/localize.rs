@@ -87,6 +87,8 @@ pub struct LocalizeSettings {
     pub guided: GuidedSettings,
     /// Use of the phone's pose prior.
     pub prior: PriorSettings,
+    /// Use of the phone holder's track (issue #22).
+    pub holder: crate::holder::HolderPriorSettings,
 }
 
 fn match_descriptors(
@@ -315,8 +317,9 @@ pub fn localize(
         Err(LocalizeError::NotLocalized(why)) => (why, false),
         Err(e) => return Err(e),
     };
+    let source = prior.source;
     let near_prior = |why: String, refused: bool| {
-        let why = format!("{map_alone}; matched near the prior: {why}");
+        let why = format!("{map_alone}; matched near {source}: {why}");
         if refused {
             LocalizeError::RefusedByPrior(why)
         } else {
@@ -336,7 +339,7 @@ pub fn localize(
                 .admits(&answer.world_from_camera, &answer.covariance, gate)
                 .map_err(|why| near_prior(why.to_string(), true))?;
             answer.reason = format!(
-                "{}, matched near the prior (the map alone: {map_alone})",
+                "{}, matched near {source} (the map alone: {map_alone})",
                 answer.reason
             );
             answer.near_prior = true;

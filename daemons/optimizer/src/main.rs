@@ -163,20 +163,32 @@ fn main() -> anyhow::Result<()> {
             ) {
                 health.error(e);
             }
-            let (mut reply, prior) = answer(
+            // Which tracked person holds the phone: the answer may use their track.
+            let holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
+            match holder.status {
+                1 => health.add("holder_associated", 1),
+                2 => health.add("holder_refused", 1),
+                _ => {}
+            }
+            let answered = answer(
                 header,
                 request.payload(),
                 view.as_ref(),
                 extractor,
                 config.method,
                 &settings,
+                &holder,
             );
-            // Which tracked person holds the phone (reported; the fusion does not use it yet).
-            reply.holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
-            match reply.holder.status {
-                1 => health.add("holder_associated", 1),
-                2 => health.add("holder_refused", 1),
-                _ => {}
+            let (reply, prior) = (answered.reply, answered.prior);
+            match answered.holder {
+                PriorOutcome::NotUsed => {}
+                PriorOutcome::Admitted => health.add("track_admitted", 1),
+                PriorOutcome::PlacedNearIt => health.add("placed_near_track", 1),
+                PriorOutcome::Refused => health.add("refused_by_track", 1),
+                PriorOutcome::Unplaced => health.add("unplaced_with_track", 1),
+            }
+            if answered.placed_by_track {
+                health.add("placed_by_track", 1);
             }
             health.set_counter("tracks_followed", floor_history.tracks() as u64);
             health.gauge("localize_ms", reply.timings_ms[0] as f64);

@@ -4,15 +4,38 @@
 //! features match, at night above all), and when the map alone gives no acceptable pose the
 //! static layer is matched again near where the prior says each point should appear.
 //!
+//! A prior comes from the phone, or from the box: the tracked person found to hold the phone
+//! (`holder.rs`). Both are gated the same way; the answer's words name which it was.
+//!
 //! Owns: the prior's type, its reading off the wire and the gate. Never: solves poses.
 
 use nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, UnitQuaternion};
 
 use evsbox_schemas::gateway_to_optimizer::PosePrior;
 
+/// Where a prior comes from, as the answer's reason names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PriorSource {
+    /// The phone's own (its VIO carried on from its last fix).
+    Phone,
+    /// The box's track of the person holding the phone (issue #22), by track id.
+    HolderTrack(u64),
+}
+
+impl std::fmt::Display for PriorSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PriorSource::Phone => f.write_str("the prior"),
+            PriorSource::HolderTrack(id) => write!(f, "the box's track {id} of the phone's holder"),
+        }
+    }
+}
+
 /// A pose prior, camera-to-world in the map frame, with 1-σ uncertainties.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prior {
+    /// Who says so.
+    pub source: PriorSource,
     /// Where the phone believes it is.
     pub world_from_camera: Isometry3<f64>,
     /// 1-σ position uncertainty, m (> 0).
@@ -70,6 +93,7 @@ impl Prior {
         }
         let or_default = |v: f64, default: f64| if v.is_finite() && v > 0.0 { v } else { default };
         Some(Self {
+            source: PriorSource::Phone,
             world_from_camera: Isometry3::from_parts(
                 Translation3::from(prior.position),
                 UnitQuaternion::from_quaternion(q),
@@ -103,6 +127,7 @@ impl Prior {
         let allowed_deg = gate_sigma * self.sigma_orientation_deg.hypot(answer_deg);
         if apart_m > allowed_m || apart_deg > allowed_deg {
             return Err(Disagreement {
+                prior: self.source,
                 apart_m,
                 apart_deg,
                 gate_sigma,
@@ -117,10 +142,12 @@ impl Prior {
 /// How far a pose lies from the prior, against what the gate allows.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 #[error(
-    "the pose is {apart_m:.2} m and {apart_deg:.1}° from the prior, more than {gate_sigma} σ \
+    "the pose is {apart_m:.2} m and {apart_deg:.1}° from {prior}, more than {gate_sigma} σ \
      allow ({allowed_m:.2} m, {allowed_deg:.1}°)"
 )]
 pub struct Disagreement {
+    /// Whose prior.
+    pub prior: PriorSource,
     /// Distance between the positions, m.
     pub apart_m: f64,
     /// Angle between the orientations, deg.
