@@ -3,7 +3,7 @@
 //! carries its VIO path is answered by the optimizer with the track holding the phone — the
 //! track whose floor path the phone's path is, up to the yaw and offset of the phone's own
 //! odometry frame, which the answer gives — and a path nobody walked is refused with the
-//! reason. The holder's track places a query whose map pose it rules out, and one the map
+//! reason. The holder's track refuses a map pose it rules out, and places a query the map
 //! cannot place. A query without motion gets no holder. All over iceoryx2 between the real
 //! daemons.
 
@@ -144,9 +144,21 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
         holder.floor
     );
     // The map's pose of this photo (the office's real one) is nowhere near person 1, who
-    // this test says holds the phone: the track rules it out and, with `holder_use = "place"`
-    // (the default), places the query itself, at the track's floor position and a phone's
-    // height, with the track's accuracy.
+    // this test says holds the phone: the track rules it out, and the query is refused (one
+    // of the two is wrong), never given either pose.
+    assert_eq!(
+        reply.status,
+        LocalizeStatus::NotLocalized as u32,
+        "{}",
+        reply.reason.as_str()
+    );
+    let reason = reply.reason.as_str();
+    assert!(reason.contains("from the box's track 41"), "{reason}");
+    assert_eq!(reply.position, [0.0; 3]);
+    // A blank image the map cannot place at all: with `holder_use = "place"` (the default)
+    // the track places it, at its floor position and a phone's height, with its accuracy.
+    let blank = vec![128u8; gray.len()];
+    let reply = ask(request(4, &held), &blank);
     assert_eq!(
         reply.status,
         LocalizeStatus::Localized as u32,
@@ -155,7 +167,7 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
     );
     let reason = reply.reason.as_str();
     assert!(
-        reason.starts_with("placed by the box's track 41") && reason.contains("from the box's"),
+        reason.starts_with("placed by the box's track 41"),
         "{reason}"
     );
     assert_eq!(reply.winner, FusionWinner::HolderTrack as u32);
@@ -165,19 +177,6 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
         reply.position
     );
     assert!(reply.accuracy_position_m >= 0.4);
-    // A blank image the map cannot place at all: placed by the track all the same.
-    let blank = vec![128u8; gray.len()];
-    let reply = ask(request(4, &held), &blank);
-    assert_eq!(reply.status, LocalizeStatus::Localized as u32);
-    assert!(
-        reply
-            .reason
-            .as_str()
-            .starts_with("placed by the box's track 41"),
-        "{}",
-        reply.reason.as_str()
-    );
-    assert!((reply.position[0] - x).hypot(reply.position[1] - y) < 0.1);
     // A path nobody walked: refused, saying why.
     let nobody = |t: f64| (t * 0.9, (t * 2.7).cos() * 1.5);
     let reply = ask(request(2, &nobody), &gray);
@@ -200,11 +199,11 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
     };
     wait_until(PATIENCE, || {
         let s = domain.status_of("optimizer");
-        counted(&s) == (2.0, 1.0, 3.0) && metric(&s, "placed_by_track") == 2.0
+        counted(&s) == (2.0, 1.0, 3.0) && metric(&s, "placed_by_track") == 1.0
     });
     let optimizer = domain.status_of("optimizer");
     assert_eq!(counted(&optimizer), (2.0, 1.0, 3.0), "{optimizer}");
-    assert_eq!(metric(&optimizer, "placed_by_track"), 2.0, "{optimizer}");
+    assert_eq!(metric(&optimizer, "placed_by_track"), 1.0, "{optimizer}");
     assert_eq!(
         metric(&optimizer, "unplaced_with_track"),
         1.0,

@@ -134,6 +134,7 @@ fn generate_dataset(dir: &Path, scene: ScenePreset, sessions: &str) -> PathBuf {
             duration_s: Some(2.0),
             reference_images: Some(36),
             force: false,
+            holder: false,
         },
         &mut |_, _, _| {},
     )

@@ -258,6 +258,21 @@ impl PriorJson {
     }
 }
 
+/// Copies checked `motion` (see [`check_motion`]) into the optimizer's request; samples past
+/// the wire's room are left out.
+pub fn motion_to_wire(
+    motion: &[MotionSampleJson],
+    wire: &mut evsbox_schemas::gateway_to_optimizer::PhoneMotion,
+) {
+    let n = motion.len().min(wire.samples.len());
+    for (to, sample) in wire.samples.iter_mut().zip(&motion[..n]) {
+        to.t_us = sample.t_us;
+        to.position = sample.position;
+        to.orientation = sample.orientation;
+    }
+    wire.count = n as u32;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -145,6 +145,10 @@ pub struct EvalSettings {
     pub per_query: bool,
     /// Localization eval: send each query's prior with these 1-σ uncertainties (m, degrees).
     pub prior: Option<(f64, f64)>,
+    /// Localization eval: add `joint+box`, each query sent with its VIO motion
+    /// (`phone/motion/<image>.csv`) and answered with its holder's track as the optimizer
+    /// answers it.
+    pub motion: bool,
 }
 
 impl Default for EvalSettings {
@@ -161,6 +165,7 @@ impl Default for EvalSettings {
             static_map: None,
             per_query: false,
             prior: None,
+            motion: false,
         }
     }
 }

@@ -15,16 +15,23 @@ use serde::Serialize;
 
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
+use evsbox_optimizer::holder::TrackFloorHistory;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::prior::{Prior, PriorSource};
-use evsbox_optimizer::Method;
+use evsbox_optimizer::{answer, MapView, Method};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
+use evsbox_schemas::gateway_to_optimizer::{HolderStatus, LocalizeStatus};
 use evsbox_schemas::optimizer_to_mapserver::layers;
+use evsbox_schemas::optimizer_to_mapserver::TrackFloor;
 use evsbox_static_map::build::load_rgb;
 use evsbox_static_map::MappedMap;
+use evsbox_vision::features::FeatureExtractor;
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
+use evsbox_vision::holder::AssociationSettings;
 
 use crate::eval::{evaluate_session_collecting, EvalSettings};
+use crate::localize::request_header;
+use crate::query::{read_motion_samples, CameraArg};
 
 /// One row of the table.
 #[derive(Debug, Clone, Serialize)]
@@ -43,11 +50,35 @@ pub struct Row {
     pub localized: usize,
     /// Queries.
     pub queries: usize,
+    /// Queries localized within 0.5 m of the truth (AR content lands on the right object).
+    pub within_half_m: usize,
     /// Why the method was not run on this session (it needs the box's recording, which an
     /// imported photo dataset has none of).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub not_applicable: Option<String>,
+    /// `joint+box`: what the holder's track did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub holder: Option<HolderCounts>,
 }
+
+/// `joint+box`: the association of each query with a tracked person, and its use.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct HolderCounts {
+    /// Queries associated with a track.
+    pub associated: usize,
+    /// Associated with a track more than [`WRONG_ASSOCIATION_M`] from the phone's true floor
+    /// position at the query time: someone else.
+    pub wrong_associations: usize,
+    /// Refused (ambiguous, too little motion, no track covering the motion, none fitting).
+    pub refused: usize,
+    /// Answered from the track: the map could not place them, or the track ruled the map's
+    /// pose out.
+    pub placed_by_track: usize,
+}
+
+/// An associated track this far from the phone's true floor position is someone else's: the
+/// holder's body is 0.35 m behind the phone and the depth's floor error about 0.3 m.
+pub const WRONG_ASSOCIATION_M: f64 = 1.0;
 
 /// Parses `--prior METRES,DEGREES` (both > 0).
 pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
@@ -176,11 +207,13 @@ pub fn evaluate(
                     aoe_deg: None,
                     localized: 0,
                     queries: queries.len(),
+                    within_half_m: 0,
                     not_applicable: Some("no box recording in this session".into()),
+                    holder: None,
                 });
                 continue;
             }
-            let (mut ape, mut aoe, mut localized) = (0.0, 0.0, 0usize);
+            let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
             for query in &queries {
                 let t = query.timestamp_us.unwrap_or(0);
                 dynamic_map.snapshot(
@@ -247,6 +280,7 @@ pub fn evaluate(
                     ape += p;
                     aoe += o;
                     localized += 1;
+                    within += usize::from(p <= 0.5);
                 }
             }
             rows.push(Row {
@@ -257,11 +291,166 @@ pub fn evaluate(
                 aoe_deg: (localized > 0).then(|| aoe / localized as f64),
                 localized,
                 queries: queries.len(),
+                within_half_m: within,
                 not_applicable: None,
+                holder: None,
             });
+        }
+        if settings.motion && calibration.is_some() {
+            let floors: Vec<(u64, Vec<TrackFloor>)> = frames
+                .iter()
+                .map(|(t, f)| (*t, evsbox_mapserver::dynamic_map::track_floors(f)))
+                .collect();
+            let inputs = BoxQueries {
+                phone: &phone,
+                colmap: &colmap,
+                queries: &queries,
+                floors: &floors,
+                dynamic_map: &dynamic_map,
+                static_layer: &static_layer,
+            };
+            let mut row =
+                joint_with_box(&inputs, &mut *chosen.extractor, settings, localize_settings)?;
+            row.scene = manifest.scene.clone();
+            row.session = session.name.clone();
+            rows.push(row);
         }
     }
     Ok(rows)
+}
+
+/// One session's queries and what the box saw, for `joint+box`.
+struct BoxQueries<'a> {
+    phone: &'a Path,
+    colmap: &'a ColmapCamera,
+    queries: &'a [evsbox_dataset::layout::PosedImage],
+    /// Each frame's track floor positions, as the mapserver publishes them.
+    floors: &'a [(u64, Vec<TrackFloor>)],
+    dynamic_map: &'a DynamicMap,
+    static_layer: &'a LayerPoints,
+}
+
+/// `joint+box` over one session: each query, with its motion, associated with a track by the
+/// optimizer's own history (fed the frames up to the query's time, as the daemon is) and
+/// answered by the optimizer's own `answer`.
+fn joint_with_box(
+    inputs: &BoxQueries<'_>,
+    extractor: &mut dyn FeatureExtractor,
+    settings: &EvalSettings,
+    localize_settings: &LocalizeSettings,
+) -> anyhow::Result<Row> {
+    let camera = CameraArg {
+        model: inputs.colmap.model.to_uppercase(),
+        width: inputs.colmap.width,
+        height: inputs.colmap.height,
+        params: inputs.colmap.params.clone(),
+    };
+    let Some(template) = request_header(&camera, Method::Joint) else {
+        bail!("{}: unknown camera model", inputs.colmap.model);
+    };
+    let kind = inputs.static_layer.descriptors.kind;
+    let mut history = TrackFloorHistory::new(12_000_000, 256);
+    let association = AssociationSettings::default();
+    let mut fed = 0;
+    let mut counts = HolderCounts::default();
+    let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
+    let mut snapshot = Vec::new();
+    for (k, query) in inputs.queries.iter().enumerate() {
+        let t = query.timestamp_us.unwrap_or(0);
+        while fed < inputs.floors.len() && inputs.floors[fed].0 <= t {
+            history.push(inputs.floors[fed].0, &inputs.floors[fed].1);
+            fed += 1;
+        }
+        let mut header = template;
+        header.query_id = k as u64;
+        header.t_us = t;
+        if let Some(((sigma_m, sigma_deg), prior)) = settings.prior.zip(query.prior) {
+            header.prior.valid = 1;
+            header.prior.position = prior.translation.vector.into();
+            let q = prior.rotation;
+            header.prior.orientation = [q.w, q.i, q.j, q.k];
+            header.prior.sigma_position_m = sigma_m;
+            header.prior.sigma_orientation_deg = sigma_deg;
+        }
+        let stem = Path::new(&query.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let motion_path = inputs.phone.join("motion").join(format!("{stem}.csv"));
+        let motion = read_motion_samples(&motion_path)
+            .context("joint+box needs the query's motion (evsbox sim writes it)")?;
+        evsbox_api::request::motion_to_wire(&motion, &mut header.motion);
+        let holder = history.associate(&header.motion, t, &association);
+        inputs.dynamic_map.snapshot(
+            t,
+            layers::DYNAMIC | layers::SCENE_UPDATE,
+            usize::MAX,
+            &mut snapshot,
+        );
+        let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
+        let view = MapView {
+            static_layer: Some(inputs.static_layer),
+            dynamic_layer: &dynamic_layer,
+            map_version: 0,
+        };
+        let (_, _, rgb) = load_rgb(&inputs.phone.join(&query.name))?;
+        let gray = rgb_to_gray(&rgb);
+        let answered = answer(
+            &header,
+            &gray,
+            Some(&view),
+            extractor,
+            Method::Joint,
+            localize_settings,
+            &holder,
+        );
+        let truth = query.world_from_camera.translation.vector;
+        let association = if holder.status == HolderStatus::Associated as u32 {
+            counts.associated += 1;
+            let off = (holder.floor[0] - truth.x).hypot(holder.floor[1] - truth.y);
+            counts.wrong_associations += usize::from(off > WRONG_ASSOCIATION_M);
+            format!("track {} ({off:.2} m from the phone)", holder.track_id)
+        } else {
+            counts.refused += usize::from(holder.status == HolderStatus::Refused as u32);
+            format!("no holder: {}", holder.reason.as_str())
+        };
+        counts.placed_by_track += usize::from(answered.placed_by_track);
+        let reply = answered.reply;
+        let outcome = if reply.status == LocalizeStatus::Localized as u32 {
+            let [w, x, y, z] = reply.orientation;
+            let estimate = nalgebra::Isometry3::from_parts(
+                nalgebra::Translation3::from(nalgebra::Vector3::from(reply.position)),
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
+            );
+            let (p, o) = errors(&estimate, &query.world_from_camera);
+            ape += p;
+            aoe += o;
+            localized += 1;
+            within += usize::from(p <= 0.5);
+            format!(
+                "{p:.3} m {o:.2}° (claimed ±{:.3} m): {}",
+                reply.accuracy_position_m,
+                reply.reason.as_str()
+            )
+        } else {
+            reply.reason.as_str().to_string()
+        };
+        if settings.per_query {
+            eprintln!("joint+box {} {t}: {association}; {outcome}", query.name);
+        }
+    }
+    Ok(Row {
+        scene: String::new(),
+        session: String::new(),
+        method: "joint+box".into(),
+        ape_m: (localized > 0).then(|| ape / localized as f64),
+        aoe_deg: (localized > 0).then(|| aoe / localized as f64),
+        localized,
+        queries: inputs.queries.len(),
+        within_half_m: within,
+        not_applicable: None,
+        holder: Some(counts),
+    })
 }
 
 /// The points of `layer` in front of a camera at `world_from_camera` and inside its image.
@@ -360,27 +549,35 @@ impl Drop for TempFile {
 
 /// Human text in the shape of the paper's tables.
 pub fn render(rows: &[Row]) -> String {
-    let mut s = String::from("scene      session   method   APE m    AOE deg  localized\n");
+    let mut s =
+        String::from("scene      session   method     APE m    AOE deg  localized  ≤0.5 m\n");
     for r in rows {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
         if let Some(why) = &r.not_applicable {
             s.push_str(&format!(
-                "{:<10} {:<9} {:<8} n/a ({why})\n",
+                "{:<10} {:<9} {:<10} n/a ({why})\n",
                 r.scene, r.session, r.method
             ));
             continue;
         }
         s.push_str(&format!(
-            "{:<10} {:<9} {:<8} {:>7}  {:>7}  {}/{}\n",
+            "{:<10} {:<9} {:<10} {:>7}  {:>7}  {:>9}  {}",
             r.scene,
             r.session,
             r.method,
             f(r.ape_m, 3),
             f(r.aoe_deg, 2),
-            r.localized,
-            r.queries
+            format!("{}/{}", r.localized, r.queries),
+            r.within_half_m,
         ));
+        if let Some(h) = &r.holder {
+            s.push_str(&format!(
+                "  (associated {}, wrong {}, refused {}, placed by the track {})",
+                h.associated, h.wrong_associations, h.refused, h.placed_by_track
+            ));
+        }
+        s.push('\n');
     }
     s
 }

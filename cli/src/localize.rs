@@ -21,6 +21,21 @@ use serde::Serialize;
 
 use crate::query::{parse_camera, CameraArg};
 
+/// The optimizer's request for a photo of `camera` localized by `method` (no prior, no
+/// motion); None for a camera model COLMAP does not define.
+pub fn request_header(camera: &CameraArg, method: Method) -> Option<LocalizeRequestHeader> {
+    let model = evsbox_vision::colmap_camera::model_by_name(&camera.model)?;
+    let mut header = LocalizeRequestHeader::zeroed();
+    header.camera.model = model.id;
+    header.camera.width = camera.width;
+    header.camera.height = camera.height;
+    let n = camera.params.len().min(header.camera.params.len());
+    header.camera.param_count = camera.params.len() as u32;
+    header.camera.params[..n].copy_from_slice(&camera.params[..n]);
+    header.method = method.id() as u32;
+    Some(header)
+}
+
 /// A camera from `text`: a file (COLMAP camera JSON `{model, width, height, params}`, or a
 /// COLMAP `cameras.txt`, whose first camera is taken) or `MODEL:w,h,params…`.
 pub fn camera_arg(text: &str) -> anyhow::Result<CameraArg> {
@@ -171,7 +186,7 @@ impl OfflineLocalizer {
                 0.0,
             );
         }
-        let Some(model) = evsbox_vision::colmap_camera::model_by_name(&camera.model) else {
+        let Some(mut header) = request_header(camera, self.method) else {
             return fail(
                 "malformed",
                 format!("unknown camera model {}", camera.model),
@@ -179,16 +194,8 @@ impl OfflineLocalizer {
             );
         };
         let gray = evsbox_vision::features::rgb_to_gray(&rgb);
-        let mut header = LocalizeRequestHeader::zeroed();
         header.query_id = self.next_id;
         self.next_id += 1;
-        header.camera.model = model.id;
-        header.camera.width = w;
-        header.camera.height = h;
-        let n = camera.params.len().min(header.camera.params.len());
-        header.camera.param_count = camera.params.len() as u32;
-        header.camera.params[..n].copy_from_slice(&camera.params[..n]);
-        header.method = self.method.id() as u32;
         let view = MapView {
             static_layer: Some(&self.static_layer),
             dynamic_layer: &self.empty,

@@ -74,6 +74,11 @@ pub fn parse_prior(text: &str) -> anyhow::Result<serde_json::Value> {
 /// header `t_us,x,y,z,qw,qx,qy,qz` (box-clock µs; camera position and orientation in the
 /// phone's odometry frame, y up as ARKit and ARCore give it), checked as the gateway checks it.
 pub fn read_motion_csv(path: &Path) -> anyhow::Result<serde_json::Value> {
+    Ok(serde_json::to_value(read_motion_samples(path)?)?)
+}
+
+/// The samples of a motion CSV (see [`read_motion_csv`]), checked as the gateway checks them.
+pub fn read_motion_samples(path: &Path) -> anyhow::Result<Vec<evsbox_api::MotionSampleJson>> {
     #[derive(serde::Deserialize)]
     struct Row {
         t_us: u64,
@@ -119,7 +124,7 @@ pub fn read_motion_csv(path: &Path) -> anyhow::Result<serde_json::Value> {
     }
     evsbox_api::request::check_motion(&motion)
         .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
-    Ok(serde_json::to_value(motion)?)
+    Ok(motion)
 }
 
 use evsbox_api::multipart::multipart_body;

@@ -42,6 +42,10 @@ pub struct SimArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Render the phone's holder as one of the people the box sees, walking the phone's path
+    /// (issue #22; `evsbox eval --motion` associates queries with their holder's track).
+    #[arg(long)]
+    pub holder: bool,
 }
 
 /// Validated options from the command-line values.
@@ -64,6 +68,7 @@ pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
         duration_s: args.duration,
         reference_images: args.reference_images,
         force: args.force,
+        holder: args.holder,
     })
 }
 

@@ -27,6 +27,7 @@ fn phone_queries_are_localized_and_scored() {
             duration_s: Some(6.0),
             reference_images: None,
             force: false,
+            holder: false,
         },
         &mut |_, _, _| {},
     )

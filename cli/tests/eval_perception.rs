@@ -28,6 +28,7 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
             duration_s: Some(3.0),
             reference_images: Some(1),
             force: false,
+            holder: false,
         },
         &mut |_, _, _| {},
     )

@@ -35,6 +35,8 @@ pub struct SimOptions {
     pub reference_images: Option<usize>,
     /// Replace an existing output.
     pub force: bool,
+    /// Render the phone's holder as one of the people the box sees (issue #22).
+    pub holder: bool,
 }
 
 /// Parses a comma-separated session list.
@@ -80,6 +82,7 @@ pub fn generate(
         return Err(SimError::NoSessions);
     }
     let mut settings = options.quality.settings();
+    settings.holder = options.holder;
     if let Some(d) = options.duration_s {
         if !(0.2..=3600.0).contains(&d) {
             return Err(SimError::BadOption(format!(

@@ -182,7 +182,11 @@ pub fn write_session(
     } = *inputs;
     let scene = venue.static_scene(spec.day);
     let lighting = venue.lighting(spec.lighting);
-    let walkers = people(venue, &scene, seed, &spec.name);
+    let mut walkers = people(venue, &scene, seed, &spec.name);
+    if settings.holder {
+        let phone = PhoneTrace::new(venue, &scene, seed, &spec.name);
+        walkers.push(phone.holder(holder_id(venue), seed, &spec.name));
+    }
     let duration_us = (settings.duration_s * 1e6).round() as u64;
     for sub in [evsbox_dataset::RGB_DIR, "phone/images", "gt"] {
         std::fs::create_dir_all(dir.join(sub)).map_err(|e| io_error(&dir.join(sub), e))?;
@@ -508,6 +512,74 @@ impl<'a> FrameWriter<'a> {
     }
 }
 
+/// Solid id of the phone's holder (after the venue's people).
+fn holder_id(venue: &Venue) -> u32 {
+    crate::walkers::FIRST_PERSON_ID + venue.people as u32
+}
+
+/// VIO samples per query: 8 s at 10 Hz, ending at the query.
+const MOTION_SPAN_S: f64 = 8.0;
+const MOTION_STEP_S: f64 = 0.1;
+
+/// The phone's VIO trajectory for a query at `t_s`, as `phone/motion/<image>.csv` holds it:
+/// the true camera poses with the prior's drift (interpolated between the queries' drift
+/// values in `drifts`, zero before the first), in an odometry frame that starts at the
+/// phone's first pose, gravity-aligned, with y up and a yaw of its own, as ARKit gives it.
+fn motion_csv(
+    phone: &PhoneTrace,
+    map_from_odometry: &Isometry3<f64>,
+    drifts: &[(f64, Vector3<f64>, f64)],
+    t_s: f64,
+) -> String {
+    let drift_at = |t: f64| -> (Vector3<f64>, f64) {
+        let after = drifts.iter().position(|d| d.0 >= t);
+        match after {
+            None => drifts
+                .last()
+                .map_or((Vector3::zeros(), 0.0), |d| (d.1, d.2)),
+            Some(0) => (Vector3::zeros(), 0.0),
+            Some(i) => {
+                let (a, b) = (drifts[i - 1], drifts[i]);
+                let f = ((t - a.0) / (b.0 - a.0)).clamp(0.0, 1.0);
+                (a.1 + (b.1 - a.1) * f, a.2 + (b.2 - a.2) * f)
+            }
+        }
+    };
+    // OpenCV camera axes (y down, z forward) to ARKit's (y up, looking along −z).
+    let arkit_from_opencv =
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    let odometry_from_map = map_from_odometry.inverse();
+    let mut csv = String::from("t_us,x,y,z,qw,qx,qy,qz\n");
+    let steps = (MOTION_SPAN_S / MOTION_STEP_S).round() as i64;
+    for j in (0..=steps).rev() {
+        let t = t_s - j as f64 * MOTION_STEP_S;
+        if t < 0.0 {
+            continue;
+        }
+        let truth = phone.world_from_camera(t);
+        let (drift, yaw_drift) = drift_at(t);
+        let seen = Isometry3::from_parts(
+            (truth.translation.vector + drift).into(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_drift) * truth.rotation,
+        );
+        let odometry = odometry_from_map * seen;
+        let p = odometry.translation.vector;
+        let q = odometry.rotation * arkit_from_opencv.inverse();
+        csv.push_str(&format!(
+            "{},{:.5},{:.5},{:.5},{:.6},{:.6},{:.6},{:.6}\n",
+            (t * 1e6).round() as u64,
+            p.x,
+            p.y,
+            p.z,
+            q.w,
+            q.i,
+            q.j,
+            q.k
+        ));
+    }
+    csv
+}
+
 /// Renders the phone queries; returns their number.
 fn write_queries(
     inputs: &SessionInputs<'_>,
@@ -525,6 +597,25 @@ fn write_queries(
         ..
     } = *inputs;
     let phone = PhoneTrace::new(venue, scene, seed, &spec.name);
+    // The holder's own body is behind the phone: its camera never sees it.
+    let walkers: Vec<Walker> = walkers
+        .iter()
+        .filter(|w| w.id != holder_id(venue))
+        .cloned()
+        .collect();
+    // The VIO's odometry frame: where the phone's session started, y up, a yaw of its own
+    // (its own stream: the images' noise stays what it was before motion was written).
+    let start = phone.world_from_camera(0.0).translation.vector;
+    let odometry_yaw =
+        stream(seed, &format!("vio/{}", spec.name)).random_range(0.0..std::f64::consts::TAU);
+    let map_from_odometry = Isometry3::from_parts(
+        start.into(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), odometry_yaw)
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+    );
+    std::fs::create_dir_all(dir.join("phone/motion"))
+        .map_err(|e| io_error(&dir.join("phone/motion"), e))?;
+    let mut drifts: Vec<(f64, Vector3<f64>, f64)> = Vec::new();
     let camera = phone_camera(settings.resolution);
     let rays = Rays::new(camera, settings.phone_supersample);
     let duration_s = settings.duration_s;
@@ -542,7 +633,7 @@ fn write_queries(
         let pose = phone.world_from_camera(t_s);
         let t_us = (t_s * 1e6).round() as u64;
         let mut solids = scene.to_vec();
-        solids.extend(movers_at(walkers, t_us));
+        solids.extend(movers_at(&walkers, t_us));
         let layer = render(&Shot {
             rays: &rays,
             world_from_camera: pose,
@@ -568,6 +659,13 @@ fn write_queries(
             (pose.translation.vector + drift).into(),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_drift) * pose.rotation,
         );
+        drifts.push((t_s, drift, yaw_drift));
+        let motion_path = dir.join(format!("phone/motion/{k:06}.csv"));
+        write_atomic(
+            &motion_path,
+            motion_csv(&phone, &map_from_odometry, &drifts, t_s).as_bytes(),
+        )
+        .map_err(|e| io_error(&motion_path, e))?;
         table.push(PosedImage {
             name,
             timestamp_us: Some(t_us),
@@ -668,4 +766,68 @@ pub fn write_reference(
     write_json(&camera_path, &ColmapCamera::from(&camera))
         .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::venue::ScenePreset;
+
+    #[test]
+    fn the_vio_motion_is_the_phones_path_in_an_odometry_frame_with_y_up() {
+        let venue = Venue::new(ScenePreset::Office, 3);
+        let scene = venue.static_scene(0.0);
+        let phone = PhoneTrace::new(&venue, &scene, 3, "week1");
+        let map_from_odometry = Isometry3::from_parts(
+            phone.world_from_camera(0.0).translation.vector.into(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0)
+                * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        let csv = motion_csv(&phone, &map_from_odometry, &[], 9.0);
+        let rows: Vec<Vec<f64>> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(rows.len(), 81, "8 s at 10 Hz, both ends");
+        assert_eq!(rows.last().unwrap()[0], 9e6);
+        for row in &rows {
+            let t = row[0] / 1e6;
+            let truth = phone.world_from_camera(t);
+            let back = map_from_odometry * Point3::new(row[1], row[2], row[3]);
+            assert!((back - Point3::from(truth.translation.vector)).norm() < 1e-4);
+            // ARKit's camera looks along its −z; up in the odometry frame is +y.
+            let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                row[4], row[5], row[6], row[7],
+            ));
+            let forward_odometry = q * -Vector3::z();
+            let forward_map = map_from_odometry.rotation * forward_odometry;
+            assert!((forward_map - truth.rotation * Vector3::z()).norm() < 1e-4);
+        }
+        // The odometry starts at the phone's first pose.
+        let first = motion_csv(&phone, &map_from_odometry, &[], 0.0);
+        let row: Vec<f64> = first
+            .lines()
+            .nth(1)
+            .unwrap()
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        assert!(row[1].abs() + row[2].abs() + row[3].abs() < 1e-4, "{row:?}");
+    }
+
+    #[test]
+    fn the_holder_walks_the_phones_path_behind_the_phone() {
+        let venue = Venue::new(ScenePreset::Office, 3);
+        let scene = venue.static_scene(0.0);
+        let phone = PhoneTrace::new(&venue, &scene, 3, "week1");
+        let holder = phone.holder(holder_id(&venue), 3, "week1");
+        for k in 0..30 {
+            let t = 1.0 + k as f64 * 0.3;
+            let eye = phone.world_from_camera(t).translation.vector;
+            let body = holder.solid_at(t);
+            let apart = (body.center[0] - eye.x).hypot(body.center[1] - eye.y);
+            assert!((apart - PhoneTrace::HOLD_AHEAD_M).abs() < 0.1, "{apart}");
+        }
+    }
 }

@@ -77,6 +77,7 @@ impl Quality {
                 reference_images: 36,
                 rgb_blur_samples: 1,
                 phone_supersample: 2,
+                holder: false,
             },
             Self::Full => QualitySettings {
                 resolution: Resolution::Full,
@@ -85,6 +86,7 @@ impl Quality {
                 reference_images: 200,
                 rgb_blur_samples: 4,
                 phone_supersample: 2,
+                holder: false,
             },
         }
     }
@@ -105,6 +107,9 @@ pub struct QualitySettings {
     pub rgb_blur_samples: usize,
     /// Samples per pixel along each axis of phone and reference images (anti-aliasing).
     pub phone_supersample: usize,
+    /// The phone's holder walks among the people the box sees (off: nobody holds the phone,
+    /// as in every figure measured before issue #22).
+    pub holder: bool,
 }
 
 /// One session to generate.

@@ -28,6 +28,8 @@ pub struct Walker {
     start_m: f64,
     half_extents: [f64; 3],
     texture: Texture,
+    /// How far behind the path the body walks, m: a phone's holder is behind the phone.
+    behind_m: f64,
 }
 
 fn segment_is_free(venue: &Venue, a: [f64; 2], b: [f64; 2], solids: &[Solid], margin: f64) -> bool {
@@ -107,6 +109,7 @@ impl Walker {
             start_m,
             half_extents,
             texture,
+            behind_m: 0.0,
         }
     }
 
@@ -141,6 +144,10 @@ impl Walker {
     /// The person's box at `t_s` (facing the walking direction).
     pub fn solid_at(&self, t_s: f64) -> Solid {
         let (p, heading) = self.position(t_s);
+        let p = [
+            p[0] - self.behind_m * heading.cos(),
+            p[1] - self.behind_m * heading.sin(),
+        ];
         Solid {
             id: self.id,
             kind: SolidKind::Person,
@@ -157,6 +164,20 @@ impl Walker {
     }
 }
 
+/// A person's clothes: noise of a colour of their own (the draw order is the datasets').
+fn clothes(rng: &mut impl Rng, seed: u32) -> Texture {
+    Texture::Noise {
+        base: [
+            rng.random_range(0.1..0.9),
+            rng.random_range(0.1..0.9),
+            rng.random_range(0.1..0.9),
+        ],
+        contrast: 0.7,
+        scale_m: 0.15,
+        seed,
+    }
+}
+
 /// The people of session `session` (their number is the venue's).
 pub fn people(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -> Vec<Walker> {
     let mut rng = stream(seed, &format!("people/{session}"));
@@ -164,16 +185,7 @@ pub fn people(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -
         .map(|k| {
             let path = loop_path(venue, static_scene, &mut rng, 5, 0.6);
             let height = rng.random_range(1.55..1.9);
-            let texture = Texture::Noise {
-                base: [
-                    rng.random_range(0.1..0.9),
-                    rng.random_range(0.1..0.9),
-                    rng.random_range(0.1..0.9),
-                ],
-                contrast: 0.7,
-                scale_m: 0.15,
-                seed: 5000 + k as u32,
-            };
+            let texture = clothes(&mut rng, 5000 + k as u32);
             Walker::new(
                 FIRST_PERSON_ID + k as u32,
                 path,
@@ -242,6 +254,24 @@ impl PhoneTrace {
             poster_centre,
         }
     }
+
+    /// The person holding the phone, as the box sees them: walking the phone's path with the
+    /// phone held [`PhoneTrace::HOLD_AHEAD_M`] in front of their body's middle (so the phone's
+    /// own camera, looking ahead, never sees them), with solid id `id`.
+    pub fn holder(&self, id: u32, seed: u64, session: &str) -> Walker {
+        let mut rng = stream(seed, &format!("holder/{session}"));
+        let height = (self.height_m + rng.random_range(0.2..0.3)).min(1.95);
+        let texture = clothes(&mut rng, 7000 + id);
+        let mut holder = self.walk.clone();
+        holder.id = id;
+        holder.half_extents = [0.25, 0.16, height / 2.0];
+        holder.texture = texture;
+        holder.behind_m = Self::HOLD_AHEAD_M;
+        holder
+    }
+
+    /// How far in front of the holder's body the phone is held, m.
+    pub const HOLD_AHEAD_M: f64 = 0.35;
 
     /// Pose of the phone camera at session time `t_s` (OpenCV camera axes).
     pub fn world_from_camera(&self, t_s: f64) -> Isometry3<f64> {

@@ -18,6 +18,7 @@ fn options(out: &Path, seed: u64) -> SimOptions {
         duration_s: Some(0.4),
         reference_images: Some(2),
         force: false,
+        holder: false,
     }
 }
 

@@ -71,6 +71,14 @@ pub struct AssociationSettings {
     pub min_samples: usize,
     /// Track samples further apart than this are not interpolated across, µs.
     pub max_gap_us: u64,
+    /// 1-σ of the phone against its holder's floor position, m, beside the track's own σ:
+    /// the phone is held ahead of the body, whose floor position the box measures.
+    pub hand_sigma_m: f64,
+    /// The phone's path must leave a straight line at constant speed by at least this many
+    /// σ (RMS): anyone walking straight at that pace fits a straight path, whatever their
+    /// direction, as the yaw and offset are free (`evsbox eval --motion` found such walkers
+    /// associated in the simulator).
+    pub min_shape_sigma: f64,
 }
 
 impl Default for AssociationSettings {
@@ -82,6 +90,8 @@ impl Default for AssociationSettings {
             min_coverage: 0.8,
             min_samples: 10,
             max_gap_us: 500_000,
+            hand_sigma_m: 0.0,
+            min_shape_sigma: 2.0,
         }
     }
 }
@@ -104,6 +114,8 @@ pub struct TrackFit {
     pub yaw_sigma_rad: f64,
     /// Phone samples the fit used.
     pub samples: usize,
+    /// 1-σ of one floor position in the fit (the track's and the hand's), m.
+    pub sigma_m: f64,
 }
 
 impl TrackFit {
@@ -130,6 +142,14 @@ pub enum Refusal {
         extent_m: f64,
         /// σ of the yaw the best fit would give, degrees.
         yaw_sigma_deg: f64,
+    },
+    /// The phone walked straight at an even pace: every straight walker fits that.
+    #[error("the phone walked too straight to tell its holder ({deviation_m:.2} m from a straight line at an even pace, {needed_m:.2} m needed; the next turn will tell)")]
+    TooStraight {
+        /// RMS distance of the phone's floor path from its best constant-velocity line, m.
+        deviation_m: f64,
+        /// What would tell people apart, m.
+        needed_m: f64,
     },
     /// No track moved as the phone did.
     #[error("no track moved as the phone did (best: track {track_id}, residual {rms_m:.2} m, {normalized:.1}σ)")]
@@ -185,6 +205,7 @@ pub fn fit_track(
     if !(track.sigma_m.is_finite() && track.sigma_m > 0.0) {
         return None;
     }
+    let sigma_m = track.sigma_m.hypot(settings.hand_sigma_m.max(0.0));
     let pairs: Vec<(Vector2<f64>, Vector2<f64>)> = phone
         .iter()
         .filter(|p| p.floor.iter().all(|v| v.is_finite()))
@@ -221,12 +242,45 @@ pub fn fit_track(
         yaw_rad: yaw,
         translation,
         rms_m: (squared / n as f64).sqrt(),
-        normalized: (squared / dof).sqrt() / track.sigma_m,
+        normalized: (squared / dof).sqrt() / sigma_m,
         // The yaw's information is Σ|a'|²/σ² (the phone's path is far more precise over
-        // seconds than the box's floor positions, so σ is the track's alone).
-        yaw_sigma_rad: track.sigma_m / spread.sqrt().max(1e-12),
+        // seconds than the box's floor positions, so σ is the track's and the hand's).
+        yaw_sigma_rad: sigma_m / spread.sqrt().max(1e-12),
+        sigma_m,
         samples: n,
     })
+}
+
+/// RMS distance of the floor path from its least-squares constant-velocity line p₀ + v·t, m.
+fn straight_line_deviation(phone: &[PhoneSample]) -> f64 {
+    let n = phone.len();
+    if n < 3 {
+        return 0.0;
+    }
+    let t0 = phone[0].t_us;
+    let ts: Vec<f64> = phone
+        .iter()
+        .map(|p| p.t_us.saturating_sub(t0) as f64 * 1e-6)
+        .collect();
+    let mean_t = ts.iter().sum::<f64>() / n as f64;
+    let mean_p = phone.iter().map(|p| p.floor).sum::<Vector2<f64>>() / n as f64;
+    let var_t: f64 = ts.iter().map(|t| (t - mean_t).powi(2)).sum();
+    let velocity = if var_t > 0.0 {
+        phone
+            .iter()
+            .zip(&ts)
+            .map(|(p, t)| (p.floor - mean_p) * (t - mean_t))
+            .sum::<Vector2<f64>>()
+            / var_t
+    } else {
+        Vector2::zeros()
+    };
+    let squared: f64 = phone
+        .iter()
+        .zip(&ts)
+        .map(|(p, t)| (p.floor - (mean_p + velocity * (t - mean_t))).norm_squared())
+        .sum();
+    (squared / n as f64).sqrt()
 }
 
 /// The track that holds the phone whose floor path is `phone`, among `tracks`.
@@ -276,6 +330,16 @@ pub fn associate(
                 second_normalized: second.normalized,
             });
         }
+    }
+    // One good fit, and no second: still nobody else, unless the path has a shape of its own
+    // (the second walker may be untracked for part of the window, or not compared at all).
+    let deviation_m = straight_line_deviation(phone);
+    let needed_m = settings.min_shape_sigma * best.sigma_m;
+    if deviation_m < needed_m {
+        return Err(Refusal::TooStraight {
+            deviation_m,
+            needed_m,
+        });
     }
     Ok(best)
 }
@@ -396,7 +460,7 @@ mod tests {
                 &AssociationSettings::default(),
             ) {
                 Ok(fit) => fit,
-                Err(Refusal::Ambiguous { .. }) => {
+                Err(Refusal::Ambiguous { .. } | Refusal::TooStraight { .. }) => {
                     refused += 1;
                     continue;
                 }
@@ -417,17 +481,20 @@ mod tests {
             let truth = position_at(&truths[holder], now.t_us, 100_000).unwrap();
             assert!((placed.coords - truth).norm() < 2.0 * sigma, "seed {seed}");
         }
-        // Measured: 84 associated, 16 refused, 0 wrong.
-        eprintln!("{accepted} associated, {refused} refused as ambiguous, {wrong} wrong");
+        // Measured: 60 associated, 40 refused, 0 wrong (84, 16, 0 before paths too straight
+        // to tell were refused: walkers untracked for part of the window are not compared,
+        // and any straight one of them would fit a straight path).
+        eprintln!("{accepted} associated, {refused} refused, {wrong} wrong");
         assert_eq!(wrong, 0);
-        assert!(accepted >= 75, "{accepted} of 100 associated");
+        assert!(accepted >= 55, "{accepted} of 100 associated");
     }
 
     #[test]
     fn two_people_walking_side_by_side_are_refused_as_ambiguous() {
         let sigma = 0.15;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let left = walk(Vector2::new(0.0, 0.0), 0.0, 0.0, 1.1);
+        // Curving enough for the shape to tell walkers apart.
+        let left = walk(Vector2::new(0.0, 0.0), 0.0, 1.5, 1.1);
         // One metre to the side, in step: the same path shifted, which a rigid fit absorbs.
         let right: Vec<TrackSample> = left
             .iter()

@@ -41,6 +41,13 @@ pub struct EvalArgs {
     /// out and retries near it ([optimizer] prior_gate_sigma). Default: no prior.
     #[arg(long, value_name = "METRES,DEGREES")]
     prior: Option<String>,
+    /// Add the method joint+box: each query carries the phone's VIO motion
+    /// (phone/motion/<image>.csv, `evsbox sim` writes it) and is answered as the optimizer
+    /// answers it, with the tracked person it is associated with ([optimizer] holder_use).
+    /// Its rows count the associations and the wrong ones (the track more than 1 m from the
+    /// phone's true floor position).
+    #[arg(long)]
+    motion: bool,
 }
 
 #[derive(Subcommand)]
@@ -90,6 +97,7 @@ impl EvalArgs {
             static_map,
             per_query: self.per_query,
             prior,
+            motion: self.motion,
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {

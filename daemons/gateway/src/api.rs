@@ -590,13 +590,7 @@ async fn answer_query(
     header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
     // Checked above (at most MAX_MOTION_SAMPLES, finite, increasing), so it fits.
     if let Some(motion) = &request.motion {
-        let n = motion.len().min(header.motion.samples.len());
-        for (wire, sample) in header.motion.samples.iter_mut().zip(&motion[..n]) {
-            wire.t_us = sample.t_us;
-            wire.position = sample.position;
-            wire.orientation = sample.orientation;
-        }
-        header.motion.count = n as u32;
+        evsbox_api::request::motion_to_wire(motion, &mut header.motion);
     }
     let (tx, rx) = oneshot::channel();
     state

@@ -180,8 +180,8 @@ pub enum HolderUse {
     /// A prior like the phone's: the map's answer must agree with it, and a query the map
     /// alone cannot place is matched again near it.
     Gate,
-    /// As `gate`, and a query the map cannot place, or whose map pose the track rules out, is
-    /// placed by the track, with the track's larger accuracy.
+    /// As `gate`, and a query the map cannot place at all is placed by the track, with the
+    /// track's larger accuracy.
     #[default]
     Place,
 }

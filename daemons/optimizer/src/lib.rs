@@ -313,7 +313,7 @@ pub struct Answered {
     pub prior: PriorOutcome,
     /// What the holder's track did (as a prior; `Placed…` when it placed the query).
     pub holder: PriorOutcome,
-    /// The map gave no acceptable pose, or one the track ruled out: placed by the track.
+    /// The map gave no pose at all, near the track or not: placed by the track.
     pub placed_by_track: bool,
 }
 
@@ -336,9 +336,11 @@ impl Answered {
 ///
 /// Of the phone's prior and the holder's track, the tighter in position is the prior that
 /// gates and guides the map's answer. With `holder_use = "place"`, a query the map cannot
-/// place, or whose map pose the track rules out, is placed by the track: its floor position
-/// at a phone's height, the VIO's orientation turned by the fitted yaw, with the track's
-/// (larger) accuracy and the reason.
+/// place at all is placed by the track: its floor position at a phone's height, the VIO's
+/// orientation turned by the fitted yaw, with the track's (larger) accuracy and the reason.
+/// A map pose the track rules out is refused, not replaced: one of the two is wrong, and
+/// nothing here tells which (`evsbox eval --motion` measured wrong associations that would
+/// have replaced right map poses).
 pub fn answer(
     header: &LocalizeRequestHeader,
     pixels: &[u8],
@@ -443,7 +445,7 @@ pub fn answer(
     let track = in_use.filter(|p| matches!(p.source, PriorSource::HolderTrack(_)));
     let placed_by_track = track.is_some_and(|track| {
         let place = settings.holder.use_track == holder::HolderUse::Place
-            && matches!(outcome, PriorOutcome::Refused | PriorOutcome::Unplaced);
+            && outcome == PriorOutcome::Unplaced;
         if place {
             place_by_track(&mut reply, track);
         }
