@@ -412,7 +412,12 @@ fn joint_with_box(
             format!("track {} ({off:.2} m from the phone)", holder.track_id)
         } else {
             counts.refused += usize::from(holder.status == HolderStatus::Refused as u32);
-            format!("no holder: {}", holder.reason.as_str())
+            // Whether the holder was tracked at all: the track nearest the phone now.
+            let nearest = history
+                .nearest([truth.x, truth.y], t)
+                .map(|(id, d)| format!(" (nearest track to the phone: {id}, {d:.2} m)"))
+                .unwrap_or_default();
+            format!("no holder: {}{nearest}", holder.reason.as_str())
         };
         counts.placed_by_track += usize::from(answered.placed_by_track);
         let reply = answered.reply;

@@ -61,6 +61,10 @@ pub struct AssociationSettings {
     /// A fit is good when its normalized residual (χ per degree of freedom, square-rooted)
     /// is at most this.
     pub residual_gate: f64,
+    /// A fit's RMS residual must be at most this, m, whatever the track's σ: a track far from
+    /// the box, with a σ of a metre, fits anyone's path within its σ (`evsbox eval --motion`
+    /// found one 2.2 m from the phone associated so), and places nobody usefully.
+    pub max_residual_m: f64,
     /// The best fit's normalized residual must be this many times below the second's.
     pub ambiguity_ratio: f64,
     /// Largest σ of the fitted yaw, degrees: less motion than that fixes no orientation.
@@ -85,6 +89,7 @@ impl Default for AssociationSettings {
     fn default() -> Self {
         Self {
             residual_gate: 2.0,
+            max_residual_m: 0.5,
             ambiguity_ratio: 1.5,
             max_yaw_sigma_deg: 10.0,
             min_coverage: 0.8,
@@ -312,7 +317,7 @@ pub fn associate(
             yaw_sigma_deg,
         });
     }
-    if best.normalized > settings.residual_gate {
+    if best.normalized > settings.residual_gate || best.rms_m > settings.max_residual_m {
         return Err(Refusal::NoFit {
             track_id: best.track_id,
             rms_m: best.rms_m,

@@ -64,6 +64,20 @@ impl TrackFloorHistory {
         self.tracks.values().map(|t| t.samples.len()).sum()
     }
 
+    /// The track nearest `floor` at `t_us` (its newest sample at most 0.5 s older), with the
+    /// distance: where the evaluation checks whether the holder was tracked at all.
+    pub fn nearest(&self, floor: [f64; 2], t_us: u64) -> Option<(u64, f64)> {
+        let floor = Vector2::new(floor[0], floor[1]);
+        self.tracks
+            .iter()
+            .filter_map(|(&id, path)| {
+                let newest = path.samples.back()?;
+                (t_us.saturating_sub(newest.t_us) <= 500_000)
+                    .then(|| (id, (newest.floor - floor).norm()))
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
     /// Takes one frame's floor positions.
     pub fn push(&mut self, t_us: u64, floors: &[TrackFloor]) {
         for f in floors {
