@@ -177,18 +177,29 @@ fn a_query_with_motion_is_told_which_tracked_person_holds_the_phone() {
         reply.position
     );
     assert!(reply.accuracy_position_m >= 0.4);
-    // A path nobody walked: refused, saying why.
+    // A path nobody walked (its holder unseen by the box): refused, saying why.
     let nobody = |t: f64| (t * 0.9, (t * 2.7).cos() * 1.5);
-    let reply = ask(request(2, &nobody), &gray);
-    assert_eq!(reply.holder.status, HolderStatus::Refused as u32);
+    let unseen = ask(request(2, &nobody), &gray);
+    assert_eq!(unseen.holder.status, HolderStatus::Refused as u32);
     assert!(
-        reply.holder.reason.as_str().contains("no track moved"),
+        unseen.holder.reason.as_str().contains("no track moved"),
         "{}",
-        reply.holder.reason.as_str()
+        unseen.holder.reason.as_str()
     );
     // No motion, no holder.
-    let reply = ask(request(3, &held), &gray);
-    assert_eq!(reply.holder.status, HolderStatus::NotAsked as u32);
+    let alone = ask(request(3, &held), &gray);
+    assert_eq!(alone.holder.status, HolderStatus::NotAsked as u32);
+    // The unseen holder's query is answered from the map alone, exactly as one without
+    // motion: the photo is localized, at the same pose.
+    assert_eq!(
+        alone.status,
+        LocalizeStatus::Localized as u32,
+        "{}",
+        alone.reason.as_str()
+    );
+    assert_eq!(unseen.status, alone.status, "{}", unseen.reason.as_str());
+    assert_eq!(unseen.position, alone.position);
+    assert_eq!(unseen.winner, alone.winner);
     // The counters reach the status with the optimizer's next heartbeat, not with its reply.
     let counted = |s: &serde_json::Value| {
         (

@@ -27,7 +27,9 @@ fn phone_queries_are_localized_and_scored() {
             duration_s: Some(6.0),
             reference_images: None,
             force: false,
-            holder: false,
+            // The phone's holder walks among the people the box sees (issue #22); the phone's
+            // own images are the same without it.
+            holder: true,
         },
         &mut |_, _, _| {},
     )
@@ -70,6 +72,38 @@ fn phone_queries_are_localized_and_scored() {
         "{:?}",
         gated[0]
     );
+    // joint+box: every query carries its motion and is answered as the optimizer answers it.
+    // However many the box can associate (this short session: none today, the holder's
+    // track is not whole for 80 % of a motion window), it never takes someone else for the
+    // holder, and answers at least the queries joint does, as well.
+    let with_motion = EvalSettings {
+        motion: true,
+        ..EvalSettings::default()
+    };
+    let rows = evaluate(
+        &out,
+        None,
+        &[Method::Joint],
+        &with_motion,
+        &Default::default(),
+    )
+    .unwrap();
+    eprintln!("{}", evsbox_cli::eval_localization::render(&rows));
+    let joint = rows.iter().find(|r| r.method == "joint").unwrap();
+    let boxed = rows.iter().find(|r| r.method == "joint+box").unwrap();
+    let holder = boxed.holder.as_ref().unwrap();
+    assert_eq!(boxed.queries, joint.queries);
+    assert!(
+        holder.associated + holder.refused <= boxed.queries,
+        "{holder:?}"
+    );
+    assert_eq!(holder.wrong_associations, 0, "{holder:?}");
+    assert!(boxed.localized >= joint.localized, "{boxed:?} vs {joint:?}");
+    assert!(
+        boxed.within_half_m >= joint.within_half_m,
+        "{boxed:?} vs {joint:?}"
+    );
+    assert!(joint.within_half_m <= joint.localized);
     for bad in ["0.3", "0,3", "a,b", "0.3,-1", "inf,3"] {
         assert!(parse_prior_sigmas(bad).is_err(), "{bad}");
     }
