@@ -311,7 +311,8 @@ pub struct Answered {
     pub reply: LocalizeReply,
     /// What the phone's prior did.
     pub prior: PriorOutcome,
-    /// What the holder's track did (as a prior; `Placed…` when it placed the query).
+    /// What the holder's track did as a prior (`Unplaced` with `placed_by_track` when the
+    /// track then placed the query itself).
     pub holder: PriorOutcome,
     /// The map gave no pose at all, near the track or not: placed by the track.
     pub placed_by_track: bool,
