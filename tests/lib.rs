@@ -423,6 +423,182 @@ impl OptimizerClient {
     }
 }
 
+/// Publishes, as the depth stage would, `frames` frames (30 Hz, from frame `first`) of people
+/// walking:
+/// `people(t_s)` gives each one's track id and floor position, and each gets a dozen dynamic
+/// features spread over their body (whose median is their position). Paced for the
+/// mapserver's 8-frame queue; then waits until it has published their floor positions.
+pub fn publish_walkers(
+    domain: &Domain,
+    node: &iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
+    first: u64,
+    frames: u64,
+    people: &dyn Fn(f64) -> Vec<(u64, f64, f64)>,
+) {
+    use evsbox_schemas::prelude::*;
+    const FRAME_US: u64 = 33_333;
+    let mut out: evsbox_runtime::ipc::Outbox<DynamicFeature, DynamicFeaturesHeader> =
+        evsbox_runtime::ipc::Outbox::open(node, &DYNAMIC_FEATURES).expect("features publisher");
+    let before = metric(&domain.status_of("mapserver"), "track_floors_out");
+    let mut floors = 0;
+    for frame in first..first + frames {
+        let t = frame as f64 * FRAME_US as f64 / 1e6;
+        let mut features = Vec::new();
+        let walking = people(t);
+        for &(track_id, x, y) in &walking {
+            for j in 0..12 {
+                let (dx, dy) = ((j % 3) as f64 * 0.1 - 0.1, (j / 3) as f64 * 0.05 - 0.075);
+                features.push(DynamicFeature {
+                    track_id,
+                    position: [x + dx, y + dy, 0.3 + 0.1 * j as f64],
+                    covariance: [0.01, 0.0, 0.0, 0.01, 0.0, 0.04],
+                    pixel: [100.0, 100.0],
+                    descriptor_len: 32,
+                    descriptor_kind: 1,
+                    ..DynamicFeature::default()
+                });
+            }
+        }
+        floors += walking.len();
+        let mut header = DynamicFeaturesHeader::zeroed();
+        header.frame_id = frame + 1;
+        header.t_us = frame * FRAME_US;
+        header.count = features.len() as u32;
+        header.descriptor_kind = 1;
+        out.send_copy(header, &features).expect("send features");
+        // At the camera's pace, faster: the mapserver's queue holds 8 frames.
+        std::thread::sleep(Duration::from_millis(4));
+    }
+    // All but a few frames' worth (a burst may overflow the queue on a loaded box).
+    let enough = floors.saturating_sub(20 * floors / frames.max(1) as usize) as f64;
+    assert!(
+        wait_until(PATIENCE, || metric(
+            &domain.status_of("mapserver"),
+            "track_floors_out"
+        ) >= before + enough),
+        "{}",
+        domain.status_of("mapserver")
+    );
+}
+
+/// A domain of its own running the mapserver and the optimizer on the shared office map,
+/// with this process's node in it (`EVSBOX_DOMAIN` set): where the holder tests start.
+pub struct OfficeOptimizer {
+    /// The daemons' state and shared files.
+    pub dir: tempfile::TempDir,
+    /// The office dataset (4 s sessions).
+    pub dataset: PathBuf,
+    /// The domain; its daemons stop when it drops.
+    pub domain: Domain,
+    /// This process's node.
+    pub node: iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
+}
+
+/// Starts an [`OfficeOptimizer`] for `test`.
+pub fn office_optimizer(test: &str) -> OfficeOptimizer {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let (dataset, map) = shared_office_with_map(4.0);
+    let mut domain = Domain::new(test);
+    start_mapserver_and_optimizer(&mut domain, dir.path(), &map);
+    std::env::set_var("EVSBOX_DOMAIN", &domain.name);
+    let config = evsbox_runtime::config::EvsboxConfig::defaults().expect("default config");
+    let node = evsbox_runtime::ipc::create_node(&config, &format!("e2e-{test}")).expect("node");
+    OfficeOptimizer {
+        dir,
+        dataset,
+        domain,
+        node,
+    }
+}
+
+/// Asserts that `reply`'s holder association came to `status`, showing its reason if not.
+pub fn assert_holder(
+    reply: &evsbox_schemas::gateway_to_optimizer::LocalizeReply,
+    status: evsbox_schemas::gateway_to_optimizer::HolderStatus,
+) {
+    assert_eq!(
+        reply.holder.status,
+        status as u32,
+        "{}",
+        reply.holder.reason.as_str()
+    );
+}
+
+/// Asserts that `with_motion` (a query whose holder was not associated) was answered from
+/// the map alone: as `without` (the same photo without motion), which was localized.
+pub fn assert_answered_by_the_map_alone(
+    with_motion: &evsbox_schemas::gateway_to_optimizer::LocalizeReply,
+    without: &evsbox_schemas::gateway_to_optimizer::LocalizeReply,
+) {
+    use evsbox_schemas::gateway_to_optimizer::{HolderStatus, LocalizeStatus};
+    assert_holder(without, HolderStatus::NotAsked);
+    assert_eq!(
+        without.status,
+        LocalizeStatus::Localized as u32,
+        "{}",
+        without.reason.as_str()
+    );
+    assert_eq!(
+        with_motion.status,
+        without.status,
+        "{}",
+        with_motion.reason.as_str()
+    );
+    assert_eq!(with_motion.position, without.position);
+    assert_eq!(with_motion.winner, without.winner);
+}
+
+/// The camera and gray pixels of the first phone query of `dataset`'s session week1.
+pub fn first_phone_query(
+    dataset: &std::path::Path,
+) -> (evsbox_dataset::layout::ColmapCamera, Vec<u8>) {
+    let phone = dataset.join("sessions/week1/phone");
+    let colmap: evsbox_dataset::layout::ColmapCamera = serde_json::from_str(
+        &std::fs::read_to_string(phone.join("camera.json")).expect("camera.json"),
+    )
+    .expect("a COLMAP camera");
+    let query =
+        &evsbox_dataset::layout::read_poses(&phone.join("queries.csv")).expect("queries")[0];
+    let (w, h, rgb) = evsbox_static_map::build::load_rgb(&phone.join(&query.name)).expect("photo");
+    assert_eq!((w, h), (colmap.width, colmap.height));
+    (colmap, evsbox_vision::features::rgb_to_gray(&rgb))
+}
+
+/// A localize request (method static, id `id`, at `t_us`) for a photo of `camera` (an
+/// OPENCV camera), carrying 8 s of the phone's VIO at 10 Hz ending at `t_us` when `path` is
+/// given: `path(t_s)` is the phone's floor position in its odometry frame (ARKit axes: floor
+/// (x, −z), y up, 1.45 m above where it started).
+pub fn motion_request(
+    id: u64,
+    t_us: u64,
+    camera: &evsbox_dataset::layout::ColmapCamera,
+    path: Option<&dyn Fn(f64) -> (f64, f64)>,
+) -> evsbox_schemas::gateway_to_optimizer::LocalizeRequestHeader {
+    use evsbox_schemas::prelude::*;
+    let mut header = LocalizeRequestHeader::zeroed();
+    header.query_id = id;
+    header.t_us = t_us;
+    header.camera.model = 4;
+    header.camera.width = camera.width;
+    header.camera.height = camera.height;
+    header.camera.param_count = 8;
+    header.camera.params[..8].copy_from_slice(&camera.params[..8]);
+    header.method = 1;
+    let Some(path) = path else {
+        return header;
+    };
+    for i in 0..80u64 {
+        let t = t_us - (79 - i) * 100_000;
+        let (u, v) = path(t as f64 / 1e6);
+        let sample = &mut header.motion.samples[i as usize];
+        sample.t_us = t;
+        sample.position = [u, 1.45, -v];
+        sample.orientation = [1.0, 0.0, 0.0, 0.0];
+    }
+    header.motion.count = 80;
+    header
+}
+
 /// Metric `name` of a status entry (0 when absent).
 pub fn metric(status: &serde_json::Value, name: &str) -> f64 {
     status["metrics"][name].as_f64().unwrap_or(0.0)
