@@ -339,12 +339,7 @@ fn joint_with_box(
     settings: &EvalSettings,
     localize_settings: &LocalizeSettings,
 ) -> anyhow::Result<Row> {
-    let camera = CameraArg {
-        model: inputs.colmap.model.to_uppercase(),
-        width: inputs.colmap.width,
-        height: inputs.colmap.height,
-        params: inputs.colmap.params.clone(),
-    };
+    let camera = CameraArg::from(inputs.colmap);
     let Some(template) = request_header(&camera, Method::Joint) else {
         bail!("{}: unknown camera model", inputs.colmap.model);
     };

@@ -48,12 +48,7 @@ pub fn camera_arg(text: &str) -> anyhow::Result<CameraArg> {
     if content.trim_start().starts_with('{') {
         let camera: evsbox_dataset::layout::ColmapCamera = serde_json::from_str(&content)
             .with_context(|| format!("{}: a COLMAP camera JSON", path.display()))?;
-        return Ok(CameraArg {
-            model: camera.model.to_uppercase(),
-            width: camera.width,
-            height: camera.height,
-            params: camera.params,
-        });
+        return Ok(CameraArg::from(&camera));
     }
     // cameras.txt: the map importer's own reader; its first camera.
     let cameras = evsbox_static_map::colmap::read_cameras_text(path).with_context(|| {

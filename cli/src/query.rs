@@ -22,6 +22,18 @@ pub struct CameraArg {
     pub params: Vec<f64>,
 }
 
+impl From<&evsbox_dataset::layout::ColmapCamera> for CameraArg {
+    /// A dataset's camera JSON (its model name in any case).
+    fn from(camera: &evsbox_dataset::layout::ColmapCamera) -> Self {
+        Self {
+            model: camera.model.to_uppercase(),
+            width: camera.width,
+            height: camera.height,
+            params: camera.params.clone(),
+        }
+    }
+}
+
 /// Parses `MODEL:w,h,p1,p2,…` (e.g. `PINHOLE:640,480,500,500,320,240`).
 pub fn parse_camera(text: &str) -> anyhow::Result<CameraArg> {
     let (model, rest) = text

@@ -33,6 +33,7 @@ use crate::walkers::{people, PhoneTrace, Walker};
 use evsbox_dataset::layout::{
     write_atomic, write_json, write_poses, ColmapCamera, PosedImage, SessionManifest,
 };
+use evsbox_vision::holder::{arkit_from_opencv_camera, z_up_from_odometry};
 
 /// RGB frame period at 30 Hz, µs.
 pub const FRAME_PERIOD_US: u64 = 33_333;
@@ -183,8 +184,8 @@ pub fn write_session(
     let scene = venue.static_scene(spec.day);
     let lighting = venue.lighting(spec.lighting);
     let mut walkers = people(venue, &scene, seed, &spec.name);
+    let phone = PhoneTrace::new(venue, &scene, seed, &spec.name);
     if settings.holder {
-        let phone = PhoneTrace::new(venue, &scene, seed, &spec.name);
         walkers.push(phone.holder(holder_id(venue), seed, &spec.name));
     }
     let duration_us = (settings.duration_s * 1e6).round() as u64;
@@ -383,7 +384,7 @@ pub fn write_session(
     write_json(&changes_path, &venue.changes_until(spec.day))
         .map_err(|e| io_error(&changes_path, e))?;
 
-    let query_count = write_queries(inputs, &scene, &lighting, &walkers, dir, progress)?;
+    let query_count = write_queries(inputs, &phone, &scene, &lighting, &walkers, dir, progress)?;
     Ok(SessionManifest {
         name: spec.name.clone(),
         day: spec.day,
@@ -545,9 +546,6 @@ fn motion_csv(
             }
         }
     };
-    // OpenCV camera axes (y down, z forward) to ARKit's (y up, looking along −z).
-    let arkit_from_opencv =
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
     let odometry_from_map = map_from_odometry.inverse();
     let mut csv = String::from("t_us,x,y,z,qw,qx,qy,qz\n");
     let steps = (MOTION_SPAN_S / MOTION_STEP_S).round() as i64;
@@ -564,7 +562,8 @@ fn motion_csv(
         );
         let odometry = odometry_from_map * seen;
         let p = odometry.translation.vector;
-        let q = odometry.rotation * arkit_from_opencv.inverse();
+        // The simulator's cameras have OpenCV axes; ARKit gives its camera's.
+        let q = odometry.rotation * arkit_from_opencv_camera().inverse();
         csv.push_str(&format!(
             "{},{:.5},{:.5},{:.5},{:.6},{:.6},{:.6},{:.6}\n",
             (t * 1e6).round() as u64,
@@ -583,6 +582,7 @@ fn motion_csv(
 /// Renders the phone queries; returns their number.
 fn write_queries(
     inputs: &SessionInputs<'_>,
+    phone: &PhoneTrace,
     scene: &[Solid],
     lighting: &Lighting,
     walkers: &[Walker],
@@ -596,7 +596,6 @@ fn write_queries(
         seed,
         ..
     } = *inputs;
-    let phone = PhoneTrace::new(venue, scene, seed, &spec.name);
     // The holder's own body is behind the phone: its camera never sees it.
     let walkers: Vec<Walker> = walkers
         .iter()
@@ -610,8 +609,7 @@ fn write_queries(
         stream(seed, &format!("vio/{}", spec.name)).random_range(0.0..std::f64::consts::TAU);
     let map_from_odometry = Isometry3::from_parts(
         start.into(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), odometry_yaw)
-            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), odometry_yaw) * z_up_from_odometry(),
     );
     std::fs::create_dir_all(dir.join("phone/motion"))
         .map_err(|e| io_error(&dir.join("phone/motion"), e))?;
@@ -663,7 +661,7 @@ fn write_queries(
         let motion_path = dir.join(format!("phone/motion/{k:06}.csv"));
         write_atomic(
             &motion_path,
-            motion_csv(&phone, &map_from_odometry, &drifts, t_s).as_bytes(),
+            motion_csv(phone, &map_from_odometry, &drifts, t_s).as_bytes(),
         )
         .map_err(|e| io_error(&motion_path, e))?;
         table.push(PosedImage {
@@ -780,8 +778,7 @@ mod tests {
         let phone = PhoneTrace::new(&venue, &scene, 3, "week1");
         let map_from_odometry = Isometry3::from_parts(
             phone.world_from_camera(0.0).translation.vector.into(),
-            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0)
-                * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0) * z_up_from_odometry(),
         );
         let csv = motion_csv(&phone, &map_from_odometry, &[], 9.0);
         let rows: Vec<Vec<f64>> = csv

@@ -17,7 +17,7 @@
 //! Owns: the fit and the accept/refuse rule. Never: images of people (motion only), IPC, or
 //! the pose fusion that uses the result.
 
-use nalgebra::{Isometry2, Rotation2, Vector2};
+use nalgebra::{Isometry2, Rotation2, UnitQuaternion, Vector2, Vector3};
 
 /// A phone's VIO position projected on the floor, in its odometry frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,6 +53,18 @@ pub struct TrackHistory<'a> {
 /// right-handed, as the map's is.
 pub fn floor_of_odometry(position: [f64; 3]) -> Vector2<f64> {
     Vector2::new(position[0], -position[2])
+}
+
+/// ARKit / ARCore odometry axes (x right, y up, z toward the viewer) to floor-aligned axes
+/// with z up, (x, −z, y): a quarter turn about x, the turn [`floor_of_odometry`] makes.
+pub fn z_up_from_odometry() -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
+}
+
+/// An ARKit / ARCore camera's axes (x right, y up, looking along −z) from OpenCV's (x right,
+/// y down, looking along +z): a half turn about x, its own inverse.
+pub fn arkit_from_opencv_camera() -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
 }
 
 /// Knobs of the association.

@@ -12,9 +12,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
-use nalgebra::{
-    Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3,
-};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::Deserialize;
 
 use crate::prior::{Prior, PriorSource};
@@ -22,8 +20,8 @@ use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::gateway_to_optimizer::{HolderReply, HolderStatus, PhoneMotion};
 use evsbox_schemas::optimizer_to_mapserver::TrackFloor;
 use evsbox_vision::holder::{
-    associate, floor_of_odometry, position_at, AssociationSettings, PhoneSample, TrackHistory,
-    TrackSample,
+    arkit_from_opencv_camera, associate, floor_of_odometry, position_at, z_up_from_odometry,
+    AssociationSettings, PhoneSample, TrackHistory, TrackSample,
 };
 
 /// Samples kept per track at most, whatever the rate (12 s at 30 Hz is 360).
@@ -226,16 +224,6 @@ impl Default for HolderPriorSettings {
     }
 }
 
-/// ARKit / ARCore odometry axes (x right, y up, z toward the viewer) to the map's floor-aligned
-/// axes (x, −z, y): the floor coordinates `floor_of_odometry` uses, z up.
-fn map_axes_from_odometry() -> Rotation3<f64> {
-    Rotation3::from_matrix_unchecked(Matrix3::new(
-        1.0, 0.0, 0.0, //
-        0.0, 0.0, -1.0, //
-        0.0, 1.0, 0.0,
-    ))
-}
-
 /// The phone's pose prior from its associated holder: camera (OpenCV axes: x right, y down,
 /// z forward) to map. None unless `holder` is associated, the settings use the track, and the
 /// motion has an orientation near the query time.
@@ -263,15 +251,10 @@ pub fn holder_prior(
     }
     let odometry_from_phone_camera = UnitQuaternion::from_quaternion(q);
     // ARKit's camera looks along its −z with y up; the map's cameras look along +z, y down.
-    let phone_camera_from_camera =
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
-            1.0, 0.0, 0.0, //
-            0.0, -1.0, 0.0, //
-            0.0, 0.0, -1.0,
-        )));
-    let map_from_odometry = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), holder.yaw_rad)
-        * UnitQuaternion::from_rotation_matrix(&map_axes_from_odometry());
-    let rotation = map_from_odometry * odometry_from_phone_camera * phone_camera_from_camera;
+    // ARKit's camera looks along its −z with y up; the map's cameras look along +z, y down.
+    let map_from_odometry =
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), holder.yaw_rad) * z_up_from_odometry();
+    let rotation = map_from_odometry * odometry_from_phone_camera * arkit_from_opencv_camera();
     let position = Vector3::new(holder.floor[0], holder.floor[1], settings.phone_height_m);
     if !position.iter().all(|v| v.is_finite()) || !holder.yaw_sigma_rad.is_finite() {
         return None;
