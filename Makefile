@@ -43,6 +43,7 @@ test: prereqs
 	$(CARGO) fmt --all -- --check
 	$(CARGO) build --workspace --bins
 	target/debug/evsbox models install xfeat --models-dir $(MODELS_DIR)
+	target/debug/evsbox models install lighterglue --models-dir $(MODELS_DIR)
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 	$(CARGO) test --workspace --no-fail-fast
 

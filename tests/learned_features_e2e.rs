@@ -8,23 +8,17 @@
 use std::path::{Path, PathBuf};
 
 use evsbox_dataset::layout::{read_poses, ColmapCamera, PosedImage};
+use evsbox_e2e::imagery::{epipolar_inliers, load_gray, models_dir, warp_gray};
 use evsbox_e2e::{build_map, evsbox_ok};
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{
-    rgb_to_gray, DescriptorMatcher, FeatureExtractor, Features, GrayImage, HammingMatcher,
-    OrbExtractor,
+    DescriptorMatcher, FeatureExtractor, Features, GrayImage, HammingMatcher, OrbExtractor,
 };
 use evsbox_vision::onnx_runtime::OnnxRuntime;
 use evsbox_vision::xfeat::{CosineMatcher, XFeatExtractor};
 use nalgebra::{Matrix3, Point2, Vector3};
-use opencv::core::{Mat, Size};
-use opencv::prelude::*;
-
-fn models_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/models")
-}
 
 fn xfeat() -> XFeatExtractor {
     let model = models_dir().join("xfeat/xfeat.onnx");
@@ -40,11 +34,6 @@ fn xfeat() -> XFeatExtractor {
         2000,
     )
     .unwrap()
-}
-
-fn load_gray(path: &Path) -> (usize, usize, Vec<u8>) {
-    let (w, h, rgb) = evsbox_static_map::build::load_rgb(path).unwrap();
-    (w as usize, h as usize, rgb_to_gray(&rgb))
 }
 
 #[test]
@@ -65,8 +54,14 @@ fn installed_model_verifies_and_a_damaged_copy_does_not() {
         models_dir().to_str().unwrap(),
     ]);
     let listed: serde_json::Value = serde_json::from_str(&listed).unwrap();
-    assert_eq!(listed[0]["manifest"]["licence"], "Apache-2.0");
-    assert_eq!(listed[0]["manifest"]["inputs"][0]["name"], "image");
+    let xfeat = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"] == "xfeat")
+        .expect("xfeat is listed");
+    assert_eq!(xfeat["manifest"]["licence"], "Apache-2.0");
+    assert_eq!(xfeat["manifest"]["inputs"][0]["name"], "image");
 
     let copy = tempfile::tempdir().unwrap();
     let dst = copy.path().join("xfeat");
@@ -158,25 +153,12 @@ fn epipolar_inlier_ratio(
     b: (&PosedImage, &Features),
     matches: &[evsbox_vision::features::Match],
 ) -> (usize, usize) {
-    let b_from_a = b.0.world_from_camera.inverse() * a.0.world_from_camera;
-    let t = b_from_a.translation.vector;
-    let tx = Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
-    let essential = tx * b_from_a.rotation.to_rotation_matrix().matrix();
-    let inliers = matches
-        .iter()
-        .filter(|m| {
-            let (ka, kb) = (
-                a.1.keypoints[m.query as usize],
-                b.1.keypoints[m.train as usize],
-            );
-            let ra = camera.ray(&Point2::new(ka.x as f64, ka.y as f64));
-            let rb = camera.ray(&Point2::new(kb.x as f64, kb.y as f64));
-            let (ra, rb) = (ra / ra.z, rb / rb.z);
-            let line = essential * ra;
-            let distance = rb.dot(&line).abs() / (line.x * line.x + line.y * line.y).sqrt();
-            distance * camera.fx < 2.0
-        })
-        .count();
+    let inliers = epipolar_inliers(
+        camera,
+        (&a.0.world_from_camera, a.1),
+        (&b.0.world_from_camera, b.1),
+        matches,
+    );
     (inliers, matches.len())
 }
 
@@ -251,25 +233,7 @@ fn xfeat_repeats_under_a_homography_and_beats_orb_on_night_and_repetitive_scenes
     // A known homography applied to a rendered reference image with OpenCV.
     let (w, h, gray) = load_gray(&office.join("reference/images/000010.png"));
     let hom = Matrix3::new(0.92, 0.05, 18.0, -0.04, 0.95, 12.0, 0.00008, -0.00005, 1.0);
-    let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &gray).unwrap();
-    let hm = Mat::from_slice_2d(&[
-        [hom[(0, 0)], hom[(0, 1)], hom[(0, 2)]],
-        [hom[(1, 0)], hom[(1, 1)], hom[(1, 2)]],
-        [hom[(2, 0)], hom[(2, 1)], hom[(2, 2)]],
-    ])
-    .unwrap();
-    let mut warped = Mat::default();
-    opencv::imgproc::warp_perspective(
-        &src,
-        &mut warped,
-        &hm,
-        Size::new(w as i32, h as i32),
-        opencv::imgproc::INTER_LINEAR,
-        opencv::core::BORDER_REPLICATE,
-        opencv::core::Scalar::all(0.0),
-    )
-    .unwrap();
-    let warped_bytes = warped.data_bytes().unwrap().to_vec();
+    let warped_bytes = warp_gray(&gray, w, h, &hom, opencv::core::BORDER_REPLICATE);
     let (ia, ib) = (
         GrayImage::new(w, h, &gray).unwrap(),
         GrayImage::new(w, h, &warped_bytes).unwrap(),

@@ -713,3 +713,87 @@ pub fn paired_recording(
         events_in_exposure: in_exposure,
     }
 }
+
+/// Learned models, real photos and image geometry shared by the feature and matcher tests.
+pub mod imagery {
+    use std::path::{Path, PathBuf};
+
+    use evsbox_vision::camera::PinholeCamera;
+    use evsbox_vision::features::{rgb_to_gray, Features, Match};
+    use nalgebra::{Isometry3, Matrix3, Point2};
+    use opencv::core::{Mat, Size};
+    use opencv::prelude::*;
+
+    /// The models directory `make test` installs into.
+    pub fn models_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/models")
+    }
+
+    /// A real dataset of `../shared/realdata` (or `$EVSBOX_REALDATA`), when it is present
+    /// (`colmap/images.txt` inside).
+    pub fn realdata(name: &str) -> Option<PathBuf> {
+        let dir = std::env::var_os("EVSBOX_REALDATA")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/realdata"))
+            .join(name);
+        dir.join("colmap/images.txt").is_file().then_some(dir)
+    }
+
+    /// An image file as gray: (width, height, pixels).
+    pub fn load_gray(path: &Path) -> (usize, usize, Vec<u8>) {
+        let (w, h, rgb) = evsbox_static_map::build::load_rgb(path).unwrap();
+        (w as usize, h as usize, rgb_to_gray(&rgb))
+    }
+
+    /// `gray` warped by the homography `hom` with OpenCV (bilinear, `border` outside).
+    pub fn warp_gray(gray: &[u8], w: usize, h: usize, hom: &Matrix3<f64>, border: i32) -> Vec<u8> {
+        let src = Mat::new_rows_cols_with_data(h as i32, w as i32, gray).unwrap();
+        let hm = Mat::from_slice_2d(&[
+            [hom[(0, 0)], hom[(0, 1)], hom[(0, 2)]],
+            [hom[(1, 0)], hom[(1, 1)], hom[(1, 2)]],
+            [hom[(2, 0)], hom[(2, 1)], hom[(2, 2)]],
+        ])
+        .unwrap();
+        let mut warped = Mat::default();
+        opencv::imgproc::warp_perspective(
+            &src,
+            &mut warped,
+            &hm,
+            Size::new(w as i32, h as i32),
+            opencv::imgproc::INTER_LINEAR,
+            border,
+            opencv::core::Scalar::all(0.0),
+        )
+        .unwrap();
+        warped.data_bytes().unwrap().to_vec()
+    }
+
+    /// Matches (query in `a`, train in `b`) within 2 px of their epipolar line under the
+    /// cameras' poses (`world_from_camera`).
+    pub fn epipolar_inliers(
+        camera: &PinholeCamera,
+        a: (&Isometry3<f64>, &Features),
+        b: (&Isometry3<f64>, &Features),
+        matches: &[Match],
+    ) -> usize {
+        let b_from_a = b.0.inverse() * a.0;
+        let t = b_from_a.translation.vector;
+        let tx = Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
+        let essential = tx * b_from_a.rotation.to_rotation_matrix().matrix();
+        matches
+            .iter()
+            .filter(|m| {
+                let (ka, kb) = (
+                    a.1.keypoints[m.query as usize],
+                    b.1.keypoints[m.train as usize],
+                );
+                let ra = camera.ray(&Point2::new(ka.x as f64, ka.y as f64));
+                let rb = camera.ray(&Point2::new(kb.x as f64, kb.y as f64));
+                let (ra, rb) = (ra / ra.z, rb / rb.z);
+                let line = essential * ra;
+                let distance = rb.dot(&line).abs() / (line.x * line.x + line.y * line.y).sqrt();
+                distance * camera.fx < 2.0
+            })
+            .count()
+    }
+}

@@ -20,16 +20,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use evsbox_cli::eval_localization::errors;
+use evsbox_e2e::imagery::realdata;
 use evsbox_e2e::{bin, python, text};
 use nalgebra::{Isometry3, Quaternion, UnitQuaternion, Vector3};
-
-fn realdata() -> Option<PathBuf> {
-    let dir = std::env::var_os("EVSBOX_REALDATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/realdata"))
-        .join("herz-jesu-p25");
-    dir.join("colmap/images.txt").is_file().then_some(dir)
-}
 
 fn pose(position: &serde_json::Value, orientation: &serde_json::Value) -> Isometry3<f64> {
     let p: Vec<f64> = serde_json::from_value(position.clone()).unwrap();
@@ -94,7 +87,7 @@ fn median(mut values: Vec<f64>) -> f64 {
 
 #[test]
 fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
-    let Some(data) = realdata() else {
+    let Some(data) = realdata("herz-jesu-p25") else {
         eprintln!("SKIPPED: no ../shared/realdata/herz-jesu-p25 (set EVSBOX_REALDATA)");
         return;
     };

@@ -4,7 +4,7 @@
 //! calibration directory it is handed a path to, IPC, or global state other than the one ONNX Runtime environment.
 //!
 //! This release holds the camera model, calibration files and pose types every stage shares,
-//! local features and matching (ORB through OpenCV, XFeat through ONNX Runtime),
+//! local features and matching (ORB through OpenCV, XFeat and the LighterGlue matcher through ONNX Runtime),
 //! triangulation, the depth of moving objects (`depth`), the ONNX Runtime loader, and the
 //! OpenCV binding check; PnP and fusion follow in their issues.
 #![warn(missing_docs)]
@@ -21,6 +21,7 @@ pub mod features;
 pub mod fusion;
 pub mod holder;
 pub mod image_codec;
+pub mod lighterglue;
 pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pnp;
