@@ -314,6 +314,7 @@ fn localize_session(
         let image = GrayImage::new(w, h, &gray).unwrap();
         if let Ok(answer) = localize(
             extractor,
+            None,
             &image,
             &camera,
             &static_layer,

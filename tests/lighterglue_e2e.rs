@@ -12,6 +12,12 @@
 //!   6.6–25.7 m and 9–70°: 0.79 of 1337 against 0.64 of 1231 with XFeat's similarity floor
 //!   and 0.45 of 2071 without).
 //!
+//! - guided by a camera pose, as the optimizer searches the box's dynamic points near where
+//!   P_s projects them (`guided::glued_matches`), it finds more of the points again after the
+//!   camera turns by 35° and tilts than the descriptor search inside the same windows
+//!   (`guided::guided_matches`), at least 70 % of them right (measured: 225 of 306 right
+//!   against the window search's 102 of 156).
+//!
 //! Figures are printed for the closing note. The Herz-Jesu photos are research benchmark data
 //! outside the repository (`../shared/realdata`); where they are absent, the homography runs
 //! on OpenCV's chessboard photo that `deploy/test-prereqs.sh` fetches, and the wide-baseline
@@ -147,6 +153,16 @@ fn installed_lighterglue_verifies_and_a_damaged_copy_does_not() {
     );
 }
 
+/// A real photo: Herz-Jesu 0000 where the benchmark data is present, else OpenCV's chessboard
+/// photo that `deploy/test-prereqs.sh` fetches.
+fn test_photo() -> PathBuf {
+    realdata("herz-jesu-p25")
+        .map(|d| d.join("images/0000.jpg"))
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/opencv-samples/left01.jpg")
+        })
+}
+
 /// A 35° rotation about the image centre, with a perspective tilt, as a homography.
 fn rotation_with_tilt(w: usize, h: usize) -> Matrix3<f64> {
     let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
@@ -161,11 +177,7 @@ fn rotation_with_tilt(w: usize, h: usize) -> Matrix3<f64> {
 
 #[test]
 fn lighterglue_survives_rotation_and_tilt_where_nearest_neighbours_fail() {
-    let photo = realdata("herz-jesu-p25")
-        .map(|d| d.join("images/0000.jpg"))
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../.evsbox/opencv-samples/left01.jpg")
-        });
+    let photo = test_photo();
     let (w, h, gray) = load_gray(&photo);
     let hom = rotation_with_tilt(w, h);
     let warped = warp_gray(&gray, w, h, &hom, opencv::core::BORDER_CONSTANT);
@@ -301,4 +313,107 @@ fn lighterglue_matches_real_photos_metres_apart_better_than_nearest_neighbours()
         totals[0].0,
         totals[1].0
     );
+}
+
+#[test]
+fn guided_by_a_pose_lighterglue_finds_more_points_after_the_camera_turns() {
+    use evsbox_optimizer::guided::{glued_matches, guided_matches, GuidedSettings};
+    use evsbox_optimizer::layer::LayerPoints;
+    use evsbox_vision::features::DescriptorKind;
+    use nalgebra::{Matrix3 as M3, Point3, Rotation3};
+
+    let photo = test_photo();
+    let (w, h, gray) = load_gray(&photo);
+    let camera = PinholeCamera::ideal(
+        w as u32,
+        h as u32,
+        690.0,
+        690.0,
+        w as f64 / 2.0,
+        h as f64 / 2.0,
+    );
+    // Camera A at the origin sees the points; camera B, at the same place, is turned 35°
+    // about its axis and tilted 10°: its image is A's through K R K⁻¹, exactly.
+    let b_from_a = Rotation3::from_euler_angles(10f64.to_radians(), 0.0, 35f64.to_radians());
+    let k = M3::new(
+        camera.fx, 0.0, camera.cx, 0.0, camera.fy, camera.cy, 0.0, 0.0, 1.0,
+    );
+    let hom = k * b_from_a.matrix() * k.try_inverse().unwrap();
+    let turned = warp_gray(&gray, w, h, &hom, opencv::core::BORDER_CONSTANT);
+    let mut m = Matchers::open();
+    let (a, b) = (m.extract(w, h, &gray), m.extract(w, h, &turned));
+    // The layer: A's keypoints lifted to 4–6 m (any depth gives the same projections under a
+    // pure rotation), with A's descriptors and 2 cm of uncertainty.
+    let mut layer = LayerPoints::empty(DescriptorKind::XFeat);
+    for (i, kp) in a.keypoints.iter().enumerate() {
+        let ray = camera.ray(&Point2::new(kp.x as f64, kp.y as f64));
+        let depth = 4.0 + (i % 5) as f64 * 0.5;
+        layer.positions.push(Point3::from(ray / ray.z * depth));
+        layer.covariances.push(M3::identity() * 0.02 * 0.02);
+        layer.descriptors.push(a.descriptors.get(i));
+    }
+    let world_from_b = Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_rotation_matrix(&b_from_a.inverse()),
+    );
+    let keypoints: Vec<Point2<f64>> = b
+        .keypoints
+        .iter()
+        .map(|k| Point2::new(k.x as f64, k.y as f64))
+        .collect();
+    let settings = GuidedSettings::default();
+    let window = guided_matches(
+        &camera,
+        &world_from_b,
+        &keypoints,
+        &b.descriptors,
+        &layer,
+        &settings,
+    );
+    let started = std::time::Instant::now();
+    let glued = glued_matches(
+        &camera,
+        &world_from_b,
+        &keypoints,
+        &b.descriptors,
+        &layer,
+        &settings,
+        &mut m.glue,
+    )
+    .unwrap();
+    let glue_time = started.elapsed();
+    let right = |pairs: &[(u32, u32)]| right_count(pairs, &a, &keypoints, &hom);
+    let (rw, rg) = (right(&window), right(&glued));
+    eprintln!(
+        "guided search after a 35° turn and 10° tilt, {} layer points, {} query keypoints: window {rw}/{} right, LighterGlue {rg}/{} right ({glue_time:.2?})",
+        layer.len(),
+        keypoints.len(),
+        window.len(),
+        glued.len()
+    );
+    assert!(
+        rg > rw,
+        "LighterGlue finds {rg} right, the window search {rw}"
+    );
+    assert!(
+        rg as f64 >= 0.7 * glued.len() as f64,
+        "LighterGlue: {rg} of {} right",
+        glued.len()
+    );
+}
+
+fn right_count(
+    pairs: &[(u32, u32)],
+    a: &Features,
+    keypoints: &[Point2<f64>],
+    hom: &Matrix3<f64>,
+) -> usize {
+    pairs
+        .iter()
+        .filter(|(q, t)| {
+            let ka = a.keypoints[*t as usize];
+            let p = hom * Vector3::new(ka.x as f64, ka.y as f64, 1.0);
+            (Point2::new(p.x / p.z, p.y / p.z) - keypoints[*q as usize]).norm() < 3.0
+        })
+        .count()
 }

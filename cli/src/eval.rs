@@ -149,6 +149,8 @@ pub struct EvalSettings {
     /// (`phone/motion/<image>.csv`) and answered with its holder's track as the optimizer
     /// answers it.
     pub motion: bool,
+    /// `[optimizer] dynamic_matcher`: how cvpo and joint search the dynamic layer.
+    pub dynamic_matcher: evsbox_optimizer::DynamicMatcher,
 }
 
 impl Default for EvalSettings {
@@ -166,6 +168,7 @@ impl Default for EvalSettings {
             per_query: false,
             prior: None,
             motion: false,
+            dynamic_matcher: evsbox_optimizer::DynamicMatcher::Window,
         }
     }
 }

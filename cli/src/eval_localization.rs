@@ -18,14 +18,13 @@ use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_optimizer::holder::TrackFloorHistory;
 use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::prior::{Prior, PriorSource};
-use evsbox_optimizer::{answer, MapView, Method};
+use evsbox_optimizer::{answer, MapView, Method, QueryBackends};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
 use evsbox_schemas::gateway_to_optimizer::{HolderStatus, LocalizeStatus};
 use evsbox_schemas::optimizer_to_mapserver::layers;
 use evsbox_schemas::optimizer_to_mapserver::TrackFloor;
 use evsbox_static_map::build::load_rgb;
 use evsbox_static_map::MappedMap;
-use evsbox_vision::features::FeatureExtractor;
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 use evsbox_vision::holder::AssociationSettings;
 
@@ -117,6 +116,17 @@ pub fn evaluate(
     let (backend, models_dir, max_features, threads) = &settings.features;
     let mut chosen =
         evsbox_vision::backend::choose_configured(backend, models_dir, *max_features, *threads)?;
+    // The dynamic layer's matcher as configured: an evaluation that asks for LighterGlue and
+    // cannot run it stops, rather than measuring the other matcher under its name.
+    let mut dynamic_glue = match evsbox_optimizer::open_dynamic_matcher(
+        settings.dynamic_matcher,
+        Path::new(models_dir),
+        *threads,
+    ) {
+        None => None,
+        Some(Ok(glue)) => Some(glue),
+        Some(Err(why)) => bail!("{why}"),
+    };
     let mut _built_map = None;
     let map_path: PathBuf = match map {
         Some(m) => m.to_path_buf(),
@@ -237,6 +247,7 @@ pub fn evaluate(
                     });
                 let answer = localize(
                     &mut *chosen.extractor,
+                    dynamic_glue.as_mut(),
                     &image,
                     &camera,
                     &static_layer,
@@ -309,8 +320,15 @@ pub fn evaluate(
                 dynamic_map: &dynamic_map,
                 static_layer: &static_layer,
             };
-            let mut row =
-                joint_with_box(&inputs, &mut *chosen.extractor, settings, localize_settings)?;
+            let mut row = joint_with_box(
+                &inputs,
+                QueryBackends {
+                    extractor: &mut *chosen.extractor,
+                    dynamic_glue: dynamic_glue.as_mut(),
+                },
+                settings,
+                localize_settings,
+            )?;
             row.scene = manifest.scene.clone();
             row.session = session.name.clone();
             rows.push(row);
@@ -335,7 +353,7 @@ struct BoxQueries<'a> {
 /// answered by the optimizer's own `answer`.
 fn joint_with_box(
     inputs: &BoxQueries<'_>,
-    extractor: &mut dyn FeatureExtractor,
+    mut backends: QueryBackends<'_>,
     settings: &EvalSettings,
     localize_settings: &LocalizeSettings,
 ) -> anyhow::Result<Row> {
@@ -394,7 +412,10 @@ fn joint_with_box(
             &header,
             &gray,
             Some(&view),
-            extractor,
+            QueryBackends {
+                extractor: &mut *backends.extractor,
+                dynamic_glue: backends.dynamic_glue.as_deref_mut(),
+            },
             Method::Joint,
             localize_settings,
             &holder,

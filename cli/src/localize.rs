@@ -201,7 +201,7 @@ impl OfflineLocalizer {
             &header,
             &gray,
             Some(&view),
-            &mut *self.extractor,
+            evsbox_optimizer::QueryBackends::features_only(&mut *self.extractor),
             self.method,
             &self.settings,
             &evsbox_schemas::gateway_to_optimizer::HolderReply::default(),

@@ -1,5 +1,6 @@
 //! Choosing the feature backend: XFeat when its model is installed and ONNX Runtime loads,
-//! ORB otherwise, with one sentence that says which and why (for the log and the heartbeat).
+//! ORB otherwise, with one sentence that says which and why (for the log and the heartbeat);
+//! and opening the LighterGlue matcher the same way.
 //!
 //! Owns: the fallback rule. Never: configuration parsing or model provisioning.
 
@@ -94,6 +95,23 @@ pub fn choose_extractor(
         (Err(e), _) if installed => orb(format!("features: ORB fallback: {e}"), true),
         (Err(e), _) => orb(format!("features: ORB (auto: {e})"), false),
     }
+}
+
+/// The LighterGlue matcher installed in `models_dir` (`evsbox models install lighterglue`),
+/// or why it cannot run.
+pub fn open_lighterglue(
+    models_dir: &Path,
+    intra_threads: usize,
+) -> Result<crate::lighterglue::LighterGlueMatcher, FeatureError> {
+    let model = models_dir.join("lighterglue").join("lighterglue.onnx");
+    if !model.is_file() {
+        return Err(FeatureError::Backend(format!(
+            "no LighterGlue model at {} (install it with `evsbox models install lighterglue`)",
+            model.display()
+        )));
+    }
+    let runtime = OnnxRuntime::get(None).map_err(|e| FeatureError::Backend(e.to_string()))?;
+    crate::lighterglue::LighterGlueMatcher::open(runtime, &model, intra_threads)
 }
 
 /// [`choose_extractor`] from the `[features]` values (`backend` already validated).

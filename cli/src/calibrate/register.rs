@@ -204,6 +204,7 @@ pub fn register(
         let image = GrayImage::new(w as usize, h as usize, &gray)?;
         match localize(
             &mut *chosen.extractor,
+            None,
             &image,
             &rgb.camera,
             &static_layer,

@@ -98,6 +98,7 @@ impl EvalArgs {
             per_query: self.per_query,
             prior,
             motion: self.motion,
+            dynamic_matcher: optimizer.dynamic_matcher,
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {

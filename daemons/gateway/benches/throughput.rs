@@ -176,7 +176,7 @@ fn throughput(c: &mut Criterion) {
                 &job.header,
                 &job.pixels,
                 Some(&view),
-                &mut orb,
+                evsbox_optimizer::QueryBackends::features_only(&mut orb),
                 Method::Cvpo,
                 &settings,
                 &Default::default(),

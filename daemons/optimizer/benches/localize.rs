@@ -150,6 +150,7 @@ fn latency(c: &mut Criterion) {
         let mut orb = OrbExtractor::new(2000).expect("ORB");
         let answer = localize(
             &mut orb,
+            None,
             &image,
             &camera,
             &with_retrieval,
@@ -189,6 +190,7 @@ fn latency(c: &mut Criterion) {
             let mut run = || {
                 localize(
                     &mut orb,
+                    None,
                     &image,
                     &camera,
                     &with_retrieval,
@@ -206,6 +208,7 @@ fn latency(c: &mut Criterion) {
         let mut localize_on = |layer: &LayerPoints| {
             localize(
                 &mut orb,
+                None,
                 &image,
                 &camera,
                 layer,

@@ -9,12 +9,17 @@
 //! matcher's threshold and be clearly better than the second best (ratio test within the
 //! window).
 //!
+//! With LighterGlue installed and `[optimizer] dynamic_matcher = "lighterglue"`, the points in
+//! view are matched as one set by the learned matcher instead (`glued_matches`), still only
+//! inside their windows.
+//!
 //! Owns: the guided search. Never: solves poses.
 
 use nalgebra::{Isometry3, Point2};
 
 use evsbox_vision::camera::PinholeCamera;
-use evsbox_vision::features::{DescriptorKind, Descriptors};
+use evsbox_vision::features::{DescriptorKind, Descriptors, FeatureError, Keypoint};
+use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher};
 
 use crate::layer::LayerPoints;
 
@@ -72,6 +77,34 @@ fn max_distance(kind: DescriptorKind) -> f32 {
     }
 }
 
+/// Where point `t` of `layer` projects in the guessed camera and the radius of its search
+/// window, px; None when it is behind the camera or outside the image.
+fn search_window(
+    camera: &PinholeCamera,
+    camera_from_world: &Isometry3<f64>,
+    layer: &LayerPoints,
+    t: usize,
+    settings: &GuidedSettings,
+) -> Option<(Point2<f64>, f64)> {
+    let in_camera = camera_from_world * layer.positions[t];
+    if in_camera.z <= 0.1 {
+        return None;
+    }
+    let u = camera.project(&in_camera)?;
+    if u.x < 0.0 || u.y < 0.0 || u.x >= camera.width as f64 || u.y >= camera.height as f64 {
+        return None;
+    }
+    let spread_m = layer.covariances[t]
+        .symmetric_eigenvalues()
+        .max()
+        .max(0.0)
+        .sqrt();
+    let guess_px = camera.fx * (settings.pose_sigma_m / in_camera.z + settings.pose_sigma_rad);
+    let radius = (3.0 * (camera.fx * spread_m / in_camera.z + guess_px) + settings.margin_px)
+        .min(settings.max_radius_px);
+    Some((u, radius))
+}
+
 /// (query index, layer index) pairs of `layer`'s points seen from `world_from_camera` by
 /// `camera`, each matched only with query keypoints inside its search window.
 pub fn guided_matches(
@@ -100,25 +133,11 @@ pub fn guided_matches(
     }
     let mut nearby: Vec<usize> = Vec::new();
     let mut best_for_query: Vec<Option<(f32, u32)>> = vec![None; keypoints.len()];
-    for (t, position) in layer.positions.iter().enumerate() {
-        let in_camera = camera_from_world * position;
-        if in_camera.z <= 0.1 {
-            continue;
-        }
-        let Some(u) = camera.project(&in_camera) else {
+    for t in 0..layer.positions.len() {
+        let Some((u, radius)) = search_window(camera, &camera_from_world, layer, t, settings)
+        else {
             continue;
         };
-        if u.x < 0.0 || u.y < 0.0 || u.x >= w || u.y >= h {
-            continue;
-        }
-        let spread_m = layer.covariances[t]
-            .symmetric_eigenvalues()
-            .max()
-            .max(0.0)
-            .sqrt();
-        let guess_px = camera.fx * (settings.pose_sigma_m / in_camera.z + settings.pose_sigma_rad);
-        let radius = (3.0 * (camera.fx * spread_m / in_camera.z + guess_px) + settings.margin_px)
-            .min(settings.max_radius_px);
         let train = layer.descriptors.get(t);
         nearby.clear();
         for r in cell_of(u.y - radius, rows)..=cell_of(u.y + radius, rows) {
@@ -158,6 +177,95 @@ pub fn guided_matches(
         .enumerate()
         .filter_map(|(q, m)| m.map(|(_, t)| (q as u32, t)))
         .collect()
+}
+
+/// Most dynamic points handed to LighterGlue per query, the most certain first. Its cost grows
+/// with M × N (about 0.2 s for 1024 × 1024 on two cores), but it needs the whole set around a
+/// point as context: cut to 384 points and 768 keypoints, a turned view's right matches fell
+/// from 225 to 99 (`tests/lighterglue_e2e.rs`).
+pub const GLUE_MAX_POINTS: usize = 1024;
+/// Most query keypoints handed to it: those inside some point's search window.
+pub const GLUE_MAX_KEYPOINTS: usize = 1024;
+
+/// As [`guided_matches`], with LighterGlue in place of the descriptor distance: the dynamic
+/// points in view, placed where the guess projects them, are matched as one set against the
+/// query keypoints inside their windows, so the matcher sees both the descriptors and how the
+/// points lie relative to each other; a match counts only inside its point's window. Both
+/// layers must hold XFeat descriptors (otherwise nothing matches, as in `guided_matches`).
+pub fn glued_matches(
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    keypoints: &[Point2<f64>],
+    query: &Descriptors,
+    layer: &LayerPoints,
+    settings: &GuidedSettings,
+    glue: &mut LighterGlueMatcher,
+) -> Result<Vec<(u32, u32)>, FeatureError> {
+    if layer.descriptors.kind != DescriptorKind::XFeat
+        || query.kind != DescriptorKind::XFeat
+        || query.len() != keypoints.len()
+    {
+        return Ok(Vec::new());
+    }
+    let camera_from_world = world_from_camera.inverse();
+    let mut windows: Vec<(usize, Point2<f64>, f64)> = (0..layer.positions.len())
+        .filter_map(|t| {
+            search_window(camera, &camera_from_world, layer, t, settings).map(|(u, r)| (t, u, r))
+        })
+        .collect();
+    windows.sort_by(|a, b| a.2.total_cmp(&b.2));
+    windows.truncate(GLUE_MAX_POINTS);
+    let inside =
+        |k: &Point2<f64>, (_, u, r): &(usize, Point2<f64>, f64)| (k - u).norm_squared() <= r * r;
+    let near: Vec<usize> = (0..keypoints.len())
+        .filter(|&q| windows.iter().any(|w| inside(&keypoints[q], w)))
+        .take(GLUE_MAX_KEYPOINTS)
+        .collect();
+    if windows.is_empty() || near.is_empty() {
+        return Ok(Vec::new());
+    }
+    let at = |p: &Point2<f64>| Keypoint {
+        x: p.x as f32,
+        y: p.y as f32,
+        size: 1.0,
+        angle: -1.0,
+        response: 1.0,
+        octave: 0,
+    };
+    let mut box_descriptors = Descriptors::empty(DescriptorKind::XFeat);
+    let box_keypoints: Vec<Keypoint> = windows
+        .iter()
+        .map(|(t, u, _)| {
+            box_descriptors.push(layer.descriptors.get(*t));
+            at(u)
+        })
+        .collect();
+    let mut query_descriptors = Descriptors::empty(DescriptorKind::XFeat);
+    let query_keypoints: Vec<Keypoint> = near
+        .iter()
+        .map(|&q| {
+            query_descriptors.push(query.get(q));
+            at(&keypoints[q])
+        })
+        .collect();
+    let side = |keypoints, descriptors| GlueSide {
+        keypoints,
+        descriptors,
+        width: camera.width,
+        height: camera.height,
+    };
+    let found = glue.match_sides(
+        side(&box_keypoints, &box_descriptors),
+        side(&query_keypoints, &query_descriptors),
+    )?;
+    Ok(found
+        .iter()
+        .filter_map(|m| {
+            let window = &windows[m.query as usize];
+            let q = near[m.train as usize];
+            inside(&keypoints[q], window).then_some((q as u32, window.0 as u32))
+        })
+        .collect())
 }
 
 #[cfg(test)]

@@ -92,6 +92,21 @@ pub struct OptimizerConfig {
     pub holder_phone_height_m: f64,
     /// 1-σ of the phone's position against its holder's floor position, m.
     pub holder_hand_sigma_m: f64,
+    /// How the dynamic layer is searched inside the guided windows.
+    pub dynamic_matcher: DynamicMatcher,
+}
+
+/// How the dynamic layer is matched once P_s guides the search (`[optimizer] dynamic_matcher`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DynamicMatcher {
+    /// The closest descriptor inside each point's window, with a ratio test.
+    #[default]
+    Window,
+    /// LighterGlue over the points in view and the keypoints inside their windows (XFeat
+    /// maps; `evsbox models install lighterglue`). Without the model the daemon runs
+    /// `window`, degraded, and says why.
+    LighterGlue,
 }
 
 impl Validate for OptimizerConfig {
@@ -331,6 +346,42 @@ impl Answered {
     }
 }
 
+/// The dynamic layer's learned matcher that `[optimizer] dynamic_matcher` asks for: None for
+/// `window`; for `lighterglue`, the matcher, or the reason it cannot run (the caller falls
+/// back to `window`, degraded, and says the reason).
+pub fn open_dynamic_matcher(
+    wanted: DynamicMatcher,
+    models_dir: &std::path::Path,
+    intra_threads: usize,
+) -> Option<Result<evsbox_vision::lighterglue::LighterGlueMatcher, String>> {
+    match wanted {
+        DynamicMatcher::Window => None,
+        DynamicMatcher::LighterGlue => Some(
+            evsbox_vision::backend::open_lighterglue(models_dir, intra_threads)
+                .map_err(|e| format!("dynamic matcher: window fallback: {e}")),
+        ),
+    }
+}
+
+/// What a query runs on: the feature extractor and, where `[optimizer] dynamic_matcher =
+/// "lighterglue"` and the model is installed, the learned matcher of the dynamic layer.
+pub struct QueryBackends<'a> {
+    /// Extracts the query's features (of the map's kind).
+    pub extractor: &'a mut dyn FeatureExtractor,
+    /// LighterGlue for the guided search of the dynamic layer (None: descriptor distance).
+    pub dynamic_glue: Option<&'a mut evsbox_vision::lighterglue::LighterGlueMatcher>,
+}
+
+impl<'a> QueryBackends<'a> {
+    /// The extractor alone: the dynamic layer is searched by descriptor distance.
+    pub fn features_only(extractor: &'a mut dyn FeatureExtractor) -> Self {
+        Self {
+            extractor,
+            dynamic_glue: None,
+        }
+    }
+}
+
 /// The reply to a request — a pose with its accuracy, or a status with the reason, never a
 /// guessed pose — and what the request's prior and its holder's track (`holder`: which
 /// tracked person holds the phone, already associated) did.
@@ -346,7 +397,7 @@ pub fn answer(
     header: &LocalizeRequestHeader,
     pixels: &[u8],
     map: Option<&MapView<'_>>,
-    extractor: &mut dyn FeatureExtractor,
+    backends: QueryBackends<'_>,
     default_method: Method,
     settings: &LocalizeSettings,
     holder: &HolderReply,
@@ -414,7 +465,8 @@ pub fn answer(
         (None, t) => t,
     };
     let outcome = match localize(
-        extractor,
+        backends.extractor,
+        backends.dynamic_glue,
         &image,
         &camera,
         static_layer,
@@ -495,6 +547,35 @@ fn place_by_track(reply: &mut LocalizeReply, track: &prior::Prior) {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_dynamic_matcher_is_read_from_config_and_its_absence_is_explained() {
+        let shipped: OptimizerConfig = evsbox_runtime::config::EvsboxConfig::defaults()
+            .unwrap()
+            .section("optimizer")
+            .unwrap();
+        assert_eq!(shipped.dynamic_matcher, DynamicMatcher::Window);
+        #[derive(Deserialize)]
+        struct Key {
+            dynamic_matcher: DynamicMatcher,
+        }
+        let read = |v: &str| toml::from_str::<Key>(&format!("dynamic_matcher = \"{v}\""));
+        assert_eq!(
+            read("lighterglue").unwrap().dynamic_matcher,
+            DynamicMatcher::LighterGlue
+        );
+        assert!(read("glue").is_err());
+        let empty = std::env::temp_dir().join("evsbox-optimizer-no-models-here");
+        assert!(open_dynamic_matcher(DynamicMatcher::Window, &empty, 1).is_none());
+        let why = match open_dynamic_matcher(DynamicMatcher::LighterGlue, &empty, 1) {
+            Some(Err(why)) => why,
+            _ => panic!("no model, yet LighterGlue opened"),
+        };
+        assert!(
+            why.contains("window fallback") && why.contains("evsbox models install lighterglue"),
+            "{why}"
+        );
+    }
+
     fn request(width: u32, height: u32) -> LocalizeRequestHeader {
         let mut header = LocalizeRequestHeader::zeroed();
         header.query_id = 9;
@@ -515,7 +596,7 @@ mod tests {
             header,
             pixels,
             map,
-            &mut orb,
+            QueryBackends::features_only(&mut orb),
             Method::Cvpo,
             &LocalizeSettings::default(),
             &HolderReply::default(),
@@ -611,7 +692,7 @@ mod tests {
                 &header,
                 &[0; 64 * 48],
                 Some(&map),
-                &mut orb,
+                QueryBackends::features_only(&mut orb),
                 Method::Joint,
                 settings,
                 holder,

@@ -27,10 +27,11 @@ use evsbox_vision::features::{
 use evsbox_vision::fusion::{
     cvpo, joint_refine, FusionSettings, JointSettings, Kept, PoseEstimate, WeightedMatch,
 };
+use evsbox_vision::lighterglue::LighterGlueMatcher;
 use evsbox_vision::pnp::{solve_pnp, PnpError, PnpSettings, PnpSolution};
 use evsbox_vision::xfeat::CosineMatcher;
 
-use crate::guided::{guided_matches, GuidedSettings};
+use crate::guided::{glued_matches, guided_matches, GuidedSettings};
 pub use crate::layer::LayerPoints;
 use crate::prior::{Prior, PriorSettings};
 use crate::retrieval::{strongest, subset, RetrievalSettings};
@@ -278,10 +279,12 @@ fn estimate(s: &PnpSolution) -> PoseEstimate {
 }
 
 /// Localizes the query `image` seen by `camera` against `static_layer` and `dynamic_layer`,
-/// checked against the phone's `prior` when it sent one.
+/// checked against the phone's `prior` when it sent one. With `dynamic_glue`, the dynamic
+/// layer is matched by LighterGlue inside the guided windows (`guided::glued_matches`).
 #[allow(clippy::too_many_arguments)] // one query's inputs; a struct would only rename them
 pub fn localize(
     extractor: &mut dyn FeatureExtractor,
+    dynamic_glue: Option<&mut LighterGlueMatcher>,
     image: &GrayImage<'_>,
     camera: &PinholeCamera,
     static_layer: &LayerPoints,
@@ -301,6 +304,7 @@ pub fn localize(
         features: &features,
         // Once per query: the retry near a prior searches the same retrieved points.
         static_candidates: candidate_points(&features, static_layer, &settings.retrieval)?,
+        dynamic_glue: std::cell::RefCell::new(dynamic_glue),
     };
     let first = solve(&query, static_layer, dynamic_layer, method, None, settings);
     let Some(prior) = settings.prior.in_use(prior) else {
@@ -357,6 +361,8 @@ struct Query<'a> {
     features: &'a Features,
     /// The static points retrieval picks for it (None: all of them).
     static_candidates: Option<Vec<u32>>,
+    /// The learned matcher of the dynamic layer, when configured (borrowed by each solve).
+    dynamic_glue: std::cell::RefCell<Option<&'a mut LighterGlueMatcher>>,
 }
 
 /// The method's answer for `query`; with `near` the static layer is matched only near where
@@ -449,8 +455,22 @@ fn solve(
                 &settings.pnp,
                 "static map",
             );
-            let dynamic_pairs = match &s.solution {
-                Some(p_s) => guided_matches(
+            let mut glue = query.dynamic_glue.borrow_mut();
+            // LighterGlue takes XFeat descriptors; an ORB map is searched by distance.
+            let glue = glue
+                .as_mut()
+                .filter(|_| features.descriptors.kind == DescriptorKind::XFeat);
+            let dynamic_pairs = match (&s.solution, glue) {
+                (Some(p_s), Some(glue)) => glued_matches(
+                    camera,
+                    &p_s.world_from_camera,
+                    keypoints,
+                    &features.descriptors,
+                    dynamic_layer,
+                    &settings.guided,
+                    glue,
+                )?,
+                (Some(p_s), None) => guided_matches(
                     camera,
                     &p_s.world_from_camera,
                     keypoints,
@@ -458,7 +478,7 @@ fn solve(
                     dynamic_layer,
                     &settings.guided,
                 ),
-                None => matches(features, dynamic_layer, &settings.retrieval)?,
+                (None, _) => matches(features, dynamic_layer, &settings.retrieval)?,
             };
             let d = fit(
                 camera,

@@ -59,14 +59,32 @@ fn main() -> anyhow::Result<()> {
         features.intra_threads,
     )?;
     chosen.log();
-    daemon.health.set_state(if chosen.fallback {
-        DaemonState::Degraded
-    } else {
-        DaemonState::Running
-    });
+    let (mut dynamic_glue, glue_note) = match evsbox_optimizer::open_dynamic_matcher(
+        config.dynamic_matcher,
+        std::path::Path::new(&features.models_dir),
+        features.intra_threads,
+    ) {
+        None => (None, None),
+        Some(Ok(glue)) => (Some(glue), Some("dynamic matcher: LighterGlue".to_string())),
+        Some(Err(why)) => {
+            tracing::warn!(note = %why, "dynamic matcher");
+            (None, Some(why))
+        }
+    };
+    let glue_fallback = config.dynamic_matcher == evsbox_optimizer::DynamicMatcher::LighterGlue
+        && dynamic_glue.is_none();
     daemon
         .health
-        .note(&format!("method {:?}; {}", config.method, chosen.note));
+        .set_state(if chosen.fallback || glue_fallback {
+            DaemonState::Degraded
+        } else {
+            DaemonState::Running
+        });
+    let glue_note = glue_note.map(|n| format!("; {n}")).unwrap_or_default();
+    daemon.health.note(&format!(
+        "method {:?}; {}{glue_note}",
+        config.method, chosen.note
+    ));
     // Queries must carry the map's descriptor kind: a map built with ORB is queried with ORB
     // even where XFeat is installed (`auto`), rather than refusing every query.
     let mut orb = evsbox_vision::features::OrbExtractor::new(features.max_features)?;
@@ -174,7 +192,10 @@ fn main() -> anyhow::Result<()> {
                 header,
                 request.payload(),
                 view.as_ref(),
-                extractor,
+                evsbox_optimizer::QueryBackends {
+                    extractor,
+                    dynamic_glue: dynamic_glue.as_mut(),
+                },
                 config.method,
                 &settings,
                 &holder,
