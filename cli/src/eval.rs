@@ -151,6 +151,9 @@ pub struct EvalSettings {
     pub motion: bool,
     /// `[optimizer] dynamic_matcher`: how cvpo and joint search the dynamic layer.
     pub dynamic_matcher: evsbox_optimizer::DynamicMatcher,
+    /// Localization eval: measure the cross-view envelope (`eval_crossview`) and print it on
+    /// stderr.
+    pub crossview: bool,
 }
 
 impl Default for EvalSettings {
@@ -169,6 +172,7 @@ impl Default for EvalSettings {
             prior: None,
             motion: false,
             dynamic_matcher: evsbox_optimizer::DynamicMatcher::Window,
+            crossview: false,
         }
     }
 }

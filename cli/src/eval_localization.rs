@@ -127,6 +127,13 @@ pub fn evaluate(
         Some(Ok(glue)) => Some(glue),
         Some(Err(why)) => bail!("{why}"),
     };
+    // The envelope runs LighterGlue whenever it is installed, whatever the optimizer uses.
+    let mut envelope_glue = if settings.crossview && dynamic_glue.is_none() {
+        evsbox_vision::backend::open_lighterglue(Path::new(models_dir), *threads).ok()
+    } else {
+        None
+    };
+    let mut envelope = crate::eval_crossview::Envelope::default();
     let mut _built_map = None;
     let map_path: PathBuf = match map {
         Some(m) => m.to_path_buf(),
@@ -207,6 +214,31 @@ pub fn evaluate(
             .with_context(|| format!("parsing {}", camera_path.display()))?;
         let camera = crate::map::pinhole_of(&colmap, &camera_path)?;
         let queries = read_poses(&phone.join("queries.csv"))?;
+        if let Some(calibration) = calibration.filter(|_| settings.crossview) {
+            for query in &queries {
+                dynamic_map.snapshot(
+                    query.timestamp_us.unwrap_or(0),
+                    layers::DYNAMIC | layers::SCENE_UPDATE,
+                    usize::MAX,
+                    &mut snapshot,
+                );
+                let layer = LayerPoints::from_map_points(&snapshot, kind);
+                let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
+                let gray = rgb_to_gray(&rgb);
+                let features = chosen
+                    .extractor
+                    .extract(&GrayImage::new(w as usize, h as usize, &gray)?)?;
+                envelope.add_query(
+                    &layer,
+                    &features,
+                    &camera,
+                    &query.world_from_camera,
+                    &calibration.rgb,
+                    &calibration.world_from_rgb(),
+                    dynamic_glue.as_mut().or(envelope_glue.as_mut()),
+                )?;
+            }
+        }
         for &method in methods {
             if calibration.is_none() && matches!(method, Method::Direct | Method::Cvpo) {
                 rows.push(Row {
@@ -333,6 +365,9 @@ pub fn evaluate(
             row.session = session.name.clone();
             rows.push(row);
         }
+    }
+    if settings.crossview {
+        eprint!("{}", envelope.render());
     }
     Ok(rows)
 }

@@ -48,6 +48,12 @@ pub struct EvalArgs {
     /// phone's true floor position).
     #[arg(long)]
     motion: bool,
+    /// Measure the cross-view envelope: for every dynamic point in view of each query's true
+    /// pose, the angle between the box's and the phone's rays and the scale ratio, and
+    /// whether the guided search finds it, by descriptor distance and by LighterGlue (when
+    /// installed in [features] models_dir); two tables on stderr.
+    #[arg(long)]
+    crossview: bool,
 }
 
 #[derive(Subcommand)]
@@ -99,6 +105,7 @@ impl EvalArgs {
             prior,
             motion: self.motion,
             dynamic_matcher: optimizer.dynamic_matcher,
+            crossview: self.crossview,
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {
