@@ -60,6 +60,10 @@ impl LogAssignment {
     /// matchers.
     pub fn mutual_matches(&self, min_probability: f32) -> Vec<Match> {
         let (m, n) = (self.m, self.n);
+        let mut out = Vec::new();
+        if m == 0 || n == 0 {
+            return out;
+        }
         let best_in_row: Vec<usize> = (0..m)
             .map(|i| {
                 (0..n)
@@ -74,10 +78,6 @@ impl LogAssignment {
                     .unwrap_or(0)
             })
             .collect();
-        let mut out = Vec::new();
-        if n == 0 {
-            return out;
-        }
         for (i, &j) in best_in_row.iter().enumerate() {
             let probability = self.at(i, j).exp();
             if best_in_column[j] == i && probability > min_probability {

@@ -87,9 +87,9 @@ impl ModelsCommand {
                     for (name, m) in listed {
                         match m {
                             Ok(m) => {
-                                println!("{name:<8} {} ({}, {})", m.version, m.licence, m.file)
+                                println!("{name:<12} {} ({}, {})", m.version, m.licence, m.file)
                             }
-                            Err(e) => println!("{name:<8} unreadable: {e}"),
+                            Err(e) => println!("{name:<12} unreadable: {e}"),
                         }
                     }
                 }

@@ -184,7 +184,8 @@ pub fn guided_matches(
 /// point as context: cut to 384 points and 768 keypoints, a turned view's right matches fell
 /// from 225 to 99 (`tests/lighterglue_e2e.rs`).
 pub const GLUE_MAX_POINTS: usize = 1024;
-/// Most query keypoints handed to it: those inside some point's search window.
+/// Most query keypoints handed to it: those inside some point's search window, strongest
+/// first (the extractor's order).
 pub const GLUE_MAX_KEYPOINTS: usize = 1024;
 
 /// As [`guided_matches`], with LighterGlue in place of the descriptor distance: the dynamic
