@@ -635,5 +635,118 @@ pub fn render(rows: &[Row]) -> String {
         }
         s.push('\n');
     }
+    let degradation = degradation(rows);
+    if !degradation.is_empty() {
+        s.push_str("degradation, first to last session (as the paper gives it: HLoc +85.4 % APE, EVS-CVPO +35.6 %)\n");
+        for d in degradation {
+            s.push_str(&format!(
+                "{:<10} {:<10} {} → {}: APE {:+.1} %, AOE {:+.1} %\n",
+                d.scene, d.method, d.first, d.last, d.ape_percent, d.aoe_percent
+            ));
+        }
+    }
     s
+}
+
+/// How much a method's mean error grows from a scene's first session to its last.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Degradation {
+    /// Scene.
+    pub scene: String,
+    /// Method.
+    pub method: String,
+    /// First session (in the dataset's order) with an APE.
+    pub first: String,
+    /// Last session with an APE.
+    pub last: String,
+    /// (last − first) / first APE, %.
+    pub ape_percent: f64,
+    /// (last − first) / first AOE, %.
+    pub aoe_percent: f64,
+}
+
+/// The degradation of every (scene, method) with an APE in at least two sessions, in the
+/// rows' order.
+pub fn degradation(rows: &[Row]) -> Vec<Degradation> {
+    let mut out: Vec<Degradation> = Vec::new();
+    let mut seen: Vec<(&str, &str)> = Vec::new();
+    for r in rows {
+        let key = (r.scene.as_str(), r.method.as_str());
+        if seen.contains(&key) {
+            continue;
+        }
+        seen.push(key);
+        let scored: Vec<&Row> = rows
+            .iter()
+            .filter(|o| (o.scene.as_str(), o.method.as_str()) == key)
+            .filter(|o| o.ape_m.is_some() && o.aoe_deg.is_some())
+            .collect();
+        let (Some(first), Some(last)) = (scored.first(), scored.last()) else {
+            continue;
+        };
+        if scored.len() < 2 {
+            continue;
+        }
+        let grow = |a: f64, b: f64| {
+            if a > 0.0 {
+                100.0 * (b - a) / a
+            } else {
+                f64::NAN
+            }
+        };
+        out.push(Degradation {
+            scene: r.scene.clone(),
+            method: r.method.clone(),
+            first: first.session.clone(),
+            last: last.session.clone(),
+            ape_percent: grow(first.ape_m.unwrap_or(0.0), last.ape_m.unwrap_or(0.0)),
+            aoe_percent: grow(first.aoe_deg.unwrap_or(0.0), last.aoe_deg.unwrap_or(0.0)),
+        });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(session: &str, method: &str, ape: Option<f64>, aoe: f64) -> Row {
+        Row {
+            scene: "office".into(),
+            session: session.into(),
+            method: method.into(),
+            ape_m: ape,
+            aoe_deg: ape.map(|_| aoe),
+            localized: 1,
+            queries: 1,
+            within_half_m: 1,
+            not_applicable: None,
+            holder: None,
+        }
+    }
+
+    #[test]
+    fn degradation_runs_from_the_first_to_the_last_scored_session() {
+        let rows = vec![
+            row("week1", "static", Some(0.10), 1.0),
+            row("week1", "joint", Some(0.08), 2.0),
+            row("month1", "static", Some(0.15), 1.5),
+            row("month1", "joint", None, 0.0),
+            row("month3", "static", Some(0.30), 0.5),
+            row("month3", "cvpo", Some(0.2), 0.5),
+        ];
+        let d = degradation(&rows);
+        assert_eq!(d.len(), 1, "joint has one scored session, cvpo one: {d:?}");
+        assert_eq!(
+            (d[0].first.as_str(), d[0].last.as_str()),
+            ("week1", "month3")
+        );
+        assert!((d[0].ape_percent - 200.0).abs() < 1e-9, "{d:?}");
+        assert!((d[0].aoe_percent + 50.0).abs() < 1e-9, "{d:?}");
+        let text = render(&rows);
+        assert!(
+            text.contains("static     week1 → month3: APE +200.0 %, AOE -50.0 %"),
+            "{text}"
+        );
+    }
 }
