@@ -18,6 +18,10 @@
 //!   (`guided::guided_matches`), at least 70 % of them right (measured: 225 of 306 right
 //!   against the window search's 102 of 156).
 //!
+//! - an optimizer daemon configured with `dynamic_matcher = "lighterglue"` runs it where the
+//!   model is installed, and where it is not, runs the window search, reports itself
+//!   degraded and says how to install the model.
+//!
 //! Figures are printed for the closing note. The Herz-Jesu photos are research benchmark data
 //! outside the repository (`../shared/realdata`); where they are absent, the homography runs
 //! on OpenCV's chessboard photo that `deploy/test-prereqs.sh` fetches, and the wide-baseline
@@ -416,4 +420,55 @@ fn right_count(
             (Point2::new(p.x / p.z, p.y / p.z) - keypoints[*q as usize]).norm() < 3.0
         })
         .count()
+}
+
+#[test]
+fn an_optimizer_asked_for_lighterglue_runs_it_or_says_why_not() {
+    use evsbox_e2e::{wait_until, Domain, PATIENCE};
+    use nix::sys::signal::Signal;
+
+    let mut domain = Domain::new("glue_optimizer");
+    let empty = tempfile::tempdir().unwrap();
+    let config = |models: &Path| {
+        format!(
+            "[features]\nbackend = \"orb\"\nmodels_dir = {:?}\n[optimizer]\ndynamic_matcher = \"lighterglue\"\n",
+            models.display().to_string()
+        )
+    };
+    for (file, models, state, note) in [
+        (
+            "without.toml",
+            empty.path().to_path_buf(),
+            "degraded",
+            "dynamic matcher: window fallback, run `evsbox models install lighterglue`",
+        ),
+        (
+            "with.toml",
+            models_dir(),
+            "running",
+            "dynamic matcher: LighterGlue",
+        ),
+    ] {
+        let path = domain.config_file(file, &config(&models));
+        let pid = domain.spawn_daemon("optimizer", &["--config", path.to_str().unwrap()]);
+        assert!(
+            wait_until(PATIENCE, || {
+                let s = domain.status_of("optimizer");
+                s["alive"] == true
+                    && s["note"]
+                        .as_str()
+                        .is_some_and(|n| n.contains("dynamic matcher"))
+            }),
+            "{:#?}",
+            domain.status()
+        );
+        let status = domain.status_of("optimizer");
+        assert_eq!(status["state"], state, "{status}");
+        let said = status["note"].as_str().unwrap();
+        assert!(said.contains(note), "{said}");
+        assert_eq!(
+            domain.signal_and_wait(pid, Signal::SIGTERM, std::time::Duration::from_secs(20)),
+            Some(0)
+        );
+    }
 }

@@ -125,7 +125,7 @@ pub fn evaluate(
     ) {
         None => None,
         Some(Ok(glue)) => Some(glue),
-        Some(Err(why)) => bail!("{why}"),
+        Some(Err(why)) => bail!("{}", why.reason),
     };
     // The envelope runs LighterGlue whenever it is installed, whatever the optimizer uses.
     let mut envelope_glue = if settings.crossview && dynamic_glue.is_none() {

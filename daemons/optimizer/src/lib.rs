@@ -346,19 +346,40 @@ impl Answered {
     }
 }
 
+/// Why the configured LighterGlue does not run: a heartbeat-sized `note` (the heartbeat's
+/// note holds 96 bytes) and the whole `reason`, for the log.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MatcherFallback {
+    /// For the heartbeat: what runs instead and what to do.
+    pub note: String,
+    /// For the log and for `evsbox eval`: everything that is known.
+    pub reason: String,
+}
+
 /// The dynamic layer's learned matcher that `[optimizer] dynamic_matcher` asks for: None for
-/// `window`; for `lighterglue`, the matcher, or the reason it cannot run (the caller falls
-/// back to `window`, degraded, and says the reason).
+/// `window`; for `lighterglue`, the matcher, or why it cannot run (the daemon falls back to
+/// `window`, degraded, and says so).
 pub fn open_dynamic_matcher(
     wanted: DynamicMatcher,
     models_dir: &std::path::Path,
     intra_threads: usize,
-) -> Option<Result<evsbox_vision::lighterglue::LighterGlueMatcher, String>> {
+) -> Option<Result<evsbox_vision::lighterglue::LighterGlueMatcher, MatcherFallback>> {
     match wanted {
         DynamicMatcher::Window => None,
         DynamicMatcher::LighterGlue => Some(
-            evsbox_vision::backend::open_lighterglue(models_dir, intra_threads)
-                .map_err(|e| format!("dynamic matcher: window fallback: {e}")),
+            evsbox_vision::backend::open_lighterglue(models_dir, intra_threads).map_err(|e| {
+                let installed = models_dir.join("lighterglue/lighterglue.onnx").is_file();
+                MatcherFallback {
+                    note: if installed {
+                        "dynamic matcher: window fallback, LighterGlue did not open (see the log)"
+                            .into()
+                    } else {
+                        "dynamic matcher: window fallback, run `evsbox models install lighterglue`"
+                            .into()
+                    },
+                    reason: format!("dynamic matcher: window fallback: {e}"),
+                }
+            }),
         ),
     }
 }
@@ -571,8 +592,15 @@ mod tests {
             _ => panic!("no model, yet LighterGlue opened"),
         };
         assert!(
-            why.contains("window fallback") && why.contains("evsbox models install lighterglue"),
-            "{why}"
+            why.reason.contains("no LighterGlue model at")
+                && why.reason.contains("evsbox models install lighterglue"),
+            "{why:?}"
+        );
+        // The heartbeat's note holds 96 bytes, with the method and features after it.
+        assert!(why.note.len() <= 80, "{}", why.note);
+        assert!(
+            why.note.contains("evsbox models install lighterglue"),
+            "{why:?}"
         );
     }
 

@@ -67,8 +67,8 @@ fn main() -> anyhow::Result<()> {
         None => (None, None),
         Some(Ok(glue)) => (Some(glue), Some("dynamic matcher: LighterGlue".to_string())),
         Some(Err(why)) => {
-            tracing::warn!(note = %why, "dynamic matcher");
-            (None, Some(why))
+            tracing::warn!(reason = %why.reason, "dynamic matcher");
+            (None, Some(why.note))
         }
     };
     let glue_fallback = config.dynamic_matcher == evsbox_optimizer::DynamicMatcher::LighterGlue
@@ -80,11 +80,13 @@ fn main() -> anyhow::Result<()> {
         } else {
             DaemonState::Running
         });
-    let glue_note = glue_note.map(|n| format!("; {n}")).unwrap_or_default();
-    daemon.health.note(&format!(
-        "method {:?}; {}{glue_note}",
-        config.method, chosen.note
-    ));
+    // A fallback is said first: the heartbeat's note is cut at 96 bytes.
+    let note = match (glue_fallback, glue_note) {
+        (true, Some(n)) => format!("{n}; method {:?}; {}", config.method, chosen.note),
+        (_, Some(n)) => format!("method {:?}; {}; {n}", config.method, chosen.note),
+        (_, None) => format!("method {:?}; {}", config.method, chosen.note),
+    };
+    daemon.health.note(&note);
     // Queries must carry the map's descriptor kind: a map built with ORB is queried with ORB
     // even where XFeat is installed (`auto`), rather than refusing every query.
     let mut orb = evsbox_vision::features::OrbExtractor::new(features.max_features)?;
