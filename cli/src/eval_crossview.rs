@@ -68,6 +68,28 @@ pub fn ray_angle_deg(a: &Point3<f64>, b: &Point3<f64>, point: &Point3<f64>) -> f
     ra.dot(&rb).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
+/// Indices of the points of `layer` in front of `camera` at `world_from_camera` (beyond
+/// 0.1 m) that project inside its image.
+pub fn points_in_view(
+    layer: &LayerPoints,
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+) -> Vec<usize> {
+    let camera_from_world = world_from_camera.inverse();
+    (0..layer.len())
+        .filter(|&t| {
+            let c = camera_from_world * layer.positions[t];
+            c.z > 0.1
+                && camera.project(&c).is_some_and(|u| {
+                    u.x >= 0.0
+                        && u.y >= 0.0
+                        && u.x < camera.width as f64
+                        && u.y < camera.height as f64
+                })
+        })
+        .collect()
+}
+
 impl Envelope {
     /// Adds one query: `layer` at its time, `features` of its image, `camera` and its true
     /// pose; the box's RGB camera `box_camera` at `world_from_box`.
@@ -82,19 +104,7 @@ impl Envelope {
         world_from_box: &Isometry3<f64>,
         glue: Option<&mut LighterGlueMatcher>,
     ) -> Result<(), FeatureError> {
-        let camera_from_world = world_from_camera.inverse();
-        let in_view: Vec<usize> = (0..layer.len())
-            .filter(|&t| {
-                let c = camera_from_world * layer.positions[t];
-                c.z > 0.1
-                    && camera.project(&c).is_some_and(|u| {
-                        u.x >= 0.0
-                            && u.y >= 0.0
-                            && u.x < camera.width as f64
-                            && u.y < camera.height as f64
-                    })
-            })
-            .collect();
+        let in_view = points_in_view(layer, camera, world_from_camera);
         if in_view.is_empty() {
             return Ok(());
         }

@@ -289,7 +289,12 @@ pub fn evaluate(
                     localize_settings,
                 );
                 if settings.per_query {
-                    let in_view = in_view(&dynamic_layer, &camera, &query.world_from_camera);
+                    let in_view = crate::eval_crossview::points_in_view(
+                        &dynamic_layer,
+                        &camera,
+                        &query.world_from_camera,
+                    )
+                    .len();
                     let features = chosen.extractor.extract(&image)?;
                     let affinity = dynamic_affinity(
                         &dynamic_layer,
@@ -507,29 +512,6 @@ fn joint_with_box(
         not_applicable: None,
         holder: Some(counts),
     })
-}
-
-/// The points of `layer` in front of a camera at `world_from_camera` and inside its image.
-fn in_view(
-    layer: &LayerPoints,
-    camera: &evsbox_vision::camera::PinholeCamera,
-    world_from_camera: &nalgebra::Isometry3<f64>,
-) -> usize {
-    let camera_from_world = world_from_camera.inverse();
-    layer
-        .positions
-        .iter()
-        .filter(|p| {
-            let c = camera_from_world * *p;
-            c.z > 0.1
-                && camera.project(&c).is_some_and(|uv| {
-                    uv.x >= 0.0
-                        && uv.y >= 0.0
-                        && uv.x < camera.width as f64
-                        && uv.y < camera.height as f64
-                })
-        })
-        .count()
 }
 
 /// For the dynamic points in view of the true pose, whether the phone could match them (ORB
