@@ -54,6 +54,10 @@ pub struct StoredToken {
     /// Its role (files of version 1 without it hold device tokens).
     #[serde(default)]
     pub role: Role,
+    /// Its device's localized queries may refresh the lifelong map (off unless an operator
+    /// turns it on: `evsbox token contribute ID`).
+    #[serde(default)]
+    pub contributes: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -194,10 +198,29 @@ impl TokenStore {
                 .unwrap_or(0),
             revoked: false,
             role,
+            contributes: false,
         };
         self.tokens.push(record.clone());
         self.save()?;
         Ok((token, record))
+    }
+
+    /// Whether the live device token `id` may contribute to the lifelong map.
+    pub fn contributes(&self, id: &str) -> bool {
+        self.tokens
+            .iter()
+            .any(|t| t.id == id && !t.revoked && t.role == Role::Device && t.contributes)
+    }
+
+    /// Lets the device token `id` contribute to the lifelong map, or stops it.
+    pub fn set_contributes(&mut self, id: &str, on: bool) -> Result<(), TokenError> {
+        let token = self
+            .tokens
+            .iter_mut()
+            .find(|t| t.id == id && t.role == Role::Device)
+            .ok_or_else(|| TokenError::Unknown(id.to_string()))?;
+        token.contributes = on;
+        self.save()
     }
 
     /// Revokes the token `id`.

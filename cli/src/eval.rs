@@ -154,6 +154,11 @@ pub struct EvalSettings {
     /// Localization eval: measure the cross-view envelope (`eval_crossview`) and print it on
     /// stderr.
     pub crossview: bool,
+    /// Localization eval: run every method on the frozen map and on a living one, refreshed
+    /// after each session from that session's localized queries and box frames (issue #23).
+    pub lifelong: bool,
+    /// `[optimizer] observe_*`: which localized queries the living map keeps.
+    pub observe: evsbox_optimizer::observe::ObserveSettings,
 }
 
 impl Default for EvalSettings {
@@ -173,6 +178,8 @@ impl Default for EvalSettings {
             motion: false,
             dynamic_matcher: evsbox_optimizer::DynamicMatcher::Window,
             crossview: false,
+            lifelong: false,
+            observe: Default::default(),
         }
     }
 }

@@ -16,7 +16,7 @@ use serde::Serialize;
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_optimizer::holder::TrackFloorHistory;
-use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::localize::{localize_features, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::prior::{Prior, PriorSource};
 use evsbox_optimizer::{answer, MapView, Method, QueryBackends};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
@@ -24,6 +24,9 @@ use evsbox_schemas::gateway_to_optimizer::{HolderStatus, LocalizeStatus};
 use evsbox_schemas::optimizer_to_mapserver::layers;
 use evsbox_schemas::optimizer_to_mapserver::TrackFloor;
 use evsbox_static_map::build::load_rgb;
+use evsbox_static_map::model::Appearance;
+use evsbox_static_map::refresh::{MapObservation, RefreshSettings, BOX_CONTRIBUTOR};
+use evsbox_static_map::store::{MapStore, Origin};
 use evsbox_static_map::MappedMap;
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 use evsbox_vision::holder::AssociationSettings;
@@ -58,6 +61,26 @@ pub struct Row {
     /// `joint+box`: what the holder's track did.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub holder: Option<HolderCounts>,
+    /// `--lifelong`: `frozen` (the map as built) or `living` (refreshed after every session
+    /// from the sessions before it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map: Option<String>,
+    /// `--lifelong`: the map version the session was localized against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map_version: Option<u64>,
+    /// `--lifelong`: that version's points.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map_points: Option<usize>,
+}
+
+impl Row {
+    /// The method as the table names it: `joint`, or `joint:living` under `--lifelong`.
+    pub fn label(&self) -> String {
+        match &self.map {
+            Some(map) => format!("{}:{map}", self.method),
+            None => self.method.clone(),
+        }
+    }
 }
 
 /// `joint+box`: the association of each query with a tracked person, and its use.
@@ -182,9 +205,25 @@ pub fn evaluate(
     } else {
         None
     };
+    // --lifelong: a real map store in a temporary directory, refreshed after each session.
+    let mut living = if settings.lifelong {
+        Some(Living::start(&mapped, localize_settings, settings.observe)?)
+    } else {
+        None
+    };
+    // The method whose localized queries the living map learns from: the optimizer's
+    // configured default when it is evaluated, else the first.
+    let observe_method = methods
+        .iter()
+        .copied()
+        .find(|m| *m == Method::Joint)
+        .or(methods.first().copied());
     let mut rows = Vec::new();
     for session in &manifest.sessions {
         let dir = dataset.join(&session.dir);
+        let condition = Appearance::parse(&session.lighting).unwrap_or(Appearance::Day);
+        let observe_gate = living.as_ref().map(|l| l.observe);
+        let mut kept_now: Vec<(f64, MapObservation)> = Vec::new();
         let mut frames: Vec<(u64, Vec<DynamicFeature>)> = Vec::new();
         let calibration = calibration.as_ref().filter(|_| recorded(&dir));
         if let Some(calibration) = calibration {
@@ -252,97 +291,131 @@ pub fn evaluate(
                     within_half_m: 0,
                     not_applicable: Some("no box recording in this session".into()),
                     holder: None,
+                    map: None,
+                    map_version: None,
+                    map_points: None,
                 });
                 continue;
             }
-            let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
-            for query in &queries {
-                let t = query.timestamp_us.unwrap_or(0);
-                dynamic_map.snapshot(
-                    t,
-                    layers::DYNAMIC | layers::SCENE_UPDATE,
-                    usize::MAX,
-                    &mut snapshot,
-                );
-                let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
-                let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
-                let gray = rgb_to_gray(&rgb);
-                let image = GrayImage::new(w as usize, h as usize, &gray)?;
-                let prior = settings
-                    .prior
-                    .zip(query.prior)
-                    .map(|((m, deg), pose)| Prior {
-                        source: PriorSource::Phone,
-                        world_from_camera: pose,
-                        sigma_position_m: m,
-                        sigma_orientation_deg: deg,
-                    });
-                let answer = localize(
-                    &mut *chosen.extractor,
-                    dynamic_glue.as_mut(),
-                    &image,
-                    &camera,
-                    &static_layer,
-                    &dynamic_layer,
-                    method,
-                    prior.as_ref(),
-                    localize_settings,
-                );
-                if settings.per_query {
-                    let in_view = crate::eval_crossview::points_in_view(
-                        &dynamic_layer,
-                        &camera,
-                        &query.world_from_camera,
-                    )
-                    .len();
-                    let features = chosen.extractor.extract(&image)?;
-                    let affinity = dynamic_affinity(
-                        &dynamic_layer,
-                        &camera,
-                        &query.world_from_camera,
-                        &features,
+            // Under --lifelong every method runs on the frozen map and on the living one.
+            let maps: Vec<(Option<&str>, &LayerPoints)> = match &living {
+                None => vec![(None, &static_layer)],
+                Some(l) => vec![(Some("frozen"), &static_layer), (Some("living"), &l.layer)],
+            };
+            for (map_name, static_layer) in maps {
+                let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
+                let observing = map_name == Some("living") && Some(method) == observe_method;
+                for query in &queries {
+                    let t = query.timestamp_us.unwrap_or(0);
+                    dynamic_map.snapshot(
+                        t,
+                        layers::DYNAMIC | layers::SCENE_UPDATE,
+                        usize::MAX,
+                        &mut snapshot,
                     );
-                    let outcome = match &answer {
-                        Ok(a) => {
-                            let (p, o) = errors(&a.world_from_camera, &query.world_from_camera);
-                            let (claimed_m, claimed_deg) =
-                                evsbox_vision::pnp::accuracy(&a.covariance);
-                            format!(
+                    let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
+                    let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
+                    let gray = rgb_to_gray(&rgb);
+                    let image = GrayImage::new(w as usize, h as usize, &gray)?;
+                    let prior = settings
+                        .prior
+                        .zip(query.prior)
+                        .map(|((m, deg), pose)| Prior {
+                            source: PriorSource::Phone,
+                            world_from_camera: pose,
+                            sigma_position_m: m,
+                            sigma_orientation_deg: deg,
+                        });
+                    let features = chosen.extractor.extract(&image)?;
+                    let answer = localize_features(
+                        &features,
+                        dynamic_glue.as_mut(),
+                        &camera,
+                        static_layer,
+                        &dynamic_layer,
+                        method,
+                        prior.as_ref(),
+                        localize_settings,
+                    );
+                    if let (true, Ok(a), Some(gate)) = (observing, &answer, observe_gate.as_ref()) {
+                        // Each session's phone is another visitor: its own device.
+                        let device = format!("phone-{}", session.name);
+                        if let Ok(o) = evsbox_optimizer::observe::keep(
+                            a, &features, &camera, &device, true, condition, gate,
+                        ) {
+                            kept_now.push((session.day, o));
+                        }
+                    }
+                    if settings.per_query {
+                        let in_view = crate::eval_crossview::points_in_view(
+                            &dynamic_layer,
+                            &camera,
+                            &query.world_from_camera,
+                        )
+                        .len();
+                        let affinity = dynamic_affinity(
+                            &dynamic_layer,
+                            &camera,
+                            &query.world_from_camera,
+                            &features,
+                        );
+                        let outcome = match &answer {
+                            Ok(a) => {
+                                let (p, o) = errors(&a.world_from_camera, &query.world_from_camera);
+                                let (claimed_m, claimed_deg) =
+                                    evsbox_vision::pnp::accuracy(&a.covariance);
+                                format!(
                                 "{p:.3} m {o:.2}° (claimed ±{claimed_m:.3} m ±{claimed_deg:.2}°), inliers {}+{}, kept {:?}: {}",
                                 a.inliers_static, a.inliers_dynamic, a.kept, a.reason
                             )
-                        }
-                        Err(e) => e.to_string(),
-                    };
-                    eprintln!(
-                        "{} {} {} {}: {} dynamic points, {in_view} in view{affinity}; {outcome}",
+                            }
+                            Err(e) => e.to_string(),
+                        };
+                        eprintln!(
+                        "{} {}{} {} {}: {} dynamic points, {in_view} in view{affinity}; {outcome}",
                         session.name,
                         method.id().name(),
+                        map_name.map(|m| format!(":{m}")).unwrap_or_default(),
                         query.name,
                         t,
                         dynamic_layer.len()
                     );
+                    }
+                    if let Ok(answer) = answer {
+                        let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
+                        ape += p;
+                        aoe += o;
+                        localized += 1;
+                        within += usize::from(p <= 0.5);
+                    }
                 }
-                if let Ok(answer) = answer {
-                    let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
-                    ape += p;
-                    aoe += o;
-                    localized += 1;
-                    within += usize::from(p <= 0.5);
-                }
+                let living_now = living.as_ref().filter(|_| map_name == Some("living"));
+                rows.push(Row {
+                    scene: manifest.scene.clone(),
+                    session: session.name.clone(),
+                    method: method.id().name().into(),
+                    ape_m: (localized > 0).then(|| ape / localized as f64),
+                    aoe_deg: (localized > 0).then(|| aoe / localized as f64),
+                    localized,
+                    queries: queries.len(),
+                    within_half_m: within,
+                    not_applicable: None,
+                    holder: None,
+                    map: map_name.map(String::from),
+                    map_version: living_now.map(|l| l.version),
+                    map_points: living_now.map(|l| l.layer.len()),
+                });
             }
-            rows.push(Row {
-                scene: manifest.scene.clone(),
-                session: session.name.clone(),
-                method: method.id().name().into(),
-                ape_m: (localized > 0).then(|| ape / localized as f64),
-                aoe_deg: (localized > 0).then(|| aoe / localized as f64),
-                localized,
-                queries: queries.len(),
-                within_half_m: within,
-                not_applicable: None,
-                holder: None,
-            });
+        }
+        if let Some(l) = living.as_mut() {
+            l.observations.append(&mut kept_now);
+            l.refresh_after(
+                session,
+                &dir,
+                calibration,
+                &mut *chosen.extractor,
+                condition,
+            )?;
         }
         if settings.motion && calibration.is_some() {
             let floors: Vec<(u64, Vec<TrackFloor>)> = frames
@@ -375,6 +448,124 @@ pub fn evaluate(
         eprint!("{}", envelope.render());
     }
     Ok(rows)
+}
+
+/// `--lifelong`: the living map, its store and what it learns from.
+struct Living {
+    /// Keeps the temporary store alive.
+    _dir: tempfile::TempDir,
+    store: MapStore,
+    version: u64,
+    layer: LayerPoints,
+    /// (the session's day, the observation): the retention limit counts in days.
+    observations: Vec<(f64, MapObservation)>,
+    observe: evsbox_optimizer::observe::ObserveSettings,
+    refresh: RefreshSettings,
+    retrieval: evsbox_optimizer::retrieval::RetrievalSettings,
+}
+
+/// Observations older than this are not used, days (`evsbox map refresh`'s default).
+const RETENTION_DAYS: f64 = 30.0;
+/// Box frames of a session that become observations (the box's camera does not move: a few
+/// frames differ only in who walks past).
+const BOX_FRAMES_PER_SESSION: usize = 3;
+
+impl Living {
+    fn start(
+        map: &MappedMap,
+        localize: &LocalizeSettings,
+        observe: evsbox_optimizer::observe::ObserveSettings,
+    ) -> anyhow::Result<Self> {
+        let dir = tempfile::tempdir()?;
+        let store = MapStore::at(dir.path());
+        let entry = store.add(
+            &map.to_model()?,
+            None,
+            Origin::Added,
+            "eval: the map as built",
+        )?;
+        let opened = store.open(entry.version)?;
+        let layer = LayerPoints::from_static_map(&opened, &localize.retrieval)
+            .context("the living map has no descriptors")?;
+        Ok(Self {
+            _dir: dir,
+            store,
+            version: entry.version,
+            layer,
+            observations: Vec::new(),
+            observe,
+            refresh: RefreshSettings::default(),
+            retrieval: localize.retrieval,
+        })
+    }
+
+    /// After `session`: the box's frames of it join the observations, and the living map is
+    /// refreshed from those within the retention limit into its next version.
+    fn refresh_after(
+        &mut self,
+        session: &evsbox_dataset::layout::SessionEntry,
+        dir: &Path,
+        calibration: Option<&evsbox_vision::calibration::CalibrationSet>,
+        extractor: &mut dyn evsbox_vision::features::FeatureExtractor,
+        condition: Appearance,
+    ) -> anyhow::Result<()> {
+        if let Some(calibration) = calibration {
+            let rgb_dir = dir.join("rgb");
+            let frames = evsbox_dataset::frames::read_index(
+                &rgb_dir.join(evsbox_dataset::frames::INDEX_FILE),
+            )?;
+            let step = (frames.len() / BOX_FRAMES_PER_SESSION).max(1);
+            for row in frames.iter().step_by(step).take(BOX_FRAMES_PER_SESSION) {
+                let (w, h, rgb) = load_rgb(&rgb_dir.join(&row.file))?;
+                let gray = rgb_to_gray(&rgb);
+                let features =
+                    extractor.extract(&GrayImage::new(w as usize, h as usize, &gray)?)?;
+                self.observations.push((
+                    session.day,
+                    MapObservation {
+                        contributor: BOX_CONTRIBUTOR.into(),
+                        condition,
+                        camera: calibration.rgb,
+                        world_from_camera: calibration.world_from_rgb(),
+                        keypoints: features
+                            .keypoints
+                            .iter()
+                            .map(|k| nalgebra::Point2::new(k.x as f64, k.y as f64))
+                            .collect(),
+                        descriptors: features.descriptors,
+                    },
+                ));
+            }
+        }
+        let recent: Vec<MapObservation> = self
+            .observations
+            .iter()
+            .filter(|(day, _)| session.day - day <= RETENTION_DAYS)
+            .map(|(_, o)| o.clone())
+            .collect();
+        let current = self.store.open(self.version)?.to_model()?;
+        let (next, report) = evsbox_static_map::refresh::refresh(&current, &recent, &self.refresh)?;
+        let changed = report.added + report.redescribed + report.retired + report.evicted > 0;
+        eprintln!(
+            "living map after {}: {}{}",
+            session.name,
+            report.summary(),
+            if changed { "" } else { " (no new version)" }
+        );
+        if changed {
+            let entry = self.store.add(
+                &next,
+                Some(self.version),
+                Origin::Refresh,
+                &report.summary(),
+            )?;
+            self.version = entry.version;
+            let opened = self.store.open(entry.version)?;
+            self.layer = LayerPoints::from_static_map(&opened, &self.retrieval)
+                .context("the refreshed map has no descriptors")?;
+        }
+        Ok(())
+    }
 }
 
 /// One session's queries and what the box saw, for `joint+box`.
@@ -511,6 +702,9 @@ fn joint_with_box(
         within_half_m: within,
         not_applicable: None,
         holder: Some(counts),
+        map: None,
+        map_version: None,
+        map_points: None,
     })
 }
 
@@ -588,27 +782,32 @@ impl Drop for TempFile {
 /// Human text in the shape of the paper's tables.
 pub fn render(rows: &[Row]) -> String {
     let mut s =
-        String::from("scene      session   method     APE m    AOE deg  localized  ≤0.5 m\n");
+        String::from("scene      session   method        APE m    AOE deg  localized  ≤0.5 m\n");
     for r in rows {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
         if let Some(why) = &r.not_applicable {
             s.push_str(&format!(
-                "{:<10} {:<9} {:<10} n/a ({why})\n",
-                r.scene, r.session, r.method
+                "{:<10} {:<9} {:<13} n/a ({why})\n",
+                r.scene,
+                r.session,
+                r.label()
             ));
             continue;
         }
         s.push_str(&format!(
-            "{:<10} {:<9} {:<10} {:>7}  {:>7}  {:>9}  {}",
+            "{:<10} {:<9} {:<13} {:>7}  {:>7}  {:>9}  {:>6}",
             r.scene,
             r.session,
-            r.method,
+            r.label(),
             f(r.ape_m, 3),
             f(r.aoe_deg, 2),
             format!("{}/{}", r.localized, r.queries),
             r.within_half_m,
         ));
+        if let (Some(v), Some(n)) = (r.map_version, r.map_points) {
+            s.push_str(&format!("  (map v{v}, {n} points)"));
+        }
         if let Some(h) = &r.holder {
             s.push_str(&format!(
                 "  (associated {}, wrong {}, refused {}, placed by the track {})",
@@ -622,7 +821,7 @@ pub fn render(rows: &[Row]) -> String {
         s.push_str("degradation, first to last session (as the paper gives it: HLoc +85.4 % APE, EVS-CVPO +35.6 %)\n");
         for d in degradation {
             s.push_str(&format!(
-                "{:<10} {:<10} {} → {}: APE {:+.1} %, AOE {:+.1} %\n",
+                "{:<10} {:<13} {} → {}: APE {:+.1} %, AOE {:+.1} %\n",
                 d.scene, d.method, d.first, d.last, d.ape_percent, d.aoe_percent
             ));
         }
@@ -651,16 +850,16 @@ pub struct Degradation {
 /// rows' order.
 pub fn degradation(rows: &[Row]) -> Vec<Degradation> {
     let mut out: Vec<Degradation> = Vec::new();
-    let mut seen: Vec<(&str, &str)> = Vec::new();
+    let mut seen: Vec<(String, String)> = Vec::new();
     for r in rows {
-        let key = (r.scene.as_str(), r.method.as_str());
+        let key = (r.scene.clone(), r.label());
         if seen.contains(&key) {
             continue;
         }
-        seen.push(key);
+        seen.push(key.clone());
         let scored: Vec<&Row> = rows
             .iter()
-            .filter(|o| (o.scene.as_str(), o.method.as_str()) == key)
+            .filter(|o| o.scene == key.0 && o.label() == key.1)
             .filter(|o| o.ape_m.is_some() && o.aoe_deg.is_some())
             .collect();
         let (Some(first), Some(last)) = (scored.first(), scored.last()) else {
@@ -678,7 +877,7 @@ pub fn degradation(rows: &[Row]) -> Vec<Degradation> {
         };
         out.push(Degradation {
             scene: r.scene.clone(),
-            method: r.method.clone(),
+            method: r.label(),
             first: first.session.clone(),
             last: last.session.clone(),
             ape_percent: grow(first.ape_m.unwrap_or(0.0), last.ape_m.unwrap_or(0.0)),
@@ -704,6 +903,9 @@ mod tests {
             within_half_m: 1,
             not_applicable: None,
             holder: None,
+            map: None,
+            map_version: None,
+            map_points: None,
         }
     }
 
@@ -727,7 +929,7 @@ mod tests {
         assert!((d[0].aoe_percent + 50.0).abs() < 1e-9, "{d:?}");
         let text = render(&rows);
         assert!(
-            text.contains("static     week1 → month3: APE +200.0 %, AOE -50.0 %"),
+            text.contains("static        week1 → month3: APE +200.0 %, AOE -50.0 %"),
             "{text}"
         );
     }

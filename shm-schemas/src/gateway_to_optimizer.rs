@@ -148,9 +148,10 @@ pub struct LocalizeRequestHeader {
     pub prior: PosePrior,
     /// [`MethodId`] as u32: 0 configured default, 1 static, 2 direct, 3 CVPO, 4 joint.
     pub method: u32,
-    /// Padding; zero.
-    pub reserved: u32,
-    /// Client's request id, echoed (e.g. a UUID).
+    /// 1 when the sending device's token may contribute to the lifelong map (`evsbox token
+    /// contribute`): the optimizer may then keep this query as an observation (issue #23).
+    pub contributes: u32,
+    /// The sending device's token id (the gateway fills it in).
     pub client_id: FixedStr<64>,
     /// The phone's recent VIO trajectory, when it sent one.
     pub motion: PhoneMotion,

@@ -96,12 +96,12 @@ pub enum BuildError {
     Input(String),
 }
 
-struct Union {
-    parent: Vec<usize>,
+pub(crate) struct Union {
+    pub(crate) parent: Vec<usize>,
 }
 
 impl Union {
-    fn find(&mut self, mut i: usize) -> usize {
+    pub(crate) fn find(&mut self, mut i: usize) -> usize {
         while self.parent[i] != i {
             self.parent[i] = self.parent[self.parent[i]];
             i = self.parent[i];
@@ -109,7 +109,7 @@ impl Union {
         i
     }
 
-    fn join(&mut self, a: usize, b: usize) {
+    pub(crate) fn join(&mut self, a: usize, b: usize) {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra != rb {
             self.parent[ra.max(rb)] = ra.min(rb);
@@ -455,7 +455,7 @@ pub fn build_with(
 
 /// A track's one descriptor: the medoid (ORB, by Hamming distance) or, for XFeat, the member
 /// most similar to all the others (largest summed cosine similarity).
-fn representative(kind: DescriptorKind, descriptors: &[&[u8]]) -> Vec<u8> {
+pub(crate) fn representative(kind: DescriptorKind, descriptors: &[&[u8]]) -> Vec<u8> {
     match kind {
         DescriptorKind::Orb => medoid(descriptors),
         DescriptorKind::XFeat => {

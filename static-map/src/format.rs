@@ -1,4 +1,4 @@
-//! The static map file (`.evsmap`, format version 1): a fixed header, then sections of
+//! The static map file (`.evsmap`, format version 2): a fixed header, then sections of
 //! `#[repr(C)]` little-endian records, each section 64-byte aligned, so that a reader maps the
 //! file and uses the records in place (zero copy, any number of readers). A CRC-32 of the
 //! header and one of the payload are checked on load. Files are written atomically (temporary
@@ -6,7 +6,12 @@
 //!
 //! ```text
 //! header (256 B) | cameras | images | names | observations | points | tracks | descriptors
+//!                 | appearance set 1 | … | appearance set n     (version 2; n ≤ 8, often 0)
 //! ```
+//!
+//! Version 2 adds the appearance sets of a lifelong map (one descriptor per point per extra
+//! lighting condition, each set 64-byte aligned, their conditions in the header). A version 1
+//! file reads as a map without appearances: its reserved bytes were zero.
 //!
 //! Owns: the byte layout, its checks and the mapped reader. Never: COLMAP parsing or building.
 
@@ -17,13 +22,14 @@ use bytemuck::{Pod, Zeroable};
 use evsbox_vision::features::DescriptorKind;
 
 use super::model::{
-    model_by_id, Camera, Image, Observation, Point, StaticMap, TrackElement, MAX_CAMERA_PARAMS,
+    model_by_id, Appearance, AppearanceSet, Camera, Image, Observation, Point, StaticMap,
+    TrackElement, MAX_APPEARANCES, MAX_CAMERA_PARAMS,
 };
 
 /// First bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"EVSMAP\r\n";
 /// Format version written; readers refuse newer ones.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const ALIGN: usize = 64;
 const NO_POINT: i64 = -1;
 
@@ -43,7 +49,15 @@ pub struct Header {
     file_bytes: u64,
     payload_crc32: u32,
     header_crc32: u32,
-    reserved: [u8; 104],
+    /// Version 2: the condition of each appearance set (`Appearance as u8`), in file order.
+    appearance_conditions: [u8; MAX_APPEARANCES],
+    /// Version 2: how many appearance sets follow the descriptors.
+    appearance_sets: u32,
+    appearance_pad: u32,
+    /// Version 2: offset of the first set; set k starts `k * stride` after it, where stride
+    /// is the descriptor bytes of all points rounded up to 64.
+    appearance_offset: u64,
+    reserved: [u8; 80],
 }
 
 const HEADER_BYTES: usize = std::mem::size_of::<Header>();
@@ -197,6 +211,34 @@ pub fn encode(map: &StaticMap) -> Result<Vec<u8>, MapFileError> {
             desc_bytes
         )));
     }
+    if map.appearances.len() > MAX_APPEARANCES {
+        return Err(MapFileError::Invalid(format!(
+            "{} appearance sets, at most {MAX_APPEARANCES}",
+            map.appearances.len()
+        )));
+    }
+    let mut appearance_conditions = [0u8; MAX_APPEARANCES];
+    for (k, set) in map.appearances.iter().enumerate() {
+        if set.descriptors.len() != map.descriptors.len() {
+            return Err(MapFileError::Invalid(format!(
+                "the {} appearance has {} descriptor bytes, the points {}",
+                set.condition.name(),
+                set.descriptors.len(),
+                map.descriptors.len()
+            )));
+        }
+        if set.condition == Appearance::Day
+            || map.appearances[..k]
+                .iter()
+                .any(|a| a.condition == set.condition)
+        {
+            return Err(MapFileError::Invalid(format!(
+                "appearance {} given twice (the built descriptors are the day set)",
+                set.condition.name()
+            )));
+        }
+        appearance_conditions[k] = set.condition as u8;
+    }
     let mut cameras = Vec::with_capacity(map.cameras.len());
     for c in &map.cameras {
         if c.params.len() != c.model.params {
@@ -275,6 +317,11 @@ pub fn encode(map: &StaticMap) -> Result<Vec<u8>, MapFileError> {
         buf.extend_from_slice(section);
     }
     pad_to(&mut buf);
+    let appearance_offset = buf.len() as u64;
+    for set in &map.appearances {
+        buf.extend_from_slice(&set.descriptors);
+        pad_to(&mut buf);
+    }
     let mut header = Header {
         magic: MAGIC,
         format_version: FORMAT_VERSION,
@@ -294,7 +341,11 @@ pub fn encode(map: &StaticMap) -> Result<Vec<u8>, MapFileError> {
         file_bytes: buf.len() as u64,
         payload_crc32: crc32fast::hash(&buf[HEADER_BYTES..]),
         header_crc32: 0,
-        reserved: [0; 104],
+        appearance_conditions,
+        appearance_sets: map.appearances.len() as u32,
+        appearance_pad: 0,
+        appearance_offset,
+        reserved: [0; 80],
     };
     header.header_crc32 = crc32fast::hash(bytemuck::bytes_of(&header));
     buf[..HEADER_BYTES].copy_from_slice(bytemuck::bytes_of(&header));
@@ -437,7 +488,50 @@ impl MappedMap {
         if !ok {
             return Err(corrupt("a section lies outside the file".into()));
         }
+        let sets = header.appearance_sets as usize;
+        if sets > MAX_APPEARANCES {
+            return Err(corrupt(format!("{sets} appearance sets")));
+        }
+        for k in 0..sets {
+            match Appearance::from_u8(header.appearance_conditions[k]) {
+                Some(Appearance::Day) | None => {
+                    return Err(corrupt(format!(
+                        "appearance set {k} has condition {}",
+                        header.appearance_conditions[k]
+                    )))
+                }
+                Some(_) => {}
+            }
+            if map.appearance_bytes(k).is_none() {
+                return Err(corrupt("an appearance set lies outside the file".into()));
+            }
+        }
         Ok(map)
+    }
+
+    fn descriptor_set_bytes(&self) -> u64 {
+        self.header.counts[POINTS].saturating_mul(self.header.descriptor_bytes as u64)
+    }
+
+    fn appearance_bytes(&self, k: usize) -> Option<&[u8]> {
+        let len = self.descriptor_set_bytes();
+        let stride = len.div_ceil(ALIGN as u64).saturating_mul(ALIGN as u64);
+        let offset = self
+            .header
+            .appearance_offset
+            .checked_add(stride.checked_mul(k as u64)?)?;
+        section(&self.bytes, offset, len)
+    }
+
+    /// The appearance sets: each condition with every point's descriptor under it
+    /// (`points().len() * kind.bytes()` bytes, point i at i), in file order.
+    pub fn appearances(&self) -> Vec<(Appearance, &[u8])> {
+        (0..self.header.appearance_sets as usize)
+            .filter_map(|k| {
+                let condition = Appearance::from_u8(self.header.appearance_conditions[k])?;
+                Some((condition, self.appearance_bytes(k)?))
+            })
+            .collect()
     }
 
     fn try_cameras(&self) -> Option<&[CameraRecord]> {
@@ -622,6 +716,14 @@ impl MappedMap {
             points,
             descriptor_kind: self.descriptor_kind(),
             descriptors,
+            appearances: self
+                .appearances()
+                .into_iter()
+                .map(|(condition, bytes)| AppearanceSet {
+                    condition,
+                    descriptors: bytes.to_vec(),
+                })
+                .collect(),
         })
     }
 }
@@ -672,7 +774,51 @@ mod tests {
             }],
             descriptor_kind: Some(DescriptorKind::Orb),
             descriptors: (0..32).collect(),
+            appearances: Vec::new(),
         }
+    }
+
+    #[test]
+    fn appearance_sets_round_trip_and_version_1_files_read_without_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.evsmap");
+        let mut map = sample();
+        map.appearances.push(AppearanceSet {
+            condition: Appearance::Night,
+            descriptors: (100..132).collect(),
+        });
+        write(&map, &path).unwrap();
+        let mapped = MappedMap::open(&path, true).unwrap();
+        let sets = mapped.appearances();
+        assert_eq!(sets.len(), 1);
+        assert_eq!(sets[0].0, Appearance::Night);
+        assert_eq!(sets[0].1, &(100..132).collect::<Vec<u8>>()[..]);
+        let model = mapped.to_model().unwrap();
+        assert_eq!(model, map);
+        assert_eq!(model.descriptor_under(Appearance::Night, 0)[0], 100);
+        assert_eq!(model.descriptor_under(Appearance::Day, 0)[0], 0);
+        // A version 1 file: the same bytes without appearances, the old version number.
+        let mut old = encode(&sample()).unwrap();
+        old[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let mut header: Header = bytemuck::pod_read_unaligned(&old[..HEADER_BYTES]);
+        header.header_crc32 = 0;
+        header.header_crc32 = crc32fast::hash(bytemuck::bytes_of(&header));
+        old[..HEADER_BYTES].copy_from_slice(bytemuck::bytes_of(&header));
+        let v1 = MappedMap::from_bytes(&path, old, true).unwrap();
+        assert!(v1.appearances().is_empty());
+        assert_eq!(v1.to_model().unwrap(), sample());
+        // A day set, or one of the wrong size, is refused on write.
+        let mut bad = sample();
+        bad.appearances.push(AppearanceSet {
+            condition: Appearance::Day,
+            descriptors: (0..32).collect(),
+        });
+        assert!(encode(&bad).is_err());
+        bad.appearances[0] = AppearanceSet {
+            condition: Appearance::Night,
+            descriptors: vec![0; 31],
+        };
+        assert!(encode(&bad).is_err());
     }
 
     #[test]

@@ -5,8 +5,12 @@
 
 pub mod build;
 pub mod colmap;
+pub mod diff;
 pub mod format;
 pub mod model;
+pub mod observation;
+pub mod refresh;
+pub mod store;
 
 use std::path::Path;
 

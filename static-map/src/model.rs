@@ -106,7 +106,62 @@ pub struct StaticMap {
     pub points: Vec<Point>,
     /// Kind of the per-point descriptors; None when the map has none.
     pub descriptor_kind: Option<DescriptorKind>,
-    /// `points.len() * kind.bytes()` bytes (point i's descriptor at i), or empty.
+    /// `points.len() * kind.bytes()` bytes (point i's descriptor at i), or empty. These are
+    /// the points as the map was built or imported: its [`Appearance::Day`] descriptors.
+    pub descriptors: Vec<u8>,
+    /// The points as a lifelong refresh saw them under other lighting (issue #23): one full
+    /// set per condition, aligned with `points` like `descriptors` (a point that was never
+    /// seen under that condition keeps its built descriptor there). At most
+    /// [`MAX_APPEARANCES`] sets, each condition once, never `Day`.
+    pub appearances: Vec<AppearanceSet>,
+}
+
+/// Lighting conditions a map may hold descriptors for.
+///
+/// The built descriptors are the map's `Day`; a refresh adds the others when queries and
+/// the box's frames confirm what the points look like then (a night query matches a night
+/// descriptor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Appearance {
+    /// Daylight, or the lighting the map was built under.
+    Day = 0,
+    /// Artificial light only.
+    Night = 1,
+}
+
+impl Appearance {
+    /// Every condition, in storage order.
+    pub const ALL: [Appearance; 2] = [Appearance::Day, Appearance::Night];
+
+    /// The stored number.
+    pub fn from_u8(v: u8) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| *a as u8 == v)
+    }
+
+    /// `day` or `night`, as session manifests say it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Day => "day",
+            Self::Night => "night",
+        }
+    }
+
+    /// Parses `day` or `night`.
+    pub fn parse(text: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == text)
+    }
+}
+
+/// The most appearance sets a map file holds (the header has room for eight).
+pub const MAX_APPEARANCES: usize = 8;
+
+/// One condition's descriptors of every point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AppearanceSet {
+    /// The lighting.
+    pub condition: Appearance,
+    /// `points.len() * kind.bytes()` bytes, as [`StaticMap::descriptors`].
     pub descriptors: Vec<u8>,
 }
 
@@ -120,7 +175,20 @@ impl StaticMap {
             points: Vec::new(),
             descriptor_kind: None,
             descriptors: Vec::new(),
+            appearances: Vec::new(),
         }
+    }
+
+    /// Point `i`'s descriptor under `condition`: its appearance there, or the built one.
+    pub fn descriptor_under(&self, condition: Appearance, i: usize) -> &[u8] {
+        let n = self.descriptor_kind.map(|k| k.bytes()).unwrap_or(0);
+        let set = self
+            .appearances
+            .iter()
+            .find(|a| a.condition == condition)
+            .map(|a| &a.descriptors[..])
+            .unwrap_or(&self.descriptors[..]);
+        set.get(i * n..(i + 1) * n).unwrap_or(&[])
     }
 
     /// Axis-aligned bounds of the points (zeros when there are none).

@@ -344,6 +344,26 @@ pub fn hamming_bits(a: &[u8], b: &[u8]) -> u32 {
     a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
 }
 
+/// Distance of two descriptors of `kind` on one scale for both kinds, 0 (same) to 1 and
+/// more: ORB's differing bits / 256, XFeat's 1 − cosine similarity (its descriptors are unit
+/// vectors). Guided matching and the lifelong refresh compare against it.
+pub fn normalized_distance(kind: DescriptorKind, a: &[u8], b: &[u8]) -> f32 {
+    match kind {
+        DescriptorKind::Orb => hamming_bits(a, b) as f32 / 256.0,
+        DescriptorKind::XFeat => {
+            let dot: f32 = a
+                .chunks_exact(4)
+                .zip(b.chunks_exact(4))
+                .map(|(x, y)| {
+                    f32::from_le_bytes([x[0], x[1], x[2], x[3]])
+                        * f32::from_le_bytes([y[0], y[1], y[2], y[3]])
+                })
+                .sum();
+            1.0 - dot
+        }
+    }
+}
+
 /// [`hamming_bits`] of two 256-bit descriptors packed as words.
 #[inline(always)]
 fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {

@@ -54,6 +54,12 @@ pub struct EvalArgs {
     /// installed in [features] models_dir); two tables on stderr.
     #[arg(long)]
     crossview: bool,
+    /// Lifelong map: every method on the map as built (`frozen`) and on a living map that
+    /// is refreshed after each session from its localized queries (those the optimizer's
+    /// observation gate keeps) and three of the box's frames, observations within 30 days;
+    /// each row carries `map` (JSON) and the table names it `method:frozen|living`.
+    #[arg(long)]
+    lifelong: bool,
 }
 
 #[derive(Subcommand)]
@@ -106,6 +112,8 @@ impl EvalArgs {
             motion: self.motion,
             dynamic_matcher: optimizer.dynamic_matcher,
             crossview: self.crossview,
+            lifelong: self.lifelong,
+            observe: optimizer.observe(),
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {

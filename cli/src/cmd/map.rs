@@ -1,10 +1,10 @@
-//! `evsbox map`: static maps — import, build, show, export.
+//! `evsbox map`: static maps — import, build, show, export, and a lifelong map's versions.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Subcommand, ValueEnum};
-use evsbox_cli::map;
+use evsbox_cli::{lifelong, map};
 
 use super::{print_json_or, Context};
 
@@ -104,6 +104,68 @@ pub enum MapCommand {
         #[arg(long)]
         colmap_txt: PathBuf,
     },
+    /// Lists the versions of a lifelong map store (the current one marked *); with --add,
+    /// first adds a map file as a new version and makes it current.
+    Versions {
+        /// The store directory (`[mapserver] static_map` names it).
+        #[arg(long)]
+        store: PathBuf,
+        /// A map file to add as the next version (a survey, a rebuild).
+        #[arg(long)]
+        add: Option<PathBuf>,
+        /// The note stored with an added version.
+        #[arg(long, default_value = "", requires = "add")]
+        note: String,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Serves an earlier version again (its file as it was: the same answers).
+    Rollback {
+        /// The store directory.
+        #[arg(long)]
+        store: PathBuf,
+        /// The version to serve.
+        version: u64,
+    },
+    /// What changed between two versions: points added, re-described, retired, per region.
+    Diff {
+        /// The store directory.
+        #[arg(long)]
+        store: PathBuf,
+        /// The earlier version.
+        from: u64,
+        /// The later version.
+        to: u64,
+        /// Side of the floor squares changes are counted in, m.
+        #[arg(long, default_value_t = 5.0, value_parser = super::number_within(0.0, 1000.0, true))]
+        region_m: f64,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Refreshes the current version from the observations the optimizer kept: new points,
+    /// night looks, retired points; the result is a new version, made current.
+    Refresh {
+        /// The store directory.
+        #[arg(long)]
+        store: PathBuf,
+        /// The observations directory (`[optimizer] observations_dir`).
+        #[arg(long)]
+        observations: PathBuf,
+        /// Observations older than this are deleted and not used, days.
+        #[arg(long, default_value_t = 30.0, value_parser = super::number_within(0.0, 3650.0, true))]
+        retention_days: f64,
+        /// Points the map may hold (0: no bound); the least matched go first.
+        #[arg(long, default_value_t = 0)]
+        max_points: usize,
+        /// Report what would change; write nothing, delete nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn print_info(info: &evsbox_static_map::MapInfo, json: bool) -> anyhow::Result<()> {
@@ -194,6 +256,60 @@ impl MapCommand {
             } => {
                 map::export(&path, &colmap_txt)?;
                 println!("COLMAP text model written to {}", colmap_txt.display());
+            }
+            MapCommand::Versions {
+                store,
+                add,
+                note,
+                json,
+            } => {
+                if let Some(map) = add {
+                    let entry = lifelong::add(&store, &map, &note)?;
+                    eprintln!(
+                        "{} added as version {} and made current",
+                        map.display(),
+                        entry.version
+                    );
+                }
+                let versions = lifelong::versions(&store)?;
+                print_json_or(json, &versions, || lifelong::render_versions(&versions))?;
+            }
+            MapCommand::Rollback { store, version } => {
+                let from = lifelong::rollback(&store, version)?;
+                println!(
+                    "map version {version} is current again (was {from}); the mapserver switches to it within seconds"
+                );
+            }
+            MapCommand::Diff {
+                store,
+                from,
+                to,
+                region_m,
+                json,
+            } => {
+                let d = lifelong::diff_versions(&store, from, to, region_m)?;
+                print_json_or(json, &d, || lifelong::render_diff(&d))?;
+            }
+            MapCommand::Refresh {
+                store,
+                observations,
+                retention_days,
+                max_points,
+                dry_run,
+                json,
+            } => {
+                let settings = evsbox_static_map::refresh::RefreshSettings {
+                    max_points,
+                    ..Default::default()
+                };
+                let outcome = lifelong::refresh_store(
+                    &store,
+                    &observations,
+                    retention_days,
+                    &settings,
+                    dry_run,
+                )?;
+                print_json_or(json, &outcome, || lifelong::render_refresh(&outcome))?;
             }
         }
         Ok(ExitCode::SUCCESS)

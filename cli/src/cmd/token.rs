@@ -28,8 +28,21 @@ enum TokenCommand {
         name: String,
         /// An admin token (the operator's page and /metrics when `[gateway] admin_listen` is
         /// on the LAN), which the phone API refuses.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "contributes")]
         admin: bool,
+        /// The device's localized queries may refresh the lifelong map (off by default; see
+        /// `evsbox token contribute`).
+        #[arg(long)]
+        contributes: bool,
+    },
+    /// Lets a device's localized queries refresh the lifelong map (`--off`: stops it). Turn
+    /// it on for the venue's own devices and trusted apps, not for every visitor.
+    Contribute {
+        /// Token id (from `evsbox token list`).
+        id: String,
+        /// Stop it contributing.
+        #[arg(long)]
+        off: bool,
     },
     /// Revokes a token by its id.
     Revoke {
@@ -53,9 +66,16 @@ impl TokenArgs {
         };
         let mut store = evsbox_api::tokens::TokenStore::open(&path)?;
         match self.command {
-            TokenCommand::Issue { name, admin } => {
+            TokenCommand::Issue {
+                name,
+                admin,
+                contributes,
+            } => {
                 let role = if admin { Role::Admin } else { Role::Device };
                 let (token, record) = store.issue_with_role(&name, role)?;
+                if contributes {
+                    store.set_contributes(&record.id, true)?;
+                }
                 eprintln!(
                     "{} token {} for {} (shown once; stored hashed in {})",
                     role.as_str(),
@@ -64,6 +84,17 @@ impl TokenArgs {
                     path.display()
                 );
                 println!("{token}");
+            }
+            TokenCommand::Contribute { id, off } => {
+                store.set_contributes(&id, !off)?;
+                eprintln!(
+                    "token {id}: {}",
+                    if off {
+                        "no longer contributes to the lifelong map"
+                    } else {
+                        "its localized queries may refresh the lifelong map"
+                    }
+                );
             }
             TokenCommand::Revoke { id } => {
                 store.revoke(&id)?;
@@ -76,12 +107,13 @@ impl TokenArgs {
                         .iter()
                         .map(|t| {
                             format!(
-                                "{}  {:<24} {:<6} issued {}  {}\n",
+                                "{}  {:<24} {:<6} issued {}  {}{}\n",
                                 t.id,
                                 t.name,
                                 t.role.as_str(),
                                 t.issued_unix_s,
-                                if t.revoked { "revoked" } else { "live" }
+                                if t.revoked { "revoked" } else { "live" },
+                                if t.contributes { ", contributes" } else { "" }
                             )
                         })
                         .collect()

@@ -588,6 +588,13 @@ async fn answer_query(
         header.prior.sigma_orientation_deg = prior.orientation_sigma_deg.unwrap_or(0.0);
     }
     header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
+    // Only a device an operator allowed may teach the lifelong map (issue #23).
+    header.contributes = u32::from(
+        state
+            .tokens
+            .with(|store| store.contributes(device))
+            .unwrap_or(false),
+    );
     // Checked above (at most MAX_MOTION_SAMPLES, finite, increasing), so it fits.
     if let Some(motion) = &request.motion {
         evsbox_api::request::motion_to_wire(motion, &mut header.motion);

@@ -368,22 +368,41 @@ impl DynamicMap {
         for f in features.iter().filter(|f| f.track_id == track) {
             self.scene_update
                 .push_back(StoredFeature::from_wire(t_us, f));
-            // Static points where the change now stands are occluded or gone.
-            let r = self.config.downweight_radius_m;
-            for (i, p) in self.static_positions.iter().enumerate() {
-                if distance(p, &f.position) <= r {
-                    self.static_weights[i] =
-                        self.static_weights[i].min(self.config.downweight_factor);
-                    if self.static_weights[i] < 1.0 {
-                        self.downweighted.insert(i as u32);
-                    }
-                }
-            }
+            self.downweight_near(&f.position);
         }
         while self.scene_update.len() > self.config.max_scene_update_points {
             self.scene_update.pop_front();
             self.evicted += 1;
         }
+    }
+
+    /// Static points where a long-term change now stands are occluded or gone: their weight
+    /// drops to `downweight_factor`.
+    fn downweight_near(&mut self, position: &[f64; 3]) {
+        let r = self.config.downweight_radius_m;
+        for (i, p) in self.static_positions.iter().enumerate() {
+            if distance(p, position) <= r {
+                self.static_weights[i] = self.static_weights[i].min(self.config.downweight_factor);
+                if self.static_weights[i] < 1.0 {
+                    self.downweighted.insert(i as u32);
+                }
+            }
+        }
+    }
+
+    /// The static map changed version (a lifelong refresh, a rollback): the weights start
+    /// again over its points, and the scene-update layer downweights the new points it
+    /// stands on. The dynamic and scene-update layers themselves are kept: they are the
+    /// box's, not the map's.
+    pub fn set_static_positions(&mut self, static_positions: Vec<[f64; 3]>) {
+        self.static_weights = vec![1.0; static_positions.len()];
+        self.downweighted.clear();
+        self.static_positions = static_positions;
+        let changes: Vec<[f64; 3]> = self.scene_update.iter().map(|f| f.position).collect();
+        for position in &changes {
+            self.downweight_near(position);
+        }
+        self.version += 1;
     }
 
     /// Drops dynamic features older than the short-term window before `now_us` and tracks not

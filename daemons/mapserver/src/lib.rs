@@ -32,9 +32,13 @@ pub const STATUS_NO_STATIC_MAP: u32 = 1;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MapServerConfig {
-    /// Static map file (absent = none).
+    /// Static map file, or a lifelong map store directory (`evsbox map versions --store`):
+    /// its current version is served, and a new current version is switched to within
+    /// `store_poll_s` (absent = none).
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub static_map: Option<PathBuf>,
+    /// Seconds between looks at a map store's current version.
+    pub store_poll_s: f64,
     /// Directory for the shared-memory copy of the static map.
     pub shared_dir: String,
     /// Directory for the persisted dynamic layers (absent = not persisted).
@@ -82,6 +86,13 @@ impl Validate for MapServerConfig {
                 "≥ 1",
             ));
         }
+        if !self.store_poll_s.is_finite() || self.store_poll_s < 0.2 {
+            return Err(invalid(
+                "mapserver.store_poll_s",
+                self.store_poll_s,
+                "≥ 0.2",
+            ));
+        }
         if self.shared_dir.is_empty() {
             return Err(invalid(
                 "mapserver.shared_dir",
@@ -109,6 +120,18 @@ pub enum LoadError {
         /// Cause.
         source: std::io::Error,
     },
+}
+
+/// The file `[mapserver] static_map` names now: the file itself, or a store's current
+/// version (with the store, to watch).
+pub fn resolve_static_map(
+    configured: &Path,
+) -> Result<(PathBuf, Option<static_map::store::MapStore>), static_map::store::StoreError> {
+    if configured.is_dir() {
+        let store = static_map::store::MapStore::at(configured);
+        return Ok((store.current_path()?, Some(store)));
+    }
+    Ok((configured.to_path_buf(), None))
 }
 
 /// The static map as served: a verified copy in shared memory, mapped.
@@ -179,6 +202,13 @@ impl MapServer {
             scratch: Vec::new(),
             state_file,
         }
+    }
+
+    /// Serves `static_map` from now on (a new version of a lifelong map, or a rollback).
+    pub fn switch_static(&mut self, static_map: SharedStaticMap) {
+        self.dynamic
+            .set_static_positions(static_map.map.points().iter().map(|p| p.xyz).collect());
+        self.static_map = Some(static_map);
     }
 
     /// Restores persisted layers; Ok(None) when there is no state file yet.

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use evsbox_mapserver::{MapServer, MapServerConfig, SharedStaticMap};
+use evsbox_mapserver::{resolve_static_map, MapServer, MapServerConfig, SharedStaticMap};
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
@@ -24,6 +24,8 @@ fn main() -> anyhow::Result<()> {
     };
     let config: MapServerConfig = daemon.config.section("mapserver")?;
     let domain = daemon.config.runtime.domain.clone();
+    // A lifelong map store, when static_map names one: its current version is watched.
+    let mut store = None;
     let static_map = match &config.static_map {
         None => {
             daemon.health.set_state(DaemonState::Degraded);
@@ -32,9 +34,16 @@ fn main() -> anyhow::Result<()> {
             );
             None
         }
-        Some(static_map) => {
+        Some(configured) => {
             let started = Instant::now();
-            match SharedStaticMap::load(static_map, Path::new(&config.shared_dir), &domain) {
+            let loaded = resolve_static_map(configured)
+                .map_err(|e| e.to_string())
+                .and_then(|(file, found)| {
+                    store = found;
+                    SharedStaticMap::load(&file, Path::new(&config.shared_dir), &domain)
+                        .map_err(|e| e.to_string())
+                });
+            match loaded {
                 Ok(map) => {
                     tracing::info!(
                         points = map.map.points().len(),
@@ -110,7 +119,11 @@ fn main() -> anyhow::Result<()> {
     announce(&mut versions, &server)?;
     let mut announced = server.dynamic_version();
     let persist_every = Duration::from_secs_f64(config.persist_interval_s);
-    let timers = [HOUSEKEEPING, persist_every];
+    let timers = [
+        HOUSEKEEPING,
+        persist_every,
+        Duration::from_secs_f64(config.store_poll_s),
+    ];
     let stop =
         daemon.run_with_timers(&[features.listener(), &wakeup], &timers, |health, event| {
             match event {
@@ -194,9 +207,48 @@ fn main() -> anyhow::Result<()> {
                         }
                     }
                 }
-                LoopEvent::Timer(_) => {
+                LoopEvent::Timer(1) => {
                     if let Err(e) = server.persist() {
                         health.error(format!("saving the dynamic layers: {e}"));
+                    }
+                }
+                LoopEvent::Timer(_) => {
+                    let Some(store) = &store else { return };
+                    // A refresh or a rollback made another version current: serve it. A
+                    // version that will not load leaves the one served now in place.
+                    match store.current() {
+                        Ok(v) if v == server.static_version() => {}
+                        Ok(v) => match SharedStaticMap::load(
+                            &store.path_of(v),
+                            Path::new(&config.shared_dir),
+                            &domain,
+                        ) {
+                            Ok(map) => {
+                                let from = server.static_version();
+                                server.switch_static(map);
+                                tracing::info!(
+                                    from,
+                                    to = v,
+                                    points = server.static_points(),
+                                    "static map version switched"
+                                );
+                                health.add("map_switches", 1);
+                                health.set_counter("static_points", server.static_points() as u64);
+                                health.note(&format!(
+                                    "static map v{} with {} points",
+                                    server.static_version(),
+                                    server.static_points()
+                                ));
+                                if let Err(e) = announce(&mut versions, &server) {
+                                    health.error(e);
+                                }
+                            }
+                            Err(e) => health.error(format!(
+                                "map store version {v} not served: {e}; v{} stays",
+                                server.static_version()
+                            )),
+                        },
+                        Err(e) => health.error(format!("map store: {e}")),
                     }
                 }
             }

@@ -18,6 +18,8 @@
 use nalgebra::{Isometry3, Point2};
 
 use evsbox_vision::camera::PinholeCamera;
+// Descriptor distance in 0..1 (ORB: Hamming bits / 256; XFeat: 1 − cosine similarity).
+use evsbox_vision::features::normalized_distance as distance;
 use evsbox_vision::features::{DescriptorKind, Descriptors, FeatureError, Keypoint};
 use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher};
 
@@ -51,26 +53,8 @@ impl Default for GuidedSettings {
     }
 }
 
-/// Descriptor distance in 0..1 (ORB: Hamming bits / 256; XFeat: 1 − cosine similarity).
-fn distance(kind: DescriptorKind, a: &[u8], b: &[u8]) -> f32 {
-    match kind {
-        DescriptorKind::Orb => evsbox_vision::features::hamming_bits(a, b) as f32 / 256.0,
-        DescriptorKind::XFeat => {
-            let dot: f32 = a
-                .chunks_exact(4)
-                .zip(b.chunks_exact(4))
-                .map(|(x, y)| {
-                    f32::from_le_bytes([x[0], x[1], x[2], x[3]])
-                        * f32::from_le_bytes([y[0], y[1], y[2], y[3]])
-                })
-                .sum();
-            1.0 - dot
-        }
-    }
-}
-
 /// Largest accepted distance (the brute-force matchers' thresholds: 64 bits, similarity 0.82).
-fn max_distance(kind: DescriptorKind) -> f32 {
+pub fn max_distance(kind: DescriptorKind) -> f32 {
     match kind {
         DescriptorKind::Orb => 64.0 / 256.0,
         DescriptorKind::XFeat => 1.0 - 0.82,
@@ -138,7 +122,6 @@ pub fn guided_matches(
         else {
             continue;
         };
-        let train = layer.descriptors.get(t);
         nearby.clear();
         for r in cell_of(u.y - radius, rows)..=cell_of(u.y + radius, rows) {
             for c in cell_of(u.x - radius, columns)..=cell_of(u.x + radius, columns) {
@@ -152,7 +135,11 @@ pub fn guided_matches(
             if (keypoints[q] - u).norm_squared() > radius * radius {
                 continue;
             }
-            let d = distance(kind, query.get(q), train);
+            // A lifelong map's point is as close as its nearest appearance.
+            let d = layer
+                .descriptor_sets()
+                .map(|set| distance(kind, query.get(q), set.get(t)))
+                .fold(f32::MAX, f32::min);
             if d < best.0 {
                 second = best.0;
                 best = (d, q);

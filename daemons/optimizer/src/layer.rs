@@ -22,6 +22,10 @@ pub struct LayerPoints {
     pub covariances: Vec<Matrix3<f64>>,
     /// One descriptor per point.
     pub descriptors: Descriptors,
+    /// A lifelong static map's other appearances (night, …): each a full set aligned with
+    /// `descriptors`. Matching takes, for each query feature, the best over all sets; empty
+    /// for dynamic layers and for maps that were never refreshed.
+    pub appearances: Vec<Descriptors>,
     /// Which reference images see which points, for maps too large to match whole (static
     /// layers above [`RetrievalSettings::brute_force_max_points`]).
     pub covisibility: Option<Arc<CovisibilityIndex>>,
@@ -36,16 +40,22 @@ impl LayerPoints {
     ) -> Option<Self> {
         let kind = map.descriptor_kind()?;
         let mut layer = Self::empty(kind);
+        let sets = map.appearances();
+        layer.appearances = vec![Descriptors::empty(kind); sets.len()];
+        let n = kind.bytes();
         let mut layer_index_of_id = HashMap::new();
         for (i, p) in map.points().iter().enumerate() {
             let d = map.descriptor(i);
-            if d.len() == kind.bytes() {
+            if d.len() == n {
                 layer_index_of_id.insert(p.id, layer.positions.len() as u32);
                 layer
                     .positions
                     .push(Point3::new(p.xyz[0], p.xyz[1], p.xyz[2]));
                 layer.covariances.push(Matrix3::zeros());
                 layer.descriptors.push(d);
+                for ((_, bytes), set) in sets.iter().zip(&mut layer.appearances) {
+                    set.push(bytes.get(i * n..(i + 1) * n).unwrap_or(d));
+                }
             }
         }
         if layer.len() > retrieval.brute_force_max_points {
@@ -136,8 +146,35 @@ impl LayerPoints {
             positions: Vec::new(),
             covariances: Vec::new(),
             descriptors: Descriptors::empty(kind),
+            appearances: Vec::new(),
             covisibility: None,
         }
+    }
+
+    /// The points `picked` (indices into this layer), in that order, with their appearances.
+    pub fn subset(&self, picked: &[u32]) -> Self {
+        let take = |set: &Descriptors| {
+            let mut out = Descriptors::empty(set.kind);
+            for &i in picked {
+                out.push(set.get(i as usize));
+            }
+            out
+        };
+        Self {
+            positions: picked.iter().map(|&i| self.positions[i as usize]).collect(),
+            covariances: picked
+                .iter()
+                .map(|&i| self.covariances[i as usize])
+                .collect(),
+            descriptors: take(&self.descriptors),
+            appearances: self.appearances.iter().map(take).collect(),
+            covisibility: None,
+        }
+    }
+
+    /// Every descriptor set: the built one, then each appearance.
+    pub fn descriptor_sets(&self) -> impl Iterator<Item = &Descriptors> {
+        std::iter::once(&self.descriptors).chain(&self.appearances)
     }
 
     /// Points.

@@ -11,6 +11,7 @@ pub mod guided;
 pub mod holder;
 pub mod layer;
 pub mod localize;
+pub mod observe;
 pub mod prior;
 pub mod retrieval;
 
@@ -24,7 +25,7 @@ use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{FeatureExtractor, GrayImage};
 use evsbox_vision::fusion::Kept;
 
-use crate::localize::{localize, LayerPoints, LocalizeSettings};
+use crate::localize::{LayerPoints, LocalizeSettings};
 use crate::prior::PriorSource;
 use serde::Deserialize;
 
@@ -94,6 +95,45 @@ pub struct OptimizerConfig {
     pub holder_hand_sigma_m: f64,
     /// How the dynamic layer is searched inside the guided windows.
     pub dynamic_matcher: DynamicMatcher,
+    /// Where localized queries are kept for the lifelong map (absent: none are kept).
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub observations_dir: Option<std::path::PathBuf>,
+    /// Largest claimed position σ of a kept query, m.
+    pub observe_max_sigma_m: f64,
+    /// Fewest static inliers of a kept query.
+    pub observe_min_inliers: usize,
+    /// Observations kept per device; its oldest go first.
+    pub observations_per_device: usize,
+    /// From this hour (UTC) queries are taken under night lighting…
+    pub night_from_utc_hour: u32,
+    /// …until this hour (UTC).
+    pub night_until_utc_hour: u32,
+}
+
+impl OptimizerConfig {
+    /// The observation gate's thresholds.
+    pub fn observe(&self) -> observe::ObserveSettings {
+        observe::ObserveSettings {
+            max_sigma_m: self.observe_max_sigma_m,
+            min_inliers: self.observe_min_inliers,
+        }
+    }
+
+    /// The lighting at `unix_s` by the configured night hours.
+    pub fn lighting_at(&self, unix_s: u64) -> evsbox_static_map::model::Appearance {
+        let hour = ((unix_s / 3600) % 24) as u32;
+        let (from, until) = (self.night_from_utc_hour, self.night_until_utc_hour);
+        let night = if from <= until {
+            (from..until).contains(&hour)
+        } else {
+            hour >= from || hour < until
+        };
+        if night {
+            evsbox_static_map::model::Appearance::Night
+        } else {
+            evsbox_static_map::model::Appearance::Day
+        }
+    }
 }
 
 /// How the dynamic layer is matched once P_s guides the search (`[optimizer] dynamic_matcher`).
@@ -157,6 +197,33 @@ impl Validate for OptimizerConfig {
                 self.prior_gate_sigma,
                 "within 0..=100 (0 = off)",
             ));
+        }
+        positive(
+            "optimizer.observe_max_sigma_m",
+            self.observe_max_sigma_m,
+            10.0,
+        )?;
+        if !(6..=10_000).contains(&self.observe_min_inliers) {
+            return Err(invalid(
+                "optimizer.observe_min_inliers",
+                self.observe_min_inliers,
+                "6..=10000",
+            ));
+        }
+        if !(1..=100_000).contains(&self.observations_per_device) {
+            return Err(invalid(
+                "optimizer.observations_per_device",
+                self.observations_per_device,
+                "1..=100000",
+            ));
+        }
+        for (key, hour) in [
+            ("optimizer.night_from_utc_hour", self.night_from_utc_hour),
+            ("optimizer.night_until_utc_hour", self.night_until_utc_hour),
+        ] {
+            if hour > 23 {
+                return Err(invalid(key, hour, "0..=23"));
+            }
         }
         if !(0.0..=3.0).contains(&self.holder_phone_height_m) {
             return Err(invalid(
@@ -319,8 +386,19 @@ pub enum PriorOutcome {
     Unplaced,
 }
 
+/// A query the static map placed, with what the lifelong map may keep of it (`observe.rs`).
+#[derive(Debug, Clone)]
+pub struct MapFix {
+    /// The map's answer.
+    pub localization: localize::Localization,
+    /// The query's features.
+    pub features: evsbox_vision::features::Features,
+    /// Its camera.
+    pub camera: PinholeCamera,
+}
+
 /// What one query's answer came to, for the optimizer's counters.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Answered {
     /// The reply (its `holder` is the association it was given).
     pub reply: LocalizeReply,
@@ -331,6 +409,8 @@ pub struct Answered {
     pub holder: PriorOutcome,
     /// The map gave no pose at all, near the track or not: placed by the track.
     pub placed_by_track: bool,
+    /// The map's own fix, when it placed the query (not the track).
+    pub map_fix: Option<Box<MapFix>>,
 }
 
 impl Answered {
@@ -342,6 +422,7 @@ impl Answered {
             prior: PriorOutcome::NotUsed,
             holder: PriorOutcome::NotUsed,
             placed_by_track: false,
+            map_fix: None,
         }
     }
 }
@@ -485,22 +566,36 @@ pub fn answer(
         (Some(p), _) => Some(p),
         (None, t) => t,
     };
-    let outcome = match localize(
-        backends.extractor,
-        backends.dynamic_glue,
-        &image,
-        &camera,
-        static_layer,
-        map.dynamic_layer,
-        method,
-        prior.as_ref(),
-        settings,
-    ) {
-        Ok(l) => {
+    let mut map_fix = None;
+    let localized = backends
+        .extractor
+        .extract(&image)
+        .map_err(localize::LocalizeError::from)
+        .and_then(|features| {
+            localize::localize_features(
+                &features,
+                backends.dynamic_glue,
+                &camera,
+                static_layer,
+                map.dynamic_layer,
+                method,
+                prior.as_ref(),
+                settings,
+            )
+            .map(|l| (l, features))
+        });
+    let outcome = match localized {
+        Ok((l, features)) => {
             reply.status = LocalizeStatus::Localized as u32;
             fill_pose(&mut reply, &l);
             reply.reason = FixedStr::new(&l.reason);
-            if l.near_prior {
+            let near_prior = l.near_prior;
+            map_fix = Some(Box::new(MapFix {
+                localization: l,
+                features,
+                camera,
+            }));
+            if near_prior {
                 PriorOutcome::PlacedNearIt
             } else {
                 PriorOutcome::Admitted
@@ -528,6 +623,7 @@ pub fn answer(
     reply.timings_ms[0] = started.elapsed().as_secs_f32() * 1e3;
     let mut answered = Answered::without_prior(reply, holder);
     answered.placed_by_track = placed_by_track;
+    answered.map_fix = map_fix;
     match in_use.map(|p| p.source) {
         Some(PriorSource::Phone) => answered.prior = outcome,
         Some(PriorSource::HolderTrack(_)) => answered.holder = outcome,

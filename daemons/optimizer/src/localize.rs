@@ -154,13 +154,51 @@ fn matches_among(
     layer: &LayerPoints,
     picked: Option<&[u32]>,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
-    let Some(points) = picked else {
-        return match_descriptors(&features.descriptors, &layer.descriptors);
+    if layer.appearances.is_empty() {
+        let Some(points) = picked else {
+            return match_descriptors(&features.descriptors, &layer.descriptors);
+        };
+        let train = subset(&layer.descriptors, points);
+        return Ok(match_descriptors(&features.descriptors, &train)?
+            .into_iter()
+            .map(|(q, t)| (q, points[t as usize]))
+            .collect());
+    }
+    // A lifelong map: each appearance set is matched on its own, so that the ratio test
+    // compares different points and never a point's day descriptor with its night one; a
+    // query feature that matches under several keeps its closest point.
+    let part;
+    let (searched, index): (&LayerPoints, Box<dyn Fn(u32) -> u32>) = match picked {
+        None => (layer, Box::new(|t| t)),
+        Some(points) => {
+            part = layer.subset(points);
+            (&part, Box::new(move |t| points[t as usize]))
+        }
     };
-    let train = subset(&layer.descriptors, points);
-    Ok(match_descriptors(&features.descriptors, &train)?
-        .into_iter()
-        .map(|(q, t)| (q, points[t as usize]))
+    let mut best: Vec<Option<(f32, u32)>> = vec![None; features.descriptors.len()];
+    for set in searched.descriptor_sets() {
+        if set.is_empty() || features.descriptors.is_empty() {
+            continue;
+        }
+        let found = match set.kind {
+            DescriptorKind::Orb => {
+                HammingMatcher::default().match_sets(&features.descriptors, set)?
+            }
+            DescriptorKind::XFeat => {
+                CosineMatcher::default().match_sets(&features.descriptors, set)?
+            }
+        };
+        for m in found {
+            let slot = &mut best[m.query as usize];
+            if slot.is_none_or(|(d, _)| m.distance < d) {
+                *slot = Some((m.distance, m.train));
+            }
+        }
+    }
+    Ok(best
+        .iter()
+        .enumerate()
+        .filter_map(|(q, b)| b.map(|(_, t)| (q as u32, index(t))))
         .collect())
 }
 
@@ -193,13 +231,7 @@ fn matches_near_prior(
     let Some(picked) = picked else {
         return search(layer);
     };
-    let mut part = LayerPoints::empty(layer.descriptors.kind);
-    part.descriptors = subset(&layer.descriptors, picked);
-    for &i in picked {
-        part.positions.push(layer.positions[i as usize]);
-        part.covariances.push(layer.covariances[i as usize]);
-    }
-    search(&part)
+    search(&layer.subset(picked))
         .into_iter()
         .map(|(q, t)| (q, picked[t as usize]))
         .collect()
@@ -294,6 +326,31 @@ pub fn localize(
     settings: &LocalizeSettings,
 ) -> Result<Localization, LocalizeError> {
     let features = extractor.extract(image)?;
+    localize_features(
+        &features,
+        dynamic_glue,
+        camera,
+        static_layer,
+        dynamic_layer,
+        method,
+        prior,
+        settings,
+    )
+}
+
+/// [`localize`] of a query whose features are already extracted (the lifelong map keeps them
+/// as the query's observation: `observe.rs`).
+#[allow(clippy::too_many_arguments)] // as localize
+pub fn localize_features(
+    features: &Features,
+    dynamic_glue: Option<&mut LighterGlueMatcher>,
+    camera: &PinholeCamera,
+    static_layer: &LayerPoints,
+    dynamic_layer: &LayerPoints,
+    method: Method,
+    prior: Option<&Prior>,
+    settings: &LocalizeSettings,
+) -> Result<Localization, LocalizeError> {
     let query = Query {
         camera,
         keypoints: features
@@ -301,9 +358,9 @@ pub fn localize(
             .iter()
             .map(|k| Point2::new(k.x as f64, k.y as f64))
             .collect(),
-        features: &features,
+        features,
         // Once per query: the retry near a prior searches the same retrieved points.
-        static_candidates: candidate_points(&features, static_layer, &settings.retrieval)?,
+        static_candidates: candidate_points(features, static_layer, &settings.retrieval)?,
         dynamic_glue: std::cell::RefCell::new(dynamic_glue),
     };
     let first = solve(&query, static_layer, dynamic_layer, method, None, settings);

@@ -27,6 +27,7 @@ fn main() -> anyhow::Result<()> {
     };
     let config: OptimizerConfig = daemon.config.section("optimizer")?;
     let settings = config.localize();
+    let observe = config.observe();
     let localize = rpc::open_localize(&daemon.node)?;
     let server = localize
         .server_builder()
@@ -242,6 +243,40 @@ fn main() -> anyhow::Result<()> {
             match request.send_copy(reply) {
                 Ok(()) => health.add_with_rate("queries", 1),
                 Err(e) => health.error_about(Subject::Query(query_id), format!("localize reply: {e:?}")),
+            }
+            // After the reply: the lifelong map's observation, when the gate keeps it.
+            if let (Some(dir), Some(fix)) = (&config.observations_dir, &answered.map_fix) {
+                let now_ms = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_millis() as u64)
+                    .unwrap_or(0);
+                match evsbox_optimizer::observe::keep(
+                    &fix.localization,
+                    &fix.features,
+                    &fix.camera,
+                    header.client_id.as_str(),
+                    header.contributes == 1,
+                    config.lighting_at(now_ms / 1000),
+                    &observe,
+                ) {
+                    Err(why) => health.add(why.counter(), 1),
+                    Ok(observation) => match evsbox_optimizer::observe::store(
+                        dir,
+                        &observation,
+                        now_ms,
+                        query_id,
+                        reply.map_version,
+                        reply.accuracy_position_m,
+                        fix.localization.inliers_static,
+                        config.observations_per_device,
+                    ) {
+                        Ok((_, dropped)) => {
+                            health.add("observations_kept", 1);
+                            health.add("observations_over_quota", dropped as u64);
+                        }
+                        Err(e) => health.error_about(Subject::Query(query_id), e),
+                    },
+                }
             }
         }
     })?;

@@ -1,0 +1,218 @@
+//! Promise (issue #23): the mapserver serves a lifelong map store's current version; the
+//! optimizer keeps the localized queries of devices allowed to contribute as observations
+//! (features and pose, no image), and no others; `evsbox map refresh` turns them into a new
+//! version that the running mapserver switches to and the optimizer answers from; `evsbox map
+//! diff` says what changed; `evsbox map rollback` brings the old version back, and a query
+//! is answered exactly as it was before. All over iceoryx2 between the real daemons, with
+//! the real commands.
+
+use evsbox_e2e::{metric, shared_office_with_map, wait_until, Domain, OptimizerClient, PATIENCE};
+use evsbox_schemas::prelude::*;
+
+/// A static-method request for query `k` of the office's week1 photos, from `device`.
+fn request(
+    k: u64,
+    camera: &evsbox_dataset::layout::ColmapCamera,
+    device: &str,
+    contributes: bool,
+) -> LocalizeRequestHeader {
+    let mut header = LocalizeRequestHeader::zeroed();
+    header.query_id = k;
+    header.t_us = 1_000_000 + k;
+    header.camera.model = 4;
+    header.camera.width = camera.width;
+    header.camera.height = camera.height;
+    header.camera.param_count = 8;
+    header.camera.params[..8].copy_from_slice(&camera.params[..8]);
+    header.method = 1;
+    header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
+    header.contributes = u32::from(contributes);
+    header
+}
+
+fn run_json(domain: &Domain, args: &[&str]) -> serde_json::Value {
+    let out = domain
+        .command("evsbox")
+        .args(args)
+        .output()
+        .expect("evsbox runs");
+    assert!(
+        out.status.success(),
+        "evsbox {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
+}
+
+#[test]
+fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
+    let (dataset, map) = shared_office_with_map(4.0);
+    let mut domain = Domain::new("lifelong");
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let (store, observations, shm) = (
+        dir.path().join("store"),
+        dir.path().join("observations"),
+        dir.path().join("shm"),
+    );
+    std::fs::create_dir_all(&shm).expect("shm dir");
+    let s = |p: &std::path::Path| p.to_str().expect("path").to_string();
+    // The operator's survey becomes version 1 of the store.
+    let versions = run_json(
+        &domain,
+        &[
+            "map",
+            "versions",
+            "--store",
+            &s(&store),
+            "--add",
+            &s(&map),
+            "--note",
+            "survey",
+            "--json",
+        ],
+    );
+    assert_eq!(versions["current"], 1);
+    let config = domain.config_file(
+        "lifelong.toml",
+        &format!(
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\nstore_poll_s = 0.5\n\
+             [optimizer]\nobservations_dir = {:?}\nobserve_min_inliers = 20\n[features]\nbackend = \"orb\"\n",
+            s(&store),
+            s(&shm),
+            s(&dir.path().join("state")),
+            s(&observations),
+        ),
+    );
+    let config = config.to_str().expect("config path");
+    domain.spawn_daemon("mapserver", &["--config", config]);
+    domain.spawn_daemon("optimizer", &["--config", config]);
+    assert!(wait_until(PATIENCE, || {
+        domain.status_of("mapserver")["alive"] == true
+            && domain.status_of("optimizer")["alive"] == true
+    }));
+    std::env::set_var("EVSBOX_DOMAIN", &domain.name);
+    let node_config = evsbox_runtime::config::EvsboxConfig::defaults().expect("default config");
+    let node = evsbox_runtime::ipc::create_node(&node_config, "e2e-lifelong").expect("node");
+    let optimizer = OptimizerClient::open(&node);
+
+    let phone = dataset.join("sessions/week1/phone");
+    let camera: evsbox_dataset::layout::ColmapCamera = serde_json::from_str(
+        &std::fs::read_to_string(phone.join("camera.json")).expect("camera.json"),
+    )
+    .expect("a COLMAP camera");
+    let queries = evsbox_dataset::layout::read_poses(&phone.join("queries.csv")).expect("queries");
+    let photos: Vec<Vec<u8>> = queries
+        .iter()
+        .map(|q| {
+            let (_, _, rgb) =
+                evsbox_static_map::build::load_rgb(&phone.join(&q.name)).expect("photo");
+            evsbox_vision::features::rgb_to_gray(&rgb)
+        })
+        .collect();
+    assert!(photos.len() >= 6, "{} photos", photos.len());
+    // Two devices that may contribute take turns; a third, not allowed, sends them all too.
+    let mut first_answers = Vec::new();
+    for (k, photo) in photos.iter().enumerate() {
+        let device = if k % 2 == 0 { "phone-a" } else { "phone-b" };
+        let reply = optimizer.ask(request(k as u64, &camera, device, true), photo);
+        assert_eq!(reply.map_version, 1);
+        first_answers.push(reply);
+        optimizer.ask(request(100 + k as u64, &camera, "visitor", false), photo);
+    }
+    let placed = first_answers
+        .iter()
+        .filter(|r| r.status == LocalizeStatus::Localized as u32)
+        .count();
+    assert!(placed >= 4, "{placed} of {} localized", photos.len());
+    // Only the allowed devices' confident fixes are kept, as observations without images.
+    assert!(wait_until(PATIENCE, || {
+        metric(&domain.status_of("optimizer"), "observations_kept") >= 4.0
+    }));
+    let status = domain.status_of("optimizer");
+    assert!(
+        metric(&status, "observe_device_not_allowed") >= placed as f64,
+        "{status}"
+    );
+    assert!(!observations.join("visitor").exists());
+    let kept: usize = ["phone-a", "phone-b"]
+        .iter()
+        .map(|d| {
+            std::fs::read_dir(observations.join(d))
+                .map(|r| r.count())
+                .unwrap_or(0)
+        })
+        .sum();
+    assert_eq!(kept as f64, metric(&status, "observations_kept"));
+
+    // The refresh makes version 2; the running mapserver switches to it, the optimizer
+    // answers from it.
+    let refresh = run_json(
+        &domain,
+        &[
+            "map",
+            "refresh",
+            "--store",
+            &s(&store),
+            "--observations",
+            &s(&observations),
+            "--json",
+        ],
+    );
+    let report = &refresh["report"];
+    assert_eq!(refresh["version"]["version"], 2, "{refresh}");
+    let added = report["added"].as_u64().expect("added");
+    assert!(added > 0, "{refresh}");
+    let points = report["points"].as_f64().expect("points");
+    assert!(wait_until(PATIENCE, || {
+        let mapserver = domain.status_of("mapserver");
+        metric(&mapserver, "map_switches") >= 1.0 && metric(&mapserver, "static_points") == points
+    }));
+    let first = first_answers
+        .iter()
+        .position(|r| r.status == LocalizeStatus::Localized as u32)
+        .expect("a localized query");
+    let again = optimizer.ask(request(200, &camera, "phone-a", false), &photos[first]);
+    assert_eq!(again.map_version, 2);
+    assert_eq!(
+        again.status,
+        LocalizeStatus::Localized as u32,
+        "{}",
+        again.reason.as_str()
+    );
+
+    // What changed, by the store's own account.
+    let diff = run_json(
+        &domain,
+        &["map", "diff", "--store", &s(&store), "1", "2", "--json"],
+    );
+    assert_eq!(diff["added"].as_u64(), Some(added));
+    assert_eq!(diff["retired"], report["retired"]);
+
+    // Rollback: version 1 again, and the same photo gets the very same answer.
+    let out = domain
+        .command("evsbox")
+        .args(["map", "rollback", "--store", &s(&store), "1"])
+        .output()
+        .expect("rollback runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(wait_until(PATIENCE, || {
+        let mapserver = domain.status_of("mapserver");
+        metric(&mapserver, "map_switches") >= 2.0
+    }));
+    let back = optimizer.ask(request(300, &camera, "phone-a", false), &photos[first]);
+    assert_eq!(back.map_version, 1);
+    assert_eq!(back.status, first_answers[first].status);
+    assert_eq!(back.position, first_answers[first].position);
+    assert_eq!(back.orientation, first_answers[first].orientation);
+    assert_eq!(back.inliers_static, first_answers[first].inliers_static);
+    let versions = run_json(
+        &domain,
+        &["map", "versions", "--store", &s(&store), "--json"],
+    );
+    assert_eq!(versions["current"], 1);
+    assert_eq!(versions["rollbacks"].as_array().map(Vec::len), Some(1));
+}
