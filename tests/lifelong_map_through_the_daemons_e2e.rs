@@ -6,7 +6,9 @@
 //! is answered exactly as it was before. All over iceoryx2 between the real daemons, with
 //! the real commands.
 
-use evsbox_e2e::{metric, shared_office_with_map, wait_until, Domain, OptimizerClient, PATIENCE};
+use evsbox_e2e::{
+    metric, motion_request, shared_office_with_map, wait_until, Domain, OptimizerClient, PATIENCE,
+};
 use evsbox_schemas::prelude::*;
 
 /// A static-method request for query `k` of the office's week1 photos, from `device`.
@@ -16,15 +18,7 @@ fn request(
     device: &str,
     contributes: bool,
 ) -> LocalizeRequestHeader {
-    let mut header = LocalizeRequestHeader::zeroed();
-    header.query_id = k;
-    header.t_us = 1_000_000 + k;
-    header.camera.model = 4;
-    header.camera.width = camera.width;
-    header.camera.height = camera.height;
-    header.camera.param_count = 8;
-    header.camera.params[..8].copy_from_slice(&camera.params[..8]);
-    header.method = 1;
+    let mut header = motion_request(k, 1_000_000 + k, camera, None);
     header.client_id = evsbox_schemas::fixed_str::FixedStr::new(device);
     header.contributes = u32::from(contributes);
     header

@@ -879,17 +879,7 @@ fn append_new_points(
                 let cfw = o.world_from_camera.inverse();
                 let q = cfw.rotation.quaternion();
                 let t = cfw.translation.vector;
-                let name: String = o
-                    .contributor
-                    .chars()
-                    .map(|c| {
-                        if c.is_ascii_alphanumeric() || c == '-' {
-                            c
-                        } else {
-                            '_'
-                        }
-                    })
-                    .collect();
+                let name = file_safe(&o.contributor);
                 map.images.push(Image {
                     id: next_image,
                     qvec: [q.w, q.i, q.j, q.k],
@@ -938,6 +928,26 @@ fn append_new_points(
             let look = look_of(&|x| x == c).unwrap_or_else(|| day.clone());
             set.descriptors.extend_from_slice(&look);
         }
+    }
+}
+
+/// `contributor` as a file or image name: ASCII letters, digits and '-', anything else '_'
+/// (never empty).
+pub fn file_safe(contributor: &str) -> String {
+    let name: String = contributor
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if name.is_empty() {
+        "_".into()
+    } else {
+        name
     }
 }
 

@@ -125,22 +125,9 @@ pub fn store(
     inliers: usize,
     per_device: usize,
 ) -> Result<(std::path::PathBuf, usize), StoreError> {
-    let device: String = observation
-        .contributor
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    let device_dir = dir.join(if device.is_empty() {
-        "_".into()
-    } else {
-        device
-    });
+    let device_dir = dir.join(evsbox_static_map::refresh::file_safe(
+        &observation.contributor,
+    ));
     let fail = |source| StoreError {
         dir: device_dir.clone(),
         source,
