@@ -130,6 +130,7 @@ fn generate_dataset(dir: &Path, scene: ScenePreset, sessions: &str) -> PathBuf {
             reference_images: Some(36),
             force: false,
             holder: false,
+            visitors: 0,
         },
         &mut |_, _, _| {},
     )

@@ -262,6 +262,7 @@ pub fn import(
             people: 0,
             objects: None,
             changes: None,
+            visitors: Vec::new(),
         };
         write_json(&session_dir.join("session.json"), &manifest)?;
         let dataset = DatasetManifest {

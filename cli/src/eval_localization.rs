@@ -48,6 +48,8 @@ pub struct Row {
     pub ape_m: Option<f64>,
     /// Mean AOE, deg.
     pub aoe_deg: Option<f64>,
+    /// Median APE over localized queries, m (a few far-off fixes move the mean, not this).
+    pub median_ape_m: Option<f64>,
     /// Queries localized.
     pub localized: usize,
     /// Queries.
@@ -110,6 +112,17 @@ pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
     match parsed {
         Some((m, d)) if m > 0.0 && d > 0.0 && m.is_finite() && d.is_finite() => Ok((m, d)),
         _ => bail!("--prior `{text}`: expected METRES,DEGREES, both above 0 (e.g. 0.3,3)"),
+    }
+}
+
+/// The median of `values` (None when empty).
+fn median(values: &mut [f64]) -> Option<f64> {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(values[n / 2]),
+        _ => Some(0.5 * (values[n / 2 - 1] + values[n / 2])),
     }
 }
 
@@ -286,6 +299,7 @@ pub fn evaluate(
                     method: method.id().name().into(),
                     ape_m: None,
                     aoe_deg: None,
+                    median_ape_m: None,
                     localized: 0,
                     queries: queries.len(),
                     within_half_m: 0,
@@ -304,6 +318,7 @@ pub fn evaluate(
             };
             for (map_name, static_layer) in maps {
                 let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
+                let mut apes = Vec::new();
                 let observing = map_name == Some("living") && Some(method) == observe_method;
                 for query in &queries {
                     let t = query.timestamp_us.unwrap_or(0);
@@ -383,6 +398,7 @@ pub fn evaluate(
                     }
                     if let Ok(answer) = answer {
                         let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
+                        apes.push(p);
                         ape += p;
                         aoe += o;
                         localized += 1;
@@ -396,6 +412,7 @@ pub fn evaluate(
                     method: method.id().name().into(),
                     ape_m: (localized > 0).then(|| ape / localized as f64),
                     aoe_deg: (localized > 0).then(|| aoe / localized as f64),
+                    median_ape_m: median(&mut apes),
                     localized,
                     queries: queries.len(),
                     within_half_m: within,
@@ -406,6 +423,24 @@ pub fn evaluate(
                     map_points: living_now.map(|l| l.layer.len()),
                 });
             }
+        }
+        if let (Some(l), Some(method)) = (living.as_ref(), observe_method) {
+            // The venue's other visitors (`evsbox sim --visitors`): observations, not scores.
+            let inputs = VisitorInputs {
+                session: &session.name,
+                day: session.day,
+                condition,
+                dynamic_map: &dynamic_map,
+                method,
+                prior: settings.prior,
+            };
+            kept_now.extend(visitor_observations(
+                &dir,
+                &inputs,
+                l,
+                &mut *chosen.extractor,
+                localize_settings,
+            )?);
         }
         if let Some(l) = living.as_mut() {
             l.observations.append(&mut kept_now);
@@ -568,6 +603,93 @@ impl Living {
     }
 }
 
+/// What a session's visitors are localized with.
+struct VisitorInputs<'a> {
+    session: &'a str,
+    day: f64,
+    condition: Appearance,
+    dynamic_map: &'a DynamicMap,
+    method: Method,
+    prior: Option<(f64, f64)>,
+}
+
+/// The observations the optimizer's gate keeps of the queries of `session_dir/visitors/*`,
+/// localized against the living map as the daemon would (each visitor its own device).
+fn visitor_observations(
+    session_dir: &Path,
+    inputs: &VisitorInputs<'_>,
+    living: &Living,
+    extractor: &mut dyn evsbox_vision::features::FeatureExtractor,
+    localize_settings: &LocalizeSettings,
+) -> anyhow::Result<Vec<(f64, MapObservation)>> {
+    let root = session_dir.join("visitors");
+    let Ok(entries) = std::fs::read_dir(&root) else {
+        return Ok(Vec::new());
+    };
+    let mut folders: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+    folders.sort();
+    let kind = living.layer.descriptors.kind;
+    let mut kept = Vec::new();
+    let mut snapshot = Vec::new();
+    for folder in folders {
+        let camera_path = folder.join("camera.json");
+        let colmap: ColmapCamera = serde_json::from_str(&std::fs::read_to_string(&camera_path)?)
+            .with_context(|| format!("parsing {}", camera_path.display()))?;
+        let camera = crate::map::pinhole_of(&colmap, &camera_path)?;
+        let device = format!(
+            "phone-{}-visitor{}",
+            inputs.session,
+            folder
+                .file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default()
+        );
+        for query in read_poses(&folder.join("queries.csv"))? {
+            let t = query.timestamp_us.unwrap_or(0);
+            inputs.dynamic_map.snapshot(
+                t,
+                layers::DYNAMIC | layers::SCENE_UPDATE,
+                usize::MAX,
+                &mut snapshot,
+            );
+            let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
+            let (w, h, rgb) = load_rgb(&folder.join(&query.name))?;
+            let gray = rgb_to_gray(&rgb);
+            let features = extractor.extract(&GrayImage::new(w as usize, h as usize, &gray)?)?;
+            let prior = inputs.prior.zip(query.prior).map(|((m, deg), pose)| Prior {
+                source: PriorSource::Phone,
+                world_from_camera: pose,
+                sigma_position_m: m,
+                sigma_orientation_deg: deg,
+            });
+            let Ok(answer) = localize_features(
+                &features,
+                None,
+                &camera,
+                &living.layer,
+                &dynamic_layer,
+                inputs.method,
+                prior.as_ref(),
+                localize_settings,
+            ) else {
+                continue;
+            };
+            if let Ok(o) = evsbox_optimizer::observe::keep(
+                &answer,
+                &features,
+                &camera,
+                &device,
+                true,
+                inputs.condition,
+                &living.observe,
+            ) {
+                kept.push((inputs.day, o));
+            }
+        }
+    }
+    Ok(kept)
+}
+
 /// One session's queries and what the box saw, for `joint+box`.
 struct BoxQueries<'a> {
     phone: &'a Path,
@@ -598,6 +720,7 @@ fn joint_with_box(
     let mut fed = 0;
     let mut counts = HolderCounts::default();
     let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
+    let mut apes = Vec::new();
     let mut snapshot = Vec::new();
     for (k, query) in inputs.queries.iter().enumerate() {
         let t = query.timestamp_us.unwrap_or(0);
@@ -675,6 +798,7 @@ fn joint_with_box(
                 nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
             );
             let (p, o) = errors(&estimate, &query.world_from_camera);
+            apes.push(p);
             ape += p;
             aoe += o;
             localized += 1;
@@ -697,6 +821,7 @@ fn joint_with_box(
         method: "joint+box".into(),
         ape_m: (localized > 0).then(|| ape / localized as f64),
         aoe_deg: (localized > 0).then(|| aoe / localized as f64),
+        median_ape_m: median(&mut apes),
         localized,
         queries: inputs.queries.len(),
         within_half_m: within,
@@ -898,6 +1023,7 @@ mod tests {
             method: method.into(),
             ape_m: ape,
             aoe_deg: ape.map(|_| aoe),
+            median_ape_m: ape,
             localized: 1,
             queries: 1,
             within_half_m: 1,

@@ -46,6 +46,11 @@ pub struct SimArgs {
     /// (issue #22; `evsbox eval --motion` associates queries with their holder's track).
     #[arg(long)]
     pub holder: bool,
+    /// Extra phone users per session, each with a walk and queries of its own in
+    /// sessions/<name>/visitors/<k>/ (issue #23: `evsbox eval --lifelong` refreshes the living
+    /// map from their localized queries too; they are not scored, nor seen by the box).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=8))]
+    pub visitors: u32,
 }
 
 /// Validated options from the command-line values.
@@ -69,6 +74,7 @@ pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
         reference_images: args.reference_images,
         force: args.force,
         holder: args.holder,
+        visitors: args.visitors as usize,
     })
 }
 

@@ -30,6 +30,7 @@ fn phone_queries_are_localized_and_scored() {
             // The phone's holder walks among the people the box sees (issue #22); the phone's
             // own images are the same without it.
             holder: true,
+            visitors: 0,
         },
         &mut |_, _, _| {},
     )
@@ -125,4 +126,68 @@ fn errors_follow_equations_11_and_12() {
         UnitQuaternion::new_unchecked(-estimate.rotation.into_inner()),
     );
     assert!((errors(&flipped, &truth).1 - 10.0).abs() < 1e-9);
+}
+
+/// Promise (issue #23): `--lifelong` runs each method on the map as built and on a living map
+/// that the sessions before refresh — from the queries the optimizer's gate keeps (the
+/// phone's and a visitor's) and the box's frames — through a real map store. The first
+/// session has nothing to learn from: both maps answer it identically.
+#[test]
+fn the_living_map_learns_from_one_session_for_the_next() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("office");
+    generate(
+        &SimOptions {
+            scene: ScenePreset::Office,
+            sessions: parse_sessions("week1,week2:day").unwrap(),
+            out: out.clone(),
+            seed: 2,
+            quality: Quality::Fast,
+            duration_s: Some(3.0),
+            reference_images: None,
+            force: false,
+            holder: false,
+            visitors: 1,
+        },
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    let settings = EvalSettings {
+        lifelong: true,
+        prior: Some(parse_prior_sigmas("0.3,3").unwrap()),
+        ..EvalSettings::default()
+    };
+    let rows = evaluate(
+        &out,
+        None,
+        &[Method::Static],
+        &settings,
+        &Default::default(),
+    )
+    .unwrap();
+    eprintln!("{}", evsbox_cli::eval_localization::render(&rows));
+    let row = |session: &str, map: &str| {
+        rows.iter()
+            .find(|r| r.session == session && r.map.as_deref() == Some(map))
+            .unwrap_or_else(|| panic!("no {session} {map} row"))
+    };
+    assert_eq!(rows.len(), 4);
+    let (frozen, living) = (row("week1", "frozen"), row("week1", "living"));
+    assert_eq!(living.map_version, Some(1));
+    assert_eq!(
+        (frozen.ape_m, frozen.localized),
+        (living.ape_m, living.localized)
+    );
+    assert!(frozen.localized > 0, "{frozen:?}");
+    // After week1 the living map is a refreshed version with the points its contributors
+    // confirmed (the phone, the visitor, the box: two at least for each point).
+    let next = row("week2", "living");
+    assert_eq!(next.map_version, Some(2), "{next:?}");
+    assert!(
+        next.map_points > living.map_points,
+        "{next:?} vs {living:?}"
+    );
+    let json = serde_json::to_value(&rows).unwrap();
+    assert_eq!(json[0]["map"], "frozen");
+    assert_eq!(json[1]["map"], "living");
 }

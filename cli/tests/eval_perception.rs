@@ -29,6 +29,7 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
             reference_images: Some(1),
             force: false,
             holder: false,
+            visitors: 0,
         },
         &mut |_, _, _| {},
     )

@@ -91,6 +91,10 @@ pub struct SessionManifest {
     pub objects: Option<String>,
     /// Ground-truth changes since the first session, relative.
     pub changes: Option<String>,
+    /// Extra phone users' folders, relative (`visitors/1`, …: camera.json, queries.csv,
+    /// images/), as the main phone's `phone/` (issue #23); absent when there are none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub visitors: Vec<String>,
 }
 
 /// Camera of the phone or reference images in COLMAP's terms (`model` = OPENCV with params

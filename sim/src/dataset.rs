@@ -37,6 +37,8 @@ pub struct SimOptions {
     pub force: bool,
     /// Render the phone's holder as one of the people the box sees (issue #22).
     pub holder: bool,
+    /// Extra phone users per session (issue #23).
+    pub visitors: usize,
 }
 
 /// Parses a comma-separated session list.
@@ -83,6 +85,7 @@ pub fn generate(
     }
     let mut settings = options.quality.settings();
     settings.holder = options.holder;
+    settings.visitors = options.visitors;
     if let Some(d) = options.duration_s {
         if !(0.2..=3600.0).contains(&d) {
             return Err(SimError::BadOption(format!(

@@ -384,7 +384,19 @@ pub fn write_session(
     write_json(&changes_path, &venue.changes_until(spec.day))
         .map_err(|e| io_error(&changes_path, e))?;
 
-    let query_count = write_queries(inputs, &phone, &scene, &lighting, &walkers, dir, progress)?;
+    let query_count = write_queries(
+        inputs, &phone, &scene, &lighting, &walkers, dir, "phone", progress,
+    )?;
+    // A busy venue's other visitors (issue #23): their own walks, their own queries.
+    let mut visitors = Vec::new();
+    for k in 1..=settings.visitors {
+        let folder = format!("visitors/{k}");
+        let visitor = PhoneTrace::new(venue, &scene, seed, &format!("{}/visitor{k}", spec.name));
+        write_queries(
+            inputs, &visitor, &scene, &lighting, &walkers, dir, &folder, progress,
+        )?;
+        visitors.push(folder);
+    }
     Ok(SessionManifest {
         name: spec.name.clone(),
         day: spec.day,
@@ -404,6 +416,7 @@ pub fn write_session(
         people: walkers.len() as u64,
         objects: Some(objects::OBJECTS_FILE.into()),
         changes: Some("gt/changes.json".into()),
+        visitors,
     })
 }
 
@@ -580,6 +593,7 @@ fn motion_csv(
 }
 
 /// Renders the phone queries; returns their number.
+#[allow(clippy::too_many_arguments)] // one phone's session: the world, its walk, its folder
 fn write_queries(
     inputs: &SessionInputs<'_>,
     phone: &PhoneTrace,
@@ -587,8 +601,16 @@ fn write_queries(
     lighting: &Lighting,
     walkers: &[Walker],
     dir: &Path,
+    folder: &str,
     progress: &mut dyn FnMut(&str, u64, u64),
 ) -> Result<u64, SimError> {
+    // The main phone keeps the streams it always had (the same seed, the same dataset); a
+    // visitor's are its own.
+    let streams = if folder == "phone" {
+        String::new()
+    } else {
+        format!("/{folder}")
+    };
     let SessionInputs {
         venue,
         spec,
@@ -605,14 +627,16 @@ fn write_queries(
     // The VIO's odometry frame: where the phone's session started, y up, a yaw of its own
     // (its own stream: the images' noise stays what it was before motion was written).
     let start = phone.world_from_camera(0.0).translation.vector;
-    let odometry_yaw =
-        stream(seed, &format!("vio/{}", spec.name)).random_range(0.0..std::f64::consts::TAU);
+    let odometry_yaw = stream(seed, &format!("vio/{}{streams}", spec.name))
+        .random_range(0.0..std::f64::consts::TAU);
     let map_from_odometry = Isometry3::from_parts(
         start.into(),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), odometry_yaw) * z_up_from_odometry(),
     );
-    std::fs::create_dir_all(dir.join("phone/motion"))
-        .map_err(|e| io_error(&dir.join("phone/motion"), e))?;
+    let motion_dir = dir.join(folder).join("motion");
+    for sub in [motion_dir.clone(), dir.join(folder).join("images")] {
+        std::fs::create_dir_all(&sub).map_err(|e| io_error(&sub, e))?;
+    }
     let mut drifts: Vec<(f64, Vector3<f64>, f64)> = Vec::new();
     let camera = phone_camera(settings.resolution);
     let rays = Rays::new(camera, settings.phone_supersample);
@@ -621,7 +645,7 @@ fn write_queries(
         .map(|k| 0.25 + k as f64 / settings.phone_rate_hz)
         .take_while(|&t| t < duration_s)
         .collect();
-    let mut rng = stream(seed, &format!("phone-noise/{}", spec.name));
+    let mut rng = stream(seed, &format!("phone-noise/{}{streams}", spec.name));
     let step_noise = Normal::new(0.0, 0.03).map_err(|e| SimError::Internal(e.to_string()))?;
     let yaw_noise =
         Normal::new(0.0, 0.3f64.to_radians()).map_err(|e| SimError::Internal(e.to_string()))?;
@@ -641,7 +665,7 @@ fn write_queries(
         let exposure = auto_exposure(&layer.radiance, 100, 33_000);
         let pixels = develop(&layer.radiance, exposure, &mut rng);
         let name = format!("images/{k:06}.png");
-        let path = dir.join("phone").join(&name);
+        let path = dir.join(folder).join(&name);
         write_png_rgb(&path, camera.width, camera.height, &pixels)
             .map_err(|e| io_error(&path, e))?;
         // VIO-like prior: a random walk in position and heading since the first query.
@@ -658,7 +682,7 @@ fn write_queries(
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_drift) * pose.rotation,
         );
         drifts.push((t_s, drift, yaw_drift));
-        let motion_path = dir.join(format!("phone/motion/{k:06}.csv"));
+        let motion_path = motion_dir.join(format!("{k:06}.csv"));
         write_atomic(
             &motion_path,
             motion_csv(phone, &map_from_odometry, &drifts, t_s).as_bytes(),
@@ -671,14 +695,14 @@ fn write_queries(
             prior: Some(prior),
         });
         progress(
-            &format!("{} phone", spec.name),
+            &format!("{} {folder}", spec.name),
             k as u64 + 1,
             times.len() as u64,
         );
     }
-    let path = dir.join("phone/queries.csv");
+    let path = dir.join(folder).join("queries.csv");
     write_poses(&path, &table).map_err(|e| io_error(&path, e))?;
-    let camera_path = dir.join("phone/camera.json");
+    let camera_path = dir.join(folder).join("camera.json");
     write_json(&camera_path, &ColmapCamera::from(&camera))
         .map_err(|e| io_error(&camera_path, e))?;
     Ok(table.len() as u64)

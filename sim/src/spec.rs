@@ -78,6 +78,7 @@ impl Quality {
                 rgb_blur_samples: 1,
                 phone_supersample: 2,
                 holder: false,
+                visitors: 0,
             },
             Self::Full => QualitySettings {
                 resolution: Resolution::Full,
@@ -87,6 +88,7 @@ impl Quality {
                 rgb_blur_samples: 4,
                 phone_supersample: 2,
                 holder: false,
+                visitors: 0,
             },
         }
     }
@@ -110,6 +112,10 @@ pub struct QualitySettings {
     /// The phone's holder walks among the people the box sees (off: nobody holds the phone,
     /// as in every figure measured before issue #22).
     pub holder: bool,
+    /// Extra phone users per session, each walking a path of its own and sending its own
+    /// queries (issue #23: a busy venue's other visitors, whose localized queries refresh a
+    /// lifelong map). They are not rendered among the people the box sees.
+    pub visitors: usize,
 }
 
 /// One session to generate.

@@ -19,6 +19,7 @@ fn options(out: &Path, seed: u64) -> SimOptions {
         reference_images: Some(2),
         force: false,
         holder: false,
+        visitors: 0,
     }
 }
 

@@ -80,6 +80,9 @@ pub struct RefreshSettings {
     pub min_contributors: usize,
     /// Looks without a match before a point is retired.
     pub retire_min_looks: usize,
+    /// A view counts towards retiring a point only when it matched at least this share of
+    /// the map points it looked at.
+    pub retire_min_view_share: f64,
     /// Points the map may hold; 0: no bound.
     pub max_points: usize,
     /// Observations whose cameras are further apart than this are not matched for new
@@ -104,7 +107,8 @@ impl Default for RefreshSettings {
             max_reprojection_px: 2.0,
             min_angle_deg: 2.0,
             min_contributors: 2,
-            retire_min_looks: 6,
+            retire_min_looks: 10,
+            retire_min_view_share: 0.3,
             max_points: 0,
             pair_max_distance_m: 4.0,
             pair_neighbours: 8,
@@ -561,7 +565,17 @@ pub fn refresh(
         vec![(0, BTreeSet::new(), false); map.points.len()];
     for &k in &used {
         let o = &observations[k];
+        // A view that matches little of the map where it looks (a crowd in front, motion
+        // blur, another lighting) is no evidence that a point is gone.
+        let matched = looks[k]
+            .iter()
+            .filter(|(_, l)| matches!(l, Look::Matched(_)))
+            .count();
+        let evidence = matched as f64 >= settings.retire_min_view_share * looks[k].len() as f64;
         for &(i, look) in &looks[k] {
+            if !evidence && !matches!(look, Look::Matched(_)) {
+                continue;
+            }
             match look {
                 Look::Matched(_) => looked[i].2 = true,
                 _ if has_look(i, o.condition) => {
@@ -1247,14 +1261,14 @@ mod tests {
         let map = map_of(&w);
         let gone: BTreeSet<usize> = (0..20).collect();
         let looks = |who: &[&str], rng: &mut ChaCha8Rng| -> Vec<MapObservation> {
-            (0..8)
+            (0..12)
                 .map(|k| {
                     observe(
                         &w,
                         &gone,
                         who[k % who.len()],
                         Appearance::Day,
-                        at(-0.4 + 0.1 * k as f64, 0.0),
+                        at(-0.4 + 0.07 * k as f64, 0.0),
                         rng,
                     )
                 })
