@@ -105,6 +105,10 @@ for daemon in "${DAEMONS[@]}"; do
   put 0644 "$work/evsbox-$daemon.service" "$SYSTEMD_DIR/evsbox-$daemon.service"
 done
 put 0644 deploy/systemd/evsbox.target "$SYSTEMD_DIR/evsbox.target"
+# The lifelong map's nightly refresh (a oneshot and its timer; issue #23).
+sed "s|@BINDIR@|$BINDIR|g" deploy/systemd/evsbox-map-refresh.service.in > "$work/evsbox-map-refresh.service"
+put 0644 "$work/evsbox-map-refresh.service" "$SYSTEMD_DIR/evsbox-map-refresh.service"
+put 0644 deploy/systemd/evsbox-map-refresh.timer "$SYSTEMD_DIR/evsbox-map-refresh.timer"
 
 say "user, directories and udev rules"
 put 0644 deploy/sysusers/evsbox.conf /etc/sysusers.d/evsbox.conf
@@ -159,7 +163,7 @@ if command -v udevadm >/dev/null; then
 fi
 systemctl daemon-reload
 if [ "$ENABLE" -eq 1 ]; then
-  systemctl enable evsbox.target "${DAEMONS[@]/#/evsbox-}"
+  systemctl enable evsbox.target "${DAEMONS[@]/#/evsbox-}" evsbox-map-refresh.timer
 fi
 if [ "$START" -eq 1 ]; then
   systemctl start evsbox.target

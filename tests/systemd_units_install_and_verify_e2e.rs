@@ -88,6 +88,24 @@ fn every_unit_is_staged_and_verifies_without_a_warning() {
             "{target}"
         );
     }
+    // The lifelong map's nightly refresh: a oneshot of the CLI as the evsbox user, and its
+    // timer.
+    let refresh = units_dir.join("evsbox-map-refresh.service");
+    let body = std::fs::read_to_string(&refresh).expect("evsbox-map-refresh.service");
+    for line in [
+        "Type=oneshot".to_string(),
+        "User=evsbox".to_string(),
+        "ProtectSystem=strict".to_string(),
+        format!(
+            "ExecStart={}/evsbox --config /etc/evsbox/evsbox.toml map refresh --store /var/lib/evsbox/maps --observations /var/lib/evsbox/observations --retention-days 30",
+            bindir.display()
+        ),
+    ] {
+        assert!(body.lines().any(|l| l == line), "refresh unit: no line `{line}`");
+    }
+    assert!(!body.contains("@BINDIR@"));
+    units.push(refresh);
+    units.push(units_dir.join("evsbox-map-refresh.timer"));
     let analyze = which("systemd-analyze")
         .expect("systemd-analyze not found: install systemd (deploy/test-prereqs.sh installs it)");
     let out = Command::new(analyze)
