@@ -210,3 +210,185 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
     assert_eq!(versions["current"], 1);
     assert_eq!(versions["rollbacks"].as_array().map(Vec::len), Some(1));
 }
+
+/// Observations of the office photos, as the optimizer keeps them, from `device`: ORB
+/// features of each photo (mirrored when `mirror`: a place that is not this venue) at `pose`.
+fn observations_of(
+    photos: &[(Vec<u8>, nalgebra::Isometry3<f64>)],
+    camera: &evsbox_vision::camera::PinholeCamera,
+    device: &dyn Fn(usize) -> String,
+    mirror: bool,
+    count: usize,
+) -> Vec<evsbox_static_map::refresh::MapObservation> {
+    use evsbox_vision::features::{FeatureExtractor, GrayImage, OrbExtractor};
+    let mut orb = OrbExtractor::new(2000).expect("ORB");
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    (0..count)
+        .map(|k| {
+            let (gray, pose) = &photos[k % photos.len()];
+            let pixels: Vec<u8> = if mirror {
+                (0..h)
+                    .flat_map(|y| (0..w).rev().map(move |x| (y, x)))
+                    .map(|(y, x)| gray[y * w + x])
+                    .collect()
+            } else {
+                gray.clone()
+            };
+            let features = orb
+                .extract(&GrayImage::new(w, h, &pixels).expect("image"))
+                .expect("features");
+            evsbox_static_map::refresh::MapObservation {
+                contributor: device(k),
+                condition: evsbox_static_map::model::Appearance::Day,
+                camera: *camera,
+                world_from_camera: *pose,
+                keypoints: features
+                    .keypoints
+                    .iter()
+                    .map(|p| nalgebra::Point2::new(p.x as f64, p.y as f64))
+                    .collect(),
+                descriptors: features.descriptors,
+            }
+        })
+        .collect()
+}
+
+fn write_all(dir: &std::path::Path, observations: &[evsbox_static_map::refresh::MapObservation]) {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_secs();
+    for (k, o) in observations.iter().enumerate() {
+        let device = dir.join(&o.contributor);
+        std::fs::create_dir_all(&device).expect("device dir");
+        let bytes = evsbox_static_map::observation::encode(o, now, 1, 0.02, 80);
+        evsbox_static_map::observation::write(&device.join(format!("{k:06}.evsobs")), &bytes)
+            .expect("observation written");
+    }
+}
+
+/// Promise (issue #23, poisoning): one device sends 200 observations of another place, all
+/// claiming one pose inside this venue. The refresh flags it and leaves it out: the new
+/// version is byte for byte the one the honest observations alone make (nothing added near
+/// the false pose), and `evsbox status --health` names the device.
+#[test]
+fn a_device_sending_another_place_is_flagged_and_moves_nothing() {
+    let (dataset, map) = shared_office_with_map(4.0);
+    let domain = Domain::new("poison");
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let s = |p: &std::path::Path| p.to_str().expect("path").to_string();
+    let phone = dataset.join("sessions/week1/phone");
+    let colmap: evsbox_dataset::layout::ColmapCamera = serde_json::from_str(
+        &std::fs::read_to_string(phone.join("camera.json")).expect("camera.json"),
+    )
+    .expect("a COLMAP camera");
+    let camera = evsbox_vision::colmap_camera::camera_from_colmap(
+        evsbox_vision::colmap_camera::model_by_name(&colmap.model).expect("model"),
+        colmap.width,
+        colmap.height,
+        &colmap.params,
+    )
+    .expect("camera");
+    let photos: Vec<(Vec<u8>, nalgebra::Isometry3<f64>)> =
+        evsbox_dataset::layout::read_poses(&phone.join("queries.csv"))
+            .expect("queries")
+            .iter()
+            .map(|q| {
+                let (_, _, rgb) =
+                    evsbox_static_map::build::load_rgb(&phone.join(&q.name)).expect("photo");
+                (
+                    evsbox_vision::features::rgb_to_gray(&rgb),
+                    q.world_from_camera,
+                )
+            })
+            .collect();
+    let honest = observations_of(
+        &photos,
+        &camera,
+        &|k| ["phone-a", "phone-b"][k % 2].to_string(),
+        false,
+        photos.len(),
+    );
+    // The liar: mirrored photos (another place to any descriptor), every one at the first
+    // photo's pose.
+    let false_pose = photos[0].1;
+    let mirrored: Vec<(Vec<u8>, nalgebra::Isometry3<f64>)> = photos
+        .iter()
+        .map(|(gray, _)| (gray.clone(), false_pose))
+        .collect();
+    let liar = observations_of(&mirrored, &camera, &|_| "liar".to_string(), true, 200);
+
+    let refresh = |name: &str, observations: &[evsbox_static_map::refresh::MapObservation]| {
+        let store = dir.path().join(name).join("store");
+        let kept = dir.path().join(name).join("observations");
+        write_all(&kept, observations);
+        let add = domain
+            .command("evsbox")
+            .args(["map", "versions", "--store", &s(&store), "--add", &s(&map)])
+            .output()
+            .expect("evsbox runs");
+        assert!(
+            add.status.success(),
+            "{}",
+            String::from_utf8_lossy(&add.stderr)
+        );
+        let out = domain
+            .command("evsbox")
+            .args([
+                "map",
+                "refresh",
+                "--store",
+                &s(&store),
+                "--observations",
+                &s(&kept),
+                "--json",
+            ])
+            .output()
+            .expect("evsbox runs");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+        (store, report)
+    };
+    let (honest_store, honest_report) = refresh("honest", &honest);
+    let everyone: Vec<_> = honest.iter().chain(&liar).cloned().collect();
+    let (store, report) = refresh("attacked", &everyone);
+    let contributors = report["report"]["contributors"]
+        .as_array()
+        .expect("contributors");
+    let flagged: Vec<&str> = contributors
+        .iter()
+        .filter(|c| c["flagged"] == true)
+        .filter_map(|c| c["contributor"].as_str())
+        .collect();
+    assert_eq!(flagged, ["liar"], "{report}");
+    assert_eq!(report["report"]["used"], honest.len());
+    assert_eq!(report["report"]["added"], honest_report["report"]["added"]);
+    let version = |store: &std::path::Path| {
+        std::fs::read(store.join("versions/v000002.evsmap")).expect("version 2")
+    };
+    // Compared whole, reported short: the maps are megabytes.
+    assert!(
+        version(&store) == version(&honest_store),
+        "the liar moved the map: {report} against {honest_report}"
+    );
+    // The operator sees it.
+    let config = domain.config_file(
+        "poison.toml",
+        &format!("[mapserver]\nstatic_map = {:?}\n", s(&store)),
+    );
+    let out = domain
+        .command("evsbox")
+        .args(["--config", &s(&config), "status", "--health"])
+        .output()
+        .expect("evsbox runs");
+    let health: serde_json::Value = serde_json::from_slice(&out.stdout).expect("health JSON");
+    assert_eq!(
+        health["flagged_devices"],
+        serde_json::json!(["liar"]),
+        "{health}"
+    );
+}

@@ -13,7 +13,7 @@ use serde::Serialize;
 use evsbox_static_map::diff::{diff, MapDiff};
 use evsbox_static_map::observation;
 use evsbox_static_map::refresh::{refresh, RefreshReport, RefreshSettings};
-use evsbox_static_map::store::{MapStore, Origin, VersionEntry};
+use evsbox_static_map::store::{FlaggedContributor, MapStore, Origin, VersionEntry};
 use evsbox_static_map::MappedMap;
 
 /// `evsbox map versions --store DIR`: every version, the current one marked.
@@ -213,6 +213,21 @@ pub fn refresh_store(
     );
     let (next, report) = refresh(&map, &kept, settings)?;
     let changed = report.added + report.redescribed + report.retired + report.evicted > 0;
+    if !dry_run {
+        let flagged: Vec<FlaggedContributor> = report
+            .contributors
+            .iter()
+            .filter(|c| c.flagged)
+            .map(|c| FlaggedContributor {
+                contributor: c.contributor.clone(),
+                flagged_unix_s: now,
+                observations: c.observations,
+                looks: c.looks,
+                matched: c.matched,
+            })
+            .collect();
+        store.set_flagged(&flagged)?;
+    }
     let version = if changed && !dry_run {
         Some(store.add(&next, Some(parent), Origin::Refresh, &report.summary())?)
     } else {
@@ -276,6 +291,64 @@ pub fn render_refresh(o: &RefreshOutcome) -> String {
 /// The store a `[mapserver] static_map` path names, when it is a store directory.
 pub fn store_of(path: &Path) -> Option<PathBuf> {
     MapStore::is_store(path).then(|| path.to_path_buf())
+}
+
+/// What `evsbox status` says of a lifelong map store.
+#[derive(Debug, Clone, Serialize)]
+pub struct StoreSummary {
+    /// The store.
+    pub store: PathBuf,
+    /// The version served.
+    pub current: u64,
+    /// Versions held.
+    pub versions: usize,
+    /// When the newest refresh made a version, seconds since the Unix epoch.
+    pub last_refresh_unix_s: Option<u64>,
+    /// Devices the last refresh left out.
+    pub flagged: Vec<FlaggedContributor>,
+}
+
+/// The summary of the store at `dir`.
+pub fn summary(dir: &Path) -> anyhow::Result<StoreSummary> {
+    let store = MapStore::at(dir);
+    let versions = store.versions()?;
+    Ok(StoreSummary {
+        store: dir.to_path_buf(),
+        current: store.current()?,
+        versions: versions.len(),
+        last_refresh_unix_s: versions
+            .iter()
+            .filter(|v| v.origin == Origin::Refresh)
+            .map(|v| v.created_unix_s)
+            .max(),
+        flagged: store.flagged()?,
+    })
+}
+
+/// One paragraph for `evsbox status`.
+pub fn render_summary(s: &StoreSummary) -> String {
+    let mut out = format!(
+        "lifelong map: version {} of {} held in {}; {}\n",
+        s.current,
+        s.versions,
+        s.store.display(),
+        match s.last_refresh_unix_s {
+            Some(t) => format!("last refresh {} UTC", utc(t)),
+            None => "never refreshed".into(),
+        }
+    );
+    for f in &s.flagged {
+        out.push_str(&format!(
+            "  FLAGGED device {}: {} of {} looks at the map matched in its {} observations (left out of the refresh since {} UTC; `evsbox token revoke {}` if it is not yours)\n",
+            f.contributor,
+            f.matched,
+            f.looks,
+            f.observations,
+            utc(f.flagged_unix_s),
+            f.contributor
+        ));
+    }
+    out
 }
 
 #[cfg(test)]

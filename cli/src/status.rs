@@ -125,6 +125,10 @@ pub struct HealthSummary {
     pub last_errors: BTreeMap<String, String>,
     /// Errors counted by the daemons since they started.
     pub errors_total: f64,
+    /// Devices the lifelong map's last refresh left out (their views do not fit the map):
+    /// not a daemon's health, but for the operator to look at.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub flagged_devices: Vec<String>,
 }
 
 /// Summarizes `statuses`; `unit_state(daemon)` says what systemd knows of a dead daemon's
@@ -141,6 +145,7 @@ pub fn summarize(
         dead: BTreeMap::new(),
         last_errors: BTreeMap::new(),
         errors_total: 0.0,
+        flagged_devices: Vec::new(),
     };
     for s in statuses {
         summary.errors_total += s.metrics.get("errors").copied().unwrap_or(0.0);

@@ -884,6 +884,7 @@ fn append_new_points(
     let mut next_camera = map.cameras.iter().map(|c| c.id).max().unwrap_or(0) + 1;
     let version = map.version;
     let mut image_of: BTreeMap<usize, usize> = BTreeMap::new(); // observation → map.images index
+    let mut per_contributor: BTreeMap<String, usize> = BTreeMap::new();
     for (id, point) in (first_point..).zip(added) {
         let mut track = Vec::new();
         for &(k, kp) in &point.members {
@@ -894,12 +895,19 @@ fn append_new_points(
                 let q = cfw.rotation.quaternion();
                 let t = cfw.translation.vector;
                 let name = file_safe(&o.contributor);
+                // Numbered per contributor, so that the names do not depend on who else sent
+                // observations.
+                let n = {
+                    let seen = per_contributor.entry(name.clone()).or_insert(0);
+                    *seen += 1;
+                    *seen
+                };
                 map.images.push(Image {
                     id: next_image,
                     qvec: [q.w, q.i, q.j, q.k],
                     tvec: [t.x, t.y, t.z],
                     camera_id,
-                    name: format!("refresh-v{version}/{name}/{k:05}"),
+                    name: format!("refresh-v{version}/{name}/{n:05}"),
                     observations: Vec::new(),
                 });
                 next_image += 1;

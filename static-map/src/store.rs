@@ -6,6 +6,7 @@
 //! <store>/versions/v000001.evsmap   one map file per version (format.rs), never rewritten
 //! <store>/versions.json             the log: version, parent, origin, time, sizes, note
 //! <store>/current                   the version served now ("3\n")
+//! <store>/flagged.json              the devices the last refresh left out (evsbox status)
 //! <store>/.lock                     held while the store changes
 //! ```
 //!
@@ -88,6 +89,21 @@ pub struct VersionEntry {
     pub file_bytes: u64,
     /// What the refresh did, or the operator's note.
     pub note: String,
+}
+
+/// A contributor the last refresh left out: its views did not agree with the map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlaggedContributor {
+    /// Device id.
+    pub contributor: String,
+    /// When the refresh flagged it, seconds since the Unix epoch.
+    pub flagged_unix_s: u64,
+    /// Its observations in that refresh.
+    pub observations: usize,
+    /// Map points looked for in its views.
+    pub looks: usize,
+    /// Of those, matched.
+    pub matched: usize,
 }
 
 /// What `versions.json` holds.
@@ -204,6 +220,29 @@ impl MapStore {
     /// Every version held, oldest first.
     pub fn versions(&self) -> Result<Vec<VersionEntry>, StoreError> {
         Ok(self.read_log()?.versions)
+    }
+
+    /// Replaces the list of flagged contributors (`flagged.json`; what `evsbox status` shows).
+    pub fn set_flagged(&self, flagged: &[FlaggedContributor]) -> Result<(), StoreError> {
+        let path = self.dir.join("flagged.json");
+        let text = serde_json::to_string_pretty(flagged).map_err(|e| StoreError::Corrupt {
+            path: path.clone(),
+            what: e.to_string(),
+        })?;
+        evsbox_dataset::durable::write_atomic(&path, text.as_bytes()).map_err(Self::io(&path))
+    }
+
+    /// The contributors the last refresh flagged (none when it flagged none, or never ran).
+    pub fn flagged(&self) -> Result<Vec<FlaggedContributor>, StoreError> {
+        let path = self.dir.join("flagged.json");
+        match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
+                path,
+                what: e.to_string(),
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+            Err(e) => Err(Self::io(&path)(e)),
+        }
     }
 
     /// Rollbacks so far: (time, from, to).

@@ -42,13 +42,35 @@ impl StatusArgs {
                 statuses = reader.poll(Duration::from_millis(200))?;
             }
         }
+        // A lifelong map store, when [mapserver] static_map names one: its version and the
+        // devices its last refresh flagged.
+        let store = ctx
+            .config
+            .value::<Option<std::path::PathBuf>>("mapserver.static_map")
+            .ok()
+            .flatten()
+            .and_then(|p| evsbox_cli::lifelong::store_of(&p))
+            .and_then(|dir| evsbox_cli::lifelong::summary(&dir).ok());
         if self.health {
-            let summary =
+            let mut summary =
                 evsbox_cli::status::summarize(&statuses, evsbox_cli::status::systemd_unit_state);
+            if let Some(store) = &store {
+                summary.flagged_devices = store
+                    .flagged
+                    .iter()
+                    .map(|f| f.contributor.clone())
+                    .collect();
+            }
             println!("{}", serde_json::to_string_pretty(&summary)?);
             return Ok(verdict(summary.healthy));
         }
-        print_json_or(self.json, &statuses, || render_table(&statuses))?;
+        print_json_or(self.json, &statuses, || {
+            let mut text = render_table(&statuses);
+            if let Some(store) = &store {
+                text.push_str(&evsbox_cli::lifelong::render_summary(store));
+            }
+            text
+        })?;
         Ok(verdict(self.wait_alive.is_none() || all_alive(&statuses)))
     }
 }
