@@ -142,6 +142,7 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
     // answers from it.
     let refresh = run_json(
         &domain,
+        // The queries came seconds apart: this test takes them at once (`--min-span-s 0`).
         &[
             "map",
             "refresh",
@@ -149,13 +150,19 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
             &s(&store),
             "--observations",
             &s(&observations),
+            "--min-span-s",
+            "0",
             "--json",
         ],
     );
     let report = &refresh["report"];
     assert_eq!(refresh["version"]["version"], 2, "{refresh}");
-    let added = report["added"].as_u64().expect("added");
-    assert!(added > 0, "{refresh}");
+    let count = |key: &str| report[key].as_u64().expect("a count");
+    let added = count("added");
+    assert!(
+        added + count("redescribed") + count("retired") > 0,
+        "{refresh}"
+    );
     let points = report["points"].as_f64().expect("points");
     assert!(wait_until(PATIENCE, || {
         let mapserver = domain.status_of("mapserver");
@@ -181,6 +188,7 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
     );
     assert_eq!(diff["added"].as_u64(), Some(added));
     assert_eq!(diff["retired"], report["retired"]);
+    assert_eq!(diff["redescribed"], report["redescribed"]);
 
     // Rollback: version 1 again, and the same photo gets the very same answer.
     let out = domain
@@ -248,20 +256,26 @@ fn observations_of(
                     .map(|p| nalgebra::Point2::new(p.x as f64, p.y as f64))
                     .collect(),
                 descriptors: features.descriptors,
+                // Half an hour apart, the newest a minute ago: the refresh takes what views
+                // an hour apart agree on.
+                taken_unix_s: now_unix_s() - 60 - 1800 * (count - k) as u64,
             }
         })
         .collect()
 }
 
-fn write_all(dir: &std::path::Path, observations: &[evsbox_static_map::refresh::MapObservation]) {
-    let now = std::time::SystemTime::now()
+fn now_unix_s() -> u64 {
+    std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .expect("clock")
-        .as_secs();
+        .as_secs()
+}
+
+fn write_all(dir: &std::path::Path, observations: &[evsbox_static_map::refresh::MapObservation]) {
     for (k, o) in observations.iter().enumerate() {
         let device = dir.join(&o.contributor);
         std::fs::create_dir_all(&device).expect("device dir");
-        let bytes = evsbox_static_map::observation::encode(o, now, 1, 0.02, 80);
+        let bytes = evsbox_static_map::observation::encode(o, 1, 0.02, 80);
         evsbox_static_map::observation::write(&device.join(format!("{k:06}.evsobs")), &bytes)
             .expect("observation written");
     }
@@ -354,6 +368,11 @@ fn a_device_sending_another_place_is_flagged_and_moves_nothing() {
         (store, report)
     };
     let (honest_store, honest_report) = refresh("honest", &honest);
+    // The honest views make a new version (else the comparison below would say nothing).
+    assert!(
+        honest_report["report"]["added"].as_u64() > Some(0),
+        "{honest_report}"
+    );
     let everyone: Vec<_> = honest.iter().chain(&liar).cloned().collect();
     let (store, report) = refresh("attacked", &everyone);
     let contributors = report["report"]["contributors"]

@@ -97,7 +97,7 @@ fn every_unit_is_staged_and_verifies_without_a_warning() {
         "User=evsbox".to_string(),
         "ProtectSystem=strict".to_string(),
         format!(
-            "ExecStart={}/evsbox --config /etc/evsbox/evsbox.toml map refresh --store /var/lib/evsbox/maps --observations /var/lib/evsbox/observations --retention-days 30",
+            "ExecStart={}/evsbox --config /etc/evsbox/evsbox.toml map refresh --store /var/lib/evsbox/maps --observations /var/lib/evsbox/observations",
             bindir.display()
         ),
     ] {

@@ -159,6 +159,8 @@ pub struct EvalSettings {
     pub lifelong: bool,
     /// `[optimizer] observe_*`: which localized queries the living map keeps.
     pub observe: evsbox_optimizer::observe::ObserveSettings,
+    /// `[mapserver] lifelong_max_points`: the living map's bound.
+    pub lifelong_max_points: usize,
 }
 
 impl Default for EvalSettings {
@@ -180,6 +182,7 @@ impl Default for EvalSettings {
             crossview: false,
             lifelong: false,
             observe: Default::default(),
+            lifelong_max_points: 2_000_000,
         }
     }
 }

@@ -220,7 +220,12 @@ pub fn evaluate(
     };
     // --lifelong: a real map store in a temporary directory, refreshed after each session.
     let mut living = if settings.lifelong {
-        Some(Living::start(&mapped, localize_settings, settings.observe)?)
+        Some(Living::start(
+            &mapped,
+            localize_settings,
+            settings.observe,
+            settings.lifelong_max_points,
+        )?)
     } else {
         None
     };
@@ -355,9 +360,15 @@ pub fn evaluate(
                     if let (true, Ok(a), Some(gate)) = (observing, &answer, observe_gate.as_ref()) {
                         // Each session's phone is another visitor: its own device.
                         let device = format!("phone-{}", session.name);
-                        if let Ok(o) = evsbox_optimizer::observe::keep(
-                            a, &features, &camera, &device, true, condition, gate,
-                        ) {
+                        let context = evsbox_optimizer::observe::QueryContext {
+                            device: &device,
+                            allowed: true,
+                            condition,
+                            taken_unix_s: taken_unix_s(session.day, t),
+                        };
+                        if let Ok(o) =
+                            evsbox_optimizer::observe::keep(a, &features, &camera, &context, gate)
+                        {
                             kept_now.push((session.day, o));
                         }
                     }
@@ -499,6 +510,12 @@ struct Living {
     retrieval: evsbox_optimizer::retrieval::RetrievalSettings,
 }
 
+/// When a synthetic observation was taken: its session's day after an epoch of the
+/// evaluation's own, plus its time in the session (the refresh compares times, never dates).
+fn taken_unix_s(day: f64, t_us: u64) -> u64 {
+    1_700_000_000 + (day * 86_400.0) as u64 + t_us / 1_000_000
+}
+
 /// Observations older than this are not used, days (`evsbox map refresh`'s default).
 const RETENTION_DAYS: f64 = 30.0;
 /// Box frames of a session that become observations (the box's camera does not move: a few
@@ -510,6 +527,7 @@ impl Living {
         map: &MappedMap,
         localize: &LocalizeSettings,
         observe: evsbox_optimizer::observe::ObserveSettings,
+        max_points: usize,
     ) -> anyhow::Result<Self> {
         let dir = tempfile::tempdir()?;
         let store = MapStore::at(dir.path());
@@ -529,7 +547,10 @@ impl Living {
             layer,
             observations: Vec::new(),
             observe,
-            refresh: RefreshSettings::default(),
+            refresh: RefreshSettings {
+                max_points,
+                ..RefreshSettings::default()
+            },
             retrieval: localize.retrieval,
         })
     }
@@ -568,6 +589,10 @@ impl Living {
                             .map(|k| nalgebra::Point2::new(k.x as f64, k.y as f64))
                             .collect(),
                         descriptors: features.descriptors,
+                        taken_unix_s: taken_unix_s(
+                            session.day,
+                            row.event_t_us.unwrap_or(row.device_timestamp_ns / 1000),
+                        ),
                     },
                 ));
             }
@@ -674,13 +699,17 @@ fn visitor_observations(
             ) else {
                 continue;
             };
+            let context = evsbox_optimizer::observe::QueryContext {
+                device: &device,
+                allowed: true,
+                condition: inputs.condition,
+                taken_unix_s: taken_unix_s(inputs.day, t),
+            };
             if let Ok(o) = evsbox_optimizer::observe::keep(
                 &answer,
                 &features,
                 &camera,
-                &device,
-                true,
-                inputs.condition,
+                &context,
                 &living.observe,
             ) {
                 kept.push((inputs.day, o));

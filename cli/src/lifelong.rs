@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use evsbox_static_map::diff::{diff, MapDiff};
 use evsbox_static_map::observation;
-use evsbox_static_map::refresh::{refresh, RefreshReport, RefreshSettings};
+use evsbox_static_map::refresh::{refresh_with, RefreshReport, RefreshSettings};
 use evsbox_static_map::store::{FlaggedContributor, MapStore, Origin, VersionEntry};
 use evsbox_static_map::MappedMap;
 
@@ -166,12 +166,14 @@ pub struct RefreshOutcome {
 }
 
 /// `evsbox map refresh`: the observations under `observations` (within `retention_days`;
-/// older files are deleted unless `dry_run`) refresh the store's current version into a new
-/// one, made current. Nothing is written when nothing changes.
+/// older files are deleted unless `dry_run`; the newest `max_observations` of them) refresh
+/// the store's current version into a new one, made current. Nothing is written when nothing
+/// changes.
 pub fn refresh_store(
     store: &Path,
     observations: &Path,
     retention_days: f64,
+    max_observations: usize,
     settings: &RefreshSettings,
     dry_run: bool,
 ) -> anyhow::Result<RefreshOutcome> {
@@ -181,7 +183,7 @@ pub fn refresh_store(
     let store = MapStore::at(store);
     let parent = store.current()?;
     let map = store.open(parent)?.to_model()?;
-    let (found, bad) = observation::read_dir(observations)
+    let (listed, mut bad) = observation::list_dir(observations)
         .with_context(|| format!("reading observations in {}", observations.display()))?;
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -189,9 +191,9 @@ pub fn refresh_store(
         .unwrap_or(0);
     let oldest = now.saturating_sub((retention_days * 86_400.0) as u64);
     let (mut expired, mut other_kind) = (0, 0);
-    let mut kept = Vec::new();
-    for (path, stored) in found {
-        if stored.header.taken_unix_s < oldest {
+    let mut chosen = Vec::new();
+    for (path, header) in listed {
+        if header.taken_unix_s < oldest {
             expired += 1;
             if !dry_run {
                 let _ = std::fs::remove_file(&path);
@@ -200,18 +202,40 @@ pub fn refresh_store(
         }
         // An observation of another feature kind was made against an earlier map (the box
         // changed backend): it cannot be compared with this one.
-        if Some(stored.observation.descriptors.kind) != map.descriptor_kind {
+        if map.descriptor_kind.map(|k| k.name()) != Some(header.descriptor_kind.as_str()) {
             other_kind += 1;
             continue;
         }
-        kept.push(stored.observation);
+        chosen.push((header.taken_unix_s, path));
+    }
+    // The newest first, at most max_observations of them, chosen by their headers before any
+    // is read whole: what a refresh holds in memory stays bounded however many devices a
+    // venue has (each has a quota, `[optimizer] observations_per_device`).
+    chosen.sort_by(|a, b| b.cmp(a));
+    let over = chosen.len().saturating_sub(max_observations);
+    chosen.truncate(max_observations);
+    let mut kept = Vec::with_capacity(chosen.len());
+    for (_, path) in &chosen {
+        match observation::read(path) {
+            Ok(stored) => kept.push(stored.observation),
+            Err(e) => bad.push(e),
+        }
     }
     eprintln!(
-        "refreshing map version {parent} ({} points) from {} observations…",
+        "refreshing map version {parent} ({} points) from {} observations{}",
         map.points.len(),
-        kept.len()
+        kept.len(),
+        if over > 0 {
+            format!(" (the newest; {over} older ones wait for the next refresh or expire)")
+        } else {
+            String::new()
+        }
     );
-    let (next, report) = refresh(&map, &kept, settings)?;
+    let mut progress = crate::progress::Progress::new("evsbox map refresh");
+    let (next, report) = refresh_with(&map, &kept, settings, &mut |stage, done, total| {
+        progress.update_stage(stage, done, total)
+    })?;
+    progress.finish();
     let changed = report.added + report.redescribed + report.retired + report.evicted > 0;
     if !dry_run {
         let flagged: Vec<FlaggedContributor> = report

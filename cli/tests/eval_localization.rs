@@ -131,7 +131,9 @@ fn errors_follow_equations_11_and_12() {
 /// Promise (issue #23): `--lifelong` runs each method on the map as built and on a living map
 /// that the sessions before refresh — from the queries the optimizer's gate keeps (the
 /// phone's and a visitor's) and the box's frames — through a real map store. The first
-/// session has nothing to learn from: both maps answer it identically.
+/// session has nothing to learn from, and what one session saw at one moment changes
+/// nothing (a person walking past is not the venue): the second is answered by the map as
+/// built too. The third is answered by a refreshed version holding what both sessions saw.
 #[test]
 fn the_living_map_learns_from_one_session_for_the_next() {
     let tmp = tempfile::tempdir().unwrap();
@@ -139,7 +141,7 @@ fn the_living_map_learns_from_one_session_for_the_next() {
     generate(
         &SimOptions {
             scene: ScenePreset::Office,
-            sessions: parse_sessions("week1,week2:day").unwrap(),
+            sessions: parse_sessions("week1,week2:day,week3:day").unwrap(),
             out: out.clone(),
             seed: 2,
             quality: Quality::Fast,
@@ -171,7 +173,7 @@ fn the_living_map_learns_from_one_session_for_the_next() {
             .find(|r| r.session == session && r.map.as_deref() == Some(map))
             .unwrap_or_else(|| panic!("no {session} {map} row"))
     };
-    assert_eq!(rows.len(), 4);
+    assert_eq!(rows.len(), 6);
     let (frozen, living) = (row("week1", "frozen"), row("week1", "living"));
     assert_eq!(living.map_version, Some(1));
     assert_eq!(
@@ -179,13 +181,16 @@ fn the_living_map_learns_from_one_session_for_the_next() {
         (living.ape_m, living.localized)
     );
     assert!(frozen.localized > 0, "{frozen:?}");
-    // After week1 the living map is a refreshed version with the points its contributors
-    // confirmed (the phone, the visitor, the box: two at least for each point).
-    let next = row("week2", "living");
-    assert_eq!(next.map_version, Some(2), "{next:?}");
+    let second = row("week2", "living");
+    assert_eq!(second.map_version, Some(1), "{second:?}");
+    assert_eq!(second.ape_m, row("week2", "frozen").ape_m);
+    // After week2 the living map is a refreshed version with the points its contributors
+    // confirmed (two of the phone, the visitors and the box, a week apart, for each point).
+    let third = row("week3", "living");
+    assert_eq!(third.map_version, Some(2), "{third:?}");
     assert!(
-        next.map_points > living.map_points,
-        "{next:?} vs {living:?}"
+        third.map_points > living.map_points,
+        "{third:?} vs {living:?}"
     );
     let json = serde_json::to_value(&rows).unwrap();
     assert_eq!(json[0]["map"], "frozen");

@@ -92,7 +92,6 @@ pub struct StoredObservation {
 /// The bytes of `observation` with its bookkeeping.
 pub fn encode(
     observation: &MapObservation,
-    taken_unix_s: u64,
     map_version: u64,
     sigma_position_m: f64,
     inliers: usize,
@@ -102,7 +101,7 @@ pub fn encode(
     let header = ObservationHeader {
         contributor: observation.contributor.clone(),
         condition: observation.condition.name().into(),
-        taken_unix_s,
+        taken_unix_s: observation.taken_unix_s,
         map_version,
         camera: observation.camera,
         translation: [t.x, t.y, t.z],
@@ -227,17 +226,47 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<StoredObservation, Observatio
                 kind,
                 data: rest[n * 8..].to_vec(),
             },
+            taken_unix_s: header.taken_unix_s,
         },
         header,
     })
 }
 
-/// The observations of a directory, each with its file, and the files that could not be read.
-pub type DirectoryRead = (Vec<(PathBuf, StoredObservation)>, Vec<ObservationFileError>);
+/// The header of the observation at `path`, read without the rest of the file (to choose
+/// which to read whole); the checksum is checked when the file is read.
+pub fn read_header(path: &Path) -> Result<ObservationHeader, ObservationFileError> {
+    use std::io::Read;
+    let invalid = |what: String| ObservationFileError::Invalid {
+        path: path.to_path_buf(),
+        what,
+    };
+    let io = |source| ObservationFileError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut head = [0u8; 16];
+    file.read_exact(&mut head)
+        .map_err(|_| invalid("shorter than its header".into()))?;
+    if head[..8] != MAGIC {
+        return Err(invalid("not an evsbox observation file (bad magic)".into()));
+    }
+    let len = u32::from_le_bytes([head[12], head[13], head[14], head[15]]) as usize;
+    if len > 1 << 16 {
+        return Err(invalid(format!("a {len}-byte header")));
+    }
+    let mut json = vec![0u8; len];
+    file.read_exact(&mut json)
+        .map_err(|_| invalid("header outside the file".into()))?;
+    serde_json::from_slice(&json).map_err(|e| invalid(format!("header: {e}")))
+}
 
-/// Every observation under `dir` (its `.evsobs` files, sorted by name), with the files that
-/// could not be read and why: a damaged file is reported and skipped, never fatal.
-pub fn read_dir(dir: &Path) -> Result<DirectoryRead, ObservationFileError> {
+/// The files of a directory with their headers, and the files whose header could not be read.
+pub type DirectoryList = (Vec<(PathBuf, ObservationHeader)>, Vec<ObservationFileError>);
+
+/// The `.evsobs` files under `dir` with their headers, sorted by name, and the files whose
+/// header could not be read.
+pub fn list_dir(dir: &Path) -> Result<DirectoryList, ObservationFileError> {
     let io = |source| ObservationFileError::Io {
         path: dir.to_path_buf(),
         source,
@@ -257,6 +286,23 @@ pub fn read_dir(dir: &Path) -> Result<DirectoryRead, ObservationFileError> {
     paths.sort();
     let (mut good, mut bad) = (Vec::new(), Vec::new());
     for path in paths {
+        match read_header(&path) {
+            Ok(h) => good.push((path, h)),
+            Err(e) => bad.push(e),
+        }
+    }
+    Ok((good, bad))
+}
+
+/// The observations of a directory, each with its file, and the files that could not be read.
+pub type DirectoryRead = (Vec<(PathBuf, StoredObservation)>, Vec<ObservationFileError>);
+
+/// Every observation under `dir` (its `.evsobs` files, sorted by name), with the files that
+/// could not be read and why: a damaged file is reported and skipped, never fatal.
+pub fn read_dir(dir: &Path) -> Result<DirectoryRead, ObservationFileError> {
+    let (listed, mut bad) = list_dir(dir)?;
+    let mut good = Vec::new();
+    for (path, _) in listed {
         match read(&path) {
             Ok(o) => good.push((path, o)),
             Err(e) => bad.push(e),
@@ -283,6 +329,7 @@ mod tests {
             ),
             keypoints: vec![Point2::new(10.5, 20.25), Point2::new(300.0, 400.0)],
             descriptors,
+            taken_unix_s: 1_700_000_000,
         }
     }
 
@@ -291,11 +338,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("a").join("q1.evsobs");
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        let bytes = encode(&sample(), 1_700_000_000, 4, 0.02, 80);
+        let bytes = encode(&sample(), 4, 0.02, 80);
         write(&path, &bytes).unwrap();
         let back = read(&path).unwrap();
         assert_eq!(back.header.map_version, 4);
         assert_eq!(back.header.inliers, 80);
+        assert_eq!(back.observation.taken_unix_s, 1_700_000_000);
         let o = back.observation;
         assert_eq!(o.keypoints, sample().keypoints);
         assert_eq!(o.descriptors, sample().descriptors);

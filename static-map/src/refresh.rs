@@ -10,6 +10,9 @@
 //! - **re-description**: a point seen otherwise under a condition by at least two
 //!   contributors whose descriptors agree with each other gets that condition's descriptor
 //!   (a night query then matches the night descriptor);
+//! - every change needs two contributors whose observations lie at least `min_span_s` apart
+//!   (an hour): what two phones see at one moment may be a person walking past, what is
+//!   there an hour later is the venue;
 //! - **new points**: keypoints that belong to no map point are matched between observations
 //!   that look at the same place, checked against their poses, chained into tracks and
 //!   triangulated with the poses fixed; a track counts only when at least two contributors
@@ -28,6 +31,7 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use nalgebra::{Isometry3, Point2, Point3, Vector3};
+use rayon::prelude::*;
 use serde::Serialize;
 
 use evsbox_vision::camera::PinholeCamera;
@@ -63,6 +67,8 @@ pub struct MapObservation {
     pub keypoints: Vec<Point2<f64>>,
     /// One descriptor per keypoint, of the map's kind.
     pub descriptors: Descriptors,
+    /// When it was taken, seconds since the Unix epoch.
+    pub taken_unix_s: u64,
 }
 
 /// Knobs of the refresh.
@@ -76,8 +82,13 @@ pub struct RefreshSettings {
     pub max_reprojection_px: f64,
     /// Smallest triangulation angle of a new point, degrees.
     pub min_angle_deg: f64,
+    /// Fewest observations of a new point (the map build's `min_track`).
+    pub min_track: usize,
     /// Contributors that must agree before anything changes.
     pub min_contributors: usize,
+    /// …and their observations must lie at least this far apart in time, s: what stays is
+    /// the venue, what two phones saw at the same moment may be a person walking past.
+    pub min_span_s: u64,
     /// Looks without a match before a point is retired.
     pub retire_min_looks: usize,
     /// A view counts towards retiring a point only when it matched at least this share of
@@ -106,7 +117,9 @@ impl Default for RefreshSettings {
             same_look: 0.25,
             max_reprojection_px: 2.0,
             min_angle_deg: 2.0,
+            min_track: 3,
             min_contributors: 2,
+            min_span_s: 3600,
             retire_min_looks: 10,
             retire_min_view_share: 0.3,
             max_points: 0,
@@ -125,6 +138,9 @@ pub enum RefreshError {
     /// The map has no descriptors to compare with.
     #[error("the map has no descriptors: refresh needs a map built with features")]
     NoDescriptors,
+    /// The map's descriptors do not fit its points.
+    #[error("the map is inconsistent: {0}")]
+    BadMap(String),
     /// An observation does not fit the map.
     #[error("observation {index} ({contributor}): {what}")]
     BadObservation {
@@ -398,7 +414,31 @@ pub fn refresh(
     observations: &[MapObservation],
     settings: &RefreshSettings,
 ) -> Result<(StaticMap, RefreshReport), RefreshError> {
+    refresh_with(map, observations, settings, &mut |_, _, _| {})
+}
+
+/// [`refresh`], telling `progress` (stage, done, total) how far it is: a refresh of a busy
+/// venue's month takes minutes.
+pub fn refresh_with(
+    map: &StaticMap,
+    observations: &[MapObservation],
+    settings: &RefreshSettings,
+    progress: &mut dyn FnMut(&str, u64, u64),
+) -> Result<(StaticMap, RefreshReport), RefreshError> {
     let kind = map.descriptor_kind.ok_or(RefreshError::NoDescriptors)?;
+    let n = kind.bytes();
+    if map.descriptors.len() != map.points.len() * n
+        || map
+            .appearances
+            .iter()
+            .any(|a| a.descriptors.len() != map.descriptors.len())
+    {
+        return Err(RefreshError::BadMap(format!(
+            "{} descriptor bytes (and appearance sets) for {} points of {n} bytes",
+            map.descriptors.len(),
+            map.points.len()
+        )));
+    }
     for (index, o) in observations.iter().enumerate() {
         let bad = |what: String| RefreshError::BadObservation {
             index,
@@ -437,11 +477,21 @@ pub fn refresh(
         .iter()
         .map(|o| Pose::of(&o.world_from_camera))
         .collect();
+    progress(
+        "looking for the map in each view",
+        0,
+        observations.len() as u64,
+    );
     let looks: Vec<Vec<(usize, Look)>> = observations
-        .iter()
+        .par_iter()
         .zip(&poses)
         .map(|(o, pose)| associate(map, &directions, o, pose, settings))
         .collect();
+    progress(
+        "looking for the map in each view",
+        observations.len() as u64,
+        observations.len() as u64,
+    );
 
     // Judge the contributors first: a flagged one's observations are left out of all that
     // follows.
@@ -523,7 +573,6 @@ pub fn refresh(
             }
         }
     }
-    let n = kind.bytes();
     let mut redescribed = BTreeSet::new();
     for (&(i, condition), seen) in &seen_otherwise {
         // Only where the stored look fails more often than it works under this lighting.
@@ -531,11 +580,7 @@ pub fn refresh(
             continue;
         }
         let agreeing = agreeing_looks(observations, seen, kind, settings);
-        let contributors: BTreeSet<&str> = agreeing
-            .iter()
-            .map(|&(k, _)| observations[k].contributor.as_str())
-            .collect();
-        if contributors.len() < settings.min_contributors {
+        if !confirmed(observations, &agreeing, settings) {
             continue;
         }
         let descriptors: Vec<&[u8]> = agreeing
@@ -561,8 +606,9 @@ pub fn refresh(
                     && a.descriptors[i * n..(i + 1) * n] != map.descriptors[i * n..(i + 1) * n]
             })
     };
-    let mut looked: Vec<(usize, BTreeSet<&str>, bool)> =
-        vec![(0, BTreeSet::new(), false); map.points.len()];
+    // Per point: misses, who missed it, whether anyone matched it, and the span of the misses.
+    let mut looked: Vec<(usize, BTreeSet<&str>, bool, u64, u64)> =
+        vec![(0, BTreeSet::new(), false, u64::MAX, 0); map.points.len()];
     for &k in &used {
         let o = &observations[k];
         // A view that matches little of the map where it looks (a crowd in front, motion
@@ -579,8 +625,11 @@ pub fn refresh(
             match look {
                 Look::Matched(_) => looked[i].2 = true,
                 _ if has_look(i, o.condition) => {
-                    looked[i].0 += 1;
-                    looked[i].1.insert(o.contributor.as_str());
+                    let entry = &mut looked[i];
+                    entry.0 += 1;
+                    entry.1.insert(o.contributor.as_str());
+                    entry.3 = entry.3.min(o.taken_unix_s);
+                    entry.4 = entry.4.max(o.taken_unix_s);
                 }
                 _ => {}
             }
@@ -589,11 +638,12 @@ pub fn refresh(
     let retire: BTreeSet<usize> = looked
         .iter()
         .enumerate()
-        .filter(|(i, (count, who, matched))| {
+        .filter(|(i, (count, who, matched, first, last))| {
             !matched
                 && !redescribed.contains(i)
                 && *count >= settings.retire_min_looks
                 && who.len() >= settings.min_contributors
+                && last.saturating_sub(*first) >= settings.min_span_s
         })
         .map(|(i, _)| i)
         .collect();
@@ -607,6 +657,7 @@ pub fn refresh(
         kind,
         settings,
         &mut report,
+        progress,
     );
 
     // Assemble: drop the retired, then append the new, then keep within the bound.
@@ -671,6 +722,22 @@ pub fn refresh(
     Ok((out, report))
 }
 
+/// Whether `members` (observation, keypoint) come from enough contributors, far enough
+/// apart in time, for the map to take what they agree on.
+fn confirmed(
+    observations: &[MapObservation],
+    members: &[(usize, usize)],
+    settings: &RefreshSettings,
+) -> bool {
+    let contributors: BTreeSet<&str> = members
+        .iter()
+        .map(|&(k, _)| observations[k].contributor.as_str())
+        .collect();
+    let times = members.iter().map(|&(k, _)| observations[k].taken_unix_s);
+    let span = times.clone().max().unwrap_or(0) - times.min().unwrap_or(0);
+    contributors.len() >= settings.min_contributors && span >= settings.min_span_s
+}
+
 /// The looks of `seen` whose descriptors agree with at least one look from another
 /// contributor.
 fn agreeing_looks(
@@ -728,6 +795,7 @@ struct NewPoint {
 
 /// Tracks of keypoints no map point explains, across observations that look at the same
 /// place, triangulated with the poses fixed; those seen by enough contributors.
+#[allow(clippy::too_many_arguments)] // the refresh's state so far, passed down once
 fn triangulate_new(
     observations: &[MapObservation],
     poses: &[Pose],
@@ -736,6 +804,7 @@ fn triangulate_new(
     kind: DescriptorKind,
     settings: &RefreshSettings,
     report: &mut RefreshReport,
+    progress: &mut dyn FnMut(&str, u64, u64),
 ) -> Vec<NewPoint> {
     // The free keypoints of each used observation.
     let free: Vec<Vec<usize>> = (0..observations.len())
@@ -776,36 +845,57 @@ fn triangulate_new(
         camera_from_world: &poses[k].camera_from_world,
         pixel: observations[k].keypoints[kp],
     };
-    for &(a, b) in &pairs {
-        let subset = |k: usize| {
-            let mut d = Descriptors::empty(kind);
-            for &kp in &free[k] {
-                d.push(observations[k].descriptors.get(kp));
+    let pairs: Vec<(usize, usize)> = pairs.into_iter().collect();
+    progress(
+        "matching what the map does not explain",
+        0,
+        pairs.len() as u64,
+    );
+    // Each pair on its own core; the tracks are joined after, in pair order (deterministic).
+    let verified: Vec<Vec<(usize, usize)>> = pairs
+        .par_iter()
+        .map(|&(a, b)| {
+            let subset = |k: usize| {
+                let mut d = Descriptors::empty(kind);
+                for &kp in &free[k] {
+                    d.push(observations[k].descriptors.get(kp));
+                }
+                d
+            };
+            let (da, db) = (subset(a), subset(b));
+            if da.is_empty() || db.is_empty() {
+                return Vec::new();
             }
-            d
-        };
-        let (da, db) = (subset(a), subset(b));
-        if da.is_empty() || db.is_empty() {
-            continue;
-        }
-        let found = match kind {
-            DescriptorKind::Orb => HammingMatcher::default().match_sets(&da, &db),
-            DescriptorKind::XFeat => CosineMatcher::default().match_sets(&da, &db),
-        }
-        .unwrap_or_default();
-        for m in found {
-            let (ka, kb) = (free[a][m.query as usize], free[b][m.train as usize]);
-            let views = [view(a, ka), view(b, kb)];
-            let ok = triangulate(&views).is_some_and(|p| {
-                views.iter().all(|v| {
-                    reprojection_error(&p, v).is_some_and(|e| e <= settings.max_reprojection_px)
+            let found = match kind {
+                DescriptorKind::Orb => HammingMatcher::default().match_sets(&da, &db),
+                DescriptorKind::XFeat => CosineMatcher::default().match_sets(&da, &db),
+            }
+            .unwrap_or_default();
+            found
+                .iter()
+                .map(|m| (free[a][m.query as usize], free[b][m.train as usize]))
+                .filter(|&(ka, kb)| {
+                    let views = [view(a, ka), view(b, kb)];
+                    triangulate(&views).is_some_and(|p| {
+                        views.iter().all(|v| {
+                            reprojection_error(&p, v)
+                                .is_some_and(|e| e <= settings.max_reprojection_px)
+                        })
+                    })
                 })
-            });
-            if ok {
-                union.join(offsets[a] + ka, offsets[b] + kb);
-            }
+                .collect()
+        })
+        .collect();
+    for (&(a, b), kept) in pairs.iter().zip(&verified) {
+        for &(ka, kb) in kept {
+            union.join(offsets[a] + ka, offsets[b] + kb);
         }
     }
+    progress(
+        "matching what the map does not explain",
+        pairs.len() as u64,
+        pairs.len() as u64,
+    );
     let mut groups: BTreeMap<usize, Vec<(usize, usize)>> = BTreeMap::new();
     for &k in used {
         for &kp in &free[k] {
@@ -816,7 +906,10 @@ fn triangulate_new(
         }
     }
     let mut added = Vec::new();
-    for members in groups.into_values().filter(|m| m.len() >= 2) {
+    for members in groups
+        .into_values()
+        .filter(|m| m.len() >= settings.min_track.max(2))
+    {
         // One keypoint per observation: a track that reaches one twice is ambiguous.
         let distinct: BTreeSet<usize> = members.iter().map(|&(k, _)| k).collect();
         if distinct.len() != members.len() {
@@ -840,11 +933,7 @@ fn triangulate_new(
         {
             continue;
         }
-        let contributors: BTreeSet<&str> = members
-            .iter()
-            .map(|&(k, _)| observations[k].contributor.as_str())
-            .collect();
-        if contributors.len() < settings.min_contributors {
+        if !confirmed(observations, &members, settings) {
             report.unconfirmed += 1;
             continue;
         }
@@ -1135,6 +1224,8 @@ mod tests {
             world_from_camera: pose,
             keypoints,
             descriptors,
+            // Each view an hour after the one before (changes need views an hour apart).
+            taken_unix_s: 1_800_000_000 + 3600 * rng.random_range(0..1000),
         }
     }
 
@@ -1175,6 +1266,13 @@ mod tests {
         assert!(report.unconfirmed >= 50, "{report:?}");
         assert_eq!(same.points.len(), 150);
 
+        // Two phones at one moment: perhaps a person walking past; nothing is taken.
+        let mut at_once = views(&["phone-a", "phone-b"], &mut rng);
+        for o in &mut at_once {
+            o.taken_unix_s = 1_800_000_000;
+        }
+        let (_, report) = refresh(&map, &at_once, &RefreshSettings::default()).unwrap();
+        assert_eq!(report.added, 0, "{report:?}");
         let two = views(&["phone-a", "phone-b"], &mut rng);
         let (next, report) = refresh(&map, &two, &RefreshSettings::default()).unwrap();
         assert!(report.added >= 54 && report.added <= 60, "{report:?}");

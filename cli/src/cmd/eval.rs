@@ -89,6 +89,7 @@ impl EvalArgs {
             .map(evsbox_cli::eval_localization::parse_prior_sigmas)
             .transpose()?;
         let optimizer: evsbox_optimizer::OptimizerConfig = config.section("optimizer")?;
+        let mapserver: evsbox_mapserver::MapServerConfig = config.section("mapserver")?;
         let tracker: evsbox_tracker::TrackerConfig = config.section("tracker")?;
         let preprocess: evsbox_preprocess::PreprocessConfig = config.section("preprocess")?;
         let depth: evsbox_depth::DepthConfig = config.section("depth")?;
@@ -114,6 +115,7 @@ impl EvalArgs {
             crossview: self.crossview,
             lifelong: self.lifelong,
             observe: optimizer.observe(),
+            lifelong_max_points: mapserver.lifelong_max_points,
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {

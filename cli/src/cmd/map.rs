@@ -153,12 +153,21 @@ pub enum MapCommand {
         /// The observations directory (`[optimizer] observations_dir`).
         #[arg(long)]
         observations: PathBuf,
-        /// Observations older than this are deleted and not used, days.
-        #[arg(long, default_value_t = 30.0, value_parser = super::number_within(0.0, 3650.0, true))]
-        retention_days: f64,
-        /// Points the map may hold (0: no bound); the least matched go first.
-        #[arg(long, default_value_t = 0)]
-        max_points: usize,
+        /// Observations older than this are deleted and not used, days (default:
+        /// `[mapserver] observations_retention_days`).
+        #[arg(long, value_parser = super::number_within(0.0, 3650.0, true))]
+        retention_days: Option<f64>,
+        /// Points the map may hold; the least matched go first (default: `[mapserver]
+        /// lifelong_max_points`).
+        #[arg(long)]
+        max_points: Option<usize>,
+        /// Changes need two contributors whose observations lie this far apart, s: what two
+        /// phones saw at one moment may be a person walking past.
+        #[arg(long, default_value_t = 3600)]
+        min_span_s: u64,
+        /// The most observations one refresh reads (the newest): its memory stays bounded.
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        max_observations: u64,
         /// Report what would change; write nothing, delete nothing.
         #[arg(long)]
         dry_run: bool,
@@ -174,7 +183,7 @@ fn print_info(info: &evsbox_static_map::MapInfo, json: bool) -> anyhow::Result<(
 
 impl MapCommand {
     /// Imports, builds, shows or exports.
-    pub fn run(self, _ctx: &Context) -> anyhow::Result<ExitCode> {
+    pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
         match self {
             MapCommand::Import {
                 colmap,
@@ -295,17 +304,25 @@ impl MapCommand {
                 observations,
                 retention_days,
                 max_points,
+                min_span_s,
+                max_observations,
                 dry_run,
                 json,
             } => {
+                let mapserver: evsbox_mapserver::MapServerConfig =
+                    ctx.config.section("mapserver")?;
+                let retention_days =
+                    retention_days.unwrap_or(mapserver.observations_retention_days);
                 let settings = evsbox_static_map::refresh::RefreshSettings {
-                    max_points,
+                    max_points: max_points.unwrap_or(mapserver.lifelong_max_points),
+                    min_span_s,
                     ..Default::default()
                 };
                 let outcome = lifelong::refresh_store(
                     &store,
                     &observations,
                     retention_days,
+                    max_observations as usize,
                     &settings,
                     dry_run,
                 )?;

@@ -184,7 +184,7 @@ function renderMap(live) {
   row("dynamic version", String(live.dynamic_version));
   row("dynamic points now", String(live.dynamic_points));
   row("scene-update points", String(live.scene_update_points));
-  row("rollback", "not available: the static map is fixed until lifelong maps (issue #23) add versions");
+  row("versions", "a lifelong map store keeps every version: `evsbox map versions --store DIR` lists them, `evsbox map rollback V` serves one again (the page does not change the map)");
   box.append(dl);
 }
 

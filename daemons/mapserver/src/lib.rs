@@ -39,6 +39,12 @@ pub struct MapServerConfig {
     pub static_map: Option<PathBuf>,
     /// Seconds between looks at a map store's current version.
     pub store_poll_s: f64,
+    /// Lifelong map: observations older than this are deleted and not used by a refresh,
+    /// days (`evsbox map refresh` reads it).
+    pub observations_retention_days: f64,
+    /// Lifelong map: the most points a refresh leaves in the map; the least matched go
+    /// first (`evsbox map refresh` reads it).
+    pub lifelong_max_points: usize,
     /// Directory for the shared-memory copy of the static map.
     pub shared_dir: String,
     /// Directory for the persisted dynamic layers (absent = not persisted).

@@ -250,13 +250,17 @@ fn main() -> anyhow::Result<()> {
                     .duration_since(std::time::UNIX_EPOCH)
                     .map(|d| d.as_millis() as u64)
                     .unwrap_or(0);
+                let query = evsbox_optimizer::observe::QueryContext {
+                    device: header.client_id.as_str(),
+                    allowed: header.contributes == 1,
+                    condition: config.lighting_at(now_ms / 1000),
+                    taken_unix_s: now_ms / 1000,
+                };
                 match evsbox_optimizer::observe::keep(
                     &fix.localization,
                     &fix.features,
                     &fix.camera,
-                    header.client_id.as_str(),
-                    header.contributes == 1,
-                    config.lighting_at(now_ms / 1000),
+                    &query,
                     &observe,
                 ) {
                     Err(why) => health.add(why.counter(), 1),

@@ -63,17 +63,28 @@ impl NotKept {
     }
 }
 
+/// Who sent a query, and when and under which light it was taken.
+#[derive(Debug, Clone, Copy)]
+pub struct QueryContext<'a> {
+    /// The device's token id.
+    pub device: &'a str,
+    /// Whether its token may contribute (`evsbox token contribute`).
+    pub allowed: bool,
+    /// The lighting it was taken under.
+    pub condition: Appearance,
+    /// When, seconds since the Unix epoch.
+    pub taken_unix_s: u64,
+}
+
 /// The observation of a localized query, when the gate keeps it.
 pub fn keep(
     answer: &Localization,
     features: &Features,
     camera: &PinholeCamera,
-    device: &str,
-    allowed: bool,
-    condition: Appearance,
+    query: &QueryContext<'_>,
     settings: &ObserveSettings,
 ) -> Result<MapObservation, NotKept> {
-    if !allowed {
+    if !query.allowed {
         return Err(NotKept::DeviceNotAllowed);
     }
     if answer.inliers_static == 0 {
@@ -88,8 +99,8 @@ pub fn keep(
         return Err(NotKept::TooFewInliers);
     }
     Ok(MapObservation {
-        contributor: device.to_string(),
-        condition,
+        contributor: query.device.to_string(),
+        condition: query.condition,
         camera: *camera,
         world_from_camera: answer.world_from_camera,
         keypoints: features
@@ -98,6 +109,7 @@ pub fn keep(
             .map(|k| Point2::new(k.x as f64, k.y as f64))
             .collect(),
         descriptors: features.descriptors.clone(),
+        taken_unix_s: query.taken_unix_s,
     })
 }
 
@@ -134,13 +146,7 @@ pub fn store(
     };
     std::fs::create_dir_all(&device_dir).map_err(fail)?;
     let path = device_dir.join(format!("{taken_unix_ms:016}-{query_id:010}.evsobs"));
-    let bytes = evsbox_static_map::observation::encode(
-        observation,
-        taken_unix_ms / 1000,
-        map_version,
-        sigma_m,
-        inliers,
-    );
+    let bytes = evsbox_static_map::observation::encode(observation, map_version, sigma_m, inliers);
     evsbox_dataset::durable::write_atomic(&path, &bytes).map_err(fail)?;
     let mut held: Vec<std::path::PathBuf> = std::fs::read_dir(&device_dir)
         .map_err(fail)?
@@ -199,10 +205,17 @@ mod tests {
         let camera = PinholeCamera::ideal(640, 480, 500.0, 500.0, 320.0, 240.0);
         let s = ObserveSettings::default();
         let day = Appearance::Day;
-        let kept = keep(&fix(80, 0.02), &features(), &camera, "d1", true, day, &s).unwrap();
+        let query = |allowed| QueryContext {
+            device: "d1",
+            allowed,
+            condition: day,
+            taken_unix_s: 5,
+        };
+        let kept = keep(&fix(80, 0.02), &features(), &camera, &query(true), &s).unwrap();
+        assert_eq!(kept.taken_unix_s, 5);
         assert_eq!((kept.contributor.as_str(), kept.keypoints.len()), ("d1", 1));
         let refused = |l: Localization, allowed: bool| {
-            keep(&l, &features(), &camera, "d1", allowed, day, &s).unwrap_err()
+            keep(&l, &features(), &camera, &query(allowed), &s).unwrap_err()
         };
         assert_eq!(refused(fix(80, 0.02), false), NotKept::DeviceNotAllowed);
         assert_eq!(refused(fix(0, 0.4), true), NotKept::NotFromTheMap);
@@ -218,9 +231,12 @@ mod tests {
             &fix(80, 0.02),
             &features(),
             &camera,
-            "d/1",
-            true,
-            Appearance::Night,
+            &QueryContext {
+                device: "d/1",
+                allowed: true,
+                condition: Appearance::Night,
+                taken_unix_s: 1,
+            },
             &ObserveSettings::default(),
         )
         .unwrap();
