@@ -70,7 +70,8 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
         "lifelong.toml",
         &format!(
             "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\nstore_poll_s = 0.5\n\
-             [optimizer]\nobservations_dir = {:?}\nobserve_min_inliers = 20\n[features]\nbackend = \"orb\"\n",
+             [optimizer]\nobservations_dir = {:?}\nobserve_min_inliers = 20\nobserve_max_sigma_m = 0.05\n\
+             [features]\nbackend = \"orb\"\n",
             s(&store),
             s(&shm),
             s(&dir.path().join("state")),

@@ -184,12 +184,13 @@ fn the_living_map_learns_from_one_session_for_the_next() {
     let second = row("week2", "living");
     assert_eq!(second.map_version, Some(1), "{second:?}");
     assert_eq!(second.ape_m, row("week2", "frozen").ape_m);
-    // After week2 the living map is a refreshed version with the points its contributors
-    // confirmed (two of the phone, the visitors and the box, a week apart, for each point).
+    // After week2 the living map is a refreshed version: what two of the phone, the visitor
+    // and the box confirmed a week apart (the points' looks now; new points once three
+    // views agree).
     let third = row("week3", "living");
     assert_eq!(third.map_version, Some(2), "{third:?}");
     assert!(
-        third.map_points > living.map_points,
+        third.map_points >= living.map_points,
         "{third:?} vs {living:?}"
     );
     let json = serde_json::to_value(&rows).unwrap();

@@ -32,7 +32,7 @@ pub struct ObserveSettings {
 impl Default for ObserveSettings {
     fn default() -> Self {
         Self {
-            max_sigma_m: 0.05,
+            max_sigma_m: 0.02,
             min_inliers: 30,
         }
     }
@@ -211,13 +211,13 @@ mod tests {
             condition: day,
             taken_unix_s: 5,
         };
-        let kept = keep(&fix(80, 0.02), &features(), &camera, &query(true), &s).unwrap();
+        let kept = keep(&fix(80, 0.01), &features(), &camera, &query(true), &s).unwrap();
         assert_eq!(kept.taken_unix_s, 5);
         assert_eq!((kept.contributor.as_str(), kept.keypoints.len()), ("d1", 1));
         let refused = |l: Localization, allowed: bool| {
             keep(&l, &features(), &camera, &query(allowed), &s).unwrap_err()
         };
-        assert_eq!(refused(fix(80, 0.02), false), NotKept::DeviceNotAllowed);
+        assert_eq!(refused(fix(80, 0.01), false), NotKept::DeviceNotAllowed);
         assert_eq!(refused(fix(0, 0.4), true), NotKept::NotFromTheMap);
         assert_eq!(refused(fix(80, 0.2), true), NotKept::TooUncertain);
         assert_eq!(refused(fix(20, 0.02), true), NotKept::TooFewInliers);
@@ -228,7 +228,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let camera = PinholeCamera::ideal(640, 480, 500.0, 500.0, 320.0, 240.0);
         let o = keep(
-            &fix(80, 0.02),
+            &fix(80, 0.01),
             &features(),
             &camera,
             &QueryContext {
