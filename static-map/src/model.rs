@@ -151,6 +151,22 @@ impl Appearance {
     pub fn parse(text: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|a| a.name() == text)
     }
+
+    /// The lighting at `unix_s` when the venue's nights run from hour `from` until hour
+    /// `until` (UTC, until exclusive; a night may span midnight).
+    pub fn at(unix_s: u64, (from, until): (u32, u32)) -> Self {
+        let hour = ((unix_s / 3600) % 24) as u32;
+        let night = if from <= until {
+            (from..until).contains(&hour)
+        } else {
+            hour >= from || hour < until
+        };
+        if night {
+            Self::Night
+        } else {
+            Self::Day
+        }
+    }
 }
 
 /// The most appearance sets a map file holds (the header has room for eight).
@@ -213,5 +229,31 @@ pub fn bounds_of(points: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3])
         (lo, hi)
     } else {
         ([0.0; 3], [0.0; 3])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn night_hours_may_span_midnight() {
+        let at = |hour: u64| Appearance::at(1_800_000_000 / 86_400 * 86_400 + hour * 3600, (18, 6));
+        assert_eq!(
+            [0, 5, 6, 12, 17, 18, 23].map(at),
+            [
+                Appearance::Night,
+                Appearance::Night,
+                Appearance::Day,
+                Appearance::Day,
+                Appearance::Day,
+                Appearance::Night,
+                Appearance::Night
+            ]
+        );
+        // Nights within one day, and none at all.
+        assert_eq!(Appearance::at(3600 * 2, (1, 3)), Appearance::Night);
+        assert_eq!(Appearance::at(3600 * 3, (1, 3)), Appearance::Day);
+        assert_eq!(Appearance::at(3600 * 3, (0, 0)), Appearance::Day);
     }
 }

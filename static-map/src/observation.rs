@@ -311,6 +311,52 @@ pub fn read_dir(dir: &Path) -> Result<DirectoryRead, ObservationFileError> {
     Ok((good, bad))
 }
 
+/// Why a kept observation could not be stored.
+#[derive(Debug, thiserror::Error)]
+#[error("observation store {dir}: {source}")]
+pub struct StoreError {
+    /// The device's directory.
+    pub dir: std::path::PathBuf,
+    /// Cause.
+    pub source: std::io::Error,
+}
+
+/// Writes `observation` under `dir/<device>/` (atomically, named by time and query so that
+/// names sort oldest first) and keeps at most `per_device` there, deleting the oldest.
+/// Returns the file and how many old ones went.
+#[allow(clippy::too_many_arguments)] // one observation and its bookkeeping
+pub fn store(
+    dir: &std::path::Path,
+    observation: &MapObservation,
+    taken_unix_ms: u64,
+    query_id: u64,
+    map_version: u64,
+    sigma_m: f64,
+    inliers: usize,
+    per_device: usize,
+) -> Result<(std::path::PathBuf, usize), StoreError> {
+    let device_dir = dir.join(crate::refresh::file_safe(&observation.contributor));
+    let fail = |source| StoreError {
+        dir: device_dir.clone(),
+        source,
+    };
+    std::fs::create_dir_all(&device_dir).map_err(fail)?;
+    let path = device_dir.join(format!("{taken_unix_ms:016}-{query_id:010}.evsobs"));
+    let bytes = encode(observation, map_version, sigma_m, inliers);
+    evsbox_dataset::durable::write_atomic(&path, &bytes).map_err(fail)?;
+    let mut held: Vec<std::path::PathBuf> = std::fs::read_dir(&device_dir)
+        .map_err(fail)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "evsobs"))
+        .collect();
+    held.sort();
+    let over = held.len().saturating_sub(per_device.max(1));
+    for old in &held[..over] {
+        let _ = std::fs::remove_file(old);
+    }
+    Ok((path, over))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,6 +29,10 @@ pub enum DepthBackend {
     Onnx,
 }
 
+/// The box's observations kept for the lifelong map (a week at the default interval of ten
+/// minutes; the oldest go first, and a refresh's retention limit deletes them after that).
+pub const BOX_OBSERVATIONS_KEPT: usize = 7 * 144;
+
 /// `[depth]` section.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -54,6 +58,12 @@ pub struct DepthConfig {
     pub model: String,
     /// Frames further apart than this reset the network's state, ms.
     pub reset_gap_ms: u64,
+    /// Lifelong map: where the box's own frames are kept as observations (their features at
+    /// the calibrated pose; the optimizer's `observations_dir`); absent = none kept.
+    #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
+    pub observations_dir: Option<PathBuf>,
+    /// Seconds between two of the box's observations.
+    pub box_observation_interval_s: f64,
 }
 
 impl Validate for DepthConfig {
@@ -63,6 +73,14 @@ impl Validate for DepthConfig {
                 "depth.box_edge_sigma_px",
                 self.box_edge_sigma_px,
                 "within (0, 100)",
+            ));
+        }
+        if !(self.box_observation_interval_s >= 1.0 && self.box_observation_interval_s <= 86_400.0)
+        {
+            return Err(invalid(
+                "depth.box_observation_interval_s",
+                self.box_observation_interval_s,
+                "within [1, 86400]",
             ));
         }
         if !(self.feature_sigma_px > 0.0 && self.feature_sigma_px < 100.0) {

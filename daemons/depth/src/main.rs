@@ -1,6 +1,7 @@
 //! depth daemon: wires config, iceoryx2 and the stage logic.
 
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use evsbox_depth::geometric::GeometricDepth;
@@ -109,7 +110,54 @@ fn main() -> anyhow::Result<()> {
         DaemonState::Running
     });
     daemon.health.note(&notes.join("; "));
+    // The lifelong map's box observations: the newest frame, every interval (issue #23).
+    let observe_every = Duration::from_secs_f64(config.box_observation_interval_s);
+    let mut observed_at: Option<Instant> = None;
+    // The optimizer's night hours say the lighting (read as values: no daemon depends on
+    // another daemon's crate).
+    let night: (u32, u32) = (
+        daemon
+            .config
+            .value("optimizer.night_from_utc_hour")
+            .unwrap_or(18),
+        daemon
+            .config
+            .value("optimizer.night_until_utc_hour")
+            .unwrap_or(6),
+    );
     let stop = daemon.run(&[pairs.listener(), tracks.listener()], |health, event| {
+        if let (Some(dir), Some(stage)) = (&config.observations_dir, &mut stage) {
+            if observed_at.is_none_or(|t| t.elapsed() >= observe_every) {
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_millis() as u64)
+                    .unwrap_or(0);
+                let condition = evsbox_static_map::model::Appearance::at(now / 1000, night);
+                match stage.box_observation(condition, now / 1000) {
+                    None => {}
+                    Some(Err(e)) => {
+                        observed_at = Some(Instant::now());
+                        health.error(format!("box observation: {e}"));
+                    }
+                    Some(Ok(observation)) => {
+                        observed_at = Some(Instant::now());
+                        match evsbox_static_map::observation::store(
+                            dir,
+                            &observation,
+                            now,
+                            0,
+                            0,
+                            0.0,
+                            0,
+                            evsbox_depth::BOX_OBSERVATIONS_KEPT,
+                        ) {
+                            Ok(_) => health.add("box_observations", 1),
+                            Err(e) => health.error(e),
+                        }
+                    }
+                }
+            }
+        }
         let result = match event {
             // Pairs first, whichever input woke the loop: a frame's tracks always follow its
             // pair, and handled before a pair still waiting they would find none. Tracks are

@@ -304,6 +304,42 @@ impl DepthStage {
         Ok(())
     }
 
+    /// The lifelong map's observation of the newest held frame (issue #23): the box's RGB
+    /// camera at its calibrated pose, with the frame's features — what the static points look
+    /// like now, under the current lighting. None before any pair arrived.
+    pub fn box_observation(
+        &mut self,
+        condition: evsbox_static_map::model::Appearance,
+        taken_unix_s: u64,
+    ) -> Option<Result<evsbox_static_map::refresh::MapObservation, StageError>> {
+        let pair = self.pairs.back()?;
+        let image = match GrayImage::new(
+            pair.rgb_camera.width as usize,
+            pair.rgb_camera.height as usize,
+            &pair.gray,
+        ) {
+            Ok(image) => image,
+            Err(e) => return Some(Err(e.into())),
+        };
+        let features = match self.extractor.extract(&image) {
+            Ok(f) => f,
+            Err(e) => return Some(Err(e.into())),
+        };
+        Some(Ok(evsbox_static_map::refresh::MapObservation {
+            contributor: evsbox_static_map::refresh::BOX_CONTRIBUTOR.into(),
+            condition,
+            camera: pair.rgb_camera,
+            world_from_camera: self.calibration.world_from_rgb(),
+            keypoints: features
+                .keypoints
+                .iter()
+                .map(|k| Point2::new(k.x as f64, k.y as f64))
+                .collect(),
+            descriptors: features.descriptors,
+            taken_unix_s,
+        }))
+    }
+
     /// Turns the tracks of a held frame into dynamic features.
     pub fn on_tracks(&mut self, tracks: &Tracks) -> Result<DynamicFrame, StageError> {
         self.stats.tracks_seen += 1;
@@ -705,6 +741,34 @@ mod tests {
             .on_tracks(&tracks(2, [100.0, 60.0, 120.0, 120.0]))
             .unwrap();
         assert!(frame.features.is_empty());
+    }
+
+    #[test]
+    fn the_box_observes_its_newest_frame_from_its_calibrated_pose() {
+        use evsbox_static_map::model::Appearance;
+        let mut stage = stage();
+        assert!(stage.box_observation(Appearance::Day, 1).is_none());
+        for frame in 1..=2 {
+            let (h, p) = pair(frame, PixelFormat::Rgb8, (0, 0, 10, 10));
+            stage.on_pair(&h, &p).unwrap();
+        }
+        let o = stage
+            .box_observation(Appearance::Night, 1_800_000_000)
+            .unwrap()
+            .unwrap();
+        assert_eq!(o.contributor, evsbox_static_map::refresh::BOX_CONTRIBUTOR);
+        assert_eq!(
+            (o.condition, o.taken_unix_s),
+            (Appearance::Night, 1_800_000_000)
+        );
+        let expected = calibration().world_from_rgb();
+        assert!(
+            (o.world_from_camera.translation.vector - expected.translation.vector).norm() < 1e-12
+        );
+        assert_eq!((o.camera.width, o.camera.height), (320, 240));
+        // The checkerboard's corners, each with its descriptor.
+        assert!(o.keypoints.len() > 50, "{} keypoints", o.keypoints.len());
+        assert_eq!(o.descriptors.len(), o.keypoints.len());
     }
 
     #[test]

@@ -121,18 +121,10 @@ impl OptimizerConfig {
 
     /// The lighting at `unix_s` by the configured night hours.
     pub fn lighting_at(&self, unix_s: u64) -> evsbox_static_map::model::Appearance {
-        let hour = ((unix_s / 3600) % 24) as u32;
-        let (from, until) = (self.night_from_utc_hour, self.night_until_utc_hour);
-        let night = if from <= until {
-            (from..until).contains(&hour)
-        } else {
-            hour >= from || hour < until
-        };
-        if night {
-            evsbox_static_map::model::Appearance::Night
-        } else {
-            evsbox_static_map::model::Appearance::Day
-        }
+        evsbox_static_map::model::Appearance::at(
+            unix_s,
+            (self.night_from_utc_hour, self.night_until_utc_hour),
+        )
     }
 }
 

@@ -264,7 +264,7 @@ fn main() -> anyhow::Result<()> {
                     &observe,
                 ) {
                     Err(why) => health.add(why.counter(), 1),
-                    Ok(observation) => match evsbox_optimizer::observe::store(
+                    Ok(observation) => match evsbox_static_map::observation::store(
                         dir,
                         &observation,
                         now_ms,

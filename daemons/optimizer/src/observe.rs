@@ -10,7 +10,7 @@
 //! observations_per_device`, `evsbox map refresh --retention-days`).
 //!
 //! Owns: the gate and the conversion. Never: files (the daemon writes them with
-//! `evsbox_static_map::observation`) or the refresh itself.
+//! `evsbox_static_map::observation::store`) or the refresh itself.
 
 use evsbox_static_map::model::Appearance;
 use evsbox_static_map::refresh::MapObservation;
@@ -113,54 +113,6 @@ pub fn keep(
     })
 }
 
-/// Why a kept observation could not be stored.
-#[derive(Debug, thiserror::Error)]
-#[error("observation store {dir}: {source}")]
-pub struct StoreError {
-    /// The device's directory.
-    pub dir: std::path::PathBuf,
-    /// Cause.
-    pub source: std::io::Error,
-}
-
-/// Writes `observation` under `dir/<device>/` (atomically, named by time and query so that
-/// names sort oldest first) and keeps at most `per_device` there, deleting the oldest.
-/// Returns the file and how many old ones went.
-#[allow(clippy::too_many_arguments)] // one observation and its bookkeeping
-pub fn store(
-    dir: &std::path::Path,
-    observation: &MapObservation,
-    taken_unix_ms: u64,
-    query_id: u64,
-    map_version: u64,
-    sigma_m: f64,
-    inliers: usize,
-    per_device: usize,
-) -> Result<(std::path::PathBuf, usize), StoreError> {
-    let device_dir = dir.join(evsbox_static_map::refresh::file_safe(
-        &observation.contributor,
-    ));
-    let fail = |source| StoreError {
-        dir: device_dir.clone(),
-        source,
-    };
-    std::fs::create_dir_all(&device_dir).map_err(fail)?;
-    let path = device_dir.join(format!("{taken_unix_ms:016}-{query_id:010}.evsobs"));
-    let bytes = evsbox_static_map::observation::encode(observation, map_version, sigma_m, inliers);
-    evsbox_dataset::durable::write_atomic(&path, &bytes).map_err(fail)?;
-    let mut held: Vec<std::path::PathBuf> = std::fs::read_dir(&device_dir)
-        .map_err(fail)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "evsobs"))
-        .collect();
-    held.sort();
-    let over = held.len().saturating_sub(per_device.max(1));
-    for old in &held[..over] {
-        let _ = std::fs::remove_file(old);
-    }
-    Ok((path, over))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -241,7 +193,8 @@ mod tests {
         )
         .unwrap();
         for k in 0..5u64 {
-            store(dir.path(), &o, 1_000 + k, k, 3, 0.02, 80, 3).unwrap();
+            evsbox_static_map::observation::store(dir.path(), &o, 1_000 + k, k, 3, 0.02, 80, 3)
+                .unwrap();
         }
         let device = dir.path().join("d_1");
         let mut names: Vec<String> = std::fs::read_dir(&device)
