@@ -181,6 +181,29 @@ impl SharedStaticMap {
     }
 }
 
+/// What a look at the map store found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StorePoll {
+    /// The version served is the store's current one (or one already refused).
+    Unchanged,
+    /// Another version is served now.
+    Switched {
+        /// The version served before (0: none).
+        from: u64,
+        /// The version served now.
+        to: u64,
+    },
+    /// The current version does not load; the one served stays.
+    Refused {
+        /// The version.
+        version: u64,
+        /// Why.
+        why: String,
+    },
+    /// The store itself cannot be read.
+    StoreError(String),
+}
+
 /// The map server's state: static map, dynamic layers and the latest box time seen.
 pub struct MapServer {
     static_map: Option<SharedStaticMap>,
@@ -188,6 +211,8 @@ pub struct MapServer {
     latest_t_us: u64,
     scratch: Vec<MapPoint>,
     state_file: Option<PathBuf>,
+    /// A store version that did not load (not tried again until the store changes).
+    refused_version: Option<u64>,
 }
 
 impl MapServer {
@@ -207,6 +232,40 @@ impl MapServer {
             latest_t_us: 0,
             scratch: Vec::new(),
             state_file,
+            refused_version: None,
+        }
+    }
+
+    /// Follows a lifelong map store: when its current version is not the one served, loads
+    /// and serves it. A version that does not load is refused once (the one served stays)
+    /// and not tried again until the store's current version changes.
+    pub fn follow_store(
+        &mut self,
+        store: &static_map::store::MapStore,
+        shared_dir: &Path,
+        domain: &str,
+    ) -> StorePoll {
+        let current = match store.current() {
+            Ok(v) => v,
+            Err(e) => return StorePoll::StoreError(e.to_string()),
+        };
+        if current == self.static_version() || self.refused_version == Some(current) {
+            return StorePoll::Unchanged;
+        }
+        match SharedStaticMap::load(&store.path_of(current), shared_dir, domain) {
+            Ok(map) => {
+                let from = self.static_version();
+                self.switch_static(map);
+                self.refused_version = None;
+                StorePoll::Switched { from, to: current }
+            }
+            Err(e) => {
+                self.refused_version = Some(current);
+                StorePoll::Refused {
+                    version: current,
+                    why: e.to_string(),
+                }
+            }
         }
     }
 
@@ -358,6 +417,61 @@ mod tests {
         );
         assert_eq!(points.len(), 1);
         assert!(reply.static_map_path.is_empty());
+    }
+
+    #[test]
+    fn a_store_is_followed_and_a_damaged_version_refused_once() {
+        use static_map::store::{MapStore, Origin};
+        let dir = tempfile::tempdir().unwrap();
+        let config = config(dir.path());
+        let store = MapStore::at(&dir.path().join("store"));
+        let map = |n: usize| {
+            let mut map = static_map::StaticMap::empty();
+            for i in 0..n {
+                map.points.push(static_map::model::Point {
+                    id: i as u64 + 1,
+                    xyz: [i as f64, 0.0, 0.0],
+                    rgb: [0; 3],
+                    error: 0.0,
+                    track: Vec::new(),
+                });
+            }
+            map
+        };
+        store.add(&map(2), None, Origin::Added, "").unwrap();
+        let (file, found) = resolve_static_map(store.dir()).unwrap();
+        assert!(found.is_some());
+        let shared = Path::new(&config.shared_dir);
+        let first = SharedStaticMap::load(&file, shared, "t").unwrap();
+        let mut server = MapServer::new(&config, Some(first));
+        assert_eq!(
+            server.follow_store(&store, shared, "t"),
+            StorePoll::Unchanged
+        );
+        store.add(&map(3), Some(1), Origin::Refresh, "").unwrap();
+        assert_eq!(
+            server.follow_store(&store, shared, "t"),
+            StorePoll::Switched { from: 1, to: 2 }
+        );
+        assert_eq!(server.static_points(), 3);
+        store.rollback(1).unwrap();
+        assert_eq!(
+            server.follow_store(&store, shared, "t"),
+            StorePoll::Switched { from: 2, to: 1 }
+        );
+        assert_eq!(server.static_points(), 2);
+        // Version 3 damaged on disk: refused once, the served version stays, no retry.
+        store.add(&map(4), Some(1), Origin::Refresh, "").unwrap();
+        std::fs::write(store.path_of(3), b"EVSMAP\r\ntruncated").unwrap();
+        assert!(matches!(
+            server.follow_store(&store, shared, "t"),
+            StorePoll::Refused { version: 3, .. }
+        ));
+        assert_eq!(
+            server.follow_store(&store, shared, "t"),
+            StorePoll::Unchanged
+        );
+        assert_eq!((server.static_version(), server.static_points()), (1, 2));
     }
 
     #[test]

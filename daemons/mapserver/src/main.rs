@@ -4,7 +4,9 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use evsbox_mapserver::{resolve_static_map, MapServer, MapServerConfig, SharedStaticMap};
+use evsbox_mapserver::{
+    resolve_static_map, MapServer, MapServerConfig, SharedStaticMap, StorePoll,
+};
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
@@ -214,41 +216,31 @@ fn main() -> anyhow::Result<()> {
                 }
                 LoopEvent::Timer(_) => {
                     let Some(store) = &store else { return };
-                    // A refresh or a rollback made another version current: serve it. A
-                    // version that will not load leaves the one served now in place.
-                    match store.current() {
-                        Ok(v) if v == server.static_version() => {}
-                        Ok(v) => match SharedStaticMap::load(
-                            &store.path_of(v),
-                            Path::new(&config.shared_dir),
-                            &domain,
-                        ) {
-                            Ok(map) => {
-                                let from = server.static_version();
-                                server.switch_static(map);
-                                tracing::info!(
-                                    from,
-                                    to = v,
-                                    points = server.static_points(),
-                                    "static map version switched"
-                                );
-                                health.add("map_switches", 1);
-                                health.set_counter("static_points", server.static_points() as u64);
-                                health.note(&format!(
-                                    "static map v{} with {} points",
-                                    server.static_version(),
-                                    server.static_points()
-                                ));
-                                if let Err(e) = announce(&mut versions, &server) {
-                                    health.error(e);
-                                }
+                    // A refresh or a rollback made another version current: serve it.
+                    match server.follow_store(store, Path::new(&config.shared_dir), &domain) {
+                        StorePoll::Unchanged => {}
+                        StorePoll::Switched { from, to } => {
+                            tracing::info!(
+                                from,
+                                to,
+                                points = server.static_points(),
+                                "static map version switched"
+                            );
+                            health.add("map_switches", 1);
+                            health.set_counter("static_points", server.static_points() as u64);
+                            health.note(&format!(
+                                "static map v{to} with {} points",
+                                server.static_points()
+                            ));
+                            if let Err(e) = announce(&mut versions, &server) {
+                                health.error(e);
                             }
-                            Err(e) => health.error(format!(
-                                "map store version {v} not served: {e}; v{} stays",
-                                server.static_version()
-                            )),
-                        },
-                        Err(e) => health.error(format!("map store: {e}")),
+                        }
+                        StorePoll::Refused { version, why } => health.error(format!(
+                            "map store version {version} not served: {why}; v{} stays",
+                            server.static_version()
+                        )),
+                        StorePoll::StoreError(why) => health.error(format!("map store: {why}")),
                     }
                 }
             }
