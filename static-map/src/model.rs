@@ -195,6 +195,22 @@ impl StaticMap {
         }
     }
 
+    /// A map of bare points at `positions` (ids from 1; no images, no descriptors): for tests
+    /// and benchmarks of what only needs points.
+    pub fn from_positions(positions: impl IntoIterator<Item = [f64; 3]>) -> Self {
+        let mut map = Self::empty();
+        for (i, xyz) in positions.into_iter().enumerate() {
+            map.points.push(Point {
+                id: i as u64 + 1,
+                xyz,
+                rgb: [0; 3],
+                error: 0.0,
+                track: Vec::new(),
+            });
+        }
+        map
+    }
+
     /// Point `i`'s descriptor under `condition`: its appearance there, or the built one.
     pub fn descriptor_under(&self, condition: Appearance, i: usize) -> &[u8] {
         let n = self.descriptor_kind.map(|k| k.bytes()).unwrap_or(0);

@@ -372,20 +372,8 @@ impl MapStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Point;
-
     fn map_with(points: usize) -> StaticMap {
-        let mut map = StaticMap::empty();
-        for i in 0..points {
-            map.points.push(Point {
-                id: i as u64 + 1,
-                xyz: [i as f64, 0.0, 0.0],
-                rgb: [0; 3],
-                error: 0.0,
-                track: Vec::new(),
-            });
-        }
-        map
+        StaticMap::from_positions((0..points).map(|i| [i as f64, 0.0, 0.0]))
     }
 
     #[test]

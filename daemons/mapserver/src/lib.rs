@@ -425,19 +425,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let config = config(dir.path());
         let store = MapStore::at(&dir.path().join("store"));
-        let map = |n: usize| {
-            let mut map = static_map::StaticMap::empty();
-            for i in 0..n {
-                map.points.push(static_map::model::Point {
-                    id: i as u64 + 1,
-                    xyz: [i as f64, 0.0, 0.0],
-                    rgb: [0; 3],
-                    error: 0.0,
-                    track: Vec::new(),
-                });
-            }
-            map
-        };
+        let map =
+            |n: usize| static_map::StaticMap::from_positions((0..n).map(|i| [i as f64, 0.0, 0.0]));
         store.add(&map(2), None, Origin::Added, "").unwrap();
         let (file, found) = resolve_static_map(store.dir()).unwrap();
         assert!(found.is_some());
