@@ -114,6 +114,28 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
         first_answers.push(reply);
         optimizer.ask(request(100 + k as u64, &camera, "visitor", false), photo);
     }
+    // A liar allowed to contribute sends photos of another place (mirrored: no descriptor
+    // of this venue) with one consistent false prior, where the first photo was taken: the
+    // optimizer places none of them, so none becomes an observation (the refresh's own
+    // defence, for what gets past this, is the next test).
+    let truth = &queries[0].world_from_camera;
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let mut lies = 0;
+    for (k, photo) in photos.iter().enumerate().take(12) {
+        let mirrored: Vec<u8> = (0..h)
+            .flat_map(|y| (0..w).rev().map(move |x| y * w + x))
+            .map(|i| photo[i])
+            .collect();
+        let mut header = request(400 + k as u64, &camera, "liar", true);
+        header.prior.valid = 1;
+        header.prior.position = truth.translation.vector.into();
+        let q = truth.rotation;
+        header.prior.orientation = [q.w, q.i, q.j, q.k];
+        header.prior.sigma_position_m = 0.3;
+        header.prior.sigma_orientation_deg = 3.0;
+        let reply = optimizer.ask(header, &mirrored);
+        lies += usize::from(reply.status == LocalizeStatus::Localized as u32);
+    }
     let placed = first_answers
         .iter()
         .filter(|r| r.status == LocalizeStatus::Localized as u32)
@@ -129,6 +151,8 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
         "{status}"
     );
     assert!(!observations.join("visitor").exists());
+    assert_eq!(lies, 0, "mirrored photos of the office were placed");
+    assert!(!observations.join("liar").exists());
     let kept: usize = ["phone-a", "phone-b"]
         .iter()
         .map(|d| {
