@@ -649,7 +649,7 @@ pub fn refresh_with(
         .collect();
 
     // New points from what no map point explains.
-    let added = triangulate_new(
+    let mut added = triangulate_new(
         observations,
         &poses,
         &used,
@@ -680,6 +680,14 @@ pub fn refresh_with(
             for &i in order.iter().take(total - settings.max_points) {
                 keep[i] = false;
                 report.evicted += 1;
+            }
+            // New points beyond a bound that even an empty old map would not leave room for.
+            let kept_old = keep.iter().filter(|k| **k).count();
+            let room = settings.max_points.saturating_sub(kept_old);
+            if added.len() > room {
+                report.evicted += added.len() - room;
+                added.truncate(room);
+                report.added = added.len();
             }
         }
     }
@@ -1505,6 +1513,47 @@ mod tests {
             .filter(|(i, _)| !kept.contains(&(*i as u64 + 1)))
             .count();
         assert_eq!(seen, 0);
+    }
+
+    #[test]
+    fn the_bound_holds_even_against_more_new_points_than_it_allows() {
+        let mut rng = rng();
+        let old = world(150, 0.0, &mut rng);
+        let new = world(60, 0.0, &mut rng);
+        let map = map_of(&old);
+        let everything = World {
+            points: [old.points.clone(), new.points.clone()].concat(),
+            day: [old.day.clone(), new.day.clone()].concat(),
+            night: [old.night.clone(), new.night.clone()].concat(),
+        };
+        let none = BTreeSet::new();
+        let views: Vec<MapObservation> = (0..6)
+            .map(|k| {
+                observe(
+                    &everything,
+                    &none,
+                    ["a", "b"][k % 2],
+                    Appearance::Day,
+                    at(-0.6 + 0.25 * k as f64, 0.1),
+                    &mut rng,
+                )
+            })
+            .collect();
+        let settings = RefreshSettings {
+            max_points: 1000,
+            ..RefreshSettings::default()
+        };
+        // 1000 leaves room: everything stays. 20 does not: the map holds 20.
+        let (_, roomy) = refresh(&map, &views, &settings).unwrap();
+        assert_eq!(roomy.evicted, 0);
+        let tight = RefreshSettings {
+            max_points: 20,
+            ..settings
+        };
+        let (next, report) = refresh(&map, &views, &tight).unwrap();
+        assert_eq!(next.points.len(), 20, "{report:?}");
+        assert_eq!(report.points, 20);
+        assert_eq!(report.evicted, 150 + roomy.added - 20, "{report:?}");
     }
 
     #[test]
