@@ -1241,6 +1241,38 @@ mod tests {
         ChaCha8Rng::seed_from_u64(23)
     }
 
+    /// The points of `a` and then `b`, as one world.
+    fn joined(a: &World, b: &World) -> World {
+        World {
+            points: [a.points.clone(), b.points.clone()].concat(),
+            day: [a.day.clone(), b.day.clone()].concat(),
+            night: [a.night.clone(), b.night.clone()].concat(),
+        }
+    }
+
+    /// Views of `w` from (x, y) for each x, the contributors taking turns.
+    fn views_along(
+        w: &World,
+        who: &[&str],
+        condition: Appearance,
+        xs: impl Iterator<Item = f64>,
+        y: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<MapObservation> {
+        xs.enumerate()
+            .map(|(k, x)| {
+                observe(
+                    w,
+                    &BTreeSet::new(),
+                    who[k % who.len()],
+                    condition,
+                    at(x, y),
+                    rng,
+                )
+            })
+            .collect()
+    }
+
     #[test]
     fn new_points_need_two_contributors_and_land_where_they_are() {
         let mut rng = rng();
@@ -1478,19 +1510,8 @@ mod tests {
         let w = world(150, 0.0, &mut rng);
         let map = map_of(&w);
         // Views of the left half only: the right half is never matched.
-        let none = BTreeSet::new();
-        let left: Vec<MapObservation> = (0..4)
-            .map(|k| {
-                observe(
-                    &w,
-                    &none,
-                    ["a", "b"][k % 2],
-                    Appearance::Day,
-                    at(-3.5 + 0.1 * k as f64, 0.0),
-                    &mut rng,
-                )
-            })
-            .collect();
+        let xs = (0..4).map(|k| -3.5 + 0.1 * k as f64);
+        let left = views_along(&w, &["a", "b"], Appearance::Day, xs, 0.0, &mut rng);
         let settings = RefreshSettings {
             max_points: 100,
             ..RefreshSettings::default()
@@ -1521,24 +1542,15 @@ mod tests {
         let old = world(150, 0.0, &mut rng);
         let new = world(60, 0.0, &mut rng);
         let map = map_of(&old);
-        let everything = World {
-            points: [old.points.clone(), new.points.clone()].concat(),
-            day: [old.day.clone(), new.day.clone()].concat(),
-            night: [old.night.clone(), new.night.clone()].concat(),
-        };
-        let none = BTreeSet::new();
-        let views: Vec<MapObservation> = (0..6)
-            .map(|k| {
-                observe(
-                    &everything,
-                    &none,
-                    ["a", "b"][k % 2],
-                    Appearance::Day,
-                    at(-0.6 + 0.25 * k as f64, 0.1),
-                    &mut rng,
-                )
-            })
-            .collect();
+        let xs = (0..6).map(|k| -0.6 + 0.25 * k as f64);
+        let views = views_along(
+            &joined(&old, &new),
+            &["a", "b"],
+            Appearance::Day,
+            xs,
+            0.1,
+            &mut rng,
+        );
         let settings = RefreshSettings {
             max_points: 1000,
             ..RefreshSettings::default()
