@@ -1339,6 +1339,12 @@ mod tests {
         assert!(next.points[150..]
             .iter()
             .all(|p| p.track.len() >= 2 && p.track.iter().all(|t| ids.contains(&t.image_id))));
+        // Refreshed again from the same observations (a refresh reads everything within the
+        // retention limit, not only what came since the last version): nothing is added
+        // twice, the keypoints are the new points' now.
+        let (again, report) = refresh(&next, &two, &RefreshSettings::default()).unwrap();
+        assert_eq!((report.added, report.retired), (0, 0), "{report:?}");
+        assert_eq!(again.points.len(), next.points.len());
         // It writes and reads back.
         let bytes = crate::format::encode(&next).unwrap();
         let read = crate::format::MappedMap::from_bytes(std::path::Path::new("m"), bytes, true)
