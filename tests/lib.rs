@@ -247,6 +247,22 @@ impl Domain {
         );
     }
 
+    /// Runs `evsbox ARGS…` in this domain and returns its stdout; panics with its stderr when
+    /// it fails.
+    pub fn evsbox_ok(&self, args: &[&str]) -> String {
+        let out = self
+            .command("evsbox")
+            .args(args)
+            .output()
+            .expect("evsbox runs");
+        assert!(
+            out.status.success(),
+            "evsbox {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
     /// A command for `binary` in this domain, output captured.
     pub fn command(&self, binary: &str) -> Command {
         let mut command = Command::new(bin(binary));

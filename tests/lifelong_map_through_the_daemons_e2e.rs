@@ -25,17 +25,7 @@ fn request(
 }
 
 fn run_json(domain: &Domain, args: &[&str]) -> serde_json::Value {
-    let out = domain
-        .command("evsbox")
-        .args(args)
-        .output()
-        .expect("evsbox runs");
-    assert!(
-        out.status.success(),
-        "evsbox {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
+    serde_json::from_str(&domain.evsbox_ok(args)).expect("JSON on stdout")
 }
 
 #[test]
@@ -216,16 +206,7 @@ fn a_refreshed_version_is_served_and_a_rollback_answers_as_before() {
     assert_eq!(diff["redescribed"], report["redescribed"]);
 
     // Rollback: version 1 again, and the same photo gets the very same answer.
-    let out = domain
-        .command("evsbox")
-        .args(["map", "rollback", "--store", &s(&store), "1"])
-        .output()
-        .expect("rollback runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    domain.evsbox_ok(&["map", "rollback", "--store", &s(&store), "1"]);
     assert!(wait_until(PATIENCE, || {
         let mapserver = domain.status_of("mapserver");
         metric(&mapserver, "map_switches") >= 2.0
@@ -361,19 +342,10 @@ fn a_device_sending_another_place_is_flagged_and_moves_nothing() {
         let store = dir.path().join(name).join("store");
         let kept = dir.path().join(name).join("observations");
         write_all(&kept, observations);
-        let add = domain
-            .command("evsbox")
-            .args(["map", "versions", "--store", &s(&store), "--add", &s(&map)])
-            .output()
-            .expect("evsbox runs");
-        assert!(
-            add.status.success(),
-            "{}",
-            String::from_utf8_lossy(&add.stderr)
-        );
-        let out = domain
-            .command("evsbox")
-            .args([
+        domain.evsbox_ok(&["map", "versions", "--store", &s(&store), "--add", &s(&map)]);
+        let report = run_json(
+            &domain,
+            &[
                 "map",
                 "refresh",
                 "--store",
@@ -381,15 +353,8 @@ fn a_device_sending_another_place_is_flagged_and_moves_nothing() {
                 "--observations",
                 &s(&kept),
                 "--json",
-            ])
-            .output()
-            .expect("evsbox runs");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+            ],
         );
-        let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
         (store, report)
     };
     let (honest_store, honest_report) = refresh("honest", &honest);

@@ -294,23 +294,6 @@ pub fn list_dir(dir: &Path) -> Result<DirectoryList, ObservationFileError> {
     Ok((good, bad))
 }
 
-/// The observations of a directory, each with its file, and the files that could not be read.
-pub type DirectoryRead = (Vec<(PathBuf, StoredObservation)>, Vec<ObservationFileError>);
-
-/// Every observation under `dir` (its `.evsobs` files, sorted by name), with the files that
-/// could not be read and why: a damaged file is reported and skipped, never fatal.
-pub fn read_dir(dir: &Path) -> Result<DirectoryRead, ObservationFileError> {
-    let (listed, mut bad) = list_dir(dir)?;
-    let mut good = Vec::new();
-    for (path, _) in listed {
-        match read(&path) {
-            Ok(o) => good.push((path, o)),
-            Err(e) => bad.push(e),
-        }
-    }
-    Ok((good, bad))
-}
-
 /// Why a kept observation could not be stored.
 #[derive(Debug, thiserror::Error)]
 #[error("observation store {dir}: {source}")]
@@ -420,7 +403,7 @@ mod tests {
             .contains("newer"));
         // A damaged file in a directory is reported and the others are read.
         std::fs::write(dir.path().join("bad.evsobs"), b"EVSOBS\r\n....").unwrap();
-        let (good, bad) = read_dir(dir.path()).unwrap();
+        let (good, bad) = list_dir(dir.path()).unwrap();
         assert_eq!((good.len(), bad.len()), (1, 1));
     }
 }

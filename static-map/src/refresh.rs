@@ -346,8 +346,9 @@ fn associate(
     let grid = KeypointGrid::new(camera, &observation.keypoints, settings.associate_radius_px);
     let kind = observation.descriptors.kind;
     let (w, h) = (camera.width as f64, camera.height as f64);
-    let mut looks = Vec::new();
-    // One point per keypoint: the nearest projection claims it.
+    let mut looks: Vec<(usize, Look)> = Vec::new();
+    // One point per keypoint: the nearest projection claims it (keypoint → its distance
+    // and the index of the claiming look).
     let mut claimed: HashMap<usize, (f64, usize)> = HashMap::new();
     for (i, p) in map.points.iter().enumerate() {
         let world = Point3::from(p.xyz);
@@ -379,10 +380,9 @@ fn associate(
                 if claimed.get(&k).is_some_and(|&(other, _)| other <= d) {
                     Look::Missed
                 } else {
-                    if let Some((_, loser)) = claimed.insert(k, (d, i)) {
-                        if let Some(entry) = looks.iter_mut().find(|(j, _)| *j == loser) {
-                            entry.1 = Look::Missed;
-                        }
+                    // The point that held the keypoint loses it (its look is `looks[at]`).
+                    if let Some((_, at)) = claimed.insert(k, (d, looks.len())) {
+                        looks[at].1 = Look::Missed;
                     }
                     let stored = map.descriptor_under(observation.condition, i);
                     let here = observation.descriptors.get(k);

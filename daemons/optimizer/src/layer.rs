@@ -153,13 +153,7 @@ impl LayerPoints {
 
     /// The points `picked` (indices into this layer), in that order, with their appearances.
     pub fn subset(&self, picked: &[u32]) -> Self {
-        let take = |set: &Descriptors| {
-            let mut out = Descriptors::empty(set.kind);
-            for &i in picked {
-                out.push(set.get(i as usize));
-            }
-            out
-        };
+        let take = |set: &Descriptors| crate::retrieval::subset(set, picked);
         Self {
             positions: picked.iter().map(|&i| self.positions[i as usize]).collect(),
             covariances: picked

@@ -96,14 +96,24 @@ fn match_descriptors(
     query: &Descriptors,
     train: &Descriptors,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
+    Ok(matched(query, train)?
+        .iter()
+        .map(|m| (m.query, m.train))
+        .collect())
+}
+
+/// The matcher of the descriptors' kind over `query` and `train` (none when either is empty).
+fn matched(
+    query: &Descriptors,
+    train: &Descriptors,
+) -> Result<Vec<evsbox_vision::features::Match>, MatchError> {
     if train.is_empty() || query.is_empty() {
         return Ok(Vec::new());
     }
-    let found = match query.kind {
-        DescriptorKind::Orb => HammingMatcher::default().match_sets(query, train)?,
-        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, train)?,
-    };
-    Ok(found.iter().map(|m| (m.query, m.train)).collect())
+    match query.kind {
+        DescriptorKind::Orb => HammingMatcher::default().match_sets(query, train),
+        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, train),
+    }
 }
 
 /// The points of `layer` a query is matched against: all of them (None), or for a layer with a
@@ -154,41 +164,20 @@ fn matches_among(
     layer: &LayerPoints,
     picked: Option<&[u32]>,
 ) -> Result<Vec<(u32, u32)>, MatchError> {
-    if layer.appearances.is_empty() {
-        let Some(points) = picked else {
-            return match_descriptors(&features.descriptors, &layer.descriptors);
-        };
-        let train = subset(&layer.descriptors, points);
-        return Ok(match_descriptors(&features.descriptors, &train)?
-            .into_iter()
-            .map(|(q, t)| (q, points[t as usize]))
-            .collect());
-    }
-    // A lifelong map: each appearance set is matched on its own, so that the ratio test
-    // compares different points and never a point's day descriptor with its night one; a
-    // query feature that matches under several keeps its closest point.
-    let part;
-    let (searched, index): (&LayerPoints, Box<dyn Fn(u32) -> u32>) = match picked {
-        None => (layer, Box::new(|t| t)),
-        Some(points) => {
-            part = layer.subset(points);
-            (&part, Box::new(move |t| points[t as usize]))
-        }
-    };
+    // Each descriptor set (the built one, then a lifelong map's appearances) is matched on
+    // its own, so that the ratio test compares different points and never a point's day
+    // look with its night one; a query feature matched under several keeps its closest point.
     let mut best: Vec<Option<(f32, u32)>> = vec![None; features.descriptors.len()];
-    for set in searched.descriptor_sets() {
-        if set.is_empty() || features.descriptors.is_empty() {
-            continue;
-        }
-        let found = match set.kind {
-            DescriptorKind::Orb => {
-                HammingMatcher::default().match_sets(&features.descriptors, set)?
-            }
-            DescriptorKind::XFeat => {
-                CosineMatcher::default().match_sets(&features.descriptors, set)?
+    for set in layer.descriptor_sets() {
+        let part;
+        let train = match picked {
+            None => set,
+            Some(points) => {
+                part = subset(set, points);
+                &part
             }
         };
-        for m in found {
+        for m in matched(&features.descriptors, train)? {
             let slot = &mut best[m.query as usize];
             if slot.is_none_or(|(d, _)| m.distance < d) {
                 *slot = Some((m.distance, m.train));
@@ -198,7 +187,9 @@ fn matches_among(
     Ok(best
         .iter()
         .enumerate()
-        .filter_map(|(q, b)| b.map(|(_, t)| (q as u32, index(t))))
+        .filter_map(|(q, b)| {
+            b.map(|(_, t)| (q as u32, picked.map_or(t, |points| points[t as usize])))
+        })
         .collect())
 }
 
