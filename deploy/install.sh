@@ -14,6 +14,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO="$(pwd)"
 DAEMONS=(capture preprocess tracker depth mapserver optimizer gateway)
+# Installed, not enabled: only a venue of several boxes runs the bridge (issue #25).
+OPTIONAL=(bridge)
+UNITS=("${DAEMONS[@]}" "${OPTIONAL[@]}")
 
 FROM="$REPO/target/release"
 BINDIR=/usr/local/bin
@@ -42,7 +45,7 @@ if [ -z "$DESTDIR" ] && [ "$(id -u)" -ne 0 ]; then
   die "run as root (sudo $0), or stage with --destdir DIR"
 fi
 
-for name in evsbox "${DAEMONS[@]/#/evsbox-}"; do
+for name in evsbox "${UNITS[@]/#/evsbox-}"; do
   [ -x "$FROM/$name" ] || die "$FROM/$name not found: build with \`cargo build --release --workspace --bins\` (or pass --from)"
 done
 
@@ -65,6 +68,7 @@ role_of() {
     mapserver) echo "static and dynamic map" ;;
     optimizer) echo "phone localization" ;;
     gateway) echo "phone API on the LAN" ;;
+    bridge) echo "the venue's other boxes over Zenoh" ;;
   esac
 }
 extra_of() {
@@ -81,13 +85,16 @@ extra_of() {
       "# the kernel reclaims, then kills: systemd restarts the gateway, the box stays up." \
       "LimitNOFILE=4096" \
       "MemoryMax=512M" ;;
+    bridge) printf '%s\n' \
+      "# Zenoh over TCP/UDP to the other boxes, multicast scouting on the LAN." \
+      "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK" ;;
     *) printf '%s\n' "RestrictAddressFamilies=AF_UNIX" ;;
   esac
 }
 
 if [ "$BINARIES" -eq 1 ]; then
   say "binaries from $FROM into $DESTDIR$BINDIR"
-  for name in evsbox "${DAEMONS[@]/#/evsbox-}"; do
+  for name in evsbox "${UNITS[@]/#/evsbox-}"; do
     put 0755 "$FROM/$name" "$BINDIR/$name"
   done
 fi
@@ -95,7 +102,7 @@ fi
 say "systemd units into $DESTDIR$SYSTEMD_DIR"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
-for daemon in "${DAEMONS[@]}"; do
+for daemon in "${UNITS[@]}"; do
   extra="$work/extra-$daemon"
   extra_of "$daemon" > "$extra"
   awk -v daemon="$daemon" -v role="$(role_of "$daemon")" -v bindir="$BINDIR" -v extra="$extra" '
@@ -169,3 +176,4 @@ if [ "$START" -eq 1 ]; then
   systemctl start evsbox.target
 fi
 say "done: systemctl status 'evsbox-*'; sudo -u evsbox $BINDIR/evsbox status"
+say "several boxes in one venue: set [bridge] venue and box, then systemctl enable --now evsbox-bridge"

@@ -439,6 +439,27 @@ impl OptimizerClient {
     }
 }
 
+/// The dozen dynamic features the depth stage would place on a person of track `track_id`
+/// standing at floor position (`x`, `y`): spread over the body, their median at (`x`, `y`).
+pub fn walker_features(
+    track_id: u64,
+    x: f64,
+    y: f64,
+) -> impl Iterator<Item = evsbox_schemas::depth_to_mapserver::DynamicFeature> {
+    (0..12).map(move |j| {
+        let (dx, dy) = ((j % 3) as f64 * 0.1 - 0.1, (j / 3) as f64 * 0.05 - 0.075);
+        evsbox_schemas::depth_to_mapserver::DynamicFeature {
+            track_id,
+            position: [x + dx, y + dy, 0.3 + 0.1 * j as f64],
+            covariance: [0.01, 0.0, 0.0, 0.01, 0.0, 0.04],
+            pixel: [100.0, 100.0],
+            descriptor_len: 32,
+            descriptor_kind: 1,
+            ..Default::default()
+        }
+    })
+}
+
 /// Publishes, as the depth stage would, `frames` frames (30 Hz, from frame `first`) of people
 /// walking:
 /// `people(t_s)` gives each one's track id and floor position, and each gets a dozen dynamic
@@ -462,18 +483,7 @@ pub fn publish_walkers(
         let mut features = Vec::new();
         let walking = people(t);
         for &(track_id, x, y) in &walking {
-            for j in 0..12 {
-                let (dx, dy) = ((j % 3) as f64 * 0.1 - 0.1, (j / 3) as f64 * 0.05 - 0.075);
-                features.push(DynamicFeature {
-                    track_id,
-                    position: [x + dx, y + dy, 0.3 + 0.1 * j as f64],
-                    covariance: [0.01, 0.0, 0.0, 0.01, 0.0, 0.04],
-                    pixel: [100.0, 100.0],
-                    descriptor_len: 32,
-                    descriptor_kind: 1,
-                    ..DynamicFeature::default()
-                });
-            }
+            features.extend(walker_features(track_id, x, y));
         }
         floors += walking.len();
         let mut header = DynamicFeaturesHeader::zeroed();

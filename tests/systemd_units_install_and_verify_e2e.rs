@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use evsbox_e2e::{bin, text};
-use evsbox_schemas::services::DAEMONS;
+use evsbox_schemas::services::{DAEMONS, OPTIONAL_DAEMONS};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -41,7 +41,9 @@ fn every_unit_is_staged_and_verifies_without_a_warning() {
     let bindir = stage(dir.path());
     let units_dir = dir.path().join("etc/systemd/system");
     let mut units = vec![units_dir.join("evsbox.target")];
-    for daemon in DAEMONS {
+    // The bridge too: installed beside the others, enabled only where a venue has several
+    // boxes.
+    for daemon in DAEMONS.iter().chain(&OPTIONAL_DAEMONS) {
         let unit = units_dir.join(format!("evsbox-{daemon}.service"));
         let body =
             std::fs::read_to_string(&unit).unwrap_or_else(|e| panic!("{}: {e}", unit.display()));
@@ -67,7 +69,7 @@ fn every_unit_is_staged_and_verifies_without_a_warning() {
             );
         }
         // The one daemon on the LAN has its descriptors and memory bounded.
-        if daemon == "gateway" {
+        if *daemon == "gateway" {
             for line in ["LimitNOFILE=4096", "MemoryMax=512M"] {
                 assert!(body.lines().any(|l| l == line), "gateway: no line `{line}`");
             }

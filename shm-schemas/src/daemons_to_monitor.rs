@@ -14,7 +14,7 @@ pub const HEARTBEAT_PERIOD_MS: u64 = 250;
 /// A heartbeat older than this marks the daemon dead (well inside the 2 s promise).
 pub const HEARTBEAT_DEAD_AFTER_MS: u64 = 1200;
 /// Most named metrics one heartbeat carries.
-pub const MAX_METRICS: usize = 16;
+pub const MAX_METRICS: usize = 24;
 
 /// Life-cycle state of a daemon.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

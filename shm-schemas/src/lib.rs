@@ -19,6 +19,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod bridge_to_mapserver;
 pub mod capture_to_preprocess;
 pub mod daemons_to_monitor;
 pub mod depth_to_mapserver;
@@ -35,6 +36,7 @@ pub use iceoryx2::prelude::ZeroCopySend;
 
 /// The imports that a daemon needs to speak every schema.
 pub mod prelude {
+    pub use crate::bridge_to_mapserver::*;
     pub use crate::capture_to_preprocess::*;
     pub use crate::daemons_to_monitor::*;
     pub use crate::depth_to_mapserver::*;

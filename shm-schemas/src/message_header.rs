@@ -34,6 +34,8 @@ pub enum MessageKind {
     MapVersionChanged = 11,
     /// [`crate::optimizer_to_mapserver::TrackFloorsHeader`]
     TrackFloors = 12,
+    /// [`crate::bridge_to_mapserver::RemoteFeaturesHeader`]
+    RemoteFeatures = 13,
 }
 
 /// First field of every message.
@@ -189,4 +191,5 @@ impl_message! {
     crate::gateway_to_optimizer::LocalizeRequestHeader => LocalizeRequest,
     crate::gateway_to_optimizer::LocalizeReply => LocalizeReply,
     crate::daemons_to_monitor::Heartbeat => Heartbeat,
+    crate::bridge_to_mapserver::RemoteFeaturesHeader => RemoteFeatures,
 }

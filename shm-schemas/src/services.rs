@@ -5,6 +5,7 @@
 //! before they start (iceoryx2 reserves the worst case; a too-small /dev/shm kills the
 //! publisher with SIGBUS instead of returning an error).
 
+use crate::bridge_to_mapserver::RemoteFeaturesHeader;
 use crate::capture_to_preprocess::{EventChunkHeader, PackedEvent, RgbFrameHeader};
 use crate::daemons_to_monitor::Heartbeat;
 use crate::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
@@ -187,8 +188,25 @@ pub const DYNAMIC_FEATURES: PubSubSpec = PubSubSpec {
     element_bytes: size_of::<DynamicFeature>(),
     max_elements: MAX_DYNAMIC_FEATURES_PER_FRAME,
     max_publishers: 2,
-    max_subscribers: 3,
+    // The mapserver, the bridge (issue #25) and a spare for a restarting one.
+    max_subscribers: 4,
     subscriber_buffer: 8,
+    subscriber_borrowed: 2,
+    history: 0,
+    publisher_loans: 2,
+    safe_overflow: true,
+};
+
+/// Dynamic features of the venue's other boxes, from the bridge (issue #25).
+pub const REMOTE_FEATURES: PubSubSpec = PubSubSpec {
+    name: "evsbox/bridge/remote-features",
+    header_bytes: size_of::<RemoteFeaturesHeader>(),
+    element_bytes: size_of::<DynamicFeature>(),
+    max_elements: MAX_DYNAMIC_FEATURES_PER_FRAME,
+    max_publishers: 2,
+    max_subscribers: 2,
+    // Several boxes' frames arrive together: 32 frames is a second of three boxes.
+    subscriber_buffer: 32,
     subscriber_borrowed: 2,
     history: 0,
     publisher_loans: 2,
@@ -278,8 +296,12 @@ pub const DAEMONS: [&str; 7] = [
     "gateway",
 ];
 
+/// Daemons a box runs only where its configuration asks for them: the bridge, in a venue of
+/// several boxes (issue #25). `evsbox status` lists them once they report.
+pub const OPTIONAL_DAEMONS: [&str; 1] = ["bridge"];
+
 /// All publish-subscribe services.
-pub const ALL_PUB_SUB: [PubSubSpec; 8] = [
+pub const ALL_PUB_SUB: [PubSubSpec; 9] = [
     EVENTS,
     RGB_FRAMES,
     FRAME_PAIRS,
@@ -288,6 +310,7 @@ pub const ALL_PUB_SUB: [PubSubSpec; 8] = [
     MAP_VERSION,
     TRACK_FLOORS,
     HEARTBEATS,
+    REMOTE_FEATURES,
 ];
 
 /// Name of the event (wake-up) service that accompanies a publish-subscribe service.

@@ -13,9 +13,12 @@ pub use evsbox_static_map as static_map;
 use std::path::{Path, PathBuf};
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
+use evsbox_schemas::bridge_to_mapserver::{venue_track_id, RemoteFeaturesHeader};
 use evsbox_schemas::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
 use evsbox_schemas::fixed_str::FixedStr;
-use evsbox_schemas::optimizer_to_mapserver::{MapPoint, MapSnapshotDescriptor, MapSnapshotRequest};
+use evsbox_schemas::optimizer_to_mapserver::{
+    MapPoint, MapSnapshotDescriptor, MapSnapshotRequest, TrackFloor,
+};
 use serde::Deserialize;
 
 use dynamic_map::{DynamicMap, DynamicMapConfig};
@@ -66,6 +69,9 @@ pub struct MapServerConfig {
     pub downweight_radius_m: f64,
     /// See [`DynamicMapConfig`].
     pub downweight_factor: f32,
+    /// Most other boxes of the venue whose layers are kept (issue #25); each gets a quarter
+    /// of this box's memory bounds.
+    pub max_remote_boxes: usize,
 }
 
 impl MapServerConfig {
@@ -104,6 +110,13 @@ impl Validate for MapServerConfig {
                 "mapserver.shared_dir",
                 "\"\"",
                 "a directory on a shared-memory file system (/dev/shm)",
+            ));
+        }
+        if self.max_remote_boxes > u16::MAX as usize - 1 {
+            return Err(invalid(
+                "mapserver.max_remote_boxes",
+                self.max_remote_boxes,
+                "0–65534",
             ));
         }
         self.dynamic()
@@ -204,12 +217,65 @@ pub enum StorePoll {
     StoreError(String),
 }
 
+/// Another box's layers, as its bridge hands them on (issue #25).
+struct RemoteBox {
+    /// Its venue slot: its tracks reach the optimizer as `venue_track_id(slot, id)`.
+    slot: u16,
+    layers: DynamicMap,
+    /// This box's wall clock when its bridge was last heard, ns.
+    last_heard_ns: u64,
+    /// Its wall clock minus ours, as its bridge measured, µs.
+    clock_offset_us: i64,
+    /// Its newest observation time, on this box's clock.
+    latest_t_us: u64,
+    /// Frames taken from it.
+    frames_in: u64,
+    /// Whether it went silent (its layers were dropped) and has not been heard since.
+    silent: bool,
+}
+
+/// What one other box of the venue looks like from here, for the heartbeat and status.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RemoteBoxStatus {
+    /// Its name.
+    pub name: String,
+    /// Its venue slot.
+    pub slot: u16,
+    /// Seconds since its bridge was heard.
+    pub age_s: f64,
+    /// Silent for longer than `short_term_s`: its layers were dropped.
+    pub silent: bool,
+    /// Dynamic plus scene-update points held for it.
+    pub points: usize,
+    /// Its clock's offset from ours, ms.
+    pub clock_offset_ms: f64,
+    /// Frames taken from it.
+    pub frames_in: u64,
+}
+
+/// Why another box's message was not taken.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RemoteRefused {
+    /// The message names no valid box.
+    #[error("remote features without a valid source box ({0:?})")]
+    NoSource(String),
+    /// More boxes than `max_remote_boxes`.
+    #[error("box {0}: already {1} other boxes kept (mapserver.max_remote_boxes)")]
+    TooManyBoxes(String, usize),
+}
+
 /// The map server's state: static map, dynamic layers and the latest box time seen.
 pub struct MapServer {
     static_map: Option<SharedStaticMap>,
     dynamic: DynamicMap,
     latest_t_us: u64,
     scratch: Vec<MapPoint>,
+    /// The venue's other boxes, by name (issue #25).
+    remote: std::collections::BTreeMap<String, RemoteBox>,
+    remote_config: DynamicMapConfig,
+    max_remote_boxes: usize,
+    silent_after_ns: u64,
+    remote_scratch: Vec<MapPoint>,
     state_file: Option<PathBuf>,
     /// A store version that did not load (not tried again until the store changes).
     refused_version: Option<u64>,
@@ -226,11 +292,19 @@ impl MapServer {
             .state_dir
             .as_ref()
             .map(|dir| dir.join("dynamic_layers.bin"));
+        let mut remote_config = config.dynamic();
+        remote_config.max_dynamic_features = (remote_config.max_dynamic_features / 4).max(1);
+        remote_config.max_scene_update_points = (remote_config.max_scene_update_points / 4).max(1);
         Self {
             static_map,
             dynamic: DynamicMap::new(config.dynamic(), positions),
             latest_t_us: 0,
             scratch: Vec::new(),
+            remote: Default::default(),
+            remote_config,
+            max_remote_boxes: config.max_remote_boxes,
+            silent_after_ns: (config.short_term_s * 1e9) as u64,
+            remote_scratch: Vec::new(),
             state_file,
             refused_version: None,
         }
@@ -324,7 +398,8 @@ impl MapServer {
 
     /// Layer sizes and memory for the heartbeat.
     pub fn layers(&self) -> (dynamic_map::LayerCounts, usize) {
-        (self.dynamic.counts(), self.dynamic.memory_bytes())
+        let remote: usize = self.remote.values().map(|r| r.layers.memory_bytes()).sum();
+        (self.dynamic.counts(), self.dynamic.memory_bytes() + remote)
     }
 
     /// A frame of dynamic features from the depth stage.
@@ -333,17 +408,135 @@ impl MapServer {
         self.dynamic.insert(header.t_us, features);
     }
 
-    /// Expires short-term features relative to the newest box time seen.
-    pub fn expire(&mut self) {
+    /// Expires short-term features relative to the newest box time seen, and drops the
+    /// layers of every other box not heard for `short_term_s` at `now_ns` (wall clock): what
+    /// a silent box saw can no longer be told from what is gone.
+    pub fn expire(&mut self, now_ns: u64) {
         self.dynamic.expire(self.latest_t_us);
+        let local = self.latest_t_us;
+        for remote in self.remote.values_mut() {
+            if now_ns.saturating_sub(remote.last_heard_ns) > self.silent_after_ns {
+                if !remote.silent {
+                    tracing::warn!(
+                        slot = remote.slot,
+                        "a box of the venue went silent: its layers are dropped"
+                    );
+                    remote.layers = DynamicMap::new(self.remote_config.clone(), Vec::new());
+                    remote.silent = true;
+                }
+            } else {
+                remote.layers.expire(remote.latest_t_us.max(local));
+            }
+        }
+    }
+
+    /// A message of another box's bridge at `now_ns` (wall clock): its features join that
+    /// box's layers (track ids in its venue slot), a keep-alive only says it is heard.
+    /// Returns the floor positions of its tracks in the frame (for the holder association).
+    pub fn on_remote(
+        &mut self,
+        header: &RemoteFeaturesHeader,
+        features: &[DynamicFeature],
+        now_ns: u64,
+    ) -> Result<Vec<TrackFloor>, RemoteRefused> {
+        let name = header.source_box.as_str();
+        let valid = !name.is_empty()
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+        if !valid {
+            return Err(RemoteRefused::NoSource(name.to_string()));
+        }
+        if !self.remote.contains_key(name) {
+            if self.remote.len() >= self.max_remote_boxes {
+                return Err(RemoteRefused::TooManyBoxes(
+                    name.to_string(),
+                    self.max_remote_boxes,
+                ));
+            }
+            let slot = self.remote.len() as u16 + 1;
+            tracing::info!(r#box = name, slot, "a box of the venue is heard");
+            self.remote.insert(
+                name.to_string(),
+                RemoteBox {
+                    slot,
+                    layers: DynamicMap::new(self.remote_config.clone(), Vec::new()),
+                    last_heard_ns: now_ns,
+                    clock_offset_us: 0,
+                    latest_t_us: 0,
+                    frames_in: 0,
+                    silent: false,
+                },
+            );
+        }
+        let remote = self.remote.get_mut(name).expect("inserted above");
+        if remote.silent {
+            tracing::info!(
+                r#box = name,
+                slot = remote.slot,
+                "a silent box of the venue is heard again"
+            );
+            remote.silent = false;
+        }
+        remote.last_heard_ns = now_ns;
+        remote.clock_offset_us = header.clock_offset_us;
+        let n = (header.count as usize).min(features.len());
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let slot = remote.slot;
+        let named: Vec<DynamicFeature> = features[..n]
+            .iter()
+            .map(|f| DynamicFeature {
+                track_id: venue_track_id(slot, f.track_id),
+                ..*f
+            })
+            .collect();
+        remote.latest_t_us = remote.latest_t_us.max(header.t_us);
+        remote.frames_in += 1;
+        remote.layers.insert(header.t_us, &named);
+        Ok(dynamic_map::track_floors(&named))
+    }
+
+    /// The venue's other boxes as seen from here at `now_ns`, by slot.
+    pub fn remote_boxes(&self, now_ns: u64) -> Vec<RemoteBoxStatus> {
+        let mut out: Vec<RemoteBoxStatus> = self
+            .remote
+            .iter()
+            .map(|(name, r)| {
+                let counts = r.layers.counts();
+                RemoteBoxStatus {
+                    name: name.clone(),
+                    slot: r.slot,
+                    age_s: now_ns.saturating_sub(r.last_heard_ns) as f64 / 1e9,
+                    silent: r.silent,
+                    points: counts.dynamic + counts.scene_update,
+                    clock_offset_ms: r.clock_offset_us as f64 / 1e3,
+                    frames_in: r.frames_in,
+                }
+            })
+            .collect();
+        out.sort_by_key(|r| r.slot);
+        out
     }
 
     /// The reply to `request` and the points of its slice.
     pub fn answer(&mut self, request: &MapSnapshotRequest) -> (MapSnapshotDescriptor, &[MapPoint]) {
         let max = (request.max_points as usize).min(evsbox_schemas::services::MAX_SNAPSHOT_POINTS);
-        let truncated = self
-            .dynamic
-            .snapshot(request.t_us, request.layers, max, &mut self.scratch);
+        let mut truncated =
+            self.dynamic
+                .snapshot(request.t_us, request.layers, max, &mut self.scratch);
+        // Every other box's layers after this box's own: a cut keeps our own first.
+        for remote in self.remote.values().filter(|r| !r.silent) {
+            let room = max - self.scratch.len();
+            truncated |= remote.layers.snapshot(
+                request.t_us,
+                request.layers,
+                room,
+                &mut self.remote_scratch,
+            );
+            self.scratch.extend_from_slice(&self.remote_scratch);
+        }
         let mut reply = MapSnapshotDescriptor::zeroed();
         reply.query_id = request.query_id;
         reply.t_us = request.t_us;
@@ -498,6 +691,85 @@ mod tests {
             .unwrap();
         assert!(e.to_string().contains("checksum"), "{e}");
         assert!(MappedMap::open(&path, true).is_ok());
+    }
+
+    /// Issue #25: another box's features are served beside ours with its tracks in its venue
+    /// slot, dropped when its bridge goes silent (ours stay), and taken again when it is
+    /// heard again, in the same slot.
+    #[test]
+    fn other_boxes_layers_are_kept_apart_and_dropped_when_silent() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = config(dir.path());
+        c.max_remote_boxes = 1;
+        let mut server = MapServer::new(&c, None);
+        let mut own = DynamicFeaturesHeader::zeroed();
+        own.t_us = 1_000_000;
+        let mut f: DynamicFeature = unsafe { core::mem::zeroed() };
+        f.track_id = 3;
+        f.position = [1.0, 2.0, 1.5];
+        server.on_features(&own, &[f]);
+        let mut theirs = RemoteFeaturesHeader::zeroed();
+        theirs.source_box = FixedStr::new("box3");
+        theirs.t_us = 1_000_000;
+        theirs.count = 2;
+        theirs.clock_offset_us = -1_500;
+        let now = 1_700_000_000_000_000_000u64;
+        let floors = server.on_remote(&theirs, &[f, f], now).unwrap();
+        assert_eq!(floors.len(), 1);
+        assert_eq!(floors[0].track_id, venue_track_id(1, 3));
+        let tracks = |server: &mut MapServer| {
+            let mut ids: Vec<u64> = server
+                .answer(&request(1_100_000))
+                .1
+                .iter()
+                .map(|p| p.track_id)
+                .collect();
+            ids.sort();
+            ids
+        };
+        assert_eq!(
+            tracks(&mut server),
+            vec![3, venue_track_id(1, 3), venue_track_id(1, 3)]
+        );
+        let status = &server.remote_boxes(now)[0];
+        assert_eq!(
+            (
+                status.name.as_str(),
+                status.slot,
+                status.points,
+                status.silent
+            ),
+            ("box3", 1, 2, false)
+        );
+        assert_eq!(status.clock_offset_ms, -1.5);
+        // Not heard for longer than short_term_s (2 s): its layers go, ours stay.
+        server.expire(now + 2_100_000_000);
+        assert!(server.remote_boxes(now + 2_100_000_000)[0].silent);
+        assert_eq!(tracks(&mut server), vec![3]);
+        // A keep-alive: heard again, same slot, nothing to serve until it sends a frame.
+        let mut alive = RemoteFeaturesHeader::zeroed();
+        alive.source_box = FixedStr::new("box3");
+        assert!(server
+            .on_remote(&alive, &[], now + 3_000_000_000)
+            .unwrap()
+            .is_empty());
+        assert!(!server.remote_boxes(now + 3_000_000_000)[0].silent);
+        server
+            .on_remote(&theirs, &[f], now + 3_000_000_000)
+            .unwrap();
+        assert_eq!(tracks(&mut server), vec![3, venue_track_id(1, 3)]);
+        // A second box beyond max_remote_boxes, and a message naming none, are refused.
+        let mut other = theirs;
+        other.source_box = FixedStr::new("box4");
+        assert_eq!(
+            server.on_remote(&other, &[f], now).unwrap_err(),
+            RemoteRefused::TooManyBoxes("box4".into(), 1)
+        );
+        other.source_box = FixedStr::new("");
+        assert!(matches!(
+            server.on_remote(&other, &[f], now),
+            Err(RemoteRefused::NoSource(_))
+        ));
     }
 
     #[test]

@@ -10,10 +10,34 @@ use evsbox_mapserver::{
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
 use evsbox_runtime::rpc;
+use evsbox_schemas::message_header::wall_clock_ns;
 use evsbox_schemas::prelude::*;
 
 /// Expiry of short-term features and the heartbeat figures, every 200 ms.
 const HOUSEKEEPING: Duration = Duration::from_millis(200);
+
+/// Tracks of one frame: (frame id, time, where each track stands).
+type FrameFloors = (u64, u64, Vec<TrackFloor>);
+
+/// Publishes where the tracked people stand, for the optimizer's holder association, and
+/// counts them under `counter`.
+fn publish_floors(
+    out: &mut Outbox<TrackFloor, TrackFloorsHeader>,
+    floors: Vec<FrameFloors>,
+    counter: &'static str,
+    health: &mut Health,
+) {
+    for (frame_id, t_us, tracks) in floors {
+        let mut header = TrackFloorsHeader::zeroed();
+        header.frame_id = frame_id;
+        header.t_us = t_us;
+        header.count = tracks.len() as u32;
+        match out.send_copy(header, &tracks) {
+            Ok(()) => health.add(counter, tracks.len() as u64),
+            Err(e) => health.error(e),
+        }
+    }
+}
 
 fn main() -> anyhow::Result<()> {
     let mut daemon = match Daemon::start(
@@ -97,6 +121,9 @@ fn main() -> anyhow::Result<()> {
     }
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
         Inbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features subscriber")?;
+    // The venue's other boxes, from the bridge (issue #25); quiet where no bridge runs.
+    let remote: Inbox<DynamicFeature, RemoteFeaturesHeader> =
+        Inbox::open(&daemon.node, &REMOTE_FEATURES).context("remote features subscriber")?;
     let mut versions = FixedOutbox::<MapVersionChanged>::open(&daemon.node, &MAP_VERSION)
         .context("map version")?;
     // Where the tracked people stand, for the optimizer's holder association (issue #22).
@@ -126,9 +153,36 @@ fn main() -> anyhow::Result<()> {
         persist_every,
         Duration::from_secs_f64(config.store_poll_s),
     ];
-    let stop =
-        daemon.run_with_timers(&[features.listener(), &wakeup], &timers, |health, event| {
+    let stop = daemon.run_with_timers(
+        &[features.listener(), &wakeup, remote.listener()],
+        &timers,
+        |health, event| {
             match event {
+                LoopEvent::Input(2) => {
+                    let now = wall_clock_ns();
+                    let mut floors = Vec::new();
+                    let mut refused = Vec::new();
+                    let mut rejected = Vec::new();
+                    let drained = remote.drain(
+                        |header, slice| match server.on_remote(header, slice, now) {
+                            Ok(tracks) if !tracks.is_empty() => {
+                                floors.push((header.frame_id, header.t_us, tracks))
+                            }
+                            Ok(_) => {}
+                            Err(e) => refused.push(e.to_string()),
+                        },
+                        |e| rejected.push(e.to_string()),
+                    );
+                    for e in refused.into_iter().chain(rejected) {
+                        health.add("remote_refused", 1);
+                        health.error(e);
+                    }
+                    publish_floors(&mut floors_out, floors, "remote_track_floors_out", health);
+                    match drained {
+                        Ok(n) => health.add_with_rate("remote_msgs_in", n as u64),
+                        Err(e) => health.error(e),
+                    }
+                }
                 LoopEvent::Input(0) => {
                     let mut floors = Vec::new();
                     let drained = features.drain(
@@ -142,16 +196,7 @@ fn main() -> anyhow::Result<()> {
                         },
                         |e| health.error(e),
                     );
-                    for (frame_id, t_us, tracks) in floors {
-                        let mut header = TrackFloorsHeader::zeroed();
-                        header.frame_id = frame_id;
-                        header.t_us = t_us;
-                        header.count = tracks.len() as u32;
-                        match floors_out.send_copy(header, &tracks) {
-                            Ok(()) => health.add("track_floors_out", tracks.len() as u64),
-                            Err(e) => health.error(e),
-                        }
-                    }
+                    publish_floors(&mut floors_out, floors, "track_floors_out", health);
                     match drained {
                         Ok(n) => health.add_with_rate("feature_msgs_in", n as u64),
                         Err(e) => health.error(e),
@@ -194,7 +239,19 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
                 LoopEvent::Timer(0) => {
-                    server.expire();
+                    let now = wall_clock_ns();
+                    server.expire(now);
+                    let boxes = server.remote_boxes(now);
+                    health.set_counter(
+                        "remote_boxes",
+                        boxes.iter().filter(|b| !b.silent).count() as u64,
+                    );
+                    health.set_counter(
+                        "remote_silent",
+                        boxes.iter().filter(|b| b.silent).count() as u64,
+                    );
+                    health
+                        .set_counter("remote_points", boxes.iter().map(|b| b.points as u64).sum());
                     let (counts, memory) = server.layers();
                     health.set_counter("static_points", server.static_points() as u64);
                     health.set_counter("dynamic_points", counts.dynamic as u64);
@@ -244,7 +301,8 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             }
-        })?;
+        },
+    )?;
     if let Err(e) = server.persist() {
         tracing::error!(error = %e, "saving the dynamic layers at stop");
     }

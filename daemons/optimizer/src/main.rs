@@ -97,7 +97,25 @@ fn main() -> anyhow::Result<()> {
         key: None,
         layer: None,
     };
-    let stop = daemon.run(&[&wakeup], |health, _event| {
+    // Where people walked is taken as it comes, not only when a query arrives: the
+    // subscriber's queue holds 320 messages, and a venue of several boxes sends one per box
+    // and frame, which would overwrite the start of an 8 s phone path before the query.
+    let drain_floors = |history: &mut TrackFloorHistory, health: &mut Health| {
+        if let Err(e) = track_floors.drain(
+            |floors, slice| {
+                let n = (floors.count as usize).min(slice.len());
+                history.push(floors.t_us, &slice[..n]);
+            },
+            |e| health.error(e),
+        ) {
+            health.error(e);
+        }
+    };
+    let stop = daemon.run(&[&wakeup, track_floors.listener()], |health, event| {
+        drain_floors(&mut floor_history, health);
+        if let LoopEvent::Input(1) = event {
+            return;
+        }
         let _ = wakeup.try_wait(|_| {});
         loop {
             let request = match server.receive() {
@@ -175,15 +193,7 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     &mut *chosen.extractor
                 };
-            if let Err(e) = track_floors.drain(
-                |floors, slice| {
-                    let n = (floors.count as usize).min(slice.len());
-                    floor_history.push(floors.t_us, &slice[..n]);
-                },
-                |e| health.error(e),
-            ) {
-                health.error(e);
-            }
+            drain_floors(&mut floor_history, health);
             // Which tracked person holds the phone: the answer may use their track.
             let holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
             match holder.status {

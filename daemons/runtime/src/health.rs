@@ -340,10 +340,11 @@ mod tests {
     #[test]
     fn too_many_metrics_are_truncated_not_fatal() {
         let mut health = Health::new("unit");
-        const NAMES: [&str; 20] = [
+        const NAMES: [&str; 26] = [
             "a", "b", "c", "d", "e", "f", "g", "h", "i", "j", "k", "l", "m", "n", "o", "p", "q",
-            "r", "s", "t",
+            "r", "s", "t", "u", "v", "w", "x", "y", "z",
         ];
+        assert!(NAMES.len() > MAX_METRICS);
         for name in NAMES {
             health.add(name, 1);
         }

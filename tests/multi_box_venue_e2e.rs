@@ -1,0 +1,242 @@
+//! Promise (issue #25): three boxes of one venue, each with its own mapserver, optimizer and
+//! bridge in its own iceoryx2 domain, joined over Zenoh on loopback. A person only box 3
+//! sees reaches box 1's map: a phone query to box 1 that carries that person's path is
+//! answered with box 3's track as its holder, and box 2 holds box 3's points too. When box
+//! 3's bridge is killed, box 1 and box 2 drop its layer after `short_term_s`, report it
+//! silent, and keep answering, and nothing of box 1's own layer is lost (the optimizer's own
+//! history of where people walked is its own, and stays); when the bridge
+//! comes back, box 3 rejoins in the same slot. The depth stage of each box is played by this
+//! test (people walking, at the camera's pace); everything after it is the real daemons.
+
+use std::time::{Duration, Instant};
+
+use evsbox_e2e::{
+    first_phone_query, free_port, metric, motion_request, shared_office_with_map,
+    start_mapserver_and_optimizer, wait_until, walker_features, Domain, OptimizerClient, PATIENCE,
+};
+use evsbox_runtime::config::EvsboxConfig;
+use evsbox_runtime::ipc::Outbox;
+use evsbox_schemas::bridge_to_mapserver::{venue_slot, VENUE_SLOT_SHIFT};
+use evsbox_schemas::message_header::wall_clock_ns;
+use evsbox_schemas::prelude::*;
+use iceoryx2::node::Node;
+use iceoryx2::service::ipc::Service;
+use nix::sys::signal::Signal;
+
+const FRAME_US: u64 = 33_333;
+
+/// What this test publishes in place of a box's depth stage.
+type DepthStage = Outbox<DynamicFeature, DynamicFeaturesHeader>;
+
+/// Box `k`'s only person: track 7 on box 3, track 5 on box 1 (box 2 sees nobody).
+fn walker(k: u64, t: f64) -> (f64, f64) {
+    let k = k as f64;
+    (
+        1.0 + k * 1.5 + t * 0.4,
+        2.0 + (t * (0.6 + 0.35 * k)).sin() * (0.8 + 0.4 * k),
+    )
+}
+
+/// The person's path in a phone's odometry frame (turned 40°, offset).
+fn held(k: u64) -> impl Fn(f64) -> (f64, f64) {
+    move |t| {
+        let yaw = 40f64.to_radians();
+        let (x, y) = walker(k, t);
+        let (dx, dy) = (x - 3.0, y + 1.0);
+        (
+            yaw.cos() * dx + yaw.sin() * dy,
+            -yaw.sin() * dx + yaw.cos() * dy,
+        )
+    }
+}
+
+/// One box of the venue.
+struct BoxUnderTest {
+    domain: Domain,
+    _dir: tempfile::TempDir,
+    bridge_config: String,
+    bridge_pid: u32,
+}
+
+fn node_in(domain: &Domain, name: &str) -> Node<Service> {
+    let mut config = EvsboxConfig::defaults().expect("default config");
+    config.runtime.domain = domain.name.clone();
+    evsbox_runtime::ipc::create_node(&config, name).expect("node")
+}
+
+/// Frames of `people` (track id, box index) at 30 Hz and the camera's pace, as each box's
+/// depth stage would publish them; times on one clock shared by the boxes (`t0_us`).
+fn publish(outs: &mut [(&mut DepthStage, Option<(u64, u64)>)], t0_us: u64, frames: u64) -> u64 {
+    let mut last = 0;
+    for _ in 0..frames {
+        let t_us = wall_clock_ns() / 1000 - t0_us;
+        for (out, person) in outs.iter_mut() {
+            let features: Vec<DynamicFeature> = match *person {
+                Some((track_id, k)) => {
+                    let (x, y) = walker(k, t_us as f64 / 1e6);
+                    walker_features(track_id, x, y).collect()
+                }
+                None => Vec::new(),
+            };
+            let mut header = DynamicFeaturesHeader::zeroed();
+            header.frame_id = t_us / FRAME_US;
+            header.t_us = t_us;
+            header.count = features.len() as u32;
+            header.descriptor_kind = 1;
+            out.send_copy(header, &features).expect("send features");
+        }
+        last = t_us;
+        std::thread::sleep(Duration::from_micros(FRAME_US));
+    }
+    last
+}
+
+#[test]
+fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
+    let (dataset, map) = shared_office_with_map(4.0);
+    let venue = format!("e2e{}", std::process::id());
+    let ports = [free_port(), free_port(), free_port()];
+    let mut boxes: Vec<BoxUnderTest> = (0..3)
+        .map(|k| {
+            let dir = tempfile::tempdir().expect("temporary directory");
+            let mut domain = Domain::new(&format!("venue{}", k + 1));
+            start_mapserver_and_optimizer(&mut domain, dir.path(), &map);
+            let others: Vec<String> = (0..3)
+                .filter(|&j| j != k)
+                .map(|j| format!("\"tcp/127.0.0.1:{}\"", ports[j]))
+                .collect();
+            let bridge_config = domain
+                .config_file(
+                    "bridge.toml",
+                    &format!(
+                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = false\nlisten = [\"tcp/127.0.0.1:{}\"]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
+                        k + 1,
+                        ports[k],
+                        others.join(", ")
+                    ),
+                )
+                .display()
+                .to_string();
+            let bridge_pid = domain.spawn_daemon("bridge", &["--config", &bridge_config]);
+            BoxUnderTest {
+                domain,
+                _dir: dir,
+                bridge_config,
+                bridge_pid,
+            }
+        })
+        .collect();
+    let mapserver = |b: &BoxUnderTest| b.domain.status_of("mapserver");
+    // Every box hears the other two.
+    assert!(
+        wait_until(PATIENCE, || boxes
+            .iter()
+            .all(|b| metric(&mapserver(b), "remote_boxes") == 2.0)),
+        "{:#?}",
+        boxes.iter().map(mapserver).collect::<Vec<_>>()
+    );
+
+    let node1 = node_in(&boxes[0].domain, "e2e-venue-box1");
+    let node3 = node_in(&boxes[2].domain, "e2e-venue-box3");
+    let mut depth1 = Outbox::open(&node1, &DYNAMIC_FEATURES).expect("box 1 features");
+    let mut depth3 = Outbox::open(&node3, &DYNAMIC_FEATURES).expect("box 3 features");
+    let t0_us = wall_clock_ns() / 1000;
+    // 9 s: the phone's path is 8 s long.
+    let last = publish(
+        &mut [(&mut depth1, Some((5, 1))), (&mut depth3, Some((7, 3)))],
+        t0_us,
+        270,
+    );
+    assert!(
+        wait_until(PATIENCE, || boxes
+            .iter()
+            .take(2)
+            .all(|b| metric(&mapserver(b), "remote_points") > 0.0)),
+        "box 3's points did not reach boxes 1 and 2: {:#?}",
+        boxes.iter().map(mapserver).collect::<Vec<_>>()
+    );
+
+    // A phone held by box 3's person asks box 1.
+    let optimizer = OptimizerClient::open(&node1);
+    let (colmap, gray) = first_phone_query(&dataset);
+    let ask = |id: u64, k: u64| {
+        let path = held(k);
+        optimizer.ask(motion_request(id, last, &colmap, Some(&path)), &gray)
+    };
+    let reply = ask(1, 3);
+    assert_eq!(
+        reply.holder.status,
+        HolderStatus::Associated as u32,
+        "{}",
+        reply.holder.reason.as_str()
+    );
+    let track = reply.holder.track_id;
+    assert_ne!(
+        venue_slot(track),
+        0,
+        "track {track:#x} is not another box's"
+    );
+    assert_eq!(track & ((1 << VENUE_SLOT_SHIFT) - 1), 7, "track {track:#x}");
+    // And one held by box 1's own person: its own track, slot 0.
+    let own = ask(2, 1);
+    assert_eq!(own.holder.track_id, 5, "{}", own.holder.reason.as_str());
+    let own_points = metric(&mapserver(&boxes[0]), "dynamic_points");
+    assert!(own_points > 0.0);
+
+    // Box 3's bridge dies: boxes 1 and 2 drop its layer and say so; box 1 keeps answering.
+    let killed_at = Instant::now();
+    let pid = boxes[2].bridge_pid;
+    boxes[2]
+        .domain
+        .signal_and_wait(pid, Signal::SIGKILL, Duration::from_secs(10));
+    // (Box 2 still holds box 1's person; box 1 held only box 3's.)
+    assert!(
+        wait_until(PATIENCE, || {
+            let (one, two) = (mapserver(&boxes[0]), mapserver(&boxes[1]));
+            metric(&one, "remote_silent") == 1.0
+                && metric(&one, "remote_points") == 0.0
+                && metric(&two, "remote_silent") == 1.0
+        }),
+        "{:#?}",
+        boxes.iter().map(mapserver).collect::<Vec<_>>()
+    );
+    // Not before short_term_s (2 s) of silence.
+    assert!(killed_at.elapsed() >= Duration::from_secs(2));
+    let bridge1 = boxes[0].domain.status_of("bridge");
+    assert_eq!(metric(&bridge1, "venue_silent"), 1.0, "{bridge1}");
+    assert_eq!(bridge1["state"], "degraded", "{bridge1}");
+    assert!(
+        bridge1["note"].as_str().unwrap_or("").contains("b3 SILENT"),
+        "{bridge1}"
+    );
+    assert_eq!(metric(&mapserver(&boxes[0]), "dynamic_points"), own_points);
+    let after = ask(3, 1);
+    assert_eq!(after.holder.track_id, 5, "{}", after.holder.reason.as_str());
+
+    // It comes back: heard again, in the same slot.
+    let config = boxes[2].bridge_config.clone();
+    boxes[2].bridge_pid = boxes[2]
+        .domain
+        .spawn_daemon("bridge", &["--config", &config]);
+    assert!(
+        wait_until(PATIENCE, || {
+            publish(&mut [(&mut depth3, Some((7, 3)))], t0_us, 15);
+            let m = mapserver(&boxes[0]);
+            metric(&m, "remote_silent") == 0.0 && metric(&m, "remote_points") > 0.0
+        }),
+        "{:#?}",
+        mapserver(&boxes[0])
+    );
+    let last = publish(&mut [(&mut depth3, Some((7, 3)))], t0_us, 30);
+    let path = held(3);
+    let back = optimizer.ask(motion_request(4, last, &colmap, Some(&path)), &gray);
+    // The path is 8 s long and box 3's track was cut by its silence: associated again or
+    // refused for too little overlap, but never another box's track.
+    if back.holder.status == HolderStatus::Associated as u32 {
+        assert_eq!(back.holder.track_id, track);
+    }
+    assert!(wait_until(PATIENCE, || metric(
+        &boxes[0].domain.status_of("bridge"),
+        "venue_silent"
+    ) == 0.0));
+}
