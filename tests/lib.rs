@@ -265,7 +265,12 @@ impl Domain {
 
     /// A command for `binary` in this domain, output captured.
     pub fn command(&self, binary: &str) -> Command {
-        let mut command = Command::new(bin(binary));
+        self.command_of(Command::new(bin(binary)))
+    }
+
+    /// `command` (a program of this workspace, or one that runs it, such as `ip netns exec
+    /// NS …`) with this domain's environment.
+    pub fn command_of(&self, mut command: Command) -> Command {
         command
             .env("EVSBOX_DOMAIN", &self.name)
             .env("XDG_RUNTIME_DIR", self.dir.path())
@@ -279,8 +284,22 @@ impl Domain {
     /// Starts daemon `name` (binary `evsbox-<name>`) with `args`; it is killed when the domain
     /// is dropped if the test has not stopped it.
     pub fn spawn_daemon(&mut self, name: &str, args: &[&str]) -> u32 {
-        let child = self
-            .command(&format!("evsbox-{name}"))
+        let command = self.command(&format!("evsbox-{name}"));
+        self.spawn_daemon_as(command, args)
+    }
+
+    /// Starts daemon `name` in network namespace `netns` (`ip netns exec`, which runs it in
+    /// place: the pid is the daemon's); it keeps this domain's shared memory.
+    pub fn spawn_daemon_in_netns(&mut self, name: &str, netns: &str, args: &[&str]) -> u32 {
+        let mut ip = Command::new("ip");
+        ip.args(["netns", "exec", netns])
+            .arg(bin(&format!("evsbox-{name}")));
+        let command = self.command_of(ip);
+        self.spawn_daemon_as(command, args)
+    }
+
+    fn spawn_daemon_as(&mut self, mut command: Command, args: &[&str]) -> u32 {
+        let child = command
             .args(args)
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())

@@ -55,6 +55,7 @@ struct BoxUnderTest {
     domain: Domain,
     _dir: tempfile::TempDir,
     bridge_config: String,
+    netns: Option<String>,
     bridge_pid: u32,
 }
 
@@ -91,50 +92,86 @@ fn publish(outs: &mut [(&mut DepthStage, Option<(u64, u64)>)], t0_us: u64, frame
     last
 }
 
-#[test]
-fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
-    let (dataset, map) = shared_office_with_map(4.0);
+/// Where box `k`'s bridge listens, and the network namespace it runs in (None: this one).
+struct Endpoint {
+    netns: Option<String>,
+    address: String,
+}
+
+/// Three boxes of one venue, each with its mapserver and optimizer on `map` and a bridge at
+/// `endpoint(k)` that connects to the other two; returns once every box hears the others.
+fn start_venue(map: &std::path::Path, endpoint: &dyn Fn(usize) -> Endpoint) -> Vec<BoxUnderTest> {
     let venue = format!("e2e{}", std::process::id());
-    let ports = [free_port(), free_port(), free_port()];
-    let mut boxes: Vec<BoxUnderTest> = (0..3)
+    let boxes: Vec<BoxUnderTest> = (0..3)
         .map(|k| {
             let dir = tempfile::tempdir().expect("temporary directory");
             let mut domain = Domain::new(&format!("venue{}", k + 1));
-            start_mapserver_and_optimizer(&mut domain, dir.path(), &map);
+            start_mapserver_and_optimizer(&mut domain, dir.path(), map);
             let others: Vec<String> = (0..3)
                 .filter(|&j| j != k)
-                .map(|j| format!("\"tcp/127.0.0.1:{}\"", ports[j]))
+                .map(|j| format!("{:?}", endpoint(j).address))
                 .collect();
+            let own = endpoint(k);
             let bridge_config = domain
                 .config_file(
                     "bridge.toml",
                     &format!(
-                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = false\nlisten = [\"tcp/127.0.0.1:{}\"]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
+                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = false\nlisten = [{:?}]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
                         k + 1,
-                        ports[k],
+                        own.address,
                         others.join(", ")
                     ),
                 )
                 .display()
                 .to_string();
-            let bridge_pid = domain.spawn_daemon("bridge", &["--config", &bridge_config]);
-            BoxUnderTest {
+            let mut b = BoxUnderTest {
                 domain,
                 _dir: dir,
                 bridge_config,
-                bridge_pid,
-            }
+                netns: own.netns,
+                bridge_pid: 0,
+            };
+            b.start_bridge();
+            b
         })
         .collect();
-    let mapserver = |b: &BoxUnderTest| b.domain.status_of("mapserver");
     // Every box hears the other two.
     assert!(
         wait_until(PATIENCE, || boxes
             .iter()
-            .all(|b| metric(&mapserver(b), "remote_boxes") == 2.0)),
+            .all(|b| metric(&b.mapserver(), "remote_boxes") == 2.0)),
         "{:#?}",
-        boxes.iter().map(mapserver).collect::<Vec<_>>()
+        boxes
+            .iter()
+            .map(BoxUnderTest::mapserver)
+            .collect::<Vec<_>>()
     );
+    boxes
+}
+
+impl BoxUnderTest {
+    fn start_bridge(&mut self) {
+        let args = ["--config", self.bridge_config.as_str()];
+        self.bridge_pid = match &self.netns {
+            None => self.domain.spawn_daemon("bridge", &args),
+            Some(netns) => self.domain.spawn_daemon_in_netns("bridge", netns, &args),
+        };
+    }
+
+    fn mapserver(&self) -> serde_json::Value {
+        self.domain.status_of("mapserver")
+    }
+}
+
+#[test]
+fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
+    let (dataset, map) = shared_office_with_map(4.0);
+    let ports = [free_port(), free_port(), free_port()];
+    let mut boxes = start_venue(&map, &|k| Endpoint {
+        netns: None,
+        address: format!("tcp/127.0.0.1:{}", ports[k]),
+    });
+    let mapserver = BoxUnderTest::mapserver;
 
     let node1 = node_in(&boxes[0].domain, "e2e-venue-box1");
     let node3 = node_in(&boxes[2].domain, "e2e-venue-box3");
@@ -214,10 +251,7 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     assert_eq!(after.holder.track_id, 5, "{}", after.holder.reason.as_str());
 
     // It comes back: heard again, in the same slot.
-    let config = boxes[2].bridge_config.clone();
-    boxes[2].bridge_pid = boxes[2]
-        .domain
-        .spawn_daemon("bridge", &["--config", &config]);
+    boxes[2].start_bridge();
     assert!(
         wait_until(PATIENCE, || {
             publish(&mut [(&mut depth3, Some((7, 3)))], t0_us, 15);
@@ -239,4 +273,170 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
         &boxes[0].domain.status_of("bridge"),
         "venue_silent"
     ) == 0.0));
+}
+
+/// A LAN of network namespaces made for one test: a switch namespace holding a Linux bridge,
+/// and one namespace per box joined to it by a veth pair, on private addresses that exist
+/// only inside them. No other host is ever addressed. Removed when dropped.
+struct Lan {
+    prefix: String,
+    subnet: u32,
+    boxes: usize,
+}
+
+fn ip(args: &[&str]) {
+    let out = std::process::Command::new("ip")
+        .args(args)
+        .output()
+        .expect("ip runs");
+    assert!(
+        out.status.success(),
+        "ip {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+impl Lan {
+    fn new(boxes: usize) -> Self {
+        let pid = std::process::id();
+        let lan = Self {
+            prefix: format!("ev{}", pid % 1_000_000),
+            subnet: pid % 250,
+            boxes,
+        };
+        let switch = lan.switch();
+        ip(&["netns", "add", &switch]);
+        ip(&["-n", &switch, "link", "add", "br0", "type", "bridge"]);
+        ip(&["-n", &switch, "link", "set", "br0", "up"]);
+        for k in 0..boxes {
+            let (ns, inside, outside) = (lan.netns(k), lan.inside(k), lan.outside(k));
+            ip(&["netns", "add", &ns]);
+            ip(&[
+                "link", "add", &inside, "type", "veth", "peer", "name", &outside,
+            ]);
+            ip(&["link", "set", &inside, "netns", &ns]);
+            ip(&["link", "set", &outside, "netns", &switch]);
+            ip(&["-n", &switch, "link", "set", &outside, "master", "br0"]);
+            ip(&["-n", &switch, "link", "set", &outside, "up"]);
+            let address = format!("{}/24", lan.address(k));
+            ip(&["-n", &ns, "addr", "add", &address, "dev", &inside]);
+            ip(&["-n", &ns, "link", "set", &inside, "up"]);
+            ip(&["-n", &ns, "link", "set", "lo", "up"]);
+        }
+        lan
+    }
+    fn switch(&self) -> String {
+        format!("{}sw", self.prefix)
+    }
+    fn netns(&self, k: usize) -> String {
+        format!("{}b{}", self.prefix, k + 1)
+    }
+    fn inside(&self, k: usize) -> String {
+        format!("{}i{}", self.prefix, k + 1)
+    }
+    fn outside(&self, k: usize) -> String {
+        format!("{}o{}", self.prefix, k + 1)
+    }
+    fn address(&self, k: usize) -> String {
+        format!("10.251.{}.{}", self.subnet, k + 1)
+    }
+    /// Unplugs box `k`'s cable at the switch, or plugs it back.
+    fn plug(&self, k: usize, up: bool) {
+        let state = if up { "up" } else { "down" };
+        ip(&["-n", &self.switch(), "link", "set", &self.outside(k), state]);
+    }
+}
+
+impl Drop for Lan {
+    fn drop(&mut self) {
+        for ns in (0..self.boxes)
+            .map(|k| self.netns(k))
+            .chain([self.switch()])
+        {
+            let _ = std::process::Command::new("ip")
+                .args(["netns", "del", &ns])
+                .status();
+        }
+    }
+}
+
+#[test]
+fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
+    use std::os::unix::fs::MetadataExt;
+    // /proc/self belongs to this process's effective user.
+    if std::fs::metadata("/proc/self")
+        .map(|m| m.uid())
+        .unwrap_or(1)
+        != 0
+    {
+        // Network namespaces need root (CAP_NET_ADMIN); the loopback test above still runs.
+        eprintln!("NOT RUN: cutting a box's link needs root to make network namespaces");
+        return;
+    }
+    let (dataset, map) = shared_office_with_map(4.0);
+    let lan = Lan::new(3);
+    let boxes = start_venue(&map, &|k| Endpoint {
+        netns: Some(lan.netns(k)),
+        address: format!("tcp/{}:7447", lan.address(k)),
+    });
+    let node1 = node_in(&boxes[0].domain, "e2e-lan-box1");
+    let node2 = node_in(&boxes[1].domain, "e2e-lan-box2");
+    let mut depth1 = Outbox::open(&node1, &DYNAMIC_FEATURES).expect("box 1 features");
+    let mut depth2 = Outbox::open(&node2, &DYNAMIC_FEATURES).expect("box 2 features");
+    let t0_us = wall_clock_ns() / 1000;
+    let last = publish(
+        &mut [(&mut depth1, Some((5, 1))), (&mut depth2, Some((7, 3)))],
+        t0_us,
+        270,
+    );
+    assert!(
+        wait_until(PATIENCE, || metric(&boxes[0].mapserver(), "remote_points")
+            > 0.0),
+        "{}",
+        boxes[0].mapserver()
+    );
+    let own_points = metric(&boxes[0].mapserver(), "dynamic_points");
+
+    // Box 2's cable is pulled: boxes 1 and 3 drop its layer; box 1 keeps its own and answers.
+    lan.plug(1, false);
+    assert!(
+        wait_until(PATIENCE, || {
+            let (one, three) = (boxes[0].mapserver(), boxes[2].mapserver());
+            metric(&one, "remote_silent") == 1.0
+                && metric(&one, "remote_points") == 0.0
+                && metric(&three, "remote_silent") == 1.0
+        }),
+        "{:#?}",
+        boxes
+            .iter()
+            .map(BoxUnderTest::mapserver)
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(metric(&boxes[0].mapserver(), "dynamic_points"), own_points);
+    let optimizer = OptimizerClient::open(&node1);
+    let (colmap, gray) = first_phone_query(&dataset);
+    let path = held(1);
+    let reply = optimizer.ask(motion_request(1, last, &colmap, Some(&path)), &gray);
+    assert_eq!(reply.holder.track_id, 5, "{}", reply.holder.reason.as_str());
+    // Box 2 itself hears nobody now, and says so.
+    assert!(wait_until(PATIENCE, || metric(
+        &boxes[1].domain.status_of("bridge"),
+        "venue_silent"
+    ) == 2.0));
+
+    // Plugged back: box 2 rejoins, its new frames reach box 1.
+    lan.plug(1, true);
+    assert!(
+        wait_until(PATIENCE, || {
+            publish(&mut [(&mut depth2, Some((7, 3)))], t0_us, 15);
+            let one = boxes[0].mapserver();
+            metric(&one, "remote_silent") == 0.0 && metric(&one, "remote_points") > 0.0
+        }),
+        "{:#?}",
+        boxes
+            .iter()
+            .map(BoxUnderTest::mapserver)
+            .collect::<Vec<_>>()
+    );
 }
