@@ -131,6 +131,7 @@ fn generate_dataset(dir: &Path, scene: ScenePreset, sessions: &str) -> PathBuf {
             force: false,
             holder: false,
             visitors: 0,
+            box_index: 0,
         },
         &mut |_, _, _| {},
     )

@@ -104,13 +104,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Localize(args) => args.run(&ctx),
         Command::Tls(args) => args.run(&ctx),
         Command::Sim(args) => {
-            let options = evsbox_cli::sim::options(&args)?;
-            let report = evsbox_cli::sim::run(&options)?;
-            cmd::print_json_or(
-                args.json,
-                &evsbox_cli::sim::summary_json(&report, &options),
-                || evsbox_cli::sim::summary_text(&report, &options),
-            )?;
+            // One dataset per box (`--boxes`), each printed as it is done.
+            for options in evsbox_cli::sim::options(&args)? {
+                let report = evsbox_cli::sim::run(&options)?;
+                cmd::print_json_or(
+                    args.json,
+                    &evsbox_cli::sim::summary_json(&report, &options),
+                    || evsbox_cli::sim::summary_text(&report, &options),
+                )?;
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => args.run(&ctx),

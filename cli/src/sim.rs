@@ -51,10 +51,15 @@ pub struct SimArgs {
     /// map from their localized queries too; they are not scored, nor seen by the box).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=8))]
     pub visitors: u32,
+    /// Boxes in the venue (issue #25), one dataset each in --out/box<k>/: the same venue,
+    /// people and phones, each box in its own corner with its own calibration and
+    /// registration. Each replays in its own EVSBOX_DOMAIN, the bridges joining them.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=4))]
+    pub boxes: u32,
 }
 
-/// Validated options from the command-line values.
-pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
+/// Validated options from the command-line values: one dataset per box (`--boxes`).
+pub fn options(args: &SimArgs) -> Result<Vec<SimOptions>, SimError> {
     let scene = ScenePreset::parse(&args.scene).ok_or_else(|| {
         SimError::BadOption(format!(
             "--scene {}: choose office, concourse or atrium",
@@ -64,7 +69,7 @@ pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
     let quality = Quality::parse(&args.quality).ok_or_else(|| {
         SimError::BadOption(format!("--quality {}: choose fast or full", args.quality))
     })?;
-    Ok(SimOptions {
+    let one = SimOptions {
         scene,
         sessions: parse_sessions(&args.sessions)?,
         out: args.out.clone(),
@@ -75,7 +80,18 @@ pub fn options(args: &SimArgs) -> Result<SimOptions, SimError> {
         force: args.force,
         holder: args.holder,
         visitors: args.visitors as usize,
-    })
+        box_index: 0,
+    };
+    if args.boxes == 1 {
+        return Ok(vec![one]);
+    }
+    Ok((0..args.boxes as usize)
+        .map(|k| SimOptions {
+            out: args.out.join(format!("box{}", k + 1)),
+            box_index: k,
+            ..one.clone()
+        })
+        .collect())
 }
 
 /// Generates the dataset with a progress line on stderr.

@@ -31,6 +31,7 @@ fn phone_queries_are_localized_and_scored() {
             // own images are the same without it.
             holder: true,
             visitors: 0,
+            box_index: 0,
         },
         &mut |_, _, _| {},
     )
@@ -150,6 +151,7 @@ fn the_living_map_learns_from_one_session_for_the_next() {
             force: false,
             holder: false,
             visitors: 1,
+            box_index: 0,
         },
         &mut |_, _, _| {},
     )

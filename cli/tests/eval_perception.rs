@@ -30,6 +30,7 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
             force: false,
             holder: false,
             visitors: 0,
+            box_index: 0,
         },
         &mut |_, _, _| {},
     )

@@ -39,6 +39,9 @@ pub struct SimOptions {
     pub holder: bool,
     /// Extra phone users per session (issue #23).
     pub visitors: usize,
+    /// Which of the venue's box mounts this dataset's box hangs at
+    /// ([`crate::venue::Venue::box_mount`]; 0 = the venue's own; issue #25).
+    pub box_index: usize,
 }
 
 /// Parses a comma-separated session list.
@@ -82,6 +85,13 @@ pub fn generate(
 ) -> Result<SimReport, SimError> {
     if options.sessions.is_empty() {
         return Err(SimError::NoSessions);
+    }
+    if options.box_index >= crate::venue::MAX_BOXES {
+        return Err(SimError::BadOption(format!(
+            "box {}: a venue has {} box mounts",
+            options.box_index + 1,
+            crate::venue::MAX_BOXES
+        )));
     }
     let mut settings = options.quality.settings();
     settings.holder = options.holder;
@@ -145,7 +155,8 @@ fn generate_into(
     dir: &Path,
     progress: &mut dyn FnMut(&str, u64, u64),
 ) -> Result<SimReport, SimError> {
-    let venue = Venue::new(options.scene, options.seed);
+    let mut venue = Venue::new(options.scene, options.seed);
+    venue.mount = venue.box_mount(options.box_index);
     let rig = BoxRig::new(&venue.mount, settings.resolution);
     let calibration = dir.join("calibration");
     std::fs::create_dir_all(&calibration).map_err(|e| write_error(&calibration, e))?;

@@ -104,6 +104,9 @@ pub struct BoxMount {
     pub target: [f64; 3],
 }
 
+/// Most box mounts a venue has (`evsbox sim --boxes`, issue #25): its four corners.
+pub const MAX_BOXES: usize = 4;
+
 /// A venue: static shell, furniture with its history, lamps, poster and box mount.
 #[derive(Debug, Clone)]
 pub struct Venue {
@@ -208,6 +211,25 @@ fn footprint(s: &Solid) -> ([f64; 2], f64) {
 }
 
 impl Venue {
+    /// Where box `k` (0-based, below [`MAX_BOXES`]) of a venue of several hangs: box 0 is
+    /// the venue's own mount in the corner (0, 0); box 1 the opposite corner, boxes 2 and 3
+    /// the other two, each at the same height looking at the middle of the floor, mirrored.
+    pub fn box_mount(&self, k: usize) -> BoxMount {
+        let (mirror_x, mirror_y) =
+            [(false, false), (true, true), (true, false), (false, true)][k % MAX_BOXES];
+        let flip = |v: [f64; 3]| {
+            [
+                if mirror_x { self.size[0] - v[0] } else { v[0] },
+                if mirror_y { self.size[1] - v[1] } else { v[1] },
+                v[2],
+            ]
+        };
+        BoxMount {
+            eye: flip(self.mount.eye),
+            target: flip(self.mount.target),
+        }
+    }
+
     /// The venue of `preset` for `seed`.
     pub fn new(preset: ScenePreset, seed: u64) -> Self {
         let mut rng = stream(seed, &format!("venue/{}", preset.name()));
@@ -612,6 +634,34 @@ fn history(venue: &Venue, seed: u64, mut next_id: u32) -> Vec<Change> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue #25: the boxes of a venue hang in different corners, at one height, each
+    /// looking into the floor's middle, and none outside the venue.
+    #[test]
+    fn each_box_hangs_in_its_own_corner_looking_at_the_floor() {
+        for preset in [
+            ScenePreset::Office,
+            ScenePreset::Concourse,
+            ScenePreset::Atrium,
+        ] {
+            let venue = Venue::new(preset, 1);
+            let mounts: Vec<BoxMount> = (0..MAX_BOXES).map(|k| venue.box_mount(k)).collect();
+            assert_eq!(mounts[0], venue.mount);
+            let [sx, sy, _] = venue.size;
+            for m in &mounts {
+                assert!((0.0..=sx).contains(&m.eye[0]) && (0.0..=sy).contains(&m.eye[1]));
+                assert_eq!(m.eye[2], venue.mount.eye[2]);
+                // It looks across the middle: the target is nearer the centre than the eye.
+                let from_centre = |p: [f64; 3]| (p[0] - sx / 2.0).hypot(p[1] - sy / 2.0);
+                assert!(from_centre(m.target) < 0.2 * from_centre(m.eye), "{m:?}");
+            }
+            for (a, b) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
+                let d = (mounts[a].eye[0] - mounts[b].eye[0])
+                    .hypot(mounts[a].eye[1] - mounts[b].eye[1]);
+                assert!(d >= sx.min(sy) - 1.0, "boxes {a} and {b} {d:.1} m apart");
+            }
+        }
+    }
 
     #[test]
     fn venues_are_deterministic_per_seed() {

@@ -20,6 +20,7 @@ fn options(out: &Path, seed: u64) -> SimOptions {
         force: false,
         holder: false,
         visitors: 0,
+        box_index: 0,
     }
 }
 
