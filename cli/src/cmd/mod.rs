@@ -25,7 +25,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context as _};
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_schemas::gateway_to_optimizer::MethodId;
-use evsbox_schemas::services::DAEMONS;
+use evsbox_schemas::services::{DAEMONS, OPTIONAL_DAEMONS};
 
 /// What every subcommand gets: the loaded configuration and where it came from.
 pub struct Context {
@@ -122,17 +122,27 @@ pub fn bin_dir_or_here(bin_dir: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     }
 }
 
-/// `--only` checked against the known daemons (empty = all).
-pub fn daemons_of(only: Vec<String>) -> anyhow::Result<Vec<String>> {
-    if only.is_empty() {
-        return Ok(DAEMONS.iter().map(|s| s.to_string()).collect());
-    }
-    for name in &only {
-        if !DAEMONS.contains(&name.as_str()) {
-            bail!("unknown daemon {name:?}; known: {}", DAEMONS.join(", "));
+/// `--only` checked against the known daemons (empty = every daemon of a box), plus the
+/// bridge when `bridge` is set (a venue of several boxes, issue #25).
+pub fn daemons_of(only: Vec<String>, bridge: bool) -> anyhow::Result<Vec<String>> {
+    let mut daemons: Vec<String> = if only.is_empty() {
+        DAEMONS.iter().map(|s| s.to_string()).collect()
+    } else {
+        for name in &only {
+            if !DAEMONS.contains(&name.as_str()) && !OPTIONAL_DAEMONS.contains(&name.as_str()) {
+                bail!(
+                    "unknown daemon {name:?}; known: {}, {}",
+                    DAEMONS.join(", "),
+                    OPTIONAL_DAEMONS.join(", ")
+                );
+            }
         }
+        only
+    };
+    if bridge && !daemons.iter().any(|d| d == "bridge") {
+        daemons.push("bridge".into());
     }
-    Ok(only)
+    Ok(daemons)
 }
 
 #[cfg(test)]

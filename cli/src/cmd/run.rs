@@ -18,6 +18,9 @@ pub struct RunArgs {
     /// Daemons to run, comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
+    /// Run the bridge too: this box is one of several in a venue (`[bridge]`, issue #25).
+    #[arg(long)]
+    bridge: bool,
     /// Directory with the evsbox-<daemon> binaries (default: next to this executable).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -33,7 +36,7 @@ impl RunArgs {
     /// Runs the supervisor (in the foreground, or detached).
     pub fn run(self, ctx: &Context) -> anyhow::Result<ExitCode> {
         let bin_dir = bin_dir_or_here(self.bin_dir)?;
-        let daemons = daemons_of(self.only)?;
+        let daemons = daemons_of(self.only, self.bridge)?;
         if self.detach {
             detach_self(ctx, self.log_file, &daemons, &bin_dir)?;
             return Ok(ExitCode::SUCCESS);
@@ -90,6 +93,9 @@ pub struct ReplayArgs {
     /// Daemons to run, comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
+    /// Run the bridge too: this box is one of several in a venue (`[bridge]`, issue #25).
+    #[arg(long)]
+    bridge: bool,
     /// Directory with the evsbox-<daemon> binaries (default: next to this executable).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -111,7 +117,7 @@ impl ReplayArgs {
             overlay_path.display()
         );
         let options = SupervisorOptions {
-            daemons: daemons_of(self.only)?,
+            daemons: daemons_of(self.only, self.bridge)?,
             bin_dir: bin_dir_or_here(self.bin_dir)?,
             config: Some(overlay_path),
             domain: ctx.domain.clone(),
