@@ -100,12 +100,17 @@ struct Endpoint {
 
 /// Three boxes of one venue, each with its mapserver and optimizer on `map` and a bridge at
 /// `endpoint(k)` that connects to the other two; returns once every box hears the others.
-fn start_venue(map: &std::path::Path, endpoint: &dyn Fn(usize) -> Endpoint) -> Vec<BoxUnderTest> {
-    let venue = format!("e2e{}", std::process::id());
+fn start_venue(
+    tag: &str,
+    map: &std::path::Path,
+    endpoint: &dyn Fn(usize) -> Endpoint,
+) -> Vec<BoxUnderTest> {
+    // Each test its own domains and venue: the tests of this file run side by side.
+    let venue = format!("{tag}{}", std::process::id());
     let boxes: Vec<BoxUnderTest> = (0..3)
         .map(|k| {
             let dir = tempfile::tempdir().expect("temporary directory");
-            let mut domain = Domain::new(&format!("venue{}", k + 1));
+            let mut domain = Domain::new(&format!("{tag}{}", k + 1));
             start_mapserver_and_optimizer(&mut domain, dir.path(), map);
             let others: Vec<String> = (0..3)
                 .filter(|&j| j != k)
@@ -167,7 +172,7 @@ impl BoxUnderTest {
 fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     let (dataset, map) = shared_office_with_map(4.0);
     let ports = [free_port(), free_port(), free_port()];
-    let mut boxes = start_venue(&map, &|k| Endpoint {
+    let mut boxes = start_venue("loop", &map, &|k| Endpoint {
         netns: None,
         address: format!("tcp/127.0.0.1:{}", ports[k]),
     });
@@ -376,7 +381,7 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
     }
     let (dataset, map) = shared_office_with_map(4.0);
     let lan = Lan::new(3);
-    let boxes = start_venue(&map, &|k| Endpoint {
+    let boxes = start_venue("lan", &map, &|k| Endpoint {
         netns: Some(lan.netns(k)),
         address: format!("tcp/{}:7447", lan.address(k)),
     });

@@ -264,6 +264,14 @@ pub enum RemoteRefused {
     TooManyBoxes(String, usize),
 }
 
+/// Whether `name` is a box name (a Zenoh key chunk, as the bridge checks it).
+fn valid_box_name(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
 /// The map server's state: static map, dynamic layers and the latest box time seen.
 pub struct MapServer {
     static_map: Option<SharedStaticMap>,
@@ -350,8 +358,12 @@ impl MapServer {
         self.static_map = Some(static_map);
     }
 
-    /// Restores persisted layers; Ok(None) when there is no state file yet.
+    /// Restores persisted layers; Ok(None) when there is no state file yet. The other
+    /// boxes' layers come back too, each in its old venue slot, as heard now: a box that
+    /// does not speak within `short_term_s` of the restart is dropped as any silent one. A
+    /// damaged file of another box is skipped and named in the log, never fatal.
     pub fn restore(&mut self) -> Result<Option<dynamic_map::Restored>, dynamic_map::StateError> {
+        self.restore_remote();
         let Some(path) = &self.state_file else {
             return Ok(None);
         };
@@ -362,17 +374,86 @@ impl MapServer {
         self.dynamic.load(path, version).map(Some)
     }
 
-    /// Saves the layers (when a state directory is configured).
-    pub fn persist(&self) -> std::io::Result<()> {
-        match &self.state_file {
-            Some(path) => {
-                if let Some(dir) = path.parent() {
-                    std::fs::create_dir_all(dir)?;
-                }
-                self.dynamic.save(path, self.static_version())
+    /// Where another box's layers persist: `<state_dir>/remote/<slot>-<box>.bin`.
+    fn remote_dir(&self) -> Option<PathBuf> {
+        Some(self.state_file.as_ref()?.parent()?.join("remote"))
+    }
+
+    fn restore_remote(&mut self) {
+        let Some(dir) = self.remote_dir() else { return };
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            return;
+        };
+        let version = self.static_version();
+        let now = evsbox_schemas::message_header::wall_clock_ns();
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let Some((slot, name)) = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_suffix(".bin"))
+                .and_then(|n| n.split_once('-'))
+                .and_then(|(slot, name)| Some((slot.parse::<u16>().ok()?, name.to_string())))
+                .filter(|(slot, name)| *slot > 0 && valid_box_name(name))
+            else {
+                continue;
+            };
+            if self.remote.len() >= self.max_remote_boxes
+                || self.remote.values().any(|r| r.slot == slot)
+            {
+                continue;
             }
-            None => Ok(()),
+            let mut layers = DynamicMap::new(self.remote_config.clone(), Vec::new());
+            match layers.load(&path, version) {
+                Ok(restored) => {
+                    tracing::info!(r#box = %name, slot, %restored, "layers of a box of the venue restored");
+                    self.remote.insert(
+                        name,
+                        RemoteBox {
+                            slot,
+                            layers,
+                            last_heard_ns: now,
+                            clock_offset_us: 0,
+                            latest_t_us: 0,
+                            frames_in: 0,
+                            silent: false,
+                        },
+                    );
+                }
+                Err(e) => tracing::warn!(error = %e, "layers of a box of the venue not restored"),
+            }
         }
+    }
+
+    /// Saves the layers (when a state directory is configured), this box's and each other
+    /// box's that is heard; a silent box's file goes, as its layers went.
+    pub fn persist(&self) -> std::io::Result<()> {
+        let Some(path) = &self.state_file else {
+            return Ok(());
+        };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        self.dynamic.save(path, self.static_version())?;
+        let Some(dir) = self.remote_dir() else {
+            return Ok(());
+        };
+        if self.remote.is_empty() && !dir.exists() {
+            return Ok(());
+        }
+        std::fs::create_dir_all(&dir)?;
+        for (name, remote) in &self.remote {
+            let file = dir.join(format!("{}-{name}.bin", remote.slot));
+            if remote.silent {
+                match std::fs::remove_file(&file) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+                    _ => {}
+                }
+            } else {
+                remote.layers.save(&file, self.static_version())?;
+            }
+        }
+        Ok(())
     }
 
     /// Version of the static map served (0 = none).
@@ -440,11 +521,7 @@ impl MapServer {
         now_ns: u64,
     ) -> Result<Vec<TrackFloor>, RemoteRefused> {
         let name = header.source_box.as_str();
-        let valid = !name.is_empty()
-            && name
-                .bytes()
-                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
-        if !valid {
+        if !valid_box_name(name) {
             return Err(RemoteRefused::NoSource(name.to_string()));
         }
         if !self.remote.contains_key(name) {
@@ -454,7 +531,10 @@ impl MapServer {
                     self.max_remote_boxes,
                 ));
             }
-            let slot = self.remote.len() as u16 + 1;
+            // The lowest slot no box holds (restored boxes keep theirs).
+            let slot = (1..=u16::MAX)
+                .find(|s| self.remote.values().all(|r| r.slot != *s))
+                .expect("fewer boxes than slots");
             tracing::info!(r#box = name, slot, "a box of the venue is heard");
             self.remote.insert(
                 name.to_string(),
@@ -770,6 +850,46 @@ mod tests {
             server.on_remote(&other, &[f], now),
             Err(RemoteRefused::NoSource(_))
         ));
+    }
+
+    /// Another box's layers survive a restart of this mapserver, in their old slot; a
+    /// damaged file of another box is skipped, and this box's own layers still load.
+    #[test]
+    fn other_boxes_layers_survive_a_restart_in_their_slots() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = config(dir.path());
+        let mut server = MapServer::new(&c, None);
+        let mut f: DynamicFeature = unsafe { core::mem::zeroed() };
+        f.track_id = 9;
+        let now = evsbox_schemas::message_header::wall_clock_ns();
+        for name in ["box2", "box3"] {
+            let mut theirs = RemoteFeaturesHeader::zeroed();
+            theirs.source_box = FixedStr::new(name);
+            theirs.t_us = 500;
+            theirs.count = 1;
+            server.on_remote(&theirs, &[f], now).unwrap();
+        }
+        server.persist().unwrap();
+        std::fs::write(dir.path().join("state/remote/7-box9.bin"), b"not layers").unwrap();
+        let mut again = MapServer::new(&c, None);
+        again.restore().unwrap();
+        let boxes = again.remote_boxes(now);
+        let seen: Vec<(&str, u16, usize)> = boxes
+            .iter()
+            .map(|b| (b.name.as_str(), b.slot, b.points))
+            .collect();
+        assert_eq!(seen, vec![("box2", 1, 1), ("box3", 2, 1)]);
+        let (_, points) = again.answer(&request(600));
+        assert!(points.iter().any(|p| p.track_id == venue_track_id(2, 9)));
+        // A new box takes the lowest free slot.
+        let mut new = RemoteFeaturesHeader::zeroed();
+        new.source_box = FixedStr::new("box4");
+        again.on_remote(&new, &[], now).unwrap();
+        assert_eq!(again.remote_boxes(now)[2].slot, 3);
+        // Silent: its file goes with its layers.
+        again.expire(now + 10_000_000_000);
+        again.persist().unwrap();
+        assert!(!dir.path().join("state/remote/1-box2.bin").exists());
     }
 
     #[test]
