@@ -19,7 +19,7 @@ fn a_browsing_phone_finds_the_gateway_and_sees_it_leave() {
     let config = domain.config_file(
         "gateway.toml",
         &format!(
-            "[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\nmdns_instance = \"{instance}\"\ntokens_file = {:?}\n",
+            "[gateway]\nlisten = \"127.0.0.1:{port}\"\ntls_cert = \"\"\ntls_key = \"\"\nadmin_listen = \"\"\nmdns_instance = \"{instance}\"\ntokens_file = {:?}\n[bridge]\nvenue = \"terminal-b\"\nbox = \"gate-12\"\n",
             tokens.display().to_string()
         ),
     );
@@ -43,6 +43,9 @@ fn a_browsing_phone_finds_the_gateway_and_sees_it_leave() {
     assert_eq!(resolved.get_property_val_str("path"), Some("/v1"));
     assert_eq!(resolved.get_property_val_str("api"), Some("1"));
     assert_eq!(resolved.get_property_val_str("auth"), Some("bearer"));
+    // Which venue of several boxes, and which box of it (issue #25).
+    assert_eq!(resolved.get_property_val_str("venue"), Some("terminal-b"));
+    assert_eq!(resolved.get_property_val_str("box"), Some("gate-12"));
     assert!(
         !resolved.get_addresses().is_empty(),
         "no address in {resolved:?}"

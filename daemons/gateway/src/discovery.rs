@@ -1,7 +1,7 @@
 //! Discovery on the LAN by mDNS/DNS-SD (RFC 6762/6763): the gateway announces itself as
 //! `<instance>._evsbox._tcp.local.` with its port and a TXT record (`path=/v1`, `api=1`, the
-//! OpenAPI version, and `tls=1` with the certificate's `fp=SHA-256 AA:…` when the API is
-//! served over TLS), so that a phone app finds the box, and what to pin, without typing an
+//! OpenAPI version, `tls=1` with the certificate's `fp=SHA-256 AA:…` when the API is
+//! served over TLS, and `venue=` and `box=`, which venue of several boxes it is part of), so that a phone app finds the box, and what to pin, without typing an
 //! address.
 //!
 //! Owns: the service record. Never: the HTTP server. A network without multicast only loses
@@ -28,13 +28,32 @@ pub enum DiscoveryError {
 /// DNS-SD service type of the phone API.
 pub const SERVICE_TYPE: &str = "_evsbox._tcp.local.";
 
+/// The venue a box belongs to and its name in it (`[bridge] venue` and `box`, issue #25): in
+/// the TXT record, so that a phone app tells the boxes of one venue from another's.
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct VenueRecord {
+    /// The venue's name.
+    pub venue: String,
+    /// This box's name in it ("" = the host name).
+    #[serde(rename = "box")]
+    pub box_name: String,
+}
+
+impl evsbox_runtime::config::Validate for VenueRecord {
+    fn validate(&self) -> Result<(), evsbox_runtime::config::ConfigError> {
+        // The bridge checks these keys; here they are only announced.
+        Ok(())
+    }
+}
+
 /// The service record for an instance named `instance` on host `host` listening on `port`,
-/// over TLS with the certificate of `fingerprint` (`SHA-256 AA:…`) when given.
+/// over TLS with the certificate of `fingerprint` (`SHA-256 AA:…`) when given, in `venue`.
 pub fn service_info(
     instance: &str,
     host: &str,
     port: u16,
     fingerprint: Option<&str>,
+    venue: &VenueRecord,
 ) -> Result<ServiceInfo, DiscoveryError> {
     let mut properties: HashMap<String, String> = [
         ("path", "/v1"),
@@ -52,6 +71,13 @@ pub fn service_info(
     if let Some(fp) = fingerprint {
         properties.insert("fp".into(), fp.to_string());
     }
+    properties.insert("venue".into(), venue.venue.clone());
+    let box_name = if venue.box_name.is_empty() {
+        host
+    } else {
+        &venue.box_name
+    };
+    properties.insert("box".into(), box_name.to_string());
     let host_name = format!(
         "{}.local.",
         host.trim_end_matches('.').trim_end_matches(".local")
@@ -85,7 +111,14 @@ mod tests {
 
     #[test]
     fn the_record_names_the_api_and_its_port() {
-        let info = service_info("lobby box", "nuc-7", 8870, Some("SHA-256 AB:CD")).unwrap();
+        let venue = VenueRecord {
+            venue: "terminal-b".into(),
+            box_name: "".into(),
+        };
+        let info = service_info("lobby box", "nuc-7", 8870, Some("SHA-256 AB:CD"), &venue).unwrap();
+        // Several boxes of one venue: each says which venue and which box it is.
+        assert_eq!(info.get_property_val_str("venue"), Some("terminal-b"));
+        assert_eq!(info.get_property_val_str("box"), Some("nuc-7"));
         assert_eq!(info.get_type(), SERVICE_TYPE);
         assert_eq!(info.get_fullname(), "lobby box._evsbox._tcp.local.");
         assert_eq!(info.get_hostname(), "nuc-7.local.");
@@ -96,7 +129,7 @@ mod tests {
         assert_eq!(info.get_property_val_str("fp"), Some("SHA-256 AB:CD"));
         assert!(info.is_addr_auto());
         assert_eq!(
-            service_info("x", "nuc-7.local.", 1, None)
+            service_info("x", "nuc-7.local.", 1, None, &venue)
                 .unwrap()
                 .get_hostname(),
             "nuc-7.local."

@@ -282,6 +282,7 @@ fn main() -> anyhow::Result<()> {
         tls,
     ));
     // Discovery is a convenience: without multicast the API still serves on its address.
+    let venue: discovery::VenueRecord = daemon.config.section("bridge")?;
     let announcement = match &config.mdns_instance {
         None => None,
         Some(instance) => {
@@ -290,6 +291,7 @@ fn main() -> anyhow::Result<()> {
                 &discovery::host_name(),
                 address.port(),
                 fingerprint.as_deref(),
+                &venue,
             )
             .and_then(discovery::announce)
             {
