@@ -355,46 +355,113 @@ pub fn record(
     Ok(manifest)
 }
 
+/// What a replay plays: the event file, the RGB folder (None: no frames), the sensor
+/// geometry, and the calibration that comes with it (a dataset's; a recording's is the
+/// box's own).
+struct Replayed {
+    events: PathBuf,
+    rgb: Option<PathBuf>,
+    width: u16,
+    height: u16,
+    calibration: Option<PathBuf>,
+}
+
+/// A recording (`recording.json`), or a session of a dataset (`DIR/sessions/<name>` beside
+/// `DIR/dataset.json`, as `evsbox sim` writes them: one per box with `--boxes`).
+fn replayed(dir: &Path) -> Result<Replayed, RecordError> {
+    let dir = std::fs::canonicalize(dir).map_err(io(dir))?;
+    let dataset = dir
+        .parent()
+        .filter(|p| p.file_name().is_some_and(|n| n == "sessions"))
+        .and_then(Path::parent)
+        .filter(|root| root.join("dataset.json").is_file());
+    let (Some(root), false) = (
+        dataset,
+        dir.join(evsbox_dataset::layout::RECORDING_MANIFEST)
+            .exists(),
+    ) else {
+        let manifest = read_manifest(&dir)?;
+        return Ok(Replayed {
+            events: dir.join(&manifest.events),
+            rgb: (!manifest.rgb.is_empty()).then(|| dir.join(&manifest.rgb)),
+            width: manifest.width,
+            height: manifest.height,
+            calibration: None,
+        });
+    };
+    let dataset: evsbox_dataset::layout::DatasetManifest =
+        evsbox_dataset::layout::read_versioned(&root.join("dataset.json"))?;
+    let parse = |path: &Path| -> Result<serde_json::Value, RecordError> {
+        let text = std::fs::read_to_string(path).map_err(io(path))?;
+        serde_json::from_str(&text).map_err(|e| {
+            RecordError::Manifest(evsbox_dataset::layout::LayoutError::Parse {
+                path: path.to_path_buf(),
+                line: e.line(),
+                message: e.to_string(),
+            })
+        })
+    };
+    let session = parse(&dir.join("session.json"))?;
+    let calibration = root.join(&dataset.calibration);
+    let intrinsics = parse(&calibration.join("event_intrinsics.json"))?;
+    let field = |v: &serde_json::Value, key: &str| v[key].as_str().unwrap_or("").to_string();
+    let size = |key: &str| intrinsics[key].as_u64().unwrap_or(0).min(u16::MAX as u64) as u16;
+    let rgb = field(&session, "rgb");
+    Ok(Replayed {
+        events: dir.join(field(&session, "events")),
+        rgb: (!rgb.is_empty()).then(|| dir.join(rgb)),
+        width: size("width"),
+        height: size("height"),
+        calibration: Some(calibration),
+    })
+}
+
 /// The configuration that replays recording `dir` through capture: `config`'s merged
 /// settings with the capture section pointed at the recording (events, RGB folder when there
-/// is one, sensor geometry), as TOML for `--config`.
+/// is one, sensor geometry), as TOML for `--config`. A session of a dataset brings its
+/// calibration: preprocess, tracker and depth read it.
 pub fn replay_overlay(
     config: &evsbox_runtime::config::EvsboxConfig,
     dir: &Path,
     fast: bool,
     looping: bool,
 ) -> Result<String, RecordError> {
-    let manifest = read_manifest(dir)?;
-    let dir = std::fs::canonicalize(dir).map_err(io(dir))?;
+    let replayed = replayed(dir)?;
     let mut merged = config.merged().clone();
-    let capture = merged
-        .entry("capture")
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if let toml::Value::Table(capture) = capture {
-        let mut set = |key: &str, value: toml::Value| {
-            capture.insert(key.to_string(), value);
-        };
-        set("event_source", "raw-replay".into());
-        set(
-            "replay_file",
-            dir.join(&manifest.events).display().to_string().into(),
-        );
-        set(
-            "replay_pacing",
-            if fast { "fast" } else { "realtime" }.into(),
-        );
-        set("replay_loop", looping.into());
-        set("width", i64::from(manifest.width).into());
-        set("height", i64::from(manifest.height).into());
-        if manifest.rgb.is_empty() {
-            set("rgb_source", "none".into());
-        } else {
-            set("rgb_source", "folder".into());
-            set(
-                "rgb_folder",
-                dir.join(&manifest.rgb).display().to_string().into(),
-            );
+    let mut set = |section: &str, key: &str, value: toml::Value| {
+        let table = merged
+            .entry(section)
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if let toml::Value::Table(table) = table {
+            table.insert(key.to_string(), value);
         }
+    };
+    let path = |p: &Path| toml::Value::from(p.display().to_string());
+    set("capture", "event_source", "raw-replay".into());
+    set("capture", "replay_file", path(&replayed.events));
+    set(
+        "capture",
+        "replay_pacing",
+        if fast { "fast" } else { "realtime" }.into(),
+    );
+    set("capture", "replay_loop", looping.into());
+    set("capture", "width", i64::from(replayed.width).into());
+    set("capture", "height", i64::from(replayed.height).into());
+    match &replayed.rgb {
+        None => set("capture", "rgb_source", "none".into()),
+        Some(rgb) => {
+            set("capture", "rgb_source", "folder".into());
+            set("capture", "rgb_folder", path(rgb));
+        }
+    }
+    if let Some(calibration) = &replayed.calibration {
+        set(
+            "preprocess",
+            "calibration_file",
+            path(&calibration.join("event_intrinsics.json")),
+        );
+        set("tracker", "calibration_dir", path(calibration));
+        set("depth", "calibration_dir", path(calibration));
     }
     Ok(toml::to_string(&merged).unwrap_or_default())
 }

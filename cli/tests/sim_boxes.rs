@@ -1,6 +1,7 @@
 //! Promise (issue #25): `evsbox sim --boxes N` writes one dataset per box of one venue: the
 //! same venue, people and phone queries in each, every box in its own corner with its own
-//! calibration and registration, all registered in the one map frame.
+//! calibration and registration, all registered in the one map frame; `evsbox replay` plays a
+//! box's session with its calibration.
 
 use std::process::Command;
 
@@ -51,4 +52,30 @@ fn one_dataset_per_box_with_its_own_registration() {
     // Each box records its own view of it.
     let events = |k: usize| std::fs::read(box_dir(k).join("sessions/week1/events.raw")).unwrap();
     assert_ne!(events(1), events(2));
+    // `evsbox replay` plays a box's session with that box's calibration.
+    let config = evsbox_runtime::config::EvsboxConfig::defaults().unwrap();
+    let session = box_dir(2).join("sessions/week1");
+    let overlay: toml::Table = evsbox_cli::record::replay_overlay(&config, &session, true, false)
+        .unwrap()
+        .parse()
+        .unwrap();
+    let text = |section: &str, key: &str| overlay[section][key].as_str().unwrap().to_string();
+    let calibration = std::fs::canonicalize(box_dir(2).join("calibration")).unwrap();
+    assert!(text("capture", "replay_file").ends_with("box2/sessions/week1/events.raw"));
+    assert_eq!(
+        text("tracker", "calibration_dir"),
+        calibration.display().to_string()
+    );
+    assert_eq!(
+        text("preprocess", "calibration_file"),
+        calibration
+            .join("event_intrinsics.json")
+            .display()
+            .to_string()
+    );
+    let intrinsics = read_json(&box_dir(2).join("calibration/event_intrinsics.json"));
+    assert_eq!(
+        overlay["capture"]["width"].as_integer(),
+        intrinsics["width"].as_i64()
+    );
 }
