@@ -520,6 +520,44 @@ mod tests {
         ));
     }
 
+    /// Whatever arrives, decode returns: random bytes, and valid samples with random bytes
+    /// overwritten and the checksum made to match (so that the field checks, not the CRC,
+    /// are what stops them). Deterministic: the same 20 000 inputs every run.
+    #[test]
+    fn arbitrary_input_never_panics() {
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let valid = encode("b1", &frame(5));
+        let mut accepted = 0;
+        for i in 0..20_000 {
+            let bytes: Vec<u8> = if i % 2 == 0 {
+                let len = (next() % 600) as usize;
+                let mut b: Vec<u8> = (0..len).map(|_| next() as u8).collect();
+                if len >= 4 && i % 4 == 0 {
+                    b[..4].copy_from_slice(MAGIC);
+                }
+                b
+            } else {
+                let mut b = valid.clone();
+                for _ in 0..1 + next() % 4 {
+                    let at = (next() as usize) % (b.len() - 4);
+                    b[at] = next() as u8;
+                }
+                let n = b.len() - 4;
+                b.truncate(n);
+                finish(b)
+            };
+            accepted += decode(&bytes).is_ok() as u32;
+        }
+        // Some mutations land in harmless places (a coordinate, a descriptor byte).
+        assert!(accepted > 0 && accepted < 10_000, "{accepted} accepted");
+    }
+
     /// A sample with a valid checksum may still lie: each lie is named.
     #[test]
     fn well_formed_lies_are_refused() {
