@@ -96,6 +96,8 @@ fn publish(outs: &mut [(&mut DepthStage, Option<(u64, u64)>)], t0_us: u64, frame
 struct Endpoint {
     netns: Option<String>,
     address: String,
+    /// Find the others by Zenoh's multicast scouting instead of connecting to them.
+    scouting: bool,
 }
 
 /// Three boxes of one venue, each with its mapserver and optimizer on `map` and a bridge at
@@ -121,10 +123,11 @@ fn start_venue(
                 .config_file(
                     "bridge.toml",
                     &format!(
-                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = false\nlisten = [{:?}]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
+                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = {}\nlisten = [{:?}]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
                         k + 1,
+                        own.scouting,
                         own.address,
-                        others.join(", ")
+                        if own.scouting { String::new() } else { others.join(", ") }
                     ),
                 )
                 .display()
@@ -175,6 +178,7 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     let mut boxes = start_venue("loop", &map, &|k| Endpoint {
         netns: None,
         address: format!("tcp/127.0.0.1:{}", ports[k]),
+        scouting: false,
     });
     let mapserver = BoxUnderTest::mapserver;
 
@@ -303,11 +307,13 @@ fn ip(args: &[&str]) {
 }
 
 impl Lan {
-    fn new(boxes: usize) -> Self {
+    /// A LAN of `boxes` boxes; `tag` tells apart the LANs of tests running side by side
+    /// (names and subnet).
+    fn new(boxes: usize, tag: char) -> Self {
         let pid = std::process::id();
         let lan = Self {
-            prefix: format!("ev{}", pid % 1_000_000),
-            subnet: pid % 250,
+            prefix: format!("ev{}{tag}", pid % 100_000),
+            subnet: (pid * 7 + tag as u32) % 250,
             boxes,
         };
         let switch = lan.switch();
@@ -328,6 +334,8 @@ impl Lan {
             ip(&["-n", &ns, "addr", "add", &address, "dev", &inside]);
             ip(&["-n", &ns, "link", "set", &inside, "up"]);
             ip(&["-n", &ns, "link", "set", "lo", "up"]);
+            // Zenoh's scouting multicasts on the LAN: its group goes out of the veth.
+            ip(&["-n", &ns, "route", "add", "224.0.0.0/4", "dev", &inside]);
         }
         lan
     }
@@ -380,10 +388,11 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
         return;
     }
     let (dataset, map) = shared_office_with_map(4.0);
-    let lan = Lan::new(3);
+    let lan = Lan::new(3, 'c');
     let boxes = start_venue("lan", &map, &|k| Endpoint {
         netns: Some(lan.netns(k)),
         address: format!("tcp/{}:7447", lan.address(k)),
+        scouting: false,
     });
     let node1 = node_in(&boxes[0].domain, "e2e-lan-box1");
     let node2 = node_in(&boxes[1].domain, "e2e-lan-box2");
@@ -444,4 +453,31 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
             .map(BoxUnderTest::mapserver)
             .collect::<Vec<_>>()
     );
+}
+
+/// Boxes given no address of each other find each other on their LAN by Zenoh's multicast
+/// scouting (`[bridge] scouting = true`, `connect = []`), the default on a box.
+#[test]
+fn boxes_on_one_lan_find_each_other_by_scouting() {
+    use std::os::unix::fs::MetadataExt;
+    if std::fs::metadata("/proc/self")
+        .map(|m| m.uid())
+        .unwrap_or(1)
+        != 0
+    {
+        eprintln!("NOT RUN: a LAN of network namespaces needs root");
+        return;
+    }
+    let (_, map) = shared_office_with_map(4.0);
+    let lan = Lan::new(3, 's');
+    // start_venue returns once every box's mapserver hears the other two.
+    let boxes = start_venue("scout", &map, &|k| Endpoint {
+        netns: Some(lan.netns(k)),
+        address: format!("tcp/{}:7447", lan.address(k)),
+        scouting: true,
+    });
+    for b in &boxes {
+        let bridge = b.domain.status_of("bridge");
+        assert_eq!(metric(&bridge, "venue_boxes"), 2.0, "{bridge}");
+    }
 }
