@@ -51,7 +51,7 @@ fn main() -> anyhow::Result<()> {
         other => other?,
     };
     let config: BridgeConfig = daemon.config.section("bridge")?;
-    let box_name = config.box_name(&host_name());
+    let box_name = config.box_name(&evsbox_runtime::daemon::host_name());
     let mut zenoh_config = zenoh::Config::default();
     for (key, value) in config.zenoh_settings() {
         zenoh_config
@@ -343,13 +343,4 @@ fn receive(
             state.error(format!("to the mapserver: {e}"));
         }
     }
-}
-
-/// This host's name (`/etc/hostname`, else "evsbox").
-fn host_name() -> String {
-    std::fs::read_to_string("/etc/hostname")
-        .ok()
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .unwrap_or_else(|| "evsbox".into())
 }

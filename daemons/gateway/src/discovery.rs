@@ -97,13 +97,7 @@ pub fn announce(info: ServiceInfo) -> Result<ServiceDaemon, DiscoveryError> {
 }
 
 /// This host's name (`/etc/hostname`, else "evsbox").
-pub fn host_name() -> String {
-    std::fs::read_to_string("/etc/hostname")
-        .ok()
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .unwrap_or_else(|| "evsbox".into())
-}
+pub use evsbox_runtime::daemon::host_name;
 
 #[cfg(test)]
 mod tests {

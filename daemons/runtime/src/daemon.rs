@@ -241,3 +241,13 @@ impl Daemon {
         Ok(reason)
     }
 }
+
+/// This host's name (`/etc/hostname`, else "evsbox"): what the gateway announces on the LAN
+/// and what the bridge names the box by when `[bridge] box` is empty.
+pub fn host_name() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "evsbox".into())
+}
