@@ -13,6 +13,17 @@ use crate::message_header::MessageHeader;
 /// Longest box name (a Zenoh key chunk: letters, digits, `-`, `_`).
 pub const MAX_BOX_NAME: usize = 32;
 
+/// Whether `name` may name a box or a venue: 1 to [`MAX_BOX_NAME`] of `[A-Za-z0-9_-]`, a
+/// Zenoh key chunk without wildcards. The bridge checks it on the wire, the mapserver on
+/// receipt and in its state files.
+pub fn valid_box_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= MAX_BOX_NAME
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
 /// User header of a remote-features message.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]

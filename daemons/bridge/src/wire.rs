@@ -160,14 +160,8 @@ pub enum WireError {
     Trailing(usize),
 }
 
-/// Whether `name` may be a box or venue name: a Zenoh key chunk without wildcards.
-pub fn valid_name(name: &str) -> bool {
-    !name.is_empty()
-        && name.len() <= MAX_NAME
-        && name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-}
+/// Whether `name` may be a box or venue name (the schema's rule).
+pub use evsbox_schemas::bridge_to_mapserver::valid_box_name as valid_name;
 
 fn start(kind: u8, source_box: &str, capacity: usize) -> Vec<u8> {
     let mut out = Vec::with_capacity(capacity);

@@ -13,7 +13,7 @@ pub use evsbox_static_map as static_map;
 use std::path::{Path, PathBuf};
 
 use evsbox_runtime::config::{invalid, ConfigError, Validate};
-use evsbox_schemas::bridge_to_mapserver::{venue_track_id, RemoteFeaturesHeader};
+use evsbox_schemas::bridge_to_mapserver::{valid_box_name, venue_track_id, RemoteFeaturesHeader};
 use evsbox_schemas::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
 use evsbox_schemas::fixed_str::FixedStr;
 use evsbox_schemas::optimizer_to_mapserver::{
@@ -262,14 +262,6 @@ pub enum RemoteRefused {
     /// More boxes than `max_remote_boxes`.
     #[error("box {0}: already {1} other boxes kept (mapserver.max_remote_boxes)")]
     TooManyBoxes(String, usize),
-}
-
-/// Whether `name` is a box name (a Zenoh key chunk, as the bridge checks it).
-fn valid_box_name(name: &str) -> bool {
-    !name.is_empty()
-        && name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
 }
 
 /// The map server's state: static map, dynamic layers and the latest box time seen.
