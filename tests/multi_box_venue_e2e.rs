@@ -307,6 +307,22 @@ fn ip(args: &[&str]) {
 }
 
 impl Lan {
+    /// [`Lan::new`] where this process is root; else None, saying the test was not run
+    /// (network namespaces need CAP_NET_ADMIN; the loopback test still runs).
+    fn if_root(boxes: usize, tag: char) -> Option<Self> {
+        use std::os::unix::fs::MetadataExt;
+        // /proc/self belongs to this process's effective user.
+        if std::fs::metadata("/proc/self")
+            .map(|m| m.uid())
+            .unwrap_or(1)
+            != 0
+        {
+            eprintln!("NOT RUN: a LAN of network namespaces needs root");
+            return None;
+        }
+        Some(Self::new(boxes, tag))
+    }
+
     /// A LAN of `boxes` boxes; `tag` tells apart the LANs of tests running side by side
     /// (names and subnet).
     fn new(boxes: usize, tag: char) -> Self {
@@ -376,19 +392,10 @@ impl Drop for Lan {
 
 #[test]
 fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
-    use std::os::unix::fs::MetadataExt;
-    // /proc/self belongs to this process's effective user.
-    if std::fs::metadata("/proc/self")
-        .map(|m| m.uid())
-        .unwrap_or(1)
-        != 0
-    {
-        // Network namespaces need root (CAP_NET_ADMIN); the loopback test above still runs.
-        eprintln!("NOT RUN: cutting a box's link needs root to make network namespaces");
+    let Some(lan) = Lan::if_root(3, 'c') else {
         return;
-    }
+    };
     let (dataset, map) = shared_office_with_map(4.0);
-    let lan = Lan::new(3, 'c');
     let boxes = start_venue("lan", &map, &|k| Endpoint {
         netns: Some(lan.netns(k)),
         address: format!("tcp/{}:7447", lan.address(k)),
@@ -459,17 +466,10 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
 /// scouting (`[bridge] scouting = true`, `connect = []`), the default on a box.
 #[test]
 fn boxes_on_one_lan_find_each_other_by_scouting() {
-    use std::os::unix::fs::MetadataExt;
-    if std::fs::metadata("/proc/self")
-        .map(|m| m.uid())
-        .unwrap_or(1)
-        != 0
-    {
-        eprintln!("NOT RUN: a LAN of network namespaces needs root");
+    let Some(lan) = Lan::if_root(3, 's') else {
         return;
-    }
+    };
     let (_, map) = shared_office_with_map(4.0);
-    let lan = Lan::new(3, 's');
     // start_venue returns once every box's mapserver hears the other two.
     let boxes = start_venue("scout", &map, &|k| Endpoint {
         netns: Some(lan.netns(k)),
