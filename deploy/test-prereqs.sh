@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
-PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 pycolmap==4.2.1 onnx==1.23.2 opencv-python-headless==4.10.0.84)
+PACKAGES=(numpy==2.4.6 expelliarmus==1.1.12 evt3==0.4.1 evlib==0.13.2 faery==0.7.1 pycolmap==4.2.1 onnx==1.23.2 opencv-python-headless==4.10.0.84)
 say() { printf 'test-prereqs: %s\n' "$*"; }
 # systemd-analyze checks the units in deploy/ (tests/systemd_units_install_and_verify_e2e.rs).
 if ! command -v systemd-analyze >/dev/null; then
@@ -42,7 +42,7 @@ if [ ! -f "$SAMPLES/left14.jpg" ]; then
   cp "$work"/root/usr/share/doc/opencv-doc/examples/data/left[0-9][0-9].jpg "$SAMPLES/"
   rm -rf "$work"
 fi
-if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, pycolmap, onnx, cv2' 2>/dev/null; then
+if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import numpy, expelliarmus, evt3, evlib, faery, pycolmap, onnx, cv2' 2>/dev/null; then
   say "independent decoders present in $VENV"
   exit 0
 fi

@@ -22,7 +22,7 @@ pub fn bin(name: &str) -> PathBuf {
     let path = dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build the binaries first with `cargo build --workspace --bins` (make test does)",
+        "{} is missing: build the binaries first with `cargo build --workspace --bins` (make test does; benches need `--release`, which make bench does)",
         path.display()
     );
     path

@@ -1,16 +1,19 @@
 //! `evsbox events …`: stats, CSV export, format conversion and event-image rendering of RAW
 //! (EVT 2.0/2.1/3.0) and DAT files.
 //!
-//! Owns: these file tools. Never: loads a file whole (everything streams in 1 MiB pieces).
+//! Owns: these file tools. Never: loads a file whole (everything streams in 1 MiB pieces,
+//! or, for `stats` of EVT 3.0, reads a mapping in rounds of 64 MiB).
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use evsbox_evt::codec::evt3::{Evt3Continuation, Evt3Decoder};
 use evsbox_evt::codec::{
-    AnyEncoder, CountingSink, EncodeError, Event, EventFormat, EventSink, Polarity, TriggerEdge,
+    AnyEncoder, CountingSink, DecodeStats, EncodeError, Event, EventFormat, EventSink, JoinSink,
+    Polarity, TriggerEdge,
 };
-use evsbox_evt::event_file::{EventFile, EventFileError};
+use evsbox_evt::event_file::{EventFile, EventFileError, FileKind};
 use evsbox_evt::raw_file::{RawFileError, RawHeader, RawWriter};
 use serde::Serialize;
 
@@ -81,14 +84,28 @@ pub struct EventStats {
     pub erc_out_count: u64,
 }
 
-/// Counts the events of `path`.
+/// Counts the events of `path`. An EVT 3.0 file is mapped and decoded in as many parts side by
+/// side as there are cores ([`count_evt3_in_parts`]); every other format streams.
 pub fn stats(path: &Path) -> Result<EventStats, EventsError> {
     let mut file = EventFile::open(path)?;
-    let mut counts = CountingSink::default();
     let mut progress = Progress::new("stats");
-    file.read_all(&mut counts, |d, t| progress.update(d, t))?;
+    let (counts, decoded) = if file.kind == FileKind::Raw(EventFormat::Evt3) {
+        let parts = std::thread::available_parallelism().map_or(1, |n| n.get().min(MAX_PARTS));
+        let geometry = (file.width, file.height);
+        count_evt3_in_parts(
+            path,
+            file.payload_len,
+            geometry,
+            parts,
+            ROUND_BYTES,
+            |d, t| progress.update(d, t),
+        )?
+    } else {
+        let mut counts = CountingSink::default();
+        file.read_all(&mut counts, |d, t| progress.update(d, t))?;
+        (counts, file.stats())
+    };
     progress.finish();
-    let decoded = file.stats();
     Ok(EventStats {
         format: file.kind.name().to_string(),
         width: file.width,
@@ -100,11 +117,106 @@ pub fn stats(path: &Path) -> Result<EventStats, EventsError> {
         ext_triggers_falling: counts.falling,
         first_t_us: counts.first_t_us,
         last_t_us: counts.last_t_us,
-        decode_errors: file.decode_errors(),
+        decode_errors: decoded.errors(),
         monitoring_words: decoded.erc_words + decoded.other_words,
         erc_in_count: decoded.erc_in_count,
         erc_out_count: decoded.erc_out_count,
     })
+}
+
+/// Most parts an EVT 3.0 file is decoded in at once.
+const MAX_PARTS: usize = 8;
+/// Bytes of one round of [`count_evt3_in_parts`] in `events stats`: progress moves once a
+/// round, and each part of a round is long enough that starting its thread costs nothing.
+pub const ROUND_BYTES: usize = 64 << 20;
+/// Parts shorter than this are not worth a thread.
+const MIN_PART_BYTES: usize = 1 << 20;
+
+/// Counts the events of the EVT 3.0 payload (the last `payload_len` bytes of `path`, a
+/// `width`×`height` sensor) in rounds of `round_bytes` (rounded down to an even count, so
+/// that every round starts on a word), each cut into `parts` at TIME_HIGH words
+/// ([`Evt3Decoder::split_point`]) and decoded side by side, then joined: the counts and
+/// counters are those of one decoder reading it all (tests/evt3_split.rs in the evt crate).
+pub fn count_evt3_in_parts(
+    path: &Path,
+    payload_len: u64,
+    (width, height): (u16, u16),
+    parts: usize,
+    round_bytes: usize,
+    mut progress: impl FnMut(u64, u64),
+) -> Result<(CountingSink, DecodeStats), EventsError> {
+    let read_error = |e: std::io::Error| {
+        EventsError::Input(EventFileError::Raw(RawFileError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        }))
+    };
+    let file = File::open(path).map_err(read_error)?;
+    // SAFETY: the mapping is only read. A file truncated while mapped would fault; RAW files
+    // are written under a temporary name and renamed whole (RawWriter), so a finished
+    // recording does not change under a reader.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(read_error)?;
+    let _ = map.advise(memmap2::Advice::Sequential);
+    let start = (map.len() as u64).saturating_sub(payload_len) as usize;
+    let payload = &map[start..];
+    let mut decoder = Evt3Decoder::new(width, height);
+    let mut counts = CountingSink::default();
+    let round_bytes = (round_bytes & !1).max(2);
+    for (round_index, round) in payload.chunks(round_bytes).enumerate() {
+        decode_round(&mut decoder, round, parts, &mut counts);
+        let done = (round_index * round_bytes + round.len()) as u64;
+        progress(done, payload.len() as u64);
+    }
+    decoder.finish();
+    Ok((counts, *decoder.stats()))
+}
+
+/// One round: `parts` continuations started at split points, each decoding up to the next,
+/// joined in order; where one halted, the joined decoder decodes the rest of its part.
+fn decode_round(decoder: &mut Evt3Decoder, round: &[u8], parts: usize, counts: &mut CountingSink) {
+    struct Part {
+        start: usize,
+        end: usize,
+        continuation: Evt3Continuation,
+        counts: CountingSink,
+    }
+    let mut later: Vec<Part> = Vec::new();
+    for k in 1..parts.max(1) {
+        let previous = later.last().map_or(0, |p| p.start);
+        let near = (round.len() * k / parts).max(previous + MIN_PART_BYTES);
+        let Some(cut) = Evt3Decoder::split_point(round, near) else {
+            continue;
+        };
+        if round.len() - cut < MIN_PART_BYTES {
+            break;
+        }
+        if let Some(continuation) = decoder.continuation(round, cut) {
+            if let Some(last) = later.last_mut() {
+                last.end = cut;
+            }
+            later.push(Part {
+                start: cut,
+                end: round.len(),
+                continuation,
+                counts: CountingSink::default(),
+            });
+        }
+    }
+    let first_end = later.first().map_or(round.len(), |p| p.start);
+    std::thread::scope(|scope| {
+        for part in later.iter_mut() {
+            let bytes = &round[part.start..part.end];
+            scope.spawn(move || part.continuation.decode(bytes, &mut part.counts));
+        }
+        decoder.decode(&round[..first_end], counts);
+    });
+    for part in later {
+        let join = decoder.join(part.continuation);
+        counts.append_later(part.counts, join.time_offset_us);
+        if let Some(resume) = join.resume_at {
+            decoder.decode(&round[part.start + resume..part.end], counts);
+        }
+    }
 }
 
 /// Human summary of [`EventStats`].

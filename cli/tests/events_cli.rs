@@ -231,3 +231,57 @@ fn bad_inputs_get_clear_errors() {
         "the formats are listed: {err}"
     );
 }
+
+/// `events stats` decodes EVT 3.0 in parts side by side; whatever the number of parts and
+/// rounds, it must count what one decoder counts, on a real camera's word mix with damage in
+/// the middle and a truncated last word.
+#[test]
+fn evt3_counted_in_parts_equals_one_decoder() {
+    use evsbox_cli::events::count_evt3_in_parts;
+    use evsbox_evt::codec::evt3::Evt3Decoder;
+    use evsbox_evt::codec::CountingSink;
+    use evsbox_evt::raw_file::{RawHeader, RawWriter};
+
+    let mut payload = Vec::new();
+    evsbox_evt::synthetic::imx636_sparse_evt3(1280, 720, 113_000.0, 24.0, 9, &mut payload);
+    for (k, at) in [0.31, 0.52, 0.77].into_iter().enumerate() {
+        // A burst of noise: stray words of every type, rows beyond the sensor, a cut group.
+        let at = (payload.len() as f64 * at) as usize & !1;
+        for (j, byte) in payload[at..at + 64].iter_mut().enumerate() {
+            *byte = (j as u8).wrapping_mul(37).wrapping_add(k as u8 * 101);
+        }
+    }
+    payload.push(0x42);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sparse.raw");
+    let mut writer =
+        RawWriter::create(&path, &RawHeader::new(EventFormat::Evt3, 1280, 720)).unwrap();
+    writer.write_payload(&payload).unwrap();
+    writer.finish().unwrap();
+
+    let mut one = Evt3Decoder::new(1280, 720);
+    let mut expected = CountingSink::default();
+    one.decode(&payload, &mut expected);
+    one.finish();
+    assert!(
+        one.stats().errors() > 3,
+        "the damage shows: {:?}",
+        one.stats()
+    );
+    assert_eq!(one.stats().truncated_bytes, 1);
+    let len = payload.len() as u64;
+    for parts in [1, 2, 3, 5] {
+        for round in [3 << 20, 64 << 20] {
+            let mut last_progress = 0;
+            let (counts, stats) =
+                count_evt3_in_parts(&path, len, (1280, 720), parts, round, |done, total| {
+                    assert!(done > last_progress && done <= total);
+                    last_progress = done;
+                })
+                .unwrap();
+            assert_eq!(last_progress, len);
+            assert_eq!(counts, expected, "{parts} parts, rounds of {round}");
+            assert_eq!(&stats, one.stats(), "{parts} parts, rounds of {round}");
+        }
+    }
+}

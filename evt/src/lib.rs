@@ -12,6 +12,7 @@ pub mod codec;
 pub mod dat_file;
 pub mod event_file;
 pub mod raw_file;
+pub mod synthetic;
 
 /// Polarity of a contrast-detection (CD) event.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -2,7 +2,6 @@
 //! another process (this one), beside the baseline of decoding and chunking the same file in
 //! process with no IPC, in the same run. Needs the release binaries (`make bench` builds them).
 
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -15,18 +14,6 @@ use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;
 
 const CHUNK_EVENTS: usize = 65_536;
-
-fn release_binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().and_then(|d| d.parent()).unwrap();
-    let path = dir.join(name);
-    assert!(
-        path.is_file(),
-        "{} missing: run `cargo build --release --workspace --bins` first (make bench does)",
-        path.display()
-    );
-    path
-}
 
 fn recording(path: &std::path::Path) -> (u64, Vec<u8>) {
     let mut events = Vec::new();
@@ -100,7 +87,7 @@ fn main() {
     let inbox: Inbox<PackedEvent, EventChunkHeader> = Inbox::open(&node, &EVENTS).unwrap();
     let toml = dir.path().join("bench.toml");
     std::fs::write(&toml, format!("[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nreplay_pacing = \"fast\"\nchunk_mode = \"count\"\nchunk_events = {CHUNK_EVENTS}\n", raw.display())).unwrap();
-    let mut capture = Command::new(release_binary("evsbox-capture"))
+    let mut capture = Command::new(evsbox_e2e::bin("evsbox-capture"))
         .arg("--config")
         .arg(&toml)
         .env("EVSBOX_DOMAIN", &domain)

@@ -1,5 +1,6 @@
 //! Decode throughput on one core, in million events per second, for EVT 3.0 (a dense
-//! vectorized scene and a sparse scene) and EVT 2.0, each beside the straightforward reference
+//! vectorized scene, a sparse scene through the encoder, and a sparse stream in a real
+//! IMX636's word order, `evsbox_evt::synthetic`) and EVT 2.0, each beside the straightforward reference
 //! decoder (one word and one event at a time) in the same run. The sink packs every event into
 //! a reused buffer of `PackedEvent`, as the capture daemon's chunker does, so that the figure
 //! includes writing the events out, not only parsing.
@@ -155,6 +156,17 @@ fn main() {
                 encode(EventFormat::Evt3, &sparse),
                 sparse.len(),
             ),
+            {
+                let mut bytes = Vec::new();
+                let counts =
+                    evsbox_evt::synthetic::imx636_sparse_evt3(W, H, 113_000.0, 3.0, 1, &mut bytes);
+                (
+                    "evt3_sparse_imx636",
+                    EventFormat::Evt3,
+                    bytes,
+                    counts.cd_events as usize,
+                )
+            },
             (
                 "evt2_dense",
                 EventFormat::Evt2,

@@ -6,9 +6,11 @@
 //! VECT_12 VECT_12 VECT_8 as one 32-bit mask when all three words are in the buffer; word by
 //! word gives the same events, so a triplet split across buffers decodes identically.
 
+use std::hint::select_unpredictable;
+
 use super::{
-    check_order, collect_cd_run, DecodeStats, EncodeError, ErrorLog, Event, EventSink, Polarity,
-    TriggerEdge,
+    check_order, collect_cd_run, CdEvent, DecodeStats, EncodeError, ErrorLog, Event, EventSink,
+    Polarity, TriggerEdge,
 };
 
 const ADDR_Y: u16 = 0x0;
@@ -28,6 +30,13 @@ const CONTINUED_12: u16 = 0xF;
 /// OTHERS subtypes with ERC counts.
 const ERC_IN: u16 = 0x014;
 const ERC_OUT: u16 = 0x016;
+/// How far [`Evt3Decoder::split_point`] looks for a TIME_HIGH (an IMX636 sends one every
+/// 4 096 µs; a million words is seconds of a dense stream).
+const SPLIT_SEARCH_WORDS: usize = 1 << 20;
+/// Words of an IMX636 monitoring block ([`monitoring_block_words`]).
+const MONITORING_BLOCK_WORDS: usize = 9;
+/// CD events the sparse path collects before handing them to the sink in one call.
+const BATCH: usize = 256;
 /// Time-high values apart for a backwards step to be a wrap (OpenEB's HAL rule).
 const WRAP_THRESHOLD: u64 = 2048;
 
@@ -44,6 +53,9 @@ pub struct Evt3Decoder {
     state: Evt3State,
     pending_byte: Option<u8>,
     log: ErrorLog,
+    /// Set on a continuation that stopped: the offset in the bytes of its `decode` call of
+    /// the first word it did not take.
+    halted_at: Option<usize>,
 }
 
 /// Everything the word loop touches, copied into locals for the length of one buffer so that
@@ -64,6 +76,12 @@ struct Evt3State {
     vector_base_valid: bool,
     vect12_in_run: u8,
     others: Option<OthersGroup>,
+    /// A continuation decoder ([`Evt3Decoder::continuation`]) does not know the row until the
+    /// stream names one, nor the vector base until a VECT_BASE_X.
+    row_unknown: bool,
+    vector_unknown: bool,
+    /// A continuation met a word that needs what it does not know, and stopped before it.
+    halted: bool,
     stats: DecodeStats,
 }
 
@@ -83,6 +101,7 @@ impl Evt3Decoder {
             state: Evt3State::new(width, height),
             pending_byte: None,
             log: ErrorLog::default(),
+            halted_at: None,
         }
     }
 
@@ -106,6 +125,117 @@ impl Evt3Decoder {
         self.state.close_others(cut);
     }
 
+    /// A byte offset in `bytes`, at or after `near` (rounded to a word), where a
+    /// [`Evt3Continuation`] can take over: a TIME_HIGH word whose next words name a row before
+    /// any needs one. `bytes` must start on a word boundary of the stream. None when no such
+    /// word lies within a million words after `near`, or before the last word.
+    ///
+    /// Why a TIME_HIGH: it sets the time whole, and it ends any OTHERS group, so what the
+    /// continuation does not know is only the row, the vector base and the loop count.
+    pub fn split_point(bytes: &[u8], near: usize) -> Option<usize> {
+        let (pairs, _) = bytes.as_chunks::<2>();
+        let kind = |i: usize| u16::from_le_bytes(pairs[i]) >> 12;
+        let first = (near / 2).max(1);
+        let last = pairs.len().min(first.saturating_add(SPLIT_SEARCH_WORDS));
+        (first..last).find_map(|i| {
+            if kind(i) != TIME_HIGH {
+                return None;
+            }
+            let ahead = (i + 1..pairs.len().min(i + 17)).map(kind);
+            for k in ahead {
+                match k {
+                    ADDR_Y | ADDR_Y_NON_CD => return Some(2 * i),
+                    ADDR_X | VECT_12 | VECT_8 => return None,
+                    _ => {}
+                }
+            }
+            None
+        })
+    }
+
+    /// A decoder for `bytes[split..]`, to run beside this one while this one decodes
+    /// `bytes[..split]` (`split` from [`Evt3Decoder::split_point`], `bytes` starting where
+    /// this decoder stands). None when the word at `split` is not a TIME_HIGH or this
+    /// decoder holds half a word.
+    pub fn continuation(&self, bytes: &[u8], split: usize) -> Option<Evt3Continuation> {
+        let word = u16::from_le_bytes([*bytes.get(split)?, *bytes.get(split + 1)?]);
+        if word >> 12 != TIME_HIGH || !split.is_multiple_of(2) || self.pending_byte.is_some() {
+            return None;
+        }
+        let mut state = Evt3State::new(self.state.width, self.state.height);
+        state.row_unknown = true;
+        state.vector_unknown = true;
+        let start_bytes = self.state.stats.bytes + split as u64;
+        // Counted from the stream's start, so that logged offsets name the right byte.
+        state.stats.bytes = start_bytes;
+        Some(Evt3Continuation {
+            decoder: Self {
+                state,
+                pending_byte: None,
+                log: ErrorLog::default(),
+                halted_at: None,
+            },
+            time_high: (word & 0xFFF) as u64,
+            start_bytes,
+        })
+    }
+
+    /// Takes over from `later` once this decoder has decoded exactly the bytes before its
+    /// split: the state becomes the stream's state where `later` stopped, as if one decoder
+    /// had read it all. The events `later` delivered must be moved by
+    /// [`Join::time_offset_us`]; where `later` halted, this decoder goes on from
+    /// [`Join::resume_at`] (an offset in `later`'s bytes).
+    pub fn join(&mut self, later: Evt3Continuation) -> Join {
+        let Evt3Continuation {
+            decoder,
+            time_high,
+            start_bytes,
+        } = later;
+        let before = &mut self.state;
+        // The TIME_HIGH at the split ends what this decoder left open and steps the time.
+        let split_word = (TIME_HIGH << 12) | time_high as u16;
+        before.end_others_group(&mut self.log, split_word, start_bytes);
+        let mut wraps = 0;
+        if before.started && time_high != before.time_high {
+            if before.time_high >= time_high + WRAP_THRESHOLD {
+                wraps = 1;
+            } else if time_high < before.time_high {
+                before.stats.non_monotonic_time_high += 1;
+                Evt3State::error(
+                    &mut self.log,
+                    "TIME_HIGH went backwards",
+                    split_word,
+                    start_bytes,
+                );
+            }
+        }
+        let loops = before.loops + wraps;
+        let mut after = decoder.state;
+        after.loops += loops;
+        after.t_us += loops << 24;
+        if after.row_unknown {
+            (after.y, after.cd_valid, after.y_out_of_range) =
+                (before.y, before.cd_valid, before.y_out_of_range);
+        }
+        if after.vector_unknown {
+            after.base_x = before.base_x;
+            after.vector_polarity = before.vector_polarity;
+            after.vector_base_valid = before.vector_base_valid;
+            after.vect12_in_run = before.vect12_in_run;
+        }
+        (after.row_unknown, after.vector_unknown, after.halted) = (false, false, false);
+        let bytes = after.stats.bytes;
+        after.stats.add(&before.stats);
+        after.stats.bytes = bytes;
+        after.stats.time_wraps += wraps;
+        self.state = after;
+        self.pending_byte = decoder.pending_byte;
+        Join {
+            time_offset_us: loops << 24,
+            resume_at: decoder.halted_at,
+        }
+    }
+
     /// Decodes `bytes`, continuing from the previous call.
     pub fn decode<S: EventSink>(&mut self, mut bytes: &[u8], sink: &mut S) {
         let mut st = self.state;
@@ -119,20 +249,82 @@ impl Evt3Decoder {
             };
             self.pending_byte = None;
             st.word(u16::from_le_bytes([low, high]), sink, log, start_offset);
+            if st.halted {
+                // The joined decoder completes this word again from the byte kept.
+                (st.stats.bytes, self.pending_byte, self.halted_at) =
+                    (start_offset, Some(low), Some(0));
+                self.state = st;
+                return;
+            }
             bytes = rest;
         }
-        let words = bytes.len() / 2;
-        let word_at = |i: usize| u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]);
+        // Bytes of this call before `bytes` now (the one that completed a carried word).
+        let lead = (st.stats.bytes - start_offset) as usize - bytes.len();
+        let (pairs, _) = bytes.as_chunks::<2>();
+        let words = pairs.len();
+        let word_at = |i: usize| u16::from_le_bytes(pairs[i]);
+        let mut batch = SparseBatch::new();
+        let mut batched = 0usize;
+        let width = st.width;
+        // What the sparse path takes, by word type: a row below the height, a column below
+        // the width, any time low (an 11-bit value is always below 0x800); nothing else.
+        let mut limit = [0u16; 16];
+        limit[ADDR_Y as usize] = st.height;
+        limit[ADDR_X as usize] = width;
+        limit[TIME_LOW as usize] = 0x800;
+        let mut plain = st.plain();
+        let mut time_base = st.time_base();
+        let (mut y, mut t_us) = (st.y, st.t_us);
         let mut i = 0;
+        let takes = |w: u16| (w & 0x7FF) < limit[(w >> 12) as usize];
         while i < words {
+            // The sparse path takes a row, a column or a time low, in range, while the stream
+            // has started, a row is valid and no OTHERS group is open: four words at a time
+            // with one more well-predicted branch when the next three are such too, else one.
             let w = word_at(i);
-            // Fast path: a complete VECT_12 VECT_12 VECT_8 triplet inside the sensor.
-            if w >> 12 == VECT_12
+            let kind = w >> 12;
+            if plain && takes(w) {
+                let step = if i + 4 <= words {
+                    let next = [word_at(i + 1), word_at(i + 2), word_at(i + 3)];
+                    takes(next[0]) & takes(next[1]) & takes(next[2])
+                } else {
+                    false
+                };
+                if step {
+                    for k in 0..4 {
+                        let w = word_at(i + k);
+                        batch.sparse_word(w, time_base, &mut y, &mut t_us, &mut batched);
+                    }
+                    i += 4;
+                } else {
+                    batch.sparse_word(w, time_base, &mut y, &mut t_us, &mut batched);
+                    i += 1;
+                }
+                if batched > BATCH - 4 {
+                    batch.flush(batched, sink);
+                    batched = 0;
+                }
+                continue;
+            }
+            batch.flush(batched, sink);
+            batched = 0;
+            (st.y, st.t_us) = (y, t_us);
+            // A whole IMX636 monitoring block, every ~400 µs: its nine words at once.
+            if kind == OTHERS && st.plain() && i + MONITORING_BLOCK_WORDS < words {
+                let block: [u16; MONITORING_BLOCK_WORDS + 1] =
+                    std::array::from_fn(|k| word_at(i + k));
+                if st.monitoring_block(&block) {
+                    i += MONITORING_BLOCK_WORDS;
+                    continue;
+                }
+            }
+            // A complete VECT_12 VECT_12 VECT_8 triplet inside the sensor, as one mask.
+            if kind == VECT_12
                 && i + 2 < words
                 && st.cd_valid
                 && st.vector_base_valid
                 && st.vect12_in_run == 0
-                && st.base_x + 32 <= st.width as u32
+                && st.base_x + 32 <= width as u32
             {
                 let w1 = word_at(i + 1);
                 let w2 = word_at(i + 2);
@@ -149,16 +341,136 @@ impl Evt3Decoder {
                 }
             }
             st.word(w, sink, log, start_offset + 2 * i as u64);
+            if st.halted {
+                // Only a continuation halts; the caller resumes from here with the state
+                // `join` gives it.
+                st.stats.bytes = start_offset + (lead + 2 * i) as u64;
+                self.halted_at = Some(lead + 2 * i);
+                break;
+            }
+            plain = st.plain();
+            time_base = st.time_base();
+            (y, t_us) = (st.y, st.t_us);
             i += 1;
         }
-        if bytes.len() % 2 == 1 {
+        batch.flush(batched, sink);
+        (st.y, st.t_us) = (y, t_us);
+        if bytes.len() % 2 == 1 && self.halted_at.is_none() {
             self.pending_byte = Some(bytes[bytes.len() - 1]);
         }
         self.state = st;
     }
 }
 
+/// The CD events of the sparse path, written for every word whether it is an event or not
+/// (the count advances only on events), so that collecting them takes no branch. Times and
+/// pixels are kept apart, two stores a word, and become [`CdEvent`]s only at the flush. The
+/// count lives in the decode loop's registers, not here.
+struct SparseBatch {
+    times: [u64; BATCH],
+    /// Column and polarity (ADDR_X's low 12 bits), row above them.
+    pixels: [u32; BATCH],
+    events: [CdEvent; BATCH],
+}
+
+impl SparseBatch {
+    fn new() -> Self {
+        Self {
+            times: [0; BATCH],
+            pixels: [0; BATCH],
+            events: [CdEvent {
+                t_us: 0,
+                x: 0,
+                y: 0,
+                polarity: Polarity::Off,
+            }; BATCH],
+        }
+    }
+
+    /// One word of the sparse path (a row, a column or a time low): every update is a select,
+    /// because on a sparse stream the three types come in no order a branch predictor learns.
+    #[inline(always)]
+    fn sparse_word(&mut self, w: u16, time_base: u64, y: &mut u16, t_us: &mut u64, n: &mut usize) {
+        let kind = w >> 12;
+        *y = select_unpredictable(kind == ADDR_Y, w & 0x7FF, *y);
+        *t_us = select_unpredictable(kind == TIME_LOW, time_base | (w & 0xFFF) as u64, *t_us);
+        let at = *n % BATCH;
+        self.times[at] = *t_us;
+        self.pixels[at] = (w & 0xFFF) as u32 | (*y as u32) << 12;
+        *n += (kind == ADDR_X) as usize;
+    }
+
+    /// Hands the first `n` to `sink`.
+    #[inline]
+    fn flush<S: EventSink>(&mut self, n: usize, sink: &mut S) {
+        if n == 0 {
+            return;
+        }
+        for ((event, &t_us), &pixel) in self.events[..n]
+            .iter_mut()
+            .zip(&self.times[..n])
+            .zip(&self.pixels[..n])
+        {
+            *event = CdEvent {
+                t_us,
+                x: (pixel & 0x7FF) as u16,
+                y: (pixel >> 12) as u16,
+                polarity: if pixel & 0x800 != 0 {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                },
+            };
+        }
+        sink.cd_batch(&self.events[..n]);
+    }
+}
+
+/// A decoder that starts at a split point of a stream, not knowing what came before it:
+/// [`Evt3Decoder::continuation`]. It halts at the first word that would need it (an event
+/// before any row, a vector before any base), which on a real stream comes almost never.
+#[derive(Debug, Clone)]
+pub struct Evt3Continuation {
+    decoder: Evt3Decoder,
+    time_high: u64,
+    start_bytes: u64,
+}
+
+impl Evt3Continuation {
+    /// Decodes `bytes` (from the split point on; may be called again with what follows).
+    pub fn decode<S: EventSink>(&mut self, bytes: &[u8], sink: &mut S) {
+        if self.decoder.halted_at.is_none() {
+            self.decoder.decode(bytes, sink);
+        }
+    }
+}
+
+/// What [`Evt3Decoder::join`] tells its caller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Join {
+    /// µs to add to the time of every event the continuation delivered (the loop count it
+    /// could not know).
+    pub time_offset_us: u64,
+    /// Where the continuation halted, as an offset in the bytes it was given: decoding goes
+    /// on from there with the joined decoder. None when it took every byte.
+    pub resume_at: Option<usize>,
+}
+
 impl Evt3State {
+    /// True when the sparse path may take a word: the stream has started, the current row
+    /// is a CD row inside the sensor and no OTHERS group is open. A row that is valid stays
+    /// valid through every word the sparse path takes, so it never needs to check it.
+    #[inline(always)]
+    fn plain(&self) -> bool {
+        self.started && self.cd_valid && self.others.is_none()
+    }
+
+    /// The loop count and time high, as the bits above a TIME_LOW.
+    #[inline(always)]
+    fn time_base(&self) -> u64 {
+        (self.loops << 24) | (self.time_high << 12)
+    }
+
     fn new(width: u16, height: u16) -> Self {
         Self {
             width,
@@ -175,7 +487,64 @@ impl Evt3State {
             vector_base_valid: false,
             vect12_in_run: 0,
             others: None,
+            row_unknown: false,
+            vector_unknown: false,
+            halted: false,
             stats: DecodeStats::default(),
+        }
+    }
+
+    /// Takes `block` (nine words and the one after) when it is an IMX636 monitoring block
+    /// ([`monitoring_block_words`]) that the next word does not extend: the counts are those
+    /// of the same words one at a time.
+    #[inline]
+    fn monitoring_block(&mut self, block: &[u16; MONITORING_BLOCK_WORDS + 1]) -> bool {
+        let group = |g: &[u16]| {
+            let payload = (g[1] & 0xFFF) as u64 | ((g[2] & 0xFFF) as u64) << 12;
+            let whole = g[1] >> 12 == CONTINUED_12
+                && g[2] >> 12 == CONTINUED_12
+                && g[3] >> 12 == CONTINUED_4;
+            (whole, payload & 0x3F_FFFF)
+        };
+        let (input_whole, input) = group(&block[0..4]);
+        let (output_whole, output) = group(&block[4..8]);
+        let next = block[9] >> 12;
+        if block[0] != (OTHERS << 12) | ERC_IN
+            || block[4] != (OTHERS << 12) | ERC_OUT
+            || block[8] != (OTHERS << 12) | MONITORING_END
+            || !input_whole
+            || !output_whole
+            || next == CONTINUED_12
+            || next == CONTINUED_4
+        {
+            return false;
+        }
+        self.stats.erc_words += 2;
+        self.stats.erc_in_count += input;
+        self.stats.erc_out_count += output;
+        self.stats.other_words += 1;
+        true
+    }
+
+    /// Whether a word of `kind` reads the row or the vector base that a continuation does not
+    /// know yet.
+    fn depends_on_the_unknown(&self, kind: u16) -> bool {
+        let vector = kind == VECT_12 || kind == VECT_8;
+        (self.row_unknown && (kind == ADDR_X || vector)) || (self.vector_unknown && vector)
+    }
+
+    /// What the word after an OTHERS group does to it when it is not a CONTINUED word: a
+    /// group without payload is whole, one cut inside its payload is an error.
+    fn end_others_group(&mut self, log: &mut ErrorLog, w: u16, offset: u64) {
+        if let Some(group) = self.others {
+            if group.continued == 0 {
+                // A subtype that takes no payload is whole by itself: the IMX636 ends each
+                // monitoring block (the two ERC counts) with a bare 0xE0FF every ~400 µs.
+                self.close_others(false);
+            } else {
+                self.close_others(true);
+                Self::error(log, "OTHERS group interrupted", w, offset);
+            }
         }
     }
 
@@ -271,6 +640,7 @@ impl Evt3State {
                 self.y = w & 0x7FF;
                 self.cd_valid = true;
                 self.y_out_of_range = false;
+                self.row_unknown = false;
                 return;
             }
         }
@@ -291,20 +661,16 @@ impl Evt3State {
             self.t_us = self.time_high << 12;
             return;
         }
-        if let Some(group) = self.others {
-            if kind != CONTINUED_12 && kind != CONTINUED_4 {
-                if group.continued == 0 {
-                    // A subtype that takes no payload is whole by itself: the IMX636 ends each
-                    // monitoring block (the two ERC counts) with a bare 0xE0FF every ~400 µs.
-                    self.close_others(false);
-                } else {
-                    self.close_others(true);
-                    Self::error(log, "OTHERS group interrupted", w, offset);
-                }
-            }
+        if (self.row_unknown || self.vector_unknown) && self.depends_on_the_unknown(kind) {
+            self.halted = true;
+            return;
+        }
+        if kind != CONTINUED_12 && kind != CONTINUED_4 {
+            self.end_others_group(log, w, offset);
         }
         match kind {
             ADDR_Y => {
+                self.row_unknown = false;
                 self.y = w & 0x7FF;
                 self.cd_valid = self.y < self.height;
                 self.y_out_of_range = !self.cd_valid;
@@ -313,6 +679,7 @@ impl Evt3State {
                 }
             }
             ADDR_Y_NON_CD => {
+                self.row_unknown = false;
                 self.cd_valid = false;
                 self.y_out_of_range = false;
             }
@@ -330,6 +697,7 @@ impl Evt3State {
                 }
             }
             VECT_BASE_X => {
+                self.vector_unknown = false;
                 self.base_x = (w & 0x7FF) as u32;
                 self.vector_polarity = polarity_of(w);
                 self.vector_base_valid = true;

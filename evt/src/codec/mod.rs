@@ -126,6 +126,15 @@ pub trait EventSink {
         }
     }
 
+    /// CD events in stream order, as a decoder's sparse path collects them. Sinks that can
+    /// take a batch at once override it.
+    #[inline]
+    fn cd_batch(&mut self, events: &[CdEvent]) {
+        for e in events {
+            self.cd(e.t_us, e.x, e.y, e.polarity);
+        }
+    }
+
     /// One trigger edge.
     fn trigger(&mut self, t_us: u64, channel: u8, edge: TriggerEdge);
 }
@@ -196,12 +205,44 @@ impl EventSink for CountingSink {
         }
     }
 
+    #[inline]
+    fn cd_batch(&mut self, events: &[CdEvent]) {
+        let (Some(first), Some(last)) = (events.first(), events.last()) else {
+            return;
+        };
+        self.saw(first.t_us);
+        self.last_t_us = Some(last.t_us);
+        let on = events.iter().filter(|e| e.polarity == Polarity::On).count() as u64;
+        self.cd_on += on;
+        self.cd_off += events.len() as u64 - on;
+    }
+
     fn trigger(&mut self, t_us: u64, _channel: u8, edge: TriggerEdge) {
         self.saw(t_us);
         match edge {
             TriggerEdge::Rising => self.rising += 1,
             TriggerEdge::Falling => self.falling += 1,
         }
+    }
+}
+
+/// A sink that can gather the two parts of a stream decoded side by side
+/// ([`evt3::Evt3Decoder::split_point`]) and join them as if one decoder had read it all.
+pub trait JoinSink: EventSink + Default + Send {
+    /// Appends what `later` gathered from the second part, its times moved by
+    /// `time_offset_us` ([`evt3::Join::time_offset_us`]).
+    fn append_later(&mut self, later: Self, time_offset_us: u64);
+}
+
+impl JoinSink for CountingSink {
+    fn append_later(&mut self, later: Self, time_offset_us: u64) {
+        self.cd_on += later.cd_on;
+        self.cd_off += later.cd_off;
+        self.rising += later.rising;
+        self.falling += later.falling;
+        let moved = |t: Option<u64>| t.map(|t| t + time_offset_us);
+        self.first_t_us = self.first_t_us.or(moved(later.first_t_us));
+        self.last_t_us = moved(later.last_t_us).or(self.last_t_us);
     }
 }
 
@@ -239,6 +280,24 @@ pub struct DecodeStats {
 }
 
 impl DecodeStats {
+    /// Adds `other`'s counters to these (two parts of one stream decoded apart).
+    pub fn add(&mut self, other: &DecodeStats) {
+        self.bytes += other.bytes;
+        self.words_before_first_time_high += other.words_before_first_time_high;
+        self.time_wraps += other.time_wraps;
+        self.erc_words += other.erc_words;
+        self.erc_in_count += other.erc_in_count;
+        self.erc_out_count += other.erc_out_count;
+        self.other_words += other.other_words;
+        self.padding_words += other.padding_words;
+        self.invalid_vector_base += other.invalid_vector_base;
+        self.partial_vectors += other.partial_vectors;
+        self.non_monotonic_time_high += other.non_monotonic_time_high;
+        self.out_of_geometry += other.out_of_geometry;
+        self.unknown_words += other.unknown_words;
+        self.truncated_bytes += other.truncated_bytes;
+    }
+
     /// Protocol errors of every kind together.
     pub fn errors(&self) -> u64 {
         self.invalid_vector_base
