@@ -9,7 +9,7 @@
 use std::hint::select_unpredictable;
 
 use super::{
-    check_order, collect_cd_run, CdEvent, DecodeStats, EncodeError, ErrorLog, Event, EventSink,
+    check_order, collect_cd_run, CdRun, DecodeStats, EncodeError, ErrorLog, Event, EventSink,
     Polarity, TriggerEdge,
 };
 
@@ -363,14 +363,12 @@ impl Evt3Decoder {
 }
 
 /// The CD events of the sparse path, written for every word whether it is an event or not
-/// (the count advances only on events), so that collecting them takes no branch. Times and
-/// pixels are kept apart, two stores a word, and become [`CdEvent`]s only at the flush. The
-/// count lives in the decode loop's registers, not here.
+/// (the count advances only on events), so that collecting them takes no branch: a time and
+/// a packed pixel ([`CdRun`]), two stores a word. The count lives in the decode loop's
+/// registers, not here.
 struct SparseBatch {
     times: [u64; BATCH],
-    /// Column and polarity (ADDR_X's low 12 bits), row above them.
     pixels: [u32; BATCH],
-    events: [CdEvent; BATCH],
 }
 
 impl SparseBatch {
@@ -378,12 +376,6 @@ impl SparseBatch {
         Self {
             times: [0; BATCH],
             pixels: [0; BATCH],
-            events: [CdEvent {
-                t_us: 0,
-                x: 0,
-                y: 0,
-                polarity: Polarity::Off,
-            }; BATCH],
         }
     }
 
@@ -402,27 +394,10 @@ impl SparseBatch {
 
     /// Hands the first `n` to `sink`.
     #[inline]
-    fn flush<S: EventSink>(&mut self, n: usize, sink: &mut S) {
-        if n == 0 {
-            return;
+    fn flush<S: EventSink>(&self, n: usize, sink: &mut S) {
+        if n > 0 {
+            sink.cd_run(CdRun::new(&self.times[..n], &self.pixels[..n]));
         }
-        for ((event, &t_us), &pixel) in self.events[..n]
-            .iter_mut()
-            .zip(&self.times[..n])
-            .zip(&self.pixels[..n])
-        {
-            *event = CdEvent {
-                t_us,
-                x: (pixel & 0x7FF) as u16,
-                y: (pixel >> 12) as u16,
-                polarity: if pixel & 0x800 != 0 {
-                    Polarity::On
-                } else {
-                    Polarity::Off
-                },
-            };
-        }
-        sink.cd_batch(&self.events[..n]);
     }
 }
 

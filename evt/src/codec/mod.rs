@@ -109,6 +109,55 @@ impl Event {
     }
 }
 
+/// CD events as the sparse path of a decoder collects them: their times, and beside them each
+/// one's pixel packed as the EVT 3.0 ADDR_X word carries it (column in bits 0–10, polarity
+/// in bit 11) with the row above (bits 12–22). Kept in these two columns because writing them
+/// is two stores a word, where a [`CdEvent`] is four.
+#[derive(Debug, Clone, Copy)]
+pub struct CdRun<'a> {
+    times: &'a [u64],
+    pixels: &'a [u32],
+}
+
+impl<'a> CdRun<'a> {
+    /// A run of events from their times and packed pixels (as the type says); the longer of
+    /// the two is cut to the shorter.
+    pub fn new(times: &'a [u64], pixels: &'a [u32]) -> Self {
+        let n = times.len().min(pixels.len());
+        Self {
+            times: &times[..n],
+            pixels: &pixels[..n],
+        }
+    }
+
+    /// Events in the run.
+    pub fn len(&self) -> usize {
+        self.times.len()
+    }
+
+    /// True when it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.times.is_empty()
+    }
+
+    /// The events, in stream order.
+    pub fn events(&self) -> impl Iterator<Item = CdEvent> + 'a {
+        self.times
+            .iter()
+            .zip(self.pixels)
+            .map(|(&t_us, &pixel)| CdEvent {
+                t_us,
+                x: (pixel & 0x7FF) as u16,
+                y: ((pixel >> 12) & 0x7FF) as u16,
+                polarity: if pixel & 0x800 != 0 {
+                    Polarity::On
+                } else {
+                    Polarity::Off
+                },
+            })
+    }
+}
+
 /// Receives decoded events. Monomorphized into the decoders: no dynamic dispatch per event.
 pub trait EventSink {
     /// One CD event.
@@ -126,11 +175,11 @@ pub trait EventSink {
         }
     }
 
-    /// CD events in stream order, as a decoder's sparse path collects them. Sinks that can
-    /// take a batch at once override it.
+    /// CD events in stream order, as a decoder's sparse path collects them ([`CdRun`]).
+    /// Sinks that can take them at once override it.
     #[inline]
-    fn cd_batch(&mut self, events: &[CdEvent]) {
-        for e in events {
+    fn cd_run(&mut self, run: CdRun<'_>) {
+        for e in run.events() {
             self.cd(e.t_us, e.x, e.y, e.polarity);
         }
     }
@@ -206,15 +255,15 @@ impl EventSink for CountingSink {
     }
 
     #[inline]
-    fn cd_batch(&mut self, events: &[CdEvent]) {
-        let (Some(first), Some(last)) = (events.first(), events.last()) else {
+    fn cd_run(&mut self, run: CdRun<'_>) {
+        let (Some(&first), Some(&last)) = (run.times.first(), run.times.last()) else {
             return;
         };
-        self.saw(first.t_us);
-        self.last_t_us = Some(last.t_us);
-        let on = events.iter().filter(|e| e.polarity == Polarity::On).count() as u64;
+        self.saw(first);
+        self.last_t_us = Some(last);
+        let on = run.pixels.iter().map(|&p| (p >> 11) & 1).sum::<u32>() as u64;
         self.cd_on += on;
-        self.cd_off += events.len() as u64 - on;
+        self.cd_off += run.len() as u64 - on;
     }
 
     fn trigger(&mut self, t_us: u64, _channel: u8, edge: TriggerEdge) {
