@@ -132,6 +132,8 @@ pub struct EvalSettings {
     pub tracking: TrackingConfig,
     /// The tracker's RGB check (None = off).
     pub rgb_confirm: Option<ConfirmSettings>,
+    /// The tracker's person scale: `[tracker] floor_z_m` and `person_height_m` (None = off).
+    pub person_scale: Option<(f64, f64)>,
     /// The depth stage's geometric backend.
     pub depth: GeometricSettings,
     /// The depth stage's feature settings.
@@ -171,6 +173,7 @@ impl Default for EvalSettings {
             detector: DetectorConfig::default(),
             tracking: TrackingConfig::default(),
             rgb_confirm: Some(ConfirmSettings::default()),
+            person_scale: Some((0.0, 1.75)),
             depth: GeometricSettings::default(),
             stage: StageSettings::default(),
             features: ("orb".into(), String::new(), 2000, 1),
@@ -396,6 +399,9 @@ pub fn evaluate_session_collecting(
 ) -> Result<SessionScore, EvalError> {
     let (truth, dont_care, solids) = read_truth(&dir.join(evsbox_dataset::objects::OBJECTS_FILE))?;
     let mut tracker = ClassicalTracker::new(settings.detector, settings.tracking);
+    if let Some((floor_z_m, height_m)) = settings.person_scale {
+        tracker = tracker.with_person_scale(calibration.clone(), floor_z_m, height_m);
+    }
     if let Some(confirm) = settings.rgb_confirm {
         let mapping = BoxMapping::Calibrated {
             calibration: Box::new(calibration.clone()),

@@ -67,6 +67,20 @@ pub struct FrameView<'a> {
     pub counts: &'a [u16],
     /// |I_t − I_{t−1}| of the RGB plane, when the previous frame is known.
     pub rgb_change: Option<AbsDifference<'a>>,
+    /// Every tracked box of the frame `[x, y, w, h]`: a box whose bottom lies inside a nearer
+    /// one has its feet hidden ([`feet_hidden`]).
+    pub boxes: &'a [[f32; 4]],
+}
+
+/// Whether the bottom edge of `bbox` lies inside `other`, a box reaching lower in the image
+/// (nearer, for a box looking down at the floor) over at least half its width: the feet are
+/// behind that person, and the bottom edge is not where this one stands.
+pub fn feet_hidden(bbox: &[f32; 4], other: &[f32; 4]) -> bool {
+    let [x, y, w, h] = *bbox;
+    let [ox, oy, ow, oh] = *other;
+    let bottom = y + h;
+    let overlap = (x + w).min(ox + ow) - x.max(ox);
+    oy + oh > bottom + 1.0 && oy <= bottom + 1.0 && overlap >= 0.5 * w
 }
 
 /// Geometric depth for one box calibration.
@@ -133,14 +147,20 @@ impl GeometricDepth {
 
     /// Depth of the object in box `[x, y, w, h]` (event image pixels).
     pub fn estimate(&mut self, bbox: [f32; 4], frame: &FrameView<'_>) -> Option<BoxDepth> {
+        let bbox_f32 = bbox;
         let [x, y, w, h] = bbox.map(|v| v as f64);
         let camera = frame.event_camera;
         let (width, height) = (camera.width as usize, camera.height as usize);
         let mut parts = Vec::new();
         let mut top_row = None;
         let bottom = y + h;
-        // Feet cut off by the image border: the bottom edge is not where the object stands.
-        let feet_visible = bottom < height as f64 - 1.5;
+        // Feet cut off by the image border, or behind a nearer person: the bottom edge is not
+        // where the object stands.
+        let feet_visible = bottom < height as f64 - 1.5
+            && !frame
+                .boxes
+                .iter()
+                .any(|other| feet_hidden(&bbox_f32, other));
         if feet_visible {
             let foot = Point2::new(x + w / 2.0, bottom - 0.5);
             if let Some(e) = ground_contact(
@@ -213,5 +233,23 @@ impl GeometricDepth {
             parts,
             top_row,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn feet_behind_a_nearer_box_are_hidden() {
+        let far = [100.0, 70.0, 12.0, 30.0];
+        // A near person whose box starts above the far one's bottom and reaches lower.
+        assert!(feet_hidden(&far, &[98.0, 95.0, 16.0, 55.0]));
+        // Beside it, or entirely below with a gap, or higher up: the feet show.
+        assert!(!feet_hidden(&far, &[130.0, 95.0, 16.0, 55.0]));
+        assert!(!feet_hidden(&far, &[98.0, 110.0, 16.0, 40.0]));
+        assert!(!feet_hidden(&far, &[98.0, 60.0, 16.0, 35.0]));
+        // Overlapping only a quarter of its width.
+        assert!(!feet_hidden(&far, &[109.0, 95.0, 16.0, 55.0]));
     }
 }

@@ -376,7 +376,12 @@ impl DepthStage {
             pair.rgb_camera.width as usize,
             pair.rgb_camera.height as usize,
         );
+        let boxes: Vec<[f32; 4]> = tracks.tracks[..(tracks.count as usize).min(MAX_TRACKS)]
+            .iter()
+            .map(|t| t.bbox)
+            .collect();
         let view = FrameView {
+            boxes: &boxes,
             event_camera: &pair.event_camera,
             rgb_camera: &pair.rgb_camera,
             counts: &pair.counts,

@@ -5,10 +5,12 @@
 
 use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneKind};
 use evsbox_schemas::tracker_to_depth::{Track, Tracks, MAX_TRACKS};
+use evsbox_vision::calibration::CalibrationSet;
 
-use crate::detect::{detect, BoundingBox, DetectorConfig};
+use crate::detect::{detect_with_scale, BoundingBox, DetectorConfig, PersonHeight};
 use crate::onnx::{FrameImages, OnnxTracker};
 use crate::rgb_confirm::RgbConfirm;
+use crate::scale::PersonScale;
 use crate::tracking::{MultiTracker, TrackingConfig};
 
 pub use evsbox_schemas::preprocess_to_tracker::PlaneError as PairError;
@@ -23,6 +25,10 @@ pub struct ClassicalTracker {
     /// tracked classically).
     pub learned_errors: Vec<String>,
     counts: Vec<u16>,
+    /// The calibration, floor height and person height a [`PersonScale`] is made from, and
+    /// the one for the current image size.
+    scale_source: Option<(Box<CalibrationSet>, f64, f64)>,
+    scale: Option<PersonScale>,
     /// Detections of the last frame (for the heartbeat).
     pub last_detections: usize,
 }
@@ -37,8 +43,23 @@ impl ClassicalTracker {
             learned: None,
             learned_errors: Vec::new(),
             counts: Vec::new(),
+            scale_source: None,
+            scale: None,
             last_detections: 0,
         }
+    }
+
+    /// Cuts blobs taller than a person of `height_m` standing on the floor (`floor_z_m` in
+    /// the map frame) where the blob's bottom is, through the box↔map registration of
+    /// `calibration` (see [`crate::scale`]).
+    pub fn with_person_scale(
+        mut self,
+        calibration: CalibrationSet,
+        floor_z_m: f64,
+        height_m: f64,
+    ) -> Self {
+        self.scale_source = Some((Box::new(calibration), floor_z_m, height_m));
+        self
     }
 
     /// Confirms detections on the RGB plane (see `rgb_confirm.rs`).
@@ -68,7 +89,13 @@ impl ClassicalTracker {
         let plane = header.plane(PlaneKind::EventCount, ElementType::U16, payload)?;
         let (w, h) = (plane.width(), plane.height());
         plane.read_u16_into(&mut self.counts);
-        let mut detections = detect(&self.counts, w, h, &self.detector);
+        if let Some((calibration, floor_z_m, height_m)) = &self.scale_source {
+            if self.scale.as_ref().is_none_or(|s| s.size() != (w, h)) {
+                self.scale = Some(PersonScale::new(calibration, (w, h), *floor_z_m, *height_m));
+            }
+        }
+        let scale = self.scale.as_ref().map(|s| s as &dyn PersonHeight);
+        let mut detections = detect_with_scale(&self.counts, w, h, &self.detector, scale);
         if let Some(confirm) = &mut self.confirm {
             // A pair without a readable RGB plane is tracked on events alone.
             if let Ok(rgb) = header.plane(PlaneKind::Rgb, ElementType::U8, payload) {

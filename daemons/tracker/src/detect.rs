@@ -100,6 +100,26 @@ pub fn detect(
     height: usize,
     config: &DetectorConfig,
 ) -> Vec<Detection> {
+    detect_with_scale(counts, width, height, config, None)
+}
+
+/// How tall a person standing at an image point is, px: from the box↔floor registration,
+/// when the box has one ([`PersonScale`]).
+pub trait PersonHeight {
+    /// Height in pixels of a person whose feet are at (`x`, `y`) of the event image; None
+    /// where that pixel's ray does not meet the floor.
+    fn height_px(&self, x: f32, y: f32) -> Option<f32>;
+}
+
+/// [`detect`], cutting blobs taller than one person standing where the blob's bottom is
+/// (one person in front of another: the far one's body shows above the near one's head).
+pub fn detect_with_scale(
+    counts: &[u16],
+    width: usize,
+    height: usize,
+    config: &DetectorConfig,
+    scale: Option<&dyn PersonHeight>,
+) -> Vec<Detection> {
     if counts.len() != width * height || width == 0 || height == 0 {
         return Vec::new();
     }
@@ -177,7 +197,7 @@ pub fn detect(
         let score = active_cells as f32 / cells.max(1) as f32;
         let sums = RectSums::new(counts, width, cell_box);
         let mut pieces = Vec::new();
-        split_at_valleys(&sums, width, cell_box, config, 3, &mut pieces);
+        split_at_valleys(&sums, width, cell_box, config, scale, 3, &mut pieces);
         for rect in pieces {
             let (bbox, events) = tighten(&sums, &rect, config.trim_fraction);
             if bbox.w >= 2.0 && bbox.h >= 2.0 {
@@ -265,6 +285,7 @@ fn split_at_valleys(
     width: usize,
     rect: PixelRect,
     config: &DetectorConfig,
+    scale: Option<&dyn PersonHeight>,
     depth: u32,
     out: &mut Vec<PixelRect>,
 ) {
@@ -278,14 +299,33 @@ fn split_at_valleys(
                 deepest_valley(&rows, min_side * 2, config.valley_ratio)
                     .map(|at| rect.cut_rows(rect.y0 + at))
             });
+        // A blob much taller than a person standing at its bottom row holds the near person
+        // and, above their head, someone farther away: cut just above the near one's head.
+        let cut = cut.or_else(|| {
+            let (bbox, _) = tighten(sums, &rect, config.trim_fraction);
+            let bottom = bbox.y + bbox.h;
+            let expected = scale?.height_px(bbox.x + bbox.w / 2.0, bottom)?;
+            if bbox.h <= MERGED_HEIGHT * expected {
+                return None;
+            }
+            let at = (bottom - expected * HEAD_ROOM).round().max(0.0) as usize;
+            (at >= rect.y0 + min_side && at + min_side <= rect.y1).then(|| rect.cut_rows(at))
+        });
         if let Some((first, second)) = cut {
-            split_at_valleys(sums, width, first, config, depth - 1, out);
-            split_at_valleys(sums, width, second, config, depth - 1, out);
+            split_at_valleys(sums, width, first, config, scale, depth - 1, out);
+            split_at_valleys(sums, width, second, config, scale, depth - 1, out);
             return;
         }
     }
     out.push(rect);
 }
+
+/// A blob this many times a standing person's height holds more than one person: the
+/// tallest adults are 1.1× the 1.75 m of [`PersonScale`], a raised arm adds 0.2×.
+const MERGED_HEIGHT: f32 = 1.35;
+/// Where the cut goes above the near person's expected head, as a share of their height
+/// (their own height may be up to 1.1× the expected).
+const HEAD_ROOM: f32 = 1.1;
 
 /// Index of the deepest valley of the smoothed `profile` that is below `valley_ratio` × the
 /// lower of the two humps around it, with at least `min_side` entries on each side.
@@ -410,6 +450,43 @@ mod tests {
             }
         }
         (counts, w, h)
+    }
+
+    /// A person is 50 px tall wherever they stand (a stand-in for the floor projection).
+    struct FiftyPixels;
+    impl PersonHeight for FiftyPixels {
+        fn height_px(&self, _x: f32, _y: f32) -> Option<f32> {
+            Some(50.0)
+        }
+    }
+
+    #[test]
+    fn a_blob_taller_than_a_person_is_cut_above_the_near_ones_head() {
+        // A near person (14 × 50) and, above their head, the upper body of someone farther
+        // away (12 × 30): one blob of events, 78 px tall.
+        let (counts, w, h) = image_with(&[(100, 100, 14, 50), (101, 72, 12, 30)]);
+        let config = DetectorConfig::default();
+        let whole = detect(&counts, w, h, &config);
+        assert_eq!(whole.len(), 1, "{whole:?}");
+        let cut = detect_with_scale(&counts, w, h, &config, Some(&FiftyPixels));
+        assert_eq!(cut.len(), 2, "{cut:?}");
+        let near = cut
+            .iter()
+            .max_by(|a, b| a.bbox.y.total_cmp(&b.bbox.y))
+            .unwrap();
+        let far = cut
+            .iter()
+            .min_by(|a, b| a.bbox.y.total_cmp(&b.bbox.y))
+            .unwrap();
+        assert!((near.bbox.y + near.bbox.h - 150.0).abs() <= 1.0, "{near:?}");
+        assert!(near.bbox.h >= 48.0 && near.bbox.h <= 56.0, "{near:?}");
+        assert!((far.bbox.y - 72.0).abs() <= 1.0, "{far:?}");
+        // One person alone, as tall as expected, is left whole.
+        let (counts, w, h) = image_with(&[(100, 100, 14, 50)]);
+        assert_eq!(
+            detect_with_scale(&counts, w, h, &config, Some(&FiftyPixels)).len(),
+            1
+        );
     }
 
     #[test]

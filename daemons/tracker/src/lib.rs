@@ -12,6 +12,7 @@ pub mod classical;
 pub mod detect;
 pub mod onnx;
 pub mod rgb_confirm;
+pub mod scale;
 pub mod tracking;
 
 use evsbox_runtime::config::{ConfigError, Validate};
@@ -47,6 +48,12 @@ pub struct TrackerConfig {
     pub valley_ratio: f32,
     /// See [`detect::DetectorConfig`].
     pub trim_fraction: f32,
+    /// Height of a standing person, m: a blob much taller than one standing where its bottom
+    /// is gets cut above that person's head ([`scale`]); 0 turns it off. Needs the
+    /// calibration (the box↔map registration).
+    pub person_height_m: f64,
+    /// The floor's height in the map frame, m (the same as `[depth] floor_z_m`).
+    pub floor_z_m: f64,
     /// Confirm event detections on the RGB frame.
     pub rgb_confirm: bool,
     /// See [`rgb_confirm::ConfirmSettings`].
@@ -117,6 +124,20 @@ impl Validate for TrackerConfig {
         }
         if self.min_cells == 0 {
             return Err(invalid("tracker.min_cells", self.min_cells, "≥ 1"));
+        }
+        if !(self.person_height_m == 0.0 || (0.5..=3.0).contains(&self.person_height_m)) {
+            return Err(invalid(
+                "tracker.person_height_m",
+                self.person_height_m,
+                "0 (off) or within [0.5, 3] m",
+            ));
+        }
+        if !self.floor_z_m.is_finite() {
+            return Err(invalid(
+                "tracker.floor_z_m",
+                self.floor_z_m,
+                "a finite height",
+            ));
         }
         if !(0.0..=1.0).contains(&self.min_foreground) {
             return Err(invalid(

@@ -34,6 +34,20 @@ fn main() -> anyhow::Result<()> {
             BoxMapping::SameView
         }
     };
+    match &mapping {
+        BoxMapping::Calibrated { calibration, .. } if config.person_height_m > 0.0 => {
+            notes.push(format!(
+                "blobs taller than a {} m person cut",
+                config.person_height_m
+            ));
+            tracker = tracker.with_person_scale(
+                (**calibration).clone(),
+                config.floor_z_m,
+                config.person_height_m,
+            );
+        }
+        _ => {}
+    }
     if config.rgb_confirm {
         notes.push("RGB check on".into());
         tracker = tracker.with_rgb_confirmation(RgbConfirm::new(config.confirm(), mapping.clone()));
