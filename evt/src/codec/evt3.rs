@@ -340,7 +340,7 @@ impl Evt3Decoder {
                     continue;
                 }
             }
-            st.word(w, sink, log, start_offset + 2 * i as u64);
+            st.word(w, sink, log, start_offset + (lead + 2 * i) as u64);
             if st.halted {
                 // Only a continuation halts; the caller resumes from here with the state
                 // `join` gives it.
