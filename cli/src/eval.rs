@@ -132,7 +132,8 @@ pub struct EvalSettings {
     pub tracking: TrackingConfig,
     /// The tracker's RGB check (None = off).
     pub rgb_confirm: Option<ConfirmSettings>,
-    /// The tracker's person scale: `[tracker] floor_z_m` and `person_height_m` (None = off).
+    /// The tracker's person scale: `[depth] floor_z_m` and `[tracker] person_height_m`
+    /// (None = off).
     pub person_scale: Option<(f64, f64)>,
     /// The depth stage's geometric backend.
     pub depth: GeometricSettings,

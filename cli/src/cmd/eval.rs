@@ -100,7 +100,7 @@ impl EvalArgs {
             tracking: tracker.tracking(),
             rgb_confirm: tracker.rgb_confirm.then(|| tracker.confirm()),
             person_scale: (tracker.person_height_m > 0.0)
-                .then_some((tracker.floor_z_m, tracker.person_height_m)),
+                .then_some((depth.floor_z_m, tracker.person_height_m)),
             depth: depth.geometric(),
             stage: depth.stage(),
             features: (

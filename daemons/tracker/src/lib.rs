@@ -49,11 +49,9 @@ pub struct TrackerConfig {
     /// See [`detect::DetectorConfig`].
     pub trim_fraction: f32,
     /// Height of a standing person, m: a blob much taller than one standing where its bottom
-    /// is gets cut above that person's head ([`scale`]); 0 turns it off. Needs the
-    /// calibration (the box↔map registration).
+    /// is (on the floor of `[depth] floor_z_m`) gets cut above that person's head
+    /// ([`scale`]); 0 turns it off. Needs the calibration (the box↔map registration).
     pub person_height_m: f64,
-    /// The floor's height in the map frame, m (the same as `[depth] floor_z_m`).
-    pub floor_z_m: f64,
     /// Confirm event detections on the RGB frame.
     pub rgb_confirm: bool,
     /// See [`rgb_confirm::ConfirmSettings`].
@@ -130,13 +128,6 @@ impl Validate for TrackerConfig {
                 "tracker.person_height_m",
                 self.person_height_m,
                 "0 (off) or within [0.5, 3] m",
-            ));
-        }
-        if !self.floor_z_m.is_finite() {
-            return Err(invalid(
-                "tracker.floor_z_m",
-                self.floor_z_m,
-                "a finite height",
             ));
         }
         if !(0.0..=1.0).contains(&self.min_foreground) {

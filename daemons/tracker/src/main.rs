@@ -42,7 +42,8 @@ fn main() -> anyhow::Result<()> {
             ));
             tracker = tracker.with_person_scale(
                 (**calibration).clone(),
-                config.floor_z_m,
+                // One floor for the venue: the depth stage's, checked by its own section.
+                daemon.config.value::<f64>("depth.floor_z_m")?,
                 config.person_height_m,
             );
         }
