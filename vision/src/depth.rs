@@ -48,6 +48,40 @@ pub struct DepthEstimate {
 /// pixel error: half a body depth (≈ 0.15 m) at 5 m.
 const PLANE_MODEL_RELATIVE_SIGMA: f64 = 0.03;
 
+/// How far along `camera`'s ray through `pixel` (in camera units, `ray()`'s length) the world
+/// plane z = `floor_z` lies; None when the ray does not reach it in front of the camera.
+pub fn floor_along_ray(
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    pixel: Point2<f64>,
+    floor_z: f64,
+) -> Option<f64> {
+    let ray_world = world_from_camera.rotation * camera.ray(&pixel);
+    let origin = world_from_camera.translation.vector;
+    if ray_world.z.abs() < 1e-9 {
+        return None;
+    }
+    let s = (floor_z - origin.z) / ray_world.z;
+    (s > 0.0).then_some(s)
+}
+
+/// The image row of the point `height_m` above `point_world` (world z up), when it projects
+/// above `below_row` (a camera looking down at an angle, as a box is installed; one looking
+/// straight down has no such row).
+pub fn row_above(
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    point_world: Point3<f64>,
+    height_m: f64,
+    below_row: f64,
+) -> Option<f64> {
+    let head = point_world + Vector3::z() * height_m;
+    camera
+        .project(&(world_from_camera.inverse() * head))
+        .map(|p| p.y)
+        .filter(|&v| v < below_row)
+}
+
 /// Depth of the floor point under `pixel` (the bottom centre of an object's box): the ray meets
 /// the world plane z = `floor_z`. `pixel_sigma` is the uncertainty of the box's bottom edge, px.
 /// None when the ray does not reach the floor in front of the camera.
@@ -59,14 +93,8 @@ pub fn ground_contact(
     pixel_sigma: f64,
 ) -> Option<DepthEstimate> {
     let depth_at = |v: f64| -> Option<f64> {
-        let ray = camera.ray(&Point2::new(pixel.x, v));
-        let ray_world = world_from_camera.rotation * ray;
-        let origin = world_from_camera.translation.vector;
-        if ray_world.z.abs() < 1e-9 {
-            return None;
-        }
-        let s = (floor_z - origin.z) / ray_world.z;
-        (s > 0.0).then_some(s * ray.z)
+        let at = Point2::new(pixel.x, v);
+        floor_along_ray(camera, world_from_camera, at, floor_z).map(|s| s * camera.ray(&at).z)
     };
     let depth = depth_at(pixel.y)?;
     let lower = depth_at(pixel.y + pixel_sigma).unwrap_or(depth);

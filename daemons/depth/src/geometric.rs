@@ -9,8 +9,8 @@ use nalgebra::{Isometry3, Point2, Point3};
 use evsbox_vision::calibration::CalibrationSet;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::depth::{
-    fuse, ground_contact, static_map_contact, stereo_sweep, AbsDifference, DepthEstimate,
-    SweepSettings,
+    fuse, ground_contact, row_above, static_map_contact, stereo_sweep, AbsDifference,
+    DepthEstimate, SweepSettings,
 };
 
 /// Knobs of the geometric backend (`[depth]` keys).
@@ -172,13 +172,13 @@ impl GeometricDepth {
             ) {
                 let ray = camera.ray(&foot);
                 let contact = self.world_from_event * Point3::from(ray / ray.z * e.depth_m);
-                let head = contact + nalgebra::Vector3::z() * self.settings.max_object_height_m;
-                // Only where "up" in the world is up in the image (a box looking down at an
-                // angle, as installed); a camera looking straight down has no such row.
-                top_row = camera
-                    .project(&(self.world_from_event.inverse() * head))
-                    .map(|p| p.y)
-                    .filter(|&v| v < foot.y);
+                top_row = row_above(
+                    camera,
+                    &self.world_from_event,
+                    contact,
+                    self.settings.max_object_height_m,
+                    foot.y,
+                );
                 parts.push(e);
             }
             let band = (h * self.settings.foot_band).max(2.0);

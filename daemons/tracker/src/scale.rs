@@ -5,10 +5,11 @@
 //! Owns: that projection. Never: guesses a scale without a calibration (no registration, no
 //! cut: the detector then works on event density alone).
 
-use nalgebra::{Isometry3, Point2, Point3, Vector3};
+use nalgebra::{Isometry3, Point2, Point3};
 
 use evsbox_vision::calibration::{scale_camera, CalibrationSet};
 use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::depth::{floor_along_ray, row_above};
 
 use crate::detect::PersonHeight;
 
@@ -46,27 +47,19 @@ impl PersonScale {
 
 impl PersonHeight for PersonScale {
     fn height_px(&self, x: f32, y: f32) -> Option<f32> {
-        let ray =
-            self.world_from_camera.rotation * self.camera.ray(&Point2::new(x as f64, y as f64));
-        let origin = Point3::from(self.world_from_camera.translation.vector);
-        if ray.z.abs() < 1e-9 {
-            return None;
-        }
-        let s = (self.floor_z_m - origin.z) / ray.z;
-        if s <= 0.0 {
-            return None;
-        }
-        let head = origin + ray * s + Vector3::new(0.0, 0.0, self.height_m);
-        let in_camera = self.world_from_camera.inverse() * head;
-        let projected = self.camera.project(&in_camera)?;
-        Some((y as f64 - projected.y) as f32).filter(|h| *h > 0.0)
+        let (camera, world_from_camera) = (&self.camera, &self.world_from_camera);
+        let foot = Point2::new(x as f64, y as f64);
+        let s = floor_along_ray(camera, world_from_camera, foot, self.floor_z_m)?;
+        let feet = world_from_camera * Point3::from(camera.ray(&foot) * s);
+        let head = row_above(camera, world_from_camera, feet, self.height_m, foot.y)?;
+        Some((foot.y - head) as f32)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Translation3, UnitQuaternion};
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     #[test]
     fn a_person_farther_away_is_shorter_and_higher_in_the_image() {
