@@ -102,6 +102,21 @@ struct Endpoint {
 
 /// Three boxes of one venue, each with its mapserver and optimizer on `map` and a bridge at
 /// `endpoint(k)` that connects to the other two; returns once every box hears the others.
+/// [`start_venue`] with box k in namespace k of `lan`, listening on its address there, and
+/// finding the others by `scouting` or by connecting to their addresses.
+fn start_lan_venue(
+    tag: &str,
+    map: &std::path::Path,
+    lan: &Lan,
+    scouting: bool,
+) -> Vec<BoxUnderTest> {
+    start_venue(tag, map, &|k| Endpoint {
+        netns: Some(lan.netns(k)),
+        address: format!("tcp/{}:7447", lan.address(k)),
+        scouting,
+    })
+}
+
 fn start_venue(
     tag: &str,
     map: &std::path::Path,
@@ -396,11 +411,7 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
         return;
     };
     let (dataset, map) = shared_office_with_map(4.0);
-    let boxes = start_venue("lan", &map, &|k| Endpoint {
-        netns: Some(lan.netns(k)),
-        address: format!("tcp/{}:7447", lan.address(k)),
-        scouting: false,
-    });
+    let boxes = start_lan_venue("lan", &map, &lan, false);
     let node1 = node_in(&boxes[0].domain, "e2e-lan-box1");
     let node2 = node_in(&boxes[1].domain, "e2e-lan-box2");
     let mut depth1 = Outbox::open(&node1, &DYNAMIC_FEATURES).expect("box 1 features");
@@ -471,11 +482,7 @@ fn boxes_on_one_lan_find_each_other_by_scouting() {
     };
     let (_, map) = shared_office_with_map(4.0);
     // start_venue returns once every box's mapserver hears the other two.
-    let boxes = start_venue("scout", &map, &|k| Endpoint {
-        netns: Some(lan.netns(k)),
-        address: format!("tcp/{}:7447", lan.address(k)),
-        scouting: true,
-    });
+    let boxes = start_lan_venue("scout", &map, &lan, true);
     for b in &boxes {
         let bridge = b.domain.status_of("bridge");
         assert_eq!(metric(&bridge, "venue_boxes"), 2.0, "{bridge}");
