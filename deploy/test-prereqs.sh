@@ -3,7 +3,7 @@
 # independent event decoders and COLMAP's own model reader/writer (pycolmap) that the tests
 # compare evsbox against, and the ONNX builder that makes the contract test models
 # (tests/models/contract_models.py), and Debian's chromium for the operator page's browser
-# test. PyPI, pinned. Idempotent.
+# test, and libfaketime for the clock-offset test. PyPI, pinned. Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.evsbox/pyenv
@@ -15,6 +15,16 @@ if ! command -v systemd-analyze >/dev/null; then
   say "installing systemd (for systemd-analyze)"
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
   "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
+fi
+# libfaketime runs one box's bridge with its wall clock off (tests/multi_box_venue_e2e.rs:
+# a box whose time sync failed has its features refused).
+if ! ls /usr/lib/*-linux-gnu/faketime/libfaketimeMT.so.1 >/dev/null 2>&1; then
+  SUDO=(); [ "$(id -u)" -ne 0 ] && SUDO=(sudo)
+  say "installing faketime (libfaketime, for the clock-offset test)"
+  if ! "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends faketime >/dev/null; then
+    "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    "${SUDO[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends faketime >/dev/null
+  fi
 fi
 # A real browser for the operator page's test (tests/demo_configuration_runs_healthy_e2e.rs):
 # Debian's chromium, run headless over the DevTools protocol.

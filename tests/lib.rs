@@ -288,13 +288,24 @@ impl Domain {
         self.spawn_daemon_as(command, args)
     }
 
-    /// Starts daemon `name` in network namespace `netns` (`ip netns exec`, which runs it in
-    /// place: the pid is the daemon's); it keeps this domain's shared memory.
-    pub fn spawn_daemon_in_netns(&mut self, name: &str, netns: &str, args: &[&str]) -> u32 {
-        let mut ip = Command::new("ip");
-        ip.args(["netns", "exec", netns])
-            .arg(bin(&format!("evsbox-{name}")));
-        let command = self.command_of(ip);
+    /// The command of daemon `name` (binary `evsbox-<name>`) in this domain, in network
+    /// namespace `netns` when given (`ip netns exec`, which runs it in place: the pid is the
+    /// daemon's), for a test to change before [`Domain::spawn_command`].
+    pub fn daemon_command(&self, name: &str, netns: Option<&str>) -> Command {
+        let binary = bin(&format!("evsbox-{name}"));
+        match netns {
+            None => self.command_of(Command::new(binary)),
+            Some(netns) => {
+                let mut ip = Command::new("ip");
+                ip.args(["netns", "exec", netns]).arg(binary);
+                self.command_of(ip)
+            }
+        }
+    }
+
+    /// Starts `command` (one of [`Domain::command`], changed by the test) with `args`, as a
+    /// daemon of this domain: it is killed when the domain is dropped.
+    pub fn spawn_command(&mut self, command: Command, args: &[&str]) -> u32 {
         self.spawn_daemon_as(command, args)
     }
 
@@ -607,6 +618,72 @@ pub fn first_phone_query(
     let (w, h, rgb) = evsbox_static_map::build::load_rgb(&phone.join(&query.name)).expect("photo");
     assert_eq!((w, h), (colmap.width, colmap.height));
     (colmap, evsbox_vision::features::rgb_to_gray(&rgb))
+}
+
+/// The dynamic features that a box would publish of a thing standing in the view of
+/// `dataset`'s first phone query (track `track_id`): the query photo's own strongest ORB
+/// features, as the optimizer extracts them, each placed 2.5–3.5 m along its ray from the
+/// phone's true pose, at least 16 px apart. They are what a box sees of a surface that the
+/// phone sees too, made to match: cross-view matching itself (issue #21) is not what a
+/// test of where such points travel is about.
+pub fn features_in_view_of_first_query(
+    dataset: &std::path::Path,
+    track_id: u64,
+    count: usize,
+) -> Vec<evsbox_schemas::depth_to_mapserver::DynamicFeature> {
+    use evsbox_vision::features::FeatureExtractor;
+    let (colmap, gray) = first_phone_query(dataset);
+    let phone = dataset.join("sessions/week1/phone");
+    let truth = evsbox_dataset::layout::read_poses(&phone.join("queries.csv")).expect("queries")[0]
+        .world_from_camera;
+    let model = evsbox_vision::colmap_camera::model_by_name(&colmap.model).expect("a model");
+    let camera = evsbox_vision::colmap_camera::camera_from_colmap(
+        model,
+        colmap.width,
+        colmap.height,
+        &colmap.params,
+    )
+    .expect("the phone's camera");
+    let config = evsbox_runtime::config::EvsboxConfig::defaults().expect("default config");
+    let max_features: usize = config
+        .value("features.max_features")
+        .expect("[features] max_features");
+    let mut orb = evsbox_vision::features::OrbExtractor::new(max_features).expect("ORB");
+    let image = evsbox_vision::features::GrayImage::new(
+        colmap.width as usize,
+        colmap.height as usize,
+        &gray,
+    )
+    .expect("gray image");
+    let features = orb.extract(&image).expect("ORB features");
+    let mut kept: Vec<evsbox_schemas::depth_to_mapserver::DynamicFeature> = Vec::new();
+    let mut pixels: Vec<(f32, f32)> = Vec::new();
+    for (i, k) in features.keypoints.iter().enumerate() {
+        if kept.len() == count {
+            break;
+        }
+        if pixels.iter().any(|&(x, y)| (x - k.x).hypot(y - k.y) < 16.0) {
+            continue;
+        }
+        let ray = camera.ray(&nalgebra::Point2::new(k.x as f64, k.y as f64));
+        let depth = 2.5 + (kept.len() % 5) as f64 * 0.25;
+        let world = truth * nalgebra::Point3::from(ray * depth / ray.z);
+        let descriptor = features.descriptors.get(i);
+        let mut feature = evsbox_schemas::depth_to_mapserver::DynamicFeature {
+            track_id,
+            position: [world.x, world.y, world.z],
+            covariance: [0.0025, 0.0, 0.0, 0.0025, 0.0, 0.0025],
+            pixel: [k.x, k.y],
+            descriptor_len: descriptor.len() as u32,
+            descriptor_kind: 1,
+            ..Default::default()
+        };
+        feature.descriptor[..descriptor.len()].copy_from_slice(descriptor);
+        kept.push(feature);
+        pixels.push((k.x, k.y));
+    }
+    assert_eq!(kept.len(), count, "the photo has too few separate features");
+    kept
 }
 
 /// A localize request (method static, id `id`, at `t_us`) for a photo of `camera` (an

@@ -11,8 +11,9 @@
 use std::time::{Duration, Instant};
 
 use evsbox_e2e::{
-    first_phone_query, free_port, metric, motion_request, shared_office_with_map,
-    start_mapserver_and_optimizer, wait_until, walker_features, Domain, OptimizerClient, PATIENCE,
+    features_in_view_of_first_query, first_phone_query, free_port, metric, motion_request,
+    shared_office_with_map, start_mapserver_and_optimizer, wait_until, walker_features, Domain,
+    OptimizerClient, PATIENCE,
 };
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::Outbox;
@@ -56,6 +57,7 @@ struct BoxUnderTest {
     _dir: tempfile::TempDir,
     bridge_config: String,
     netns: Option<String>,
+    clock_ahead_s: Option<f64>,
     bridge_pid: u32,
 }
 
@@ -65,20 +67,38 @@ fn node_in(domain: &Domain, name: &str) -> Node<Service> {
     evsbox_runtime::ipc::create_node(&config, name).expect("node")
 }
 
-/// Frames of `people` (track id, box index) at 30 Hz and the camera's pace, as each box's
-/// depth stage would publish them; times on one clock shared by the boxes (`t0_us`).
-fn publish(outs: &mut [(&mut DepthStage, Option<(u64, u64)>)], t0_us: u64, frames: u64) -> u64 {
+/// What one box's depth stage sees: its person (track id, walker index), if any, and
+/// features of things that stand still.
+struct Seen<'a> {
+    out: &'a mut DepthStage,
+    person: Option<(u64, u64)>,
+    still: &'a [DynamicFeature],
+}
+
+/// Box `out`'s depth stage seeing only `person`.
+fn seen(out: &mut DepthStage, person: Option<(u64, u64)>) -> Seen<'_> {
+    Seen {
+        out,
+        person,
+        still: &[],
+    }
+}
+
+/// Frames of what each box sees at 30 Hz and the camera's pace, as each box's depth stage
+/// would publish them; times on one clock shared by the boxes (`t0_us`).
+fn publish(outs: &mut [Seen<'_>], t0_us: u64, frames: u64) -> u64 {
     let mut last = 0;
     for _ in 0..frames {
         let t_us = wall_clock_ns() / 1000 - t0_us;
-        for (out, person) in outs.iter_mut() {
-            let features: Vec<DynamicFeature> = match *person {
+        for Seen { out, person, still } in outs.iter_mut() {
+            let mut features: Vec<DynamicFeature> = match *person {
                 Some((track_id, k)) => {
                     let (x, y) = walker(k, t_us as f64 / 1e6);
                     walker_features(track_id, x, y).collect()
                 }
                 None => Vec::new(),
             };
+            features.extend_from_slice(still);
             let mut header = DynamicFeaturesHeader::zeroed();
             header.frame_id = t_us / FRAME_US;
             header.t_us = t_us;
@@ -92,12 +112,38 @@ fn publish(outs: &mut [(&mut DepthStage, Option<(u64, u64)>)], t0_us: u64, frame
     last
 }
 
-/// Where box `k`'s bridge listens, and the network namespace it runs in (None: this one).
+/// Where box `k`'s bridge listens, the network namespace it runs in (None: this one), and
+/// its clock.
 struct Endpoint {
     netns: Option<String>,
     address: String,
     /// Find the others by Zenoh's multicast scouting instead of connecting to them.
     scouting: bool,
+    /// Its wall clock runs this far ahead of the others', s (libfaketime; None: it is right).
+    clock_ahead_s: Option<f64>,
+}
+
+/// On loopback: box `k` listens on `ports[k]` and connects to the others' ports.
+fn on_loopback(ports: [u16; 3], k: usize) -> Endpoint {
+    Endpoint {
+        netns: None,
+        address: format!("tcp/127.0.0.1:{}", ports[k]),
+        scouting: false,
+        clock_ahead_s: None,
+    }
+}
+
+/// libfaketime, which moves the wall clock of a process it is preloaded into (Debian's
+/// package faketime, installed by deploy/test-prereqs.sh).
+fn libfaketime() -> &'static str {
+    const PATHS: [&str; 2] = [
+        "/usr/lib/x86_64-linux-gnu/faketime/libfaketimeMT.so.1",
+        "/usr/lib/aarch64-linux-gnu/faketime/libfaketimeMT.so.1",
+    ];
+    PATHS
+        .into_iter()
+        .find(|p| std::path::Path::new(p).exists())
+        .expect("libfaketime: install Debian's faketime (bash deploy/test-prereqs.sh)")
 }
 
 /// Three boxes of one venue, each with its mapserver and optimizer on `map` and a bridge at
@@ -114,6 +160,7 @@ fn start_lan_venue(
         netns: Some(lan.netns(k)),
         address: format!("tcp/{}:7447", lan.address(k)),
         scouting,
+        clock_ahead_s: None,
     })
 }
 
@@ -152,6 +199,7 @@ fn start_venue(
                 _dir: dir,
                 bridge_config,
                 netns: own.netns,
+                clock_ahead_s: own.clock_ahead_s,
                 bridge_pid: 0,
             };
             b.start_bridge();
@@ -175,10 +223,16 @@ fn start_venue(
 impl BoxUnderTest {
     fn start_bridge(&mut self) {
         let args = ["--config", self.bridge_config.as_str()];
-        self.bridge_pid = match &self.netns {
-            None => self.domain.spawn_daemon("bridge", &args),
-            Some(netns) => self.domain.spawn_daemon_in_netns("bridge", netns, &args),
-        };
+        let mut command = self.domain.daemon_command("bridge", self.netns.as_deref());
+        if let Some(ahead_s) = self.clock_ahead_s {
+            // Only the wall clock: the monotonic one stays, as on a box whose time sync
+            // failed.
+            command
+                .env("LD_PRELOAD", libfaketime())
+                .env("FAKETIME", format!("+{ahead_s}"))
+                .env("FAKETIME_DONT_FAKE_MONOTONIC", "1");
+        }
+        self.bridge_pid = self.domain.spawn_command(command, &args);
     }
 
     fn mapserver(&self) -> serde_json::Value {
@@ -190,21 +244,27 @@ impl BoxUnderTest {
 fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     let (dataset, map) = shared_office_with_map(4.0);
     let ports = [free_port(), free_port(), free_port()];
-    let mut boxes = start_venue("loop", &map, &|k| Endpoint {
-        netns: None,
-        address: format!("tcp/127.0.0.1:{}", ports[k]),
-        scouting: false,
-    });
+    let mut boxes = start_venue("loop", &map, &|k| on_loopback(ports, k));
     let mapserver = BoxUnderTest::mapserver;
 
     let node1 = node_in(&boxes[0].domain, "e2e-venue-box1");
     let node3 = node_in(&boxes[2].domain, "e2e-venue-box3");
     let mut depth1 = Outbox::open(&node1, &DYNAMIC_FEATURES).expect("box 1 features");
     let mut depth3 = Outbox::open(&node3, &DYNAMIC_FEATURES).expect("box 3 features");
+    // Box 3 alone also sees something standing in front of the phone (track 9), in view of
+    // the query photo.
+    let in_view = features_in_view_of_first_query(&dataset, 9, 24);
     let t0_us = wall_clock_ns() / 1000;
     // 9 s: the phone's path is 8 s long.
     let last = publish(
-        &mut [(&mut depth1, Some((5, 1))), (&mut depth3, Some((7, 3)))],
+        &mut [
+            seen(&mut depth1, Some((5, 1))),
+            Seen {
+                out: &mut depth3,
+                person: Some((7, 3)),
+                still: &in_view,
+            },
+        ],
         t0_us,
         270,
     );
@@ -241,6 +301,33 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     // And one held by box 1's own person: its own track, slot 0.
     let own = ask(2, 1);
     assert_eq!(own.holder.track_id, 5, "{}", own.holder.reason.as_str());
+    // The joint method's answer at box 1 rests on dynamic points that only box 3 saw (box
+    // 1's own person is out of the photo's view, and its features describe nothing).
+    let joint = |id: u64, t_us: u64| {
+        let mut request = motion_request(id, t_us, &colmap, None);
+        request.method = MethodId::Joint as u32;
+        optimizer.ask(request, &gray)
+    };
+    let with_box3 = joint(10, last);
+    eprintln!(
+        "joint at box 1 with box 3's layer: {} static and {} dynamic inliers ({})",
+        with_box3.inliers_static,
+        with_box3.inliers_dynamic,
+        with_box3.reason.as_str()
+    );
+    assert_eq!(
+        with_box3.status,
+        LocalizeStatus::Localized as u32,
+        "{}",
+        with_box3.reason.as_str()
+    );
+    assert!(
+        with_box3.inliers_dynamic >= 12 && with_box3.inliers_static > 0,
+        "{} static and {} dynamic inliers: {}",
+        with_box3.inliers_static,
+        with_box3.inliers_dynamic,
+        with_box3.reason.as_str()
+    );
     let own_points = metric(&mapserver(&boxes[0]), "dynamic_points");
     assert!(own_points > 0.0);
 
@@ -273,19 +360,39 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
     assert_eq!(metric(&mapserver(&boxes[0]), "dynamic_points"), own_points);
     let after = ask(3, 1);
     assert_eq!(after.holder.track_id, 5, "{}", after.holder.reason.as_str());
+    // Without box 3's layer the same photo is placed by the static map alone.
+    let without_box3 = joint(11, last);
+    eprintln!(
+        "joint at box 1 without it: {} static and {} dynamic inliers ({})",
+        without_box3.inliers_static,
+        without_box3.inliers_dynamic,
+        without_box3.reason.as_str()
+    );
+    assert_eq!(
+        without_box3.status,
+        LocalizeStatus::Localized as u32,
+        "{}",
+        without_box3.reason.as_str()
+    );
+    assert_eq!(
+        without_box3.inliers_dynamic,
+        0,
+        "{}",
+        without_box3.reason.as_str()
+    );
 
     // It comes back: heard again, in the same slot.
     boxes[2].start_bridge();
     assert!(
         wait_until(PATIENCE, || {
-            publish(&mut [(&mut depth3, Some((7, 3)))], t0_us, 15);
+            publish(&mut [seen(&mut depth3, Some((7, 3)))], t0_us, 15);
             let m = mapserver(&boxes[0]);
             metric(&m, "remote_silent") == 0.0 && metric(&m, "remote_points") > 0.0
         }),
         "{:#?}",
         mapserver(&boxes[0])
     );
-    let last = publish(&mut [(&mut depth3, Some((7, 3)))], t0_us, 30);
+    let last = publish(&mut [seen(&mut depth3, Some((7, 3)))], t0_us, 30);
     let path = held(3);
     let back = optimizer.ask(motion_request(4, last, &colmap, Some(&path)), &gray);
     // The path is 8 s long and box 3's track was cut by its silence: associated again or
@@ -297,6 +404,75 @@ fn a_query_to_one_box_is_answered_with_what_another_box_saw() {
         &boxes[0].domain.status_of("bridge"),
         "venue_silent"
     ) == 0.0));
+}
+
+/// Box 3's wall clock runs 0.3 s ahead of the others' (its time sync failed). Its heartbeats
+/// still come, so it is not silent, but every box measures the offset, reports it, and
+/// refuses its features, naming the box; and box 3 refuses theirs. Boxes 1 and 2, whose
+/// clocks agree, take each other's.
+#[test]
+fn a_box_whose_clock_is_off_has_its_features_refused_and_named() {
+    let (_, map) = shared_office_with_map(4.0);
+    let ports = [free_port(), free_port(), free_port()];
+    let boxes = start_venue("skew", &map, &|k| Endpoint {
+        clock_ahead_s: (k == 2).then_some(0.3),
+        ..on_loopback(ports, k)
+    });
+    let node1 = node_in(&boxes[0].domain, "e2e-skew-box1");
+    let node3 = node_in(&boxes[2].domain, "e2e-skew-box3");
+    let mut depth1 = Outbox::open(&node1, &DYNAMIC_FEATURES).expect("box 1 features");
+    let mut depth3 = Outbox::open(&node3, &DYNAMIC_FEATURES).expect("box 3 features");
+    let t0_us = wall_clock_ns() / 1000;
+    let bridge = |k: usize| boxes[k].domain.status_of("bridge");
+    assert!(
+        wait_until(PATIENCE, || {
+            publish(
+                &mut [
+                    seen(&mut depth1, Some((5, 1))),
+                    seen(&mut depth3, Some((7, 3))),
+                ],
+                t0_us,
+                15,
+            );
+            metric(&boxes[1].mapserver(), "remote_points") > 0.0
+                && (0..3).all(|k| metric(&bridge(k), "refused_clock") > 0.0)
+        }),
+        "{:#?}",
+        (0..3).map(bridge).collect::<Vec<_>>()
+    );
+    for k in 0..3 {
+        let status = bridge(k);
+        let offset = metric(&status, "venue_max_clock_offset_ms");
+        assert!((250.0..=350.0).contains(&offset), "box {}: {status}", k + 1);
+        assert_eq!(metric(&status, "venue_silent"), 0.0, "{status}");
+    }
+    // Box 1 and box 2 name box 3 and what to do; box 3 names box 1.
+    for (k, culprit) in [(0, "b3"), (1, "b3"), (2, "b1")] {
+        let status = bridge(k);
+        let error = status["last_error"].as_str().unwrap_or("");
+        assert!(
+            error.contains(&format!("box {culprit}: its clock is"))
+                && error.contains("fix its time sync"),
+            "box {}: {status}",
+            k + 1
+        );
+    }
+    // "box b1: b2 ok 0.1s -0.2ms, b3 ok 0.1s +299.6ms"
+    let note = bridge(0)["note"].as_str().unwrap_or("").to_string();
+    let b3 = note.split(", ").find(|e| e.contains("b3 ")).unwrap_or("");
+    let b3_ms: f64 = b3
+        .rsplit(' ')
+        .next()
+        .and_then(|t| t.strip_suffix("ms"))
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(f64::NAN);
+    assert!(
+        b3.contains("b3 ok") && (250.0..=350.0).contains(&b3_ms),
+        "{note}"
+    );
+    // Box 1 took nothing of box 3 (and box 2 sees nobody); box 3 nothing of box 1.
+    assert_eq!(metric(&boxes[0].mapserver(), "remote_points"), 0.0);
+    assert_eq!(metric(&boxes[2].mapserver(), "remote_points"), 0.0);
 }
 
 /// A LAN of network namespaces made for one test: a switch namespace holding a Linux bridge,
@@ -418,7 +594,10 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
     let mut depth2 = Outbox::open(&node2, &DYNAMIC_FEATURES).expect("box 2 features");
     let t0_us = wall_clock_ns() / 1000;
     let last = publish(
-        &mut [(&mut depth1, Some((5, 1))), (&mut depth2, Some((7, 3)))],
+        &mut [
+            seen(&mut depth1, Some((5, 1))),
+            seen(&mut depth2, Some((7, 3))),
+        ],
         t0_us,
         270,
     );
@@ -461,7 +640,7 @@ fn a_box_cut_off_the_lan_is_dropped_and_rejoins_when_its_link_returns() {
     lan.plug(1, true);
     assert!(
         wait_until(PATIENCE, || {
-            publish(&mut [(&mut depth2, Some((7, 3)))], t0_us, 15);
+            publish(&mut [seen(&mut depth2, Some((7, 3)))], t0_us, 15);
             let one = boxes[0].mapserver();
             metric(&one, "remote_silent") == 0.0 && metric(&one, "remote_points") > 0.0
         }),

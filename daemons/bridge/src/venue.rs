@@ -21,6 +21,10 @@ use crate::wire::{FeaturesFrame, Heartbeat};
 
 /// How many samples an offset estimate looks back over.
 const OFFSET_WINDOW: usize = 64;
+/// A clock measured *behind* ours is believed only over this many samples: transit only
+/// lowers a sample, so a few delayed ones (a loaded box, the queue right after connecting)
+/// look like a clock behind. One measured ahead is at least that far ahead at once.
+const SAMPLES_TO_BELIEVE_BEHIND: usize = 32;
 /// Boxes not heard for this many heartbeat intervals are silent.
 pub const SILENT_AFTER_BEATS: u64 = 3;
 
@@ -37,6 +41,14 @@ impl WindowedExtreme {
             self.samples.pop_front();
         }
         self.samples.push_back(value);
+    }
+    /// Samples in the window.
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+    /// No sample yet.
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
     }
     /// Smallest in the window.
     pub fn min(&self) -> Option<i64> {
@@ -218,7 +230,8 @@ impl Venue {
             .push(sent_wall_us as i64 - now_wall_us as i64);
         peer.event_to_wall_us = Some(frame.head.event_to_wall_us);
         let offset = peer.wall_offset_us().unwrap_or(0);
-        if offset.abs() > bound {
+        let behind_is_known = peer.wall_offset_us.len() >= SAMPLES_TO_BELIEVE_BEHIND;
+        if offset > bound || (offset < -bound && behind_is_known) {
             peer.refused_clock += 1;
             return Err(Refusal::ClockOffset {
                 source_box: source_box.to_string(),
@@ -342,12 +355,38 @@ mod tests {
     fn a_clock_too_far_off_is_refused_and_named() {
         let mut venue = Venue::new("a", 50_000, 8);
         let now = 1_700_000_000 * S;
+        // 80 ms ahead: refused at once (transit cannot make a clock look ahead).
         let e = venue
-            .on_features("late", &frame(S, 0), now - 80_000, now)
+            .on_features("early", &frame(S, 0), now + 80_000, now)
             .unwrap_err();
         assert!(matches!(e, Refusal::ClockOffset { .. }), "{e}");
         assert!(e.to_string().contains("80.0 ms"), "{e}");
+        assert_eq!(venue.peers()["early"].refused_clock, 1);
+        // 80 ms behind: at first perhaps only delayed samples, taken; refused once the window
+        // holds enough to say the clock is behind.
+        for k in 0..SAMPLES_TO_BELIEVE_BEHIND as u64 - 1 {
+            let sent = now + k - 80_000;
+            assert!(venue
+                .on_features("late", &frame(S, 0), sent, now + k)
+                .is_ok());
+        }
+        let e = venue
+            .on_features("late", &frame(S, 0), now - 80_000, now + 40)
+            .unwrap_err();
+        assert!(e.to_string().contains("-80.0 ms"), "{e}");
         assert_eq!(venue.peers()["late"].refused_clock, 1);
+        // A connection's first frames came late (the machine was busy): they do not refuse a
+        // box whose clock is right, and the estimate recovers as prompt ones come.
+        let mut busy = Venue::new("a", 50_000, 8);
+        for k in 0..5u64 {
+            assert!(busy
+                .on_features("busy", &frame(S, 0), now + k * S - 66_000, now + k * S)
+                .is_ok());
+        }
+        assert!(busy
+            .on_features("busy", &frame(S, 0), now + 6 * S - 500, now + 6 * S)
+            .is_ok());
+        assert_eq!(busy.peers()["busy"].wall_offset_us(), Some(-500));
         // Once its clock is fixed, the same box is accepted.
         for k in 0..OFFSET_WINDOW as u64 {
             let _ = venue.on_features("late", &frame(S, 0), now + k - 1_000, now + k);

@@ -253,6 +253,22 @@ pub struct RemoteBoxStatus {
     pub frames_in: u64,
 }
 
+/// One line of status for the venue's other boxes: each one's points and frames taken, or
+/// that it is silent ("venue: b2 1520 points of 61 frames, b3 SILENT 4.2s").
+pub fn venue_summary(boxes: &[RemoteBoxStatus]) -> String {
+    let each: Vec<String> = boxes
+        .iter()
+        .map(|b| {
+            if b.silent {
+                format!("{} SILENT {:.1}s", b.name, b.age_s)
+            } else {
+                format!("{} {} points of {} frames", b.name, b.points, b.frames_in)
+            }
+        })
+        .collect();
+    format!("venue: {}", each.join(", "))
+}
+
 /// Why another box's message was not taken.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum RemoteRefused {
@@ -814,9 +830,17 @@ mod tests {
             ("box3", 1, 2, false)
         );
         assert_eq!(status.clock_offset_ms, -1.5);
+        assert_eq!(
+            venue_summary(&server.remote_boxes(now)),
+            "venue: box3 2 points of 1 frames"
+        );
         // Not heard for longer than short_term_s (2 s): its layers go, ours stay.
         server.expire(now + 2_100_000_000);
         assert!(server.remote_boxes(now + 2_100_000_000)[0].silent);
+        assert_eq!(
+            venue_summary(&server.remote_boxes(now + 2_100_000_000)),
+            "venue: box3 SILENT 2.1s"
+        );
         assert_eq!(tracks(&mut server), vec![3]);
         // A keep-alive: heard again, same slot, nothing to serve until it sends a frame.
         let mut alive = RemoteFeaturesHeader::zeroed();

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use evsbox_mapserver::{
-    resolve_static_map, MapServer, MapServerConfig, SharedStaticMap, StorePoll,
+    resolve_static_map, venue_summary, MapServer, MapServerConfig, SharedStaticMap, StorePoll,
 };
 use evsbox_runtime::ipc::FixedOutbox;
 use evsbox_runtime::prelude::*;
@@ -49,15 +49,18 @@ fn main() -> anyhow::Result<()> {
         other => other?,
     };
     let config: MapServerConfig = daemon.config.section("mapserver")?;
+    // What the status note says of the static map; the venue's other boxes follow it.
+    let mut static_note = String::new();
     let domain = daemon.config.runtime.domain.clone();
     // A lifelong map store, when static_map names one: its current version is watched.
     let mut store = None;
     let static_map = match &config.static_map {
         None => {
             daemon.health.set_state(DaemonState::Degraded);
-            daemon.health.note(
-                "no static map configured (mapserver.static_map): serving dynamic layers only",
-            );
+            static_note =
+                "no static map configured (mapserver.static_map): serving dynamic layers only"
+                    .to_string();
+            daemon.health.note(&static_note);
             None
         }
         Some(configured) => {
@@ -84,9 +87,8 @@ fn main() -> anyhow::Result<()> {
                     // Keep serving the dynamic layers: a bad map file must not take the box down.
                     daemon.health.set_state(DaemonState::Degraded);
                     daemon.health.error(format!("static map not loaded: {e}"));
-                    daemon
-                        .health
-                        .note("static map failed to load: see last_error");
+                    static_note = "static map failed to load: see last_error".to_string();
+                    daemon.health.note(&static_note);
                     None
                 }
             }
@@ -113,11 +115,12 @@ fn main() -> anyhow::Result<()> {
         .health
         .set_counter("static_points", server.static_points() as u64);
     if server.static_points() > 0 {
-        daemon.health.note(&format!(
+        static_note = format!(
             "static map v{} with {} points",
             server.static_version(),
             server.static_points()
-        ));
+        );
+        daemon.health.note(&static_note);
     }
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
         Inbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features subscriber")?;
@@ -252,6 +255,10 @@ fn main() -> anyhow::Result<()> {
                     );
                     health
                         .set_counter("remote_points", boxes.iter().map(|b| b.points as u64).sum());
+                    if !boxes.is_empty() {
+                        // The venue first: the note is cut at its capacity.
+                        health.note(&format!("{}; {static_note}", venue_summary(&boxes)));
+                    }
                     let (counts, memory) = server.layers();
                     health.set_counter("static_points", server.static_points() as u64);
                     health.set_counter("dynamic_points", counts.dynamic as u64);
@@ -285,10 +292,9 @@ fn main() -> anyhow::Result<()> {
                             );
                             health.add("map_switches", 1);
                             health.set_counter("static_points", server.static_points() as u64);
-                            health.note(&format!(
-                                "static map v{to} with {} points",
-                                server.static_points()
-                            ));
+                            static_note =
+                                format!("static map v{to} with {} points", server.static_points());
+                            health.note(&static_note);
                             if let Err(e) = announce(&mut versions, &server) {
                                 health.error(e);
                             }
