@@ -46,6 +46,79 @@ fn segment_is_free(venue: &Venue, a: [f64; 2], b: [f64; 2], solids: &[Solid], ma
     })
 }
 
+/// A way around what stands between `from` and `to` over the free floor (`margin` clear of
+/// everything), as waypoints after `from` ending at `to`, each leg straight and free; None
+/// when no way exists. A* on a 0.25 m grid, its path pulled taut by line of sight.
+fn route(
+    venue: &Venue,
+    solids: &[Solid],
+    from: [f64; 2],
+    to: [f64; 2],
+    margin: f64,
+) -> Option<Vec<[f64; 2]>> {
+    const CELL_M: f64 = 0.25;
+    let cells = |v: f64| (v / CELL_M).floor() as i32;
+    let (nx, ny) = (cells(venue.size[0]), cells(venue.size[1]));
+    let centre = |(i, j): (i32, i32)| [(i as f64 + 0.5) * CELL_M, (j as f64 + 0.5) * CELL_M];
+    let free = |c: (i32, i32)| {
+        c.0 >= 0 && c.1 >= 0 && c.0 < nx && c.1 < ny && {
+            let p = centre(c);
+            venue.is_free(p[0], p[1], solids, margin)
+        }
+    };
+    let (start, goal) = (
+        (cells(from[0]), cells(from[1])),
+        (cells(to[0]), cells(to[1])),
+    );
+    let millimetres = |a: (i32, i32), b: (i32, i32)| {
+        ((((a.0 - b.0).pow(2) + (a.1 - b.1).pow(2)) as f64).sqrt() * CELL_M * 1000.0) as u64
+    };
+    let (cells_on_the_way, _) = pathfinding::prelude::astar(
+        &start,
+        |&c| {
+            let mut next = Vec::with_capacity(8);
+            for (di, dj) in [
+                (-1, -1),
+                (-1, 0),
+                (-1, 1),
+                (0, -1),
+                (0, 1),
+                (1, -1),
+                (1, 0),
+                (1, 1),
+            ] {
+                let n = (c.0 + di, c.1 + dj);
+                // The start's cell may touch an obstacle (its margin is smaller).
+                if n == goal || free(n) {
+                    next.push((n, millimetres(c, n)));
+                }
+            }
+            next
+        },
+        |&c| millimetres(c, goal),
+        |&c| c == goal,
+    )?;
+    let mut points: Vec<[f64; 2]> = cells_on_the_way.into_iter().map(centre).collect();
+    if let Some(first) = points.first_mut() {
+        *first = from;
+    }
+    if let Some(last) = points.last_mut() {
+        *last = to;
+    }
+    // Taut: from each corner, straight to the furthest point still in sight.
+    let mut taut = Vec::new();
+    let mut at = 0;
+    while at + 1 < points.len() {
+        let next = (at + 1..points.len())
+            .rev()
+            .find(|&k| segment_is_free(venue, points[at], points[k], solids, margin))
+            .unwrap_or(at + 1);
+        taut.push(points[next]);
+        at = next;
+    }
+    Some(taut)
+}
+
 fn loop_path(
     venue: &Venue,
     solids: &[Solid],
@@ -229,10 +302,20 @@ impl PhoneTrace {
             poster_centre.y + rng.random_range(-0.4..0.4),
         ];
         let mut path = vec![start];
-        path.extend(loop_path(venue, static_scene, &mut rng, 5, 1.0));
-        if !segment_is_free(venue, path[0], path[1], static_scene, 0.5) {
-            path.truncate(1);
-            path.push([start[0] + 0.8, start[1]]);
+        let tour = loop_path(venue, static_scene, &mut rng, 5, 1.0);
+        if segment_is_free(venue, start, tour[0], static_scene, 0.5) {
+            path.extend(tour);
+        } else {
+            // Something stands between the poster and the tour: walk around it, as a person
+            // does (before, the phone walked 0.8 m back and forth in front of the poster for
+            // the whole session, and no holder's walk could be told from another's).
+            match route(venue, static_scene, start, tour[0], 0.5) {
+                Some(way) => {
+                    path.extend(way);
+                    path.extend_from_slice(&tour[1..]);
+                }
+                None => path.push([start[0] + 0.8, start[1]]),
+            }
         }
         let walk = Walker::new(
             0,
@@ -315,6 +398,82 @@ mod tests {
             assert!(d <= w.speed_mps() * 0.1 + 1e-9, "{d}");
             assert!(venue.is_free(a[0], a[1], &scene, 0.3));
         }
+    }
+
+    /// Where something stands between the poster and the phone's tour, the phone walks
+    /// around it instead of staying in front of the poster: in every scene and seed it gets
+    /// metres away within the session, through free floor.
+    #[test]
+    fn the_phone_walks_away_from_the_poster_through_free_floor() {
+        let mut routed = 0;
+        for preset in [
+            ScenePreset::Office,
+            ScenePreset::Concourse,
+            ScenePreset::Atrium,
+        ] {
+            for seed in 1..=12 {
+                let venue = Venue::new(preset, seed);
+                let scene = venue.static_scene(0.0);
+                let phone = PhoneTrace::new(&venue, &scene, seed, "week1");
+                let start = phone.walk.waypoints[0];
+                if !segment_is_free(&venue, start, phone.walk.waypoints[1], &scene, 0.5) {
+                    panic!("{preset:?} seed {seed}: the first leg is blocked");
+                }
+                routed += usize::from(phone.walk.waypoints.len() > 6);
+                let mut furthest: f64 = 0.0;
+                for k in 0..=80 {
+                    let (p, _) = phone.walk.position(k as f64 * 0.1);
+                    furthest = furthest.max((p[0] - start[0]).hypot(p[1] - start[1]));
+                    assert!(
+                        venue.is_free(p[0], p[1], &scene, 0.3),
+                        "{preset:?} seed {seed}: {p:?} at {k}"
+                    );
+                }
+                // (The old way, blocked: 0.8 m back and forth; a small office's tour stays
+                // within about 2 m.)
+                assert!(furthest > 1.2, "{preset:?} seed {seed}: {furthest:.2} m");
+            }
+        }
+        // The detour is taken somewhere (else this test says nothing about it).
+        assert!(routed > 0);
+    }
+
+    #[test]
+    fn route_goes_around_a_wall_and_each_leg_is_free() {
+        let venue = Venue::new(ScenePreset::Concourse, 1);
+        let scene = venue.static_scene(0.0);
+        let from = [3.0, 9.0];
+        let to = (0..20)
+            .map(|k| [27.0, 9.0 + 0.25 * k as f64])
+            .find(|p| venue.is_free(p[0], p[1], &scene, 0.5))
+            .expect("free floor at the other end");
+        let mut wall = scene.clone();
+        wall.push(Solid {
+            id: 99_999,
+            kind: SolidKind::Furniture,
+            center: [15.0, 8.0, 1.0],
+            half_extents: [0.2, 6.0, 1.0],
+            yaw_rad: 0.0,
+            texture: Texture::Noise {
+                base: [0.5; 3],
+                contrast: 0.0,
+                scale_m: 1.0,
+                seed: 0,
+            },
+        });
+        assert!(!segment_is_free(&venue, from, to, &wall, 0.5));
+        let way = route(&venue, &wall, from, to, 0.5).expect("a way around");
+        assert_eq!(*way.last().unwrap(), to);
+        let mut at = from;
+        for p in &way {
+            assert!(
+                segment_is_free(&venue, at, *p, &wall, 0.5),
+                "{at:?} → {p:?}"
+            );
+            at = *p;
+        }
+        // Taut: a corner or two, not a grid staircase.
+        assert!(way.len() <= 4, "{way:?}");
     }
 
     #[test]
