@@ -284,7 +284,7 @@ impl Domain {
     /// Starts daemon `name` (binary `evsbox-<name>`) with `args`; it is killed when the domain
     /// is dropped if the test has not stopped it.
     pub fn spawn_daemon(&mut self, name: &str, args: &[&str]) -> u32 {
-        let command = self.command(&format!("evsbox-{name}"));
+        let command = self.daemon_command(name, None);
         self.spawn_daemon_as(command, args)
     }
 
@@ -303,8 +303,8 @@ impl Domain {
         }
     }
 
-    /// Starts `command` (one of [`Domain::command`], changed by the test) with `args`, as a
-    /// daemon of this domain: it is killed when the domain is dropped.
+    /// Starts `command` (of [`Domain::command`] or [`Domain::daemon_command`], changed by the
+    /// test) with `args`, as a daemon of this domain: it is killed when the domain is dropped.
     pub fn spawn_command(&mut self, command: Command, args: &[&str]) -> u32 {
         self.spawn_daemon_as(command, args)
     }

@@ -49,7 +49,7 @@ fn main() -> anyhow::Result<()> {
         other => other?,
     };
     let config: MapServerConfig = daemon.config.section("mapserver")?;
-    // What the status note says of the static map; the venue's other boxes follow it.
+    // What the status note says of the static map; the venue's other boxes go before it.
     let mut static_note = String::new();
     let domain = daemon.config.runtime.domain.clone();
     // A lifelong map store, when static_map names one: its current version is watched.
