@@ -379,6 +379,99 @@ pub fn frame_pairs(
     Ok(())
 }
 
+/// One frame's correspondences between true objects and published tracks.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameMatch {
+    /// Objects matched to a track.
+    pub true_positives: u64,
+    /// Objects matched to none.
+    pub false_negatives: u64,
+    /// Objects matched to another track than the last time they were matched.
+    pub id_switches: u64,
+    /// Per track: matched to an object.
+    pub matched_tracks: Vec<bool>,
+}
+
+/// The CLEAR MOT matching of one frame (Bernardin and Stiefelhagen 2008, as py-motmetrics
+/// and the MOTChallenge tools do it), at IoU ≥ 0.5: an object keeps the track it was last
+/// matched to while their IoU stays above the threshold; the rest are matched by the
+/// Hungarian method on IoU; an object matched to another track than its last is an id
+/// switch. (A greedy match per frame, as before, swapped two overlapping people's tracks back
+/// and forth and counted switches the tracker never made.)
+pub fn clear_mot_frame(
+    objects: &[(u32, BoundingBox)],
+    tracks: &[(u64, BoundingBox)],
+    last_id: &mut HashMap<u32, u64>,
+) -> FrameMatch {
+    const MIN_IOU: f32 = 0.5;
+    let mut object_track: Vec<Option<usize>> = vec![None; objects.len()];
+    let mut matched_tracks = vec![false; tracks.len()];
+    for (o, (object, b)) in objects.iter().enumerate() {
+        let Some(&previous) = last_id.get(object) else {
+            continue;
+        };
+        if let Some(t) = tracks.iter().position(|t| t.0 == previous) {
+            if !matched_tracks[t] && tracks[t].1.iou(b) >= MIN_IOU {
+                object_track[o] = Some(t);
+                matched_tracks[t] = true;
+            }
+        }
+    }
+    let free_objects: Vec<usize> = (0..objects.len())
+        .filter(|&o| object_track[o].is_none())
+        .collect();
+    let free_tracks: Vec<usize> = (0..tracks.len()).filter(|&t| !matched_tracks[t]).collect();
+    if !free_objects.is_empty() && !free_tracks.is_empty() {
+        // Rows ≤ columns for kuhn_munkres: objects against tracks, or the transpose.
+        let iou = |o: usize, t: usize| objects[o].1.iou(&tracks[t].1);
+        let weight = |o: usize, t: usize| (iou(o, t) * 10_000.0) as i64;
+        let transpose = free_objects.len() > free_tracks.len();
+        let rows: Vec<Vec<i64>> = if transpose {
+            free_tracks
+                .iter()
+                .map(|&t| free_objects.iter().map(|&o| weight(o, t)).collect())
+                .collect()
+        } else {
+            free_objects
+                .iter()
+                .map(|&o| free_tracks.iter().map(|&t| weight(o, t)).collect())
+                .collect()
+        };
+        if let Ok(weights) = pathfinding::matrix::Matrix::from_rows(rows) {
+            let (_, assignment) = pathfinding::kuhn_munkres::kuhn_munkres(&weights);
+            for (r, &c) in assignment.iter().enumerate() {
+                let (o, t) = if transpose {
+                    (free_objects[c], free_tracks[r])
+                } else {
+                    (free_objects[r], free_tracks[c])
+                };
+                if iou(o, t) >= MIN_IOU {
+                    object_track[o] = Some(t);
+                    matched_tracks[t] = true;
+                }
+            }
+        }
+    }
+    let mut frame = FrameMatch {
+        true_positives: 0,
+        false_negatives: 0,
+        id_switches: 0,
+        matched_tracks,
+    };
+    for ((object, _), track) in objects.iter().zip(&object_track) {
+        match track {
+            Some(t) => {
+                frame.true_positives += 1;
+                if let Some(previous) = last_id.insert(*object, tracks[*t].0) {
+                    frame.id_switches += u64::from(previous != tracks[*t].0);
+                }
+            }
+            None => frame.false_negatives += 1,
+        }
+    }
+    frame
+}
+
 /// Scores one session directory.
 pub fn evaluate_session(
     name: &str,
@@ -461,25 +554,12 @@ pub fn evaluate_session_collecting(
                 (t.id, BoundingBox { x, y, w, h })
             })
             .collect();
-        let mut matched = vec![false; tracks.len()];
-        for (object, b) in truth.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]) {
-            let best = tracks
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| !matched[*i])
-                .map(|(i, t)| (i, t.1.iou(b)))
-                .max_by(|a, b| a.1.total_cmp(&b.1));
-            match best {
-                Some((i, iou)) if iou >= 0.5 => {
-                    matched[i] = true;
-                    score.true_positives += 1;
-                    if let Some(prev) = last_id.insert(*object, tracks[i].0) {
-                        score.id_switches += (prev != tracks[i].0) as u64;
-                    }
-                }
-                _ => score.false_negatives += 1,
-            }
-        }
+        let objects = truth.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]);
+        let frame = clear_mot_frame(objects, &tracks, &mut last_id);
+        score.true_positives += frame.true_positives;
+        score.false_negatives += frame.false_negatives;
+        score.id_switches += frame.id_switches;
+        let matched = frame.matched_tracks;
         let small = dont_care.get(&frame_id).map(Vec::as_slice).unwrap_or(&[]);
         score.false_positives += tracks
             .iter()
@@ -605,4 +685,49 @@ pub fn render(report: &PerceptionReport) -> String {
         report.off_object_share
     ));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn b(x: f32, w: f32) -> BoundingBox {
+        BoundingBox {
+            x,
+            y: 0.0,
+            w,
+            h: 40.0,
+        }
+    }
+
+    #[test]
+    fn an_object_keeps_its_track_while_it_still_overlaps_and_a_real_switch_counts() {
+        let mut last = HashMap::new();
+        // Two people side by side, each with its own track.
+        let first = clear_mot_frame(
+            &[(1, b(0.0, 20.0)), (2, b(12.0, 20.0))],
+            &[(10, b(0.0, 20.0)), (20, b(12.0, 20.0))],
+            &mut last,
+        );
+        assert_eq!((first.true_positives, first.id_switches), (2, 0));
+        // They drift so that a greedy match in object order would give person 1 track 20
+        // (IoU 0.74 against 0.67); both still overlap their own tracks at ≥ 0.5: no switch.
+        let objects = [(1, b(4.0, 20.0)), (2, b(10.0, 20.0))];
+        let tracks = [(10, b(0.0, 20.0)), (20, b(7.0, 20.0))];
+        assert!(objects[0].1.iou(&tracks[1].1) > objects[0].1.iou(&tracks[0].1));
+        let second = clear_mot_frame(&objects, &tracks, &mut last);
+        assert_eq!((second.true_positives, second.id_switches), (2, 0));
+        // Person 1's track ends and a new one takes it: one switch; an unmatched object is a
+        // miss, an unmatched track stays unmatched.
+        let third = clear_mot_frame(
+            &[(1, b(0.0, 20.0)), (2, b(60.0, 20.0))],
+            &[(30, b(0.0, 20.0)), (20, b(12.0, 20.0))],
+            &mut last,
+        );
+        assert_eq!(
+            (third.true_positives, third.false_negatives, third.id_switches),
+            (1, 1, 1)
+        );
+        assert_eq!(third.matched_tracks, vec![true, false]);
+    }
 }
