@@ -725,7 +725,11 @@ mod tests {
             &mut last,
         );
         assert_eq!(
-            (third.true_positives, third.false_negatives, third.id_switches),
+            (
+                third.true_positives,
+                third.false_negatives,
+                third.id_switches
+            ),
             (1, 1, 1)
         );
         assert_eq!(third.matched_tracks, vec![true, false]);
