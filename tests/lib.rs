@@ -40,12 +40,23 @@ pub fn camera_arg(camera: &evsbox_dataset::layout::ColmapCamera) -> String {
     )
 }
 
-/// A TCP port on 127.0.0.1 that was free a moment ago.
+/// A TCP port on 127.0.0.1 that was free a moment ago, and that no other call in this test
+/// process was given: the OS may hand a port it just freed to the next bind, and a test that
+/// asks for three (one per box) or two tests running side by side then got the same port
+/// twice (a bridge "connected" to itself, CI at stop 36).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free local port")
-        .port()
+    static GIVEN: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|e| e.into_inner());
+    loop {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free local port")
+            .port();
+        if !given.contains(&port) {
+            given.push(port);
+            return port;
+        }
+    }
 }
 
 /// Issues a gateway token for device `name` into `tokens_file` and returns the secret.
