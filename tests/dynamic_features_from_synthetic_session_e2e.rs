@@ -32,12 +32,7 @@ fn people(path: &std::path::Path) -> HashMap<u64, Vec<Solid>> {
             center: [f[3], f[4], f[5]],
             half_extents: [f[6], f[7], f[8]],
             yaw_rad: f[9],
-            texture: Texture::Noise {
-                base: [0.5; 3],
-                contrast: 0.0,
-                scale_m: 1.0,
-                seed: 0,
-            },
+            texture: Texture::plain([0.5; 3]),
         });
     }
     out

@@ -59,6 +59,23 @@ pub fn free_port() -> u16 {
     }
 }
 
+/// The `[bridge]` section of box `box_name` of `venue` in a test: listening on `listen`,
+/// connecting to `connect` (Zenoh endpoints) or finding the others by `scouting`, with a
+/// heartbeat every 0.2 s so that a silent box shows quickly.
+pub fn bridge_section(
+    venue: &str,
+    box_name: &str,
+    scouting: bool,
+    listen: &str,
+    connect: &[String],
+) -> String {
+    let connect: Vec<String> = connect.iter().map(|c| format!("{c:?}")).collect();
+    format!(
+        "[bridge]\nvenue = \"{venue}\"\nbox = \"{box_name}\"\nscouting = {scouting}\nlisten = [{listen:?}]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
+        connect.join(", ")
+    )
+}
+
 /// Issues a gateway token for device `name` into `tokens_file` and returns the secret.
 pub fn issue_token(tokens_file: &std::path::Path, name: &str) -> String {
     evsbox_ok(&[

@@ -9,7 +9,7 @@
 //! points there are made to match the phone's photo: in the simulated world the phone
 //! matches none of the box's dynamic points, from one box or three, issue #21).
 
-use evsbox_e2e::{evsbox_ok, free_port, metric, wait_until, Domain, PATIENCE};
+use evsbox_e2e::{bridge_section, evsbox_ok, free_port, metric, wait_until, Domain, PATIENCE};
 
 #[test]
 fn three_simulated_boxes_share_what_their_cameras_see() {
@@ -38,19 +38,21 @@ fn three_simulated_boxes_share_what_their_cameras_see() {
             let state = dir.path().join(format!("state{}", k + 1));
             let shm = dir.path().join(format!("shm{}", k + 1));
             std::fs::create_dir_all(&shm).expect("shared directory");
-            let connect: Vec<String> = (0..3)
-                .filter(|&j| j != k)
-                .map(|j| format!("\"tcp/127.0.0.1:{}\"", ports[j]))
-                .collect();
+            let endpoint = |j: usize| format!("tcp/127.0.0.1:{}", ports[j]);
+            let connect: Vec<String> = (0..3).filter(|&j| j != k).map(endpoint).collect();
             let config = domain.config_file(
                 "box.toml",
                 &format!(
-                    "[features]\nbackend = \"orb\"\n[mapserver]\nstate_dir = {:?}\nshared_dir = {:?}\n[bridge]\nvenue = \"{venue_name}\"\nbox = \"b{}\"\nscouting = false\nlisten = [\"tcp/127.0.0.1:{}\"]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
+                    "[features]\nbackend = \"orb\"\n[mapserver]\nstate_dir = {:?}\nshared_dir = {:?}\n{}",
                     state.display().to_string(),
                     shm.display().to_string(),
-                    k + 1,
-                    ports[k],
-                    connect.join(", "),
+                    bridge_section(
+                        &venue_name,
+                        &format!("b{}", k + 1),
+                        false,
+                        &endpoint(k),
+                        &connect
+                    ),
                 ),
             );
             let session = venue.join(format!("box{}/sessions/week1", k + 1));

@@ -11,9 +11,9 @@
 use std::time::{Duration, Instant};
 
 use evsbox_e2e::{
-    features_in_view_of_first_query, first_phone_query, free_port, metric, motion_request,
-    shared_office_with_map, start_mapserver_and_optimizer, wait_until, walker_features, Domain,
-    OptimizerClient, PATIENCE,
+    bridge_section, features_in_view_of_first_query, first_phone_query, free_port, metric,
+    motion_request, shared_office_with_map, start_mapserver_and_optimizer, wait_until,
+    walker_features, Domain, OptimizerClient, PATIENCE,
 };
 use evsbox_runtime::config::EvsboxConfig;
 use evsbox_runtime::ipc::Outbox;
@@ -176,20 +176,24 @@ fn start_venue(
             let dir = tempfile::tempdir().expect("temporary directory");
             let mut domain = Domain::new(&format!("{tag}{}", k + 1));
             start_mapserver_and_optimizer(&mut domain, dir.path(), map);
-            let others: Vec<String> = (0..3)
-                .filter(|&j| j != k)
-                .map(|j| format!("{:?}", endpoint(j).address))
-                .collect();
             let own = endpoint(k);
+            let others: Vec<String> = if own.scouting {
+                Vec::new()
+            } else {
+                (0..3)
+                    .filter(|&j| j != k)
+                    .map(|j| endpoint(j).address)
+                    .collect()
+            };
             let bridge_config = domain
                 .config_file(
                     "bridge.toml",
-                    &format!(
-                        "[bridge]\nvenue = \"{venue}\"\nbox = \"b{}\"\nscouting = {}\nlisten = [{:?}]\nconnect = [{}]\nheartbeat_interval_s = 0.2\n",
-                        k + 1,
+                    &bridge_section(
+                        &venue,
+                        &format!("b{}", k + 1),
                         own.scouting,
-                        own.address,
-                        if own.scouting { String::new() } else { others.join(", ") }
+                        &own.address,
+                        &others,
                     ),
                 )
                 .display()

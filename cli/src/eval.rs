@@ -219,12 +219,7 @@ fn read_truth(path: &Path) -> Result<Truth, EvalError> {
                 center: row.center,
                 half_extents: row.half,
                 yaw_rad: row.yaw_rad,
-                texture: Texture::Noise {
-                    base: [0.5; 3],
-                    contrast: 0.0,
-                    scale_m: 1.0,
-                    seed: 0,
-                },
+                texture: Texture::plain([0.5; 3]),
             });
         // Detection is scored in the event camera, where the tracker looks.
         let Some([x0, y0, x1, y1]) = row.event.bounds.filter(|_| row.event.pixels > 0) else {

@@ -358,12 +358,7 @@ mod tests {
             center: [3.0, 0.3, 0.2],
             half_extents: [0.2, 0.4, 0.3],
             yaw_rad: 0.0,
-            texture: Texture::Noise {
-                base: [0.5; 3],
-                contrast: 0.0,
-                scale_m: 1.0,
-                seed: 0,
-            },
+            texture: Texture::plain([0.5; 3]),
         };
         let lighting = flat_light();
         let layer = render(&Shot {

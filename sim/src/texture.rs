@@ -96,6 +96,17 @@ fn scale(c: Albedo, k: f32) -> Albedo {
 }
 
 impl Texture {
+    /// One colour, no pattern (a noise of contrast 0): for the truth of a person's box and
+    /// for test solids, whose look does not matter.
+    pub fn plain(base: Albedo) -> Self {
+        Texture::Noise {
+            base,
+            contrast: 0.0,
+            scale_m: 1.0,
+            seed: 0,
+        }
+    }
+
     /// Albedo at surface coordinates (`u`, `v`) in metres.
     pub fn albedo(&self, u: f32, v: f32) -> Albedo {
         match *self {

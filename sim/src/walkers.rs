@@ -323,12 +323,7 @@ impl PhoneTrace {
             rng.random_range(0.8..1.1),
             0.0,
             [0.0; 3],
-            Texture::Noise {
-                base: [0.0; 3],
-                contrast: 0.0,
-                scale_m: 1.0,
-                seed: 0,
-            },
+            Texture::plain([0.0; 3]),
         );
         Self {
             walk,
@@ -454,12 +449,7 @@ mod tests {
             center: [15.0, 8.0, 1.0],
             half_extents: [0.2, 6.0, 1.0],
             yaw_rad: 0.0,
-            texture: Texture::Noise {
-                base: [0.5; 3],
-                contrast: 0.0,
-                scale_m: 1.0,
-                seed: 0,
-            },
+            texture: Texture::plain([0.5; 3]),
         });
         assert!(!segment_is_free(&venue, from, to, &wall, 0.5));
         let way = route(&venue, &wall, from, to, 0.5).expect("a way around");
