@@ -56,6 +56,11 @@ pub struct Row {
     pub queries: usize,
     /// Queries localized within 0.5 m of the truth (AR content lands on the right object).
     pub within_half_m: usize,
+    /// Median over localized queries of the true position error divided by the claimed
+    /// `accuracy.position_m` (the largest position σ). A claim that means what it says gives
+    /// 0.67–1.54: the median of |e| is 0.67 σ for an error along one axis and 1.54 σ for one
+    /// spread evenly over three. Above that the answer claims more than it has.
+    pub error_over_claimed: Option<f64>,
     /// Why the method was not run on this session (it needs the box's recording, which an
     /// imported photo dataset has none of).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -182,7 +187,7 @@ pub fn evaluate(
             };
             let out =
                 std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));
-            crate::map::build_map_with(
+            let (report, _) = crate::map::build_map_with(
                 &reference,
                 &reference.join("poses.csv"),
                 None,
@@ -196,6 +201,10 @@ pub fn evaluate(
                 Some(&mut *chosen.extractor),
             )
             .context("building the static map from the reference images (or pass --map)")?;
+            eprintln!(
+                "evsbox eval: {}",
+                crate::map::render_claims(report.claims.as_ref())
+            );
             _built_map = Some(TempFile(out.clone()));
             out
         }
@@ -308,6 +317,7 @@ pub fn evaluate(
                     localized: 0,
                     queries: queries.len(),
                     within_half_m: 0,
+                    error_over_claimed: None,
                     not_applicable: Some("no box recording in this session".into()),
                     holder: None,
                     map: None,
@@ -323,7 +333,7 @@ pub fn evaluate(
             };
             for (map_name, static_layer) in maps {
                 let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
-                let mut apes = Vec::new();
+                let (mut apes, mut over_claimed) = (Vec::new(), Vec::new());
                 let observing = map_name == Some("living") && Some(method) == observe_method;
                 for query in &queries {
                     let t = query.timestamp_us.unwrap_or(0);
@@ -365,6 +375,7 @@ pub fn evaluate(
                             allowed: true,
                             condition,
                             taken_unix_s: taken_unix_s(session.day, t),
+                            claim_scale: static_layer.claim_scale,
                         };
                         if let Ok(o) =
                             evsbox_optimizer::observe::keep(a, &features, &camera, &context, gate)
@@ -409,6 +420,8 @@ pub fn evaluate(
                     }
                     if let Ok(answer) = answer {
                         let (p, o) = errors(&answer.world_from_camera, &query.world_from_camera);
+                        let (claimed_m, _) = evsbox_vision::pnp::accuracy(&answer.covariance);
+                        over_claimed.push(p / claimed_m.max(f64::MIN_POSITIVE));
                         apes.push(p);
                         ape += p;
                         aoe += o;
@@ -427,6 +440,7 @@ pub fn evaluate(
                     localized,
                     queries: queries.len(),
                     within_half_m: within,
+                    error_over_claimed: median(&mut over_claimed),
                     not_applicable: None,
                     holder: None,
                     map: map_name.map(String::from),
@@ -704,6 +718,7 @@ fn visitor_observations(
                 allowed: true,
                 condition: inputs.condition,
                 taken_unix_s: taken_unix_s(inputs.day, t),
+                claim_scale: living.layer.claim_scale,
             };
             if let Ok(o) = evsbox_optimizer::observe::keep(
                 &answer,
@@ -749,7 +764,7 @@ fn joint_with_box(
     let mut fed = 0;
     let mut counts = HolderCounts::default();
     let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
-    let mut apes = Vec::new();
+    let (mut apes, mut over_claimed) = (Vec::new(), Vec::new());
     let mut snapshot = Vec::new();
     for (k, query) in inputs.queries.iter().enumerate() {
         let t = query.timestamp_us.unwrap_or(0);
@@ -827,6 +842,7 @@ fn joint_with_box(
                 nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
             );
             let (p, o) = errors(&estimate, &query.world_from_camera);
+            over_claimed.push(p / reply.accuracy_position_m.max(f64::MIN_POSITIVE));
             apes.push(p);
             ape += p;
             aoe += o;
@@ -854,6 +870,7 @@ fn joint_with_box(
         localized,
         queries: inputs.queries.len(),
         within_half_m: within,
+        error_over_claimed: median(&mut over_claimed),
         not_applicable: None,
         holder: Some(counts),
         map: None,
@@ -935,8 +952,9 @@ impl Drop for TempFile {
 
 /// Human text in the shape of the paper's tables.
 pub fn render(rows: &[Row]) -> String {
-    let mut s =
-        String::from("scene      session   method        APE m    AOE deg  localized  ≤0.5 m\n");
+    let mut s = String::from(
+        "scene      session   method        APE m    AOE deg  localized  ≤0.5 m  err/σ\n",
+    );
     for r in rows {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
@@ -950,7 +968,7 @@ pub fn render(rows: &[Row]) -> String {
             continue;
         }
         s.push_str(&format!(
-            "{:<10} {:<9} {:<13} {:>7}  {:>7}  {:>9}  {:>6}",
+            "{:<10} {:<9} {:<13} {:>7}  {:>7}  {:>9}  {:>6}  {:>5}",
             r.scene,
             r.session,
             r.label(),
@@ -958,6 +976,7 @@ pub fn render(rows: &[Row]) -> String {
             f(r.aoe_deg, 2),
             format!("{}/{}", r.localized, r.queries),
             r.within_half_m,
+            f(r.error_over_claimed, 2),
         ));
         if let (Some(v), Some(n)) = (r.map_version, r.map_points) {
             s.push_str(&format!("  (map v{v}, {n} points)"));
@@ -1056,6 +1075,7 @@ mod tests {
             localized: 1,
             queries: 1,
             within_half_m: 1,
+            error_over_claimed: None,
             not_applicable: None,
             holder: None,
             map: None,

@@ -36,6 +36,8 @@ pub fn import(colmap_dir: &Path, images: Option<&Path>, out: &Path) -> anyhow::R
             eprintln!("note: {dropped} points had no ORB detection near any observation and were left out");
         }
     }
+    let claims = evsbox_static_map::claims::calibrate(&mut map, &Default::default());
+    eprintln!("{}", render_claims(claims.as_ref()));
     format::write(&map, out)?;
     Ok(info(out)?)
 }
@@ -454,10 +456,23 @@ fn build_posed(
     Ok((report, info(out)?))
 }
 
+/// Human text of a map's held-out check of claimed accuracy.
+pub fn render_claims(claims: Option<&evsbox_static_map::claims::ClaimCheck>) -> String {
+    match claims {
+        Some(c) => format!(
+            "claimed accuracy: {} reference images placed again without their own observations, true error / claimed σ median {:.2}; claims on this map widened ×{:.2}",
+            c.placed.len(),
+            c.median_error_over_claimed,
+            c.scale
+        ),
+        None => "claimed accuracy: not measured (fewer than 3 reference images could be placed again without their own observations); claims are the solver's".into(),
+    }
+}
+
 /// Human text of a map summary.
 pub fn render_info(info: &MapInfo) -> String {
     format!(
-        "map version {} (format {})\n  {} points, {} images, {} cameras, {} observations, mean track {:.2}\n  descriptors: {}\n  bounds: [{:.2}, {:.2}, {:.2}] .. [{:.2}, {:.2}, {:.2}] m\n  file: {} bytes\n",
+        "map version {} (format {})\n  {} points, {} images, {} cameras, {} observations, mean track {:.2}\n  descriptors: {}\n  bounds: [{:.2}, {:.2}, {:.2}] .. [{:.2}, {:.2}, {:.2}] m\n  claimed accuracy widened ×{:.2}\n  file: {} bytes\n",
         info.version,
         info.format_version,
         info.points,
@@ -472,6 +487,7 @@ pub fn render_info(info: &MapInfo) -> String {
         info.bbox_max[0],
         info.bbox_max[1],
         info.bbox_max[2],
+        info.claim_scale,
         info.file_bytes
     )
 }

@@ -83,6 +83,9 @@ pub struct BuildReport {
     pub points: usize,
     /// Mean reprojection error of the kept observations, px.
     pub mean_error_px: f64,
+    /// The held-out check of the solver's claimed accuracy on this map (None: fewer than
+    /// three reference images could be placed again), whose scale the map keeps.
+    pub claims: Option<crate::claims::ClaimCheck>,
 }
 
 /// Why a map could not be built.
@@ -450,6 +453,9 @@ pub fn build_with(
     } else {
         0.0
     };
+    progress("checking claimed accuracy on held-out images", 0, 1);
+    report.claims = crate::claims::calibrate(&mut map, &Default::default());
+    progress("checking claimed accuracy on held-out images", 1, 1);
     Ok((map, report))
 }
 

@@ -11,7 +11,9 @@
 //!
 //! Version 2 adds the appearance sets of a lifelong map (one descriptor per point per extra
 //! lighting condition, each set 64-byte aligned, their conditions in the header). A version 1
-//! file reads as a map without appearances: its reserved bytes were zero.
+//! file reads as a map without appearances: its reserved bytes were zero. The header's claim
+//! scale (`StaticMap::claim_scale`) took 8 of those reserved bytes later: a file written before
+//! it holds 0 there, which reads as 1 (not measured), so the format version stayed 2.
 //!
 //! Owns: the byte layout, its checks and the mapped reader. Never: COLMAP parsing or building.
 
@@ -57,7 +59,10 @@ pub struct Header {
     /// Version 2: offset of the first set; set k starts `k * stride` after it, where stride
     /// is the descriptor bytes of all points rounded up to 64.
     appearance_offset: u64,
-    reserved: [u8; 80],
+    /// The map's claim scale (`StaticMap::claim_scale`); 0 in files written before it, read
+    /// as 1 (not measured).
+    claim_scale: f64,
+    reserved: [u8; 72],
 }
 
 const HEADER_BYTES: usize = std::mem::size_of::<Header>();
@@ -345,7 +350,8 @@ pub fn encode(map: &StaticMap) -> Result<Vec<u8>, MapFileError> {
         appearance_sets: map.appearances.len() as u32,
         appearance_pad: 0,
         appearance_offset,
-        reserved: [0; 80],
+        claim_scale: map.claim_scale,
+        reserved: [0; 72],
     };
     header.header_crc32 = crc32fast::hash(bytemuck::bytes_of(&header));
     buf[..HEADER_BYTES].copy_from_slice(bytemuck::bytes_of(&header));
@@ -573,6 +579,16 @@ impl MappedMap {
         self.header.file_bytes
     }
 
+    /// How much the solver's claimed accuracy is widened on this map (1: not measured).
+    pub fn claim_scale(&self) -> f64 {
+        let s = self.header.claim_scale;
+        if s.is_finite() && s >= 1.0 {
+            s
+        } else {
+            1.0
+        }
+    }
+
     /// Descriptor kind.
     pub fn descriptor_kind(&self) -> Option<DescriptorKind> {
         DescriptorKind::from_u32(self.header.descriptor_kind)
@@ -716,6 +732,7 @@ impl MappedMap {
             points,
             descriptor_kind: self.descriptor_kind(),
             descriptors,
+            claim_scale: self.claim_scale(),
             appearances: self
                 .appearances()
                 .into_iter()
@@ -775,6 +792,8 @@ mod tests {
             descriptor_kind: Some(DescriptorKind::Orb),
             descriptors: (0..32).collect(),
             appearances: Vec::new(),
+            // Not 1, so that the round trip shows the header keeps it.
+            claim_scale: 1.75,
         }
     }
 

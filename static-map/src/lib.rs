@@ -4,6 +4,7 @@
 //! Owns: everything about the static layer. Never: the dynamic layers or IPC.
 
 pub mod build;
+pub mod claims;
 pub mod colmap;
 pub mod diff;
 pub mod format;
@@ -44,6 +45,8 @@ pub struct MapInfo {
     pub mean_track_length: f64,
     /// File size, bytes.
     pub file_bytes: u64,
+    /// How much claimed accuracy is widened on this map (1: not measured; `claims`).
+    pub claim_scale: f64,
 }
 
 /// Reads the summary of the map at `path` (checksum verified).
@@ -70,5 +73,6 @@ pub fn info(path: &Path) -> Result<MapInfo, MapFileError> {
             map.tracks().len() as f64 / points.len() as f64
         },
         file_bytes: map.file_bytes(),
+        claim_scale: map.claim_scale(),
     })
 }

@@ -114,6 +114,10 @@ pub struct StaticMap {
     /// seen under that condition keeps its built descriptor there). At most
     /// [`MAX_APPEARANCES`] sets, each condition once, never `Day`.
     pub appearances: Vec<AppearanceSet>,
+    /// How much the solver's claimed accuracy must be widened to mean what it says on this
+    /// map: [`crate::claims::calibrate`] measures it on the map's own surveyed images. 1 when
+    /// never measured (maps written before it, or too small to measure).
+    pub claim_scale: f64,
 }
 
 /// Lighting conditions a map may hold descriptors for.
@@ -192,6 +196,7 @@ impl StaticMap {
             descriptor_kind: None,
             descriptors: Vec::new(),
             appearances: Vec::new(),
+            claim_scale: 1.0,
         }
     }
 

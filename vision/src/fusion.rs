@@ -196,6 +196,10 @@ pub struct WeightedMatch {
     pub covariance: Matrix3<f64>,
     /// Observed pixel.
     pub pixel: Point2<f64>,
+    /// How much this match's information is overstated for the claimed covariance: above 1
+    /// where its map shares an error the residuals do not show (a static map's claim scale).
+    /// It widens the covariance that [`joint_refine`] returns, not the fit's weights.
+    pub sigma_scale: f64,
 }
 
 /// Knobs of the joint refinement.
@@ -259,37 +263,46 @@ pub fn joint_refine(
     if matches.len() < 6 {
         return None;
     }
+    // One match at `pose`: its whitened residual, that residual's Jacobian, its Huber weight.
+    let linearize = |pose: &Isometry3<f64>,
+                     camera_from_world: &Isometry3<f64>,
+                     m: &WeightedMatch|
+     -> Option<(Vector2<f64>, nalgebra::Matrix2x6<f64>, f64)> {
+        let r = whitened_residual(camera, camera_from_world, m, settings.sigma_px)?;
+        let norm = r.norm();
+        let weight = if norm <= settings.huber {
+            1.0
+        } else {
+            settings.huber / norm
+        };
+        let mut jac = nalgebra::Matrix2x6::zeros();
+        for k in 0..6 {
+            let step = if k < 3 { 1e-6 } else { 1e-7 };
+            let mut delta = Vector6::zeros();
+            delta[k] = step;
+            let plus = whitened_residual(
+                camera,
+                &perturb(pose, &delta).inverse(),
+                m,
+                settings.sigma_px,
+            )?;
+            jac.set_column(k, &((plus - r) / step));
+        }
+        Some((r, jac, weight))
+    };
     let cost_and_system = |pose: &Isometry3<f64>| -> Option<(f64, Matrix6<f64>, Vector6<f64>)> {
         let camera_from_world = pose.inverse();
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
         let mut cost = 0.0;
         for m in matches {
-            let r = whitened_residual(camera, &camera_from_world, m, settings.sigma_px)?;
+            let (r, jac, weight) = linearize(pose, &camera_from_world, m)?;
             let norm = r.norm();
-            let weight = if norm <= settings.huber {
-                1.0
-            } else {
-                settings.huber / norm
-            };
             cost += if norm <= settings.huber {
                 norm * norm / 2.0
             } else {
                 settings.huber * (norm - settings.huber / 2.0)
             };
-            let mut jac = nalgebra::Matrix2x6::zeros();
-            for k in 0..6 {
-                let step = if k < 3 { 1e-6 } else { 1e-7 };
-                let mut delta = Vector6::zeros();
-                delta[k] = step;
-                let plus = whitened_residual(
-                    camera,
-                    &perturb(pose, &delta).inverse(),
-                    m,
-                    settings.sigma_px,
-                )?;
-                jac.set_column(k, &((plus - r) / step));
-            }
             h += jac.transpose() * jac * weight;
             g += jac.transpose() * r * weight;
         }
@@ -314,7 +327,15 @@ pub fn joint_refine(
             _ => lambda *= 4.0,
         }
     }
-    Some((pose, h.try_inverse()?))
+    // The claim: each match's information over its sigma_scale² (the fit above is not
+    // re-weighted by it, so the pose is what it was without a scale).
+    let camera_from_world = pose.inverse();
+    let mut claimed = Matrix6::zeros();
+    for m in matches {
+        let (_, jac, weight) = linearize(&pose, &camera_from_world, m)?;
+        claimed += jac.transpose() * jac * (weight / (m.sigma_scale * m.sigma_scale));
+    }
+    Some((pose, claimed.try_inverse()?))
 }
 
 /// A ground-plane direction for logs: where the dynamic estimate lies from the static one.
@@ -437,6 +458,7 @@ mod tests {
                 point,
                 covariance,
                 pixel: Point2::new(u, v),
+                sigma_scale: 1.0,
             });
         }
         let start = perturb(&truth, &Vector6::new(0.2, -0.1, 0.05, 0.02, -0.01, 0.03));

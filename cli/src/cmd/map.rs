@@ -255,6 +255,7 @@ impl MapCommand {
                         "{} images, {} features, {} pairs, {} matches, {} verified, {} tracks → {} points (mean error {:.2} px)",
                         report.images, report.features, report.pairs, report.matches, report.verified, report.tracks, report.points, report.mean_error_px
                     );
+                    eprintln!("{}", map::render_claims(report.claims.as_ref()));
                     print!("{}", map::render_info(&info));
                 }
             }

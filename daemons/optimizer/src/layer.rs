@@ -29,6 +29,9 @@ pub struct LayerPoints {
     /// Which reference images see which points, for maps too large to match whole (static
     /// layers above [`RetrievalSettings::brute_force_max_points`]).
     pub covisibility: Option<Arc<CovisibilityIndex>>,
+    /// How much a pose fitted to this layer widens the solver's claimed σ: the static map's
+    /// own held-out measure (`evsbox_static_map::claims`), 1 for dynamic layers.
+    pub claim_scale: f64,
 }
 
 impl LayerPoints {
@@ -40,6 +43,7 @@ impl LayerPoints {
     ) -> Option<Self> {
         let kind = map.descriptor_kind()?;
         let mut layer = Self::empty(kind);
+        layer.claim_scale = map.claim_scale();
         let sets = map.appearances();
         layer.appearances = vec![Descriptors::empty(kind); sets.len()];
         let n = kind.bytes();
@@ -148,6 +152,7 @@ impl LayerPoints {
             descriptors: Descriptors::empty(kind),
             appearances: Vec::new(),
             covisibility: None,
+            claim_scale: 1.0,
         }
     }
 
@@ -163,6 +168,7 @@ impl LayerPoints {
             descriptors: take(&self.descriptors),
             appearances: self.appearances.iter().map(take).collect(),
             covisibility: None,
+            claim_scale: self.claim_scale,
         }
     }
 

@@ -387,6 +387,8 @@ pub struct MapFix {
     pub features: evsbox_vision::features::Features,
     /// Its camera.
     pub camera: PinholeCamera,
+    /// The static map's claim scale, which the answer's covariance carries.
+    pub claim_scale: f64,
 }
 
 /// What one query's answer came to, for the optimizer's counters.
@@ -586,6 +588,7 @@ pub fn answer(
                 localization: l,
                 features,
                 camera,
+                claim_scale: static_layer.claim_scale,
             }));
             if near_prior {
                 PriorOutcome::PlacedNearIt

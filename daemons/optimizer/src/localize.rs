@@ -234,6 +234,8 @@ struct LayerFit {
     covariances: Vec<Matrix3<f64>>,
     pixels: Vec<Point2<f64>>,
     failure: String,
+    /// The layer's claim scale (its covariance already carries it).
+    claim_scale: f64,
 }
 
 fn fit(
@@ -254,7 +256,11 @@ fn fit(
         .collect();
     let pixels: Vec<Point2<f64>> = pairs.iter().map(|&(q, _)| keypoints[q as usize]).collect();
     let (solution, failure) = match solve_pnp(camera, &points, &pixels, settings) {
-        Ok(s) => (Some(s), String::new()),
+        Ok(mut s) => {
+            // The residuals do not see an error the layer's points share (claims.rs).
+            s.covariance *= layer.claim_scale * layer.claim_scale;
+            (Some(s), String::new())
+        }
         Err(
             e @ (PnpError::TooFewCorrespondences { .. }
             | PnpError::NoConsensus { .. }
@@ -268,6 +274,7 @@ fn fit(
         covariances,
         pixels,
         failure,
+        claim_scale: layer.claim_scale,
     }
 }
 
@@ -597,6 +604,7 @@ fn solve(
                         point: fitted.points[i],
                         covariance: fitted.covariances[i],
                         pixel: fitted.pixels[i],
+                        sigma_scale: fitted.claim_scale,
                     })
                     .collect();
                 match &fitted.solution {

@@ -265,6 +265,7 @@ fn main() -> anyhow::Result<()> {
                     allowed: header.contributes == 1,
                     condition: config.lighting_at(now_ms / 1000),
                     taken_unix_s: now_ms / 1000,
+                    claim_scale: fix.claim_scale,
                 };
                 match evsbox_optimizer::observe::keep(
                     &fix.localization,

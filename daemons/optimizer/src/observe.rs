@@ -74,6 +74,10 @@ pub struct QueryContext<'a> {
     pub condition: Appearance,
     /// When, seconds since the Unix epoch.
     pub taken_unix_s: u64,
+    /// The static map's claim scale (`LayerPoints::claim_scale`): the gate takes the solver's
+    /// own σ, the answer's over this, which is what `max_sigma_m` was measured against (the
+    /// lifelong figures in the README were measured before the claims were widened).
+    pub claim_scale: f64,
 }
 
 /// The observation of a localized query, when the gate keeps it.
@@ -90,7 +94,8 @@ pub fn keep(
     if answer.inliers_static == 0 {
         return Err(NotKept::NotFromTheMap);
     }
-    let (sigma_m, _) = evsbox_vision::pnp::accuracy(&answer.covariance);
+    let (claimed_m, _) = evsbox_vision::pnp::accuracy(&answer.covariance);
+    let sigma_m = claimed_m / query.claim_scale.max(1.0);
     // A σ that is not a number is not small.
     if sigma_m.is_nan() || sigma_m > settings.max_sigma_m {
         return Err(NotKept::TooUncertain);
@@ -162,6 +167,7 @@ mod tests {
             allowed,
             condition: day,
             taken_unix_s: 5,
+            claim_scale: 1.0,
         };
         let kept = keep(&fix(80, 0.01), &features(), &camera, &query(true), &s).unwrap();
         assert_eq!(kept.taken_unix_s, 5);
@@ -173,6 +179,14 @@ mod tests {
         assert_eq!(refused(fix(0, 0.4), true), NotKept::NotFromTheMap);
         assert_eq!(refused(fix(80, 0.2), true), NotKept::TooUncertain);
         assert_eq!(refused(fix(20, 0.02), true), NotKept::TooFewInliers);
+        // On a map whose claims are widened ×2 the gate takes the solver's own σ: a claimed
+        // ±0.035 m (largest axis) is ±0.017 m of the residuals', within the default 0.02.
+        assert_eq!(refused(fix(80, 0.06), true), NotKept::TooUncertain);
+        let widened = QueryContext {
+            claim_scale: 2.0,
+            ..query(true)
+        };
+        assert!(keep(&fix(80, 0.06), &features(), &camera, &widened, &s).is_ok());
     }
 
     #[test]
@@ -188,6 +202,7 @@ mod tests {
                 allowed: true,
                 condition: Appearance::Night,
                 taken_unix_s: 1,
+                claim_scale: 1.0,
             },
             &ObserveSettings::default(),
         )
