@@ -8,7 +8,8 @@
 //! the same split in the same test, with a median position error within 1.5× the peer's
 //! (measured: 11.3 mm against the peer's 9.3–9.6 mm over four runs, 1.2× — not yet at or
 //! below it, which is issue #20's goal), and a claimed accuracy that means something: the
-//! median of true error / claimed σ within 0.7–1.5 (measured 1.24).
+//! median of true error / claimed σ within 0.7–1.5 (measured 0.73 with the map's own claim
+//! scale, `evsbox_static_map::claims`; 1.24 from the residuals alone).
 //!
 //! The same split imported as a dataset (`evsbox dataset import --query-every 4`) and scored
 //! by `evsbox eval` gives `evsbox localize`'s answers.

@@ -61,6 +61,10 @@ pub struct Row {
     /// 0.67–1.54: the median of |e| is 0.67 σ for an error along one axis and 1.54 σ for one
     /// spread evenly over three. Above that the answer claims more than it has.
     pub error_over_claimed: Option<f64>,
+    /// Each localized query's true error / claimed σ, in query order (pooled over sessions by
+    /// [`pooled_error_over_claimed`]; six or eight queries a session say little alone).
+    #[serde(skip)]
+    pub claim_ratios: Vec<f64>,
     /// Why the method was not run on this session (it needs the box's recording, which an
     /// imported photo dataset has none of).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -318,6 +322,7 @@ pub fn evaluate(
                     queries: queries.len(),
                     within_half_m: 0,
                     error_over_claimed: None,
+                    claim_ratios: Vec::new(),
                     not_applicable: Some("no box recording in this session".into()),
                     holder: None,
                     map: None,
@@ -440,7 +445,8 @@ pub fn evaluate(
                     localized,
                     queries: queries.len(),
                     within_half_m: within,
-                    error_over_claimed: median(&mut over_claimed),
+                    error_over_claimed: median(&mut over_claimed.clone()),
+                    claim_ratios: over_claimed,
                     not_applicable: None,
                     holder: None,
                     map: map_name.map(String::from),
@@ -870,7 +876,8 @@ fn joint_with_box(
         localized,
         queries: inputs.queries.len(),
         within_half_m: within,
-        error_over_claimed: median(&mut over_claimed),
+        error_over_claimed: median(&mut over_claimed.clone()),
+        claim_ratios: over_claimed,
         not_applicable: None,
         holder: Some(counts),
         map: None,
@@ -950,6 +957,30 @@ impl Drop for TempFile {
     }
 }
 
+/// Each method's true error / claimed σ, median over every localized query of every session
+/// (with how many), in the order the methods first appear; a claim that means what it says
+/// gives 0.67–1.54 (see [`Row::error_over_claimed`]).
+pub fn pooled_error_over_claimed(rows: &[Row]) -> Vec<(String, f64, usize)> {
+    let mut labels: Vec<String> = Vec::new();
+    for r in rows {
+        if !labels.contains(&r.label()) {
+            labels.push(r.label());
+        }
+    }
+    labels
+        .into_iter()
+        .filter_map(|label| {
+            let mut all: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.label() == label)
+                .flat_map(|r| r.claim_ratios.iter().copied())
+                .collect();
+            let n = all.len();
+            median(&mut all).map(|m| (label, m, n))
+        })
+        .collect()
+}
+
 /// Human text in the shape of the paper's tables.
 pub fn render(rows: &[Row]) -> String {
     let mut s = String::from(
@@ -988,6 +1019,17 @@ pub fn render(rows: &[Row]) -> String {
             ));
         }
         s.push('\n');
+    }
+    let pooled = pooled_error_over_claimed(rows);
+    if !pooled.is_empty() {
+        let each: Vec<String> = pooled
+            .iter()
+            .map(|(label, m, n)| format!("{label} {m:.2} ({n})"))
+            .collect();
+        s.push_str(&format!(
+            "claimed accuracy, true error / claimed σ over every answer (0.67–1.54 means what it says): {}\n",
+            each.join(", ")
+        ));
     }
     let degradation = degradation(rows);
     if !degradation.is_empty() {
@@ -1076,6 +1118,7 @@ mod tests {
             queries: 1,
             within_half_m: 1,
             error_over_claimed: None,
+            claim_ratios: Vec::new(),
             not_applicable: None,
             holder: None,
             map: None,

@@ -7,7 +7,9 @@
 //! features yet, so `cvpo` falls back to the static estimate; the bounds hold today's level.
 
 use evsbox_cli::eval::EvalSettings;
-use evsbox_cli::eval_localization::{errors, evaluate, parse_prior_sigmas};
+use evsbox_cli::eval_localization::{
+    errors, evaluate, parse_prior_sigmas, pooled_error_over_claimed,
+};
 use evsbox_optimizer::Method;
 use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
 use evsbox_sim::venue::ScenePreset;
@@ -198,4 +200,56 @@ fn the_living_map_learns_from_one_session_for_the_next() {
     let json = serde_json::to_value(&rows).unwrap();
     assert_eq!(json[0]["map"], "frozen");
     assert_eq!(json[1]["map"], "living");
+}
+
+/// Promise (issue #20): an answer's claimed accuracy means what it says. Over three office
+/// worlds (seeds 3, 8 and 10, which the measurements in the README did not use) and two
+/// sessions each, the median of true error / claimed σ over every answer lies within 0.7–1.5
+/// for the static and the joint method. Before each map measured its own claims on its
+/// held-out surveyed images (`evsbox_static_map::claims`), the residuals alone claimed 1.6×
+/// too little (README, Maps: seeds 2–13, pooled 1.57); measured here 0.93 and 0.86.
+#[test]
+fn claimed_accuracy_means_what_it_says_over_three_worlds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut rows = Vec::new();
+    for seed in [3, 8, 10] {
+        let out = tmp.path().join(format!("office{seed}"));
+        generate(
+            &SimOptions {
+                scene: ScenePreset::Office,
+                sessions: parse_sessions("week1,month3").unwrap(),
+                out: out.clone(),
+                seed,
+                quality: Quality::Fast,
+                duration_s: Some(4.0),
+                reference_images: None,
+                force: false,
+                holder: false,
+                visitors: 0,
+                box_index: 0,
+            },
+            &mut |_, _, _| {},
+        )
+        .unwrap();
+        rows.extend(
+            evaluate(
+                &out,
+                None,
+                &[Method::Static, Method::Joint],
+                &EvalSettings::default(),
+                &Default::default(),
+            )
+            .unwrap(),
+        );
+    }
+    eprintln!("{}", evsbox_cli::eval_localization::render(&rows));
+    let pooled = pooled_error_over_claimed(&rows);
+    assert_eq!(pooled.len(), 2, "{pooled:?}");
+    for (method, ratio, answers) in pooled {
+        assert!(answers >= 24, "{method}: {answers} answers of 48 queries");
+        assert!(
+            (0.7..=1.5).contains(&ratio),
+            "{method}: true error / claimed σ median {ratio:.2} over {answers} answers"
+        );
+    }
 }
