@@ -31,7 +31,7 @@ pub struct ClaimCheckSettings {
     pub min_other_views: usize,
     /// … whose rays meet at this angle at least, degrees.
     pub min_angle_deg: f64,
-    /// The solver (as the optimizer runs it).
+    /// The solver's settings (the optimizer's defaults: the map does not know the venue's).
     pub pnp: PnpSettings,
 }
 

@@ -481,5 +481,35 @@ mod tests {
             "weighted {error} vs unweighted {naive_error}"
         );
         assert!(covariance[(0, 0)] > 0.0);
+        // A claim scale widens the covariance, not the pose: ×2 on every match is ×4 on
+        // the variance; on the static (exact) matches only, something between.
+        let scaled = |static_scale: f64, dynamic_scale: f64| -> Vec<WeightedMatch> {
+            matches
+                .iter()
+                .map(|m| WeightedMatch {
+                    sigma_scale: if m.covariance == Matrix3::zeros() {
+                        static_scale
+                    } else {
+                        dynamic_scale
+                    },
+                    ..*m
+                })
+                .collect()
+        };
+        let settings = JointSettings::default();
+        let (same, wider) = joint_refine(&camera, &start, &scaled(2.0, 1.0), &settings).unwrap();
+        let (also_same, four) =
+            joint_refine(&camera, &start, &scaled(2.0, 2.0), &settings).unwrap();
+        assert_eq!((same, also_same), (pose, pose));
+        for k in 0..6 {
+            assert!(
+                (four[(k, k)] / covariance[(k, k)] - 4.0).abs() < 1e-6,
+                "{k}"
+            );
+            assert!(
+                wider[(k, k)] > covariance[(k, k)] && wider[(k, k)] < four[(k, k)],
+                "{k}"
+            );
+        }
     }
 }
