@@ -1,7 +1,8 @@
 //! Promise: `evsbox map build` on the reference images of a synthetic session gives a map
 //! whose points land where they belong in images the build never saw: in the session's phone
 //! queries (ground-truth poses), map points matched by descriptor reproject onto their matched
-//! keypoints with a median error under 1.5 px.
+//! keypoints with a median error under 1.5 px. The build measures its claimed accuracy on
+//! held-out reference images and keeps the scale; `evsbox map claims` measures it again.
 
 use evsbox_dataset::layout::{read_poses, ColmapCamera};
 use evsbox_e2e::evsbox_ok;
@@ -147,4 +148,32 @@ fn built_map_reprojects_into_held_out_phone_images() {
         kept as f64 >= 0.9 * points as f64,
         "{kept} of {points} points got a descriptor"
     );
+
+    // The build checked its claims on held-out reference images and the file keeps the
+    // scale; `map claims` measures the same again and writes it into a new version.
+    let scale = summary["build"]["claims"]["scale"].as_f64().unwrap();
+    let placed = summary["build"]["claims"]["placed"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert!(
+        scale >= 1.0 && placed >= 10,
+        "{}",
+        summary["build"]["claims"]
+    );
+    assert_eq!(summary["map"]["claim_scale"].as_f64(), Some(scale));
+    let copy = dir.path().join("claimed.evsmap");
+    let check: serde_json::Value = serde_json::from_str(&evsbox_ok(&[
+        "map".as_ref(),
+        "claims".as_ref(),
+        map_path.as_os_str(),
+        "--out".as_ref(),
+        copy.as_os_str(),
+        "--json".as_ref(),
+    ]))
+    .unwrap();
+    assert_eq!(check["scale"].as_f64(), Some(scale));
+    let copied = MappedMap::open(&copy, true).unwrap();
+    assert_eq!(copied.claim_scale(), scale);
+    assert!(copied.version() > summary["map"]["version"].as_u64().unwrap());
 }

@@ -456,6 +456,47 @@ fn build_posed(
     Ok((report, info(out)?))
 }
 
+/// `evsbox map claims MAP [--out NEW]`: the held-out check of `map`; with `out`, the map is
+/// written there with the measured scale, as a new content version.
+pub fn claims(
+    map_path: &Path,
+    out: Option<&Path>,
+) -> anyhow::Result<evsbox_static_map::claims::ClaimCheck> {
+    let mut map = MappedMap::open(map_path, true)?.to_model()?;
+    let check = evsbox_static_map::claims::calibrate(&mut map, &Default::default())
+        .with_context(|| {
+            format!(
+                "{}: fewer than 3 of its {} images could be placed again without their own observations (too few images or points to check)",
+                map_path.display(),
+                map.images.len()
+            )
+        })?;
+    if let Some(out) = out {
+        map.version = now_version().max(map.version + 1);
+        format::write(&map, out)?;
+    }
+    Ok(check)
+}
+
+/// Human text of `evsbox map claims`: each held-out image, then the summary.
+pub fn render_claims_report(check: &evsbox_static_map::claims::ClaimCheck) -> String {
+    let mut s =
+        String::from("image                      points   error m  claimed m  error/claimed\n");
+    for p in &check.placed {
+        s.push_str(&format!(
+            "{:<26} {:>6}  {:>8.4}  {:>9.4}  {:>13.2}\n",
+            p.name,
+            p.points,
+            p.error_m,
+            p.claimed_m,
+            p.error_m / p.claimed_m.max(f64::MIN_POSITIVE)
+        ));
+    }
+    s.push_str(&render_claims(Some(check)));
+    s.push('\n');
+    s
+}
+
 /// Human text of a map's held-out check of claimed accuracy.
 pub fn render_claims(claims: Option<&evsbox_static_map::claims::ClaimCheck>) -> String {
     match claims {

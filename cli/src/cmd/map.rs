@@ -96,6 +96,21 @@ pub enum MapCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Checks how far a map's claimed accuracy can be believed: holds out up to 40 of its
+    /// surveyed images in turn, places each again without its own observations, and prints
+    /// each one's true error against its claim. With --out, writes a copy that keeps the
+    /// measured scale (a new content version), for maps built before the check existed.
+    Claims {
+        /// Map file.
+        map: PathBuf,
+        /// Write the map with its measured claim scale here (atomically; the input is left
+        /// as it is).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Writes a map as a COLMAP text model.
     Export {
         /// Map file.
@@ -260,6 +275,14 @@ impl MapCommand {
                 }
             }
             MapCommand::Info { map: path, json } => print_info(&map::show(&path)?, json)?,
+            MapCommand::Claims {
+                map: path,
+                out,
+                json,
+            } => {
+                let check = map::claims(&path, out.as_deref())?;
+                print_json_or(json, &check, || map::render_claims_report(&check))?;
+            }
             MapCommand::Export {
                 map: path,
                 colmap_txt,
