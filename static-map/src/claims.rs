@@ -84,7 +84,7 @@ pub const CHI3_MEDIAN: f64 = 1.5382;
 /// small to say).
 pub fn calibrate(map: &mut StaticMap, settings: &ClaimCheckSettings) -> Option<ClaimCheck> {
     let check = held_out_claims(map, settings)?;
-    map.claim_scale = check.scale;
+    map.claim_scale = Some(check.scale);
     Some(check)
 }
 
@@ -314,7 +314,7 @@ mod tests {
             let mut map = surveyed_map(1.5, seed);
             let check = calibrate(&mut map, &Default::default()).unwrap();
             assert!(check.scale > 2.0, "seed {seed}: scale {:.2}", check.scale);
-            assert_eq!(map.claim_scale, check.scale);
+            assert_eq!(map.claim_scale, Some(check.scale));
             // Widened, the claims cover the held-out errors as a right covariance does.
             let widened: Vec<f64> = check
                 .placed
@@ -329,8 +329,8 @@ mod tests {
     fn a_map_too_small_to_check_says_so_and_keeps_its_scale() {
         let mut map = surveyed_map(0.0, 1);
         map.images.truncate(2);
-        map.claim_scale = 1.0;
+        map.claim_scale = Some(1.3);
         assert!(calibrate(&mut map, &Default::default()).is_none());
-        assert_eq!(map.claim_scale, 1.0);
+        assert_eq!(map.claim_scale, Some(1.3));
     }
 }

@@ -59,8 +59,8 @@ pub struct Header {
     /// Version 2: offset of the first set; set k starts `k * stride` after it, where stride
     /// is the descriptor bytes of all points rounded up to 64.
     appearance_offset: u64,
-    /// The map's claim scale (`StaticMap::claim_scale`); 0 in files written before it, read
-    /// as 1 (not measured).
+    /// The map's claim scale (`StaticMap::claim_scale`); 0 when not measured, as in every
+    /// file written before it, which reads as 1.
     claim_scale: f64,
     reserved: [u8; 72],
 }
@@ -350,7 +350,7 @@ pub fn encode(map: &StaticMap) -> Result<Vec<u8>, MapFileError> {
         appearance_sets: map.appearances.len() as u32,
         appearance_pad: 0,
         appearance_offset,
-        claim_scale: map.claim_scale,
+        claim_scale: map.claim_scale.unwrap_or(0.0),
         reserved: [0; 72],
     };
     header.header_crc32 = crc32fast::hash(bytemuck::bytes_of(&header));
@@ -581,12 +581,14 @@ impl MappedMap {
 
     /// How much the solver's claimed accuracy is widened on this map (1: not measured).
     pub fn claim_scale(&self) -> f64 {
+        self.measured_claim_scale().unwrap_or(1.0)
+    }
+
+    /// The claim scale when the map was checked (`claims.rs`); None for a map written before
+    /// the check existed, or one too small to check.
+    pub fn measured_claim_scale(&self) -> Option<f64> {
         let s = self.header.claim_scale;
-        if s.is_finite() && s >= 1.0 {
-            s
-        } else {
-            1.0
-        }
+        (s.is_finite() && s >= 1.0).then_some(s)
     }
 
     /// Descriptor kind.
@@ -732,7 +734,7 @@ impl MappedMap {
             points,
             descriptor_kind: self.descriptor_kind(),
             descriptors,
-            claim_scale: self.claim_scale(),
+            claim_scale: self.measured_claim_scale(),
             appearances: self
                 .appearances()
                 .into_iter()
@@ -793,7 +795,7 @@ mod tests {
             descriptors: (0..32).collect(),
             appearances: Vec::new(),
             // Not 1, so that the round trip shows the header keeps it.
-            claim_scale: 1.75,
+            claim_scale: Some(1.75),
         }
     }
 

@@ -115,9 +115,10 @@ pub struct StaticMap {
     /// [`MAX_APPEARANCES`] sets, each condition once, never `Day`.
     pub appearances: Vec<AppearanceSet>,
     /// How much the solver's claimed accuracy must be widened to mean what it says on this
-    /// map: [`crate::claims::calibrate`] measures it on the map's own surveyed images. 1 when
-    /// never measured (maps written before it, or too small to measure).
-    pub claim_scale: f64,
+    /// map: [`crate::claims::calibrate`] measures it on the map's own surveyed images. None
+    /// when never measured (maps written before it, or too small to measure): claims are then
+    /// the solver's.
+    pub claim_scale: Option<f64>,
 }
 
 /// Lighting conditions a map may hold descriptors for.
@@ -196,7 +197,7 @@ impl StaticMap {
             descriptor_kind: None,
             descriptors: Vec::new(),
             appearances: Vec::new(),
-            claim_scale: 1.0,
+            claim_scale: None,
         }
     }
 

@@ -477,6 +477,23 @@ impl MapServer {
         self.dynamic.version()
     }
 
+    /// The status note's words for the static map served: version, size and how far its
+    /// claims are widened (or that they were never checked, and how to check them).
+    pub fn static_note(&self) -> String {
+        let Some(s) = self.static_map.as_ref() else {
+            return String::new();
+        };
+        let claims = match s.map.measured_claim_scale() {
+            Some(scale) => format!("claims widened ×{scale:.2}"),
+            None => "claims not checked (`evsbox map claims MAP --out NEW`)".to_string(),
+        };
+        format!(
+            "static map v{} with {} points, {claims}",
+            s.map.version(),
+            s.map.points().len()
+        )
+    }
+
     /// Points of the static map.
     pub fn static_points(&self) -> usize {
         self.static_map
@@ -763,6 +780,10 @@ mod tests {
         let path = shared.map.path().to_path_buf();
         assert_eq!(path.file_name().unwrap(), "evsbox_t_static_map_v5.evsmap");
         let mut server = MapServer::new(&c, Some(shared));
+        assert_eq!(
+            server.static_note(),
+            "static map v5 with 1 points, claims not checked (`evsbox map claims MAP --out NEW`)"
+        );
         let (reply, _) = server.answer(&request(0));
         assert_eq!(
             (reply.status, reply.static_map_version, reply.static_points),

@@ -115,11 +115,7 @@ fn main() -> anyhow::Result<()> {
         .health
         .set_counter("static_points", server.static_points() as u64);
     if server.static_points() > 0 {
-        static_note = format!(
-            "static map v{} with {} points",
-            server.static_version(),
-            server.static_points()
-        );
+        static_note = server.static_note();
         daemon.health.note(&static_note);
     }
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
@@ -292,8 +288,7 @@ fn main() -> anyhow::Result<()> {
                             );
                             health.add("map_switches", 1);
                             health.set_counter("static_points", server.static_points() as u64);
-                            static_note =
-                                format!("static map v{to} with {} points", server.static_points());
+                            static_note = server.static_note();
                             health.note(&static_note);
                             if let Err(e) = announce(&mut versions, &server) {
                                 health.error(e);
