@@ -6,11 +6,13 @@
 //! photo a query once against the map of the other 18–19, no prior) as many as an
 //! HLoc-style peer built on pycolmap 4.2.1 places (`independent/colmap_peer.py`: SIFT 8192,
 //! exhaustive matching, triangulation with the known poses, LO-RANSAC + refinement), run on
-//! the same splits in the same test, with a pooled median position error within 1.5× the
-//! peer's (measured: 10.2 mm against the peer's 8.3 mm, 1.23×; per split 1.19–2.2×; not yet
-//! at or below it, which is issue #20's goal), and a claimed accuracy that is not too small:
-//! the median of true error / claimed σ within 0.6–1.5 (measured 0.68 with the map's own
-//! claim scale, `evsbox_static_map::claims`; the issue asks 0.7–1.5).
+//! the same splits in the same test. With ORB 8000 (the default kind), a pooled median
+//! position error within 1.5× the peer's (measured: 10.2 mm against the peer's 8.3 mm,
+//! 1.23×; per split 1.19–2.2×) and a claimed accuracy that is not too small: the median of
+//! true error / claimed σ within 0.6–1.5 (measured 0.68 with the map's own claim scale,
+//! `evsbox_static_map::claims`; the issue asks 0.7–1.5). With SIFT 8192 (`--features sift`),
+//! issue #20's goal: the peer's count and a median at or below the peer's (measured 25/25,
+//! 7.4 mm against 8.3), its claims too wide (0.43) but never too small.
 //!
 //! The same split imported as a dataset (`evsbox dataset import --query-every 4`) and scored
 //! by `evsbox eval` gives `evsbox localize`'s answers.
@@ -120,12 +122,18 @@ fn reference_without(data: &Path, work: &Path, split: u32) -> PathBuf {
 
 /// `evsbox map build --colmap REFERENCE --images IMAGES --max-features 8000 --out MAP`.
 fn build_map(reference: &Path, images: &Path, map: &Path) {
+    build_map_with(reference, images, map, &["--max-features", "8000"]);
+}
+
+/// `evsbox map build --colmap REFERENCE --images IMAGES ARGS… --out MAP`.
+fn build_map_with(reference: &Path, images: &Path, map: &Path, args: &[&str]) {
     let built = Command::new(bin("evsbox"))
         .args(["map", "build", "--colmap"])
         .arg(reference)
         .arg("--images")
         .arg(images)
-        .args(["--max-features", "8000", "--out"])
+        .args(args)
+        .arg("--out")
         .arg(map)
         .output()
         .unwrap();
@@ -402,22 +410,40 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
 
     // Every photo a query once: splits 0–2 too (the map of the other 18–19 photos each), so
     // that the comparison rests on 25 queries, not on one split's 6.
-    for split in 0..3 {
+    let split_run = |split: u32, config: &Path, build_args: &[&str], label: &str| {
         let reference = reference_without(&data, dir.path(), split);
-        let map = dir.path().join(format!("split{split}.evsmap"));
-        build_map(&reference, &images, &map);
+        let map = dir.path().join(format!("{label}{split}.evsmap"));
+        build_map_with(&reference, &images, &map, build_args);
         let files: Vec<PathBuf> = truth
             .keys()
             .filter(|n| split_of(n) == split)
             .map(|n| images.join(n))
             .collect();
-        let answers = localize(&config, &map, &reference.join("cameras.txt"), &files);
-        assert_eq!(
-            answers.len(),
-            files.len(),
-            "every query of split {split} answered"
-        );
-        placed.extend(score(split, answers, &truth, &format!(" (split {split})")));
+        let answers = localize(config, &map, &reference.join("cameras.txt"), &files);
+        score(split, answers, &truth, &format!(" {label} (split {split})"))
+    };
+    for split in 0..3 {
+        let answers = split_run(split, &config, &["--max-features", "8000"], "orb");
+        assert_eq!(answers.len(), 6 + usize::from(split == 0), "split {split}");
+        placed.extend(answers);
+    }
+
+    // SIFT (`[features] backend = "sift"`, 8192 as the peer's), the same four splits: the
+    // sub-pixel keypoints the peer has.
+    let sift_config = dir.path().join("sift.toml");
+    std::fs::write(
+        &sift_config,
+        "[features]\nbackend = \"sift\"\nmax_features = 8192\n",
+    )
+    .unwrap();
+    let mut sift = Vec::new();
+    for split in 0..4 {
+        sift.extend(split_run(
+            split,
+            &sift_config,
+            &["--features", "sift", "--max-features", "8192"],
+            "sift",
+        ));
     }
 
     // The peer, on the same four splits (one feature database: features and matches do not
@@ -480,6 +506,10 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
             summary(&of(&peer)).0 * 1e3
         );
     }
+    let sift_rows: Vec<(u32, f64, f64)> = sift
+        .iter()
+        .map(|p| (p.split, p.position_m, p.orientation_deg))
+        .collect();
     let (ours_median, ours_mean, ours_deg) = summary(&ours);
     let (peer_median, peer_mean, peer_deg) = summary(&peer);
     let ratio = median(placed.iter().map(|p| p.error_over_claimed).collect());
@@ -492,6 +522,33 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         peer.len(),
         peer_median * 1e3,
         peer_mean * 1e3,
+    );
+    let (sift_median, sift_mean, sift_deg) = summary(&sift_rows);
+    let sift_ratio = median(sift.iter().map(|p| p.error_over_claimed).collect());
+    eprintln!(
+        "evsbox SIFT 8192 {}/25, median {:.1} mm (mean {:.1}), {sift_deg:.3}°, {:.0} ms median per query; error/claimed median {sift_ratio:.2}",
+        sift.len(),
+        sift_median * 1e3,
+        sift_mean * 1e3,
+        median(sift.iter().map(|p| p.total_ms).collect()),
+    );
+    // Issue #20's goal, met with SIFT: the peer's count, a median at or below the peer's.
+    assert!(sift.len() >= peer.len(), "SIFT placed fewer than the peer");
+    assert!(
+        sift_median <= peer_median,
+        "SIFT median {:.1} mm, above the peer's {:.1} mm",
+        sift_median * 1e3,
+        peer_median * 1e3
+    );
+    assert!(
+        sift_deg <= 1.2 * peer_deg,
+        "SIFT orientation {sift_deg:.3}° against {peer_deg:.3}°"
+    );
+    // Its claims are too wide (measured 0.43: the map's held-out check widens them ×2.1–3.1
+    // on this scene); the issue's 0.7–1.5 is not met for SIFT. What is held: never too small.
+    assert!(
+        (0.3..=1.5).contains(&sift_ratio),
+        "SIFT true error / claimed σ, median {sift_ratio:.2}"
     );
     assert_eq!(ours.len(), 25, "every photo placed");
     assert!(ours.len() >= peer.len(), "placed fewer than the peer");

@@ -16,7 +16,7 @@ use evsbox_optimizer::{answer, MapView, Method};
 use evsbox_schemas::gateway_to_optimizer::{LocalizeRequestHeader, LocalizeStatus};
 use evsbox_static_map::build::load_rgb;
 use evsbox_static_map::MappedMap;
-use evsbox_vision::features::{DescriptorKind, FeatureExtractor};
+use evsbox_vision::features::FeatureExtractor;
 use serde::Serialize;
 
 use crate::query::{parse_camera, CameraArg};
@@ -120,10 +120,8 @@ impl OfflineLocalizer {
         let static_layer = LayerPoints::from_static_map(&mapped, &settings.retrieval)
             .with_context(|| format!("{}: the map has no descriptors", map.display()))?;
         let kind = static_layer.descriptors.kind;
-        let backend = match kind {
-            DescriptorKind::Orb => "orb",
-            _ => "xfeat",
-        };
+        // A map's descriptor kind names the backend that makes its queries' features.
+        let backend = kind.name();
         let chosen = evsbox_vision::backend::choose_configured(
             backend,
             &models_dir.to_string_lossy(),

@@ -178,6 +178,17 @@ pub fn build_with(
     }
     progress("extracting features", 0, inputs.len() as u64);
     let features = match extractor {
+        // SIFT, like ORB, runs in OpenCV with no shared session: one extractor per image, on
+        // every core.
+        Some(extractor) if extractor.kind() == DescriptorKind::Sift => inputs
+            .par_iter()
+            .map(|input| {
+                extract_one(
+                    input,
+                    &mut evsbox_vision::sift::SiftExtractor::new(options.max_features)?,
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()?,
         Some(extractor) if extractor.kind() != DescriptorKind::Orb => {
             let mut all = Vec::with_capacity(inputs.len());
             for (k, input) in inputs.iter().enumerate() {
@@ -232,7 +243,9 @@ pub fn build_with(
             let (a, b) = (&features[i].descriptors, &features[j].descriptors);
             let matches = match kind {
                 DescriptorKind::Orb => HammingMatcher::default().match_sets(a, b),
-                DescriptorKind::XFeat => CosineMatcher::default().match_sets(a, b),
+                DescriptorKind::XFeat | DescriptorKind::Sift => {
+                    CosineMatcher::for_kind(kind).match_sets(a, b)
+                }
             }
             .unwrap_or_default();
             let mut kept = Vec::new();
@@ -459,12 +472,13 @@ pub fn build_with(
     Ok((map, report))
 }
 
-/// A track's one descriptor: the medoid (ORB, by Hamming distance) or, for XFeat, the member
-/// most similar to all the others (largest summed cosine similarity).
+/// A track's one descriptor: the medoid (ORB, by Hamming distance) or, for the unit-vector
+/// kinds (XFeat, SIFT), the member most similar to all the others (largest summed cosine
+/// similarity).
 pub(crate) fn representative(kind: DescriptorKind, descriptors: &[&[u8]]) -> Vec<u8> {
     match kind {
         DescriptorKind::Orb => medoid(descriptors),
-        DescriptorKind::XFeat => {
+        DescriptorKind::XFeat | DescriptorKind::Sift => {
             let floats = |d: &[u8]| -> Vec<f32> {
                 d.chunks_exact(4)
                     .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))

@@ -173,10 +173,14 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<StoredObservation, Observatio
         .ok_or_else(|| invalid("header outside the file".into()))?;
     let header: ObservationHeader =
         serde_json::from_slice(json).map_err(|e| invalid(format!("header: {e}")))?;
-    let kind = [DescriptorKind::Orb, DescriptorKind::XFeat]
-        .into_iter()
-        .find(|k| k.name() == header.descriptor_kind)
-        .ok_or_else(|| invalid(format!("descriptor kind `{}`", header.descriptor_kind)))?;
+    let kind = [
+        DescriptorKind::Orb,
+        DescriptorKind::XFeat,
+        DescriptorKind::Sift,
+    ]
+    .into_iter()
+    .find(|k| k.name() == header.descriptor_kind)
+    .ok_or_else(|| invalid(format!("descriptor kind `{}`", header.descriptor_kind)))?;
     let condition = Appearance::parse(&header.condition)
         .ok_or_else(|| invalid(format!("condition `{}` (day or night)", header.condition)))?;
     let n = header.keypoints;

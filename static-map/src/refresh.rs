@@ -876,7 +876,9 @@ fn triangulate_new(
             }
             let found = match kind {
                 DescriptorKind::Orb => HammingMatcher::default().match_sets(&da, &db),
-                DescriptorKind::XFeat => CosineMatcher::default().match_sets(&da, &db),
+                DescriptorKind::XFeat | DescriptorKind::Sift => {
+                    CosineMatcher::for_kind(kind).match_sets(&da, &db)
+                }
             }
             .unwrap_or_default();
             found

@@ -19,15 +19,18 @@ pub enum Preference {
     Orb,
     /// XFeat or an error.
     XFeat,
+    /// SIFT through OpenCV (always there, as ORB is).
+    Sift,
 }
 
 impl Preference {
-    /// From "auto", "orb" or "xfeat".
+    /// From "auto", "orb", "xfeat" or "sift".
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "auto" => Some(Self::Auto),
             "orb" => Some(Self::Orb),
             "xfeat" => Some(Self::XFeat),
+            "sift" => Some(Self::Sift),
             _ => None,
         }
     }
@@ -73,6 +76,13 @@ pub fn choose_extractor(
     };
     if preference == Preference::Orb {
         return orb("features: ORB (configured)".into(), false);
+    }
+    if preference == Preference::Sift {
+        return Ok(Chosen {
+            extractor: Box::new(crate::sift::SiftExtractor::new(max_features)?),
+            note: "features: SIFT (configured)".into(),
+            fallback: false,
+        });
     }
     let installed = model.is_file();
     let xfeat = if installed {
@@ -134,6 +144,19 @@ pub fn choose_configured(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sift_is_chosen_by_name_and_needs_no_model() {
+        let empty = std::env::temp_dir().join("evsbox-no-models-here");
+        let chosen = choose_configured("sift", &empty.to_string_lossy(), 500, 1).unwrap();
+        assert_eq!(
+            chosen.extractor.kind(),
+            crate::features::DescriptorKind::Sift
+        );
+        assert!(!chosen.fallback);
+        assert!(chosen.note.contains("SIFT"), "{}", chosen.note);
+        assert!(choose_configured("surf", &empty.to_string_lossy(), 500, 1).is_err());
+    }
 
     #[test]
     fn without_a_model_auto_runs_orb_and_says_why() {

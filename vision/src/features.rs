@@ -16,6 +16,10 @@ pub enum DescriptorKind {
     Orb = 1,
     /// XFeat: 64 f32, L2-normalized, compared by cosine similarity.
     XFeat = 2,
+    /// SIFT (OpenCV's detector, keypoints placed to a fraction of a pixel): RootSIFT folded
+    /// to 64 f32 (adjacent orientation bins summed), L2-normalized, compared by cosine
+    /// similarity as XFeat's are (`sift.rs`).
+    Sift = 3,
 }
 
 impl DescriptorKind {
@@ -24,6 +28,7 @@ impl DescriptorKind {
         match v {
             1 => Some(Self::Orb),
             2 => Some(Self::XFeat),
+            3 => Some(Self::Sift),
             _ => None,
         }
     }
@@ -32,7 +37,7 @@ impl DescriptorKind {
     pub fn bytes(self) -> usize {
         match self {
             Self::Orb => 32,
-            Self::XFeat => 256,
+            Self::XFeat | Self::Sift => 256,
         }
     }
 
@@ -41,7 +46,13 @@ impl DescriptorKind {
         match self {
             Self::Orb => "orb",
             Self::XFeat => "xfeat",
+            Self::Sift => "sift",
         }
+    }
+
+    /// True for the kinds whose descriptors are 64 unit f32 compared by cosine similarity.
+    pub fn is_unit_vector(self) -> bool {
+        matches!(self, Self::XFeat | Self::Sift)
     }
 }
 
@@ -201,23 +212,31 @@ impl OrbExtractor {
     }
 }
 
+/// One OpenCV detector's keypoints and descriptors (one row each) on `image`.
+pub(crate) fn detect_and_compute(
+    detector: &mut impl opencv::features2d::Feature2DTrait,
+    image: &GrayImage<'_>,
+) -> Result<(Vector<KeyPoint>, Mat), FeatureError> {
+    let mat = Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, image.pixels)?;
+    let mut keypoints: Vector<KeyPoint> = Vector::new();
+    let mut descriptors = Mat::default();
+    detector.detect_and_compute(
+        &mat,
+        &opencv::core::no_array(),
+        &mut keypoints,
+        &mut descriptors,
+        false,
+    )?;
+    Ok((keypoints, descriptors))
+}
+
 impl FeatureExtractor for OrbExtractor {
     fn kind(&self) -> DescriptorKind {
         DescriptorKind::Orb
     }
 
     fn extract(&mut self, image: &GrayImage<'_>) -> Result<Features, FeatureError> {
-        let mat =
-            Mat::new_rows_cols_with_data(image.height as i32, image.width as i32, image.pixels)?;
-        let mut keypoints: Vector<KeyPoint> = Vector::new();
-        let mut descriptors = Mat::default();
-        self.orb.detect_and_compute(
-            &mat,
-            &opencv::core::no_array(),
-            &mut keypoints,
-            &mut descriptors,
-            false,
-        )?;
+        let (keypoints, descriptors) = detect_and_compute(&mut self.orb, image)?;
         let mut out = Features {
             keypoints: Vec::with_capacity(keypoints.len()),
             descriptors: Descriptors::empty(DescriptorKind::Orb),
@@ -350,7 +369,7 @@ pub fn hamming_bits(a: &[u8], b: &[u8]) -> u32 {
 pub fn normalized_distance(kind: DescriptorKind, a: &[u8], b: &[u8]) -> f32 {
     match kind {
         DescriptorKind::Orb => hamming_bits(a, b) as f32 / 256.0,
-        DescriptorKind::XFeat => {
+        DescriptorKind::XFeat | DescriptorKind::Sift => {
             let dot: f32 = a
                 .chunks_exact(4)
                 .zip(b.chunks_exact(4))

@@ -26,6 +26,7 @@ pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pnp;
 pub mod pose;
+pub mod sift;
 pub mod triangulation;
 pub mod undistort;
 pub mod xfeat;

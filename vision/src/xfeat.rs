@@ -349,6 +349,21 @@ impl Default for CosineMatcher {
     }
 }
 
+impl CosineMatcher {
+    /// The matcher for a unit-vector kind: XFeat's reference settings (mutual, similarity ≥
+    /// 0.82, no ratio test), and for SIFT also Lowe's ratio test at its usual 0.8 on L2
+    /// distances, which on unit vectors is 0.64 on 1 − similarity (‖a − b‖² = 2 (1 − a·b)).
+    pub fn for_kind(kind: DescriptorKind) -> Self {
+        match kind {
+            DescriptorKind::Sift => Self {
+                ratio: 0.8 * 0.8,
+                ..Self::default()
+            },
+            _ => Self::default(),
+        }
+    }
+}
+
 /// Descriptors of `d` as a row-major f32 matrix (n × 64).
 pub fn descriptor_matrix(d: &Descriptors) -> nalgebra::DMatrix<f32> {
     let n = d.len();
@@ -364,7 +379,13 @@ impl DescriptorMatcher for CosineMatcher {
         query: &Descriptors,
         train: &Descriptors,
     ) -> Result<Vec<Match>, MatchError> {
-        check_kinds(query, train, DescriptorKind::XFeat)?;
+        // SIFT's folded RootSIFT is laid out as XFeat's: 64 unit f32.
+        let handles = if query.kind == DescriptorKind::Sift {
+            DescriptorKind::Sift
+        } else {
+            DescriptorKind::XFeat
+        };
+        check_kinds(query, train, handles)?;
         if query.is_empty() || train.is_empty() {
             return Ok(Vec::new());
         }

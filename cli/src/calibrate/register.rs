@@ -20,7 +20,7 @@ use evsbox_optimizer::localize::{localize, LayerPoints, LocalizeSettings};
 use evsbox_optimizer::Method;
 use evsbox_static_map::MappedMap;
 use evsbox_vision::calibration::{ExtrinsicsFile, StoredPose, CALIBRATION_VERSION, EXTRINSICS};
-use evsbox_vision::features::{DescriptorKind, GrayImage};
+use evsbox_vision::features::GrayImage;
 
 use super::{images_in, read_gray, write_atomic};
 
@@ -169,10 +169,8 @@ pub fn register(
     let static_layer = LayerPoints::from_static_map(&mapped, &settings.retrieval)
         .with_context(|| format!("{}: the map has no descriptors", map.display()))?;
     let kind = static_layer.descriptors.kind;
-    let backend = match kind {
-        DescriptorKind::Orb => "orb",
-        DescriptorKind::XFeat => "xfeat",
-    };
+    // A map's descriptor kind names the backend that makes its queries' features.
+    let backend = kind.name();
     let mut chosen = evsbox_vision::backend::choose_configured(
         backend,
         &features.models_dir,

@@ -17,6 +17,9 @@ pub enum FeaturesArg {
     Xfeat,
     /// XFeat when installed, ORB otherwise.
     Auto,
+    /// SIFT through OpenCV (always available; sub-pixel keypoints, the most accurate on real
+    /// photos).
+    Sift,
 }
 
 impl FeaturesArg {
@@ -25,6 +28,7 @@ impl FeaturesArg {
             Self::Orb => "orb",
             Self::Xfeat => "xfeat",
             Self::Auto => "auto",
+            Self::Sift => "sift",
         }
     }
 }

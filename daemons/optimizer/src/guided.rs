@@ -57,7 +57,7 @@ impl Default for GuidedSettings {
 pub fn max_distance(kind: DescriptorKind) -> f32 {
     match kind {
         DescriptorKind::Orb => 64.0 / 256.0,
-        DescriptorKind::XFeat => 1.0 - 0.82,
+        DescriptorKind::XFeat | DescriptorKind::Sift => 1.0 - 0.82,
     }
 }
 

@@ -112,7 +112,9 @@ fn matched(
     }
     match query.kind {
         DescriptorKind::Orb => HammingMatcher::default().match_sets(query, train),
-        DescriptorKind::XFeat => CosineMatcher::default().match_sets(query, train),
+        kind @ (DescriptorKind::XFeat | DescriptorKind::Sift) => {
+            CosineMatcher::for_kind(kind).match_sets(query, train)
+        }
     }
 }
 

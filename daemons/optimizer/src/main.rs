@@ -88,9 +88,11 @@ fn main() -> anyhow::Result<()> {
         (_, None) => format!("method {:?}; {}", config.method, chosen.note),
     };
     daemon.health.note(&note);
-    // Queries must carry the map's descriptor kind: a map built with ORB is queried with ORB
-    // even where XFeat is installed (`auto`), rather than refusing every query.
+    // Queries must carry the map's descriptor kind: under `auto`, a map built with ORB is
+    // queried with ORB even where XFeat is installed, and one built with SIFT with SIFT,
+    // rather than refusing every query.
     let mut orb = evsbox_vision::features::OrbExtractor::new(features.max_features)?;
+    let mut sift = evsbox_vision::sift::SiftExtractor::new(features.max_features)?;
     let follow_map = features.backend == "auto";
     let timeout = Duration::from_millis(config.snapshot_timeout_ms);
     let mut cache = StaticCache {
@@ -188,10 +190,10 @@ fn main() -> anyhow::Result<()> {
             };
             let map_kind = cache.layer.as_ref().map(|l| l.descriptors.kind);
             let extractor: &mut dyn evsbox_vision::features::FeatureExtractor =
-                if follow_map && map_kind == Some(evsbox_vision::features::DescriptorKind::Orb) {
-                    &mut orb
-                } else {
-                    &mut *chosen.extractor
+                match map_kind {
+                    Some(evsbox_vision::features::DescriptorKind::Orb) if follow_map => &mut orb,
+                    Some(evsbox_vision::features::DescriptorKind::Sift) if follow_map => &mut sift,
+                    _ => &mut *chosen.extractor,
                 };
             drain_floors(&mut floor_history, health);
             // Which tracked person holds the phone: the answer may use their track.

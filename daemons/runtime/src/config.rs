@@ -167,7 +167,9 @@ impl Validate for LoggingSection {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FeaturesSection {
-    /// "auto" (XFeat when installed, else ORB), "orb" or "xfeat" (refuse to start without it).
+    /// "auto" (XFeat when installed, else ORB), "orb", "xfeat" (refuse to start without it) or
+    /// "sift" (OpenCV's SIFT: sub-pixel keypoints, the most accurate static localization on
+    /// real photos; README, Real photos).
     pub backend: String,
     /// Where `evsbox models install` puts models.
     pub models_dir: String,
@@ -179,11 +181,11 @@ pub struct FeaturesSection {
 
 impl Validate for FeaturesSection {
     fn validate(&self) -> Result<(), ConfigError> {
-        if !["auto", "orb", "xfeat"].contains(&self.backend.as_str()) {
+        if !["auto", "orb", "xfeat", "sift"].contains(&self.backend.as_str()) {
             return Err(invalid(
                 "features.backend",
                 &self.backend,
-                "\"auto\", \"orb\" or \"xfeat\"",
+                "\"auto\", \"orb\", \"xfeat\" or \"sift\"",
             ));
         }
         if self.max_features == 0 || self.max_features > 100_000 {
