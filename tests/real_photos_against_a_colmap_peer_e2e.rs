@@ -9,10 +9,10 @@
 //! the same splits in the same test. With ORB 8000 (the default kind), a pooled median
 //! position error within 1.5× the peer's (measured: 10.2 mm against the peer's 8.3 mm,
 //! 1.23×; per split 1.19–2.2×) and a claimed accuracy that is not too small: the median of
-//! true error / claimed σ within 0.6–1.5 (measured 0.68 with the map's own claim scale,
+//! true error / claimed σ within 0.6–1.5 (measured 0.71 with the map's own claim scale,
 //! `evsbox_static_map::claims`; the issue asks 0.7–1.5). With SIFT 8192 (`--features sift`),
 //! issue #20's goal: the peer's count and a median at or below the peer's (measured 25/25,
-//! 7.4 mm against 8.3), its claims too wide (0.43) but never too small.
+//! 7.4 mm against 8.3), and claims within the issue's 0.7–1.5 (measured 0.85).
 //!
 //! The same split imported as a dataset (`evsbox dataset import --query-every 4`) and scored
 //! by `evsbox eval` gives `evsbox localize`'s answers.
@@ -544,10 +544,10 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         sift_deg <= 1.2 * peer_deg,
         "SIFT orientation {sift_deg:.3}° against {peer_deg:.3}°"
     );
-    // Its claims are too wide (measured 0.43: the map's held-out check widens them ×2.1–3.1
-    // on this scene); the issue's 0.7–1.5 is not met for SIFT. What is held: never too small.
+    // Its claims: the issue's 0.7–1.5 (measured 0.85; 0.43 before the joint refinement's
+    // claim followed its residuals).
     assert!(
-        (0.3..=1.5).contains(&sift_ratio),
+        (0.7..=1.5).contains(&sift_ratio),
         "SIFT true error / claimed σ, median {sift_ratio:.2}"
     );
     assert_eq!(ours.len(), 25, "every photo placed");
@@ -559,9 +559,9 @@ fn herz_jesu_queries_are_placed_at_the_level_of_the_colmap_peer() {
         peer_median * 1e3
     );
     assert!(ours_deg < 0.1, "median orientation error {ours_deg:.3}°");
-    // Issue #20 asks for 0.7–1.5. Over the 25 photos the claims are measured 1.5× wider than
-    // the errors (0.68): on the safe side, and not yet what the issue asks; this holds the
-    // measured level from below and the issue's bound from above.
+    // Issue #20 asks for 0.7–1.5. Over the 25 photos ORB's claims are measured at 0.71 (0.68
+    // before the joint claim followed its residuals): at the issue's edge, so this holds the
+    // measured level from below with a margin and the issue's bound from above.
     assert!(
         (0.6..=1.5).contains(&ratio),
         "true error / claimed σ, median {ratio:.2}: the claimed accuracy does not mean what it says"

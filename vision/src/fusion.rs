@@ -328,14 +328,23 @@ pub fn joint_refine(
         }
     }
     // The claim: each match's information over its sigma_scale² (the fit above is not
-    // re-weighted by it, so the pose is what it was without a scale).
+    // re-weighted by it, so the pose is what it was without a scale), times the fit's a
+    // posteriori variance factor — its weighted whitened χ² over the degrees of freedom, at
+    // least 0.25 — as the static solver's covariance follows its residuals. A `sigma_px`
+    // that the keypoints beat (SIFT's are placed to a fraction of a pixel) would otherwise
+    // claim 2–3× too wide (measured: true error / claimed σ 0.42 on the office, 0.43 on the
+    // facade; with the factor 0.80 and 0.85, ORB's 0.70 and 0.68 become 0.91 and 0.71).
     let camera_from_world = pose.inverse();
     let mut claimed = Matrix6::zeros();
+    let mut chi2 = 0.0;
     for m in matches {
-        let (_, jac, weight) = linearize(&pose, &camera_from_world, m)?;
+        let (r, jac, weight) = linearize(&pose, &camera_from_world, m)?;
         claimed += jac.transpose() * jac * (weight / (m.sigma_scale * m.sigma_scale));
+        chi2 += weight * r.norm_squared();
     }
-    Some((pose, claimed.try_inverse()?))
+    let degrees_of_freedom = (2.0 * matches.len() as f64 - 6.0).max(1.0);
+    let variance_factor = (chi2 / degrees_of_freedom).max(0.25);
+    Some((pose, claimed.try_inverse()? * variance_factor))
 }
 
 /// A ground-plane direction for logs: where the dynamic estimate lies from the static one.
@@ -426,6 +435,49 @@ mod tests {
         assert_eq!(fused.kept, Kept::Both, "{}", fused.reason);
         let p = fused.world_from_camera.translation.vector;
         assert!(p.y.abs() < 1e-9 && p.x > 0.0 && p.x <= 0.3 + 1e-9, "{p}");
+    }
+
+    #[test]
+    fn joint_claim_follows_the_residuals_not_only_the_assumed_pixel_noise() {
+        let camera = PinholeCamera::ideal(640, 480, 500.0, 500.0, 320.0, 240.0);
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.5, -1.0, 1.4),
+            UnitQuaternion::from_euler_angles(-1.5, 0.05, 0.3),
+        );
+        // Exact points seen with ±noise px on each axis (alternating, so the pose stays).
+        let with_noise = |noise: f64| -> Vec<WeightedMatch> {
+            (0..60)
+                .map(|i| {
+                    let (u, v) = (40.0 + (i % 10) as f64 * 60.0, 40.0 + (i / 10) as f64 * 70.0);
+                    let ray = camera.ray(&Point2::new(u, v));
+                    let sign = if (i + i / 10) % 2 == 0 { 1.0 } else { -1.0 };
+                    WeightedMatch {
+                        point: truth * Point3::from(ray / ray.z * (3.0 + (i % 7) as f64)),
+                        covariance: Matrix3::zeros(),
+                        pixel: Point2::new(u + sign * noise, v - sign * noise),
+                        sigma_scale: 1.0,
+                    }
+                })
+                .collect()
+        };
+        let variance = |noise: f64| {
+            let (_, covariance) = joint_refine(
+                &camera,
+                &truth,
+                &with_noise(noise),
+                &JointSettings::default(),
+            )
+            .unwrap();
+            covariance[(0, 0)]
+        };
+        // sigma_px is 1: noise of 1.2 px per axis is 1.44× its variance, 0.3 px is below the
+        // 0.25 floor; the claims differ by about 1.44 / 0.25 = 5.8.
+        let (precise, noisy) = (variance(0.3), variance(1.2));
+        assert!(
+            noisy / precise > 4.0 && noisy / precise < 7.0,
+            "{noisy} / {precise} = {}",
+            noisy / precise
+        );
     }
 
     #[test]

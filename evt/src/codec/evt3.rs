@@ -318,8 +318,12 @@ impl Evt3Decoder {
                     continue;
                 }
             }
-            // A complete VECT_12 VECT_12 VECT_8 triplet inside the sensor, as one mask.
+            // A complete VECT_12 VECT_12 VECT_8 triplet inside the sensor, as one mask; not
+            // while an OTHERS group is open, which its first word ends (the one-word path
+            // counts that; a proptest found the triplet path leaving the group open, so that a
+            // CONTINUED word after it completed an ERC count).
             if kind == VECT_12
+                && st.others.is_none()
                 && i + 2 < words
                 && st.cd_valid
                 && st.vector_base_valid
