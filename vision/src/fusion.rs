@@ -342,8 +342,7 @@ pub fn joint_refine(
         claimed += jac.transpose() * jac * (weight / (m.sigma_scale * m.sigma_scale));
         chi2 += weight * r.norm_squared();
     }
-    let degrees_of_freedom = (2.0 * matches.len() as f64 - 6.0).max(1.0);
-    let variance_factor = (chi2 / degrees_of_freedom).max(0.25);
+    let variance_factor = crate::pnp::a_posteriori_variance(chi2, 2 * matches.len());
     Some((pose, claimed.try_inverse()? * variance_factor))
 }
 

@@ -124,6 +124,15 @@ pub fn perturb(world_from_camera: &Isometry3<f64>, delta: &Vector6<f64>) -> Isom
     )
 }
 
+/// The variance of a 6-DoF pose fit's residuals as the fit itself measures it: their sum of
+/// squares over the degrees of freedom (`residuals` − 6), at least 0.25 (half the assumed
+/// unit of noise: a perfect synthetic fit must not claim zero uncertainty). The static
+/// solver's covariance and the joint refinement's claim both scale by it.
+pub fn a_posteriori_variance(sum_of_squares: f64, residuals: usize) -> f64 {
+    let degrees_of_freedom = (residuals as f64 - 6.0).max(1.0);
+    (sum_of_squares / degrees_of_freedom).max(0.25)
+}
+
 /// Covariance of the pose from the numerical Jacobian of the inlier residuals, scaled by their
 /// variance. None when the normal matrix is singular.
 fn pose_covariance(
@@ -166,9 +175,7 @@ fn pose_covariance(
         }
     }
     let rss: f64 = base.iter().map(|r| r * r).sum();
-    let dof = (n as f64 - 6.0).max(1.0);
-    // A pixel of noise at least: a perfect synthetic fit must not claim zero uncertainty.
-    let variance = (rss / dof).max(0.25);
+    let variance = a_posteriori_variance(rss, n);
     let normal: Matrix6<f64> = (jacobian.transpose() * &jacobian)
         .fixed_view::<6, 6>(0, 0)
         .into();
