@@ -30,6 +30,12 @@ pub struct PnpSettings {
     /// Least spread of the inliers in the image: the smaller standard deviation of their
     /// pixel coordinates along the principal axes, px (a line of points fixes no pose).
     pub min_spread_px: f64,
+    /// A pose is refused as ambiguous when the matches it leaves out hold a second consensus
+    /// with at least this share of its inliers, on a pose that contradicts it (most of its
+    /// inliers fall outside the threshold there): a repeated structure — two identical walls,
+    /// a row of identical shop fronts — seen from a view that cannot tell which one it is.
+    /// 0 turns the check off.
+    pub ambiguity_ratio: f64,
 }
 
 impl Default for PnpSettings {
@@ -40,6 +46,9 @@ impl Default for PnpSettings {
             confidence: 0.999,
             min_inliers: 12,
             min_spread_px: 8.0,
+            // Set before any measurement: a rival half as well supported as the answer is not
+            // noise (README, Maps → "Two poses that both fit").
+            ambiguity_ratio: 0.5,
         }
     }
 }
@@ -66,6 +75,20 @@ pub enum PnpError {
     /// The inliers do not fix a pose.
     #[error("degenerate geometry: {0}")]
     Degenerate(String),
+    /// Two poses that contradict each other are each supported by enough matches.
+    #[error(
+        "ambiguous: {inliers} matches support one pose and {rival_inliers} others one {apart_m:.2} m and {apart_deg:.1}° away (a repeated structure?)"
+    )]
+    Ambiguous {
+        /// Inliers of the better-supported pose.
+        inliers: usize,
+        /// Inliers of its rival, among the matches the first leaves out.
+        rival_inliers: usize,
+        /// Distance between the two camera positions, m.
+        apart_m: f64,
+        /// Angle between the two orientations, degrees.
+        apart_deg: f64,
+    },
     /// OpenCV failed.
     #[error(transparent)]
     OpenCv(#[from] OpencvError),
@@ -202,6 +225,156 @@ fn spread_px(pixels: &[Point2<f64>], inliers: &[usize]) -> f64 {
     smaller.max(0.0).sqrt()
 }
 
+/// OpenCV's RANSAC (SQPnP on each sample) over `object` ↔ `image`: the pose as OpenCV's
+/// (rvec, tvec) and its inliers' indices, or None when it found none.
+fn ransac(
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    k: &Mat,
+    dist: &Mat,
+    threshold_px: f64,
+    settings: &PnpSettings,
+) -> Result<Option<(Mat, Mat, Vec<usize>)>, PnpError> {
+    let mut rvec = Mat::default();
+    let mut tvec = Mat::default();
+    let mut inlier_mat = Mat::default();
+    let found = opencv::calib3d::solve_pnp_ransac(
+        object,
+        image,
+        k,
+        dist,
+        &mut rvec,
+        &mut tvec,
+        false,
+        settings.iterations,
+        threshold_px as f32,
+        settings.confidence,
+        &mut inlier_mat,
+        opencv::calib3d::SOLVEPNP_SQPNP,
+    )
+    .map_err(cv)?;
+    if !found || inlier_mat.empty() {
+        return Ok(None);
+    }
+    let inliers = (0..inlier_mat.rows())
+        .filter_map(|r| inlier_mat.at_2d::<i32>(r, 0).ok().map(|&v| v as usize))
+        .collect();
+    Ok(Some((rvec, tvec, inliers)))
+}
+
+/// The correspondences at `indices`, as OpenCV takes them.
+fn select(
+    object: &Vector<Point3d>,
+    image: &Vector<Point2d>,
+    indices: &[usize],
+) -> (Vector<Point3d>, Vector<Point2d>) {
+    (
+        indices
+            .iter()
+            .map(|&i| object.get(i).unwrap_or_default())
+            .collect(),
+        indices
+            .iter()
+            .map(|&i| image.get(i).unwrap_or_default())
+            .collect(),
+    )
+}
+
+/// Camera-from-world of OpenCV's (rvec, tvec).
+fn isometry(rvec: &Mat, tvec: &Mat) -> Result<Isometry3<f64>, PnpError> {
+    let read = |m: &Mat| -> Result<Vector3<f64>, PnpError> {
+        let v: Vec<f64> = (0..3)
+            .map(|i| m.at::<f64>(i).copied())
+            .collect::<Result<_, _>>()
+            .map_err(cv)?;
+        Ok(Vector3::new(v[0], v[1], v[2]))
+    };
+    Ok(Isometry3::from_parts(
+        Translation3::from(read(tvec)?),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::new(read(rvec)?)),
+    ))
+}
+
+/// The correspondences within the inlier threshold of `camera_from_world`, among `indices`.
+fn consistent(
+    camera: &PinholeCamera,
+    camera_from_world: &Isometry3<f64>,
+    points: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+    indices: &[usize],
+    settings: &PnpSettings,
+) -> Vec<usize> {
+    let threshold2 = settings.reprojection_px * settings.reprojection_px;
+    let r = residuals(camera, camera_from_world, points, pixels, indices);
+    indices
+        .iter()
+        .enumerate()
+        .filter(|&(j, _)| r[2 * j].powi(2) + r[2 * j + 1].powi(2) <= threshold2)
+        .map(|(_, &i)| i)
+        .collect()
+}
+
+/// OpenCV's inputs of one solve: object points, image points, camera matrix, distortion and
+/// the threshold in the units of the image points.
+type OpencvInputs<'a> = (
+    &'a Vector<Point3d>,
+    &'a Vector<Point2d>,
+    &'a Mat,
+    &'a Mat,
+    f64,
+);
+
+/// Refuses the pose `camera_from_world` when the matches it leaves out agree on a rival pose
+/// that contradicts it (`PnpSettings::ambiguity_ratio`). Why it is needed: in a hall with two
+/// identical walls, a view of one matches the other's points just as well, RANSAC takes
+/// whichever consensus is larger, and the answer is a pose on the wrong side of the hall that
+/// claims centimetres — the residuals cannot see it (measured: synthetic atrium, 15–16 m and
+/// 180° off with ±0.1 m claimed).
+fn check_rival(
+    camera: &PinholeCamera,
+    points: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+    (object, image, k, dist, threshold_px): OpencvInputs<'_>,
+    camera_from_world: &Isometry3<f64>,
+    inliers: &[usize],
+    settings: &PnpSettings,
+) -> Result<(), PnpError> {
+    let need = (settings.ambiguity_ratio * inliers.len() as f64).ceil() as usize;
+    let need = need.max(settings.min_inliers.max(6));
+    let mut is_inlier = vec![false; points.len()];
+    for &i in inliers {
+        is_inlier[i] = true;
+    }
+    let left_out: Vec<usize> = (0..points.len()).filter(|&i| !is_inlier[i]).collect();
+    if left_out.len() < need {
+        return Ok(());
+    }
+    let (rival_object, rival_image) = select(object, image, &left_out);
+    let Some((rvec, tvec, _)) =
+        ransac(&rival_object, &rival_image, k, dist, threshold_px, settings)?
+    else {
+        return Ok(());
+    };
+    let rival = isometry(&rvec, &tvec)?;
+    let rival_inliers = consistent(camera, &rival, points, pixels, &left_out, settings);
+    if rival_inliers.len() < need || spread_px(pixels, &rival_inliers) < settings.min_spread_px {
+        return Ok(());
+    }
+    // A rival that most of the answer's inliers also fit is the same pose seen through noise
+    // (the threshold's edge), not a second explanation.
+    let shared = consistent(camera, &rival, points, pixels, inliers, settings).len();
+    if 2 * shared >= inliers.len() {
+        return Ok(());
+    }
+    let (a, b) = (camera_from_world.inverse(), rival.inverse());
+    Err(PnpError::Ambiguous {
+        inliers: inliers.len(),
+        rival_inliers: rival_inliers.len(),
+        apart_m: (a.translation.vector - b.translation.vector).norm(),
+        apart_deg: a.rotation.angle_to(&b.rotation).to_degrees(),
+    })
+}
+
 /// The pose of `camera` that sees world `points` at `pixels` (index-aligned).
 pub fn solve_pnp(
     camera: &PinholeCamera,
@@ -254,45 +427,18 @@ pub fn solve_pnp(
             .map_err(cv)?;
         (image, k, dist, settings.reprojection_px)
     };
-    let mut rvec = Mat::default();
-    let mut tvec = Mat::default();
-    let mut inlier_mat = Mat::default();
-    let found = opencv::calib3d::solve_pnp_ransac(
-        &object,
-        &image,
-        &k,
-        &dist,
-        &mut rvec,
-        &mut tvec,
-        false,
-        settings.iterations,
-        threshold_px as f32,
-        settings.confidence,
-        &mut inlier_mat,
-        opencv::calib3d::SOLVEPNP_SQPNP,
-    )
-    .map_err(cv)?;
-    let mut inliers: Vec<usize> = if inlier_mat.empty() {
-        Vec::new()
-    } else {
-        (0..inlier_mat.rows())
-            .filter_map(|r| inlier_mat.at_2d::<i32>(r, 0).ok().map(|&v| v as usize))
-            .collect()
+    let Some((mut rvec, mut tvec, mut inliers)) =
+        ransac(&object, &image, &k, &dist, threshold_px, settings)?
+    else {
+        return Err(PnpError::NoConsensus { inliers: 0, need });
     };
-    if !found || inliers.len() < need {
+    if inliers.len() < need {
         return Err(PnpError::NoConsensus {
             inliers: inliers.len(),
             need,
         });
     }
-    let inlier_object: Vector<Point3d> = inliers
-        .iter()
-        .map(|&i| object.get(i).unwrap_or_default())
-        .collect();
-    let inlier_image: Vector<Point2d> = inliers
-        .iter()
-        .map(|&i| image.get(i).unwrap_or_default())
-        .collect();
+    let (inlier_object, inlier_image) = select(&object, &image, &inliers);
     let criteria = TermCriteria::new(
         opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
         30,
@@ -309,28 +455,11 @@ pub fn solve_pnp(
         criteria,
     )
     .map_err(cv)?;
-    let read = |m: &Mat| -> Result<Vector3<f64>, PnpError> {
-        let v: Vec<f64> = (0..3)
-            .map(|i| m.at::<f64>(i).copied())
-            .collect::<Result<_, _>>()
-            .map_err(cv)?;
-        Ok(Vector3::new(v[0], v[1], v[2]))
-    };
-    let (r, t) = (read(&rvec)?, read(&tvec)?);
-    let camera_from_world = Isometry3::from_parts(
-        Translation3::from(t),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::new(r)),
-    );
+    let camera_from_world = isometry(&rvec, &tvec)?;
     let world_from_camera = camera_from_world.inverse();
     // The refined pose may take in points RANSAC left out, or drop some: recount.
-    let threshold2 = settings.reprojection_px * settings.reprojection_px;
     let all: Vec<usize> = (0..points.len()).collect();
-    let r_all = residuals(camera, &camera_from_world, points, pixels, &all);
-    inliers = all
-        .iter()
-        .filter(|&&i| r_all[2 * i].powi(2) + r_all[2 * i + 1].powi(2) <= threshold2)
-        .copied()
-        .collect();
+    inliers = consistent(camera, &camera_from_world, points, pixels, &all, settings);
     if inliers.len() < need {
         return Err(PnpError::NoConsensus {
             inliers: inliers.len(),
@@ -351,6 +480,17 @@ pub fn solve_pnp(
                 "the pose is not fixed by its inliers (singular normal matrix)".into(),
             )
         })?;
+    if settings.ambiguity_ratio > 0.0 {
+        check_rival(
+            camera,
+            points,
+            pixels,
+            (&object, &image, &k, &dist, threshold_px),
+            &camera_from_world,
+            &inliers,
+            settings,
+        )?;
+    }
     let inlier_residuals = residuals(camera, &camera_from_world, points, pixels, &inliers);
     let rms_px =
         (inlier_residuals.iter().map(|r| r * r).sum::<f64>() / inliers.len() as f64).sqrt();
@@ -476,5 +616,59 @@ mod tests {
             matches!(err, PnpError::Degenerate(_) | PnpError::NoConsensus { .. }),
             "{err}"
         );
+    }
+
+    /// A hall whose two halves look alike: `rival` of the `n` matches go to the twin of the
+    /// point the camera sees (the point turned 180° about a vertical axis through the hall's
+    /// middle), the rest to the point itself.
+    fn twin_walls(n: usize, rival: usize) -> (Scene, Isometry3<f64>) {
+        let (camera, truth, points, pixels) = scene(n, 5);
+        let turn = Isometry3::from_parts(
+            Translation3::new(8.0, 3.0, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+        ) * Isometry3::translation(-4.0, -1.5, 0.0);
+        let points = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| if i < rival { turn * p } else { *p })
+            .collect();
+        ((camera, truth, points, pixels), turn * truth)
+    }
+
+    #[test]
+    fn a_view_two_identical_walls_explain_is_refused_as_ambiguous() {
+        // 60 matches on the wall in view, 45 on its twin across the hall: 0.75 of the answer.
+        let ((camera, truth, points, pixels), twin_pose) = twin_walls(105, 45);
+        let err = solve_pnp(&camera, &points, &pixels, &PnpSettings::default()).unwrap_err();
+        let PnpError::Ambiguous {
+            inliers,
+            rival_inliers,
+            apart_m,
+            apart_deg,
+        } = err
+        else {
+            panic!("{err}");
+        };
+        assert_eq!((inliers, rival_inliers), (60, 45));
+        let expected_m = (truth.translation.vector - twin_pose.translation.vector).norm();
+        assert!((apart_m - expected_m).abs() < 0.01, "{apart_m} m");
+        assert!((apart_deg - 180.0).abs() < 0.1, "{apart_deg}°");
+        // With the check off, the larger consensus wins, as RANSAC alone gives it.
+        let off = PnpSettings {
+            ambiguity_ratio: 0.0,
+            ..PnpSettings::default()
+        };
+        let s = solve_pnp(&camera, &points, &pixels, &off).unwrap();
+        assert!((s.world_from_camera.translation.vector - truth.translation.vector).norm() < 1e-6);
+        assert_eq!(s.inliers.len(), 60);
+    }
+
+    #[test]
+    fn a_rival_well_below_the_answers_support_does_not_refuse_it() {
+        // 100 on the wall in view, 20 on the twin: a fifth, below half.
+        let ((camera, truth, points, pixels), _) = twin_walls(120, 20);
+        let s = solve_pnp(&camera, &points, &pixels, &PnpSettings::default()).unwrap();
+        assert!((s.world_from_camera.translation.vector - truth.translation.vector).norm() < 1e-6);
+        assert_eq!(s.inliers.len(), 100);
     }
 }

@@ -74,6 +74,9 @@ pub struct OptimizerConfig {
     pub min_inliers: usize,
     /// RANSAC threshold, px.
     pub ransac_px: f64,
+    /// A pose is refused as ambiguous when the matches it leaves out agree on a contradicting
+    /// pose with at least this share of its inliers (0: never).
+    pub ambiguity_ratio: f64,
     /// How long to wait for the mapserver's snapshot, ms.
     pub snapshot_timeout_ms: u64,
     /// Static maps with more points are searched through covisibility retrieval.
@@ -154,6 +157,13 @@ impl Validate for OptimizerConfig {
         };
         positive("optimizer.alpha", self.alpha, 100.0)?;
         positive("optimizer.ransac_px", self.ransac_px, 50.0)?;
+        if !(0.0..=1.0).contains(&self.ambiguity_ratio) {
+            return Err(invalid(
+                "optimizer.ambiguity_ratio",
+                self.ambiguity_ratio,
+                "within 0..=1 (0 = off)",
+            ));
+        }
         positive(
             "optimizer.prior_sigma_position_m",
             self.prior_sigma_position_m,
@@ -239,6 +249,7 @@ impl OptimizerConfig {
         settings.fusion.alpha = self.alpha;
         settings.pnp.min_inliers = self.min_inliers;
         settings.pnp.reprojection_px = self.ransac_px;
+        settings.pnp.ambiguity_ratio = self.ambiguity_ratio;
         settings.retrieval.brute_force_max_points = self.retrieval_above_points;
         settings.retrieval.images = self.retrieval_images;
         settings.prior = prior::PriorSettings {
