@@ -80,13 +80,7 @@ fn data_dir_link(data: &Path, work: &Path) -> PathBuf {
 }
 
 fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        (values[n / 2 - 1] + values[n / 2]) / 2.0
-    }
+    evsbox_vision::stats::median(&mut values).expect("a sample to take the median of")
 }
 
 /// Which of the four splits a photo is a query of: its index modulo 4.

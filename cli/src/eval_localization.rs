@@ -30,6 +30,7 @@ use evsbox_static_map::store::{MapStore, Origin};
 use evsbox_static_map::MappedMap;
 use evsbox_vision::features::{rgb_to_gray, GrayImage};
 use evsbox_vision::holder::AssociationSettings;
+use evsbox_vision::stats::median;
 
 use crate::eval::{evaluate_session_collecting, EvalSettings};
 use crate::localize::request_header;
@@ -121,17 +122,6 @@ pub fn parse_prior_sigmas(text: &str) -> anyhow::Result<(f64, f64)> {
     match parsed {
         Some((m, d)) if m > 0.0 && d > 0.0 && m.is_finite() && d.is_finite() => Ok((m, d)),
         _ => bail!("--prior `{text}`: expected METRES,DEGREES, both above 0 (e.g. 0.3,3)"),
-    }
-}
-
-/// The median of `values` (None when empty).
-fn median(values: &mut [f64]) -> Option<f64> {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    match n {
-        0 => None,
-        _ if n % 2 == 1 => Some(values[n / 2]),
-        _ => Some(0.5 * (values[n / 2 - 1] + values[n / 2])),
     }
 }
 

@@ -196,14 +196,9 @@ pub fn held_out_claims(map: &StaticMap, settings: &ClaimCheckSettings) -> Option
     })
 }
 
+/// The median of a non-empty sample (the caller checked; NaN otherwise).
 fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let m = values.len();
-    if m % 2 == 1 {
-        values[m / 2]
-    } else {
-        0.5 * (values[m / 2 - 1] + values[m / 2])
-    }
+    evsbox_vision::stats::median(&mut values).unwrap_or(f64::NAN)
 }
 
 #[cfg(test)]

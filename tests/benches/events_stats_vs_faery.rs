@@ -36,8 +36,7 @@ fn timed(command: &mut Command) -> (serde_json::Value, f64) {
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
+    evsbox_vision::stats::median(&mut v).expect("runs were timed")
 }
 
 struct Row {

@@ -27,6 +27,7 @@ pub mod opencv_backend;
 pub mod pnp;
 pub mod pose;
 pub mod sift;
+pub mod stats;
 pub mod triangulation;
 pub mod undistort;
 pub mod xfeat;

@@ -225,8 +225,9 @@ fn spread_px(pixels: &[Point2<f64>], inliers: &[usize]) -> f64 {
     smaller.max(0.0).sqrt()
 }
 
-/// OpenCV's RANSAC (SQPnP on each sample) over `object` ↔ `image`: the pose as OpenCV's
-/// (rvec, tvec) and its inliers' indices, or None when it found none.
+/// OpenCV's RANSAC over `object` ↔ `image` with `minimal_solver` on each sample (an OpenCV
+/// `SOLVEPNP_*`): the pose as OpenCV's (rvec, tvec) and its inliers' indices, or None when it
+/// found none.
 fn ransac(
     object: &Vector<Point3d>,
     image: &Vector<Point2d>,
@@ -234,6 +235,7 @@ fn ransac(
     dist: &Mat,
     threshold_px: f64,
     settings: &PnpSettings,
+    minimal_solver: i32,
 ) -> Result<Option<(Mat, Mat, Vec<usize>)>, PnpError> {
     let mut rvec = Mat::default();
     let mut tvec = Mat::default();
@@ -250,7 +252,7 @@ fn ransac(
         threshold_px as f32,
         settings.confidence,
         &mut inlier_mat,
-        opencv::calib3d::SOLVEPNP_SQPNP,
+        minimal_solver,
     )
     .map_err(cv)?;
     if !found || inlier_mat.empty() {
@@ -278,6 +280,26 @@ fn select(
             .map(|&i| image.get(i).unwrap_or_default())
             .collect(),
     )
+}
+
+/// Levenberg–Marquardt on the correspondences at `indices`, from (and into) OpenCV's
+/// (`rvec`, `tvec`); the refined camera-from-world.
+fn refine(
+    (object, image, k, dist, _): OpencvInputs<'_>,
+    indices: &[usize],
+    rvec: &mut Mat,
+    tvec: &mut Mat,
+) -> Result<Isometry3<f64>, PnpError> {
+    let (object, image) = select(object, image, indices);
+    let criteria = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        30,
+        1e-10,
+    )
+    .map_err(cv)?;
+    opencv::calib3d::solve_pnp_refine_lm(&object, &image, k, dist, rvec, tvec, criteria)
+        .map_err(cv)?;
+    isometry(rvec, tvec)
 }
 
 /// Camera-from-world of OpenCV's (rvec, tvec).
@@ -350,12 +372,35 @@ fn check_rival(
         return Ok(());
     }
     let (rival_object, rival_image) = select(object, image, &left_out);
-    let Some((rvec, tvec, _)) =
-        ransac(&rival_object, &rival_image, k, dist, threshold_px, settings)?
+    // Look only where RANSAC can find the rival: with fewer than one all-rival sample of five
+    // expected over the iterations, a rival of `need` would go unseen anyway, and the search
+    // would cost as much as the answer's own (measured: +45 ms on a 1920×1440 query of 22
+    // inliers, half the query). AP3P on four points was tried to make it cheaper and missed
+    // a quarter of the rivals SQPnP finds (README).
+    let share = need as f64 / left_out.len() as f64;
+    if settings.iterations as f64 * share.powi(5) < 1.0 {
+        return Ok(());
+    }
+    let Some((mut rvec, mut tvec, rival_sample)) = ransac(
+        &rival_object,
+        &rival_image,
+        k,
+        dist,
+        threshold_px,
+        settings,
+        opencv::calib3d::SOLVEPNP_SQPNP,
+    )?
     else {
         return Ok(());
     };
-    let rival = isometry(&rvec, &tvec)?;
+    // Refined as the answer is, on its inliers, before counting.
+    let sample: Vec<usize> = rival_sample.iter().map(|&j| left_out[j]).collect();
+    let rival = refine(
+        (object, image, k, dist, threshold_px),
+        &sample,
+        &mut rvec,
+        &mut tvec,
+    )?;
     let rival_inliers = consistent(camera, &rival, points, pixels, &left_out, settings);
     if rival_inliers.len() < need || spread_px(pixels, &rival_inliers) < settings.min_spread_px {
         return Ok(());
@@ -427,8 +472,15 @@ pub fn solve_pnp(
             .map_err(cv)?;
         (image, k, dist, settings.reprojection_px)
     };
-    let Some((mut rvec, mut tvec, mut inliers)) =
-        ransac(&object, &image, &k, &dist, threshold_px, settings)?
+    let Some((mut rvec, mut tvec, mut inliers)) = ransac(
+        &object,
+        &image,
+        &k,
+        &dist,
+        threshold_px,
+        settings,
+        opencv::calib3d::SOLVEPNP_SQPNP,
+    )?
     else {
         return Err(PnpError::NoConsensus { inliers: 0, need });
     };
@@ -438,24 +490,12 @@ pub fn solve_pnp(
             need,
         });
     }
-    let (inlier_object, inlier_image) = select(&object, &image, &inliers);
-    let criteria = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        1e-10,
-    )
-    .map_err(cv)?;
-    opencv::calib3d::solve_pnp_refine_lm(
-        &inlier_object,
-        &inlier_image,
-        &k,
-        &dist,
+    let camera_from_world = refine(
+        (&object, &image, &k, &dist, threshold_px),
+        &inliers,
         &mut rvec,
         &mut tvec,
-        criteria,
-    )
-    .map_err(cv)?;
-    let camera_from_world = isometry(&rvec, &tvec)?;
+    )?;
     let world_from_camera = camera_from_world.inverse();
     // The refined pose may take in points RANSAC left out, or drop some: recount.
     let all: Vec<usize> = (0..points.len()).collect();

@@ -115,6 +115,7 @@ pub struct Pairer {
     stats: PairingStats,
 }
 
+// Not `evsbox_vision::stats::median`: the capture daemon must not link OpenCV for one sort.
 fn median(values: &mut [f64]) -> f64 {
     values.sort_by(|a, b| a.total_cmp(b));
     let n = values.len();

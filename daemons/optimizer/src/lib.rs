@@ -22,7 +22,7 @@ use evsbox_schemas::gateway_to_optimizer::{
     QueryCamera, MAX_QUERY_PIXELS,
 };
 use evsbox_vision::camera::PinholeCamera;
-use evsbox_vision::features::{FeatureExtractor, GrayImage};
+use evsbox_vision::features::{DescriptorKind, FeatureExtractor, GrayImage};
 use evsbox_vision::fusion::Kept;
 
 use crate::localize::{LayerPoints, LocalizeSettings};
@@ -467,6 +467,52 @@ pub fn open_dynamic_matcher(
                 }
             }),
         ),
+    }
+}
+
+/// Query extractors that follow the served map's descriptor kind under `[features] backend =
+/// "auto"`: a map built with ORB is queried with ORB even where XFeat is installed, and one
+/// built with SIFT with SIFT, rather than refusing every query. Each is made when a map of its
+/// kind is first served.
+pub struct MapKindExtractors {
+    max_features: usize,
+    orb: Option<evsbox_vision::features::OrbExtractor>,
+    sift: Option<evsbox_vision::sift::SiftExtractor>,
+}
+
+impl MapKindExtractors {
+    /// Extractors of `max_features` per image (`[features] max_features`).
+    pub fn new(max_features: usize) -> Self {
+        Self {
+            max_features,
+            orb: None,
+            sift: None,
+        }
+    }
+
+    /// The extractor a map of `kind` is queried with; None where the configured backend serves
+    /// it (XFeat, which only `auto`'s choice opens).
+    pub fn for_map(
+        &mut self,
+        kind: DescriptorKind,
+    ) -> Result<Option<&mut dyn FeatureExtractor>, evsbox_vision::features::FeatureError> {
+        use evsbox_vision::features::OrbExtractor;
+        use evsbox_vision::sift::SiftExtractor;
+        Ok(match kind {
+            DescriptorKind::Orb => {
+                if self.orb.is_none() {
+                    self.orb = Some(OrbExtractor::new(self.max_features)?);
+                }
+                self.orb.as_mut().map(|e| e as &mut dyn FeatureExtractor)
+            }
+            DescriptorKind::Sift => {
+                if self.sift.is_none() {
+                    self.sift = Some(SiftExtractor::new(self.max_features)?);
+                }
+                self.sift.as_mut().map(|e| e as &mut dyn FeatureExtractor)
+            }
+            DescriptorKind::XFeat => None,
+        })
     }
 }
 

@@ -88,12 +88,9 @@ fn main() -> anyhow::Result<()> {
         (_, None) => format!("method {:?}; {}", config.method, chosen.note),
     };
     daemon.health.note(&note);
-    // Queries must carry the map's descriptor kind: under `auto`, a map built with ORB is
-    // queried with ORB even where XFeat is installed, and one built with SIFT with SIFT,
-    // rather than refusing every query.
-    let mut orb = evsbox_vision::features::OrbExtractor::new(features.max_features)?;
-    let mut sift = evsbox_vision::sift::SiftExtractor::new(features.max_features)?;
-    let follow_map = features.backend == "auto";
+    // Queries must carry the map's descriptor kind (MapKindExtractors).
+    let mut follow_map = (features.backend == "auto")
+        .then(|| evsbox_optimizer::MapKindExtractors::new(features.max_features));
     let timeout = Duration::from_millis(config.snapshot_timeout_ms);
     let mut cache = StaticCache {
         key: None,
@@ -189,12 +186,14 @@ fn main() -> anyhow::Result<()> {
                 }
             };
             let map_kind = cache.layer.as_ref().map(|l| l.descriptors.kind);
-            let extractor: &mut dyn evsbox_vision::features::FeatureExtractor =
-                match map_kind {
-                    Some(evsbox_vision::features::DescriptorKind::Orb) if follow_map => &mut orb,
-                    Some(evsbox_vision::features::DescriptorKind::Sift) if follow_map => &mut sift,
-                    _ => &mut *chosen.extractor,
-                };
+            let followed = match (follow_map.as_mut(), map_kind) {
+                (Some(follow), Some(kind)) => follow.for_map(kind).unwrap_or_else(|e| {
+                    health.error(format!("query extractor for the map's kind: {e}"));
+                    None
+                }),
+                _ => None,
+            };
+            let extractor = followed.unwrap_or(&mut *chosen.extractor);
             drain_floors(&mut floor_history, health);
             // Which tracked person holds the phone: the answer may use their track.
             let holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
