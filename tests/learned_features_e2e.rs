@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use evsbox_dataset::layout::{read_poses, ColmapCamera, PosedImage};
 use evsbox_e2e::imagery::{epipolar_inliers, load_gray, models_dir, warp_gray};
 use evsbox_e2e::{build_map, evsbox_ok};
-use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
+use evsbox_sim::dataset::{generate, parse_sessions, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{
@@ -121,17 +121,9 @@ fn generate_dataset(dir: &Path, scene: ScenePreset, sessions: &str) -> PathBuf {
     let out = dir.join(format!("{scene:?}"));
     generate(
         &SimOptions {
-            scene,
-            sessions: parse_sessions(sessions).unwrap(),
-            out: out.clone(),
-            seed: 4,
-            quality: Quality::Fast,
             duration_s: Some(2.0),
             reference_images: Some(36),
-            force: false,
-            holder: false,
-            visitors: 0,
-            box_index: 0,
+            ..SimOptions::new(scene, parse_sessions(sessions).unwrap(), out.clone(), 4)
         },
         &mut |_, _, _| {},
     )

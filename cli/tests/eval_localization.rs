@@ -11,7 +11,7 @@ use evsbox_cli::eval_localization::{
     errors, evaluate, parse_prior_sigmas, pooled_error_over_claimed,
 };
 use evsbox_optimizer::Method;
-use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
+use evsbox_sim::dataset::{generate, parse_sessions, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
@@ -21,19 +21,16 @@ fn phone_queries_are_localized_and_scored() {
     let out = tmp.path().join("office");
     generate(
         &SimOptions {
-            scene: ScenePreset::Office,
-            sessions: parse_sessions("week1").unwrap(),
-            out: out.clone(),
-            seed: 1,
-            quality: Quality::Fast,
             duration_s: Some(6.0),
-            reference_images: None,
-            force: false,
             // The phone's holder walks among the people the box sees (issue #22); the phone's
             // own images are the same without it.
             holder: true,
-            visitors: 0,
-            box_index: 0,
+            ..SimOptions::new(
+                ScenePreset::Office,
+                parse_sessions("week1").unwrap(),
+                out.clone(),
+                1,
+            )
         },
         &mut |_, _, _| {},
     )
@@ -143,17 +140,14 @@ fn the_living_map_learns_from_one_session_for_the_next() {
     let out = tmp.path().join("office");
     generate(
         &SimOptions {
-            scene: ScenePreset::Office,
-            sessions: parse_sessions("week1,week2:day,week3:day").unwrap(),
-            out: out.clone(),
-            seed: 2,
-            quality: Quality::Fast,
             duration_s: Some(3.0),
-            reference_images: None,
-            force: false,
-            holder: false,
             visitors: 1,
-            box_index: 0,
+            ..SimOptions::new(
+                ScenePreset::Office,
+                parse_sessions("week1,week2:day,week3:day").unwrap(),
+                out.clone(),
+                2,
+            )
         },
         &mut |_, _, _| {},
     )
@@ -216,17 +210,13 @@ fn claimed_accuracy_means_what_it_says_over_three_worlds() {
         let out = tmp.path().join(format!("office{seed}"));
         generate(
             &SimOptions {
-                scene: ScenePreset::Office,
-                sessions: parse_sessions("week1,month3").unwrap(),
-                out: out.clone(),
-                seed,
-                quality: Quality::Fast,
                 duration_s: Some(4.0),
-                reference_images: None,
-                force: false,
-                holder: false,
-                visitors: 0,
-                box_index: 0,
+                ..SimOptions::new(
+                    ScenePreset::Office,
+                    parse_sessions("week1,month3").unwrap(),
+                    out.clone(),
+                    seed,
+                )
             },
             &mut |_, _, _| {},
         )

@@ -12,7 +12,7 @@
 //! gate; 21 % of the features lie on no person (background inside a box).
 
 use evsbox_cli::eval::{evaluate, EvalSettings, PerceptionReport};
-use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimOptions};
+use evsbox_sim::dataset::{generate, parse_sessions, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 
 fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
@@ -20,17 +20,9 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
     let out = tmp.path().join("dataset");
     generate(
         &SimOptions {
-            scene,
-            sessions: parse_sessions(sessions).unwrap(),
-            out: out.clone(),
-            seed,
-            quality: Quality::Fast,
             duration_s: Some(3.0),
             reference_images: Some(1),
-            force: false,
-            holder: false,
-            visitors: 0,
-            box_index: 0,
+            ..SimOptions::new(scene, parse_sessions(sessions).unwrap(), out.clone(), seed)
         },
         &mut |_, _, _| {},
     )

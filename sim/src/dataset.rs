@@ -44,6 +44,27 @@ pub struct SimOptions {
     pub box_index: usize,
 }
 
+impl SimOptions {
+    /// `sessions` of `scene` into `out` for `seed`, at fast quality with every other option as
+    /// `evsbox sim` leaves it: the sessions' own lengths and reference images, no holder, no
+    /// visitors, the venue's own box mount, an existing output kept. Set the rest by field.
+    pub fn new(scene: ScenePreset, sessions: Vec<SessionSpec>, out: PathBuf, seed: u64) -> Self {
+        Self {
+            scene,
+            sessions,
+            out,
+            seed,
+            quality: Quality::Fast,
+            duration_s: None,
+            reference_images: None,
+            force: false,
+            holder: false,
+            visitors: 0,
+            box_index: 0,
+        }
+    }
+}
+
 /// Parses a comma-separated session list.
 pub fn parse_sessions(list: &str) -> Result<Vec<SessionSpec>, SimError> {
     let mut out: Vec<SessionSpec> = Vec::new();

@@ -5,22 +5,19 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use evsbox_sim::dataset::{generate, parse_sessions, Quality, SimError, SimOptions};
+use evsbox_sim::dataset::{generate, parse_sessions, SimError, SimOptions};
 use evsbox_sim::venue::ScenePreset;
 
 fn options(out: &Path, seed: u64) -> SimOptions {
     SimOptions {
-        scene: ScenePreset::Atrium,
-        sessions: parse_sessions("week1,month3").unwrap(),
-        out: out.to_path_buf(),
-        seed,
-        quality: Quality::Fast,
         duration_s: Some(0.4),
         reference_images: Some(2),
-        force: false,
-        holder: false,
-        visitors: 0,
-        box_index: 0,
+        ..SimOptions::new(
+            ScenePreset::Atrium,
+            parse_sessions("week1,month3").unwrap(),
+            out.to_path_buf(),
+            seed,
+        )
     }
 }
 
