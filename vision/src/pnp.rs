@@ -225,81 +225,230 @@ fn spread_px(pixels: &[Point2<f64>], inliers: &[usize]) -> f64 {
     smaller.max(0.0).sqrt()
 }
 
-/// OpenCV's RANSAC over `object` ↔ `image` with `minimal_solver` on each sample (an OpenCV
-/// `SOLVEPNP_*`): the pose as OpenCV's (rvec, tvec) and its inliers' indices, or None when it
-/// found none.
-fn ransac(
-    object: &Vector<Point3d>,
-    image: &Vector<Point2d>,
-    k: &Mat,
-    dist: &Mat,
-    threshold_px: f64,
-    settings: &PnpSettings,
-    minimal_solver: i32,
-) -> Result<Option<(Mat, Mat, Vec<usize>)>, PnpError> {
-    let mut rvec = Mat::default();
-    let mut tvec = Mat::default();
-    let mut inlier_mat = Mat::default();
-    let found = opencv::calib3d::solve_pnp_ransac(
-        object,
-        image,
-        k,
-        dist,
-        &mut rvec,
-        &mut tvec,
-        false,
-        settings.iterations,
-        threshold_px as f32,
-        settings.confidence,
-        &mut inlier_mat,
-        minimal_solver,
-    )
-    .map_err(cv)?;
-    if !found || inlier_mat.empty() {
-        return Ok(None);
+/// One solve's correspondences, as the caller gave them and as OpenCV takes them (a fisheye
+/// camera's pixels undistorted to normalized coordinates), with the solver's knobs.
+struct Problem<'a> {
+    camera: &'a PinholeCamera,
+    points: &'a [Point3<f64>],
+    pixels: &'a [Point2<f64>],
+    settings: &'a PnpSettings,
+    object: Vector<Point3d>,
+    image: Vector<Point2d>,
+    k: Mat,
+    dist: Mat,
+    /// The inlier threshold in the units of `image`.
+    threshold: f64,
+}
+
+impl<'a> Problem<'a> {
+    fn new(
+        camera: &'a PinholeCamera,
+        points: &'a [Point3<f64>],
+        pixels: &'a [Point2<f64>],
+        settings: &'a PnpSettings,
+    ) -> Result<Self, PnpError> {
+        let object = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
+        // OpenCV's PnP knows only Brown–Conrady distortion: a fisheye camera's pixels go in as
+        // undistorted normalized coordinates (identity camera matrix, threshold scaled by f).
+        let fisheye = camera.model == crate::camera::LensModel::KannalaBrandt;
+        let (image, k, dist, threshold) = if fisheye {
+            let image = pixels
+                .iter()
+                .map(|p| {
+                    let r = camera.ray(p);
+                    Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
+                })
+                .collect();
+            let k = Mat::from_slice_2d(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+                .map_err(cv)?;
+            let dist = Mat::from_slice(&[0.0f64; 5])
+                .map_err(cv)?
+                .try_clone()
+                .map_err(cv)?;
+            (
+                image,
+                k,
+                dist,
+                settings.reprojection_px / camera.fx.max(camera.fy),
+            )
+        } else {
+            let image = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
+            let k = Mat::from_slice_2d(&[
+                [camera.fx, 0.0, camera.cx],
+                [0.0, camera.fy, camera.cy],
+                [0.0, 0.0, 1.0],
+            ])
+            .map_err(cv)?;
+            let dist = Mat::from_slice(&camera.distortion)
+                .map_err(cv)?
+                .try_clone()
+                .map_err(cv)?;
+            (image, k, dist, settings.reprojection_px)
+        };
+        Ok(Self {
+            camera,
+            points,
+            pixels,
+            settings,
+            object,
+            image,
+            k,
+            dist,
+            threshold,
+        })
     }
-    let inliers = (0..inlier_mat.rows())
-        .filter_map(|r| inlier_mat.at_2d::<i32>(r, 0).ok().map(|&v| v as usize))
-        .collect();
-    Ok(Some((rvec, tvec, inliers)))
-}
 
-/// The correspondences at `indices`, as OpenCV takes them.
-fn select(
-    object: &Vector<Point3d>,
-    image: &Vector<Point2d>,
-    indices: &[usize],
-) -> (Vector<Point3d>, Vector<Point2d>) {
-    (
-        indices
-            .iter()
-            .map(|&i| object.get(i).unwrap_or_default())
-            .collect(),
-        indices
-            .iter()
-            .map(|&i| image.get(i).unwrap_or_default())
-            .collect(),
-    )
-}
+    /// The correspondences at `indices`, as OpenCV takes them.
+    fn select(&self, indices: &[usize]) -> (Vector<Point3d>, Vector<Point2d>) {
+        (
+            indices
+                .iter()
+                .map(|&i| self.object.get(i).unwrap_or_default())
+                .collect(),
+            indices
+                .iter()
+                .map(|&i| self.image.get(i).unwrap_or_default())
+                .collect(),
+        )
+    }
 
-/// Levenberg–Marquardt on the correspondences at `indices`, from (and into) OpenCV's
-/// (`rvec`, `tvec`); the refined camera-from-world.
-fn refine(
-    (object, image, k, dist, _): OpencvInputs<'_>,
-    indices: &[usize],
-    rvec: &mut Mat,
-    tvec: &mut Mat,
-) -> Result<Isometry3<f64>, PnpError> {
-    let (object, image) = select(object, image, indices);
-    let criteria = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        1e-10,
-    )
-    .map_err(cv)?;
-    opencv::calib3d::solve_pnp_refine_lm(&object, &image, k, dist, rvec, tvec, criteria)
+    /// OpenCV's RANSAC (SQPnP on each sample) over the correspondences at `indices` (None:
+    /// all of them): the pose as OpenCV's (rvec, tvec) and its inliers' indices into the whole
+    /// set, or None when it found none.
+    fn ransac(
+        &self,
+        indices: Option<&[usize]>,
+    ) -> Result<Option<(Mat, Mat, Vec<usize>)>, PnpError> {
+        let subset = indices.map(|indices| self.select(indices));
+        let (object, image) = match &subset {
+            Some((object, image)) => (object, image),
+            None => (&self.object, &self.image),
+        };
+        let mut rvec = Mat::default();
+        let mut tvec = Mat::default();
+        let mut inlier_mat = Mat::default();
+        let found = opencv::calib3d::solve_pnp_ransac(
+            object,
+            image,
+            &self.k,
+            &self.dist,
+            &mut rvec,
+            &mut tvec,
+            false,
+            self.settings.iterations,
+            self.threshold as f32,
+            self.settings.confidence,
+            &mut inlier_mat,
+            opencv::calib3d::SOLVEPNP_SQPNP,
+        )
         .map_err(cv)?;
-    isometry(rvec, tvec)
+        if !found || inlier_mat.empty() {
+            return Ok(None);
+        }
+        let inliers = (0..inlier_mat.rows())
+            .filter_map(|r| inlier_mat.at_2d::<i32>(r, 0).ok().map(|&v| v as usize))
+            .map(|j| indices.map_or(j, |indices| indices[j]))
+            .collect();
+        Ok(Some((rvec, tvec, inliers)))
+    }
+
+    /// Levenberg–Marquardt on the correspondences at `indices`, from (and into) OpenCV's
+    /// (`rvec`, `tvec`); the refined camera-from-world.
+    fn refine(
+        &self,
+        indices: &[usize],
+        rvec: &mut Mat,
+        tvec: &mut Mat,
+    ) -> Result<Isometry3<f64>, PnpError> {
+        let (object, image) = self.select(indices);
+        let criteria = TermCriteria::new(
+            opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+            30,
+            1e-10,
+        )
+        .map_err(cv)?;
+        opencv::calib3d::solve_pnp_refine_lm(
+            &object, &image, &self.k, &self.dist, rvec, tvec, criteria,
+        )
+        .map_err(cv)?;
+        isometry(rvec, tvec)
+    }
+
+    /// The correspondences within the inlier threshold of `camera_from_world`, among
+    /// `indices`.
+    fn consistent(&self, camera_from_world: &Isometry3<f64>, indices: &[usize]) -> Vec<usize> {
+        let threshold2 = self.settings.reprojection_px * self.settings.reprojection_px;
+        let r = residuals(
+            self.camera,
+            camera_from_world,
+            self.points,
+            self.pixels,
+            indices,
+        );
+        indices
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| r[2 * j].powi(2) + r[2 * j + 1].powi(2) <= threshold2)
+            .map(|(_, &i)| i)
+            .collect()
+    }
+
+    /// Refuses the pose `camera_from_world` when the matches it leaves out agree on a rival
+    /// pose that contradicts it (`PnpSettings::ambiguity_ratio`). Why it is needed: in a hall
+    /// with two identical walls, a view of one matches the other's points just as well,
+    /// RANSAC takes whichever consensus is larger, and the answer is a pose on the wrong side
+    /// of the hall that claims centimetres — the residuals cannot see it (measured: synthetic
+    /// atrium, 15–16 m and 180° off with ±0.1 m claimed).
+    fn check_rival(
+        &self,
+        camera_from_world: &Isometry3<f64>,
+        inliers: &[usize],
+    ) -> Result<(), PnpError> {
+        let settings = self.settings;
+        let need = (settings.ambiguity_ratio * inliers.len() as f64).ceil() as usize;
+        let need = need.max(settings.min_inliers.max(6));
+        let mut is_inlier = vec![false; self.points.len()];
+        for &i in inliers {
+            is_inlier[i] = true;
+        }
+        let left_out: Vec<usize> = (0..self.points.len()).filter(|&i| !is_inlier[i]).collect();
+        if left_out.len() < need {
+            return Ok(());
+        }
+        // Look only where RANSAC can find the rival: with fewer than one all-rival sample of
+        // five expected over the iterations, a rival of `need` would go unseen anyway, and the
+        // search would cost as much as the answer's own (measured: +45 ms on a 1920×1440 query
+        // of 22 inliers, half the query). AP3P on four points was tried to make it cheaper and
+        // missed a quarter of the rivals SQPnP finds (README).
+        let share = need as f64 / left_out.len() as f64;
+        if settings.iterations as f64 * share.powi(5) < 1.0 {
+            return Ok(());
+        }
+        let Some((mut rvec, mut tvec, sample)) = self.ransac(Some(&left_out))? else {
+            return Ok(());
+        };
+        // Refined as the answer is, on its inliers, before counting.
+        let rival = self.refine(&sample, &mut rvec, &mut tvec)?;
+        let rival_inliers = self.consistent(&rival, &left_out);
+        if rival_inliers.len() < need
+            || spread_px(self.pixels, &rival_inliers) < settings.min_spread_px
+        {
+            return Ok(());
+        }
+        // A rival that most of the answer's inliers also fit is the same pose seen through
+        // noise (the threshold's edge), not a second explanation.
+        let shared = self.consistent(&rival, inliers).len();
+        if 2 * shared >= inliers.len() {
+            return Ok(());
+        }
+        let (a, b) = (camera_from_world.inverse(), rival.inverse());
+        Err(PnpError::Ambiguous {
+            inliers: inliers.len(),
+            rival_inliers: rival_inliers.len(),
+            apart_m: (a.translation.vector - b.translation.vector).norm(),
+            apart_deg: a.rotation.angle_to(&b.rotation).to_degrees(),
+        })
+    }
 }
 
 /// Camera-from-world of OpenCV's (rvec, tvec).
@@ -317,109 +466,6 @@ fn isometry(rvec: &Mat, tvec: &Mat) -> Result<Isometry3<f64>, PnpError> {
     ))
 }
 
-/// The correspondences within the inlier threshold of `camera_from_world`, among `indices`.
-fn consistent(
-    camera: &PinholeCamera,
-    camera_from_world: &Isometry3<f64>,
-    points: &[Point3<f64>],
-    pixels: &[Point2<f64>],
-    indices: &[usize],
-    settings: &PnpSettings,
-) -> Vec<usize> {
-    let threshold2 = settings.reprojection_px * settings.reprojection_px;
-    let r = residuals(camera, camera_from_world, points, pixels, indices);
-    indices
-        .iter()
-        .enumerate()
-        .filter(|&(j, _)| r[2 * j].powi(2) + r[2 * j + 1].powi(2) <= threshold2)
-        .map(|(_, &i)| i)
-        .collect()
-}
-
-/// OpenCV's inputs of one solve: object points, image points, camera matrix, distortion and
-/// the threshold in the units of the image points.
-type OpencvInputs<'a> = (
-    &'a Vector<Point3d>,
-    &'a Vector<Point2d>,
-    &'a Mat,
-    &'a Mat,
-    f64,
-);
-
-/// Refuses the pose `camera_from_world` when the matches it leaves out agree on a rival pose
-/// that contradicts it (`PnpSettings::ambiguity_ratio`). Why it is needed: in a hall with two
-/// identical walls, a view of one matches the other's points just as well, RANSAC takes
-/// whichever consensus is larger, and the answer is a pose on the wrong side of the hall that
-/// claims centimetres — the residuals cannot see it (measured: synthetic atrium, 15–16 m and
-/// 180° off with ±0.1 m claimed).
-fn check_rival(
-    camera: &PinholeCamera,
-    points: &[Point3<f64>],
-    pixels: &[Point2<f64>],
-    (object, image, k, dist, threshold_px): OpencvInputs<'_>,
-    camera_from_world: &Isometry3<f64>,
-    inliers: &[usize],
-    settings: &PnpSettings,
-) -> Result<(), PnpError> {
-    let need = (settings.ambiguity_ratio * inliers.len() as f64).ceil() as usize;
-    let need = need.max(settings.min_inliers.max(6));
-    let mut is_inlier = vec![false; points.len()];
-    for &i in inliers {
-        is_inlier[i] = true;
-    }
-    let left_out: Vec<usize> = (0..points.len()).filter(|&i| !is_inlier[i]).collect();
-    if left_out.len() < need {
-        return Ok(());
-    }
-    let (rival_object, rival_image) = select(object, image, &left_out);
-    // Look only where RANSAC can find the rival: with fewer than one all-rival sample of five
-    // expected over the iterations, a rival of `need` would go unseen anyway, and the search
-    // would cost as much as the answer's own (measured: +45 ms on a 1920×1440 query of 22
-    // inliers, half the query). AP3P on four points was tried to make it cheaper and missed
-    // a quarter of the rivals SQPnP finds (README).
-    let share = need as f64 / left_out.len() as f64;
-    if settings.iterations as f64 * share.powi(5) < 1.0 {
-        return Ok(());
-    }
-    let Some((mut rvec, mut tvec, rival_sample)) = ransac(
-        &rival_object,
-        &rival_image,
-        k,
-        dist,
-        threshold_px,
-        settings,
-        opencv::calib3d::SOLVEPNP_SQPNP,
-    )?
-    else {
-        return Ok(());
-    };
-    // Refined as the answer is, on its inliers, before counting.
-    let sample: Vec<usize> = rival_sample.iter().map(|&j| left_out[j]).collect();
-    let rival = refine(
-        (object, image, k, dist, threshold_px),
-        &sample,
-        &mut rvec,
-        &mut tvec,
-    )?;
-    let rival_inliers = consistent(camera, &rival, points, pixels, &left_out, settings);
-    if rival_inliers.len() < need || spread_px(pixels, &rival_inliers) < settings.min_spread_px {
-        return Ok(());
-    }
-    // A rival that most of the answer's inliers also fit is the same pose seen through noise
-    // (the threshold's edge), not a second explanation.
-    let shared = consistent(camera, &rival, points, pixels, inliers, settings).len();
-    if 2 * shared >= inliers.len() {
-        return Ok(());
-    }
-    let (a, b) = (camera_from_world.inverse(), rival.inverse());
-    Err(PnpError::Ambiguous {
-        inliers: inliers.len(),
-        rival_inliers: rival_inliers.len(),
-        apart_m: (a.translation.vector - b.translation.vector).norm(),
-        apart_deg: a.rotation.angle_to(&b.rotation).to_degrees(),
-    })
-}
-
 /// The pose of `camera` that sees world `points` at `pixels` (index-aligned).
 pub fn solve_pnp(
     camera: &PinholeCamera,
@@ -434,54 +480,8 @@ pub fn solve_pnp(
             need,
         });
     }
-    let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
-    // OpenCV's PnP knows only Brown–Conrady distortion: a fisheye camera's pixels go in as
-    // undistorted normalized coordinates (identity camera matrix, threshold scaled by f).
-    let fisheye = camera.model == crate::camera::LensModel::KannalaBrandt;
-    let (image, k, dist, threshold_px): (Vector<Point2d>, Mat, Mat, f64) = if fisheye {
-        let image = pixels
-            .iter()
-            .map(|p| {
-                let r = camera.ray(p);
-                Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
-            })
-            .collect();
-        let k =
-            Mat::from_slice_2d(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).map_err(cv)?;
-        let dist = Mat::from_slice(&[0.0f64; 5])
-            .map_err(cv)?
-            .try_clone()
-            .map_err(cv)?;
-        (
-            image,
-            k,
-            dist,
-            settings.reprojection_px / camera.fx.max(camera.fy),
-        )
-    } else {
-        let image = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
-        let k = Mat::from_slice_2d(&[
-            [camera.fx, 0.0, camera.cx],
-            [0.0, camera.fy, camera.cy],
-            [0.0, 0.0, 1.0],
-        ])
-        .map_err(cv)?;
-        let dist = Mat::from_slice(&camera.distortion)
-            .map_err(cv)?
-            .try_clone()
-            .map_err(cv)?;
-        (image, k, dist, settings.reprojection_px)
-    };
-    let Some((mut rvec, mut tvec, mut inliers)) = ransac(
-        &object,
-        &image,
-        &k,
-        &dist,
-        threshold_px,
-        settings,
-        opencv::calib3d::SOLVEPNP_SQPNP,
-    )?
-    else {
+    let problem = Problem::new(camera, points, pixels, settings)?;
+    let Some((mut rvec, mut tvec, mut inliers)) = problem.ransac(None)? else {
         return Err(PnpError::NoConsensus { inliers: 0, need });
     };
     if inliers.len() < need {
@@ -490,16 +490,11 @@ pub fn solve_pnp(
             need,
         });
     }
-    let camera_from_world = refine(
-        (&object, &image, &k, &dist, threshold_px),
-        &inliers,
-        &mut rvec,
-        &mut tvec,
-    )?;
+    let camera_from_world = problem.refine(&inliers, &mut rvec, &mut tvec)?;
     let world_from_camera = camera_from_world.inverse();
     // The refined pose may take in points RANSAC left out, or drop some: recount.
     let all: Vec<usize> = (0..points.len()).collect();
-    inliers = consistent(camera, &camera_from_world, points, pixels, &all, settings);
+    inliers = problem.consistent(&camera_from_world, &all);
     if inliers.len() < need {
         return Err(PnpError::NoConsensus {
             inliers: inliers.len(),
@@ -521,15 +516,7 @@ pub fn solve_pnp(
             )
         })?;
     if settings.ambiguity_ratio > 0.0 {
-        check_rival(
-            camera,
-            points,
-            pixels,
-            (&object, &image, &k, &dist, threshold_px),
-            &camera_from_world,
-            &inliers,
-            settings,
-        )?;
+        problem.check_rival(&camera_from_world, &inliers)?;
     }
     let inlier_residuals = residuals(camera, &camera_from_world, points, pixels, &inliers);
     let rms_px =

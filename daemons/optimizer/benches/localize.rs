@@ -80,15 +80,14 @@ fn million_point_map(kind: DescriptorKind) -> MappedMap {
             rgb,
         })
         .collect();
-    let mut sift = SiftExtractor::new(2000).expect("SIFT");
-    let query_kind: Option<&mut dyn FeatureExtractor> = match kind {
-        DescriptorKind::Sift => Some(&mut sift),
-        _ => None,
-    };
+    // ORB builds on every core (None); another kind with its own extractor.
+    let mut map_extractor = (kind != DescriptorKind::Orb).then(|| extractor(kind));
     let (mut map, report) = build_with(
         &inputs,
         &BuildOptions::default(),
-        query_kind,
+        map_extractor
+            .as_mut()
+            .map(|e| e.as_mut() as &mut dyn FeatureExtractor),
         &mut |_, _, _| {},
     )
     .expect("the office views build into a map");
