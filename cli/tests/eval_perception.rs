@@ -2,14 +2,20 @@
 //! walking people against the ground truth, through the daemons' own stage code.
 //!
 //! Where it stands: in a venue with people spread over the floor (the concourse) the classical
-//! backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.86 here; seeds 2 and 3 give 0.79 and
-//! 0.81). In a small office where four people stand close to the camera and occlude each other
-//! for seconds, blobs of touching people cannot be cut by event density alone: recall is 0.37
-//! there at precision 0.73. Both levels are held so that a regression shows.
+//! backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.91 here). In a small office where four
+//! people stand close to the camera and occlude each other for seconds, blobs of touching
+//! people cannot be cut by event density alone: recall is 0.30 there at precision 0.62. Both
+//! levels are held so that a regression shows.
 //!
-//! Dynamic points (concourse, people 8–25 m from the box): median 3D error 0.27 m, p90 2.6 m
-//! — the tail is features of a far person merged into a near person's box above the height
-//! gate; 21 % of the features lie on no person (background inside a box).
+//! Event boxes grown to the RGB foreground they are part of (`[tracker] rgb_complete`) moved
+//! these sessions from 0.92 / 0.68 (concourse recall / precision) and 0.37 / 0.73 (office):
+//! on 3-s sessions the growth costs what it gains on the 10-s ones (README, Tracker), and the
+//! office's touching people grow into each other. What it buys here is the dynamic points'
+//! depth: the concourse's median error went from 0.255 m to 0.227 m, held below.
+//!
+//! Dynamic points (concourse, people 8–25 m from the box): p90 2.1 m — the tail is features
+//! of a far person merged into a near person's box above the height gate; 22 % of the
+//! features lie on no person (background inside a box).
 
 use evsbox_cli::eval::{evaluate, EvalSettings, PerceptionReport};
 use evsbox_sim::dataset::{generate, parse_sessions, SimOptions};
@@ -48,6 +54,8 @@ fn classical_tracker_finds_the_people_walking_through_a_concourse() {
         "{} id switches",
         report.id_switches
     );
+    let median = report.dynamic_median_m.unwrap();
+    assert!(median <= 0.24, "dynamic points' median error {median:.3} m");
 }
 
 #[test]

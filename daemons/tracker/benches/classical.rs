@@ -35,6 +35,37 @@ fn frame(k: usize, w: usize, h: usize) -> Vec<u16> {
     counts
 }
 
+/// The RGB frame of the same scene: a static textured venue, and the 12 blobs as people in
+/// clothes of their own colours (with a texture), where the event blobs are (both cameras share
+/// their field of view), so that the RGB check, the box growth and the colours do their work.
+fn rgb_frame(k: usize, (rw, rh): (usize, usize), (w, h): (usize, usize)) -> Vec<u8> {
+    let mut rgb: Vec<u8> = (0..rw * rh)
+        .flat_map(|i| {
+            let v = (60 + (i * 31 + i / rw * 17) % 97) as u8;
+            [v, v, v]
+        })
+        .collect();
+    for b in 0..12usize {
+        let (x0, y0) = ((60 + b * 97 + 4 * k) % (w - 80), 100 + (b * 37) % (h - 340));
+        let colour = [
+            (40 + b * 53 % 180) as u8,
+            (200 - b * 31 % 160) as u8,
+            (90 + b * 71 % 150) as u8,
+        ];
+        let (ry0, ry1) = (y0 * rh / h, (y0 + 220) * rh / h);
+        for y in ry0..ry1 {
+            for x in x0 * rw / w..(x0 + 70) * rw / w {
+                let shade = ((x * 7 + y * 5) % 40) as u8;
+                let p = &mut rgb[3 * (y * rw + x)..3 * (y * rw + x) + 3];
+                for (c, &v) in p.iter_mut().zip(&colour) {
+                    *c = v.saturating_add(shade);
+                }
+            }
+        }
+    }
+    rgb
+}
+
 fn bench(c: &mut Criterion) {
     let (w, h) = (1280, 720);
     let frames: Vec<Vec<u16>> = (0..30).map(|k| frame(k, w, h)).collect();
@@ -72,9 +103,7 @@ fn bench(c: &mut Criterion) {
             let mut header = FramePairHeader::zeroed();
             header.frame_id = k as u64;
             header.window_end_us = k as u64 * 33_333;
-            let rgb: Vec<u8> = (0..(rw * rh * 3) as usize)
-                .map(|i| ((i * 31 + k * 7) % 97) as u8)
-                .collect();
+            let rgb = rgb_frame(k, (rw as usize, rh as usize), (w, h));
             let bytes: Vec<u8> = counts.iter().flat_map(|c| c.to_le_bytes()).collect();
             let mut payload = Vec::new();
             let rgb8 = PixelFormat::Rgb8 as u32;

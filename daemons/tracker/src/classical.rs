@@ -7,7 +7,7 @@ use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneK
 use evsbox_schemas::tracker_to_depth::{Track, Tracks, MAX_TRACKS};
 use evsbox_vision::calibration::CalibrationSet;
 
-use crate::detect::{detect_with_scale, BoundingBox, DetectorConfig, PersonHeight};
+use crate::detect::{detect_with_scale, BoundingBox, Detection, DetectorConfig, PersonHeight};
 use crate::onnx::{FrameImages, OnnxTracker};
 use crate::rgb_confirm::RgbConfirm;
 use crate::scale::PersonScale;
@@ -31,6 +31,8 @@ pub struct ClassicalTracker {
     scale: Option<PersonScale>,
     /// Detections of the last frame (for the heartbeat).
     pub last_detections: usize,
+    /// Detections grown to their RGB foreground so far.
+    grown: u64,
 }
 
 impl ClassicalTracker {
@@ -46,6 +48,7 @@ impl ClassicalTracker {
             scale_source: None,
             scale: None,
             last_detections: 0,
+            grown: 0,
         }
     }
 
@@ -80,6 +83,16 @@ impl ClassicalTracker {
         self.confirm.as_ref().map(|c| c.rejected).unwrap_or(0)
     }
 
+    /// Detections grown to the RGB foreground they are part of so far.
+    pub fn rgb_grown(&self) -> u64 {
+        self.grown
+    }
+
+    /// Tracks that ended and came back under their id so far (their person reappeared).
+    pub fn tracks_returned(&self) -> u64 {
+        self.tracker.returned()
+    }
+
     /// Tracks of the frame pair `header` + `payload`.
     pub fn process(
         &mut self,
@@ -102,6 +115,18 @@ impl ClassicalTracker {
                 if let Some(gray) = rgb.to_gray() {
                     confirm.update(&gray, rgb.width(), rgb.height());
                     detections.retain(|d| confirm.confirms(&d.bbox, (w, h)));
+                    if confirm.settings().complete_boxes {
+                        let (grown, n) = complete_on_rgb(confirm, detections, (w, h), scale);
+                        detections = grown;
+                        self.grown += n;
+                    }
+                    if confirm.settings().appearance {
+                        if let Some(pixels) = rgb_interleaved(&rgb) {
+                            for d in &mut detections {
+                                d.appearance = confirm.appearance(&pixels, &d.bbox, (w, h));
+                            }
+                        }
+                    }
                 }
             }
         }
@@ -189,6 +214,82 @@ fn rgb_interleaved(
         }
     }
     Some(out)
+}
+
+/// Each detection grown to the RGB foreground it is part of ([`RgbConfirm::complete`]), as
+/// far as one person reaches: no taller than 1.35 × (as the cut in `detect.rs`) and no wider
+/// than 0.6 × a person standing at its new bottom row (a stride seen from the side is 0.4 ×).
+/// Without the registration's scale a box grows by at
+/// most its own height and width. Two grown boxes of which the smaller lies mostly inside the
+/// other are one person and become one detection.
+fn complete_on_rgb(
+    confirm: &RgbConfirm,
+    detections: Vec<Detection>,
+    event_size: (usize, usize),
+    scale: Option<&dyn PersonHeight>,
+) -> (Vec<Detection>, u64) {
+    let mut grown_count = 0;
+    let person_at = |b: &BoundingBox| scale.and_then(|s| s.height_px(b.x + b.w / 2.0, b.y + b.h));
+    let mut out: Vec<Detection> = Vec::with_capacity(detections.len());
+    for d in detections {
+        let b = d.bbox;
+        let person = person_at(&b);
+        let fits = |g: &BoundingBox| match person_at(g) {
+            Some(p) => g.h <= 1.35 * p && g.w <= 0.6 * p,
+            None if scale.is_some() => false,
+            None => g.h <= 2.0 * b.h && g.w <= 2.0 * b.w,
+        };
+        let reach_y = person.unwrap_or(b.h).max(b.h);
+        let reach_x = 0.5 * person.map(|p| 0.4 * p).unwrap_or(b.w).max(b.w);
+        let window = |y0: f32, y1: f32| BoundingBox {
+            x: b.x - reach_x,
+            y: y0,
+            w: b.w + 2.0 * reach_x,
+            h: y1 - y0,
+        };
+        let grown = if d.split {
+            None
+        } else {
+            confirm.complete(&b, event_size, &window(b.y - reach_y, b.y + b.h + reach_y))
+        };
+        let grown = grown.filter(|g| fits(g) && *g != b);
+        grown_count += u64::from(grown.is_some());
+        let bbox = grown.unwrap_or(b);
+        let detection = Detection { bbox, ..d };
+        let area = bbox.w * bbox.h;
+        let same = out.iter_mut().find(|o| {
+            let smaller = area.min(o.bbox.w * o.bbox.h).max(1e-3);
+            overlap(&o.bbox, &bbox) / smaller >= 0.6
+        });
+        match same {
+            Some(o) if !o.split && !d.split && fits(&union(&o.bbox, &bbox)) => {
+                o.bbox = union(&o.bbox, &bbox);
+                o.events += d.events;
+                o.score = o.score.max(d.score);
+            }
+            _ => out.push(detection),
+        }
+    }
+    (out, grown_count)
+}
+
+fn overlap(a: &BoundingBox, b: &BoundingBox) -> f32 {
+    let x0 = a.x.max(b.x);
+    let y0 = a.y.max(b.y);
+    let x1 = (a.x + a.w).min(b.x + b.w);
+    let y1 = (a.y + a.h).min(b.y + b.h);
+    (x1 - x0).max(0.0) * (y1 - y0).max(0.0)
+}
+
+fn union(a: &BoundingBox, b: &BoundingBox) -> BoundingBox {
+    let x0 = a.x.min(b.x);
+    let y0 = a.y.min(b.y);
+    BoundingBox {
+        x: x0,
+        y: y0,
+        w: (a.x + a.w).max(b.x + b.w) - x0,
+        h: (a.y + a.h).max(b.y + b.h) - y0,
+    }
 }
 
 #[cfg(test)]

@@ -55,6 +55,53 @@ pub struct Detection {
     pub score: f32,
     /// Cut out of a larger blob by the tracker (never starts a track of its own).
     pub split: bool,
+    /// The colours of what it shows in the RGB frame, where the RGB check measured them.
+    pub appearance: Option<Appearance>,
+}
+
+/// Bins per colour channel of an [`Appearance`].
+pub const APPEARANCE_LEVELS: usize = 4;
+const APPEARANCE_BINS: usize = APPEARANCE_LEVELS * APPEARANCE_LEVELS * APPEARANCE_LEVELS;
+
+/// What a person looks like: the normalized histogram of the RGB colours of their foreground
+/// pixels, 4 levels a channel (clothes differ in colour far more than a person's look moves
+/// between frames; finer bins would split one shirt's noise and shading).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Appearance(pub [f32; APPEARANCE_BINS]);
+
+impl Appearance {
+    /// The histogram of `pixels` (RGB triplets); None for none.
+    pub fn of(pixels: impl Iterator<Item = [u8; 3]>) -> Option<Self> {
+        let mut bins = [0f32; APPEARANCE_BINS];
+        let mut n = 0usize;
+        let level = |v: u8| v as usize * APPEARANCE_LEVELS / 256;
+        for [r, g, b] in pixels {
+            bins[(level(r) * APPEARANCE_LEVELS + level(g)) * APPEARANCE_LEVELS + level(b)] += 1.0;
+            n += 1;
+        }
+        if n == 0 {
+            return None;
+        }
+        bins.iter_mut().for_each(|v| *v /= n as f32);
+        Some(Self(bins))
+    }
+
+    /// The Bhattacharyya coefficient of two histograms: 1 for the same colours, 0 for none
+    /// shared.
+    pub fn similarity(&self, other: &Appearance) -> f32 {
+        self.0
+            .iter()
+            .zip(&other.0)
+            .map(|(a, b)| (a * b).sqrt())
+            .sum()
+    }
+
+    /// `self` moved a share `rate` of the way to `other` (a track's look, updated as it goes).
+    pub fn blend(&mut self, other: &Appearance, rate: f32) {
+        for (a, b) in self.0.iter_mut().zip(&other.0) {
+            *a += rate * (b - *a);
+        }
+    }
 }
 
 /// Knobs of the detector (`[tracker]` keys).
@@ -206,6 +253,7 @@ pub fn detect_with_scale(
                     events,
                     score,
                     split: false,
+                    appearance: None,
                 });
             }
         }

@@ -56,6 +56,12 @@ pub struct TrackerConfig {
     pub rgb_confirm: bool,
     /// See [`rgb_confirm::ConfirmSettings`].
     pub min_foreground: f32,
+    /// Grow each detection to the RGB foreground it is part of (needs `rgb_confirm`; see
+    /// [`rgb_confirm::ConfirmSettings`]).
+    pub rgb_complete: bool,
+    /// Measure each detection's colours in the RGB frame, by which a track that ended comes
+    /// back under its id when its person reappears (needs `rgb_confirm`).
+    pub rgb_appearance: bool,
     /// Calibration directory for the event-box → RGB-box mapping ("" = assume both cameras
     /// share their field of view).
     pub calibration_dir: String,
@@ -89,6 +95,8 @@ impl TrackerConfig {
     pub fn confirm(&self) -> rgb_confirm::ConfirmSettings {
         rgb_confirm::ConfirmSettings {
             min_foreground: self.min_foreground,
+            complete_boxes: self.rgb_complete,
+            appearance: self.rgb_appearance,
             ..Default::default()
         }
     }

@@ -50,7 +50,11 @@ fn main() -> anyhow::Result<()> {
         _ => {}
     }
     if config.rgb_confirm {
-        notes.push("RGB check on".into());
+        notes.push(format!(
+            "RGB check on (boxes grown to their foreground: {}; lost tracks brought back by their colours: {})",
+            if config.rgb_complete { "on" } else { "off" },
+            if config.rgb_appearance { "on" } else { "off" },
+        ));
         tracker = tracker.with_rgb_confirmation(RgbConfirm::new(config.confirm(), mapping.clone()));
     } else {
         notes.push("RGB check off".into());
@@ -114,6 +118,8 @@ fn main() -> anyhow::Result<()> {
                 health.set_counter("tracks", tracks.count as u64);
                 health.set_counter("detections", tracker.last_detections as u64);
                 health.set_counter("rgb_rejected", tracker.rgb_rejected());
+                health.set_counter("rgb_grown", tracker.rgb_grown());
+                health.set_counter("tracks_returned", tracker.tracks_returned());
                 match tracks_out.send(tracks) {
                     Ok(()) => health.add_with_rate("tracks_msgs", 1),
                     Err(e) => health.error(e),

@@ -1,7 +1,8 @@
 //! Multi-object tracking of the detections (SORT-style): a constant-velocity Kalman filter per
 //! track on the box centre (size smoothed), optimal assignment of detections to predicted
-//! tracks by the Hungarian method on IoU, tracks born tentative and confirmed after a few hits,
-//! ended after a few misses. Ids are never reused.
+//! tracks by the Hungarian method on IoU, then by distance for tracks whose small box jumped
+//! past any IoU, tracks born tentative and confirmed after a few hits, ended after a few
+//! misses, and brought back for 2 s by a detection with their colours. Ids are never reused.
 //!
 //! Owns: track state and ids. Never: detection or IPC.
 
@@ -10,7 +11,7 @@ use pathfinding::kuhn_munkres::kuhn_munkres;
 use pathfinding::matrix::Matrix;
 use serde::Deserialize;
 
-use crate::detect::{BoundingBox, Detection};
+use crate::detect::{Appearance, BoundingBox, Detection};
 
 /// Knobs of the tracker (`[tracker]` keys).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -56,6 +57,10 @@ pub struct TrackState {
     observed: BoundingBox,
     /// Consecutive frames matched only to pieces of split blobs.
     split_streak: u32,
+    /// What the tracked person looks like, from the RGB frames of the detections it took.
+    appearance: Option<Appearance>,
+    /// Event time of the last detection it took, µs.
+    seen_us: u64,
 }
 
 impl TrackState {
@@ -100,11 +105,27 @@ pub struct MultiTracker {
     tracks: Vec<TrackState>,
     next_id: u64,
     last_t_us: Option<u64>,
+    /// Confirmed tracks last seen within `REID_WINDOW_US` that ended: a person who comes back
+    /// looking the same takes their id again.
+    lost: Vec<TrackState>,
+    /// Lost tracks brought back so far.
+    returned: u64,
 }
 
 /// A track kept alive only by split pieces for this long (0.5 s at 30 Hz) has merged for good
 /// (or was a fragment): it stops claiming a share of the blob.
 const MAX_SPLIT_FRAMES: u32 = 15;
+/// How far the second stage of the assignment reaches: centre to centre, in body heights.
+const RECOVER_DISTANCE: f32 = 0.5;
+/// How fast a track's look follows its detections' (a tenth a frame: a third of a second).
+const APPEARANCE_RATE: f32 = 0.1;
+/// Least colour similarity (Bhattacharyya) of a detection that brings a lost track back.
+/// Measured on the concourse (seeds 4 and 11, 4 400 frame-to-frame pairs of one track and
+/// 12 000 of a track and a neighbour's detection): the same person is above 0.90 in 90 % of the
+/// frames (median 0.98), a neighbour in 5–10 %; the distance gate does the rest.
+const REID_SIMILARITY: f32 = 0.9;
+/// How long a lost track can come back, µs.
+const REID_WINDOW_US: u64 = 2_000_000;
 const MEASUREMENT_NOISE: f64 = 4.0; // px², box centre
 const ACCELERATION_NOISE: f64 = 4.0e4; // (px/s²)², people turning and stopping
 
@@ -116,7 +137,14 @@ impl MultiTracker {
             tracks: Vec::new(),
             next_id: 1,
             last_t_us: None,
+            lost: Vec::new(),
+            returned: 0,
         }
+    }
+
+    /// Tracks that ended and were brought back under their id so far.
+    pub fn returned(&self) -> u64 {
+        self.returned
     }
 
     /// Tracks now (confirmed and tentative).
@@ -206,6 +234,7 @@ impl MultiTracker {
                         events: d.events,
                         score: d.score,
                         split: true,
+                        appearance: None,
                     });
                 }
             }
@@ -244,6 +273,67 @@ impl MultiTracker {
                 }
             })
         });
+    }
+
+    /// Second stage of the assignment, for what IoU left apart: a confirmed track that took no
+    /// detection takes the nearest unassigned detection whose centre lies within half a body
+    /// height of the box it last observed.
+    fn recover_by_distance(
+        &self,
+        detections: &[Detection],
+        assigned_det: &mut [Option<usize>],
+        used: &mut [bool],
+    ) {
+        let confirm = self.config.confirm_hits;
+        let mut candidates: Vec<(f32, usize, usize)> = Vec::new();
+        for (ti, t) in self.tracks.iter().enumerate() {
+            if assigned_det[ti].is_some() || t.hits < confirm {
+                continue;
+            }
+            let last = t.observed;
+            let (lx, ly) = last.centre();
+            for (di, d) in detections.iter().enumerate() {
+                if used[di] || d.split {
+                    continue;
+                }
+                let (dx, dy) = d.bbox.centre();
+                let height = last.h.max(d.bbox.h).max(1.0);
+                let distance = ((dx - lx).powi(2) + (dy - ly).powi(2)).sqrt() / height;
+                if distance <= RECOVER_DISTANCE {
+                    candidates.push((distance, ti, di));
+                }
+            }
+        }
+        candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for (_, ti, di) in candidates {
+            if assigned_det[ti].is_none() && !used[di] {
+                assigned_det[ti] = Some(di);
+                used[di] = true;
+            }
+        }
+    }
+
+    /// The lost track a detection that no track took brings back: one that looks the same
+    /// (colour similarity ≥ `REID_SIMILARITY`) and could have walked there since it was last
+    /// seen (half a body plus a body height a second: 1.75 m/s for a person of 1.75 m), the
+    /// most similar of them.
+    fn returning(&self, d: &Detection, t_us: u64) -> Option<usize> {
+        let look = d.appearance.as_ref()?;
+        let (dx, dy) = d.bbox.centre();
+        self.lost
+            .iter()
+            .enumerate()
+            .filter_map(|(k, t)| {
+                let similarity = t.appearance.as_ref()?.similarity(look);
+                let unseen_s = t_us.saturating_sub(t.seen_us) as f32 * 1e-6;
+                let (lx, ly) = t.observed.centre();
+                let height = t.observed.h.max(d.bbox.h).max(1.0);
+                let distance = ((dx - lx).powi(2) + (dy - ly).powi(2)).sqrt() / height;
+                (similarity >= REID_SIMILARITY && distance <= 0.5 + unseen_s)
+                    .then_some((k, similarity))
+            })
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(k, _)| k)
     }
 
     /// Advances to the frame at `t_us` with its detections.
@@ -290,11 +380,14 @@ impl MultiTracker {
             }
         }
         let mut used = vec![false; nd];
+        for d in assigned_det.iter().flatten() {
+            used[*d] = true;
+        }
+        self.recover_by_distance(detections, &mut assigned_det, &mut used);
         for (t, assigned) in self.tracks.iter_mut().zip(&assigned_det) {
             t.age += 1;
             match assigned {
                 Some(di) => {
-                    used[*di] = true;
                     let d = &detections[*di];
                     t.measure(&d.bbox);
                     t.size = (
@@ -305,20 +398,48 @@ impl MultiTracker {
                     t.missed = 0;
                     t.score = d.score;
                     t.observed = d.bbox;
+                    t.seen_us = t_us;
                     t.split_streak = if d.split { t.split_streak + 1 } else { 0 };
+                    if let Some(seen) = &d.appearance {
+                        match &mut t.appearance {
+                            Some(a) => a.blend(seen, APPEARANCE_RATE),
+                            None => t.appearance = Some(*seen),
+                        }
+                    }
                 }
                 None => t.missed += 1,
             }
         }
         let (confirm, max_missed) = (self.config.confirm_hits, self.config.max_missed);
-        self.tracks
-            .retain(|t| t.missed <= max_missed && !(t.hits < confirm && t.missed > 0));
+        let (kept, ended): (Vec<TrackState>, Vec<TrackState>) = std::mem::take(&mut self.tracks)
+            .into_iter()
+            .partition(|t| t.missed <= max_missed && !(t.hits < confirm && t.missed > 0));
+        self.tracks = kept;
+        self.lost
+            .extend(ended.into_iter().filter(|t| t.hits >= confirm));
+        self.lost
+            .retain(|t| t_us.saturating_sub(t.seen_us) <= REID_WINDOW_US);
         self.absorb_fragments();
         for (d, used) in detections.iter().zip(used) {
             if used || d.split {
                 continue;
             }
             let (cx, cy) = d.bbox.centre();
+            if let Some(k) = self.returning(d, t_us) {
+                let mut t = self.lost.swap_remove(k);
+                t.state = Vector4::new(cx as f64, cy as f64, 0.0, 0.0);
+                t.covariance = Matrix4::from_diagonal(&Vector4::new(25.0, 25.0, 1.0e4, 1.0e4));
+                t.size = (d.bbox.w, d.bbox.h);
+                t.missed = 0;
+                t.hits += 1;
+                t.score = d.score;
+                t.observed = d.bbox;
+                t.split_streak = 0;
+                t.seen_us = t_us;
+                self.tracks.push(t);
+                self.returned += 1;
+                continue;
+            }
             self.tracks.push(TrackState {
                 id: self.next_id,
                 state: Vector4::new(cx as f64, cy as f64, 0.0, 0.0),
@@ -330,6 +451,8 @@ impl MultiTracker {
                 score: d.score,
                 observed: d.bbox,
                 split_streak: 0,
+                appearance: d.appearance,
+                seen_us: t_us,
             });
             self.next_id += 1;
         }
@@ -351,6 +474,7 @@ mod tests {
             events: 100,
             score: 1.0,
             split: false,
+            appearance: None,
         }
     }
 
@@ -381,6 +505,57 @@ mod tests {
             "velocity {:?}",
             a.velocity()
         );
+    }
+
+    fn looking(mut d: Detection, colour: [u8; 3]) -> Detection {
+        d.appearance = Appearance::of(std::iter::repeat_n(colour, 50));
+        d
+    }
+
+    #[test]
+    fn a_small_box_that_jumps_past_any_iou_keeps_its_id() {
+        // A standing person 6 px wide whose events come from one swinging arm, then the other:
+        // the box moves by its width, no IoU is left, and the centre is 0.3 heights away.
+        let mut mot = MultiTracker::new(TrackingConfig::default());
+        let narrow = |x: f32| Detection {
+            bbox: BoundingBox {
+                x,
+                y: 50.0,
+                w: 6.0,
+                h: 20.0,
+            },
+            ..det(0.0, 0.0)
+        };
+        for k in 0..6u64 {
+            mot.update(k * 33_333, &[narrow(40.0)]);
+        }
+        mot.update(6 * 33_333, &[narrow(46.0)]);
+        let ids: Vec<u64> = mot.confirmed().map(|t| t.id).collect();
+        assert_eq!(ids, vec![1]);
+        assert_eq!(mot.tracks().len(), 1, "no second track was born");
+    }
+
+    #[test]
+    fn a_lost_person_who_comes_back_looking_the_same_takes_their_id_again() {
+        let red = [200, 40, 40];
+        let run = |back_as: [u8; 3]| {
+            let mut mot = MultiTracker::new(TrackingConfig::default());
+            for k in 0..10u64 {
+                mot.update(k * 33_333, &[looking(det(50.0, 50.0), red)]);
+            }
+            // Hidden for 20 frames (0.67 s): the track ends after 5.
+            for k in 10..30u64 {
+                mot.update(k * 33_333, &[]);
+            }
+            assert!(mot.tracks().is_empty());
+            // Back 30 px (0.75 of a height) from where they were last seen.
+            for k in 30..32u64 {
+                mot.update(k * 33_333, &[looking(det(80.0, 50.0), back_as)]);
+            }
+            mot.confirmed().map(|t| t.id).collect::<Vec<_>>()
+        };
+        assert_eq!(run(red), vec![1], "the same person");
+        assert_eq!(run([40, 40, 200]), vec![2], "someone else");
     }
 
     #[test]
