@@ -405,7 +405,19 @@ impl Domain {
 
 impl Drop for Domain {
     fn drop(&mut self) {
+        // SIGTERM first, as systemd does: a supervisor (`evsbox run`, `replay`) stops its
+        // daemons and removes the domain's files, a daemon leaves its iceoryx2 node, and
+        // libfaketime its /dev/shm file. SIGKILL left a killed supervisor's daemons running
+        // past the `evsbox stop` below, and their files in /dev/shm. What still runs after
+        // 10 s is killed.
+        for child in &self.children {
+            let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
         for child in &mut self.children {
+            while Instant::now() < deadline && !matches!(child.try_wait(), Ok(Some(_))) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
             let _ = child.kill();
             let _ = child.wait();
         }

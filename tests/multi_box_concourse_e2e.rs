@@ -113,4 +113,17 @@ fn three_simulated_boxes_share_what_their_cameras_see() {
             k + 1
         );
     }
+    // Stopped, the three boxes leave nothing in /dev/shm (a supervisor killed outright left
+    // its daemons running past `evsbox stop`, and each domain's iceoryx2 management file).
+    let prefixes: Vec<String> = domains
+        .iter()
+        .map(|d| format!("evsbox_{}_", d.name))
+        .collect();
+    drop(domains);
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .expect("/dev/shm")
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|name| prefixes.iter().any(|p| name.starts_with(p.as_str())))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
 }
