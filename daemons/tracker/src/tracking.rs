@@ -122,7 +122,7 @@ const APPEARANCE_RATE: f32 = 0.1;
 /// Least colour similarity (Bhattacharyya) of a detection that brings a lost track back.
 /// Measured on the concourse (seeds 4 and 11, 4 400 frame-to-frame pairs of one track and
 /// 12 000 of a track and a neighbour's detection): the same person is above 0.90 in 90 % of the
-/// frames (median 0.98), a neighbour in 5–10 %; the distance gate does the rest.
+/// frames (median 0.98), a neighbour in under 10 %; the distance gate does the rest.
 const REID_SIMILARITY: f32 = 0.9;
 /// How long a lost track can come back, µs.
 const REID_WINDOW_US: u64 = 2_000_000;
