@@ -158,43 +158,18 @@ pub fn camera_from_tag(
     Ok((pose, rms))
 }
 
-/// What OpenCV's PnP takes for `camera`'s pixels: the pixels, camera matrix and distortion
-/// as they are for Brown–Conrady, or for a fisheye camera (a model OpenCV's PnP does not
-/// know) the undistorted normalized coordinates with an identity matrix and no distortion.
+/// What OpenCV's PnP takes for `camera`'s pixels ([`crate::opencv_backend::pnp_inputs`]).
 pub fn pnp_inputs(
     camera: &PinholeCamera,
     pixels: Vector<Point2d>,
 ) -> Result<(Vector<Point2d>, Mat, Mat), TagError> {
-    if camera.model != crate::camera::LensModel::KannalaBrandt {
-        let (k, d) = camera_matrices(camera)?;
-        return Ok((pixels, k, d));
-    }
-    let normalized = pixels
-        .iter()
-        .map(|p| {
-            let r = camera.ray(&Point2::new(p.x, p.y));
-            Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
-        })
-        .collect();
-    let identity = PinholeCamera::ideal(camera.width, camera.height, 1.0, 1.0, 0.0, 0.0);
-    let (k, d) = camera_matrices(&identity)?;
-    Ok((normalized, k, d))
+    crate::opencv_backend::pnp_inputs(camera, pixels).map_err(cv)
 }
 
-/// OpenCV's camera matrix and distortion vector of `camera` (Brown–Conrady terms; see
-/// [`pnp_inputs`] for a fisheye camera).
+/// OpenCV's camera matrix and distortion vector of `camera`
+/// ([`crate::opencv_backend::camera_matrices`]).
 pub fn camera_matrices(camera: &PinholeCamera) -> Result<(Mat, Mat), TagError> {
-    let k = Mat::from_slice_2d(&[
-        [camera.fx, 0.0, camera.cx],
-        [0.0, camera.fy, camera.cy],
-        [0.0, 0.0, 1.0],
-    ])
-    .map_err(cv)?;
-    let d = Mat::from_slice(&camera.distortion)
-        .map_err(cv)?
-        .try_clone()
-        .map_err(cv)?;
-    Ok((k, d))
+    crate::opencv_backend::camera_matrices(camera).map_err(cv)
 }
 
 /// The isometry of an OpenCV rotation (Rodrigues vector or 3×3 matrix) and translation.

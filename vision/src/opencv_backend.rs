@@ -4,8 +4,11 @@
 //!
 //! Owns: conversions between evsbox buffers and OpenCV `Mat`s. Never: keeps Mats across calls.
 
-use opencv::core::{Mat, Size, BORDER_DEFAULT};
+use nalgebra::Point2;
+use opencv::core::{Mat, Point2d, Size, Vector, BORDER_DEFAULT};
 use opencv::prelude::*;
+
+use crate::camera::{LensModel, PinholeCamera};
 
 /// An OpenCV call failed.
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +58,41 @@ pub fn gaussian_blur_f32(
         BORDER_DEFAULT,
     )?;
     Ok(dst.data_typed::<f32>()?.to_vec())
+}
+
+/// OpenCV's camera matrix and distortion vector of `camera` (Brown–Conrady terms; see
+/// [`pnp_inputs`] for a fisheye camera).
+pub fn camera_matrices(camera: &PinholeCamera) -> opencv::Result<(Mat, Mat)> {
+    let k = Mat::from_slice_2d(&[
+        [camera.fx, 0.0, camera.cx],
+        [0.0, camera.fy, camera.cy],
+        [0.0, 0.0, 1.0],
+    ])?;
+    let d = Mat::from_slice(&camera.distortion)?.try_clone()?;
+    Ok((k, d))
+}
+
+/// What OpenCV's PnP takes for `camera`'s pixels: the pixels, camera matrix and distortion
+/// as they are for Brown–Conrady, or for a fisheye camera (a model OpenCV's PnP does not
+/// know) the undistorted normalized coordinates with an identity matrix and no distortion.
+pub fn pnp_inputs(
+    camera: &PinholeCamera,
+    pixels: Vector<Point2d>,
+) -> opencv::Result<(Vector<Point2d>, Mat, Mat)> {
+    if camera.model != LensModel::KannalaBrandt {
+        let (k, d) = camera_matrices(camera)?;
+        return Ok((pixels, k, d));
+    }
+    let normalized = pixels
+        .iter()
+        .map(|p| {
+            let r = camera.ray(&Point2::new(p.x, p.y));
+            Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
+        })
+        .collect();
+    let identity = PinholeCamera::ideal(camera.width, camera.height, 1.0, 1.0, 0.0, 0.0);
+    let (k, d) = camera_matrices(&identity)?;
+    Ok((normalized, k, d))
 }
 
 #[cfg(test)]

@@ -248,42 +248,14 @@ impl<'a> Problem<'a> {
         settings: &'a PnpSettings,
     ) -> Result<Self, PnpError> {
         let object = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
+        let pixels_cv = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
         // OpenCV's PnP knows only Brown–Conrady distortion: a fisheye camera's pixels go in as
         // undistorted normalized coordinates (identity camera matrix, threshold scaled by f).
-        let fisheye = camera.model == crate::camera::LensModel::KannalaBrandt;
-        let (image, k, dist, threshold) = if fisheye {
-            let image = pixels
-                .iter()
-                .map(|p| {
-                    let r = camera.ray(p);
-                    Point2d::new(r.x / r.z.max(1e-9), r.y / r.z.max(1e-9))
-                })
-                .collect();
-            let k = Mat::from_slice_2d(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-                .map_err(cv)?;
-            let dist = Mat::from_slice(&[0.0f64; 5])
-                .map_err(cv)?
-                .try_clone()
-                .map_err(cv)?;
-            (
-                image,
-                k,
-                dist,
-                settings.reprojection_px / camera.fx.max(camera.fy),
-            )
+        let (image, k, dist) = crate::opencv_backend::pnp_inputs(camera, pixels_cv).map_err(cv)?;
+        let threshold = if camera.model == crate::camera::LensModel::KannalaBrandt {
+            settings.reprojection_px / camera.fx.max(camera.fy)
         } else {
-            let image = pixels.iter().map(|p| Point2d::new(p.x, p.y)).collect();
-            let k = Mat::from_slice_2d(&[
-                [camera.fx, 0.0, camera.cx],
-                [0.0, camera.fy, camera.cy],
-                [0.0, 0.0, 1.0],
-            ])
-            .map_err(cv)?;
-            let dist = Mat::from_slice(&camera.distortion)
-                .map_err(cv)?
-                .try_clone()
-                .map_err(cv)?;
-            (image, k, dist, settings.reprojection_px)
+            settings.reprojection_px
         };
         Ok(Self {
             camera,

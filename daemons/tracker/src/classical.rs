@@ -109,6 +109,21 @@ impl ClassicalTracker {
         }
         let scale = self.scale.as_ref().map(|s| s as &dyn PersonHeight);
         let mut detections = detect_with_scale(&self.counts, w, h, &self.detector, scale);
+        // The RGB frame as interleaved RGB, made once for whoever reads colours: the
+        // appearances and the learned tracker.
+        let wants_colours = self.learned.is_some()
+            || self
+                .confirm
+                .as_ref()
+                .is_some_and(|c| c.settings().appearance);
+        let rgb_pixels = if wants_colours {
+            header
+                .plane(PlaneKind::Rgb, ElementType::U8, payload)
+                .ok()
+                .and_then(|plane| Some(((plane.width(), plane.height()), rgb_interleaved(&plane)?)))
+        } else {
+            None
+        };
         if let Some(confirm) = &mut self.confirm {
             // A pair without a readable RGB plane is tracked on events alone.
             if let Ok(rgb) = header.plane(PlaneKind::Rgb, ElementType::U8, payload) {
@@ -121,9 +136,9 @@ impl ClassicalTracker {
                         self.grown += n;
                     }
                     if confirm.settings().appearance {
-                        if let Some(pixels) = rgb_interleaved(&rgb) {
+                        if let Some((_, pixels)) = &rgb_pixels {
                             for d in &mut detections {
-                                d.appearance = confirm.appearance(&pixels, &d.bbox, (w, h));
+                                d.appearance = confirm.appearance(pixels, &d.bbox, (w, h));
                             }
                         }
                     }
@@ -135,24 +150,19 @@ impl ClassicalTracker {
         let mut backend = 1;
         if let Some(learned) = &mut self.learned {
             // Without a readable RGB plane the frame is tracked classically, and said.
-            let rgb = header
-                .plane(PlaneKind::Rgb, ElementType::U8, payload)
-                .ok()
-                .and_then(|plane| {
-                    Some(((plane.width(), plane.height()), rgb_interleaved(&plane)?))
-                });
-            match rgb {
+            match &rgb_pixels {
                 None => self.learned_errors.push(format!(
                     "frame pair {}: no Mono8/Rgb8/Bgr8 RGB plane for the learned tracker; tracked classically",
                     header.frame_id
                 )),
                 Some((rgb_size, pixels)) => {
+                    let rgb_size = *rgb_size;
                     let confirmed: Vec<(u64, BoundingBox)> =
                         self.tracker.confirmed().map(|t| (t.id, t.observed())).collect();
                     let frame = FrameImages {
                         counts: &self.counts,
                         event_size: (w, h),
-                        rgb: &pixels,
+                        rgb: pixels,
                         rgb_size,
                     };
                     match learned.follow(&frame, &confirmed) {
@@ -259,11 +269,11 @@ fn complete_on_rgb(
         let area = bbox.w * bbox.h;
         let same = out.iter_mut().find(|o| {
             let smaller = area.min(o.bbox.w * o.bbox.h).max(1e-3);
-            overlap(&o.bbox, &bbox) / smaller >= 0.6
+            o.bbox.intersection(&bbox) / smaller >= 0.6
         });
         match same {
-            Some(o) if !o.split && !d.split && fits(&union(&o.bbox, &bbox)) => {
-                o.bbox = union(&o.bbox, &bbox);
+            Some(o) if !o.split && !d.split && fits(&o.bbox.enclosing(&bbox)) => {
+                o.bbox = o.bbox.enclosing(&bbox);
                 o.events += d.events;
                 o.score = o.score.max(d.score);
             }
@@ -271,25 +281,6 @@ fn complete_on_rgb(
         }
     }
     (out, grown_count)
-}
-
-fn overlap(a: &BoundingBox, b: &BoundingBox) -> f32 {
-    let x0 = a.x.max(b.x);
-    let y0 = a.y.max(b.y);
-    let x1 = (a.x + a.w).min(b.x + b.w);
-    let y1 = (a.y + a.h).min(b.y + b.h);
-    (x1 - x0).max(0.0) * (y1 - y0).max(0.0)
-}
-
-fn union(a: &BoundingBox, b: &BoundingBox) -> BoundingBox {
-    let x0 = a.x.min(b.x);
-    let y0 = a.y.min(b.y);
-    BoundingBox {
-        x: x0,
-        y: y0,
-        w: (a.x + a.w).max(b.x + b.w) - x0,
-        h: (a.y + a.h).max(b.y + b.h) - y0,
-    }
 }
 
 #[cfg(test)]

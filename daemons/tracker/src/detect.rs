@@ -23,13 +23,30 @@ pub struct BoundingBox {
 }
 
 impl BoundingBox {
-    /// Intersection over union.
-    pub fn iou(&self, other: &BoundingBox) -> f32 {
+    /// Area the two boxes share, px².
+    pub fn intersection(&self, other: &BoundingBox) -> f32 {
         let x0 = self.x.max(other.x);
         let y0 = self.y.max(other.y);
         let x1 = (self.x + self.w).min(other.x + other.w);
         let y1 = (self.y + self.h).min(other.y + other.h);
-        let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
+        (x1 - x0).max(0.0) * (y1 - y0).max(0.0)
+    }
+
+    /// The smallest box holding both.
+    pub fn enclosing(&self, other: &BoundingBox) -> BoundingBox {
+        let x0 = self.x.min(other.x);
+        let y0 = self.y.min(other.y);
+        BoundingBox {
+            x: x0,
+            y: y0,
+            w: (self.x + self.w).max(other.x + other.w) - x0,
+            h: (self.y + self.h).max(other.y + other.h) - y0,
+        }
+    }
+
+    /// Intersection over union.
+    pub fn iou(&self, other: &BoundingBox) -> f32 {
+        let inter = self.intersection(other);
         let union = self.w * self.h + other.w * other.h - inter;
         if union <= 0.0 {
             0.0

@@ -263,15 +263,9 @@ impl MultiTracker {
         self.tracks.retain(|t| {
             let own = t.observed;
             let area = (own.w * own.h).max(1e-3);
-            !boxes.iter().any(|(other, id)| {
-                *id < t.id && {
-                    let x0 = own.x.max(other.x);
-                    let y0 = own.y.max(other.y);
-                    let x1 = (own.x + own.w).min(other.x + other.w);
-                    let y1 = (own.y + own.h).min(other.y + other.h);
-                    (x1 - x0).max(0.0) * (y1 - y0).max(0.0) / area >= 0.6
-                }
-            })
+            !boxes
+                .iter()
+                .any(|(other, id)| *id < t.id && own.intersection(other) / area >= 0.6)
         });
     }
 
