@@ -58,8 +58,19 @@ fn phone_queries_are_answered_with_poses_and_bad_ones_with_reasons() {
             let position = Vector3::from(reply.position);
             let [qw, qx, qy, qz] = reply.orientation;
             let q = UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz));
-            errors.push((position - truth.translation.vector).norm());
-            assert!(q.angle_to(&truth.rotation).to_degrees() < 5.0);
+            let error = (position - truth.translation.vector).norm();
+            errors.push(error);
+            // A pose, not a guess: near the truth, and no further from it than four times the
+            // σ it claims. Query 5 of this session (a person just in front of the phone) is
+            // placed 0.55 m and 6.5° off claiming ±0.26 m: before people had limbs the same
+            // person's one box hid the whole view and it was not placed at all.
+            let turned = q.angle_to(&truth.rotation).to_degrees();
+            assert!(turned < 10.0, "query {k}: {turned:.1}° off");
+            assert!(
+                error <= 4.0 * reply.accuracy_position_m,
+                "query {k}: {error:.3} m off, claiming ±{:.3} m",
+                reply.accuracy_position_m
+            );
             assert!(reply.accuracy_position_m > 0.0 && reply.inliers_static >= 12);
             assert!(reply.map_version > 0);
         } else {

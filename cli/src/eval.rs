@@ -559,7 +559,7 @@ pub fn evaluate_session_collecting(
         score.false_positives += tracks
             .iter()
             .zip(&matched)
-            .filter(|(t, m)| !**m && !small.iter().any(|b| t.1.iou(b) >= 0.5))
+            .filter(|(t, m)| !**m && !small.iter().any(|b| on_dont_care(&t.1, b)))
             .count() as u64;
         Ok(())
     })?;
@@ -573,6 +573,15 @@ pub fn evaluate_session_collecting(
     score.dynamic_median_m = percentile(&score.dynamic_errors_m, 0.5);
     score.dynamic_p90_m = percentile(&score.dynamic_errors_m, 0.9);
     Ok(score)
+}
+
+/// Whether an unmatched track is on a person too small to score (fewer than [`MIN_PIXELS`]),
+/// and so neither found nor false: KITTI's don't-care rule, at least half of the track's box
+/// inside the person's. (Matching it at IoU ≥ 0.5, the rule before, counted a track on part
+/// of a small person as a false one: people drawn with limbs cover fewer pixels than one box
+/// did, and the atrium's far people then made 0.89 precision look like 0.38.)
+fn on_dont_care(track: &BoundingBox, small: &BoundingBox) -> bool {
+    track.intersection(small) >= 0.5 * track.w * track.h || track.iou(small) >= 0.5
 }
 
 fn percentile(values: &[f64], q: f64) -> Option<f64> {

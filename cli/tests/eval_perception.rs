@@ -1,21 +1,21 @@
 //! Promise: `evsbox eval perception` scores the classical tracker on synthetic sessions with
 //! walking people against the ground truth, through the daemons' own stage code.
 //!
-//! Where it stands: in a venue with people spread over the floor (the concourse) the classical
-//! backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.91 here). In a small office where four
-//! people stand close to the camera and occlude each other for seconds, blobs of touching
-//! people cannot be cut by event density alone: recall is 0.30 there at precision 0.62. Both
-//! levels are held so that a regression shows.
+//! Where it stands, on people drawn with head, torso, swinging arms and legs (since stop 39;
+//! README, Tracker): in a venue with people spread over the floor (the concourse) the
+//! classical backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.84 here), at a precision of
+//! 0.44. At this test's event resolution a far person is 4–6 px wide, and a box that carries
+//! a few pixels of motion trail (events fire where the person was during the window, the truth
+//! is where they are at mid-exposure) fails IoU 0.5 against them; on the one-box people of
+//! before the same session gave 0.91 / 0.63. In a small office where four people stand close
+//! to the camera and occlude each other for seconds, blobs of touching people cannot be cut by
+//! event density alone: recall is 0.51 there at precision 0.65 (0.30 / 0.62 on one-box
+//! people: limbs that swing fire events where a box's flat front did not). Both levels are
+//! held so that a regression shows.
 //!
-//! Event boxes grown to the RGB foreground they are part of (`[tracker] rgb_complete`) moved
-//! these sessions from 0.92 / 0.68 (concourse recall / precision) and 0.37 / 0.73 (office):
-//! on 3-s sessions the growth costs what it gains on the 10-s ones (README, Tracker), and the
-//! office's touching people grow into each other. What it buys here is the dynamic points'
-//! depth: the concourse's median error went from 0.255 m to 0.227 m, held below.
-//!
-//! Dynamic points (concourse, people 8–25 m from the box): p90 2.1 m — the tail is features
-//! of a far person merged into a near person's box above the height gate; 22 % of the
-//! features lie on no person (background inside a box).
+//! Dynamic points (concourse, people 8–25 m from the box): median 0.27 m (0.23 on one-box
+//! people), p90 1.9 m — the tail is features of a far person merged into a near person's box
+//! above the height gate, and background inside a box.
 
 use evsbox_cli::eval::{evaluate, EvalSettings, PerceptionReport};
 use evsbox_sim::dataset::{generate, parse_sessions, SimOptions};
@@ -37,7 +37,7 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
     eprintln!("{scene:?}\n{}", evsbox_cli::eval::render(&report));
     for s in &report.sessions {
         assert!(
-            s.true_positives + s.false_negatives > 100,
+            s.true_positives + s.false_negatives > 80,
             "too few ground-truth boxes: {s:?}"
         );
     }
@@ -48,19 +48,19 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
 fn classical_tracker_finds_the_people_walking_through_a_concourse() {
     let report = score(ScenePreset::Concourse, "week1,month3", 1);
     assert!(report.recall >= 0.8, "recall {:.3}", report.recall);
-    assert!(report.precision >= 0.6, "precision {:.3}", report.precision);
+    assert!(report.precision >= 0.4, "precision {:.3}", report.precision);
     assert!(
         report.id_switches <= 3,
         "{} id switches",
         report.id_switches
     );
     let median = report.dynamic_median_m.unwrap();
-    assert!(median <= 0.24, "dynamic points' median error {median:.3} m");
+    assert!(median <= 0.29, "dynamic points' median error {median:.3} m");
 }
 
 #[test]
 fn occluding_people_close_to_the_camera_stay_a_known_limit() {
     let report = score(ScenePreset::Office, "week1", 9);
-    assert!(report.recall >= 0.3, "recall {:.3}", report.recall);
+    assert!(report.recall >= 0.45, "recall {:.3}", report.recall);
     assert!(report.precision >= 0.6, "precision {:.3}", report.precision);
 }

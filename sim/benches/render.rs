@@ -33,16 +33,17 @@ fn bench(c: &mut Criterion) {
             base: &base,
             lighting: &lighting,
         };
-        let movers: Vec<_> = walkers.iter().map(|w| w.solid_at(1.0)).collect();
+        let movers: Vec<_> = walkers.iter().flat_map(|w| w.parts_at(1.0)).collect();
+        let placed = overlay.place(&movers);
         let mut group = c.benchmark_group(format!("event_camera_{label}"));
         group.sample_size(10);
         group.bench_function("baseline_full_render", |b| b.iter(|| render(&shot)));
         group.bench_function("people_tiles_only", |b| {
             b.iter(|| {
                 let mut n = 0.0f32;
-                for tile in overlay.tiles_of(&movers) {
+                for &tile in placed.tiles() {
                     for (x, y) in rays.tile_pixels(tile) {
-                        n += overlay.pixel(x, y, &movers).0[0];
+                        n += overlay.pixel(x, y, &placed).0[0];
                     }
                 }
                 n
@@ -54,9 +55,9 @@ fn bench(c: &mut Criterion) {
             .map(|&r| log_intensity(luminance(r)))
             .collect();
         let mut samples = Vec::new();
-        for tile in overlay.tiles_of(&movers) {
+        for &tile in placed.tiles() {
             for (x, y) in rays.tile_pixels(tile) {
-                let level = log_intensity(luminance(overlay.pixel(x, y, &movers).0));
+                let level = log_intensity(luminance(overlay.pixel(x, y, &placed).0));
                 samples.push((y * base.width + x, level));
             }
         }

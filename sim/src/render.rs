@@ -285,30 +285,54 @@ pub struct Overlay<'a> {
     pub lighting: &'a Lighting,
 }
 
+/// Moving solids placed in a stationary camera's view: which of them may cover each tile, so
+/// that a pixel tests only the few that can hide it (a person is six boxes: testing every
+/// part of every person at every pixel made the simulator 2.6× slower).
+pub struct MoversInView<'m> {
+    solids: &'m [Solid],
+    per_tile: Vec<Vec<u32>>,
+    tiles: Vec<usize>,
+}
+
+impl MoversInView<'_> {
+    /// Tiles that any of the movers may cover, ascending.
+    pub fn tiles(&self) -> &[usize] {
+        &self.tiles
+    }
+
+    /// The movers.
+    pub fn solids(&self) -> &[Solid] {
+        self.solids
+    }
+}
+
 impl Overlay<'_> {
-    /// Tiles that any of `movers` may cover.
-    pub fn tiles_of(&self, movers: &[Solid]) -> Vec<usize> {
+    /// Places `movers` in this camera's view.
+    pub fn place<'m>(&self, movers: &'m [Solid]) -> MoversInView<'m> {
         let camera_from_world = self.world_from_camera.inverse();
-        let mut tiles = Vec::new();
-        for m in movers {
-            self.rays.tiles_of(&camera_from_world, m, &mut tiles);
+        let Candidates { per_tile } = candidates(self.rays, &camera_from_world, movers);
+        let tiles = (0..per_tile.len())
+            .filter(|&t| !per_tile[t].is_empty())
+            .collect();
+        MoversInView {
+            solids: movers,
+            per_tile,
+            tiles,
         }
-        tiles.sort_unstable();
-        tiles.dedup();
-        tiles
     }
 
     /// Pixel `(x, y)` with `movers` in front of the base: (radiance, object id).
-    pub fn pixel(&self, x: usize, y: usize, movers: &[Solid]) -> ([f32; 3], u32) {
+    pub fn pixel(&self, x: usize, y: usize, movers: &MoversInView<'_>) -> ([f32; 3], u32) {
         let i = y * self.base.width + x;
         let ss2 = self.rays.supersample * self.rays.supersample;
         let dir = self.world_from_camera.rotation * self.rays.dirs[i * ss2];
         let origin = Point3::from(self.world_from_camera.translation.vector);
+        let which = &movers.per_tile[(y / TILE) * self.rays.tiles_x + x / TILE];
         match trace(
             &origin,
             &dir,
-            movers,
-            0..movers.len(),
+            movers.solids,
+            which.iter().map(|&k| k as usize),
             self.lighting,
             self.base.depth[i] as f64,
         ) {

@@ -23,7 +23,7 @@ use evsbox_evt::raw_file::{RawHeader, RawWriter};
 use crate::esim::{log_intensity, EsimConfig, EventSimulator};
 use crate::exposure::{auto_exposure, develop};
 use crate::lighting::{luminance, Lighting, LightingKind};
-use crate::render::{render, Layer, Overlay, Rays, Shot};
+use crate::render::{render, Layer, MoversInView, Overlay, Rays, Shot};
 use crate::rig::{phone_camera, BoxRig};
 use crate::rng::stream;
 use crate::solid::Solid;
@@ -100,10 +100,11 @@ impl Footprint {
     }
 }
 
+/// Every person's drawn parts at `t_us` (several solids per person, sharing its id).
 fn movers_at(walkers: &[Walker], t_us: u64) -> Vec<Solid> {
     walkers
         .iter()
-        .map(|w| w.solid_at(t_us as f64 * 1e-6))
+        .flat_map(|w| w.parts_at(t_us as f64 * 1e-6))
         .collect()
 }
 
@@ -124,11 +125,12 @@ fn max_motion_px(
 ) -> f64 {
     let mut worst: f64 = 0.0;
     for w in walkers {
+        // The parts, not the body's box: a swinging limb moves faster than the body.
         let (a, b) = (
-            w.solid_at(t0 as f64 * 1e-6).corners(),
-            w.solid_at(t1 as f64 * 1e-6).corners(),
+            w.parts_at(t0 as f64 * 1e-6).map(|p| p.corners()),
+            w.parts_at(t1 as f64 * 1e-6).map(|p| p.corners()),
         );
-        for (pa, pb) in a.iter().zip(&b) {
+        for (pa, pb) in a.as_flattened().iter().zip(b.as_flattened()) {
             let (ca, cb) = (camera_from_world * pa, camera_from_world * pb);
             if let (Some(ua), Some(ub)) = (rays.camera.project(&ca), rays.camera.project(&cb)) {
                 worst = worst.max((ua - ub).norm());
@@ -142,7 +144,7 @@ fn max_motion_px(
 }
 
 /// Log intensity of the pixels of `tiles` with `movers` in the scene.
-fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &[Solid]) -> Vec<(usize, f32)> {
+fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &MoversInView<'_>) -> Vec<(usize, f32)> {
     let width = overlay.base.width;
     tiles
         .par_iter()
@@ -157,9 +159,10 @@ fn levels(overlay: &Overlay<'_>, tiles: &[usize], movers: &[Solid]) -> Vec<(usiz
 
 fn footprints(overlay: &Overlay<'_>, movers: &[Solid]) -> BTreeMap<u32, Footprint> {
     let mut out: BTreeMap<u32, Footprint> = BTreeMap::new();
-    for tile in overlay.tiles_of(movers) {
+    let placed = overlay.place(movers);
+    for &tile in placed.tiles() {
         for (x, y) in overlay.rays.tile_pixels(tile) {
-            let (_, id) = overlay.pixel(x, y, movers);
+            let (_, id) = overlay.pixel(x, y, &placed);
             if movers.iter().any(|m| m.id == id) {
                 out.entry(id).or_default().add(x, y);
             }
@@ -254,8 +257,9 @@ pub fn write_session(
         .map(|&r| log_intensity(luminance(r)))
         .collect();
     let movers0 = movers_at(&walkers, 0);
-    let tiles0 = event_overlay.tiles_of(&movers0);
-    for (i, level) in levels(&event_overlay, &tiles0, &movers0) {
+    let placed0 = event_overlay.place(&movers0);
+    let tiles0 = placed0.tiles().to_vec();
+    for (i, level) in levels(&event_overlay, &tiles0, &placed0) {
         initial[i] = level;
     }
     let mut esim = EventSimulator::new(
@@ -308,12 +312,13 @@ pub fn write_session(
         for s in 1..=steps {
             let t = slot_start + (slot_end - slot_start) * s / steps;
             let movers = movers_at(&walkers, t);
-            let tiles = event_overlay.tiles_of(&movers);
+            let placed = event_overlay.place(&movers);
+            let tiles = placed.tiles().to_vec();
             let mut dirty = previous_tiles.clone();
             dirty.extend_from_slice(&tiles);
             dirty.sort_unstable();
             dirty.dedup();
-            let samples = levels(&event_overlay, &dirty, &movers);
+            let samples = levels(&event_overlay, &dirty, &placed);
             cd.clear();
             esim.step(t, &samples, &mut cd);
             batch.extend(cd.iter().copied().map(Event::Cd));
@@ -350,7 +355,8 @@ pub fn write_session(
             let movers = movers_at(&walkers, mid);
             let in_rgb = footprints(&rgb_overlay, &movers);
             let in_event = footprints(&event_overlay, &movers);
-            for m in &movers {
+            for w in &walkers {
+                let m = &w.solid_at(mid as f64 * 1e-6);
                 let (a, b) = (
                     in_rgb.get(&m.id).copied().unwrap_or_default(),
                     in_event.get(&m.id).copied().unwrap_or_default(),
@@ -481,10 +487,11 @@ impl<'a> FrameWriter<'a> {
             let t = frame.start_us
                 + ((frame.end_us - frame.start_us) as f64 * (k as f64 + 0.5) / n as f64) as u64;
             let movers = movers_at(walkers, t);
-            for tile in overlay.tiles_of(&movers) {
+            let placed = overlay.place(&movers);
+            for &tile in placed.tiles() {
                 for (x, y) in overlay.rays.tile_pixels(tile) {
                     let i = y * base.width + x;
-                    let (rgb, _) = overlay.pixel(x, y, &movers);
+                    let (rgb, _) = overlay.pixel(x, y, &placed);
                     for c in 0..3 {
                         delta[i][c] += rgb[c] - base.radiance[i][c];
                     }

@@ -1,7 +1,8 @@
 //! Procedural surface textures, addressed in metres on the surface so that detail has a fixed
 //! physical size whatever the distance: rich noise for feature matching, bricks and tiles for
-//! repetition, near-plain paint for the featureless walls of a concourse, and a chessboard
-//! poster whose corners are known exactly (the reprojection test and calibration use it).
+//! repetition, near-plain paint for the featureless walls of a concourse, a chessboard
+//! poster whose corners are known exactly (the reprojection test and calibration use it), and
+//! the stripes and lettering of clothes.
 //!
 //! Owns: albedo as a function of surface coordinates. Never: lighting or randomness at render
 //! time (every texture is a pure function of its parameters).
@@ -51,6 +52,33 @@ pub enum Texture {
         squares: [u32; 2],
         /// Square side, m.
         square_m: f32,
+    },
+    /// Stripes of two colours, each `width_m` wide, across `u` (vertical stripes) or `v`
+    /// (horizontal ones): a striped shirt.
+    Stripes {
+        /// First colour.
+        a: Albedo,
+        /// Second colour.
+        b: Albedo,
+        /// Width of one stripe, m.
+        width_m: f32,
+        /// Stripes run up and down (they change along `u`).
+        vertical: bool,
+    },
+    /// A band of block letters (5 × 7 cells each, `glyph_m` wide, their shapes drawn from
+    /// `seed`) across a plain `base`, its top `band_top_m` below the surface's top edge: the
+    /// print on a shirt's chest.
+    Lettering {
+        /// Cloth colour.
+        base: Albedo,
+        /// Ink colour.
+        ink: Albedo,
+        /// Width of one letter, m (its height is 1.4 times that).
+        glyph_m: f32,
+        /// Distance of the band's top below the top edge, m.
+        band_top_m: f32,
+        /// Decorrelation.
+        seed: u32,
     },
 }
 
@@ -177,6 +205,41 @@ impl Texture {
                     [0.9, 0.9, 0.9]
                 }
             }
+            Texture::Stripes {
+                a,
+                b,
+                width_m,
+                vertical,
+            } => {
+                let along = if vertical { u } else { v };
+                if (along / width_m).floor() as i64 % 2 == 0 {
+                    a
+                } else {
+                    b
+                }
+            }
+            Texture::Lettering {
+                base,
+                ink,
+                glyph_m,
+                band_top_m,
+                seed,
+            } => {
+                let glyph_h = 1.4 * glyph_m;
+                let dv = v - band_top_m;
+                if dv < 0.0 || dv >= glyph_h {
+                    return base;
+                }
+                // A letter and a one-cell gap are 6 cells wide; each letter a 5 × 7 grid.
+                let cell = glyph_m / 5.0;
+                let (col, row) = ((u / cell).floor() as i32, (dv / (glyph_h / 7.0)) as i32);
+                let (letter, x) = (col.div_euclid(6), col.rem_euclid(6));
+                if x == 5 || unit(hash3(letter * 8 + x, row, seed)) > 0.45 {
+                    base
+                } else {
+                    ink
+                }
+            }
         }
     }
 }
@@ -213,6 +276,60 @@ mod tests {
         assert_eq!(t.albedo(0.15, 0.15), [0.05; 3]); // first square
         assert_eq!(t.albedo(0.25, 0.15), [0.9; 3]);
         assert_eq!(t.albedo(0.25, 0.25), [0.05; 3]);
+    }
+
+    #[test]
+    fn stripes_alternate_along_their_axis_only() {
+        let t = Texture::Stripes {
+            a: [0.9; 3],
+            b: [0.1; 3],
+            width_m: 0.05,
+            vertical: false,
+        };
+        assert_eq!(t.albedo(0.3, 0.025), [0.9; 3]);
+        assert_eq!(t.albedo(0.3, 0.075), [0.1; 3]);
+        assert_eq!(t.albedo(0.7, 0.075), [0.1; 3]);
+        let t = Texture::Stripes {
+            a: [0.9; 3],
+            b: [0.1; 3],
+            width_m: 0.05,
+            vertical: true,
+        };
+        assert_eq!(t.albedo(0.075, 0.3), [0.1; 3]);
+    }
+
+    #[test]
+    fn lettering_inks_only_its_band_and_varies_by_letter() {
+        let t = Texture::Lettering {
+            base: [0.8; 3],
+            ink: [0.1; 3],
+            glyph_m: 0.05,
+            band_top_m: 0.1,
+            seed: 4,
+        };
+        let ink = |v0: f32, v1: f32| {
+            (0..400)
+                .filter(|&i| {
+                    let (u, v) = (i as f32 * 0.0011, v0 + (v1 - v0) * (i % 19) as f32 / 19.0);
+                    t.albedo(u, v) == [0.1; 3]
+                })
+                .count()
+        };
+        assert_eq!(ink(0.0, 0.099), 0, "above the band");
+        assert_eq!(ink(0.171, 0.3), 0, "below the band");
+        let inside = ink(0.1, 0.17);
+        assert!((80..300).contains(&inside), "{inside} of 400 inked");
+        let letter = |k: i32| -> Vec<bool> {
+            (0..35)
+                .map(|c| {
+                    t.albedo(
+                        (k * 6 + c % 5) as f32 * 0.01 + 0.005,
+                        0.105 + (c / 5) as f32 * 0.01,
+                    ) == [0.1; 3]
+                })
+                .collect()
+        };
+        assert_ne!(letter(0), letter(1));
     }
 
     #[test]

@@ -2,7 +2,12 @@
 //! (the short-term changes the box must track) and the phone user, whose handheld camera looks
 //! roughly where they walk, swaying as a hand does.
 //!
-//! Owns: paths and poses as functions of session time. Never: rendering.
+//! A person is drawn as six boxes that share their id: head, torso, two arms and two legs,
+//! the limbs swinging with the gait (forward and back along the walk: the world's boxes stay
+//! upright), in clothes with real-scale patterns (prints, stripes, lettering). Their ground
+//! truth is the one box around the whole body, [`Walker::solid_at`].
+//!
+//! Owns: paths, poses and limbs as functions of session time. Never: rendering.
 
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use rand::Rng;
@@ -27,10 +32,44 @@ pub struct Walker {
     speed_mps: f64,
     start_m: f64,
     half_extents: [f64; 3],
-    texture: Texture,
+    look: Look,
     /// How far behind the path the body walks, m: a phone's holder is behind the phone.
     behind_m: f64,
 }
+
+/// What a person wears and how they swing their limbs.
+#[derive(Debug, Clone)]
+struct Look {
+    shirt: Texture,
+    trousers: Texture,
+    skin: Texture,
+    /// Distance walked in one gait cycle (two steps), m.
+    cycle_m: f64,
+    /// Gait phase at the start of the loop, rad.
+    phase: f64,
+    /// The arms are held forward (a phone's holder), not swinging.
+    arms_forward: bool,
+}
+
+impl Look {
+    /// No pattern at all: for walks that are never drawn (the phone's own path).
+    fn plain() -> Self {
+        Self {
+            shirt: Texture::plain([0.0; 3]),
+            trousers: Texture::plain([0.0; 3]),
+            skin: Texture::plain([0.0; 3]),
+            cycle_m: 1.4,
+            phase: 0.0,
+            arms_forward: false,
+        }
+    }
+}
+
+/// How far a leg box swings forward and back from its hip, m (its foot, in a real gait,
+/// swings about ±0.35 m; an upright box stands for the whole leg).
+const LEG_SWING_M: f64 = 0.07;
+/// How far an arm box swings, m.
+const ARM_SWING_M: f64 = 0.09;
 
 fn segment_is_free(venue: &Venue, a: [f64; 2], b: [f64; 2], solids: &[Solid], margin: f64) -> bool {
     let length = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
@@ -166,7 +205,7 @@ impl Walker {
         speed_mps: f64,
         start_m: f64,
         half_extents: [f64; 3],
-        texture: Texture,
+        look: Look,
     ) -> Self {
         let mut cumulative = vec![0.0];
         for k in 0..waypoints.len() {
@@ -181,7 +220,7 @@ impl Walker {
             speed_mps,
             start_m,
             half_extents,
-            texture,
+            look,
             behind_m: 0.0,
         }
     }
@@ -214,21 +253,84 @@ impl Walker {
         )
     }
 
-    /// The person's box at `t_s` (facing the walking direction).
-    pub fn solid_at(&self, t_s: f64) -> Solid {
+    /// Where the body stands at `t_s` (behind the path by `behind_m`), and its heading.
+    fn body_position(&self, t_s: f64) -> ([f64; 2], f64) {
         let (p, heading) = self.position(t_s);
-        let p = [
-            p[0] - self.behind_m * heading.cos(),
-            p[1] - self.behind_m * heading.sin(),
-        ];
+        (
+            [
+                p[0] - self.behind_m * heading.cos(),
+                p[1] - self.behind_m * heading.sin(),
+            ],
+            heading,
+        )
+    }
+
+    /// The box around the whole person at `t_s` (facing the walking direction): the ground
+    /// truth of where they are. Every part of [`Walker::parts_at`] lies inside it.
+    pub fn solid_at(&self, t_s: f64) -> Solid {
+        let (p, heading) = self.body_position(t_s);
         Solid {
             id: self.id,
             kind: SolidKind::Person,
             center: [p[0], p[1], self.half_extents[2]],
             half_extents: self.half_extents,
             yaw_rad: heading + std::f64::consts::FRAC_PI_2,
-            texture: self.texture.clone(),
+            texture: self.look.shirt.clone(),
         }
+    }
+
+    /// The person as drawn at `t_s`: head, torso, two arms and two legs, each a box with the
+    /// person's id. The limbs swing along the walk with the gait's phase, arms against legs;
+    /// proportions are a standing adult's (legs 0.47 of the height, head 0.15).
+    pub fn parts_at(&self, t_s: f64) -> [Solid; 6] {
+        let (p, heading) = self.body_position(t_s);
+        let height = 2.0 * self.half_extents[2];
+        let walked = self.start_m + self.speed_mps * t_s;
+        let swing = (std::f64::consts::TAU * walked / self.look.cycle_m + self.look.phase).sin();
+        let (across, forward) = (
+            [-heading.sin(), heading.cos()],
+            [heading.cos(), heading.sin()],
+        );
+        let yaw_rad = heading + std::f64::consts::FRAC_PI_2;
+        let part =
+            |side_m: f64, ahead_m: f64, z: [f64; 2], half: [f64; 2], texture: &Texture| Solid {
+                id: self.id,
+                kind: SolidKind::Person,
+                center: [
+                    p[0] + side_m * across[0] + ahead_m * forward[0],
+                    p[1] + side_m * across[1] + ahead_m * forward[1],
+                    height * (z[0] + z[1]) / 2.0,
+                ],
+                half_extents: [half[0], half[1], height * (z[1] - z[0]) / 2.0],
+                yaw_rad,
+                texture: texture.clone(),
+            };
+        let look = &self.look;
+        let (left_arm, right_arm) = if look.arms_forward {
+            (ARM_SWING_M, ARM_SWING_M)
+        } else {
+            (-ARM_SWING_M * swing, ARM_SWING_M * swing)
+        };
+        [
+            part(0.0, 0.0, [0.85, 1.0], [0.085, 0.10], &look.skin),
+            part(0.0, 0.0, [0.47, 0.85], [0.16, 0.12], &look.shirt),
+            part(0.205, left_arm, [0.50, 0.84], [0.045, 0.05], &look.shirt),
+            part(-0.205, right_arm, [0.50, 0.84], [0.045, 0.05], &look.shirt),
+            part(
+                0.10,
+                LEG_SWING_M * swing,
+                [0.0, 0.47],
+                [0.075, 0.08],
+                &look.trousers,
+            ),
+            part(
+                -0.10,
+                -LEG_SWING_M * swing,
+                [0.0, 0.47],
+                [0.075, 0.08],
+                &look.trousers,
+            ),
+        ]
     }
 
     /// Speed, m/s.
@@ -237,17 +339,73 @@ impl Walker {
     }
 }
 
-/// A person's clothes: noise of a colour of their own (the draw order is the datasets').
-fn clothes(rng: &mut impl Rng, seed: u32) -> Texture {
-    Texture::Noise {
-        base: [
-            rng.random_range(0.1..0.9),
-            rng.random_range(0.1..0.9),
-            rng.random_range(0.1..0.9),
-        ],
-        contrast: 0.7,
-        scale_m: 0.15,
-        seed,
+/// A person's clothes and gait. The shirt's colour is drawn from `rng` (the walk's stream,
+/// whose draw order is the datasets'); the rest from `look_rng`, a stream of its own, so that
+/// paths and speeds stay what they were before people had limbs.
+fn clothes(rng: &mut impl Rng, look_rng: &mut impl Rng, seed: u32) -> Look {
+    let base = [
+        rng.random_range(0.1..0.9),
+        rng.random_range(0.1..0.9),
+        rng.random_range(0.1..0.9),
+    ];
+    // A second colour that stands out from the first (a stripe, the ink of a print).
+    let other = base.map(|c| if c > 0.5 { c * 0.25 } else { 0.6 + c * 0.4 });
+    let shirt = match look_rng.random_range(0..4) {
+        0 => Texture::Noise {
+            base,
+            contrast: 0.7,
+            scale_m: 0.15,
+            seed,
+        },
+        1 => Texture::Stripes {
+            a: base,
+            b: other,
+            width_m: look_rng.random_range(0.015..0.06),
+            vertical: false,
+        },
+        2 => Texture::Stripes {
+            a: base,
+            b: other,
+            width_m: look_rng.random_range(0.015..0.05),
+            vertical: true,
+        },
+        _ => Texture::Lettering {
+            base,
+            ink: other,
+            glyph_m: look_rng.random_range(0.03..0.07),
+            band_top_m: look_rng.random_range(0.08..0.2),
+            seed,
+        },
+    };
+    const TROUSERS: [[f32; 3]; 4] = [
+        [0.08, 0.12, 0.28], // denim
+        [0.05, 0.05, 0.06], // black
+        [0.45, 0.40, 0.28], // khaki
+        [0.30, 0.30, 0.32], // grey
+    ];
+    const SKIN: [[f32; 3]; 4] = [
+        [0.80, 0.60, 0.50],
+        [0.65, 0.45, 0.33],
+        [0.45, 0.30, 0.20],
+        [0.30, 0.19, 0.12],
+    ];
+    Look {
+        shirt,
+        trousers: Texture::Noise {
+            base: TROUSERS[look_rng.random_range(0..TROUSERS.len())],
+            contrast: 0.3,
+            scale_m: 0.08,
+            seed: seed + 1,
+        },
+        skin: Texture::Noise {
+            base: SKIN[look_rng.random_range(0..SKIN.len())],
+            contrast: 0.15,
+            scale_m: 0.05,
+            seed: seed + 2,
+        },
+        cycle_m: look_rng.random_range(1.2..1.6),
+        phase: look_rng.random_range(0.0..std::f64::consts::TAU),
+        arms_forward: false,
     }
 }
 
@@ -258,14 +416,15 @@ pub fn people(venue: &Venue, static_scene: &[Solid], seed: u64, session: &str) -
         .map(|k| {
             let path = loop_path(venue, static_scene, &mut rng, 5, 0.6);
             let height = rng.random_range(1.55..1.9);
-            let texture = clothes(&mut rng, 5000 + k as u32);
+            let mut look_rng = stream(seed, &format!("look/{session}/{k}"));
+            let look = clothes(&mut rng, &mut look_rng, 5000 + k as u32);
             Walker::new(
                 FIRST_PERSON_ID + k as u32,
                 path,
                 rng.random_range(0.9..1.5),
                 rng.random_range(0.0..50.0),
                 [0.25, 0.16, height / 2.0],
-                texture,
+                look,
             )
         })
         .collect()
@@ -323,7 +482,7 @@ impl PhoneTrace {
             rng.random_range(0.8..1.1),
             0.0,
             [0.0; 3],
-            Texture::plain([0.0; 3]),
+            Look::plain(),
         );
         Self {
             walk,
@@ -339,11 +498,13 @@ impl PhoneTrace {
     pub fn holder(&self, id: u32, seed: u64, session: &str) -> Walker {
         let mut rng = stream(seed, &format!("holder/{session}"));
         let height = (self.height_m + rng.random_range(0.2..0.3)).min(1.95);
-        let texture = clothes(&mut rng, 7000 + id);
+        let mut look_rng = stream(seed, &format!("look/holder/{session}"));
+        let mut look = clothes(&mut rng, &mut look_rng, 7000 + id);
+        look.arms_forward = true; // holding the phone in front
         let mut holder = self.walk.clone();
         holder.id = id;
         holder.half_extents = [0.25, 0.16, height / 2.0];
-        holder.texture = texture;
+        holder.look = look;
         holder.behind_m = Self::HOLD_AHEAD_M;
         holder
     }
@@ -378,6 +539,53 @@ impl PhoneTrace {
 mod tests {
     use super::*;
     use crate::venue::ScenePreset;
+
+    #[test]
+    fn a_persons_parts_stay_in_their_box_and_the_limbs_swing_against_each_other() {
+        let venue = Venue::new(ScenePreset::Concourse, 4);
+        let scene = venue.static_scene(0.0);
+        let walkers = people(&venue, &scene, 4, "week1");
+        let mut shirts = std::collections::HashSet::new();
+        for w in &walkers {
+            shirts.insert(std::mem::discriminant(&w.look.shirt));
+            let (mut leg_apart, mut arm_apart): (f64, f64) = (0.0, 0.0);
+            for k in 0..40 {
+                let t = k as f64 * 0.05;
+                let body = w.solid_at(t);
+                let parts = w.parts_at(t);
+                let (s, c) = body.yaw_rad.sin_cos();
+                for part in &parts {
+                    assert_eq!(part.id, w.id);
+                    for corner in part.corners() {
+                        // Into the body's frame: every corner inside its box (1 mm slack).
+                        let (dx, dy) = (corner.x - body.center[0], corner.y - body.center[1]);
+                        let (lx, ly) = (c * dx + s * dy, -s * dx + c * dy);
+                        let lz = corner.z - body.center[2];
+                        for (l, h) in [lx, ly, lz].iter().zip(body.half_extents) {
+                            assert!(l.abs() <= h + 1e-3, "{l} beyond {h}");
+                        }
+                    }
+                }
+                // Along the walk, a leg ahead means the other behind, and the arm on its
+                // side behind.
+                let (_, heading) = w.position(t);
+                let ahead = |p: &Solid| {
+                    (p.center[0] - body.center[0]) * heading.cos()
+                        + (p.center[1] - body.center[1]) * heading.sin()
+                };
+                let (left_leg, right_leg, left_arm) =
+                    (ahead(&parts[4]), ahead(&parts[5]), ahead(&parts[2]));
+                assert!((left_leg + right_leg).abs() < 1e-9);
+                assert!(left_leg * left_arm <= 1e-12);
+                leg_apart = leg_apart.max((left_leg - right_leg).abs());
+                arm_apart = arm_apart.max(left_arm.abs());
+            }
+            // Two seconds of walking cover more than one gait cycle.
+            assert!(leg_apart > 1.5 * LEG_SWING_M, "{leg_apart}");
+            assert!(arm_apart > 0.75 * ARM_SWING_M, "{arm_apart}");
+        }
+        assert!(shirts.len() >= 2, "everyone dressed alike");
+    }
 
     #[test]
     fn people_walk_at_their_speed_through_free_floor() {
