@@ -559,7 +559,7 @@ pub fn evaluate_session_collecting(
         score.false_positives += tracks
             .iter()
             .zip(&matched)
-            .filter(|(t, m)| !**m && !small.iter().any(|b| on_dont_care(&t.1, b)))
+            .filter(|(t, m)| !**m && !on_dont_care(&t.1, small))
             .count() as u64;
         Ok(())
     })?;
@@ -575,13 +575,47 @@ pub fn evaluate_session_collecting(
     Ok(score)
 }
 
-/// Whether an unmatched track is on a person too small to score (fewer than [`MIN_PIXELS`]),
-/// and so neither found nor false: KITTI's don't-care rule, at least half of the track's box
-/// inside the person's. (Matching it at IoU ≥ 0.5, the rule before, counted a track on part
-/// of a small person as a false one: people drawn with limbs cover fewer pixels than one box
-/// did, and the atrium's far people then made 0.89 precision look like 0.38.)
-fn on_dont_care(track: &BoundingBox, small: &BoundingBox) -> bool {
-    track.intersection(small) >= 0.5 * track.w * track.h || track.iou(small) >= 0.5
+/// Whether an unmatched track lies on people too small to score (fewer than [`MIN_PIXELS`]),
+/// and so is neither found nor false: at least half of its box inside the union of their
+/// boxes, or IoU ≥ 0.5 with one of them. This is KITTI's don't-care rule, with the region
+/// the union of the small people's boxes as KITTI's annotators draw one region around a
+/// group of far objects. The rule before (IoU ≥ 0.5 with one small person) counted a box
+/// around two far people, or a far person's box with a few pixels of motion trail, as a
+/// false track; people drawn with limbs cover fewer pixels than one box did, so many more
+/// of them are too small to score, and precision then measured mostly that.
+fn on_dont_care(track: &BoundingBox, small: &[BoundingBox]) -> bool {
+    if small.iter().any(|b| track.iou(b) >= 0.5) {
+        return true;
+    }
+    let near: Vec<&BoundingBox> = small
+        .iter()
+        .filter(|b| track.intersection(b) > 0.0)
+        .collect();
+    if near.is_empty() {
+        return false;
+    }
+    // The union's share of the box, sampled at pixel centres (boxes are tens of pixels).
+    let (columns, rows) = (
+        track.w.ceil().max(1.0) as u32,
+        track.h.ceil().max(1.0) as u32,
+    );
+    let (mut inside, mut all) = (0u32, 0u32);
+    for row in 0..rows {
+        for column in 0..columns {
+            let (x, y) = (
+                track.x + (column as f32 + 0.5) * track.w / columns as f32,
+                track.y + (row as f32 + 0.5) * track.h / rows as f32,
+            );
+            all += 1;
+            if near
+                .iter()
+                .any(|b| x >= b.x && x < b.x + b.w && y >= b.y && y < b.y + b.h)
+            {
+                inside += 1;
+            }
+        }
+    }
+    2 * inside >= all
 }
 
 fn percentile(values: &[f64], q: f64) -> Option<f64> {
@@ -702,6 +736,23 @@ mod tests {
             w,
             h: 40.0,
         }
+    }
+
+    #[test]
+    fn a_track_on_far_people_is_not_false_and_one_on_the_floor_is() {
+        // Two far people 6 px wide, side by side, too small to score.
+        let far = [b(100.0, 6.0), b(107.0, 6.0)];
+        // A box around both: IoU with each below 0.5, 12 of its 14 columns on them.
+        let both = b(99.0, 14.0);
+        assert!(far.iter().all(|p| both.iou(p) < 0.5));
+        assert!(on_dont_care(&both, &far));
+        // One person's box with their motion trail: 6 of 10 columns on them.
+        assert!(on_dont_care(&b(100.0, 10.0), &far[..1]));
+        // Mostly beside them: 3 of 10 columns.
+        assert!(!on_dont_care(&b(103.0, 10.0), &far[..1]));
+        // On nobody at all.
+        assert!(!on_dont_care(&b(10.0, 10.0), &far));
+        assert!(!on_dont_care(&b(10.0, 10.0), &[]));
     }
 
     #[test]

@@ -3,15 +3,14 @@
 //!
 //! Where it stands, on people drawn with head, torso, swinging arms and legs (since stop 39;
 //! README, Tracker): in a venue with people spread over the floor (the concourse) the
-//! classical backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.84 here), at a precision of
-//! 0.44. At this test's event resolution a far person is 4–6 px wide, and a box that carries
-//! a few pixels of motion trail (events fire where the person was during the window, the truth
-//! is where they are at mid-exposure) fails IoU 0.5 against them; on the one-box people of
-//! before the same session gave 0.91 / 0.63. In a small office where four people stand close
-//! to the camera and occlude each other for seconds, blobs of touching people cannot be cut by
-//! event density alone: recall is 0.51 there at precision 0.65 (0.30 / 0.62 on one-box
-//! people: limbs that swing fire events where a box's flat front did not). Both levels are
-//! held so that a regression shows.
+//! classical backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.84 here) at a precision of
+//! 0.60; on the one-box people of before, the same session gave 0.91 / 0.84 (both under
+//! today's don't-care rule). At this test's event resolution a far person is 4–6 px wide,
+//! and a box that carries a few pixels of motion trail or a limb's swing misses IoU 0.5. In a
+//! small office where four people stand close to the camera and occlude each other for
+//! seconds, blobs of touching people cannot be cut by event density alone: recall is 0.51
+//! there at precision 0.65 (0.30 / 0.62 on one-box people: limbs that swing fire events where
+//! a box's flat front did not). Both levels are held so that a regression shows.
 //!
 //! Dynamic points (concourse, people 8–25 m from the box): median 0.27 m (0.23 on one-box
 //! people), p90 1.9 m — the tail is features of a far person merged into a near person's box
@@ -48,7 +47,7 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
 fn classical_tracker_finds_the_people_walking_through_a_concourse() {
     let report = score(ScenePreset::Concourse, "week1,month3", 1);
     assert!(report.recall >= 0.8, "recall {:.3}", report.recall);
-    assert!(report.precision >= 0.4, "precision {:.3}", report.precision);
+    assert!(report.precision >= 0.55, "precision {:.3}", report.precision);
     assert!(
         report.id_switches <= 3,
         "{} id switches",
