@@ -47,7 +47,11 @@ fn score(scene: ScenePreset, sessions: &str, seed: u64) -> PerceptionReport {
 fn classical_tracker_finds_the_people_walking_through_a_concourse() {
     let report = score(ScenePreset::Concourse, "week1,month3", 1);
     assert!(report.recall >= 0.8, "recall {:.3}", report.recall);
-    assert!(report.precision >= 0.55, "precision {:.3}", report.precision);
+    assert!(
+        report.precision >= 0.55,
+        "precision {:.3}",
+        report.precision
+    );
     assert!(
         report.id_switches <= 3,
         "{} id switches",
