@@ -30,13 +30,13 @@ tail -n +2 "$SESSION/queries.csv" | head -n "${QUERIES:-8}" | while IFS=, read -
   fi
   answer=$("$BIN/evsbox" query --url "$URL" --token "$TOKEN" --image "$SESSION/$name" --camera "$CAMERA" --timestamp "$ts" ${prior[@]+"${prior[@]}"} 2>/dev/null || true)
   python3 - "$name" "$tx" "$ty" "$tz" "$answer" "$RESULTS" <<'PY'
-import json, math, sys
+import json, math, sys, textwrap
 name, tx, ty, tz, text, results = sys.argv[1], *map(float, sys.argv[2:5]), sys.argv[5], sys.argv[6]
 error = None
 try:
     a = json.loads(text)
 except ValueError:
-    print(f"  {name}: no answer ({text[:80]!r})")
+    print(f"  {name}: no answer ({textwrap.shorten(text, width=80, placeholder=' …')!r})")
 else:
     if "pose" in a:
         x, y, z = a["pose"]["position"]
@@ -44,7 +44,9 @@ else:
         print(f"  {name}: at ({x:6.2f}, {y:6.2f}, {z:5.2f}) m ± {a['accuracy']['position_m']:.3f}, {a['inliers']['static']} static inliers, error {error:.3f} m")
     else:
         e = a.get("error", {})
-        print(f"  {name}: {e.get('code', '?')}: {e.get('message', text)[:100]}")
+        # Shortened at a word, never mid-word (the full reason is in the optimizer's log).
+        message = textwrap.shorten(e.get("message", text), width=160, placeholder=" …")
+        print(f"  {name}: {e.get('code', '?')}: {message}")
 with open(results, "a") as out:
     out.write(json.dumps({"query": name, "error_m": error}) + "\n")
 PY

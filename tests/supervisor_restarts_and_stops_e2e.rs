@@ -133,6 +133,19 @@ fn status_waits_for_the_daemons_run_only_starts() {
         Vec::<String>::new(),
         "left after the stop"
     );
+    // Looking at the stopped domain leaves nothing either (until stop 39, iceoryx2's node
+    // counter of the domain stayed in /dev/shm after every `evsbox status`).
+    let output = domain.command("evsbox").arg("status").output().unwrap();
+    assert!(
+        evsbox_e2e::text(&output).contains("DEAD"),
+        "{}",
+        evsbox_e2e::text(&output)
+    );
+    assert_eq!(
+        files_of(&domain),
+        Vec::<String>::new(),
+        "left by a status of the stopped domain"
+    );
 }
 
 /// Promise: a supervisor that dies without stopping its daemons (SIGKILL, the OOM killer)

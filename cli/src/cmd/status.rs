@@ -62,6 +62,7 @@ impl StatusArgs {
                     .collect();
             }
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            forget_this_reader(reader, ctx);
             return Ok(verdict(summary.healthy));
         }
         print_json_or(self.json, &statuses, || {
@@ -71,6 +72,16 @@ impl StatusArgs {
             }
             text
         })?;
+        forget_this_reader(reader, ctx);
         Ok(verdict(self.wait_alive.is_none() || all_alive(&statuses)))
     }
+}
+
+/// Ends the reader's iceoryx2 node and, when no node of the domain runs, removes what opening
+/// it created (iceoryx2's per-domain node counter and the reader's own files): looking at a
+/// stopped domain must not leave it in /dev/shm. A domain that runs keeps everything, and
+/// nothing is said either way.
+fn forget_this_reader(reader: StatusReader, ctx: &Context) {
+    drop(reader);
+    let _ = super::run::domain_leftovers(ctx);
 }
