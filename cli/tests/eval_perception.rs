@@ -3,8 +3,8 @@
 //!
 //! Where it stands, on people drawn with head, torso, swinging arms and legs (since stop 39;
 //! README, Tracker): in a venue with people spread over the floor (the concourse) the
-//! classical backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.86 here) at a precision of
-//! 0.63; on the one-box people of before, the same session gave 0.91 / 0.84 (both under
+//! classical backend finds ≥ 80 % of the people at IoU ≥ 0.5 (0.84 here) at a precision of
+//! 0.60; on the one-box people of before, the same session gave 0.91 / 0.84 (both under
 //! today's don't-care rule). At this test's event resolution a far person is 4–6 px wide,
 //! and a box that carries a few pixels of motion trail or a limb's swing misses IoU 0.5. In a
 //! small office where four people stand close to the camera and occlude each other for

@@ -146,16 +146,7 @@ impl ClassicalTracker {
             }
         }
         self.last_detections = detections.len();
-        // A blob of one person's size where it stands (1.1 × the height, 0.6 × the width of
-        // a person at its bottom row: a stride seen from the side).
-        let scale = self.scale.as_ref();
-        let one_person = |b: &BoundingBox| {
-            scale
-                .and_then(|s| s.height_px(b.x + b.w / 2.0, b.y + b.h))
-                .is_some_and(|p| b.h <= 1.1 * p && b.w <= 0.6 * p)
-        };
-        self.tracker
-            .update_knowing(header.window_end_us, &detections, &one_person);
+        self.tracker.update(header.window_end_us, &detections);
         let mut backend = 1;
         if let Some(learned) = &mut self.learned {
             // Without a readable RGB plane the frame is tracked classically, and said.

@@ -3,8 +3,6 @@
 //! tracks by the Hungarian method on IoU, then by distance for tracks whose small box jumped
 //! past any IoU, tracks born tentative and confirmed after a few hits, ended after a few
 //! misses, and brought back for 2 s by a detection with their colours. Ids are never reused.
-//! A blob over tracks that were apart is split among them (two people who meet), unless the
-//! tracks are one person's stacked parts in a blob of one person's size.
 //!
 //! Owns: track state and ids. Never: detection or IPC.
 
@@ -195,11 +193,7 @@ impl MultiTracker {
     /// Where people overlap in the image their events form one blob: a detection that holds the
     /// predicted centres of two or more confirmed tracks is replaced by those tracks' predicted
     /// boxes, clipped to it, so that each track keeps its own detection through the overlap.
-    fn split_merged(
-        &self,
-        detections: &[Detection],
-        one_person: &dyn Fn(&BoundingBox) -> bool,
-    ) -> Vec<Detection> {
+    fn split_merged(&self, detections: &[Detection]) -> Vec<Detection> {
         let mut out = Vec::with_capacity(detections.len());
         for d in detections {
             let b = d.bbox;
@@ -220,23 +214,7 @@ impl MultiTracker {
                 .iter()
                 .enumerate()
                 .all(|(i, a)| inside[i + 1..].iter().all(|b| a.iou(b) < 0.2));
-            // Tracks stacked one above the other in a blob no wider than the widest of them,
-            // where the blob has one person's size, are parts of one person (a torso's track
-            // and a legs' track): splitting the whole person among them would keep both
-            // parts alive. Without the size (no registration) the blob is split as before:
-            // two people one behind the other are stacked too.
-            let widest = inside.iter().map(|p| p.w).fold(0.0f32, f32::max);
-            let stacked = inside.iter().enumerate().all(|(i, a)| {
-                inside[i + 1..].iter().all(|c| {
-                    let overlap = (a.x + a.w).min(c.x + c.w) - a.x.max(c.x);
-                    overlap >= 0.5 * a.w.min(c.w)
-                })
-            });
-            if inside.len() < 2
-                || !apart
-                || b.w * b.h < 1.3 * largest
-                || (stacked && b.w <= 1.2 * widest && one_person(&b))
-            {
+            if inside.len() < 2 || !apart || b.w * b.h < 1.3 * largest {
                 out.push(*d);
                 continue;
             }
@@ -354,25 +332,13 @@ impl MultiTracker {
 
     /// Advances to the frame at `t_us` with its detections.
     pub fn update(&mut self, t_us: u64, detections: &[Detection]) {
-        self.update_knowing(t_us, detections, &|_| false);
-    }
-
-    /// [`MultiTracker::update`], told which boxes have one person's size where they stand
-    /// (the registration's scale): a blob of that size over the stacked tracks of a person's
-    /// parts goes whole to one of them instead of being split among them.
-    pub fn update_knowing(
-        &mut self,
-        t_us: u64,
-        detections: &[Detection],
-        one_person: &dyn Fn(&BoundingBox) -> bool,
-    ) {
         let dt = match self.last_t_us {
             Some(prev) if t_us > prev => (t_us - prev) as f64 * 1e-6,
             _ => 0.0,
         };
         self.last_t_us = Some(t_us);
         self.predict(dt);
-        let split = self.split_merged(detections, one_person);
+        let split = self.split_merged(detections);
         let detections = &split[..];
         // Hungarian assignment maximizing IoU (scaled to integers); rows ≤ columns.
         let (nt, nd) = (self.tracks.len(), detections.len());
@@ -538,47 +504,6 @@ mod tests {
     fn looking(mut d: Detection, colour: [u8; 3]) -> Detection {
         d.appearance = Appearance::of(std::iter::repeat_n(colour, 50));
         d
-    }
-
-    #[test]
-    fn a_blob_over_two_people_is_split_and_one_over_a_persons_parts_is_not() {
-        let boxed = |x: f32, y: f32, w: f32, h: f32| Detection {
-            bbox: BoundingBox { x, y, w, h },
-            ..det(0.0, 0.0)
-        };
-        // Two people side by side, then one blob over both for 8 frames: each keeps a track.
-        let mut mot = MultiTracker::new(TrackingConfig::default());
-        for k in 0..4u64 {
-            mot.update(
-                k * 33_333,
-                &[boxed(10.0, 20.0, 20.0, 40.0), boxed(40.0, 20.0, 20.0, 40.0)],
-            );
-        }
-        for k in 4..12u64 {
-            mot.update(k * 33_333, &[boxed(10.0, 20.0, 50.0, 40.0)]);
-        }
-        assert_eq!(
-            mot.confirmed().count(),
-            2,
-            "the two people were split apart"
-        );
-        // One person seen as a torso and as legs, then whole, where the registration says the
-        // blob has one person's size: it is not cut into the parts, one track takes it, and
-        // the other part's track ends. (Split as before where nothing gives the size.)
-        let mut mot = MultiTracker::new(TrackingConfig::default());
-        for k in 0..4u64 {
-            mot.update(
-                k * 33_333,
-                &[boxed(10.0, 20.0, 20.0, 20.0), boxed(11.0, 41.0, 18.0, 19.0)],
-            );
-        }
-        let one_person = |b: &BoundingBox| b.h <= 44.0 && b.w <= 26.0;
-        for k in 4..12u64 {
-            mot.update_knowing(k * 33_333, &[boxed(10.0, 20.0, 20.0, 40.0)], &one_person);
-        }
-        let left: Vec<BoundingBox> = mot.confirmed().map(|t| t.bbox()).collect();
-        assert_eq!(left.len(), 1, "{left:?}");
-        assert!(left[0].h > 35.0, "the whole person: {:?}", left[0]);
     }
 
     #[test]
