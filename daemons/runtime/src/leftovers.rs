@@ -70,12 +70,19 @@ pub fn is_domain_file(name: &str, domain: &str) -> bool {
     hashed || numbered || rest.starts_with("static_map_v")
 }
 
-/// The directories a domain's files live in: `/dev/shm`, iceoryx2's root path, and `extra`
-/// (the mapserver's `shared_dir`).
+/// The directories a domain's files live in: `/dev/shm`, iceoryx2's root path and its node
+/// and service directories, and `extra` (the mapserver's `shared_dir`). A node killed outright
+/// leaves its monitor files in the node directory; iceoryx2's dead-node clean-up removes them
+/// unless it times out on a loaded machine, and then only their names tell whose they are.
 fn directories(iox: &iceoryx2::config::Config, extra: &[&Path]) -> Vec<PathBuf> {
     let mut dirs = vec![PathBuf::from("/dev/shm")];
-    let root = iox.global.root_path().to_string();
-    dirs.push(PathBuf::from(root.trim_end_matches('/')));
+    for dir in [
+        iox.global.root_path().to_string(),
+        iox.global.node_dir().to_string(),
+        iox.global.service_dir().to_string(),
+    ] {
+        dirs.push(PathBuf::from(dir.trim_end_matches('/')));
+    }
     dirs.extend(extra.iter().map(|p| p.to_path_buf()));
     dirs.sort();
     dirs.dedup();
@@ -146,6 +153,29 @@ pub fn remove_domain_leftovers(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_node_and_service_directories_are_searched_too() {
+        let iox = iceoryx2::config::Config::default();
+        let dirs = directories(&iox, &[Path::new("/var/lib/evsbox/shm")]);
+        for wanted in [
+            "/dev/shm",
+            "/tmp/iceoryx2",
+            "/tmp/iceoryx2/nodes",
+            "/tmp/iceoryx2/services",
+        ] {
+            assert!(
+                dirs.contains(&PathBuf::from(wanted)),
+                "{wanted} not in {dirs:?}"
+            );
+        }
+        assert!(dirs.contains(&PathBuf::from("/var/lib/evsbox/shm")));
+        // A killed node's monitor file, as a loaded machine's clean-up left it.
+        assert!(is_domain_file(
+            "evsbox_t9951_recovery_4278320960923799538933216355258.node_monitor_context",
+            "t9951_recovery"
+        ));
+    }
 
     #[test]
     fn only_the_domains_own_files_are_recognised() {
