@@ -120,6 +120,20 @@ pub enum EvalError {
     },
 }
 
+/// Where `eval --view-normalization` takes the box's crops of its objects from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ViewNormalizationMode {
+    /// Not used: cvpo and joint match the dynamic layer's descriptors.
+    #[default]
+    Off,
+    /// The tracker's tracks and the depth stage's points, as the mapserver would hold them.
+    Tracked,
+    /// The ground truth's people (synthetic only): where each person is and how far — the
+    /// upper bound of the method with a perfect tracker and depth, to tell what the matching
+    /// can do from what the tracking and the depth let it do.
+    Truth,
+}
+
 /// How the stages are set up (the daemons' config sections).
 #[derive(Debug, Clone)]
 pub struct EvalSettings {
@@ -157,6 +171,11 @@ pub struct EvalSettings {
     /// Localization eval: measure the cross-view envelope (`eval_crossview`) and print it on
     /// stderr.
     pub crossview: bool,
+    /// Localization eval: cvpo and joint match the box's crop of each tracked object, warped
+    /// into the phone's view (`evsbox_optimizer::normalized`), instead of the dynamic layer's
+    /// descriptors. The crops are cut here from the session's RGB frames around the depth
+    /// stage's points of each track, as the mapserver would hold them.
+    pub view_normalization: ViewNormalizationMode,
     /// Localization eval: run every method on the frozen map and on a living one, refreshed
     /// after each session from that session's localized queries and box frames (issue #23).
     pub lifelong: bool,
@@ -184,6 +203,7 @@ impl Default for EvalSettings {
             motion: false,
             dynamic_matcher: evsbox_optimizer::DynamicMatcher::Window,
             crossview: false,
+            view_normalization: ViewNormalizationMode::Off,
             lifelong: false,
             observe: Default::default(),
             lifelong_max_points: 2_000_000,

@@ -16,7 +16,11 @@ use serde::Serialize;
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_optimizer::holder::TrackFloorHistory;
-use evsbox_optimizer::localize::{localize_features, LayerPoints, LocalizeSettings};
+use evsbox_optimizer::localize::{
+    localize_features, localize_features_with, DynamicSearch, LayerPoints, LocalizeSettings,
+    ViewNormalization,
+};
+use evsbox_optimizer::normalized::{crop_of_track, NormalizedSettings, ObjectCrop};
 use evsbox_optimizer::prior::{Prior, PriorSource};
 use evsbox_optimizer::{answer, MapView, Method, QueryBackends};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
@@ -32,7 +36,7 @@ use evsbox_vision::features::{rgb_to_gray, GrayImage};
 use evsbox_vision::holder::AssociationSettings;
 use evsbox_vision::stats::median;
 
-use crate::eval::{evaluate_session_collecting, EvalSettings};
+use crate::eval::{evaluate_session_collecting, EvalSettings, ViewNormalizationMode};
 use crate::localize::request_header;
 use crate::query::{read_motion_samples, CameraArg};
 
@@ -299,6 +303,19 @@ pub fn evaluate(
                 )?;
             }
         }
+        // --view-normalization: the box's crop of each tracked object at the frame nearest
+        // each query, cut once per query for every method.
+        let crops: Vec<Vec<ObjectCrop>> = match (calibration, settings.view_normalization) {
+            (Some(calibration), ViewNormalizationMode::Tracked) => queries
+                .iter()
+                .map(|q| box_crops_at(&dir, calibration, &frames, q.timestamp_us.unwrap_or(0)))
+                .collect::<anyhow::Result<_>>()?,
+            (Some(calibration), ViewNormalizationMode::Truth) => queries
+                .iter()
+                .map(|q| true_crops_at(&dir, calibration, q.timestamp_us.unwrap_or(0)))
+                .collect::<anyhow::Result<_>>()?,
+            _ => vec![Vec::new(); queries.len()],
+        };
         for &method in methods {
             if calibration.is_none() && matches!(method, Method::Direct | Method::Cvpo) {
                 rows.push(Row {
@@ -330,7 +347,7 @@ pub fn evaluate(
                 let (mut ape, mut aoe, mut localized, mut within) = (0.0, 0.0, 0usize, 0usize);
                 let (mut apes, mut over_claimed) = (Vec::new(), Vec::new());
                 let observing = map_name == Some("living") && Some(method) == observe_method;
-                for query in &queries {
+                for (query_index, query) in queries.iter().enumerate() {
                     let t = query.timestamp_us.unwrap_or(0);
                     dynamic_map.snapshot(
                         t,
@@ -352,9 +369,19 @@ pub fn evaluate(
                             sigma_orientation_deg: deg,
                         });
                     let features = chosen.extractor.extract(&image)?;
-                    let answer = localize_features(
+                    let normalization = (settings.view_normalization != ViewNormalizationMode::Off)
+                        .then(|| ViewNormalization {
+                            image,
+                            crops: &crops[query_index],
+                            extractor: &mut *chosen.extractor,
+                            settings: NormalizedSettings::default(),
+                        });
+                    let answer = localize_features_with(
                         &features,
-                        dynamic_glue.as_mut(),
+                        DynamicSearch {
+                            glue: dynamic_glue.as_mut(),
+                            normalization,
+                        },
                         &camera,
                         static_layer,
                         &dynamic_layer,
@@ -939,6 +966,109 @@ fn dynamic_affinity(
 }
 
 /// Removes a file when dropped.
+/// The box's crops of its tracked objects at the frame nearest `t_us`: the depth stage's
+/// features of that frame grouped by track, each track cut from the RGB frame around its
+/// points (`crop_of_track`), as the mapserver would hold them for a query at `t_us`.
+fn box_crops_at(
+    dir: &Path,
+    calibration: &evsbox_vision::calibration::CalibrationSet,
+    frames: &[(u64, Vec<DynamicFeature>)],
+    t_us: u64,
+) -> anyhow::Result<Vec<ObjectCrop>> {
+    let Some((t_frame, features)) = frames.iter().min_by_key(|(t, _)| t.abs_diff(t_us)) else {
+        return Ok(Vec::new());
+    };
+    let index = evsbox_dataset::frames::read_index(&dir.join("rgb").join("frames.csv"))?;
+    let Some(row) = index
+        .iter()
+        .filter_map(|r| Some((r, r.event_t_us? + u64::from(r.exposure_us) / 2)))
+        .min_by_key(|(_, t)| t.abs_diff(*t_frame))
+        .map(|(r, _)| r)
+    else {
+        return Ok(Vec::new());
+    };
+    let (w, h, rgb) = load_rgb(&dir.join("rgb").join(&row.file))?;
+    let gray = rgb_to_gray(&rgb);
+    let camera = evsbox_vision::calibration::scale_camera(&calibration.rgb, (w, h));
+    let mut tracks: Vec<u64> = features.iter().map(|f| f.track_id).collect();
+    tracks.sort_unstable();
+    tracks.dedup();
+    Ok(tracks
+        .into_iter()
+        .filter_map(|track| {
+            crop_of_track(
+                &gray,
+                (w, h),
+                &camera,
+                &calibration.world_from_rgb(),
+                track,
+                *t_frame,
+                features,
+                8,
+            )
+        })
+        .collect())
+}
+
+/// `--view-normalization truth`: the crops of the people the ground truth says the box sees
+/// at the frame nearest `t_us` (their RGB bounds grown by a tenth), each at its true centre
+/// with a 5 cm uncertainty.
+fn true_crops_at(
+    dir: &Path,
+    calibration: &evsbox_vision::calibration::CalibrationSet,
+    t_us: u64,
+) -> anyhow::Result<Vec<ObjectCrop>> {
+    let objects = dir.join("gt").join("objects.csv");
+    anyhow::ensure!(
+        objects.is_file(),
+        "{}: --view-normalization truth needs the ground truth of a synthetic session",
+        objects.display()
+    );
+    let rows = evsbox_dataset::objects::read_objects(&objects)?;
+    let Some(t_frame) = rows.iter().map(|r| r.t_us).min_by_key(|t| t.abs_diff(t_us)) else {
+        return Ok(Vec::new());
+    };
+    let index = evsbox_dataset::frames::read_index(&dir.join("rgb").join("frames.csv"))?;
+    let Some(frame) = rows.iter().find(|r| r.t_us == t_frame).map(|r| r.frame_id) else {
+        return Ok(Vec::new());
+    };
+    let Some(row) = index.iter().find(|r| r.frame_id == frame) else {
+        return Ok(Vec::new());
+    };
+    let (w, h, rgb) = load_rgb(&dir.join("rgb").join(&row.file))?;
+    let gray = rgb_to_gray(&rgb);
+    let camera = evsbox_vision::calibration::scale_camera(&calibration.rgb, (w, h));
+    let world_from_camera = calibration.world_from_rgb();
+    Ok(rows
+        .iter()
+        .filter(|r| r.t_us == t_frame && r.rgb.pixels >= 400)
+        .filter_map(|r| {
+            let [x0, y0, x1, y1] = r.rgb.bounds?;
+            let (gx, gy) = ((x1 - x0) / 10, (y1 - y0) / 10);
+            let rect = [
+                x0.saturating_sub(gx),
+                y0.saturating_sub(gy),
+                (x1 + gx).min(w - 1),
+                (y1 + gy).min(h - 1),
+            ];
+            let mut pixels = Vec::new();
+            for y in rect[1]..=rect[3] {
+                let at = (y * w) as usize;
+                pixels.extend_from_slice(&gray[at + rect[0] as usize..=at + rect[2] as usize]);
+            }
+            Some(ObjectCrop {
+                track_id: u64::from(r.object_id),
+                t_us: r.t_us,
+                camera: evsbox_optimizer::normalized::crop_camera(&camera, rect),
+                world_from_camera,
+                pixels,
+                centre: nalgebra::Point3::from(r.center),
+                covariance: nalgebra::Matrix3::identity() * 0.05 * 0.05,
+            })
+        })
+        .collect())
+}
+
 struct TempFile(PathBuf);
 
 impl Drop for TempFile {

@@ -7,6 +7,7 @@
 pub mod calibrate;
 pub mod dataset_import;
 pub mod eval;
+pub mod eval_appearance;
 pub mod eval_crossview;
 pub mod eval_localization;
 pub mod events;

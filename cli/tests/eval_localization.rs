@@ -6,7 +6,7 @@
 //! covariance-weighted) is at least as good. The phone matches few of the box's dynamic
 //! features yet, so `cvpo` falls back to the static estimate; the bounds hold today's level.
 
-use evsbox_cli::eval::EvalSettings;
+use evsbox_cli::eval::{EvalSettings, ViewNormalizationMode};
 use evsbox_cli::eval_localization::{
     errors, evaluate, parse_prior_sigmas, pooled_error_over_claimed,
 };
@@ -107,6 +107,27 @@ fn phone_queries_are_localized_and_scored() {
     assert!(joint.within_half_m <= joint.localized);
     for bad in ["0.3", "0,3", "a,b", "0.3,-1", "inf,3"] {
         assert!(parse_prior_sigmas(bad).is_err(), "{bad}");
+    }
+
+    // View normalization (issue #21): cvpo and joint match the box's crops of its tracked
+    // people warped into the phone's view, through the optimizer's own step. It leaves
+    // static alone, and where it finds no consensus of its own the answer is the one
+    // without it.
+    for mode in [ViewNormalizationMode::Tracked, ViewNormalizationMode::Truth] {
+        let normalized = EvalSettings {
+            view_normalization: mode,
+            ..EvalSettings::default()
+        };
+        let rows = evaluate(&out, None, &methods, &normalized, &Default::default()).unwrap();
+        eprintln!("{mode:?}\n{}", evsbox_cli::eval_localization::render(&rows));
+        let row = |m: &str| rows.iter().find(|r| r.method == m).unwrap();
+        assert_eq!(row("static").ape_m, s.ape_m, "{mode:?}");
+        let c = row("cvpo");
+        assert!(c.localized >= s.localized, "{mode:?} {c:?} vs {s:?}");
+        assert!(
+            c.within_half_m >= s.within_half_m,
+            "{mode:?} {c:?} vs {s:?}"
+        );
     }
 }
 

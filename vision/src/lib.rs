@@ -30,4 +30,5 @@ pub mod sift;
 pub mod stats;
 pub mod triangulation;
 pub mod undistort;
+pub mod view_warp;
 pub mod xfeat;

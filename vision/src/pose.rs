@@ -21,6 +21,19 @@ impl WorldFromCamera {
     }
 }
 
+/// A level camera (no roll, no pitch) at `position` in a z-up world, looking along world +y
+/// turned by `yaw` about z (positive towards −x): camera z forward, x to the right, y down.
+pub fn level_camera(position: nalgebra::Vector3<f64>, yaw: f64) -> Isometry3<f64> {
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+    let facing_y = UnitQuaternion::from_basis_unchecked(&[
+        Vector3::new(1.0, 0.0, 0.0),
+        Vector3::new(0.0, 0.0, -1.0),
+        Vector3::new(0.0, 1.0, 0.0),
+    ]);
+    let turn = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+    Isometry3::from_parts(Translation3::from(position), turn * facing_y)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

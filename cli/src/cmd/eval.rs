@@ -54,12 +54,27 @@ pub struct EvalArgs {
     /// installed in [features] models_dir); two tables on stderr.
     #[arg(long)]
     crossview: bool,
+    /// cvpo and joint match the box's crop of each object warped into the phone's view (view
+    /// normalization, issue #21) instead of the dynamic layer's descriptors: `tracked` (the
+    /// default) cuts them from the session's RGB frames around the tracker's and the depth
+    /// stage's points, as the mapserver would hold them (it does not hold crops yet);
+    /// `truth` around the ground truth's people (synthetic only: the upper bound with a
+    /// perfect tracker and depth).
+    #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "tracked")]
+    view_normalization: Option<ViewNormalizationArg>,
     /// Lifelong map: every method on the map as built (`frozen`) and on a living map that
     /// is refreshed after each session from its localized queries (those the optimizer's
     /// observation gate keeps) and three of the box's frames, observations within 30 days;
     /// each row carries `map` (JSON) and the table names it `method:frozen|living`.
     #[arg(long)]
     lifelong: bool,
+}
+
+/// `--view-normalization` values.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ViewNormalizationArg {
+    Tracked,
+    Truth,
 }
 
 #[derive(Subcommand)]
@@ -73,6 +88,22 @@ enum EvalCommand {
         /// Static map (.evsmap) for the depth's foot-line source.
         #[arg(long)]
         map: Option<PathBuf>,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Whether what the box sees can be found in the phone's images at all (synthetic
+    /// datasets: the ground truth judges): each person in the box's frame nearest a query,
+    /// matched into the phone's image by ORB, XFeat and LighterGlue, raw and warped into the
+    /// phone's view, with the share of right matches per ray angle and scale; and static
+    /// surfaces likewise.
+    Appearance {
+        /// Dataset directory with gt/objects.csv per session.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// A match is right within this many pixels of the geometry in the phone's image.
+        #[arg(long, default_value_t = 3.0)]
+        tolerance_px: f64,
         /// Machine-readable output.
         #[arg(long)]
         json: bool,
@@ -115,6 +146,13 @@ impl EvalArgs {
             motion: self.motion,
             dynamic_matcher: optimizer.dynamic_matcher,
             crossview: self.crossview,
+            view_normalization: match self.view_normalization {
+                None => evsbox_cli::eval::ViewNormalizationMode::Off,
+                Some(ViewNormalizationArg::Tracked) => {
+                    evsbox_cli::eval::ViewNormalizationMode::Tracked
+                }
+                Some(ViewNormalizationArg::Truth) => evsbox_cli::eval::ViewNormalizationMode::Truth,
+            },
             lifelong: self.lifelong,
             observe: optimizer.observe(),
             lifelong_max_points: mapserver.lifelong_max_points,
@@ -124,9 +162,33 @@ impl EvalArgs {
                 let report = evsbox_cli::eval::evaluate(&dataset, &settings(map))?;
                 print_json_or(json, &report, || evsbox_cli::eval::render(&report))?;
             }
+            Some(EvalCommand::Appearance {
+                dataset,
+                tolerance_px,
+                json,
+            }) => {
+                anyhow::ensure!(
+                    tolerance_px.is_finite() && tolerance_px > 0.0,
+                    "--tolerance-px must be a positive number of pixels, got {tolerance_px}"
+                );
+                let report = evsbox_cli::eval_appearance::evaluate(
+                    &dataset,
+                    &evsbox_cli::eval_appearance::AppearanceSettings {
+                        tolerance_px,
+                        models_dir: PathBuf::from(&features.models_dir),
+                        intra_threads: features.intra_threads,
+                        min_box_pixels: 400,
+                    },
+                )?;
+                print_json_or(json, &report, || {
+                    evsbox_cli::eval_appearance::render(&report)
+                })?;
+            }
             None => {
                 let Some(dataset) = &self.dataset else {
-                    anyhow::bail!("evsbox eval needs --dataset DIR (or a subcommand: perception)");
+                    anyhow::bail!(
+                        "evsbox eval needs --dataset DIR (or a subcommand: perception, appearance)"
+                    );
                 };
                 let methods: Vec<_> = self.methods.iter().map(|m| m.method()).collect();
                 let rows = evsbox_cli::eval_localization::evaluate(

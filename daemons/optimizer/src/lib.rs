@@ -11,6 +11,7 @@ pub mod guided;
 pub mod holder;
 pub mod layer;
 pub mod localize;
+pub mod normalized;
 pub mod observe;
 pub mod prior;
 pub mod retrieval;

@@ -33,6 +33,7 @@ use evsbox_vision::xfeat::CosineMatcher;
 
 use crate::guided::{glued_matches, guided_matches, GuidedSettings};
 pub use crate::layer::LayerPoints;
+use crate::normalized::{normalized_matches, NormalizedSettings, ObjectCrop};
 use crate::prior::{Prior, PriorSettings};
 use crate::retrieval::{strongest, subset, RetrievalSettings};
 use crate::Method;
@@ -351,6 +352,58 @@ pub fn localize_features(
     prior: Option<&Prior>,
     settings: &LocalizeSettings,
 ) -> Result<Localization, LocalizeError> {
+    localize_features_with(
+        features,
+        DynamicSearch {
+            glue: dynamic_glue,
+            normalization: None,
+        },
+        camera,
+        static_layer,
+        dynamic_layer,
+        method,
+        prior,
+        settings,
+    )
+}
+
+/// How cvpo and joint search the box's objects once P_s is known.
+pub struct DynamicSearch<'a> {
+    /// LighterGlue (XFeat maps): the guided search's matcher, and the normalized one's.
+    pub glue: Option<&'a mut LighterGlueMatcher>,
+    /// The box's crops of its objects, matched after view normalization instead of the
+    /// dynamic layer's descriptors (`normalized.rs`).
+    pub normalization: Option<ViewNormalization<'a>>,
+}
+
+/// What view normalization needs besides the query.
+pub struct ViewNormalization<'a> {
+    /// The query's image (gray, the camera's size): each object's region is described again.
+    pub image: GrayImage<'a>,
+    /// The box's crops of the objects at (about) the query's time.
+    pub crops: &'a [ObjectCrop],
+    /// Describes the warped crops (the query's own extractor: the same kind).
+    pub extractor: &'a mut dyn FeatureExtractor,
+    /// Knobs.
+    pub settings: NormalizedSettings,
+}
+
+/// [`localize_features`] with the dynamic search spelled out.
+#[allow(clippy::too_many_arguments)] // as localize
+pub fn localize_features_with<'a>(
+    features: &'a Features,
+    dynamic: DynamicSearch<'a>,
+    camera: &'a PinholeCamera,
+    static_layer: &LayerPoints,
+    dynamic_layer: &LayerPoints,
+    method: Method,
+    prior: Option<&Prior>,
+    settings: &LocalizeSettings,
+) -> Result<Localization, LocalizeError> {
+    let DynamicSearch {
+        glue: dynamic_glue,
+        normalization,
+    } = dynamic;
     let query = Query {
         camera,
         keypoints: features
@@ -362,6 +415,7 @@ pub fn localize_features(
         // Once per query: the retry near a prior searches the same retrieved points.
         static_candidates: candidate_points(features, static_layer, &settings.retrieval)?,
         dynamic_glue: std::cell::RefCell::new(dynamic_glue),
+        normalization: std::cell::RefCell::new(normalization),
     };
     let first = solve(&query, static_layer, dynamic_layer, method, None, settings);
     let Some(prior) = settings.prior.in_use(prior) else {
@@ -420,6 +474,7 @@ struct Query<'a> {
     static_candidates: Option<Vec<u32>>,
     /// The learned matcher of the dynamic layer, when configured (borrowed by each solve).
     dynamic_glue: std::cell::RefCell<Option<&'a mut LighterGlueMatcher>>,
+    normalization: std::cell::RefCell<Option<ViewNormalization<'a>>>,
 }
 
 /// The method's answer for `query`; with `near` the static layer is matched only near where
@@ -517,34 +572,89 @@ fn solve(
             let glue = glue
                 .as_mut()
                 .filter(|_| features.descriptors.kind == DescriptorKind::XFeat);
-            let dynamic_pairs = match (&s.solution, glue) {
-                (Some(p_s), Some(glue)) => glued_matches(
-                    camera,
-                    &p_s.world_from_camera,
-                    keypoints,
-                    &features.descriptors,
-                    dynamic_layer,
-                    &settings.guided,
-                    glue,
-                )?,
-                (Some(p_s), None) => guided_matches(
-                    camera,
-                    &p_s.world_from_camera,
-                    keypoints,
-                    &features.descriptors,
-                    dynamic_layer,
-                    &settings.guided,
-                ),
-                (None, _) => matches(features, dynamic_layer, &settings.retrieval)?,
+            let mut normalization = query.normalization.borrow_mut();
+            let mut normalized_layer = None;
+            let mut normalized_shared: Option<Vec<Matrix3<f64>>> = None;
+            let mut normalized_pixels: Option<Vec<Point2<f64>>> = None;
+            // The guess that places the box's crops in the query: P_s, or the phone's prior
+            // when the retry near it runs and the static map still gave no pose.
+            let guess = s
+                .solution
+                .as_ref()
+                .map(|p_s| p_s.world_from_camera)
+                .or(near.map(|prior| prior.world_from_camera));
+            let dynamic_pairs = match (guess, normalization.as_mut(), &s.solution) {
+                (Some(guess), Some(n), _) => {
+                    let found = normalized_matches(
+                        camera,
+                        &guess,
+                        &n.image,
+                        n.crops,
+                        &mut *n.extractor,
+                        glue.map(|g| &mut **g),
+                        &n.settings,
+                    )?;
+                    // Its own layer and pixels: the query keypoints were found inside each
+                    // object's region, not among the query's features.
+                    let kind = features.descriptors.kind;
+                    let mut layer = LayerPoints::empty(kind);
+                    let mut pairs = Vec::with_capacity(found.len());
+                    let blank = vec![0u8; kind.bytes()];
+                    for (i, m) in found.iter().enumerate() {
+                        pairs.push((i as u32, i as u32));
+                        layer.positions.push(m.point);
+                        layer.covariances.push(m.covariance);
+                        layer.descriptors.push(&blank);
+                    }
+                    normalized_pixels = Some(found.iter().map(|m| m.pixel).collect());
+                    normalized_layer = Some(layer);
+                    normalized_shared = Some(found.iter().map(|m| m.shared).collect());
+                    pairs
+                }
+                (_, _, Some(p_s)) => match glue {
+                    Some(glue) => glued_matches(
+                        camera,
+                        &p_s.world_from_camera,
+                        keypoints,
+                        &features.descriptors,
+                        dynamic_layer,
+                        &settings.guided,
+                        glue,
+                    )?,
+                    None => guided_matches(
+                        camera,
+                        &p_s.world_from_camera,
+                        keypoints,
+                        &features.descriptors,
+                        dynamic_layer,
+                        &settings.guided,
+                    ),
+                },
+                (_, _, None) => matches(features, dynamic_layer, &settings.retrieval)?,
             };
-            let d = fit(
+            let normalized = normalized_layer.is_some();
+            let dynamic_layer = normalized_layer.as_ref().unwrap_or(dynamic_layer);
+            let dynamic_keypoints = normalized_pixels.as_deref().unwrap_or(keypoints);
+            let mut d = fit(
                 camera,
-                keypoints,
+                dynamic_keypoints,
                 dynamic_layer,
                 &dynamic_pairs,
                 &settings.pnp,
                 "dynamic map",
             );
+            // A pose from the box's objects moves with the objects' own depth error, which
+            // every point of an object shares and no residual shows: it adds to the pose's
+            // position covariance whole (the mean over the inliers' objects).
+            if let (Some(shared), Some(p_d)) = (&normalized_shared, d.solution.as_mut()) {
+                let mut sum = Matrix3::zeros();
+                for &i in &p_d.inliers {
+                    sum += shared[dynamic_pairs[i].1 as usize];
+                }
+                let mean = sum / p_d.inliers.len().max(1) as f64;
+                let mut position = p_d.covariance.fixed_view_mut::<3, 3>(0, 0);
+                position += mean;
+            }
             let (fused, inliers_static, inliers_dynamic) = match (&s.solution, &d.solution) {
                 (None, None) => return Err(not_localized(format!("{}; {}", s.failure, d.failure))),
                 (Some(a), None) => (
@@ -597,7 +707,7 @@ fn solve(
             // agree with the fused pose within their image-space uncertainty (3 σ).
             // Matches guided by P_s agree with it by construction, so that test would let any
             // of them in: guided dynamic matches count only with a consensus (P_d) of their own.
-            let guided = s.solution.is_some();
+            let guided = s.solution.is_some() || normalized;
             let mut weighted = Vec::new();
             let camera_from_world = fused.world_from_camera.inverse();
             for (fitted, unverifiable) in [(&s, false), (&d, guided)] {

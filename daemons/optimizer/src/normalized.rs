@@ -1,0 +1,650 @@
+//! View-normalized matching of the box's objects (issue #21 item 2): the box's crop of a
+//! tracked object, warped into the phone's estimated view through an upright plane through the
+//! object, described there, and matched against the query's own features where the object
+//! projects. Each match pairs a query keypoint (the phone's measurement) with the 3D point
+//! where the box's ray of the matched crop pixel meets the object's plane (the box's).
+//!
+//! Why: the box sees a person at a quarter to a half of the phone's pixels per metre and from
+//! another direction, and descriptors do not survive either: on the raw crops 0–2 % of the
+//! matches are right. Warped into the phone's view first, 59–75 % are, within 40° of the
+//! box's view (`evsbox eval appearance`, README "Cross-view matching").
+//!
+//! Owns: the warp of each crop into the phone, the matching inside the object's region and the
+//! 3D points of the matches. Never: solving poses, and never the phone's image — it matches
+//! the query features already extracted, so a pixel of a correspondence is always measured.
+
+use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector3};
+
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{
+    DescriptorKind, DescriptorMatcher, Descriptors, FeatureError, FeatureExtractor, GrayImage,
+    HammingMatcher, Keypoint, Match, MatchError,
+};
+use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher, MAX_KEYPOINTS};
+use evsbox_vision::view_warp::{source_pixel, warp_through_plane, PlacedCamera, Plane};
+use evsbox_vision::xfeat::CosineMatcher;
+
+/// The box's view of one tracked object at one frame.
+#[derive(Debug, Clone)]
+pub struct ObjectCrop {
+    /// The track.
+    pub track_id: u64,
+    /// The frame's time on the box clock, µs.
+    pub t_us: u64,
+    /// The box RGB camera of the crop itself: the frame's camera with its principal point moved
+    /// by the crop's origin and the crop's size ([`crop_camera`]).
+    pub camera: PinholeCamera,
+    /// The box RGB camera's pose.
+    pub world_from_camera: Isometry3<f64>,
+    /// Gray pixels, `camera.width × camera.height`, row-major.
+    pub pixels: Vec<u8>,
+    /// Where the object stands: the median of its dynamic points, world frame.
+    pub centre: Point3<f64>,
+    /// The uncertainty of `centre` (the depth stage's, elongated along the box's ray), m².
+    pub covariance: Matrix3<f64>,
+}
+
+/// `camera` cut to the pixel rectangle `[x0, y0, x1, y1]` (inclusive).
+pub fn crop_camera(camera: &PinholeCamera, rect: [u32; 4]) -> PinholeCamera {
+    PinholeCamera {
+        width: rect[2] - rect[0] + 1,
+        height: rect[3] - rect[1] + 1,
+        cx: camera.cx - rect[0] as f64,
+        cy: camera.cy - rect[1] as f64,
+        ..*camera
+    }
+}
+
+/// Knobs of the normalized search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalizedSettings {
+    /// A match's query keypoint must lie within this of where the warp put the crop's
+    /// keypoint once the object's common offset is taken off, px (the body's relief off the
+    /// plane).
+    pub max_shift_px: f64,
+    /// The common offset itself may be at most this share of the image's larger side (the
+    /// guess's error and the object's depth error).
+    pub max_shift_fraction: f64,
+    /// An object with fewer matches gives none (its common offset cannot be told).
+    pub min_matches: usize,
+    /// Crops whose warped region is smaller than this on a side are skipped, px.
+    pub min_region_px: u32,
+    /// Half the depth of a person along the box's ray, m: the plane stands at the object's
+    /// middle, the surface the box sees is up to this in front of it (added to each point's
+    /// variance along the ray).
+    pub body_half_depth_m: f64,
+    /// LighterGlue's smallest match probability.
+    pub min_probability: f32,
+    /// Half the width of the region searched on the object's plane, m (a person's
+    /// shoulders, with the arms).
+    pub object_half_width_m: f64,
+    /// Half its height, m (a person stands about 1.75 m, the centre at half that).
+    pub object_half_height_m: f64,
+}
+
+impl Default for NormalizedSettings {
+    fn default() -> Self {
+        Self {
+            max_shift_px: 12.0,
+            max_shift_fraction: 0.15,
+            min_matches: 6,
+            min_region_px: 24,
+            body_half_depth_m: 0.15,
+            min_probability: 0.2,
+            object_half_width_m: 0.45,
+            object_half_height_m: 1.0,
+        }
+    }
+}
+
+/// One correspondence: a keypoint of the query image ↔ a 3D point with its covariance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalizedMatch {
+    /// The query keypoint, px of the query image.
+    pub pixel: Point2<f64>,
+    /// The box's 3D point, world frame.
+    pub point: Point3<f64>,
+    /// Its covariance, m².
+    pub covariance: Matrix3<f64>,
+    /// The track it lies on.
+    pub track_id: u64,
+    /// The object's own position uncertainty, which all its points share, m².
+    pub shared: Matrix3<f64>,
+}
+
+/// The upright plane through `crop`'s object that faces the box.
+pub fn object_plane(crop: &ObjectCrop) -> Plane {
+    let mut facing = crop.world_from_camera.translation.vector - crop.centre.coords;
+    facing.z = 0.0;
+    Plane {
+        point: crop.centre,
+        normal: facing.try_normalize(1e-9).unwrap_or_else(Vector3::x),
+    }
+}
+
+/// Matches every crop into the query image seen from `world_from_camera` (P_s, or the
+/// prior). The query side is described again inside each object's region: a whole image's
+/// strongest keypoints go to its walls and furniture, and the person gets few (on the office
+/// sessions, the right matches of `evsbox eval appearance` fell from 90 to 11 when the phone
+/// side was the whole image's 1024 XFeat keypoints). `glue` matches XFeat sets when given,
+/// mutual nearest neighbours otherwise.
+#[allow(clippy::too_many_arguments)] // one query's inputs; a struct would only rename them
+pub fn normalized_matches(
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    query: &GrayImage<'_>,
+    crops: &[ObjectCrop],
+    extractor: &mut dyn FeatureExtractor,
+    mut glue: Option<&mut LighterGlueMatcher>,
+    settings: &NormalizedSettings,
+) -> Result<Vec<NormalizedMatch>, FeatureError> {
+    let phone = PlacedCamera {
+        camera,
+        world_from_camera: *world_from_camera,
+    };
+    let mut out = Vec::new();
+    for crop in crops {
+        let plane = object_plane(crop);
+        let from = PlacedCamera {
+            camera: &crop.camera,
+            world_from_camera: crop.world_from_camera,
+        };
+        // Where the object lands in the phone: a person-sized upright rectangle on the plane
+        // around its centre (the crop holds floor, wall and neighbours too, and warped whole
+        // it can cover the phone's whole image). Points of it behind the phone are left out.
+        let across = plane.normal.cross(&Vector3::z()).normalize();
+        let (half_width, half_height) =
+            (settings.object_half_width_m, settings.object_half_height_m);
+        let corners: Vec<Point2<f64>> = (0..9)
+            .filter_map(|k| {
+                let (a, b) = ((k % 3) as f64 - 1.0, (k / 3) as f64 - 1.0);
+                let p = crop.centre + across * (a * half_width) + Vector3::z() * (b * half_height);
+                phone.pixel(&p)
+            })
+            .collect();
+        if corners.len() < 4 {
+            continue;
+        }
+        let margin = 16.0;
+        let clamp_x = |v: f64| v.clamp(0.0, camera.width as f64 - 1.0);
+        let clamp_y = |v: f64| v.clamp(0.0, camera.height as f64 - 1.0);
+        let x0 = clamp_x(corners.iter().map(|c| c.x).fold(f64::MAX, f64::min) - margin);
+        let x1 = clamp_x(corners.iter().map(|c| c.x).fold(f64::MIN, f64::max) + margin);
+        let y0 = clamp_y(corners.iter().map(|c| c.y).fold(f64::MAX, f64::min) - margin);
+        let y1 = clamp_y(corners.iter().map(|c| c.y).fold(f64::MIN, f64::max) + margin);
+        let min = settings.min_region_px as f64;
+        if x1 - x0 < min || y1 - y0 < min {
+            continue;
+        }
+        let region = [x0 as u32, y0 as u32, x1 as u32, y1 as u32];
+        let Some(view) = warp_through_plane(
+            &crop.pixels,
+            (crop.camera.width as usize, crop.camera.height as usize),
+            [0, 0, crop.camera.width - 1, crop.camera.height - 1],
+            &from,
+            &phone,
+            region,
+            &plane,
+        ) else {
+            continue;
+        };
+        if view.width < 32 || view.height < 32 {
+            continue;
+        }
+        let warped = extractor.extract(&GrayImage::new(view.width, view.height, &view.pixels)?)?;
+        // The crop's keypoints that saw no fill, with the crop pixel each came from.
+        let mut crop_side = Side::new(warped.descriptors.kind, (view.width, view.height));
+        for (i, k) in warped.keypoints.iter().enumerate() {
+            let (x, y) = (k.x as f64, k.y as f64);
+            if !view.inside(x, y, 3) || crop_side.keypoints.len() >= MAX_KEYPOINTS {
+                continue;
+            }
+            if let Some(source) = source_pixel(&view, x, y, &from, &phone, &plane) {
+                crop_side.push(*k, warped.descriptors.get(i), source);
+            }
+        }
+        // The query's own keypoints inside the region, described on the region (with a
+        // margin of real pixels: ORB finds nothing within 31 px of a border).
+        let grown = [
+            region[0].saturating_sub(32),
+            region[1].saturating_sub(32),
+            (region[2] + 32).min(camera.width - 1),
+            (region[3] + 32).min(camera.height - 1),
+        ];
+        let (gw, gh) = (
+            (grown[2] - grown[0] + 1) as usize,
+            (grown[3] - grown[1] + 1) as usize,
+        );
+        if query.width != camera.width as usize || query.height != camera.height as usize {
+            return Err(FeatureError::Backend(format!(
+                "query image {}×{} is not the camera's {}×{}",
+                query.width, query.height, camera.width, camera.height
+            )));
+        }
+        let mut pixels = Vec::with_capacity(gw * gh);
+        for y in grown[1] as usize..=grown[3] as usize {
+            let row = y * query.width;
+            pixels.extend_from_slice(
+                &query.pixels[row + grown[0] as usize..=row + grown[2] as usize],
+            );
+        }
+        let described = extractor.extract(&GrayImage::new(gw, gh, &pixels)?)?;
+        let mut query_side = Side::new(described.descriptors.kind, (view.width, view.height));
+        for (i, k) in described.keypoints.iter().enumerate() {
+            let (x, y) = (grown[0] as f64 + k.x as f64, grown[1] as f64 + k.y as f64);
+            if x < x0 || y < y0 || x > x1 || y > y1 || query_side.keypoints.len() >= MAX_KEYPOINTS {
+                continue;
+            }
+            let local = Keypoint {
+                x: (x - region[0] as f64) as f32,
+                y: (y - region[1] as f64) as f32,
+                ..*k
+            };
+            query_side.push(local, described.descriptors.get(i), Point2::new(x, y));
+        }
+        if crop_side.keypoints.is_empty() || query_side.keypoints.is_empty() {
+            continue;
+        }
+        let matches = match glue.as_deref_mut() {
+            Some(glue) if query_side.descriptors.kind == DescriptorKind::XFeat => glue
+                .assign(crop_side.glue(), query_side.glue())?
+                .mutual_matches(settings.min_probability),
+            _ => mutual(&crop_side.descriptors, &query_side.descriptors)
+                .map_err(|e| FeatureError::Backend(e.to_string()))?,
+        };
+        let camera_centre = Point3::from(crop.world_from_camera.translation.vector);
+        // The warp puts a right match where the query sees it, up to one offset for the whole
+        // object: the guess's error and the object's depth error move every point alike (the
+        // body's relief adds a few pixels). The median offset is that shift; a match far
+        // from it is a wrong one.
+        let shift_of = |m: &Match| {
+            let (c, q) = (m.query as usize, m.train as usize);
+            nalgebra::Vector2::new(
+                query_side.keypoints[q].x as f64 - crop_side.keypoints[c].x as f64,
+                query_side.keypoints[q].y as f64 - crop_side.keypoints[c].y as f64,
+            )
+        };
+        let median_of = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        let common = nalgebra::Vector2::new(
+            median_of(matches.iter().map(|m| shift_of(m).x).collect()),
+            median_of(matches.iter().map(|m| shift_of(m).y).collect()),
+        );
+        let largest_shift = settings.max_shift_fraction * camera.width.max(camera.height) as f64;
+        if matches.len() < settings.min_matches || common.norm() > largest_shift {
+            continue;
+        }
+        let agreeing: Vec<&Match> = matches
+            .iter()
+            .filter(|m| (shift_of(m) - common).norm() <= settings.max_shift_px)
+            .collect();
+        let kept = agreeing.len();
+        for m in agreeing {
+            let c = m.query as usize;
+            let q = m.train as usize;
+            let Some(point) = from.onto_plane(&crop_side.source[c], &plane) else {
+                continue;
+            };
+            // The body's depth off the plane along the ray, each point its own; and the
+            // object's own uncertainty, which every point of the object shares: counted once
+            // for the object, not once per point (n points with one shared error weigh as
+            // one).
+            let ray = (point - camera_centre).normalize();
+            let depth = settings.body_half_depth_m;
+            let covariance =
+                crop.covariance * kept as f64 + ray * ray.transpose() * (depth * depth);
+            out.push(NormalizedMatch {
+                pixel: query_side.source[q],
+                point,
+                covariance,
+                track_id: crop.track_id,
+                shared: crop.covariance,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// One side of a match inside a region.
+struct Side {
+    keypoints: Vec<Keypoint>,
+    descriptors: Descriptors,
+    /// For the crop side, the crop pixel; for the query side, the query pixel.
+    source: Vec<Point2<f64>>,
+    size: (usize, usize),
+}
+
+impl Side {
+    fn new(kind: DescriptorKind, size: (usize, usize)) -> Self {
+        Self {
+            keypoints: Vec::new(),
+            descriptors: Descriptors::empty(kind),
+            source: Vec::new(),
+            size,
+        }
+    }
+
+    fn push(&mut self, keypoint: Keypoint, descriptor: &[u8], source: Point2<f64>) {
+        self.keypoints.push(keypoint);
+        self.descriptors.push(descriptor);
+        self.source.push(source);
+    }
+
+    fn glue(&self) -> GlueSide<'_> {
+        GlueSide {
+            keypoints: &self.keypoints,
+            descriptors: &self.descriptors,
+            width: self.size.0 as u32,
+            height: self.size.1 as u32,
+        }
+    }
+}
+
+fn mutual(a: &Descriptors, b: &Descriptors) -> Result<Vec<Match>, MatchError> {
+    match a.kind {
+        DescriptorKind::Orb => HammingMatcher::default().match_sets(a, b),
+        kind => CosineMatcher::for_kind(kind).match_sets(a, b),
+    }
+}
+
+/// The box's crop of one track from its RGB frame (`gray`, `size` = (width, height), at
+/// `camera`'s resolution) and the track's dynamic features of that frame: the pixels around
+/// where its points project, grown by a fifth of their extent on each side (the features lie
+/// inside the tracker's box, a little inside the person's outline). None for fewer than
+/// `min_points` features, or an extent under 8 px.
+#[allow(clippy::too_many_arguments)] // one frame's inputs; a struct would only rename them
+pub fn crop_of_track(
+    gray: &[u8],
+    size: (u32, u32),
+    camera: &PinholeCamera,
+    world_from_camera: &Isometry3<f64>,
+    track_id: u64,
+    t_us: u64,
+    features: &[evsbox_schemas::depth_to_mapserver::DynamicFeature],
+    min_points: usize,
+) -> Option<ObjectCrop> {
+    let (width, height) = size;
+    if gray.len() != width as usize * height as usize || width == 0 || height == 0 {
+        return None;
+    }
+    let mine: Vec<_> = features.iter().filter(|f| f.track_id == track_id).collect();
+    if mine.len() < min_points {
+        return None;
+    }
+    let camera_from_world = world_from_camera.inverse();
+    let pixels: Vec<Point2<f64>> = mine
+        .iter()
+        .filter_map(|f| camera.project(&(camera_from_world * Point3::from(f.position))))
+        .collect();
+    if pixels.len() < min_points {
+        return None;
+    }
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for p in &pixels {
+        (x0, y0, x1, y1) = (x0.min(p.x), y0.min(p.y), x1.max(p.x), y1.max(p.y));
+    }
+    if x1 - x0 < 8.0 || y1 - y0 < 8.0 {
+        return None;
+    }
+    let (gx, gy) = ((x1 - x0) / 5.0, (y1 - y0) / 5.0);
+    let rect = [
+        (x0 - gx).max(0.0) as u32,
+        (y0 - gy).max(0.0) as u32,
+        ((x1 + gx) as u32).min(width - 1),
+        ((y1 + gy) as u32).min(height - 1),
+    ];
+    let mut crop = Vec::with_capacity(((rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)) as usize);
+    for y in rect[1]..=rect[3] {
+        let row = y as usize * width as usize;
+        crop.extend_from_slice(&gray[row + rect[0] as usize..=row + rect[2] as usize]);
+    }
+    let median = |axis: usize| {
+        let mut v: Vec<f64> = mine.iter().map(|f| f.position[axis]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut covariance = Matrix3::zeros();
+    for f in &mine {
+        let [xx, xy, xz, yy, yz, zz] = f.covariance.map(f64::from);
+        covariance += Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
+    }
+    covariance /= mine.len() as f64;
+    Some(ObjectCrop {
+        track_id,
+        t_us,
+        camera: crop_camera(camera, rect),
+        world_from_camera: *world_from_camera,
+        pixels: crop,
+        centre: Point3::new(median(0), median(1), median(2)),
+        covariance,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evsbox_vision::features::OrbExtractor;
+    use evsbox_vision::pose::level_camera;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    /// Blocks of random grey on the plane y = 4 within |x| < 0.4, 0 < z < 1.8 (a person's
+    /// front, 8 cm blocks); a flat grey elsewhere.
+    fn pattern(seed: u64) -> impl Fn(&Point3<f64>) -> u8 {
+        move |p: &Point3<f64>| {
+            if p.x.abs() > 0.4 || p.z < 0.0 || p.z > 1.8 {
+                return 90;
+            }
+            let (i, j) = ((p.x / 0.08).floor() as i64, (p.z / 0.08).floor() as i64);
+            let mut h = (i * 73_856_093) ^ (j * 19_349_663) ^ (seed as i64 * 83_492_791);
+            h = h.wrapping_mul(0x5851_F42D_4C95_7F2D);
+            ((h >> 40) & 0xff) as u8
+        }
+    }
+
+    fn render(
+        camera: &PinholeCamera,
+        pose: &Isometry3<f64>,
+        plane: &Plane,
+        look: &dyn Fn(&Point3<f64>) -> u8,
+    ) -> Vec<u8> {
+        let placed = PlacedCamera {
+            camera,
+            world_from_camera: *pose,
+        };
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let mut out = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                if let Some(p) = placed.onto_plane(&Point2::new(x as f64, y as f64), plane) {
+                    out[y * w + x] = look(&p);
+                }
+            }
+        }
+        out
+    }
+
+    struct Scene {
+        box_camera: PinholeCamera,
+        box_pose: Isometry3<f64>,
+        phone_camera: PinholeCamera,
+        phone_pose: Isometry3<f64>,
+        wall: Plane,
+    }
+
+    /// The box 6 m back and high, the phone 2.5 m from the person and 25° off the box's
+    /// direction: the phone sees the person at about twice the box's pixels per metre.
+    fn scene() -> Scene {
+        let box_camera = PinholeCamera::ideal(640, 480, 600.0, 600.0, 319.5, 239.5);
+        let phone_camera = PinholeCamera::ideal(640, 480, 520.0, 520.0, 319.5, 239.5);
+        let box_pose = level_camera(Vector3::new(0.3, -2.0, 1.2), 0.05);
+        let phone_pose = level_camera(Vector3::new(1.1, 1.6, 0.9), 0.43);
+        Scene {
+            box_camera,
+            box_pose,
+            phone_camera,
+            phone_pose,
+            wall: Plane {
+                point: Point3::new(0.0, 4.0, 0.9),
+                normal: Vector3::new(0.0, -1.0, 0.0),
+            },
+        }
+    }
+
+    fn crop_from(scene: &Scene, look: &dyn Fn(&Point3<f64>) -> u8) -> ObjectCrop {
+        let frame = render(&scene.box_camera, &scene.box_pose, &scene.wall, look);
+        // The person's outline in the box, from its corners.
+        let placed = PlacedCamera {
+            camera: &scene.box_camera,
+            world_from_camera: scene.box_pose,
+        };
+        let corners: Vec<Point2<f64>> = [(-0.4, 0.0), (0.4, 0.0), (-0.4, 1.8), (0.4, 1.8)]
+            .iter()
+            .filter_map(|&(x, z)| placed.pixel(&Point3::new(x, 4.0, z)))
+            .collect();
+        let x0 = corners.iter().map(|c| c.x).fold(f64::MAX, f64::min) as u32;
+        let x1 = corners.iter().map(|c| c.x).fold(f64::MIN, f64::max) as u32;
+        let y0 = corners.iter().map(|c| c.y).fold(f64::MAX, f64::min) as u32;
+        let y1 = corners.iter().map(|c| c.y).fold(f64::MIN, f64::max) as u32;
+        let rect = [x0, y0, x1, y1];
+        let mut pixels = Vec::new();
+        for y in y0..=y1 {
+            pixels.extend_from_slice(&frame[(y * 640 + x0) as usize..=(y * 640 + x1) as usize]);
+        }
+        ObjectCrop {
+            track_id: 7,
+            t_us: 0,
+            camera: crop_camera(&scene.box_camera, rect),
+            world_from_camera: scene.box_pose,
+            pixels,
+            // The depth stage's estimate: 0.2 m too far along the box's ray.
+            centre: Point3::new(0.0, 4.2, 0.9),
+            covariance: Matrix3::identity() * 0.01,
+        }
+    }
+
+    fn phone_image(scene: &Scene) -> Vec<u8> {
+        render(
+            &scene.phone_camera,
+            &scene.phone_pose,
+            &scene.wall,
+            &pattern(1),
+        )
+    }
+
+    #[test]
+    fn a_warped_crop_matches_where_the_phone_sees_the_person() {
+        let scene = scene();
+        let mut orb = OrbExtractor::new(2000).unwrap();
+        let image = phone_image(&scene);
+        let query = GrayImage::new(640, 480, &image).unwrap();
+        let crop = crop_from(&scene, &pattern(1));
+        // The guess is 5 cm and 1° off the true pose.
+        let guess = Isometry3::from_parts(
+            Translation3::new(0.05, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 1f64.to_radians()),
+        ) * scene.phone_pose;
+        let found = normalized_matches(
+            &scene.phone_camera,
+            &guess,
+            &query,
+            std::slice::from_ref(&crop),
+            &mut orb,
+            None,
+            &NormalizedSettings::default(),
+        )
+        .unwrap();
+        // Right: the box's point, where the box's ray meets the person, seen from the true
+        // pose within 3 px of the query keypoint.
+        let truth = PlacedCamera {
+            camera: &scene.phone_camera,
+            world_from_camera: scene.phone_pose,
+        };
+        let box_placed = PlacedCamera {
+            camera: &scene.box_camera,
+            world_from_camera: scene.box_pose,
+        };
+        let right = found
+            .iter()
+            .filter(|m| {
+                // The depth estimate put the plane 0.2 m too far: the true surface point is on
+                // the same box ray, at the wall.
+                let Some(box_pixel) = box_placed.pixel(&m.point) else {
+                    return false;
+                };
+                let on_wall = box_placed.onto_plane(&box_pixel, &scene.wall).unwrap();
+                truth
+                    .pixel(&on_wall)
+                    .is_some_and(|u| (u - m.pixel).norm() < 3.0)
+            })
+            .count();
+        assert!(found.len() >= 20, "{} matches", found.len());
+        assert!(
+            right as f64 >= 0.8 * found.len() as f64,
+            "{right} of {} right",
+            found.len()
+        );
+        // Each point carries the object's depth uncertainty once, not once per point.
+        let ray = (found[0].point - Point3::from(scene.box_pose.translation.vector)).normalize();
+        let along = (ray.transpose() * found[0].covariance * ray)[0];
+        assert!(along > 0.01 * found.len() as f64 * 0.9, "{along}");
+    }
+
+    #[test]
+    fn another_persons_look_finds_nothing() {
+        let scene = scene();
+        let mut orb = OrbExtractor::new(2000).unwrap();
+        let image = phone_image(&scene);
+        let query = GrayImage::new(640, 480, &image).unwrap();
+        // The crop shows a pattern the phone never sees there.
+        let crop = crop_from(&scene, &pattern(2));
+        let found = normalized_matches(
+            &scene.phone_camera,
+            &scene.phone_pose,
+            &query,
+            std::slice::from_ref(&crop),
+            &mut orb,
+            None,
+            &NormalizedSettings::default(),
+        )
+        .unwrap();
+        assert!(found.len() < 12, "{} matches", found.len());
+    }
+
+    #[test]
+    fn a_crop_is_cut_around_its_tracks_points() {
+        let camera = PinholeCamera::ideal(64, 48, 60.0, 60.0, 31.5, 23.5);
+        let pose = level_camera(Vector3::zeros(), 0.0);
+        let gray: Vec<u8> = (0..64 * 48).map(|i| (i % 251) as u8).collect();
+        let feature =
+            |track_id: u64, x: f64, z: f64| evsbox_schemas::depth_to_mapserver::DynamicFeature {
+                track_id,
+                position: [x, 4.0, z],
+                covariance: [0.01, 0.0, 0.0, 0.01, 0.0, 0.01],
+                ..Default::default()
+            };
+        let mut features: Vec<_> = (0..10)
+            .map(|k| feature(3, -0.5 + 0.1 * k as f64, -0.5 + 0.1 * k as f64))
+            .collect();
+        features.push(feature(4, 1.0, 1.0));
+        let crop = crop_of_track(&gray, (64, 48), &camera, &pose, 3, 5, &features, 8).unwrap();
+        assert_eq!(crop.track_id, 3);
+        assert_eq!(
+            crop.pixels.len(),
+            (crop.camera.width * crop.camera.height) as usize
+        );
+        // The crop's camera sees its points where the frame's camera does, shifted.
+        let p = Point3::new(0.0, 4.0, 0.0);
+        let in_frame = camera.project(&(pose.inverse() * p)).unwrap();
+        let in_crop = crop.camera.project(&(pose.inverse() * p)).unwrap();
+        let (dx, dy) = (in_frame.x - in_crop.x, in_frame.y - in_crop.y);
+        assert!(
+            dx > 0.0 && dy > 0.0 && (dx - dx.round()).abs() < 1e-9,
+            "{dx} {dy}"
+        );
+        assert!((crop.centre.x).abs() < 0.11 && (crop.centre.y - 4.0).abs() < 1e-9);
+        // Track 4 has one point: too few.
+        assert!(crop_of_track(&gray, (64, 48), &camera, &pose, 4, 5, &features, 8).is_none());
+    }
+}
