@@ -614,28 +614,39 @@ fn on_dont_care(track: &BoundingBox, small: &[BoundingBox]) -> bool {
     if near.is_empty() {
         return false;
     }
-    // The union's share of the box, sampled at pixel centres (boxes are tens of pixels).
-    let (columns, rows) = (
-        track.w.ceil().max(1.0) as u32,
-        track.h.ceil().max(1.0) as u32,
-    );
-    let (mut inside, mut all) = (0u32, 0u32);
-    for row in 0..rows {
-        for column in 0..columns {
-            let (x, y) = (
-                track.x + (column as f32 + 0.5) * track.w / columns as f32,
-                track.y + (row as f32 + 0.5) * track.h / rows as f32,
-            );
-            all += 1;
-            if near
+    // The union's share of the box, exactly: the small boxes clipped to the track's cut the
+    // plane into cells along their edges; a cell is inside or not as a whole.
+    let clipped: Vec<[f32; 4]> = near
+        .iter()
+        .map(|b| {
+            [
+                b.x.max(track.x),
+                b.y.max(track.y),
+                (b.x + b.w).min(track.x + track.w),
+                (b.y + b.h).min(track.y + track.h),
+            ]
+        })
+        .collect();
+    let edges = |lo: usize, hi: usize| {
+        let mut e: Vec<f32> = clipped.iter().flat_map(|c| [c[lo], c[hi]]).collect();
+        e.sort_by(f32::total_cmp);
+        e.dedup();
+        e
+    };
+    let (xs, ys) = (edges(0, 2), edges(1, 3));
+    let mut covered = 0.0f64;
+    for x in xs.windows(2) {
+        for y in ys.windows(2) {
+            let (cx, cy) = ((x[0] + x[1]) / 2.0, (y[0] + y[1]) / 2.0);
+            if clipped
                 .iter()
-                .any(|b| x >= b.x && x < b.x + b.w && y >= b.y && y < b.y + b.h)
+                .any(|c| cx >= c[0] && cx < c[2] && cy >= c[1] && cy < c[3])
             {
-                inside += 1;
+                covered += f64::from(x[1] - x[0]) * f64::from(y[1] - y[0]);
             }
         }
     }
-    2 * inside >= all
+    2.0 * covered >= f64::from(track.w) * f64::from(track.h)
 }
 
 fn percentile(values: &[f64], q: f64) -> Option<f64> {
@@ -773,6 +784,9 @@ mod tests {
         // On nobody at all.
         assert!(!on_dont_care(&b(10.0, 10.0), &far));
         assert!(!on_dont_care(&b(10.0, 10.0), &[]));
+        // Overlapping far people count once: 4.5 of 10 columns, not 8.
+        assert!(!on_dont_care(&b(0.0, 10.0), &[b(0.0, 4.0), b(0.5, 4.0)]));
+        assert!(on_dont_care(&b(0.0, 10.0), &[b(0.0, 4.0), b(1.0, 4.0)]));
     }
 
     #[test]

@@ -37,6 +37,24 @@ pub struct Context {
     pub domain: String,
 }
 
+impl Context {
+    /// Removes what the stopped domain left in /dev/shm and iceoryx2's directory (the static
+    /// map's shared copy included), unless a node of the domain still runs: `evsbox run`,
+    /// `stop` and `status` all leave a stopped domain clean.
+    pub fn domain_leftovers(
+        &self,
+    ) -> Result<evsbox_runtime::leftovers::Removed, evsbox_runtime::leftovers::LeftoverError> {
+        let shared_dir: Option<PathBuf> = self
+            .config
+            .value::<String>("mapserver.shared_dir")
+            .ok()
+            .filter(|d| !d.is_empty())
+            .map(Into::into);
+        let extra: Vec<&std::path::Path> = shared_dir.iter().map(PathBuf::as_path).collect();
+        evsbox_runtime::leftovers::remove_domain_leftovers(&self.config, &extra)
+    }
+}
+
 /// The exit code of a check: success when it passed.
 pub fn verdict(passed: bool) -> ExitCode {
     if passed {

@@ -54,25 +54,10 @@ impl RunArgs {
     }
 }
 
-/// Removes what the stopped domain left in /dev/shm and iceoryx2's directory (the static
-/// map's shared copy included), unless a node of the domain still runs.
-pub(super) fn domain_leftovers(
-    ctx: &Context,
-) -> Result<evsbox_runtime::leftovers::Removed, evsbox_runtime::leftovers::LeftoverError> {
-    let shared_dir: Option<PathBuf> = ctx
-        .config
-        .value::<String>("mapserver.shared_dir")
-        .ok()
-        .filter(|d| !d.is_empty())
-        .map(Into::into);
-    let extra: Vec<&Path> = shared_dir.iter().map(PathBuf::as_path).collect();
-    evsbox_runtime::leftovers::remove_domain_leftovers(&ctx.config, &extra)
-}
-
-/// [`domain_leftovers`], saying what was removed, or why not (unless `quiet_if_running`:
+/// [`Context::domain_leftovers`], saying what was removed, or why not (unless `quiet_if_running`:
 /// daemons that something else runs, systemd for one, are no news).
 fn remove_leftovers(ctx: &Context, quiet_if_running: bool) {
-    match domain_leftovers(ctx) {
+    match ctx.domain_leftovers() {
         Ok(removed) if removed.files.is_empty() && removed.dead_nodes == 0 => {}
         Ok(removed) => eprintln!(
             "evsbox: removed {} file(s) of domain {:?} from shared memory ({} dead node(s) cleaned)",

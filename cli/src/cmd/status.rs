@@ -83,5 +83,5 @@ impl StatusArgs {
 /// nothing is said either way.
 fn forget_this_reader(reader: StatusReader, ctx: &Context) {
     drop(reader);
-    let _ = super::run::domain_leftovers(ctx);
+    let _ = ctx.domain_leftovers();
 }
