@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
-use evsbox_optimizer::holder::TrackFloorHistory;
+use evsbox_optimizer::holder::{FloorAnchor, TrackFloorHistory};
 use evsbox_optimizer::localize::{
     localize_features, localize_features_with, DynamicSearch, LayerPoints, LocalizeSettings,
     ViewNormalization,
@@ -814,7 +814,8 @@ fn joint_with_box(
         let motion = read_motion_samples(&motion_path)
             .context("joint+box needs the query's motion (evsbox sim writes it)")?;
         evsbox_api::request::motion_to_wire(&motion, &mut header.motion);
-        let holder = history.associate(&header.motion, t, &association);
+        let anchor = FloorAnchor::of_request(&header.prior, &localize_settings.prior);
+        let holder = history.associate(&header.motion, t, &association, anchor.as_ref());
         inputs.dynamic_map.snapshot(
             t,
             layers::DYNAMIC | layers::SCENE_UPDATE,

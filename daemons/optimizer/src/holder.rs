@@ -123,18 +123,25 @@ impl TrackFloorHistory {
     }
 
     /// Which track holds the phone that moved as `motion` says, for a query at `t_us` (0:
-    /// the motion's last sample).
+    /// the motion's last sample). With an `anchor` (the phone's own prior), only the tracks
+    /// that stand where the prior allows at that time are compared.
     pub fn associate(
         &mut self,
         motion: &PhoneMotion,
         t_us: u64,
         settings: &AssociationSettings,
+        anchor: Option<&FloorAnchor>,
     ) -> HolderReply {
         let mut reply = HolderReply::default();
         let samples = motion.samples();
         if samples.is_empty() {
             return reply;
         }
+        let at = if t_us == 0 {
+            samples.last().map_or(0, |s| s.t_us)
+        } else {
+            t_us
+        };
         let phone: Vec<PhoneSample> = samples
             .iter()
             .map(|s| PhoneSample {
@@ -142,7 +149,7 @@ impl TrackFloorHistory {
                 floor: floor_of_odometry(s.position),
             })
             .collect();
-        let histories: Vec<TrackHistory> = self
+        let mut histories: Vec<TrackHistory> = self
             .tracks
             .iter_mut()
             .map(|(&id, path)| TrackHistory {
@@ -151,13 +158,34 @@ impl TrackFloorHistory {
                 samples: path.samples.make_contiguous(),
             })
             .collect();
+        // The fit leaves the translation free, so any walker whose path has the phone's shape
+        // fits, however far away (issue #22's hazard: one 6 m off was associated in a
+        // simulated session). The phone's prior says where it can be.
+        if let Some(anchor) = anchor {
+            let compared = histories.len();
+            let mut nearest = f64::INFINITY;
+            histories.retain(|h| {
+                let Some(floor) = position_at(h.samples, at, settings.max_gap_us)
+                    .or_else(|| h.samples.last().map(|s| s.floor))
+                else {
+                    return false;
+                };
+                let distance = (floor - Vector2::from(anchor.floor)).norm();
+                nearest = nearest.min(distance);
+                let sigma = (anchor.sigma_m.powi(2) + h.sigma_m.powi(2)).sqrt();
+                distance <= anchor.gate_sigma * sigma
+            });
+            if histories.is_empty() && compared > 0 {
+                reply.status = HolderStatus::Refused as u32;
+                reply.reason = FixedStr::new(&format!(
+                    "no tracked person within {:.0} σ of the phone's prior (nearest {nearest:.1} m)",
+                    anchor.gate_sigma
+                ));
+                return reply;
+            }
+        }
         match associate(&phone, &histories, settings) {
             Ok(fit) => {
-                let at = if t_us == 0 {
-                    phone.last().map_or(0, |p| p.t_us)
-                } else {
-                    t_us
-                };
                 let track = histories
                     .iter()
                     .find(|h| h.id == fit.track_id)
@@ -180,6 +208,42 @@ impl TrackFloorHistory {
             }
         }
         reply
+    }
+}
+
+/// Where the phone's own prior puts it on the floor: the association compares only the
+/// tracks within `gate_sigma` combined σ of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FloorAnchor {
+    /// Map x, y, m.
+    pub floor: [f64; 2],
+    /// The prior's 1-σ position, m.
+    pub sigma_m: f64,
+    /// How many combined σ (the prior's and the track's) a track may stand from it.
+    pub gate_sigma: f64,
+}
+
+impl FloorAnchor {
+    /// The anchor of a request's prior, under `[optimizer] prior_gate_sigma` and the σ a
+    /// prior without one gets; None without a prior, or with priors turned off.
+    pub fn of_request(
+        prior: &evsbox_schemas::gateway_to_optimizer::PosePrior,
+        settings: &crate::prior::PriorSettings,
+    ) -> Option<Self> {
+        if prior.valid != 1 || settings.gate_sigma <= 0.0 {
+            return None;
+        }
+        let [x, y, _] = prior.position;
+        let sigma_m = if prior.sigma_position_m > 0.0 {
+            prior.sigma_position_m
+        } else {
+            settings.default_sigma_position_m
+        };
+        (x.is_finite() && y.is_finite() && sigma_m.is_finite()).then_some(Self {
+            floor: [x, y],
+            sigma_m,
+            gate_sigma: settings.gate_sigma,
+        })
     }
 }
 
@@ -322,11 +386,11 @@ mod tests {
         }
         let settings = AssociationSettings::default();
         assert_eq!(
-            history.associate(&motion, 0, &settings).status,
+            history.associate(&motion, 0, &settings, None).status,
             HolderStatus::NotAsked as u32
         );
         motion.count = 95;
-        let reply = history.associate(&motion, 9_900_000, &settings);
+        let reply = history.associate(&motion, 9_900_000, &settings, None);
         assert_eq!(
             reply.status,
             HolderStatus::Associated as u32,
@@ -343,11 +407,62 @@ mod tests {
         );
         let (x, y) = walker(2, 9.9);
         assert!((reply.floor[0] - x).abs() < 0.05 && (reply.floor[1] - y).abs() < 0.05);
+        // The phone's own prior says where it can be: at walker 2, the same answer; at walker
+        // 0, six metres off, walker 2 is not compared and walker 0 does not fit; where nobody
+        // walks, refused with the reason.
+        let anchor = |(x, y): (f64, f64)| FloorAnchor {
+            floor: [x, y],
+            sigma_m: 0.3,
+            gate_sigma: 3.0,
+        };
+        let near = history.associate(&motion, 9_900_000, &settings, Some(&anchor((x, y))));
+        assert_eq!(
+            (near.status, near.track_id),
+            (HolderStatus::Associated as u32, 12)
+        );
+        let far = history.associate(&motion, 9_900_000, &settings, Some(&anchor(walker(0, 9.9))));
+        assert_eq!(
+            far.status,
+            HolderStatus::Refused as u32,
+            "{}",
+            far.reason.as_str()
+        );
+        let nobody = history.associate(&motion, 9_900_000, &settings, Some(&anchor((-50.0, 0.0))));
+        assert_eq!(nobody.status, HolderStatus::Refused as u32);
+        assert!(
+            nobody.reason.as_str().contains("prior"),
+            "{}",
+            nobody.reason.as_str()
+        );
+        let prior = |valid: u32, sigma: f64| evsbox_schemas::gateway_to_optimizer::PosePrior {
+            valid,
+            reserved: 0,
+            position: [1.0, 2.0, 1.4],
+            orientation: [1.0, 0.0, 0.0, 0.0],
+            sigma_position_m: sigma,
+            sigma_orientation_deg: 5.0,
+        };
+        let priors = crate::prior::PriorSettings {
+            gate_sigma: 3.0,
+            default_sigma_position_m: 0.5,
+            default_sigma_orientation_deg: 10.0,
+        };
+        let from_request = FloorAnchor::of_request(&prior(1, 0.0), &priors).unwrap();
+        assert_eq!(
+            (from_request.floor, from_request.sigma_m),
+            ([1.0, 2.0], 0.5)
+        );
+        assert!(FloorAnchor::of_request(&prior(0, 0.2), &priors).is_none());
+        let off = crate::prior::PriorSettings {
+            gate_sigma: 0.0,
+            ..priors
+        };
+        assert!(FloorAnchor::of_request(&prior(1, 0.2), &off).is_none());
         // Nobody walks like a phone that stands still: refused, with the reason.
         for s in motion.samples.iter_mut() {
             s.position = [0.0, 1.5, 0.0];
         }
-        let reply = history.associate(&motion, 0, &settings);
+        let reply = history.associate(&motion, 0, &settings, None);
         assert_eq!(reply.status, HolderStatus::Refused as u32);
         assert!(
             reply.reason.as_str().contains("motion"),

@@ -196,7 +196,17 @@ fn main() -> anyhow::Result<()> {
             let extractor = followed.unwrap_or(&mut *chosen.extractor);
             drain_floors(&mut floor_history, health);
             // Which tracked person holds the phone: the answer may use their track.
-            let holder = floor_history.associate(&header.motion, header.t_us, &holder_settings);
+            // Only the people where the phone's own prior allows it to be.
+            let anchor = evsbox_optimizer::holder::FloorAnchor::of_request(
+                &header.prior,
+                &settings.prior,
+            );
+            let holder = floor_history.associate(
+                &header.motion,
+                header.t_us,
+                &holder_settings,
+                anchor.as_ref(),
+            );
             match holder.status {
                 1 => health.add("holder_associated", 1),
                 2 => health.add("holder_refused", 1),
