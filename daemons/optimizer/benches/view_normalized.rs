@@ -1,0 +1,204 @@
+//! The view-normalized search per query (`normalized::normalized_matches`): XFeat on each
+//! object's crop warped into the phone and on the query's region where it lands, matched by
+//! LighterGlue, against the window search of 256 dynamic points (`guided::guided_matches`, the
+//! baseline the optimizer runs today) in the same run; 640×480 query, one and three people in
+//! view, each a 0.8 × 1.8 m textured front 4 m from the box and 2.5 m from the phone.
+//!
+//! Needs the installed models (`evsbox models install xfeat` and `lighterglue` with
+//! `--models-dir .evsbox/models`, which `make test` does); without them the bench says so and
+//! measures nothing.
+
+use std::path::Path;
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
+
+use evsbox_optimizer::guided::{guided_matches, GuidedSettings};
+use evsbox_optimizer::layer::LayerPoints;
+use evsbox_optimizer::normalized::{
+    crop_camera, normalized_matches, NormalizedSettings, ObjectCrop,
+};
+use evsbox_vision::backend::{choose_extractor, open_lighterglue, Preference};
+use evsbox_vision::camera::PinholeCamera;
+use evsbox_vision::features::{DescriptorKind, GrayImage};
+use evsbox_vision::pose::level_camera;
+use evsbox_vision::view_warp::{PlacedCamera, Plane};
+
+/// Grey blocks of 8 cm on the fronts of the people at x = `lanes`, y = 4 (0.8 m wide, 1.8 m
+/// tall), a plain grey elsewhere.
+fn look(lanes: &[f64]) -> impl Fn(&Point3<f64>) -> u8 + '_ {
+    move |p| {
+        let Some(lane) = lanes.iter().find(|x| (p.x - *x).abs() < 0.4) else {
+            return 90;
+        };
+        if p.z < 0.0 || p.z > 1.8 {
+            return 90;
+        }
+        let (i, j) = (
+            ((p.x - lane) / 0.08).floor() as i64,
+            (p.z / 0.08).floor() as i64,
+        );
+        let h = ((i * 73_856_093) ^ (j * 19_349_663)).wrapping_mul(0x5851_F42D_4C95_7F2D);
+        ((h >> 40) & 0xff) as u8
+    }
+}
+
+fn render(placed: &PlacedCamera<'_>, plane: &Plane, look: &dyn Fn(&Point3<f64>) -> u8) -> Vec<u8> {
+    let (w, h) = (placed.camera.width as usize, placed.camera.height as usize);
+    let mut out = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            if let Some(p) = placed.onto_plane(&Point2::new(x as f64, y as f64), plane) {
+                out[y * w + x] = look(&p);
+            }
+        }
+    }
+    out
+}
+
+fn view_normalized(c: &mut Criterion) {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.evsbox/models");
+    let (Ok(chosen), Ok(mut glue)) = (
+        choose_extractor(Preference::XFeat, &models, 1024, 2),
+        open_lighterglue(&models, 2),
+    ) else {
+        eprintln!(
+            "XFeat or LighterGlue is missing in {}: run `evsbox models install xfeat` and `… lighterglue` with `--models-dir .evsbox/models`; nothing measured",
+            models.display()
+        );
+        return;
+    };
+    let mut extractor = chosen.extractor;
+    let box_camera = PinholeCamera::ideal(640, 480, 600.0, 600.0, 319.5, 239.5);
+    let phone_camera = PinholeCamera::ideal(640, 480, 520.0, 520.0, 319.5, 239.5);
+    let box_pose = level_camera(Vector3::new(0.3, -2.0, 1.2), 0.05);
+    let phone_pose = level_camera(Vector3::new(1.1, 1.6, 0.9), 0.43);
+    let wall = Plane {
+        point: Point3::new(0.0, 4.0, 0.9),
+        normal: Vector3::new(0.0, -1.0, 0.0),
+    };
+    let lanes = [-1.0, 0.0, 1.0];
+    let box_placed = PlacedCamera {
+        camera: &box_camera,
+        world_from_camera: box_pose,
+    };
+    let phone_placed = PlacedCamera {
+        camera: &phone_camera,
+        world_from_camera: phone_pose,
+    };
+    let frame = render(&box_placed, &wall, &look(&lanes));
+    let phone = render(&phone_placed, &wall, &look(&lanes));
+    let crops: Vec<ObjectCrop> = lanes
+        .iter()
+        .enumerate()
+        .map(|(k, &x)| {
+            let corners: Vec<Point2<f64>> = [
+                (x - 0.45, 0.0),
+                (x + 0.45, 0.0),
+                (x - 0.45, 1.9),
+                (x + 0.45, 1.9),
+            ]
+            .iter()
+            .filter_map(|&(cx, cz)| box_placed.pixel(&Point3::new(cx, 4.0, cz)))
+            .collect();
+            let clamp = |v: f64, hi: u32| v.clamp(0.0, hi as f64 - 1.0) as u32;
+            let rect = [
+                clamp(corners.iter().map(|c| c.x).fold(f64::MAX, f64::min), 640),
+                clamp(corners.iter().map(|c| c.y).fold(f64::MAX, f64::min), 480),
+                clamp(corners.iter().map(|c| c.x).fold(f64::MIN, f64::max), 640),
+                clamp(corners.iter().map(|c| c.y).fold(f64::MIN, f64::max), 480),
+            ];
+            let mut pixels = Vec::new();
+            for y in rect[1]..=rect[3] {
+                let row = (y * 640) as usize;
+                pixels.extend_from_slice(&frame[row + rect[0] as usize..=row + rect[2] as usize]);
+            }
+            ObjectCrop {
+                track_id: k as u64,
+                t_us: 0,
+                camera: crop_camera(&box_camera, rect),
+                world_from_camera: box_pose,
+                pixels,
+                centre: Point3::new(x, 4.0, 0.9),
+                covariance: Matrix3::identity() * 0.01,
+            }
+        })
+        .collect();
+    let query = GrayImage::new(640, 480, &phone).expect("the phone's image");
+    // The baseline: 256 dynamic points in view, three query keypoints in each window.
+    let mut layer = LayerPoints::empty(DescriptorKind::XFeat);
+    let mut keypoints = Vec::new();
+    let mut descriptors = evsbox_vision::features::Descriptors::empty(DescriptorKind::XFeat);
+    let unit = |k: usize| -> Vec<u8> {
+        let v: Vec<f32> = (0..64)
+            .map(|i| (((k * 31 + i * 17) % 97) as f32 - 48.0) / 48.0)
+            .collect();
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+        v.iter().flat_map(|x| (x / n).to_le_bytes()).collect()
+    };
+    for k in 0..256 {
+        let u = Point2::new(20.0 + (k % 16) as f64 * 37.0, 20.0 + (k / 16) as f64 * 27.0);
+        let ray = phone_camera.ray(&u);
+        layer
+            .positions
+            .push(phone_pose * Point3::from(ray / ray.z * 4.0));
+        layer.covariances.push(Matrix3::identity() * 0.0025);
+        layer.descriptors.push(&unit(k));
+        for j in 0..3 {
+            keypoints.push(Point2::new(u.x + j as f64 * 3.0, u.y));
+            descriptors.push(&unit(k * 3 + j + 1000));
+        }
+    }
+    let settings = NormalizedSettings::default();
+    let guided = GuidedSettings::default();
+    let found = normalized_matches(
+        &phone_camera,
+        &phone_pose,
+        &query,
+        &crops,
+        &mut *extractor,
+        Some(&mut glue),
+        &settings,
+    )
+    .expect("the search runs");
+    eprintln!("view-normalized matches on three people: {}", found.len());
+    let mut group = c.benchmark_group("view_normalized_640x480");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(10));
+    group.bench_function("baseline_window_256_points", |b| {
+        b.iter(|| {
+            guided_matches(
+                &phone_camera,
+                &phone_pose,
+                &keypoints,
+                &descriptors,
+                &layer,
+                &guided,
+            )
+            .len()
+        })
+    });
+    for people in [1usize, 3] {
+        group.bench_function(format!("normalized_{people}_people"), |b| {
+            b.iter(|| {
+                normalized_matches(
+                    &phone_camera,
+                    &phone_pose,
+                    &query,
+                    &crops[..people],
+                    &mut *extractor,
+                    Some(&mut glue),
+                    &settings,
+                )
+                .expect("the search runs")
+                .len()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, view_normalized);
+criterion_main!(benches);
