@@ -184,6 +184,26 @@ pub fn source_pixel(
         .and_then(|world| from.pixel(&world))
 }
 
+/// A textured plane as `camera` sees it: each pixel's ray meets `plane` and `look` gives the
+/// grey there (0 where the ray misses it). The synthetic scene of the warp's own checks, the
+/// optimizer's tests and its bench.
+pub fn render_plane(
+    camera: &PlacedCamera<'_>,
+    plane: &Plane,
+    look: &dyn Fn(&Point3<f64>) -> u8,
+) -> Vec<u8> {
+    let (w, h) = (camera.camera.width as usize, camera.camera.height as usize);
+    let mut out = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            if let Some(p) = camera.onto_plane(&Point2::new(x as f64, y as f64), plane) {
+                out[y * w + x] = look(&p);
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -196,16 +216,7 @@ mod tests {
     }
 
     fn render(camera: &PlacedCamera<'_>, plane: &Plane) -> Vec<u8> {
-        let (w, h) = (camera.camera.width as usize, camera.camera.height as usize);
-        let mut out = vec![0u8; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                if let Some(p) = camera.onto_plane(&Point2::new(x as f64, y as f64), plane) {
-                    out[y * w + x] = wall_value(&p);
-                }
-            }
-        }
-        out
+        render_plane(camera, plane, &wall_value)
     }
 
     #[test]

@@ -23,7 +23,7 @@ use evsbox_vision::backend::{choose_extractor, open_lighterglue, Preference};
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{DescriptorKind, GrayImage};
 use evsbox_vision::pose::level_camera;
-use evsbox_vision::view_warp::{PlacedCamera, Plane};
+use evsbox_vision::view_warp::{render_plane, PlacedCamera, Plane};
 
 /// Grey blocks of 8 cm on the fronts of the people at x = `lanes`, y = 4 (0.8 m wide, 1.8 m
 /// tall), a plain grey elsewhere.
@@ -42,19 +42,6 @@ fn look(lanes: &[f64]) -> impl Fn(&Point3<f64>) -> u8 + '_ {
         let h = ((i * 73_856_093) ^ (j * 19_349_663)).wrapping_mul(0x5851_F42D_4C95_7F2D);
         ((h >> 40) & 0xff) as u8
     }
-}
-
-fn render(placed: &PlacedCamera<'_>, plane: &Plane, look: &dyn Fn(&Point3<f64>) -> u8) -> Vec<u8> {
-    let (w, h) = (placed.camera.width as usize, placed.camera.height as usize);
-    let mut out = vec![0u8; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            if let Some(p) = placed.onto_plane(&Point2::new(x as f64, y as f64), plane) {
-                out[y * w + x] = look(&p);
-            }
-        }
-    }
-    out
 }
 
 fn view_normalized(c: &mut Criterion) {
@@ -87,8 +74,8 @@ fn view_normalized(c: &mut Criterion) {
         camera: &phone_camera,
         world_from_camera: phone_pose,
     };
-    let frame = render(&box_placed, &wall, &look(&lanes));
-    let phone = render(&phone_placed, &wall, &look(&lanes));
+    let frame = render_plane(&box_placed, &wall, &look(&lanes));
+    let phone = render_plane(&phone_placed, &wall, &look(&lanes));
     let crops: Vec<ObjectCrop> = lanes
         .iter()
         .enumerate()

@@ -453,16 +453,7 @@ mod tests {
             camera,
             world_from_camera: *pose,
         };
-        let (w, h) = (camera.width as usize, camera.height as usize);
-        let mut out = vec![0u8; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                if let Some(p) = placed.onto_plane(&Point2::new(x as f64, y as f64), plane) {
-                    out[y * w + x] = look(&p);
-                }
-            }
-        }
-        out
+        evsbox_vision::view_warp::render_plane(&placed, plane, look)
     }
 
     struct Scene {
