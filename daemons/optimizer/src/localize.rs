@@ -1,7 +1,9 @@
 //! Localizing one query image against the global map at its time (paper §5.4): features of
 //! the query → descriptor matches against the static points (through covisibility retrieval
 //! in large maps, `retrieval.rs`) and against the dynamic points (guided by P_s for cvpo and
-//! joint, `guided.rs`) → P_s and P_d by PnP → the method's answer:
+//! joint, `guided.rs`; or, given the box's crops of its objects, the crops warped into the
+//! query's view and matched there, `normalized.rs`) → P_s and P_d by PnP → the method's
+//! answer:
 //! - `static`: P_s alone;
 //! - `direct` (DirectEVS-like): one PnP on the global point cloud, static and dynamic points
 //!   alike, no uncertainty model;
