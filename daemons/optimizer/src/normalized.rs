@@ -144,6 +144,15 @@ pub fn normalized_matches(
     };
     let mut out = Vec::new();
     for crop in crops {
+        let (cw, ch) = (crop.camera.width as usize, crop.camera.height as usize);
+        // A crop that is not what it says is skipped, never read out of bounds.
+        if cw == 0
+            || ch == 0
+            || crop.pixels.len() != cw * ch
+            || !crop.centre.coords.iter().all(|v| v.is_finite())
+        {
+            continue;
+        }
         let plane = object_plane(crop);
         let from = PlacedCamera {
             camera: &crop.camera,
@@ -580,6 +589,31 @@ mod tests {
         let ray = (found[0].point - Point3::from(scene.box_pose.translation.vector)).normalize();
         let along = (ray.transpose() * found[0].covariance * ray)[0];
         assert!(along > 0.01 * found.len() as f64 * 0.9, "{along}");
+    }
+
+    #[test]
+    fn a_malformed_crop_is_skipped() {
+        let scene = scene();
+        let mut orb = OrbExtractor::new(2000).unwrap();
+        let image = phone_image(&scene);
+        let query = GrayImage::new(640, 480, &image).unwrap();
+        let mut empty = crop_from(&scene, &pattern(1));
+        empty.camera.width = 0;
+        let mut short = crop_from(&scene, &pattern(1));
+        short.pixels.truncate(10);
+        let mut nowhere = crop_from(&scene, &pattern(1));
+        nowhere.centre.x = f64::NAN;
+        let found = normalized_matches(
+            &scene.phone_camera,
+            &scene.phone_pose,
+            &query,
+            &[empty, short, nowhere],
+            &mut orb,
+            None,
+            &NormalizedSettings::default(),
+        )
+        .unwrap();
+        assert!(found.is_empty());
     }
 
     #[test]
