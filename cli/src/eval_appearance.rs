@@ -139,13 +139,13 @@ pub struct AppearanceReport {
 
 /// A person's upright box at one instant (gt/objects.csv).
 #[derive(Debug, Clone, Copy)]
-struct Envelope {
+struct PersonBox {
     centre: Point3<f64>,
     half: Vector3<f64>,
     yaw: f64,
 }
 
-impl Envelope {
+impl PersonBox {
     fn of(row: &ObjectRow) -> Self {
         Self {
             centre: Point3::from(row.center),
@@ -234,7 +234,7 @@ fn ray_in_phone(
 fn right_on_person(
     box_camera: &PlacedCamera<'_>,
     phone: &PlacedCamera<'_>,
-    person: &Envelope,
+    person: &PersonBox,
     b: &Point2<f64>,
     p: &Point2<f64>,
     tolerance: f64,
@@ -497,14 +497,14 @@ fn bin_of(edges: &[f64; 6], value: f64) -> usize {
 /// One person in the box's frame nearest a query, and the phone as it stands relative to
 /// them at the frame's time.
 struct PersonView<'a> {
-    person: Envelope,
+    person: PersonBox,
     box_rect: PixelRect,
     phone: PlacedCamera<'a>,
     phone_rect: PixelRect,
 }
 
 /// The person's envelope at `t_us`, interpolated between the rows that bracket it.
-fn envelope_at(track: &[(u64, Envelope)], t_us: u64) -> Option<Envelope> {
+fn envelope_at(track: &[(u64, PersonBox)], t_us: u64) -> Option<PersonBox> {
     let after = track.iter().position(|(t, _)| *t >= t_us)?;
     if after == 0 {
         return (track[0].0 == t_us).then_some(track[0].1);
@@ -518,7 +518,7 @@ fn envelope_at(track: &[(u64, Envelope)], t_us: u64) -> Option<Envelope> {
     while dyaw < -std::f64::consts::PI {
         dyaw += std::f64::consts::TAU;
     }
-    Some(Envelope {
+    Some(PersonBox {
         centre: a.centre + (b.centre - a.centre) * f,
         half: a.half,
         yaw: a.yaw + dyaw * f,
@@ -576,13 +576,13 @@ pub fn evaluate(dataset: &Path, settings: &AppearanceSettings) -> anyhow::Result
         let rows = read_objects(&objects_path)?;
         let frames = evsbox_dataset::frames::read_index(&dir.join("rgb").join("frames.csv"))?;
         let mut by_frame: HashMap<u64, Vec<&ObjectRow>> = HashMap::new();
-        let mut tracks: HashMap<u32, Vec<(u64, Envelope)>> = HashMap::new();
+        let mut tracks: HashMap<u32, Vec<(u64, PersonBox)>> = HashMap::new();
         for row in &rows {
             by_frame.entry(row.frame_id).or_default().push(row);
             tracks
                 .entry(row.object_id)
                 .or_default()
-                .push((row.t_us, Envelope::of(row)));
+                .push((row.t_us, PersonBox::of(row)));
         }
         for track in tracks.values_mut() {
             track.sort_by_key(|(t, _)| *t);
@@ -624,7 +624,7 @@ pub fn evaluate(dataset: &Path, settings: &AppearanceSettings) -> anyhow::Result
                 if row.rgb.pixels < settings.min_box_pixels {
                     continue;
                 }
-                let at_frame = Envelope::of(row);
+                let at_frame = PersonBox::of(row);
                 // The phone relative to the person at the frame's time: the person's motion
                 // from the frame to the query undone on the phone.
                 let at_query = tracks
@@ -994,7 +994,7 @@ mod tests {
 
     #[test]
     fn a_ray_through_a_box_enters_and_leaves_it_and_one_beside_it_misses() {
-        let person = Envelope {
+        let person = PersonBox {
             centre: Point3::new(0.0, 5.0, 0.9),
             half: Vector3::new(0.25, 0.16, 0.9),
             yaw: 0.0,
@@ -1009,7 +1009,7 @@ mod tests {
             .ray_interval(&Point3::new(1.0, 0.0, 0.9), &Vector3::y())
             .is_none());
         // Turned a quarter: the long side now faces the ray.
-        let turned = Envelope {
+        let turned = PersonBox {
             yaw: std::f64::consts::FRAC_PI_2,
             ..person
         };
@@ -1019,7 +1019,7 @@ mod tests {
 
     #[test]
     fn interpolated_envelopes_and_polyline_distances() {
-        let at = |x: f64, yaw: f64| Envelope {
+        let at = |x: f64, yaw: f64| PersonBox {
             centre: Point3::new(x, 0.0, 0.9),
             half: Vector3::new(0.25, 0.16, 0.9),
             yaw,
