@@ -43,7 +43,7 @@ use evsbox_vision::features::{
 };
 use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher, MAX_KEYPOINTS};
 use evsbox_vision::view_warp::{
-    source_pixel, warp_through_plane, PixelRect, PlacedCamera, Plane, WarpedView,
+    cut, grow, source_pixel, warp_through_plane, PixelRect, PlacedCamera, Plane, WarpedView,
 };
 use evsbox_vision::xfeat::CosineMatcher;
 
@@ -318,25 +318,6 @@ impl RegionFeatures {
     }
 }
 
-fn crop(gray: &[u8], width: usize, rect: PixelRect) -> (Vec<u8>, usize, usize) {
-    let [x0, y0, x1, y1] = rect;
-    let (w, h) = ((x1 - x0 + 1) as usize, (y1 - y0 + 1) as usize);
-    let mut out = Vec::with_capacity(w * h);
-    for y in y0 as usize..=y1 as usize {
-        out.extend_from_slice(&gray[y * width + x0 as usize..=y * width + x1 as usize]);
-    }
-    (out, w, h)
-}
-
-fn grow(rect: PixelRect, margin: u32, width: u32, height: u32) -> PixelRect {
-    [
-        rect[0].saturating_sub(margin),
-        rect[1].saturating_sub(margin),
-        (rect[2] + margin).min(width - 1),
-        (rect[3] + margin).min(height - 1),
-    ]
-}
-
 fn inside(rect: PixelRect, p: &Point2<f64>) -> bool {
     p.x >= rect[0] as f64 && p.y >= rect[1] as f64 && p.x <= rect[2] as f64 && p.y <= rect[3] as f64
 }
@@ -349,7 +330,7 @@ fn region_features(
     rect: PixelRect,
     keep: PixelRect,
 ) -> anyhow::Result<RegionFeatures> {
-    let (pixels, w, h) = crop(gray, width, rect);
+    let (pixels, w, h) = cut(gray, width, rect);
     let features = extractor.extract(&GrayImage::new(w, h, &pixels)?)?;
     Ok(RegionFeatures::keep(features, (w as u32, h as u32), |k| {
         let full = Point2::new(rect[0] as f64 + k.x as f64, rect[1] as f64 + k.y as f64);

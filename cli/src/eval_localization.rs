@@ -1052,11 +1052,7 @@ fn true_crops_at(
                 (x1 + gx).min(w - 1),
                 (y1 + gy).min(h - 1),
             ];
-            let mut pixels = Vec::new();
-            for y in rect[1]..=rect[3] {
-                let at = (y * w) as usize;
-                pixels.extend_from_slice(&gray[at + rect[0] as usize..=at + rect[2] as usize]);
-            }
+            let (pixels, _, _) = evsbox_vision::view_warp::cut(&gray, w as usize, rect);
             Some(ObjectCrop {
                 track_id: u64::from(r.object_id),
                 t_us: r.t_us,

@@ -184,6 +184,28 @@ pub fn source_pixel(
         .and_then(|world| from.pixel(&world))
 }
 
+/// The pixels of `rect` (inclusive, inside the image) of a gray image `width` wide, row by
+/// row, with the rectangle's width and height.
+pub fn cut(gray: &[u8], width: usize, rect: PixelRect) -> (Vec<u8>, usize, usize) {
+    let [x0, y0, x1, y1] = rect.map(|v| v as usize);
+    let (w, h) = (x1 - x0 + 1, y1 - y0 + 1);
+    let mut out = Vec::with_capacity(w * h);
+    for y in y0..=y1 {
+        out.extend_from_slice(&gray[y * width + x0..=y * width + x1]);
+    }
+    (out, w, h)
+}
+
+/// `rect` grown by `margin` on every side, within an image of `width` × `height`.
+pub fn grow(rect: PixelRect, margin: u32, width: u32, height: u32) -> PixelRect {
+    [
+        rect[0].saturating_sub(margin),
+        rect[1].saturating_sub(margin),
+        (rect[2] + margin).min(width - 1),
+        (rect[3] + margin).min(height - 1),
+    ]
+}
+
 /// A textured plane as `camera` sees it: each pixel's ray meets `plane` and `look` gives the
 /// grey there (0 where the ray misses it). The synthetic scene of the warp's own checks, the
 /// optimizer's tests and its bench.

@@ -23,7 +23,7 @@ use evsbox_vision::backend::{choose_extractor, open_lighterglue, Preference};
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::features::{DescriptorKind, GrayImage};
 use evsbox_vision::pose::level_camera;
-use evsbox_vision::view_warp::{render_plane, PlacedCamera, Plane};
+use evsbox_vision::view_warp::{cut, render_plane, PlacedCamera, Plane};
 
 /// Grey blocks of 8 cm on the fronts of the people at x = `lanes`, y = 4 (0.8 m wide, 1.8 m
 /// tall), a plain grey elsewhere.
@@ -96,11 +96,7 @@ fn view_normalized(c: &mut Criterion) {
                 clamp(corners.iter().map(|c| c.x).fold(f64::MIN, f64::max), 640),
                 clamp(corners.iter().map(|c| c.y).fold(f64::MIN, f64::max), 480),
             ];
-            let mut pixels = Vec::new();
-            for y in rect[1]..=rect[3] {
-                let row = (y * 640) as usize;
-                pixels.extend_from_slice(&frame[row + rect[0] as usize..=row + rect[2] as usize]);
-            }
+            let (pixels, _, _) = cut(&frame, 640, rect);
             ObjectCrop {
                 track_id: k as u64,
                 t_us: 0,

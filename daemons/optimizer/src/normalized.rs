@@ -21,7 +21,7 @@ use evsbox_vision::features::{
     HammingMatcher, Keypoint, Match, MatchError,
 };
 use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher, MAX_KEYPOINTS};
-use evsbox_vision::view_warp::{source_pixel, warp_through_plane, PlacedCamera, Plane};
+use evsbox_vision::view_warp::{cut, grow, source_pixel, warp_through_plane, PlacedCamera, Plane};
 use evsbox_vision::xfeat::CosineMatcher;
 
 /// The box's view of one tracked object at one frame.
@@ -214,29 +214,14 @@ pub fn normalized_matches(
         }
         // The query's own keypoints inside the region, described on the region (with a
         // margin of real pixels: ORB finds nothing within 31 px of a border).
-        let grown = [
-            region[0].saturating_sub(32),
-            region[1].saturating_sub(32),
-            (region[2] + 32).min(camera.width - 1),
-            (region[3] + 32).min(camera.height - 1),
-        ];
-        let (gw, gh) = (
-            (grown[2] - grown[0] + 1) as usize,
-            (grown[3] - grown[1] + 1) as usize,
-        );
         if query.width != camera.width as usize || query.height != camera.height as usize {
             return Err(FeatureError::Backend(format!(
                 "query image {}×{} is not the camera's {}×{}",
                 query.width, query.height, camera.width, camera.height
             )));
         }
-        let mut pixels = Vec::with_capacity(gw * gh);
-        for y in grown[1] as usize..=grown[3] as usize {
-            let row = y * query.width;
-            pixels.extend_from_slice(
-                &query.pixels[row + grown[0] as usize..=row + grown[2] as usize],
-            );
-        }
+        let grown = grow(region, 32, camera.width, camera.height);
+        let (pixels, gw, gh) = cut(query.pixels, query.width, grown);
         let described = extractor.extract(&GrayImage::new(gw, gh, &pixels)?)?;
         let mut query_side = Side::new(described.descriptors.kind, (view.width, view.height));
         for (i, k) in described.keypoints.iter().enumerate() {
@@ -404,11 +389,7 @@ pub fn crop_of_track(
         ((x1 + gx) as u32).min(width - 1),
         ((y1 + gy) as u32).min(height - 1),
     ];
-    let mut crop = Vec::with_capacity(((rect[2] - rect[0] + 1) * (rect[3] - rect[1] + 1)) as usize);
-    for y in rect[1]..=rect[3] {
-        let row = y as usize * width as usize;
-        crop.extend_from_slice(&gray[row + rect[0] as usize..=row + rect[2] as usize]);
-    }
+    let (crop, _, _) = cut(gray, width as usize, rect);
     let median = |axis: usize| {
         let mut v: Vec<f64> = mine.iter().map(|f| f.position[axis]).collect();
         v.sort_by(f64::total_cmp);
@@ -508,10 +489,7 @@ mod tests {
         let y0 = corners.iter().map(|c| c.y).fold(f64::MAX, f64::min) as u32;
         let y1 = corners.iter().map(|c| c.y).fold(f64::MIN, f64::max) as u32;
         let rect = [x0, y0, x1, y1];
-        let mut pixels = Vec::new();
-        for y in y0..=y1 {
-            pixels.extend_from_slice(&frame[(y * 640 + x0) as usize..=(y * 640 + x1) as usize]);
-        }
+        let (pixels, _, _) = cut(&frame, 640, rect);
         ObjectCrop {
             track_id: 7,
             t_us: 0,
