@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use serde::Serialize;
 
+use evsbox_dataset::frames::{read_index, FrameRow};
 use evsbox_dataset::layout::{read_manifest, read_poses, ColmapCamera};
 use evsbox_mapserver::dynamic_map::{DynamicMap, DynamicMapConfig};
 use evsbox_optimizer::holder::{FloorAnchor, TrackFloorHistory};
@@ -305,15 +306,35 @@ pub fn evaluate(
         }
         // --view-normalization: the box's crop of each tracked object at the frame nearest
         // each query, cut once per query for every method.
+        // The session's frame index (and ground truth) are read once, not once per query.
         let crops: Vec<Vec<ObjectCrop>> = match (calibration, settings.view_normalization) {
-            (Some(calibration), ViewNormalizationMode::Tracked) => queries
-                .iter()
-                .map(|q| box_crops_at(&dir, calibration, &frames, q.timestamp_us.unwrap_or(0)))
-                .collect::<anyhow::Result<_>>()?,
-            (Some(calibration), ViewNormalizationMode::Truth) => queries
-                .iter()
-                .map(|q| true_crops_at(&dir, calibration, q.timestamp_us.unwrap_or(0)))
-                .collect::<anyhow::Result<_>>()?,
+            (Some(calibration), ViewNormalizationMode::Tracked) => {
+                let index = read_index(&dir.join("rgb").join("frames.csv"))?;
+                queries
+                    .iter()
+                    .map(|q| {
+                        let t = q.timestamp_us.unwrap_or(0);
+                        box_crops_at(&dir, calibration, &index, &frames, t)
+                    })
+                    .collect::<anyhow::Result<_>>()?
+            }
+            (Some(calibration), ViewNormalizationMode::Truth) => {
+                let objects = dir.join("gt").join("objects.csv");
+                anyhow::ensure!(
+                    objects.is_file(),
+                    "{}: --view-normalization truth needs the ground truth of a synthetic session",
+                    objects.display()
+                );
+                let truth = evsbox_dataset::objects::read_objects(&objects)?;
+                let index = read_index(&dir.join("rgb").join("frames.csv"))?;
+                queries
+                    .iter()
+                    .map(|q| {
+                        let t = q.timestamp_us.unwrap_or(0);
+                        true_crops_at(&dir, calibration, &index, &truth, t)
+                    })
+                    .collect::<anyhow::Result<_>>()?
+            }
             _ => vec![Vec::new(); queries.len()],
         };
         for &method in methods {
@@ -973,13 +994,13 @@ fn dynamic_affinity(
 fn box_crops_at(
     dir: &Path,
     calibration: &evsbox_vision::calibration::CalibrationSet,
+    index: &[FrameRow],
     frames: &[(u64, Vec<DynamicFeature>)],
     t_us: u64,
 ) -> anyhow::Result<Vec<ObjectCrop>> {
     let Some((t_frame, features)) = frames.iter().min_by_key(|(t, _)| t.abs_diff(t_us)) else {
         return Ok(Vec::new());
     };
-    let index = evsbox_dataset::frames::read_index(&dir.join("rgb").join("frames.csv"))?;
     let Some(row) = index
         .iter()
         .filter_map(|r| Some((r, r.event_t_us? + u64::from(r.exposure_us) / 2)))
@@ -1017,19 +1038,13 @@ fn box_crops_at(
 fn true_crops_at(
     dir: &Path,
     calibration: &evsbox_vision::calibration::CalibrationSet,
+    index: &[FrameRow],
+    rows: &[evsbox_dataset::objects::ObjectRow],
     t_us: u64,
 ) -> anyhow::Result<Vec<ObjectCrop>> {
-    let objects = dir.join("gt").join("objects.csv");
-    anyhow::ensure!(
-        objects.is_file(),
-        "{}: --view-normalization truth needs the ground truth of a synthetic session",
-        objects.display()
-    );
-    let rows = evsbox_dataset::objects::read_objects(&objects)?;
     let Some(t_frame) = rows.iter().map(|r| r.t_us).min_by_key(|t| t.abs_diff(t_us)) else {
         return Ok(Vec::new());
     };
-    let index = evsbox_dataset::frames::read_index(&dir.join("rgb").join("frames.csv"))?;
     let Some(frame) = rows.iter().find(|r| r.t_us == t_frame).map(|r| r.frame_id) else {
         return Ok(Vec::new());
     };
