@@ -2,7 +2,9 @@
 //! (capture → preprocess → tracker → depth → mapserver over iceoryx2), gives DynamicFeatures
 //! that lie on the people: most features are within 0.5 m of where the RGB ray through them
 //! meets a person's true 3D box, each carries a covariance elongated along the box camera's
-//! viewing ray, and the mapserver takes them into its dynamic layer.
+//! viewing ray, and the mapserver takes them into its dynamic layer. With view normalization
+//! on, depth also sends each placed person's crop: within its size bound, decodable by the
+//! optimizer's own code, and its camera sees the true person inside it.
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
@@ -60,7 +62,7 @@ fn dynamic_features_lie_on_the_walking_people() {
     let config = domain.config_file(
         "dynamic.toml",
         &format!(
-            "[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nwidth = 320\nheight = 180\nrgb_source = \"folder\"\nrgb_folder = \"{}\"\n[depth]\ncalibration_dir = \"{}\"\n[features]\nbackend = \"orb\"\n",
+            "[capture]\nevent_source = \"raw-replay\"\nreplay_file = \"{}\"\nwidth = 320\nheight = 180\nrgb_source = \"folder\"\nrgb_folder = \"{}\"\n[depth]\ncalibration_dir = \"{}\"\n[features]\nbackend = \"orb\"\n[optimizer]\nview_normalization = true\n",
             session.join("events.raw").display(),
             session.join("rgb").display(),
             dataset.join("calibration").display(),
@@ -71,6 +73,7 @@ fn dynamic_features_lie_on_the_walking_people() {
     let node = create_node(&EvsboxConfig::defaults().unwrap(), "e2e-dynamic-reader").unwrap();
     let features: Inbox<DynamicFeature, DynamicFeaturesHeader> =
         Inbox::open(&node, &DYNAMIC_FEATURES).unwrap();
+    let crops_in: Inbox<u8, ObjectCropsHeader> = Inbox::open(&node, &OBJECT_CROPS).unwrap();
     for daemon in ["mapserver", "depth", "tracker", "preprocess"] {
         domain.spawn_daemon(daemon, &["--config", config_arg]);
     }
@@ -88,9 +91,44 @@ fn dynamic_features_lie_on_the_walking_people() {
     let mut off_people = 0usize;
     let mut elongated = 0usize;
     let mut frames = std::collections::BTreeSet::new();
+    // (crops, those whose camera sees the nearest true person's centre inside the crop)
+    let (mut crops, mut crops_on_people) = (0usize, 0usize);
     let deadline = Instant::now() + PATIENCE;
     while frames.len() < 40 && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(5));
+        crops_in
+            .drain(
+                |header, payload| {
+                    let (got, errors) = evsbox_optimizer::crops::decode(header, payload);
+                    assert!(errors.is_empty(), "{errors:?}");
+                    assert_eq!(got.len(), header.count as usize);
+                    let people = truth
+                        .get(&header.frame_id)
+                        .map(Vec::as_slice)
+                        .unwrap_or(&[]);
+                    for crop in got {
+                        crops += 1;
+                        let (w, h) = (crop.camera.width, crop.camera.height);
+                        assert!(w as usize * h as usize <= MAX_CROP_PIXELS, "{w} × {h}");
+                        let Some(person) = people.iter().min_by(|a, b| {
+                            let d = |s: &&Solid| (Point3::from(s.center) - crop.centre).norm();
+                            d(a).total_cmp(&d(b))
+                        }) else {
+                            continue;
+                        };
+                        let seen = crop.camera.project(
+                            &(crop.world_from_camera.inverse() * Point3::from(person.center)),
+                        );
+                        if seen.is_some_and(|p| {
+                            p.x >= 0.0 && p.y >= 0.0 && p.x < w as f64 && p.y < h as f64
+                        }) {
+                            crops_on_people += 1;
+                        }
+                    }
+                },
+                |e| panic!("{e}"),
+            )
+            .unwrap();
         features
             .drain(
                 |header, list| {
@@ -156,4 +194,10 @@ fn dynamic_features_lie_on_the_walking_people() {
     );
     let depth = domain.status_of("depth");
     assert!(metric(&depth, "boxes_with_depth") > 0.0, "{depth}");
+    eprintln!("{crops} object crops, {crops_on_people} of them around a true person's centre");
+    assert!(crops >= 20, "{crops} object crops: {depth}");
+    assert!(
+        crops_on_people * 10 >= crops * 8,
+        "{crops_on_people} of {crops} crops around a true person's centre"
+    );
 }

@@ -439,12 +439,23 @@ pub fn start_mapserver_and_optimizer(
     dir: &std::path::Path,
     map: &std::path::Path,
 ) {
+    start_mapserver_and_optimizer_with(domain, dir, map, "")
+}
+
+/// [`start_mapserver_and_optimizer`] with more configuration after its own (whole sections
+/// other than `[mapserver]` and `[features]`).
+pub fn start_mapserver_and_optimizer_with(
+    domain: &mut Domain,
+    dir: &std::path::Path,
+    map: &std::path::Path,
+    more: &str,
+) {
     let shm = dir.join("shm");
     std::fs::create_dir_all(&shm).expect("shm dir");
     let config = domain.config_file(
         "optimizer.toml",
         &format!(
-            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n",
+            "[mapserver]\nstatic_map = {:?}\nshared_dir = {:?}\nstate_dir = {:?}\n[features]\nbackend = \"orb\"\n{more}",
             map.display().to_string(),
             shm.display().to_string(),
             dir.join("state").display().to_string(),

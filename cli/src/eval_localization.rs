@@ -21,7 +21,7 @@ use evsbox_optimizer::localize::{
     localize_features, localize_features_with, DynamicSearch, LayerPoints, LocalizeSettings,
     ViewNormalization,
 };
-use evsbox_optimizer::normalized::{crop_of_track, NormalizedSettings, ObjectCrop};
+use evsbox_optimizer::normalized::{NormalizedSettings, ObjectCrop};
 use evsbox_optimizer::prior::{Prior, PriorSource};
 use evsbox_optimizer::{answer, MapView, Method, QueryBackends};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
@@ -539,6 +539,7 @@ pub fn evaluate(
                 QueryBackends {
                     extractor: &mut *chosen.extractor,
                     dynamic_glue: dynamic_glue.as_mut(),
+                    crops: &[],
                 },
                 settings,
                 localize_settings,
@@ -858,6 +859,7 @@ fn joint_with_box(
             QueryBackends {
                 extractor: &mut *backends.extractor,
                 dynamic_glue: backends.dynamic_glue.as_deref_mut(),
+                crops: backends.crops,
             },
             Method::Joint,
             localize_settings,
@@ -987,10 +989,10 @@ fn dynamic_affinity(
     )
 }
 
-/// Removes a file when dropped.
 /// The box's crops of its tracked objects at the frame nearest `t_us`: the depth stage's
 /// features of that frame grouped by track, each track cut from the RGB frame around its
-/// points (`crop_of_track`), as the mapserver would hold them for a query at `t_us`.
+/// points by the depth daemon's own code (`evsbox_depth::stage::crops_of`), as the optimizer
+/// would hold them for a query at `t_us`.
 fn box_crops_at(
     dir: &Path,
     calibration: &evsbox_vision::calibration::CalibrationSet,
@@ -1012,24 +1014,17 @@ fn box_crops_at(
     let (w, h, rgb) = load_rgb(&dir.join("rgb").join(&row.file))?;
     let gray = rgb_to_gray(&rgb);
     let camera = evsbox_vision::calibration::scale_camera(&calibration.rgb, (w, h));
-    let mut tracks: Vec<u64> = features.iter().map(|f| f.track_id).collect();
-    tracks.sort_unstable();
-    tracks.dedup();
-    Ok(tracks
-        .into_iter()
-        .filter_map(|track| {
-            crop_of_track(
-                &gray,
-                (w, h),
-                &camera,
-                &calibration.world_from_rgb(),
-                track,
-                *t_frame,
-                features,
-                8,
-            )
-        })
-        .collect())
+    let frame = evsbox_vision::object_crop::CropFrame {
+        gray: &gray,
+        camera: &camera,
+        world_from_camera: calibration.world_from_rgb(),
+        t_us: *t_frame,
+    };
+    Ok(evsbox_depth::stage::crops_of(
+        &frame,
+        features,
+        &evsbox_depth::stage::object_crop_limits(),
+    ))
 }
 
 /// `--view-normalization truth`: the crops of the people the ground truth says the box sees

@@ -23,6 +23,7 @@ pub mod bridge_to_mapserver;
 pub mod capture_to_preprocess;
 pub mod daemons_to_monitor;
 pub mod depth_to_mapserver;
+pub mod depth_to_optimizer;
 pub mod fixed_str;
 pub mod gateway_to_optimizer;
 pub mod message_header;
@@ -40,6 +41,7 @@ pub mod prelude {
     pub use crate::capture_to_preprocess::*;
     pub use crate::daemons_to_monitor::*;
     pub use crate::depth_to_mapserver::*;
+    pub use crate::depth_to_optimizer::*;
     pub use crate::fixed_str::FixedStr;
     pub use crate::gateway_to_optimizer::*;
     pub use crate::message_header::*;

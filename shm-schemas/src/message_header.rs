@@ -36,6 +36,8 @@ pub enum MessageKind {
     TrackFloors = 12,
     /// [`crate::bridge_to_mapserver::RemoteFeaturesHeader`]
     RemoteFeatures = 13,
+    /// [`crate::depth_to_optimizer::ObjectCropsHeader`]
+    ObjectCrops = 14,
 }
 
 /// First field of every message.
@@ -192,4 +194,5 @@ impl_message! {
     crate::gateway_to_optimizer::LocalizeReply => LocalizeReply,
     crate::daemons_to_monitor::Heartbeat => Heartbeat,
     crate::bridge_to_mapserver::RemoteFeaturesHeader => RemoteFeatures,
+    crate::depth_to_optimizer::ObjectCropsHeader => ObjectCrops,
 }

@@ -9,6 +9,7 @@ use crate::bridge_to_mapserver::RemoteFeaturesHeader;
 use crate::capture_to_preprocess::{EventChunkHeader, PackedEvent, RgbFrameHeader};
 use crate::daemons_to_monitor::Heartbeat;
 use crate::depth_to_mapserver::{DynamicFeature, DynamicFeaturesHeader};
+use crate::depth_to_optimizer::{ObjectCropsHeader, MAX_CROPS_PER_FRAME, MAX_CROP_PIXELS};
 use crate::gateway_to_optimizer::{LocalizeReply, LocalizeRequestHeader, MAX_QUERY_PIXELS};
 use crate::optimizer_to_mapserver::{
     MapPoint, MapSnapshotDescriptor, MapSnapshotRequest, MapVersionChanged, TrackFloor,
@@ -197,6 +198,23 @@ pub const DYNAMIC_FEATURES: PubSubSpec = PubSubSpec {
     safe_overflow: true,
 };
 
+/// depth → optimizer: the box's crop of each tracked object at a frame (issue #21 item 2).
+pub const OBJECT_CROPS: PubSubSpec = PubSubSpec {
+    name: "evsbox/depth/object-crops",
+    header_bytes: size_of::<ObjectCropsHeader>(),
+    element_bytes: 1,
+    max_elements: MAX_CROPS_PER_FRAME * MAX_CROP_PIXELS,
+    max_publishers: 2,
+    // The optimizer and a spare for a restarting one.
+    max_subscribers: 2,
+    // Only the newest crop of each track is wanted: a short queue, drained as it fills.
+    subscriber_buffer: 4,
+    subscriber_borrowed: 2,
+    history: 0,
+    publisher_loans: 2,
+    safe_overflow: true,
+};
+
 /// Dynamic features of the venue's other boxes, from the bridge (issue #25).
 pub const REMOTE_FEATURES: PubSubSpec = PubSubSpec {
     name: "evsbox/bridge/remote-features",
@@ -301,7 +319,7 @@ pub const DAEMONS: [&str; 7] = [
 pub const OPTIONAL_DAEMONS: [&str; 1] = ["bridge"];
 
 /// All publish-subscribe services.
-pub const ALL_PUB_SUB: [PubSubSpec; 9] = [
+pub const ALL_PUB_SUB: [PubSubSpec; 10] = [
     EVENTS,
     RGB_FRAMES,
     FRAME_PAIRS,
@@ -311,6 +329,7 @@ pub const ALL_PUB_SUB: [PubSubSpec; 9] = [
     TRACK_FLOORS,
     HEARTBEATS,
     REMOTE_FEATURES,
+    OBJECT_CROPS,
 ];
 
 /// Name of the event (wake-up) service that accompanies a publish-subscribe service.

@@ -5,7 +5,7 @@
 //! attribute does not match) instead of misreading memory.
 
 /// Version of every layout in this crate. Bump on any change to a `#[repr(C)]` type here.
-pub const SCHEMA_VERSION: u32 = 4;
+pub const SCHEMA_VERSION: u32 = 5;
 
 /// iceoryx2 service attribute key under which each service records [`SCHEMA_VERSION`].
 pub const SCHEMA_VERSION_ATTRIBUTE: &str = "evsbox.schema_version";

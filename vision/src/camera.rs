@@ -19,6 +19,25 @@ pub enum LensModel {
     KannalaBrandt,
 }
 
+impl LensModel {
+    /// Its number where a message carries it (`evsbox_schemas::depth_to_optimizer`).
+    pub fn as_u32(self) -> u32 {
+        match self {
+            Self::BrownConrady => 0,
+            Self::KannalaBrandt => 1,
+        }
+    }
+
+    /// The model of [`LensModel::as_u32`]'s number; None for any other.
+    pub fn from_u32(value: u32) -> Option<Self> {
+        match value {
+            0 => Some(Self::BrownConrady),
+            1 => Some(Self::KannalaBrandt),
+            _ => None,
+        }
+    }
+}
+
 /// Intrinsics and distortion of a pinhole camera.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PinholeCamera {

@@ -22,6 +22,7 @@ pub mod fusion;
 pub mod holder;
 pub mod image_codec;
 pub mod lighterglue;
+pub mod object_crop;
 pub mod onnx_runtime;
 pub mod opencv_backend;
 pub mod pnp;

@@ -14,7 +14,11 @@ use evsbox_runtime::prelude::*;
 use evsbox_schemas::prelude::*;
 
 fn main() -> anyhow::Result<()> {
-    let mut daemon = match Daemon::start("depth", DaemonArgs::from_env(), &[DYNAMIC_FEATURES]) {
+    let mut daemon = match Daemon::start(
+        "depth",
+        DaemonArgs::from_env(),
+        &[DYNAMIC_FEATURES, OBJECT_CROPS],
+    ) {
         Err(StartError::ConfigChecked) => return Ok(()),
         other => other?,
     };
@@ -25,6 +29,8 @@ fn main() -> anyhow::Result<()> {
         FixedInbox::<Tracks>::open(&daemon.node, &TRACKS, 0).context("tracks subscriber")?;
     let mut features_out: Outbox<DynamicFeature, DynamicFeaturesHeader> =
         Outbox::open(&daemon.node, &DYNAMIC_FEATURES).context("dynamic features publisher")?;
+    let mut crops_out: Outbox<u8, ObjectCropsHeader> =
+        Outbox::open(&daemon.node, &OBJECT_CROPS).context("object crops publisher")?;
     let features: FeaturesSection = daemon.config.section("features")?;
     let mut chosen = evsbox_vision::backend::choose_configured(
         &features.backend,
@@ -94,12 +100,23 @@ fn main() -> anyhow::Result<()> {
                 if config.stereo { "on" } else { "off" },
                 geometric.static_points()
             ));
+            // The optimizer's view normalization wants each person's crop (read as a value,
+            // as the night hours below).
+            let mut settings = config.stage();
+            if daemon
+                .config
+                .value("optimizer.view_normalization")
+                .unwrap_or(false)
+            {
+                settings.object_crops = Some(evsbox_depth::stage::object_crop_limits());
+                notes.push("object crops for view normalization".into());
+            }
             Some(DepthStage::new(
                 calibration,
                 geometric,
                 network,
                 chosen.extractor,
-                config.stage(),
+                settings,
             ))
         }
     };
@@ -229,6 +246,17 @@ fn main() -> anyhow::Result<()> {
                         health.gauge("frame_ms", took.as_secs_f64() * 1e3);
                         if frame.features.is_empty() {
                             continue;
+                        }
+                        if !frame.crops.is_empty() {
+                            let (header, pixels) = evsbox_depth::stage::object_crops_message(
+                                frame.header.frame_id,
+                                frame.header.t_us,
+                                &frame.crops,
+                            );
+                            match crops_out.send_copy(header, &pixels) {
+                                Ok(()) => health.add("object_crops_out", frame.crops.len() as u64),
+                                Err(e) => health.error(e),
+                            }
                         }
                         match features_out.send_copy(frame.header, &frame.features) {
                             Ok(()) => {

@@ -10,7 +10,11 @@
 //! tracker lagged, is reported as shed ([`StageError::Shed`], counted), not as a fault. Only
 //! tracks of a frame the stage never saw and never lost are an error.
 //!
-//! Owns: pairing frames with their tracks and the DynamicFeature records. Never: IPC.
+//! With `object_crops`, each placed person's RGB crop goes with the features (the optimizer's
+//! view normalization, issue #21), as the message [`object_crops_message`] lays out.
+//!
+//! Owns: pairing frames with their tracks, the DynamicFeature records and the object crops.
+//! Never: IPC, and never a crop written anywhere.
 
 use std::collections::VecDeque;
 use std::ops::Range;
@@ -21,12 +25,16 @@ use evsbox_schemas::capture_to_preprocess::PixelFormat;
 use evsbox_schemas::depth_to_mapserver::{
     DynamicFeature, DynamicFeaturesHeader, MAX_DESCRIPTOR_BYTES,
 };
+use evsbox_schemas::depth_to_optimizer::{
+    ObjectCropEntry, ObjectCropsHeader, MAX_CROPS_PER_FRAME, MAX_CROP_PIXELS,
+};
 use evsbox_schemas::preprocess_to_tracker::{ElementType, FramePairHeader, PlaneError, PlaneKind};
 use evsbox_schemas::tracker_to_depth::{Tracks, MAX_TRACKS};
 use evsbox_vision::calibration::{scale_camera, CalibrationSet};
 use evsbox_vision::camera::PinholeCamera;
 use evsbox_vision::depth::{point_on_depth_plane, ray_covariance, upper_triangle, AbsDifference};
 use evsbox_vision::features::{FeatureError, FeatureExtractor, GrayImage};
+use evsbox_vision::object_crop::{CropFrame, CropLimits, ObjectCrop, TrackPoint};
 
 use crate::geometric::{BoxDepth, FrameView, GeometricDepth};
 use crate::recurrent::{RecurrentDepth, RecurrentError};
@@ -87,6 +95,8 @@ pub struct StageSettings {
     pub feature_sigma_px: f64,
     /// A feature needs events within this many event-image pixels (it lies on what moved).
     pub event_support_px: usize,
+    /// The RGB crop of each track placed, within these limits (None: no crops).
+    pub object_crops: Option<CropLimits>,
 }
 
 impl Default for StageSettings {
@@ -95,6 +105,7 @@ impl Default for StageSettings {
             features_per_track: 64,
             feature_sigma_px: 1.0,
             event_support_px: 2,
+            object_crops: None,
         }
     }
 }
@@ -114,6 +125,8 @@ pub struct StageStats {
     pub tracks_seen: u64,
     /// Tracks whose pair was shed under load (see [`StageError::Shed`]).
     pub shed_frames: u64,
+    /// Object crops cut.
+    pub crops: u64,
 }
 
 /// The warm-up: the first this many tracks messages (5 s at 30 Hz). A pipeline whose tracks
@@ -162,6 +175,9 @@ pub struct DynamicFrame {
     pub features: Vec<DynamicFeature>,
     /// Depth per track id.
     pub depths: Vec<(u64, BoxDepth)>,
+    /// The RGB crop of each track with features (when the settings ask for them), at most
+    /// [`MAX_CROPS_PER_FRAME`], the tracks with the most features first.
+    pub crops: Vec<ObjectCrop>,
 }
 
 fn to_gray(
@@ -487,6 +503,20 @@ impl DepthStage {
             depths.push((track.id, depth));
         }
         self.stats.features += features.len() as u64;
+        let crops = match &self.settings.object_crops {
+            None => Vec::new(),
+            Some(limits) => crops_of(
+                &CropFrame {
+                    gray: &pair.gray,
+                    camera: &pair.rgb_camera,
+                    world_from_camera: world_from_rgb,
+                    t_us: pair.t_us,
+                },
+                &features,
+                limits,
+            ),
+        };
+        self.stats.crops += crops.len() as u64;
         let mut header = DynamicFeaturesHeader::zeroed();
         header.frame_id = tracks.frame_id;
         header.t_us = pair.t_us;
@@ -496,6 +526,7 @@ impl DepthStage {
             header,
             features,
             depths,
+            crops,
         })
     }
 
@@ -503,6 +534,86 @@ impl DepthStage {
     pub fn network_resets(&self) -> u64 {
         self.network.as_ref().map(|n| n.resets).unwrap_or(0)
     }
+}
+
+/// The limits of the crops the daemon sends: the message's size bound, and a track's crop
+/// only from at least 8 of its points.
+pub fn object_crop_limits() -> CropLimits {
+    CropLimits {
+        max_pixels: MAX_CROP_PIXELS,
+        ..Default::default()
+    }
+}
+
+/// The crop of each track among `features` (one frame's), the tracks with the most features
+/// first, at most [`MAX_CROPS_PER_FRAME`]. `evsbox eval --view-normalization tracked` cuts a
+/// recorded session's crops with it.
+pub fn crops_of(
+    frame: &CropFrame<'_>,
+    features: &[DynamicFeature],
+    limits: &CropLimits,
+) -> Vec<ObjectCrop> {
+    let mut tracks: Vec<(u64, Vec<TrackPoint>)> = Vec::new();
+    for f in features {
+        let point = (f.position, f.covariance);
+        match tracks.iter_mut().find(|(id, _)| *id == f.track_id) {
+            Some((_, points)) => points.push(point),
+            None => tracks.push((f.track_id, vec![point])),
+        }
+    }
+    tracks.sort_by_key(|(id, points)| (std::cmp::Reverse(points.len()), *id));
+    tracks
+        .iter()
+        .filter_map(|(id, points)| frame.crop_of(*id, points, limits))
+        .take(MAX_CROPS_PER_FRAME)
+        .collect()
+}
+
+/// The message of one frame's crops: the header with an entry per crop (at most
+/// [`MAX_CROPS_PER_FRAME`]) and their pixels one after another.
+pub fn object_crops_message(
+    frame_id: u64,
+    t_us: u64,
+    crops: &[ObjectCrop],
+) -> (ObjectCropsHeader, Vec<u8>) {
+    let mut header = ObjectCropsHeader::zeroed();
+    header.frame_id = frame_id;
+    header.t_us = t_us;
+    let mut pixels = Vec::new();
+    for (entry, crop) in header.crops.iter_mut().zip(crops) {
+        let (q, t) = (
+            crop.world_from_camera.rotation,
+            crop.world_from_camera.translation.vector,
+        );
+        let c = &crop.covariance;
+        *entry = ObjectCropEntry {
+            track_id: crop.track_id,
+            width: crop.camera.width,
+            height: crop.camera.height,
+            offset: pixels.len() as u32,
+            lens_model: crop.camera.model.as_u32(),
+            fx: crop.camera.fx,
+            fy: crop.camera.fy,
+            cx: crop.camera.cx,
+            cy: crop.camera.cy,
+            distortion: crop.camera.distortion,
+            rotation: [q.w, q.i, q.j, q.k],
+            translation: [t.x, t.y, t.z],
+            centre: [crop.centre.x, crop.centre.y, crop.centre.z],
+            covariance: [
+                c[(0, 0)],
+                c[(0, 1)],
+                c[(0, 2)],
+                c[(1, 1)],
+                c[(1, 2)],
+                c[(2, 2)],
+            ]
+            .map(|v| v as f32),
+        };
+        pixels.extend_from_slice(&crop.pixels);
+        header.count += 1;
+    }
+    (header, pixels)
 }
 
 fn plane_is_bgr(format: u32) -> bool {

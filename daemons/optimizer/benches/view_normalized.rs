@@ -180,6 +180,43 @@ fn view_normalized(c: &mut Criterion) {
             })
         });
     }
+    // The strongest keypoints only, per side of an object: LighterGlue's cost falls with
+    // the square of the cap, the two XFeat runs stay.
+    for cap in [128usize, 256, 512] {
+        let capped = NormalizedSettings {
+            max_keypoints: cap,
+            ..settings
+        };
+        let found = normalized_matches(
+            &phone_camera,
+            &phone_pose,
+            &query,
+            &crops,
+            &mut *extractor,
+            Some(&mut glue),
+            &capped,
+        )
+        .expect("the search runs");
+        eprintln!(
+            "capped at {cap}: view-normalized matches on three people: {}",
+            found.len()
+        );
+        group.bench_function(format!("normalized_3_people_cap_{cap}"), |b| {
+            b.iter(|| {
+                normalized_matches(
+                    &phone_camera,
+                    &phone_pose,
+                    &query,
+                    &crops,
+                    &mut *extractor,
+                    Some(&mut glue),
+                    &capped,
+                )
+                .expect("the search runs")
+                .len()
+            })
+        });
+    }
     group.finish();
 }
 

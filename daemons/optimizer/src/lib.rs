@@ -7,6 +7,7 @@
 //! Owns: the `[optimizer]` section and request validation. Never: IPC (that is `main.rs`).
 #![warn(missing_docs)]
 
+pub mod crops;
 pub mod guided;
 pub mod holder;
 pub mod layer;
@@ -99,6 +100,8 @@ pub struct OptimizerConfig {
     pub holder_hand_sigma_m: f64,
     /// How the dynamic layer is searched inside the guided windows.
     pub dynamic_matcher: DynamicMatcher,
+    /// Match the box's people by view normalization, from the crops the depth stage sends.
+    pub view_normalization: bool,
     /// Where localized queries are kept for the lifelong map (absent: none are kept).
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub observations_dir: Option<std::path::PathBuf>,
@@ -524,6 +527,10 @@ pub struct QueryBackends<'a> {
     pub extractor: &'a mut dyn FeatureExtractor,
     /// LighterGlue for the guided search of the dynamic layer (None: descriptor distance).
     pub dynamic_glue: Option<&'a mut evsbox_vision::lighterglue::LighterGlueMatcher>,
+    /// The box's crops of its objects at the query's time: with some, `cvpo` and `joint`
+    /// match the box's people by view normalization instead of the dynamic layer's
+    /// descriptors (`normalized.rs`).
+    pub crops: &'a [normalized::ObjectCrop],
 }
 
 impl<'a> QueryBackends<'a> {
@@ -532,6 +539,7 @@ impl<'a> QueryBackends<'a> {
         Self {
             extractor,
             dynamic_glue: None,
+            crops: &[],
         }
     }
 }
@@ -624,9 +632,18 @@ pub fn answer(
         .extract(&image)
         .map_err(localize::LocalizeError::from)
         .and_then(|features| {
-            localize::localize_features(
+            let normalization = (!backends.crops.is_empty()).then(|| localize::ViewNormalization {
+                image,
+                crops: backends.crops,
+                extractor: &mut *backends.extractor,
+                settings: normalized::NormalizedSettings::default(),
+            });
+            localize::localize_features_with(
                 &features,
-                backends.dynamic_glue,
+                localize::DynamicSearch {
+                    glue: backends.dynamic_glue,
+                    normalization,
+                },
                 &camera,
                 static_layer,
                 map.dynamic_layer,

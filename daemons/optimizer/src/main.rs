@@ -3,6 +3,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use evsbox_optimizer::crops::CropShelf;
 use evsbox_optimizer::holder::TrackFloorHistory;
 use evsbox_optimizer::localize::LayerPoints;
 use evsbox_optimizer::{answer, MapView, OptimizerConfig, PriorOutcome};
@@ -51,6 +52,11 @@ fn main() -> anyhow::Result<()> {
     let track_floors: Inbox<TrackFloor, TrackFloorsHeader> =
         Inbox::open(&daemon.node, &TRACK_FLOORS).context("track floors subscriber")?;
     let mut floor_history = TrackFloorHistory::new(12_000_000, 256);
+    // The box's newest crop of each track, for view normalization: a second old at most, 64
+    // tracks (4 MiB of pixels at the crops' size bound).
+    let crops_in: Inbox<u8, ObjectCropsHeader> =
+        Inbox::open(&daemon.node, &OBJECT_CROPS).context("object crops subscriber")?;
+    let mut shelf = CropShelf::new(64, 1_000_000);
     let holder_settings = evsbox_vision::holder::AssociationSettings::default();
     let features: FeaturesSection = daemon.config.section("features")?;
     let mut chosen = evsbox_vision::backend::choose_configured(
@@ -110,9 +116,31 @@ fn main() -> anyhow::Result<()> {
             health.error(e);
         }
     };
-    let stop = daemon.run(&[&wakeup, track_floors.listener()], |health, event| {
+    let drain_crops = |shelf: &mut CropShelf, health: &mut Health| {
+        let mut refused = Vec::new();
+        let drained = crops_in.drain(
+            |header, payload| {
+                let (crops, errors) = evsbox_optimizer::crops::decode(header, payload);
+                shelf.take(crops);
+                refused.extend(errors);
+            },
+            |e| health.error(e),
+        );
+        for e in refused {
+            health.add("object_crops_refused", 1);
+            health.error(e);
+        }
+        match drained {
+            Ok(n) => health.add("object_crop_msgs_in", n as u64),
+            Err(e) => health.error(e),
+        }
+        health.set_counter("object_crops_held", shelf.len() as u64);
+    };
+    let inputs = [&wakeup, track_floors.listener(), crops_in.listener()];
+    let stop = daemon.run(&inputs, |health, event| {
         drain_floors(&mut floor_history, health);
-        if let LoopEvent::Input(1) = event {
+        drain_crops(&mut shelf, health);
+        if let LoopEvent::Input(1 | 2) = event {
             return;
         }
         let _ = wakeup.try_wait(|_| {});
@@ -212,6 +240,15 @@ fn main() -> anyhow::Result<()> {
                 2 => health.add("holder_refused", 1),
                 _ => {}
             }
+            let crops = if config.view_normalization {
+                drain_crops(&mut shelf, health);
+                shelf.at(header.t_us)
+            } else {
+                Vec::new()
+            };
+            if !crops.is_empty() {
+                health.add("view_normalized_queries", 1);
+            }
             let answered = answer(
                 header,
                 request.payload(),
@@ -219,6 +256,7 @@ fn main() -> anyhow::Result<()> {
                 evsbox_optimizer::QueryBackends {
                     extractor,
                     dynamic_glue: dynamic_glue.as_mut(),
+                    crops: &crops,
                 },
                 config.method,
                 &settings,

@@ -24,36 +24,7 @@ use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher, MAX_KEYPOINTS};
 use evsbox_vision::view_warp::{cut, grow, source_pixel, warp_through_plane, PlacedCamera, Plane};
 use evsbox_vision::xfeat::CosineMatcher;
 
-/// The box's view of one tracked object at one frame.
-#[derive(Debug, Clone)]
-pub struct ObjectCrop {
-    /// The track.
-    pub track_id: u64,
-    /// The frame's time on the box clock, µs.
-    pub t_us: u64,
-    /// The box RGB camera of the crop itself: the frame's camera with its principal point moved
-    /// by the crop's origin and the crop's size ([`crop_camera`]).
-    pub camera: PinholeCamera,
-    /// The box RGB camera's pose.
-    pub world_from_camera: Isometry3<f64>,
-    /// Gray pixels, `camera.width × camera.height`, row-major.
-    pub pixels: Vec<u8>,
-    /// Where the object stands: the median of its dynamic points, world frame.
-    pub centre: Point3<f64>,
-    /// The uncertainty of `centre` (the depth stage's, elongated along the box's ray), m².
-    pub covariance: Matrix3<f64>,
-}
-
-/// `camera` cut to the pixel rectangle `[x0, y0, x1, y1]` (inclusive).
-pub fn crop_camera(camera: &PinholeCamera, rect: [u32; 4]) -> PinholeCamera {
-    PinholeCamera {
-        width: rect[2] - rect[0] + 1,
-        height: rect[3] - rect[1] + 1,
-        cx: camera.cx - rect[0] as f64,
-        cy: camera.cy - rect[1] as f64,
-        ..*camera
-    }
-}
+pub use evsbox_vision::object_crop::{crop_camera, ObjectCrop};
 
 /// Knobs of the normalized search.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,6 +51,9 @@ pub struct NormalizedSettings {
     pub object_half_width_m: f64,
     /// Half its height, m (a person stands about 1.75 m, the centre at half that).
     pub object_half_height_m: f64,
+    /// The strongest this many keypoints of each side of an object go to the matcher
+    /// (LighterGlue's cost grows with the square of it).
+    pub max_keypoints: usize,
 }
 
 impl Default for NormalizedSettings {
@@ -93,6 +67,7 @@ impl Default for NormalizedSettings {
             min_probability: 0.2,
             object_half_width_m: 0.45,
             object_half_height_m: 1.0,
+            max_keypoints: MAX_KEYPOINTS,
         }
     }
 }
@@ -200,12 +175,14 @@ pub fn normalized_matches(
         if view.width < 32 || view.height < 32 {
             continue;
         }
+        let cap = settings.max_keypoints.min(MAX_KEYPOINTS);
         let warped = extractor.extract(&GrayImage::new(view.width, view.height, &view.pixels)?)?;
         // The crop's keypoints that saw no fill, with the crop pixel each came from.
         let mut crop_side = Side::new(warped.descriptors.kind, (view.width, view.height));
-        for (i, k) in warped.keypoints.iter().enumerate() {
+        for i in strongest_first(&warped.keypoints) {
+            let k = &warped.keypoints[i];
             let (x, y) = (k.x as f64, k.y as f64);
-            if !view.inside(x, y, 3) || crop_side.keypoints.len() >= MAX_KEYPOINTS {
+            if !view.inside(x, y, 3) || crop_side.keypoints.len() >= cap {
                 continue;
             }
             if let Some(source) = source_pixel(&view, x, y, &from, &phone, &plane) {
@@ -224,9 +201,10 @@ pub fn normalized_matches(
         let (pixels, gw, gh) = cut(query.pixels, query.width, grown);
         let described = extractor.extract(&GrayImage::new(gw, gh, &pixels)?)?;
         let mut query_side = Side::new(described.descriptors.kind, (view.width, view.height));
-        for (i, k) in described.keypoints.iter().enumerate() {
+        for i in strongest_first(&described.keypoints) {
+            let k = &described.keypoints[i];
             let (x, y) = (grown[0] as f64 + k.x as f64, grown[1] as f64 + k.y as f64);
-            if x < x0 || y < y0 || x > x1 || y > y1 || query_side.keypoints.len() >= MAX_KEYPOINTS {
+            if x < x0 || y < y0 || x > x1 || y > y1 || query_side.keypoints.len() >= cap {
                 continue;
             }
             let local = Keypoint {
@@ -301,6 +279,13 @@ pub fn normalized_matches(
     Ok(out)
 }
 
+/// Indices of `keypoints`, the strongest response first (ties in their order).
+fn strongest_first(keypoints: &[Keypoint]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..keypoints.len()).collect();
+    order.sort_by(|&a, &b| keypoints[b].response.total_cmp(&keypoints[a].response));
+    order
+}
+
 /// One side of a match inside a region.
 struct Side {
     keypoints: Vec<Keypoint>,
@@ -341,75 +326,6 @@ fn mutual(a: &Descriptors, b: &Descriptors) -> Result<Vec<Match>, MatchError> {
         DescriptorKind::Orb => HammingMatcher::default().match_sets(a, b),
         kind => CosineMatcher::for_kind(kind).match_sets(a, b),
     }
-}
-
-/// The box's crop of one track from its RGB frame (`gray`, `size` = (width, height), at
-/// `camera`'s resolution) and the track's dynamic features of that frame: the pixels around
-/// where its points project, grown by a fifth of their extent on each side (the features lie
-/// inside the tracker's box, a little inside the person's outline). None for fewer than
-/// `min_points` features, or an extent under 8 px.
-#[allow(clippy::too_many_arguments)] // one frame's inputs; a struct would only rename them
-pub fn crop_of_track(
-    gray: &[u8],
-    size: (u32, u32),
-    camera: &PinholeCamera,
-    world_from_camera: &Isometry3<f64>,
-    track_id: u64,
-    t_us: u64,
-    features: &[evsbox_schemas::depth_to_mapserver::DynamicFeature],
-    min_points: usize,
-) -> Option<ObjectCrop> {
-    let (width, height) = size;
-    if gray.len() != width as usize * height as usize || width == 0 || height == 0 {
-        return None;
-    }
-    let mine: Vec<_> = features.iter().filter(|f| f.track_id == track_id).collect();
-    if mine.len() < min_points {
-        return None;
-    }
-    let camera_from_world = world_from_camera.inverse();
-    let pixels: Vec<Point2<f64>> = mine
-        .iter()
-        .filter_map(|f| camera.project(&(camera_from_world * Point3::from(f.position))))
-        .collect();
-    if pixels.len() < min_points {
-        return None;
-    }
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    for p in &pixels {
-        (x0, y0, x1, y1) = (x0.min(p.x), y0.min(p.y), x1.max(p.x), y1.max(p.y));
-    }
-    if x1 - x0 < 8.0 || y1 - y0 < 8.0 {
-        return None;
-    }
-    let (gx, gy) = ((x1 - x0) / 5.0, (y1 - y0) / 5.0);
-    let rect = [
-        (x0 - gx).max(0.0) as u32,
-        (y0 - gy).max(0.0) as u32,
-        ((x1 + gx) as u32).min(width - 1),
-        ((y1 + gy) as u32).min(height - 1),
-    ];
-    let (crop, _, _) = cut(gray, width as usize, rect);
-    let median = |axis: usize| {
-        let mut v: Vec<f64> = mine.iter().map(|f| f.position[axis]).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let mut covariance = Matrix3::zeros();
-    for f in &mine {
-        let [xx, xy, xz, yy, yz, zz] = f.covariance.map(f64::from);
-        covariance += Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
-    }
-    covariance /= mine.len() as f64;
-    Some(ObjectCrop {
-        track_id,
-        t_us,
-        camera: crop_camera(camera, rect),
-        world_from_camera: *world_from_camera,
-        pixels: crop,
-        centre: Point3::new(median(0), median(1), median(2)),
-        covariance,
-    })
 }
 
 #[cfg(test)]
@@ -613,41 +529,5 @@ mod tests {
         )
         .unwrap();
         assert!(found.len() < 12, "{} matches", found.len());
-    }
-
-    #[test]
-    fn a_crop_is_cut_around_its_tracks_points() {
-        let camera = PinholeCamera::ideal(64, 48, 60.0, 60.0, 31.5, 23.5);
-        let pose = level_camera(Vector3::zeros(), 0.0);
-        let gray: Vec<u8> = (0..64 * 48).map(|i| (i % 251) as u8).collect();
-        let feature =
-            |track_id: u64, x: f64, z: f64| evsbox_schemas::depth_to_mapserver::DynamicFeature {
-                track_id,
-                position: [x, 4.0, z],
-                covariance: [0.01, 0.0, 0.0, 0.01, 0.0, 0.01],
-                ..Default::default()
-            };
-        let mut features: Vec<_> = (0..10)
-            .map(|k| feature(3, -0.5 + 0.1 * k as f64, -0.5 + 0.1 * k as f64))
-            .collect();
-        features.push(feature(4, 1.0, 1.0));
-        let crop = crop_of_track(&gray, (64, 48), &camera, &pose, 3, 5, &features, 8).unwrap();
-        assert_eq!(crop.track_id, 3);
-        assert_eq!(
-            crop.pixels.len(),
-            (crop.camera.width * crop.camera.height) as usize
-        );
-        // The crop's camera sees its points where the frame's camera does, shifted.
-        let p = Point3::new(0.0, 4.0, 0.0);
-        let in_frame = camera.project(&(pose.inverse() * p)).unwrap();
-        let in_crop = crop.camera.project(&(pose.inverse() * p)).unwrap();
-        let (dx, dy) = (in_frame.x - in_crop.x, in_frame.y - in_crop.y);
-        assert!(
-            dx > 0.0 && dy > 0.0 && (dx - dx.round()).abs() < 1e-9,
-            "{dx} {dy}"
-        );
-        assert!((crop.centre.x).abs() < 0.11 && (crop.centre.y - 4.0).abs() < 1e-9);
-        // Track 4 has one point: too few.
-        assert!(crop_of_track(&gray, (64, 48), &camera, &pose, 4, 5, &features, 8).is_none());
     }
 }
