@@ -10,9 +10,8 @@
 
 use nalgebra::{Isometry3, Matrix3, Point2, Point3};
 
-use crate::calibration::scale_camera;
 use crate::camera::PinholeCamera;
-use crate::view_warp::cut;
+use crate::view_warp::{cut, shrink, shrink_camera};
 
 /// The box's view of one tracked object at one frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -139,24 +138,8 @@ impl CropFrame<'_> {
         rect[3] -= (rect[3] - rect[1] + 1) % factor;
         let (full, w, h) = cut(self.gray, width as usize, rect);
         let camera = crop_camera(self.camera, rect);
-        let (pixels, camera) = if factor == 1 {
-            (full, camera)
-        } else {
-            let f = factor as usize;
-            let (sw, sh) = (w / f, h / f);
-            let mut small = Vec::with_capacity(sw * sh);
-            for y in 0..sh {
-                for x in 0..sw {
-                    let mut sum = 0u32;
-                    for dy in 0..f {
-                        let row = &full[(y * f + dy) * w + x * f..][..f];
-                        sum += row.iter().map(|&v| v as u32).sum::<u32>();
-                    }
-                    small.push(((sum + (f * f / 2) as u32) / (f * f) as u32) as u8);
-                }
-            }
-            (small, scale_camera(&camera, (sw as u32, sh as u32)))
-        };
+        let (pixels, _, _) = shrink(&full, w, h, factor as usize);
+        let camera = shrink_camera(&camera, factor);
         let median = |axis: usize| {
             let mut v: Vec<f64> = points.iter().map(|(p, _)| p[axis]).collect();
             v.sort_by(f64::total_cmp);

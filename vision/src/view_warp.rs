@@ -196,6 +196,44 @@ pub fn cut(gray: &[u8], width: usize, rect: PixelRect) -> (Vec<u8>, usize, usize
     (out, w, h)
 }
 
+/// A gray image `width` × `height` shrunk by a whole `factor`: each pixel the rounded mean of a
+/// `factor × factor` block (pixel i covers pixels i·factor … i·factor + factor − 1), with the
+/// new width and height; a border narrower than a block is left out. Factor 1 copies.
+pub fn shrink(gray: &[u8], width: usize, height: usize, factor: usize) -> (Vec<u8>, usize, usize) {
+    let f = factor.max(1);
+    let (sw, sh) = (width / f, height / f);
+    if f == 1 {
+        return (gray[..width * height].to_vec(), width, height);
+    }
+    let mut small = Vec::with_capacity(sw * sh);
+    let area = (f * f) as u32;
+    for y in 0..sh {
+        for x in 0..sw {
+            let mut sum = 0u32;
+            for dy in 0..f {
+                let row = &gray[(y * f + dy) * width + x * f..][..f];
+                sum += row.iter().map(|&v| u32::from(v)).sum::<u32>();
+            }
+            small.push(((sum + area / 2) / area) as u8);
+        }
+    }
+    (small, sw, sh)
+}
+
+/// `camera` as [`shrink`] by `factor` sees it: the same rays through block-mean pixels.
+pub fn shrink_camera(camera: &PinholeCamera, factor: u32) -> PinholeCamera {
+    let f = f64::from(factor.max(1));
+    PinholeCamera {
+        width: camera.width / factor.max(1),
+        height: camera.height / factor.max(1),
+        fx: camera.fx / f,
+        fy: camera.fy / f,
+        cx: (camera.cx + 0.5) / f - 0.5,
+        cy: (camera.cy + 0.5) / f - 0.5,
+        ..*camera
+    }
+}
+
 /// `rect` grown by `margin` on every side, within an image of `width` × `height`.
 pub fn grow(rect: PixelRect, margin: u32, width: u32, height: u32) -> PixelRect {
     [
@@ -292,6 +330,28 @@ mod tests {
         assert!((a - b).norm() < 1e-6, "{a} vs {b}");
         // Fill pixels are not "inside".
         assert!(!view.inside(-1.0, 5.0, 0));
+    }
+
+    #[test]
+    fn a_shrunk_image_is_seen_by_the_shrunk_camera() {
+        // A bright 3 × 3 block at full pixels 6–8: at a third it is the one pixel 2, and the
+        // shrunk camera puts the block's centre ray there.
+        let camera = PinholeCamera::ideal(20, 10, 50.0, 50.0, 9.5, 4.5);
+        let mut gray = vec![10u8; 200];
+        for y in 3..6 {
+            for x in 6..9 {
+                gray[y * 20 + x] = 250;
+            }
+        }
+        let (small, w, h) = shrink(&gray, 20, 10, 3);
+        assert_eq!((w, h), (6, 3));
+        assert_eq!(small[w + 2], 250);
+        assert_eq!(small.iter().filter(|&&v| v == 250).count(), 1);
+        let shrunk = shrink_camera(&camera, 3);
+        let ray = camera.ray(&Point2::new(7.0, 4.0));
+        let seen = shrunk.project(&Point3::from(ray)).unwrap();
+        assert!((seen - Point2::new(2.0, 1.0)).norm() < 1e-9, "{seen}");
+        assert_eq!((shrunk.width, shrunk.height), (6, 3));
     }
 
     #[test]

@@ -180,11 +180,20 @@ fn view_normalized(c: &mut Criterion) {
             })
         });
     }
-    // The strongest keypoints only, per side of an object: LighterGlue's cost falls with
-    // the square of the cap, the two XFeat runs stay.
-    for cap in [128usize, 256, 512] {
+    // The strongest keypoints only, per side of an object (LighterGlue's cost falls with the
+    // square of the cap, the two XFeat runs stay), and large regions matched a whole factor
+    // smaller (both XFeat runs and the warp fall with the pixels).
+    for (cap, side) in [
+        (128usize, 0u32),
+        (256, 0),
+        (512, 0),
+        (1024, 160),
+        (256, 160),
+        (256, 96),
+    ] {
         let capped = NormalizedSettings {
             max_keypoints: cap,
+            max_region_side_px: side,
             ..settings
         };
         let found = normalized_matches(
@@ -198,10 +207,10 @@ fn view_normalized(c: &mut Criterion) {
         )
         .expect("the search runs");
         eprintln!(
-            "capped at {cap}: view-normalized matches on three people: {}",
+            "capped at {cap} keypoints, regions at most {side} px (0: any): view-normalized matches on three people: {}",
             found.len()
         );
-        group.bench_function(format!("normalized_3_people_cap_{cap}"), |b| {
+        group.bench_function(format!("normalized_3_people_cap_{cap}_side_{side}"), |b| {
             b.iter(|| {
                 normalized_matches(
                     &phone_camera,

@@ -21,7 +21,9 @@ use evsbox_vision::features::{
     HammingMatcher, Keypoint, Match, MatchError,
 };
 use evsbox_vision::lighterglue::{GlueSide, LighterGlueMatcher, MAX_KEYPOINTS};
-use evsbox_vision::view_warp::{cut, grow, source_pixel, warp_through_plane, PlacedCamera, Plane};
+use evsbox_vision::view_warp::{
+    cut, grow, shrink, shrink_camera, source_pixel, warp_through_plane, PlacedCamera, Plane,
+};
 use evsbox_vision::xfeat::CosineMatcher;
 
 pub use evsbox_vision::object_crop::{crop_camera, ObjectCrop};
@@ -54,6 +56,12 @@ pub struct NormalizedSettings {
     /// The strongest this many keypoints of each side of an object go to the matcher
     /// (LighterGlue's cost grows with the square of it).
     pub max_keypoints: usize,
+    /// An object whose region in the phone is longer than this on a side, px, is matched a
+    /// whole factor smaller, the warped crop and the query's region alike (0: always at the
+    /// phone's resolution). The box's crop holds a quarter to a half of the phone's pixels per
+    /// metre, so at the phone's full resolution the warp only interpolates, while XFeat's and
+    /// the warp's cost grow with the pixels.
+    pub max_region_side_px: u32,
 }
 
 impl Default for NormalizedSettings {
@@ -68,6 +76,7 @@ impl Default for NormalizedSettings {
             object_half_width_m: 0.45,
             object_half_height_m: 1.0,
             max_keypoints: MAX_KEYPOINTS,
+            max_region_side_px: 0,
         }
     }
 }
@@ -160,13 +169,30 @@ pub fn normalized_matches(
         if x1 - x0 < min || y1 - y0 < min {
             continue;
         }
-        let region = [x0 as u32, y0 as u32, x1 as u32, y1 as u32];
+        // The working resolution: the phone's, or a whole factor below it for a large region.
+        let factor = match settings.max_region_side_px {
+            0 => 1,
+            side => (((x1 - x0).max(y1 - y0) / f64::from(side)).ceil() as u32).max(1),
+        };
+        let f = f64::from(factor);
+        let work_camera = shrink_camera(camera, factor);
+        let work = PlacedCamera {
+            camera: &work_camera,
+            world_from_camera: *world_from_camera,
+        };
+        let to_work = |v: f64| ((v + 0.5) / f - 0.5).max(0.0) as u32;
+        let region = [
+            to_work(x0),
+            to_work(y0),
+            to_work(x1).min(work_camera.width - 1),
+            to_work(y1).min(work_camera.height - 1),
+        ];
         let Some(view) = warp_through_plane(
             &crop.pixels,
             (crop.camera.width as usize, crop.camera.height as usize),
             [0, 0, crop.camera.width - 1, crop.camera.height - 1],
             &from,
-            &phone,
+            &work,
             region,
             &plane,
         ) else {
@@ -185,34 +211,45 @@ pub fn normalized_matches(
             if !view.inside(x, y, 3) || crop_side.keypoints.len() >= cap {
                 continue;
             }
-            if let Some(source) = source_pixel(&view, x, y, &from, &phone, &plane) {
+            if let Some(source) = source_pixel(&view, x, y, &from, &work, &plane) {
                 crop_side.push(*k, warped.descriptors.get(i), source);
             }
         }
-        // The query's own keypoints inside the region, described on the region (with a
-        // margin of real pixels: ORB finds nothing within 31 px of a border).
+        // The query's own keypoints inside the region, described on the region at the working
+        // resolution (with a margin of real pixels: ORB finds nothing within 31 px of a
+        // border).
         if query.width != camera.width as usize || query.height != camera.height as usize {
             return Err(FeatureError::Backend(format!(
                 "query image {}×{} is not the camera's {}×{}",
                 query.width, query.height, camera.width, camera.height
             )));
         }
-        let grown = grow(region, 32, camera.width, camera.height);
-        let (pixels, gw, gh) = cut(query.pixels, query.width, grown);
+        let grown = grow(region, 32, work_camera.width, work_camera.height);
+        let full_rect = [
+            grown[0] * factor,
+            grown[1] * factor,
+            (grown[2] + 1) * factor - 1,
+            (grown[3] + 1) * factor - 1,
+        ];
+        let (pixels, gw, gh) = cut(query.pixels, query.width, full_rect);
+        let (pixels, gw, gh) = shrink(&pixels, gw, gh, factor as usize);
         let described = extractor.extract(&GrayImage::new(gw, gh, &pixels)?)?;
         let mut query_side = Side::new(described.descriptors.kind, (view.width, view.height));
+        let [rx0, ry0, rx1, ry1] = region.map(f64::from);
         for i in strongest_first(&described.keypoints) {
             let k = &described.keypoints[i];
             let (x, y) = (grown[0] as f64 + k.x as f64, grown[1] as f64 + k.y as f64);
-            if x < x0 || y < y0 || x > x1 || y > y1 || query_side.keypoints.len() >= cap {
+            if x < rx0 || y < ry0 || x > rx1 || y > ry1 || query_side.keypoints.len() >= cap {
                 continue;
             }
             let local = Keypoint {
-                x: (x - region[0] as f64) as f32,
-                y: (y - region[1] as f64) as f32,
+                x: (x - rx0) as f32,
+                y: (y - ry0) as f32,
                 ..*k
             };
-            query_side.push(local, described.descriptors.get(i), Point2::new(x, y));
+            // The pixel of the query image that the working pixel's block is centred on.
+            let measured = Point2::new((x + 0.5) * f - 0.5, (y + 0.5) * f - 0.5);
+            query_side.push(local, described.descriptors.get(i), measured);
         }
         if crop_side.keypoints.is_empty() || query_side.keypoints.is_empty() {
             continue;
@@ -228,7 +265,7 @@ pub fn normalized_matches(
         // The warp puts a right match where the query sees it, up to one offset for the whole
         // object: the guess's error and the object's depth error move every point alike (the
         // body's relief adds a few pixels). The median offset is that shift; a match far
-        // from it is a wrong one.
+        // from it is a wrong one. Offsets are in working pixels, the bounds in the phone's.
         let shift_of = |m: &Match| {
             let (c, q) = (m.query as usize, m.train as usize);
             nalgebra::Vector2::new(
@@ -245,12 +282,12 @@ pub fn normalized_matches(
             median_of(matches.iter().map(|m| shift_of(m).y).collect()),
         );
         let largest_shift = settings.max_shift_fraction * camera.width.max(camera.height) as f64;
-        if matches.len() < settings.min_matches || common.norm() > largest_shift {
+        if matches.len() < settings.min_matches || common.norm() * f > largest_shift {
             continue;
         }
         let agreeing: Vec<&Match> = matches
             .iter()
-            .filter(|m| (shift_of(m) - common).norm() <= settings.max_shift_px)
+            .filter(|m| (shift_of(m) - common).norm() * f <= settings.max_shift_px)
             .collect();
         let kept = agreeing.len();
         for m in agreeing {
@@ -427,8 +464,9 @@ mod tests {
         )
     }
 
-    #[test]
-    fn a_warped_crop_matches_where_the_phone_sees_the_person() {
+    /// The matches of the scene's person from a guess 5 cm and 1° off, and how many of them
+    /// are right.
+    fn person_matches(settings: &NormalizedSettings) -> (Vec<NormalizedMatch>, usize) {
         let scene = scene();
         let mut orb = OrbExtractor::new(2000).unwrap();
         let image = phone_image(&scene);
@@ -446,7 +484,7 @@ mod tests {
             std::slice::from_ref(&crop),
             &mut orb,
             None,
-            &NormalizedSettings::default(),
+            settings,
         )
         .unwrap();
         // Right: the box's point, where the box's ray meets the person, seen from the true
@@ -473,6 +511,13 @@ mod tests {
                     .is_some_and(|u| (u - m.pixel).norm() < 3.0)
             })
             .count();
+        (found, right)
+    }
+
+    #[test]
+    fn a_warped_crop_matches_where_the_phone_sees_the_person() {
+        let (found, right) = person_matches(&NormalizedSettings::default());
+        let scene = scene();
         assert!(found.len() >= 20, "{} matches", found.len());
         assert!(
             right as f64 >= 0.8 * found.len() as f64,
@@ -483,6 +528,31 @@ mod tests {
         let ray = (found[0].point - Point3::from(scene.box_pose.translation.vector)).normalize();
         let along = (ray.transpose() * found[0].covariance * ray)[0];
         assert!(along > 0.01 * found.len() as f64 * 0.9, "{along}");
+    }
+
+    #[test]
+    fn a_large_region_matched_at_a_lower_resolution_still_lands_on_the_person() {
+        let (full, _) = person_matches(&NormalizedSettings::default());
+        let (found, right) = person_matches(&NormalizedSettings {
+            max_region_side_px: 240,
+            ..NormalizedSettings::default()
+        });
+        // The person's region is 188 × 426 px: matched at half the phone's resolution, with
+        // fewer keypoints, each measured pixel is still where the phone sees the point (3 px
+        // of the phone's image). (ORB at a third finds 54, at a fifth none: its 31 px patch
+        // needs the pixels.)
+        assert!(
+            found.len() >= 12,
+            "{} matches ({} at full size)",
+            found.len(),
+            full.len()
+        );
+        assert!(found.len() < full.len(), "{} ≥ {}", found.len(), full.len());
+        assert!(
+            right as f64 >= 0.8 * found.len() as f64,
+            "{right} of {} right",
+            found.len()
+        );
     }
 
     #[test]
