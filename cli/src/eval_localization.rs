@@ -21,7 +21,7 @@ use evsbox_optimizer::localize::{
     localize_features, localize_features_with, DynamicSearch, LayerPoints, LocalizeSettings,
     ViewNormalization,
 };
-use evsbox_optimizer::normalized::{NormalizedSettings, ObjectCrop};
+use evsbox_optimizer::normalized::ObjectCrop;
 use evsbox_optimizer::prior::{Prior, PriorSource};
 use evsbox_optimizer::{answer, MapView, Method, QueryBackends};
 use evsbox_schemas::depth_to_mapserver::DynamicFeature;
@@ -391,11 +391,10 @@ pub fn evaluate(
                         });
                     let features = chosen.extractor.extract(&image)?;
                     let normalization = (settings.view_normalization != ViewNormalizationMode::Off)
-                        .then(|| ViewNormalization {
+                        .then_some(ViewNormalization {
                             image,
                             crops: &crops[query_index],
                             extractor: &mut *chosen.extractor,
-                            settings: NormalizedSettings::default(),
                         });
                     let answer = localize_features_with(
                         &features,

@@ -102,6 +102,11 @@ pub struct OptimizerConfig {
     pub dynamic_matcher: DynamicMatcher,
     /// Match the box's people by view normalization, from the crops the depth stage sends.
     pub view_normalization: bool,
+    /// The strongest this many keypoints of each side of an object are matched.
+    pub view_normalization_max_keypoints: usize,
+    /// An object's region in the phone longer than this is matched a whole factor smaller, px
+    /// (0: at the phone's resolution).
+    pub view_normalization_max_region_px: u32,
     /// Where localized queries are kept for the lifelong map (absent: none are kept).
     #[serde(default, deserialize_with = "evsbox_runtime::config::optional")]
     pub observations_dir: Option<std::path::PathBuf>,
@@ -190,6 +195,22 @@ impl Validate for OptimizerConfig {
                 "6..=10000",
             ));
         }
+        let most = evsbox_vision::lighterglue::MAX_KEYPOINTS;
+        if !(16..=most).contains(&self.view_normalization_max_keypoints) {
+            return Err(invalid(
+                "optimizer.view_normalization_max_keypoints",
+                self.view_normalization_max_keypoints,
+                &format!("16..={most}"),
+            ));
+        }
+        let region = self.view_normalization_max_region_px;
+        if region != 0 && !(64..=4096).contains(&region) {
+            return Err(invalid(
+                "optimizer.view_normalization_max_region_px",
+                region,
+                "0 (off) or 64..=4096",
+            ));
+        }
         if !(1..=10_000).contains(&self.snapshot_timeout_ms) {
             return Err(invalid(
                 "optimizer.snapshot_timeout_ms",
@@ -267,6 +288,8 @@ impl OptimizerConfig {
             hand_sigma_m: self.holder_hand_sigma_m,
             ..holder::HolderPriorSettings::default()
         };
+        settings.normalized.max_keypoints = self.view_normalization_max_keypoints;
+        settings.normalized.max_region_side_px = self.view_normalization_max_region_px;
         settings
     }
 }
@@ -632,12 +655,12 @@ pub fn answer(
         .extract(&image)
         .map_err(localize::LocalizeError::from)
         .and_then(|features| {
-            let normalization = (!backends.crops.is_empty()).then(|| localize::ViewNormalization {
-                image,
-                crops: backends.crops,
-                extractor: &mut *backends.extractor,
-                settings: normalized::NormalizedSettings::default(),
-            });
+            let normalization =
+                (!backends.crops.is_empty()).then_some(localize::ViewNormalization {
+                    image,
+                    crops: backends.crops,
+                    extractor: &mut *backends.extractor,
+                });
             localize::localize_features_with(
                 &features,
                 localize::DynamicSearch {
@@ -767,6 +790,37 @@ mod tests {
         assert!(
             why.note.contains("evsbox models install lighterglue"),
             "{why:?}"
+        );
+    }
+
+    #[test]
+    fn the_view_normalizations_cost_keys_reach_its_step_and_are_bounded() {
+        let shipped: OptimizerConfig = evsbox_runtime::config::EvsboxConfig::defaults()
+            .unwrap()
+            .section("optimizer")
+            .unwrap();
+        assert!(!shipped.view_normalization);
+        let mut config = shipped.clone();
+        config.view_normalization_max_keypoints = 256;
+        config.view_normalization_max_region_px = 240;
+        config.validate().unwrap();
+        let normalized = config.localize().normalized;
+        assert_eq!(
+            (normalized.max_keypoints, normalized.max_region_side_px),
+            (256, 240)
+        );
+        config.view_normalization_max_region_px = 32;
+        let refused = config.validate().unwrap_err().to_string();
+        assert!(
+            refused.contains("view_normalization_max_region_px"),
+            "{refused}"
+        );
+        config.view_normalization_max_region_px = 0;
+        config.view_normalization_max_keypoints = 5000;
+        let refused = config.validate().unwrap_err().to_string();
+        assert!(
+            refused.contains("view_normalization_max_keypoints"),
+            "{refused}"
         );
     }
 

@@ -93,6 +93,8 @@ pub struct LocalizeSettings {
     pub prior: PriorSettings,
     /// Use of the phone holder's track (issue #22).
     pub holder: crate::holder::HolderPriorSettings,
+    /// View-normalized matching of the box's crops (issue #21), when crops are given.
+    pub normalized: NormalizedSettings,
 }
 
 fn match_descriptors(
@@ -386,8 +388,6 @@ pub struct ViewNormalization<'a> {
     pub crops: &'a [ObjectCrop],
     /// Describes the warped crops (the query's own extractor: the same kind).
     pub extractor: &'a mut dyn FeatureExtractor,
-    /// Knobs.
-    pub settings: NormalizedSettings,
 }
 
 /// [`localize_features`] with the dynamic search spelled out.
@@ -594,7 +594,7 @@ fn solve(
                         n.crops,
                         &mut *n.extractor,
                         glue.map(|g| &mut **g),
-                        &n.settings,
+                        &settings.normalized,
                     )?;
                     // Its own layer and pixels: the query keypoints were found inside each
                     // object's region, not among the query's features.
