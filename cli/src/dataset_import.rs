@@ -263,6 +263,7 @@ pub fn import(
             objects: None,
             changes: None,
             visitors: Vec::new(),
+            rgb_sensor: None,
         };
         write_json(&session_dir.join("session.json"), &manifest)?;
         let dataset = DatasetManifest {

@@ -1010,7 +1010,7 @@ fn box_crops_at(
     else {
         return Ok(Vec::new());
     };
-    let (w, h, rgb) = load_rgb(&dir.join("rgb").join(&row.file))?;
+    let (w, h, rgb) = load_rgb(&crop_frame_path(dir, &row.file))?;
     let gray = rgb_to_gray(&rgb);
     let camera = evsbox_vision::calibration::scale_camera(&calibration.rgb, (w, h));
     let frame = evsbox_vision::object_crop::CropFrame {
@@ -1045,15 +1045,21 @@ fn true_crops_at(
     let Some(row) = index.iter().find(|r| r.frame_id == frame) else {
         return Ok(Vec::new());
     };
-    let (w, h, rgb) = load_rgb(&dir.join("rgb").join(&row.file))?;
+    let (w, h, rgb) = load_rgb(&crop_frame_path(dir, &row.file))?;
     let gray = rgb_to_gray(&rgb);
     let camera = evsbox_vision::calibration::scale_camera(&calibration.rgb, (w, h));
     let world_from_camera = calibration.world_from_rgb();
+    // The truth's pixel bounds are of the tracking frame, the calibration's size; a sensor
+    // frame is the same view at more pixels (320 → 2048: 6.4).
+    let scale = f64::from(w) / f64::from(calibration.rgb.width.max(1));
     Ok(rows
         .iter()
         .filter(|r| r.t_us == t_frame && r.rgb.pixels >= 400)
         .filter_map(|r| {
-            let [x0, y0, x1, y1] = r.rgb.bounds?;
+            let [x0, y0, x1, y1] = r.rgb.bounds?.map(|v| (f64::from(v) * scale) as u32);
+            if x1 <= x0 || y1 <= y0 || x1 >= w || y1 >= h {
+                return None;
+            }
             let (gx, gy) = ((x1 - x0) / 10, (y1 - y0) / 10);
             let rect = [
                 x0.saturating_sub(gx),
@@ -1073,6 +1079,18 @@ fn true_crops_at(
             })
         })
         .collect())
+}
+
+/// The box's RGB frame `file` of a session as crops are cut from it: at the sensor's
+/// resolution where the session has it (`evsbox sim --sensor-frames`: the frames nearest the
+/// queries), else the tracking frame.
+fn crop_frame_path(dir: &Path, file: &str) -> PathBuf {
+    let sensor = dir.join(evsbox_dataset::RGB_SENSOR_DIR).join(file);
+    if sensor.is_file() {
+        sensor
+    } else {
+        dir.join(evsbox_dataset::RGB_DIR).join(file)
+    }
 }
 
 struct TempFile(PathBuf);

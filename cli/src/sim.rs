@@ -51,6 +51,11 @@ pub struct SimArgs {
     /// map from their localized queries too; they are not scored, nor seen by the box).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=8))]
     pub visitors: u32,
+    /// Also render the box's RGB frame nearest each query at the sensor's 2048×1536, in
+    /// sessions/<name>/rgb-sensor/ (issue #21: the crops that view normalization warps into
+    /// the phone come from these; the tracker keeps the cheap frames).
+    #[arg(long)]
+    pub sensor_frames: bool,
     /// Boxes in the venue (issue #25), one dataset each in --out/box<k>/: the same venue,
     /// people and phones, each box in its own corner with its own calibration and
     /// registration. Each replays in its own EVSBOX_DOMAIN, the bridges joining them.
@@ -80,6 +85,7 @@ pub fn options(args: &SimArgs) -> Result<Vec<SimOptions>, SimError> {
         force: args.force,
         holder: args.holder,
         visitors: args.visitors as usize,
+        sensor_frames: args.sensor_frames,
         box_index: 0,
     };
     if args.boxes == 1 {

@@ -95,6 +95,10 @@ pub struct SessionManifest {
     /// images/), as the main phone's `phone/` (issue #23); absent when there are none.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub visitors: Vec<String>,
+    /// The box's RGB frames nearest the queries at the sensor's resolution, relative
+    /// (`rgb-sensor`: frames.csv + PNG named as in `rgb`); absent when not rendered.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rgb_sensor: Option<String>,
 }
 
 /// Camera of the phone or reference images in COLMAP's terms (`model` = OPENCV with params

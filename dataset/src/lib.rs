@@ -17,3 +17,6 @@ pub mod table;
 pub const EVENTS_FILE: &str = "events.raw";
 /// The folder of RGB frames and their index.
 pub const RGB_DIR: &str = "rgb";
+/// The box's RGB frames nearest the queries at the sensor's resolution (synthetic sessions
+/// generated with `evsbox sim --sensor-frames`).
+pub const RGB_SENSOR_DIR: &str = "rgb-sensor";

@@ -39,6 +39,8 @@ pub struct SimOptions {
     pub holder: bool,
     /// Extra phone users per session (issue #23).
     pub visitors: usize,
+    /// Render the box's RGB frame nearest each query at the sensor's resolution too.
+    pub sensor_frames: bool,
     /// Which of the venue's box mounts this dataset's box hangs at
     /// ([`crate::venue::Venue::box_mount`]; 0 = the venue's own; issue #25).
     pub box_index: usize,
@@ -60,6 +62,7 @@ impl SimOptions {
             force: false,
             holder: false,
             visitors: 0,
+            sensor_frames: false,
             box_index: 0,
         }
     }
@@ -117,6 +120,7 @@ pub fn generate(
     let mut settings = options.quality.settings();
     settings.holder = options.holder;
     settings.visitors = options.visitors;
+    settings.sensor_frames = options.sensor_frames;
     if let Some(d) = options.duration_s {
         if !(0.2..=3600.0).contains(&d) {
             return Err(SimError::BadOption(format!(

@@ -36,6 +36,9 @@ pub enum Resolution {
     Full,
 }
 
+/// Width of the box's RGB sensor, px (a USB3 Vision camera of 2048×1536).
+pub const RGB_SENSOR_WIDTH: u32 = 2048;
+
 /// The box's two cameras and their poses.
 #[derive(Debug, Clone)]
 pub struct BoxRig {
@@ -102,6 +105,15 @@ impl BoxRig {
             world_from_event,
             event_from_rgb,
         }
+    }
+
+    /// The RGB camera at its sensor's own 2048×1536 (the same lens: every quality level
+    /// renders the same field of view, at a fraction of these pixels).
+    pub fn rgb_sensor_camera(&self) -> PinholeCamera {
+        scaled(
+            self.rgb_camera,
+            RGB_SENSOR_WIDTH as f64 / self.rgb_camera.width as f64,
+        )
     }
 
     /// RGB camera in the venue.

@@ -294,7 +294,55 @@ pub fn write_session(
     let (mut cd_count, mut trigger_count) = (0u64, 0u64);
     let mut previous_tiles = tiles0;
     let mut t_prev = 0u64;
-    let mut frame_index = FrameWriter::new(dir, exposure, settings.rgb_blur_samples)?;
+    let mut frame_index = FrameWriter::new(
+        dir,
+        evsbox_dataset::RGB_DIR,
+        exposure,
+        settings.rgb_blur_samples,
+    )?;
+    // The frames nearest the queries again at the sensor's resolution (issue #21 item 4):
+    // the static venue rendered once more at that size, the people over it per frame, with
+    // the same exposure and a noise stream of their own (the cheap frames stay as they were).
+    let sensor_views = settings.sensor_frames.then(|| {
+        let rays = Rays::new(rig.rgb_sensor_camera(), 1);
+        let base = render(&Shot {
+            rays: &rays,
+            world_from_camera: world_from_rgb,
+            solids: &scene,
+            lighting: &lighting,
+        });
+        (rays, base)
+    });
+    let sensor_overlay = sensor_views.as_ref().map(|(rays, base)| Overlay {
+        rays,
+        world_from_camera: world_from_rgb,
+        base,
+        lighting: &lighting,
+    });
+    let mut sensor_index = match &sensor_overlay {
+        Some(_) => {
+            let folder = dir.join(evsbox_dataset::RGB_SENSOR_DIR);
+            std::fs::create_dir_all(&folder).map_err(|e| io_error(&folder, e))?;
+            Some(FrameWriter::new(
+                dir,
+                evsbox_dataset::RGB_SENSOR_DIR,
+                exposure,
+                settings.rgb_blur_samples,
+            )?)
+        }
+        None => None,
+    };
+    let sensor_frame_ids: std::collections::BTreeSet<u64> = query_times_s(settings)
+        .iter()
+        .filter_map(|&t_s| {
+            let t_us = (t_s * 1e6).round() as u64;
+            frames
+                .iter()
+                .min_by_key(|f| ((f.start_us + f.end_us) / 2).abs_diff(t_us))
+                .map(|f| f.id)
+        })
+        .collect();
+    let mut sensor_rng = stream(seed, &format!("rgb-sensor-noise/{}", spec.name));
     let mut next_frame = 0usize;
     let mut objects_csv = format!("{}\n", objects::OBJECTS_HEADER);
     let mut develop_rng = stream(seed, &format!("rgb-noise/{}", spec.name));
@@ -351,6 +399,11 @@ pub fn write_session(
         while next_frame < frames.len() && frames[next_frame].end_us <= t_prev {
             let frame = &frames[next_frame];
             frame_index.write(frame, &rgb_overlay, &walkers, &mut develop_rng)?;
+            if let (Some(writer), Some(overlay)) = (sensor_index.as_mut(), &sensor_overlay) {
+                if sensor_frame_ids.contains(&frame.id) {
+                    writer.write(frame, overlay, &walkers, &mut sensor_rng)?;
+                }
+            }
             let mid = (frame.start_us + frame.end_us) / 2;
             let movers = movers_at(&walkers, mid);
             let in_rgb = footprints(&rgb_overlay, &movers);
@@ -384,6 +437,9 @@ pub fn write_session(
     }
     writer.finish().map_err(|e| io_error(&raw_path, e))?;
     frame_index.finish()?;
+    if let Some(writer) = sensor_index {
+        writer.finish()?;
+    }
     let objects_path = dir.join(objects::OBJECTS_FILE);
     write_atomic(&objects_path, objects_csv.as_bytes()).map_err(|e| io_error(&objects_path, e))?;
     let changes_path = dir.join("gt/changes.json");
@@ -423,7 +479,18 @@ pub fn write_session(
         objects: Some(objects::OBJECTS_FILE.into()),
         changes: Some("gt/changes.json".into()),
         visitors,
+        rgb_sensor: settings
+            .sensor_frames
+            .then(|| evsbox_dataset::RGB_SENSOR_DIR.into()),
     })
+}
+
+/// The phone's query times in a session, s (the main phone's and every visitor's).
+fn query_times_s(settings: &QualitySettings) -> Vec<f64> {
+    (0..)
+        .map(|k| 0.25 + k as f64 / settings.phone_rate_hz)
+        .take_while(|&t| t < settings.duration_s)
+        .collect()
 }
 
 fn render_box_views(rig: &BoxRig, scene: &[Solid], lighting: &Lighting) -> BoxViews {
@@ -449,9 +516,10 @@ fn render_box_views(rig: &BoxRig, scene: &[Solid], lighting: &Lighting) -> BoxVi
     }
 }
 
-/// RGB frames and their `frames.csv`.
+/// RGB frames and their `frames.csv`, in one folder of the session.
 struct FrameWriter<'a> {
     dir: &'a Path,
+    folder: &'static str,
     index: String,
     exposure: crate::exposure::Exposure,
     blur_samples: usize,
@@ -460,11 +528,13 @@ struct FrameWriter<'a> {
 impl<'a> FrameWriter<'a> {
     fn new(
         dir: &'a Path,
+        folder: &'static str,
         exposure: crate::exposure::Exposure,
         blur_samples: usize,
     ) -> Result<Self, SimError> {
         Ok(Self {
             dir,
+            folder,
             index: format!("{INDEX_HEADER}\n"),
             exposure,
             blur_samples: blur_samples.max(1),
@@ -508,7 +578,7 @@ impl<'a> FrameWriter<'a> {
         }
         let pixels = develop(&radiance, self.exposure, rng);
         let name = format!("{:06}.png", frame.id);
-        let path = self.dir.join(evsbox_dataset::RGB_DIR).join(&name);
+        let path = self.dir.join(self.folder).join(&name);
         write_png_rgb(&path, base.width as u32, base.height as u32, &pixels)
             .map_err(|e| io_error(&path, e))?;
         let device_ns = RGB_CLOCK_OFFSET_NS
@@ -527,7 +597,7 @@ impl<'a> FrameWriter<'a> {
     fn finish(self) -> Result<(), SimError> {
         let path = self
             .dir
-            .join(evsbox_dataset::RGB_DIR)
+            .join(self.folder)
             .join(evsbox_dataset::frames::INDEX_FILE);
         write_atomic(&path, self.index.as_bytes()).map_err(|e| io_error(&path, e))
     }
@@ -647,11 +717,7 @@ fn write_queries(
     let mut drifts: Vec<(f64, Vector3<f64>, f64)> = Vec::new();
     let camera = phone_camera(settings.resolution);
     let rays = Rays::new(camera, settings.phone_supersample);
-    let duration_s = settings.duration_s;
-    let times: Vec<f64> = (0..)
-        .map(|k| 0.25 + k as f64 / settings.phone_rate_hz)
-        .take_while(|&t| t < duration_s)
-        .collect();
+    let times = query_times_s(settings);
     let mut rng = stream(seed, &format!("phone-noise/{}{streams}", spec.name));
     let step_noise = Normal::new(0.0, 0.03).map_err(|e| SimError::Internal(e.to_string()))?;
     let yaw_noise =

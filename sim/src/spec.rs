@@ -79,6 +79,7 @@ impl Quality {
                 phone_supersample: 2,
                 holder: false,
                 visitors: 0,
+                sensor_frames: false,
             },
             Self::Full => QualitySettings {
                 resolution: Resolution::Full,
@@ -89,6 +90,7 @@ impl Quality {
                 phone_supersample: 2,
                 holder: false,
                 visitors: 0,
+                sensor_frames: false,
             },
         }
     }
@@ -116,6 +118,11 @@ pub struct QualitySettings {
     /// queries (issue #23: a busy venue's other visitors, whose localized queries refresh a
     /// lifelong map). They are not rendered among the people the box sees.
     pub visitors: usize,
+    /// The box's RGB frame nearest each query time is rendered a second time at the RGB
+    /// sensor's own 2048×1536 into `rgb-sensor/` (issue #21 item 4): the box's crops of people
+    /// at the resolution a real box has, at a cost in proportion to the queries rather than to
+    /// the session's length.
+    pub sensor_frames: bool,
 }
 
 /// One session to generate.
