@@ -3,7 +3,8 @@
 # Idempotent: run it as often as you like; it says what it does and skips what is there.
 # Run as root, or as a user with sudo.
 #
-#   - apt packages: pkg-config, clang, libclang-dev, libopencv-dev, libusb-1.0-0-dev
+#   - apt packages: pkg-config, clang, libclang-dev, libopencv-dev, libusb-1.0-0-dev,
+#     fonts-dejavu-core (the labels of `evsbox eval --plot`)
 #   - ONNX Runtime: the shared library from the PyPI wheel `onnxruntime`, in a venv under
 #     $EVSBOX_PREFIX (default /opt/evsbox), linked as $EVSBOX_PREFIX/lib/libonnxruntime.so,
 #     where the programs look for it (or set ORT_DYLIB_PATH).
@@ -11,7 +12,7 @@ set -euo pipefail
 
 PREFIX="${EVSBOX_PREFIX:-/opt/evsbox}"
 ORT_VERSION="${EVSBOX_ORT_VERSION:-1.32.0}"
-APT_PACKAGES=(pkg-config clang libclang-dev libopencv-dev libusb-1.0-0-dev python3-venv)
+APT_PACKAGES=(pkg-config clang libclang-dev libopencv-dev libusb-1.0-0-dev python3-venv fonts-dejavu-core)
 
 say() { printf 'prereqs: %s\n' "$*"; }
 

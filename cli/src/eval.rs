@@ -183,6 +183,10 @@ pub struct EvalSettings {
     pub observe: evsbox_optimizer::observe::ObserveSettings,
     /// `[mapserver] lifelong_max_points`: the living map's bound.
     pub lifelong_max_points: usize,
+    /// Localization eval: the dynamic layers each query's snapshot holds
+    /// (`evsbox_schemas::optimizer_to_mapserver::layers`: DYNAMIC, SCENE_UPDATE or both, as
+    /// the optimizer asks; `--layers`, the paper's Table 6).
+    pub layers: u32,
 }
 
 impl Default for EvalSettings {
@@ -207,6 +211,8 @@ impl Default for EvalSettings {
             lifelong: false,
             observe: Default::default(),
             lifelong_max_points: 2_000_000,
+            layers: evsbox_schemas::optimizer_to_mapserver::layers::DYNAMIC
+                | evsbox_schemas::optimizer_to_mapserver::layers::SCENE_UPDATE,
         }
     }
 }

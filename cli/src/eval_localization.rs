@@ -88,15 +88,40 @@ pub struct Row {
     /// `--lifelong`: that version's points.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub map_points: Option<usize>,
+    /// `--alpha` (Table 5): the weight α of the dynamic estimate this row ran with.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// `--blur` (Table 4): the event image's Gaussian kernel this row's perception ran with
+    /// (0: none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blur_kernel: Option<u32>,
+    /// `--layers` (Table 6): the dynamic layers the queries saw, `short`, `long` or
+    /// `short,long`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub layers: Option<String>,
 }
 
 impl Row {
-    /// The method as the table names it: `joint`, or `joint:living` under `--lifelong`.
+    /// The method as the table names it: `joint`, `joint:living` under `--lifelong`, and the
+    /// swept setting after it (`cvpo α=1.5`, `cvpo blur=none`, `cvpo layers=short`).
     pub fn label(&self) -> String {
-        match &self.map {
-            Some(map) => format!("{}:{map}", self.method),
-            None => self.method.clone(),
+        let mut label = self.method.clone();
+        if let Some(map) = &self.map {
+            label.push_str(&format!(":{map}"));
         }
+        if let Some(kernel) = self.blur_kernel {
+            match kernel {
+                0 => label.push_str(" blur=none"),
+                k => label.push_str(&format!(" blur={k}")),
+            }
+        }
+        if let Some(alpha) = self.alpha {
+            label.push_str(&format!(" α={alpha}"));
+        }
+        if let Some(layers) = &self.layers {
+            label.push_str(&format!(" layers={layers}"));
+        }
+        label
     }
 }
 
@@ -356,6 +381,9 @@ pub fn evaluate(
                     map: None,
                     map_version: None,
                     map_points: None,
+                    alpha: None,
+                    blur_kernel: None,
+                    layers: None,
                 });
                 continue;
             }
@@ -370,12 +398,7 @@ pub fn evaluate(
                 let observing = map_name == Some("living") && Some(method) == observe_method;
                 for (query_index, query) in queries.iter().enumerate() {
                     let t = query.timestamp_us.unwrap_or(0);
-                    dynamic_map.snapshot(
-                        t,
-                        layers::DYNAMIC | layers::SCENE_UPDATE,
-                        usize::MAX,
-                        &mut snapshot,
-                    );
+                    dynamic_map.snapshot(t, settings.layers, usize::MAX, &mut snapshot);
                     let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
                     let (w, h, rgb) = load_rgb(&phone.join(&query.name))?;
                     let gray = rgb_to_gray(&rgb);
@@ -489,6 +512,9 @@ pub fn evaluate(
                     map: map_name.map(String::from),
                     map_version: living_now.map(|l| l.version),
                     map_points: living_now.map(|l| l.layer.len()),
+                    alpha: None,
+                    blur_kernel: None,
+                    layers: None,
                 });
             }
         }
@@ -501,6 +527,7 @@ pub fn evaluate(
                 dynamic_map: &dynamic_map,
                 method,
                 prior: settings.prior,
+                layers: settings.layers,
             };
             kept_now.extend(visitor_observations(
                 &dir,
@@ -694,6 +721,8 @@ struct VisitorInputs<'a> {
     dynamic_map: &'a DynamicMap,
     method: Method,
     prior: Option<(f64, f64)>,
+    /// The dynamic layers its queries see (`--layers`).
+    layers: u32,
 }
 
 /// The observations the optimizer's gate keeps of the queries of `session_dir/visitors/*`,
@@ -729,12 +758,9 @@ fn visitor_observations(
         );
         for query in read_poses(&folder.join("queries.csv"))? {
             let t = query.timestamp_us.unwrap_or(0);
-            inputs.dynamic_map.snapshot(
-                t,
-                layers::DYNAMIC | layers::SCENE_UPDATE,
-                usize::MAX,
-                &mut snapshot,
-            );
+            inputs
+                .dynamic_map
+                .snapshot(t, inputs.layers, usize::MAX, &mut snapshot);
             let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
             let (w, h, rgb) = load_rgb(&folder.join(&query.name))?;
             let gray = rgb_to_gray(&rgb);
@@ -837,12 +863,9 @@ fn joint_with_box(
         evsbox_api::request::motion_to_wire(&motion, &mut header.motion);
         let anchor = FloorAnchor::of_request(&header.prior, &localize_settings.prior);
         let holder = history.associate(&header.motion, t, &association, anchor.as_ref());
-        inputs.dynamic_map.snapshot(
-            t,
-            layers::DYNAMIC | layers::SCENE_UPDATE,
-            usize::MAX,
-            &mut snapshot,
-        );
+        inputs
+            .dynamic_map
+            .snapshot(t, settings.layers, usize::MAX, &mut snapshot);
         let dynamic_layer = LayerPoints::from_map_points(&snapshot, kind);
         let view = MapView {
             static_layer: Some(inputs.static_layer),
@@ -923,6 +946,9 @@ fn joint_with_box(
         map: None,
         map_version: None,
         map_points: None,
+        alpha: None,
+        blur_kernel: None,
+        layers: None,
     })
 }
 
@@ -1127,15 +1153,23 @@ pub fn pooled_error_over_claimed(rows: &[Row]) -> Vec<(String, f64, usize)> {
 
 /// Human text in the shape of the paper's tables.
 pub fn render(rows: &[Row]) -> String {
-    let mut s = String::from(
-        "scene      session   method        APE m    AOE deg  localized  ≤0.5 m  err/σ\n",
+    // The method column as wide as its longest label (a sweep's labels carry its setting).
+    let width = rows
+        .iter()
+        .map(|r| r.label().chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(13);
+    let mut s = format!(
+        "scene      session   {:<width$} APE m    AOE deg  localized  ≤0.5 m  err/σ\n",
+        "method"
     );
     for r in rows {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
         if let Some(why) = &r.not_applicable {
             s.push_str(&format!(
-                "{:<10} {:<9} {:<13} n/a ({why})\n",
+                "{:<10} {:<9} {:<width$} n/a ({why})\n",
                 r.scene,
                 r.session,
                 r.label()
@@ -1143,7 +1177,7 @@ pub fn render(rows: &[Row]) -> String {
             continue;
         }
         s.push_str(&format!(
-            "{:<10} {:<9} {:<13} {:>7}  {:>7}  {:>9}  {:>6}  {:>5}",
+            "{:<10} {:<9} {:<width$} {:>7}  {:>7}  {:>9}  {:>6}  {:>5}",
             r.scene,
             r.session,
             r.label(),
@@ -1180,7 +1214,7 @@ pub fn render(rows: &[Row]) -> String {
         s.push_str("degradation, first to last session (as the paper gives it: HLoc +85.4 % APE, EVS-CVPO +35.6 %)\n");
         for d in degradation {
             s.push_str(&format!(
-                "{:<10} {:<13} {} → {}: APE {:+.1} %, AOE {:+.1} %\n",
+                "{:<10} {:<width$} {} → {}: APE {:+.1} %, AOE {:+.1} %\n",
                 d.scene, d.method, d.first, d.last, d.ape_percent, d.aoe_percent
             ));
         }
@@ -1246,29 +1280,45 @@ pub fn degradation(rows: &[Row]) -> Vec<Degradation> {
     out
 }
 
+/// A row of `method` in `scene` and `session` with the given mean errors, for the tests of
+/// this module and of the plot.
+#[cfg(test)]
+pub(crate) fn row_for_tests(
+    scene: &str,
+    session: &str,
+    method: &str,
+    ape: Option<f64>,
+    aoe: f64,
+) -> Row {
+    Row {
+        scene: scene.into(),
+        session: session.into(),
+        method: method.into(),
+        ape_m: ape,
+        aoe_deg: ape.map(|_| aoe),
+        median_ape_m: ape,
+        localized: 1,
+        queries: 1,
+        within_half_m: 1,
+        error_over_claimed: None,
+        claim_ratios: Vec::new(),
+        not_applicable: None,
+        holder: None,
+        map: None,
+        map_version: None,
+        map_points: None,
+        alpha: None,
+        blur_kernel: None,
+        layers: None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn row(session: &str, method: &str, ape: Option<f64>, aoe: f64) -> Row {
-        Row {
-            scene: "office".into(),
-            session: session.into(),
-            method: method.into(),
-            ape_m: ape,
-            aoe_deg: ape.map(|_| aoe),
-            median_ape_m: ape,
-            localized: 1,
-            queries: 1,
-            within_half_m: 1,
-            error_over_claimed: None,
-            claim_ratios: Vec::new(),
-            not_applicable: None,
-            holder: None,
-            map: None,
-            map_version: None,
-            map_points: None,
-        }
+        row_for_tests("office", session, method, ape, aoe)
     }
 
     #[test]

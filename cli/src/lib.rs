@@ -10,6 +10,7 @@ pub mod eval;
 pub mod eval_appearance;
 pub mod eval_crossview;
 pub mod eval_localization;
+pub mod eval_plot;
 pub mod events;
 pub mod lifelong;
 pub mod localize;

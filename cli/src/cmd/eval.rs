@@ -68,6 +68,45 @@ pub struct EvalArgs {
     /// each row carries `map` (JSON) and the table names it `method:frozen|living`.
     #[arg(long)]
     lifelong: bool,
+    /// The paper's Table 5: every method once per weight α of the dynamic estimate (eq. 10),
+    /// comma-separated (e.g. 0.5,1,1.5,2); each row carries its `alpha` and the table names
+    /// it `cvpo α=1.5`. Default: `[optimizer] alpha` alone.
+    #[arg(long, value_delimiter = ',', value_name = "A,…")]
+    alpha: Vec<f64>,
+    /// The paper's Table 4: the perception and every method once per Gaussian kernel of the
+    /// event image, comma-separated from none,3,5,7,9; each row carries its `blur_kernel`
+    /// (0: none). Default: `[preprocess] blur_kernel` alone.
+    #[arg(long, value_delimiter = ',', value_name = "K,…", value_parser = parse_blur)]
+    blur: Vec<u32>,
+    /// The paper's Table 6: the dynamic layers each query sees, `short` (the dynamic features
+    /// alive at its time), `long` (the scene-update layer) or `short,long` (both, the
+    /// optimizer's own request). Rows carry `layers` when given.
+    #[arg(long, value_delimiter = ',', value_enum, value_name = "LAYER,…")]
+    layers: Vec<LayerArg>,
+    /// Draw APE and AOE over the sessions into this PNG, one line per method (and per swept
+    /// setting), one panel per scene.
+    #[arg(long, value_name = "FILE.png")]
+    plot: Option<PathBuf>,
+}
+
+/// `--layers` values.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LayerArg {
+    /// Dynamic features alive at the query's time (paper: short-term).
+    Short,
+    /// The scene-update layer (paper: long-term).
+    Long,
+}
+
+/// A `--blur` value: `none` or an odd kernel that preprocess accepts.
+fn parse_blur(text: &str) -> Result<u32, String> {
+    match text.trim() {
+        "none" | "0" => Ok(0),
+        k => match k.parse::<u32>() {
+            Ok(k @ (3 | 5 | 7 | 9)) => Ok(k),
+            _ => Err(format!("{k}: choose none, 3, 5, 7 or 9")),
+        },
+    }
 }
 
 /// `--view-normalization` values.
@@ -156,6 +195,8 @@ impl EvalArgs {
             lifelong: self.lifelong,
             observe: optimizer.observe(),
             lifelong_max_points: mapserver.lifelong_max_points,
+            layers: evsbox_schemas::optimizer_to_mapserver::layers::DYNAMIC
+                | evsbox_schemas::optimizer_to_mapserver::layers::SCENE_UPDATE,
         };
         match self.command {
             Some(EvalCommand::Perception { dataset, map, json }) => {
@@ -191,13 +232,80 @@ impl EvalArgs {
                     );
                 };
                 let methods: Vec<_> = self.methods.iter().map(|m| m.method()).collect();
-                let rows = evsbox_cli::eval_localization::evaluate(
-                    dataset,
-                    self.map.as_deref(),
-                    &methods,
-                    &settings(self.map.clone()),
-                    &optimizer.localize(),
-                )?;
+                for &alpha in &self.alpha {
+                    anyhow::ensure!(
+                        alpha.is_finite() && alpha > 0.0 && alpha <= 100.0,
+                        "--alpha {alpha}: give weights within (0, 100]"
+                    );
+                }
+                use evsbox_schemas::optimizer_to_mapserver::layers;
+                let (short, long) = (
+                    self.layers.contains(&LayerArg::Short),
+                    self.layers.contains(&LayerArg::Long),
+                );
+                let layer_bits = match (short, long) {
+                    (true, false) => layers::DYNAMIC,
+                    (false, true) => layers::SCENE_UPDATE,
+                    _ => layers::DYNAMIC | layers::SCENE_UPDATE,
+                };
+                let layer_name = (!self.layers.is_empty()).then_some(match (short, long) {
+                    (true, false) => "short",
+                    (false, true) => "long",
+                    _ => "short,long",
+                });
+                // A sweep runs the whole evaluation once per value: the blur changes what the
+                // perception sees, α only the fusion, and each run is the daemons' own code
+                // with that one setting changed.
+                let blurs: Vec<Option<u32>> = if self.blur.is_empty() {
+                    vec![None]
+                } else {
+                    self.blur.iter().copied().map(Some).collect()
+                };
+                let alphas: Vec<Option<f64>> = if self.alpha.is_empty() {
+                    vec![None]
+                } else {
+                    self.alpha.iter().copied().map(Some).collect()
+                };
+                let runs = blurs.len() * alphas.len();
+                let mut rows = Vec::new();
+                for (k, blur) in blurs.iter().enumerate() {
+                    for (j, alpha) in alphas.iter().enumerate() {
+                        let mut eval_settings = settings(self.map.clone());
+                        eval_settings.layers = layer_bits;
+                        if let Some(kernel) = blur {
+                            eval_settings.preprocess.blur_kernel = *kernel;
+                        }
+                        let mut localize = optimizer.localize();
+                        if let Some(alpha) = alpha {
+                            localize.fusion.alpha = *alpha;
+                        }
+                        if runs > 1 {
+                            eprintln!(
+                                "evsbox eval: run {} of {runs}{}{}",
+                                k * alphas.len() + j + 1,
+                                blur.map(|b| format!(", blur {b}")).unwrap_or_default(),
+                                alpha.map(|a| format!(", α {a}")).unwrap_or_default(),
+                            );
+                        }
+                        let mut run = evsbox_cli::eval_localization::evaluate(
+                            dataset,
+                            self.map.as_deref(),
+                            &methods,
+                            &eval_settings,
+                            &localize,
+                        )?;
+                        for row in &mut run {
+                            row.blur_kernel = *blur;
+                            row.alpha = *alpha;
+                            row.layers = layer_name.map(str::to_string);
+                        }
+                        rows.extend(run);
+                    }
+                }
+                if let Some(plot) = &self.plot {
+                    evsbox_cli::eval_plot::write_plot(plot, &rows)?;
+                    eprintln!("evsbox eval: wrote {}", plot.display());
+                }
                 print_json_or(self.json, &rows, || {
                     evsbox_cli::eval_localization::render(&rows)
                 })?;
