@@ -123,7 +123,8 @@ pub fn write_plot(path: &Path, rows: &[Row]) -> Result<(), PlotError> {
                     .filter_map(|r| value(r, k))
                     .fold(0.0f64, f64::max)
                     .max(1e-3)
-                    * 1.15;
+                    // Head room for the legend in the upper left.
+                    * 1.45;
                 let last = sessions.len().saturating_sub(1) as f64;
                 let mut chart = ChartBuilder::on(&panels[s * 2 + k])
                     .caption(format!("{scene}: mean {name}"), ("sans-serif", 22))
