@@ -266,6 +266,14 @@ impl EvalArgs {
                 } else {
                     self.alpha.iter().copied().map(Some).collect()
                 };
+                if !self.blur.is_empty() {
+                    // Measured (stop 41): the same dynamic points for every kernel. The paper
+                    // blurs the event image for its learned detector; here the classical
+                    // tracker and the depth stage read the frame pair's event counts.
+                    eprintln!(
+                        "evsbox eval: --blur changes the blurred event image only, which the learned tracker reads; this evaluation runs the classical tracker and the depth stage, which read the event counts, so every kernel gives the same dynamic points"
+                    );
+                }
                 let runs = blurs.len() * alphas.len();
                 let mut rows = Vec::new();
                 for (k, blur) in blurs.iter().enumerate() {
