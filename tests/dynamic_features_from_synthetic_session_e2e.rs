@@ -15,7 +15,7 @@ use evsbox_runtime::ipc::{create_node, Inbox};
 use evsbox_schemas::prelude::*;
 use evsbox_sim::solid::{Solid, SolidKind};
 use evsbox_sim::texture::Texture;
-use nalgebra::{Matrix3, Point3, Vector3};
+use nalgebra::{Point3, Vector3};
 
 /// Every person's true box per frame, from gt/objects.csv.
 fn people(path: &std::path::Path) -> HashMap<u64, Vec<Solid>> {
@@ -150,8 +150,7 @@ fn dynamic_features_lie_on_the_walking_people() {
                             Some(hit) => errors.push((centre + direction * hit.t - p).norm()),
                             None => off_people += 1,
                         }
-                        let [xx, xy, xz, yy, yz, zz] = f.covariance.map(|v| v as f64);
-                        let c = Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
+                        let c = evsbox_vision::depth::from_upper_triangle(&f.covariance);
                         let along = (direction.transpose() * c * direction)[0];
                         if along > 0.8 * c.trace() {
                             elongated += 1;

@@ -88,11 +88,20 @@ pub struct Row {
     /// `--lifelong`: that version's points.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub map_points: Option<usize>,
-    /// `--alpha` (Table 5): the weight α of the dynamic estimate this row ran with.
+    /// The swept setting it ran with (`--alpha`, `--blur`, `--layers`), as fields of the row
+    /// in JSON.
+    #[serde(flatten)]
+    pub swept: Swept,
+}
+
+/// The setting a sweep of `evsbox eval` ran a row with; all empty without a sweep.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Swept {
+    /// `--alpha` (Table 5): the weight α of the dynamic estimate.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub alpha: Option<f64>,
-    /// `--blur` (Table 4): the event image's Gaussian kernel this row's perception ran with
-    /// (0: none).
+    /// `--blur` (Table 4): the event image's Gaussian kernel the perception ran with (0:
+    /// none).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub blur_kernel: Option<u32>,
     /// `--layers` (Table 6): the dynamic layers the queries saw, `short`, `long` or
@@ -101,27 +110,35 @@ pub struct Row {
     pub layers: Option<String>,
 }
 
+impl Swept {
+    /// How a table names the setting after the method: ` blur=none α=1.5 layers=short`.
+    fn suffix(&self) -> String {
+        let mut out = String::new();
+        match self.blur_kernel {
+            Some(0) => out.push_str(" blur=none"),
+            Some(k) => out.push_str(&format!(" blur={k}")),
+            None => {}
+        }
+        if let Some(alpha) = self.alpha {
+            out.push_str(&format!(" α={alpha}"));
+        }
+        if let Some(layers) = &self.layers {
+            out.push_str(&format!(" layers={layers}"));
+        }
+        out
+    }
+}
+
 impl Row {
     /// The method as the table names it: `joint`, `joint:living` under `--lifelong`, and the
     /// swept setting after it (`cvpo α=1.5`, `cvpo blur=none`, `cvpo layers=short`).
     pub fn label(&self) -> String {
-        let mut label = self.method.clone();
-        if let Some(map) = &self.map {
-            label.push_str(&format!(":{map}"));
-        }
-        if let Some(kernel) = self.blur_kernel {
-            match kernel {
-                0 => label.push_str(" blur=none"),
-                k => label.push_str(&format!(" blur={k}")),
-            }
-        }
-        if let Some(alpha) = self.alpha {
-            label.push_str(&format!(" α={alpha}"));
-        }
-        if let Some(layers) = &self.layers {
-            label.push_str(&format!(" layers={layers}"));
-        }
-        label
+        let map = self
+            .map
+            .as_ref()
+            .map(|m| format!(":{m}"))
+            .unwrap_or_default();
+        format!("{}{map}{}", self.method, self.swept.suffix())
     }
 }
 
@@ -381,9 +398,7 @@ pub fn evaluate(
                     map: None,
                     map_version: None,
                     map_points: None,
-                    alpha: None,
-                    blur_kernel: None,
-                    layers: None,
+                    swept: Swept::default(),
                 });
                 continue;
             }
@@ -512,9 +527,7 @@ pub fn evaluate(
                     map: map_name.map(String::from),
                     map_version: living_now.map(|l| l.version),
                     map_points: living_now.map(|l| l.layer.len()),
-                    alpha: None,
-                    blur_kernel: None,
-                    layers: None,
+                    swept: Swept::default(),
                 });
             }
         }
@@ -946,9 +959,7 @@ fn joint_with_box(
         map: None,
         map_version: None,
         map_points: None,
-        alpha: None,
-        blur_kernel: None,
-        layers: None,
+        swept: Swept::default(),
     })
 }
 
@@ -1119,6 +1130,7 @@ fn crop_frame_path(dir: &Path, file: &str) -> PathBuf {
     }
 }
 
+/// Removes a file when dropped.
 struct TempFile(PathBuf);
 
 impl Drop for TempFile {
@@ -1307,9 +1319,7 @@ pub(crate) fn row_for_tests(
         map: None,
         map_version: None,
         map_points: None,
-        alpha: None,
-        blur_kernel: None,
-        layers: None,
+        swept: Swept::default(),
     }
 }
 

@@ -415,6 +415,12 @@ pub fn upper_triangle(m: &Matrix3<f64>) -> [f32; 6] {
     ]
 }
 
+/// The symmetric matrix of an [`upper_triangle`] (xx, xy, xz, yy, yz, zz).
+pub fn from_upper_triangle(t: &[f32; 6]) -> Matrix3<f64> {
+    let [xx, xy, xz, yy, yz, zz] = t.map(f64::from);
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -147,8 +147,7 @@ impl CropFrame<'_> {
         };
         let mut covariance = Matrix3::zeros();
         for (_, c) in points {
-            let [xx, xy, xz, yy, yz, zz] = c.map(f64::from);
-            covariance += Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
+            covariance += crate::depth::from_upper_triangle(c);
         }
         covariance /= points.len() as f64;
         Some(ObjectCrop {

@@ -303,9 +303,11 @@ impl EvalArgs {
                             &localize,
                         )?;
                         for row in &mut run {
-                            row.blur_kernel = *blur;
-                            row.alpha = *alpha;
-                            row.layers = layer_name.map(str::to_string);
+                            row.swept = evsbox_cli::eval_localization::Swept {
+                                alpha: *alpha,
+                                blur_kernel: *blur,
+                                layers: layer_name.map(str::to_string),
+                            };
                         }
                         rows.extend(run);
                     }

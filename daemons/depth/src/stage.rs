@@ -585,7 +585,6 @@ pub fn object_crops_message(
             crop.world_from_camera.rotation,
             crop.world_from_camera.translation.vector,
         );
-        let c = &crop.covariance;
         *entry = ObjectCropEntry {
             track_id: crop.track_id,
             width: crop.camera.width,
@@ -600,15 +599,7 @@ pub fn object_crops_message(
             rotation: [q.w, q.i, q.j, q.k],
             translation: [t.x, t.y, t.z],
             centre: [crop.centre.x, crop.centre.y, crop.centre.z],
-            covariance: [
-                c[(0, 0)],
-                c[(0, 1)],
-                c[(0, 2)],
-                c[(1, 1)],
-                c[(1, 2)],
-                c[(2, 2)],
-            ]
-            .map(|v| v as f32),
+            covariance: upper_triangle(&crop.covariance),
         };
         pixels.extend_from_slice(&crop.pixels);
         header.count += 1;

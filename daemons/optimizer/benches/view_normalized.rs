@@ -135,17 +135,24 @@ fn view_normalized(c: &mut Criterion) {
     }
     let settings = NormalizedSettings::default();
     let guided = GuidedSettings::default();
-    let found = normalized_matches(
-        &phone_camera,
-        &phone_pose,
-        &query,
-        &crops,
-        &mut *extractor,
-        Some(&mut glue),
-        &settings,
-    )
-    .expect("the search runs");
-    eprintln!("view-normalized matches on three people: {}", found.len());
+    // The view-normalized matches of `crops` under `settings`: what every case below times.
+    let mut search = |crops: &[ObjectCrop], settings: &NormalizedSettings| {
+        normalized_matches(
+            &phone_camera,
+            &phone_pose,
+            &query,
+            crops,
+            &mut *extractor,
+            Some(&mut glue),
+            settings,
+        )
+        .expect("the search runs")
+        .len()
+    };
+    eprintln!(
+        "view-normalized matches on three people: {}",
+        search(&crops, &settings)
+    );
     let mut group = c.benchmark_group("view_normalized_640x480");
     group
         .sample_size(10)
@@ -165,19 +172,7 @@ fn view_normalized(c: &mut Criterion) {
     });
     for people in [1usize, 3] {
         group.bench_function(format!("normalized_{people}_people"), |b| {
-            b.iter(|| {
-                normalized_matches(
-                    &phone_camera,
-                    &phone_pose,
-                    &query,
-                    &crops[..people],
-                    &mut *extractor,
-                    Some(&mut glue),
-                    &settings,
-                )
-                .expect("the search runs")
-                .len()
-            })
+            b.iter(|| search(&crops[..people], &settings))
         });
     }
     // The strongest keypoints only, per side of an object (LighterGlue's cost falls with the
@@ -196,34 +191,12 @@ fn view_normalized(c: &mut Criterion) {
             max_region_side_px: side,
             ..settings
         };
-        let found = normalized_matches(
-            &phone_camera,
-            &phone_pose,
-            &query,
-            &crops,
-            &mut *extractor,
-            Some(&mut glue),
-            &capped,
-        )
-        .expect("the search runs");
         eprintln!(
             "capped at {cap} keypoints, regions at most {side} px (0: any): view-normalized matches on three people: {}",
-            found.len()
+            search(&crops, &capped)
         );
         group.bench_function(format!("normalized_3_people_cap_{cap}_side_{side}"), |b| {
-            b.iter(|| {
-                normalized_matches(
-                    &phone_camera,
-                    &phone_pose,
-                    &query,
-                    &crops,
-                    &mut *extractor,
-                    Some(&mut glue),
-                    &capped,
-                )
-                .expect("the search runs")
-                .len()
-            })
+            b.iter(|| search(&crops, &capped))
         });
     }
     group.finish();

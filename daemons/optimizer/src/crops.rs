@@ -10,12 +10,13 @@
 //! bounded shelf of crops. Never: writing a crop anywhere — they are pictures of people, held
 //! in memory for seconds.
 
-use nalgebra::{Isometry3, Matrix3, Point3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
 
 use evsbox_schemas::depth_to_optimizer::{
     ObjectCropEntry, ObjectCropsHeader, MAX_CROPS_PER_FRAME, MAX_CROP_PIXELS,
 };
 use evsbox_vision::camera::{LensModel, PinholeCamera};
+use evsbox_vision::depth::from_upper_triangle;
 use evsbox_vision::object_crop::ObjectCrop;
 
 /// Why one crop of a message was not taken.
@@ -128,8 +129,7 @@ fn crop_of(
     if (q.norm() - 1.0).abs() > 1e-3 {
         return Err(geometry("the rotation is not a unit quaternion"));
     }
-    let [xx, xy, xz, yy, yz, zz] = e.covariance.map(f64::from);
-    let covariance = Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
+    let covariance = from_upper_triangle(&e.covariance);
     if covariance.symmetric_eigenvalues().min() < 0.0 {
         return Err(geometry("the covariance is not positive semi-definite"));
     }
@@ -227,6 +227,7 @@ impl CropShelf {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Matrix3;
 
     fn crop(track_id: u64, t_us: u64) -> ObjectCrop {
         ObjectCrop {

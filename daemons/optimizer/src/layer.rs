@@ -101,10 +101,9 @@ impl LayerPoints {
         if descriptor_kind != kind as u32 || descriptor.len() != kind.bytes() {
             return;
         }
-        let [xx, xy, xz, yy, yz, zz] = covariance.map(|v| v as f64);
         self.positions.push(Point3::from(position));
         self.covariances
-            .push(Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz));
+            .push(evsbox_vision::depth::from_upper_triangle(&covariance));
         self.descriptors.push(descriptor);
     }
 
