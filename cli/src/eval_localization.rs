@@ -226,8 +226,13 @@ pub fn evaluate(
                     dataset.display()
                 );
             };
-            let out =
-                std::env::temp_dir().join(format!("evsbox-eval-{}.evsmap", std::process::id()));
+            // A directory of its own per evaluation: two in one process (the tests run them
+            // in parallel, a sweep one after another) must not build into one file.
+            let dir = tempfile::Builder::new()
+                .prefix("evsbox-eval-")
+                .tempdir()
+                .context("a temporary directory for the map built from the reference images")?;
+            let out = dir.path().join("reference.evsmap");
             let (report, _) = crate::map::build_map_with(
                 &reference,
                 &reference.join("poses.csv"),
@@ -246,7 +251,7 @@ pub fn evaluate(
                 "evsbox eval: {}",
                 crate::map::render_claims(report.claims.as_ref())
             );
-            _built_map = Some(TempFile(out.clone()));
+            _built_map = Some(dir);
             out
         }
     };
@@ -1127,15 +1132,6 @@ fn crop_frame_path(dir: &Path, file: &str) -> PathBuf {
         sensor
     } else {
         dir.join(evsbox_dataset::RGB_DIR).join(file)
-    }
-}
-
-/// Removes a file when dropped.
-struct TempFile(PathBuf);
-
-impl Drop for TempFile {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
     }
 }
 
